@@ -1,0 +1,60 @@
+"""Pixel pendulum and acrobot environments for physics-aware world models.
+
+Importing the package registers the environment ids with gymnasium::
+
+    import gymnasium as gym
+    import lagnet_envs
+
+    env = gym.make("LagPendulumPixel-v0")   # obs (3, 32, 32) uint8
+    venv = gym.make_vec("LagPendulumPixel-v0", num_envs=256, vectorization_mode="vector_entry_point")
+"""
+
+from __future__ import annotations
+
+from gymnasium.envs.registration import register, registry
+
+from lagnet_envs import datasets, physics, render, tasks
+from lagnet_envs.envs import LagAcrobotEnv, LagAcrobotPixelEnv, LagPendulumEnv, LagPendulumPixelEnv
+from lagnet_envs.vector import LagVectorEnv
+
+__all__ = [
+    "physics",
+    "render",
+    "tasks",
+    "datasets",
+    "LagPendulumEnv",
+    "LagPendulumPixelEnv",
+    "LagAcrobotEnv",
+    "LagAcrobotPixelEnv",
+    "LagVectorEnv",
+    "ENV_IDS",
+]
+
+__version__ = "0.1.0"
+
+#: The ids of the real environments (the dream, ``LagDream-v0``, is registered too).
+ENV_IDS = ("LagPendulumPixel-v0", "LagAcrobotPixel-v0", "LagPendulum-v0", "LagAcrobot-v0")
+
+_SPECS = {
+    "LagPendulumPixel-v0": ("LagPendulumPixelEnv", "pendulum_pixel", 200),
+    "LagAcrobotPixel-v0": ("LagAcrobotPixelEnv", "acrobot_pixel", 500),
+    "LagPendulum-v0": ("LagPendulumEnv", "pendulum_state", 200),
+    "LagAcrobot-v0": ("LagAcrobotEnv", "acrobot_state", 500),
+}
+
+for _id, (_cls, _vec, _steps) in _SPECS.items():
+    if _id not in registry:
+        register(
+            id=_id,
+            entry_point=f"lagnet_envs.envs:{_cls}",
+            vector_entry_point=f"lagnet_envs.vector:{_vec}",
+            max_episode_steps=_steps,
+        )
+
+if "LagDream-v0" not in registry:
+    register(
+        id="LagDream-v0",
+        entry_point="world_model.dream:LagDreamEnv",
+        vector_entry_point="world_model.dream:make_dream_vec",
+        max_episode_steps=200,
+    )

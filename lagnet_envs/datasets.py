@@ -1,0 +1,219 @@
+"""Image-sequence datasets of the pixel environments, generated in batch.
+
+A dataset holds N trajectories of T observations. Frames are stored once,
+``frames (N, T + 2, H, W)``, and ``obs`` is a zero-copy sliding window over them, so the
+paper's pendulum set (10,000 x 10 observations of 3 x 32 x 32) takes 123 MB, not 307 MB.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from lagnet_envs import physics
+from lagnet_envs.envs import FRAMES, history_states
+from lagnet_envs.render import draw
+from lagnet_envs.tasks import task_for
+
+__all__ = ["Dataset", "generate", "load", "POLICIES", "INITS", "DEFAULT_SIZES"]
+
+POLICIES = ("zero", "random")
+INITS = ("wide", "env")
+#: The paper's dataset sizes: (num_trajectories, horizon).
+DEFAULT_SIZES = {"pendulum": (10_000, 10), "acrobot": (10_000, 2)}
+#: Velocity range (rad/s) of ``init="wide"`` start states, angles being uniform on the circle.
+WIDE_VELOCITY = {"pendulum": 8.0, "acrobot": 4.0}
+_ARRAYS = ("frames", "actions", "rewards", "terminated", "states")
+
+
+@dataclass
+class Dataset:
+    """Trajectories of one system.
+
+    Attributes:
+        frames: ``(N, T + 2, H, W)`` uint8; frame ``k`` is the state at step ``k - 2``.
+        actions: ``(N, T - 1, 1)`` float32, the torque ``u`` held between obs ``t`` and ``t + 1``.
+        rewards: ``(N, T - 1)`` float32, the task reward of each transition.
+        terminated: ``(N, T - 1)`` bool, the task's termination after each transition.
+        states: ``(N, T, state_dim)`` float64, the true state at obs ``t``.
+        meta: how it was made (system, policy, seed, params, size, arm width, ...).
+    """
+
+    frames: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    terminated: np.ndarray
+    states: np.ndarray
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        n, t = self.states.shape[:2]
+        expected = {
+            "frames": (n, t + FRAMES - 1) + self.frames.shape[2:],
+            "actions": (n, t - 1, 1),
+            "rewards": (n, t - 1),
+            "terminated": (n, t - 1),
+        }
+        for name, shape in expected.items():
+            if getattr(self, name).shape != shape:
+                raise ValueError(f"dataset array {name!r} has shape {getattr(self, name).shape}, expected {shape}")
+
+    @property
+    def system(self) -> str:
+        return self.meta["system"]
+
+    @property
+    def obs(self) -> np.ndarray:
+        """``(N, T, 3, H, W)`` uint8: obs ``t`` holds the frames ``t-2, t-1, t`` (a read-only view)."""
+        window = np.lib.stride_tricks.sliding_window_view(self.frames, FRAMES, axis=1)  # (N, T, H, W, 3)
+        return np.moveaxis(window, -1, 2)
+
+    def __len__(self) -> int:
+        return self.states.shape[0]
+
+    @property
+    def horizon(self) -> int:
+        return self.states.shape[1]
+
+    def subset(self, index: slice | np.ndarray) -> Dataset:
+        """The trajectories at ``index`` (a slice gives views, no copy)."""
+        return Dataset(*(getattr(self, k)[index] for k in _ARRAYS), meta=dict(self.meta))
+
+    def split(self, test_fraction: float = 0.2) -> tuple[Dataset, Dataset]:
+        """Train and test sets: the first ``1 - test_fraction`` of the trajectories, then the rest.
+
+        Trajectories are drawn i.i.d., so this contiguous split is as random as the seed and
+        reproducible without any further RNG (the paper's 8,000 / 2,000 for N = 10,000).
+        """
+        if not 0 < test_fraction < 1:
+            raise ValueError(f"test_fraction must be in (0, 1), got {test_fraction}")
+        cut = int(round(len(self) * (1 - test_fraction)))
+        return self.subset(slice(0, cut)), self.subset(slice(cut, len(self)))
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write an ``.npz`` atomically (a temporary file renamed into place)."""
+        path = Path(path)
+        if path.suffix != ".npz":
+            path = path.with_suffix(".npz")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                np.savez(f, meta=np.array(json.dumps(self.meta)), **{k: getattr(self, k) for k in _ARRAYS})
+            os.replace(tmp, path)
+        except BaseException:
+            os.unlink(tmp)
+            raise
+        return path
+
+
+def load(path: str | os.PathLike) -> Dataset:
+    """Read a dataset written by :meth:`Dataset.save`.
+
+    Raises:
+        ValueError: the file is not a lagnet dataset or its arrays are inconsistent.
+    """
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            missing = [k for k in (*_ARRAYS, "meta") if k not in f.files]
+            if missing:
+                raise ValueError(f"{path} is not a lagnet dataset: missing arrays {missing}")
+            arrays = {k: f[k] for k in _ARRAYS}
+            meta = json.loads(str(f["meta"]))
+    except (OSError, EOFError, KeyError) as e:  # zipfile errors are OSError/BadZipFile subclasses
+        raise ValueError(f"cannot read dataset {path}: {e}") from e
+    return Dataset(**arrays, meta=meta)
+
+
+def _initial_states(task, init: str, n: int, rng: np.random.Generator) -> np.ndarray:
+    if init == "env":
+        return np.stack([task.initial_state(rng) for _ in range(n)])
+    q_dim = task.params.q_dim
+    v = WIDE_VELOCITY[task.system]
+    q = rng.uniform(-np.pi, np.pi, size=(n, q_dim))
+    qd = rng.uniform(-v, v, size=(n, q_dim))
+    return np.concatenate([q, qd], axis=1)
+
+
+def _policy_torques(task, policy: str, shape: tuple[int, ...], rng: np.random.Generator) -> np.ndarray:
+    if policy == "zero":
+        return np.zeros(shape)
+    t = task.params.max_torque
+    if task.continuous:
+        return rng.uniform(-t, t, size=shape)
+    return (rng.integers(0, 3, size=shape) - 1).astype(np.float64) * t
+
+
+def generate(
+    system: str,
+    num_trajectories: int | None = None,
+    horizon: int | None = None,
+    *,
+    policy: str = "zero",
+    init: str = "wide",
+    seed: int = 0,
+    size: int = 32,
+    arm_width: float = 0.25,
+    continuous: bool | None = None,
+    chunk: int = 1024,
+    progress: bool = False,
+    **params: float,
+) -> Dataset:
+    """Generate ``num_trajectories`` trajectories of ``horizon`` observations.
+
+    Args:
+        system: ``"pendulum"`` or ``"acrobot"``.
+        num_trajectories, horizon: default to the paper's sizes (``DEFAULT_SIZES``).
+        policy: ``"zero"`` (no torque, the paper's) or ``"random"`` (uniform torques, so a
+            forces network and a reward head can be learned).
+        init: ``"wide"``: angles uniform on the circle and velocities uniform in
+            ``+-WIDE_VELOCITY``; ``"env"``: the environment's own start distribution.
+        seed: the only source of randomness; the same seed gives the same dataset.
+        size, arm_width, continuous, **params: as the environments.
+        chunk: trajectories rendered at once (bounds the memory of rendering).
+        progress: show a progress bar.
+    """
+    if policy not in POLICIES:
+        raise ValueError(f"unknown policy {policy!r}; expected one of {POLICIES}")
+    if init not in INITS:
+        raise ValueError(f"unknown init {init!r}; expected one of {INITS}")
+    default_n, default_t = DEFAULT_SIZES.get(system, (None, None))
+    task = task_for(system, continuous=continuous, **params)
+    n = default_n if num_trajectories is None else int(num_trajectories)
+    t = default_t if horizon is None else int(horizon)
+    if n < 1 or t < 2:
+        raise ValueError(f"need num_trajectories >= 1 and horizon >= 2, got {n}, {t}")
+    rng = np.random.default_rng(seed)
+    p = task.params
+    state = _initial_states(task, init, n, rng)
+    torques = _policy_torques(task, policy, (n, t - 1), rng)
+    states = np.empty((n, t, p.state_dim))
+    states[:, 0] = state
+    for k in range(t - 1):
+        states[:, k + 1] = physics.rk4_step(states[:, k], torques[:, k], p)
+    rewards = task.reward(states[:, :-1], torques, states[:, 1:]).astype(np.float32)
+    terminated = task.terminated(states[:, 1:])
+    history = history_states(states[:, 0], p)[:, : FRAMES - 1]  # (N, 2, state_dim)
+    frames = np.empty((n, t + FRAMES - 1, size, size), np.uint8)
+    for lo in tqdm(range(0, n, chunk), desc=f"render {system}", disable=not progress, unit_scale=chunk):
+        hi = min(n, lo + chunk)
+        seq = np.concatenate([history[lo:hi], states[lo:hi]], axis=1)
+        frames[lo:hi] = draw(seq, p, size=size, arm_width=arm_width)
+    meta = {
+        "system": system,
+        "policy": policy,
+        "init": init,
+        "seed": seed,
+        "size": size,
+        "arm_width": arm_width,
+        "continuous": task.continuous,
+        "params": {k: getattr(p, k) for k in p.__dataclass_fields__},
+    }
+    return Dataset(frames, torques[..., None].astype(np.float32), rewards, terminated, states, meta)

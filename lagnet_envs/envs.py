@@ -1,0 +1,286 @@
+"""Single gymnasium environments: the pendulum and the acrobot, from pixels or from state."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from lagnet_envs import physics
+from lagnet_envs.render import draw, to_rgb
+from lagnet_envs.tasks import Task, task_for
+
+__all__ = [
+    "LagEnv",
+    "LagPendulumEnv",
+    "LagAcrobotEnv",
+    "LagPendulumPixelEnv",
+    "LagAcrobotPixelEnv",
+    "FRAMES",
+    "history_states",
+    "check_render_args",
+]
+
+FRAMES = 3  # an observation stacks the frames at t-2, t-1, t
+
+
+def history_states(state: np.ndarray, params: physics.Params) -> np.ndarray:
+    """The states ``(t-2, t-1, t)`` of the free (zero-torque) motion that ends in ``state``.
+
+    Integrating backwards gives a first observation that is physically consistent with
+    the state, as if the system had been swinging freely before the episode began.
+
+    Args:
+        state: ``(..., state_dim)``.
+
+    Returns:
+        ``(..., 3, state_dim)``, oldest first.
+    """
+    out = [state]
+    for _ in range(FRAMES - 1):
+        out.append(physics.rk4_step(out[-1], 0.0, params, dt=-params.dt))
+    return np.stack(out[::-1], axis=-2)
+
+
+def check_render_args(render_mode: str | None, size: int, render_size: int, arm_width: float) -> None:
+    if render_mode not in (None, "rgb_array", "human"):
+        raise ValueError(f"render_mode must be None, 'rgb_array' or 'human', got {render_mode!r}")
+    for name, value in (("size", size), ("render_size", render_size)):
+        if not isinstance(value, (int, np.integer)) or value < 8:
+            raise ValueError(f"{name} must be an int >= 8 (pixels), got {value!r}")
+    if not np.isfinite(arm_width) or not 0 < arm_width <= 1:
+        raise ValueError(f"arm_width must be in (0, 1] (a fraction of the arm reach), got {arm_width!r}")
+
+
+class LagEnv(gym.Env):
+    """Common shell: spaces, RNG and the current state; the rules live in a :class:`Task`.
+
+    Args:
+        system: ``"pendulum"`` or ``"acrobot"``.
+        pixels: observe stacked frames instead of the state.
+        render_mode: ``None``, ``"rgb_array"`` or ``"human"``.
+        size: side of the observed frames (pixels).
+        arm_width: arm width as a fraction of the reach.
+        render_size: side of the ``rgb_array`` / ``human`` frames (pixels).
+        continuous: acrobot only, Box torque actions instead of ``Discrete(3)``.
+        **params: overrides of the physical parameters (``g``, ``dt``, ``m``, ...).
+    """
+
+    metadata: dict[str, Any] = {"render_modes": ["rgb_array", "human"], "render_fps": 20}
+
+    def __init__(
+        self,
+        system: str,
+        *,
+        pixels: bool,
+        render_mode: str | None = None,
+        size: int = 32,
+        arm_width: float = 0.25,
+        render_size: int = 256,
+        continuous: bool | None = None,
+        **params: float,
+    ) -> None:
+        check_render_args(render_mode, size, render_size, arm_width)
+        self.task: Task = task_for(system, continuous=continuous, **params)
+        self.params = self.task.params
+        self.pixels = pixels
+        self.size = int(size)
+        self.arm_width = float(arm_width)
+        self.render_size = int(render_size)
+        self.render_mode = render_mode
+        self.metadata = {**self.metadata, "render_fps": max(1, round(1.0 / self.params.dt))}
+        self.action_space = self.task.action_space()
+        if pixels:
+            self.observation_space = spaces.Box(0, 255, (FRAMES, self.size, self.size), np.uint8)
+        else:
+            self.observation_space = self.task.observation_space()
+        self.state = np.zeros(self.params.state_dim)
+        self._frames = np.zeros((FRAMES, self.size, self.size), np.uint8)
+        self._window = None
+        self._clock = None
+
+    def _draw(self, states: np.ndarray, size: int) -> np.ndarray:
+        return draw(states, self.params, size=size, arm_width=self.arm_width)
+
+    def _observation(self) -> np.ndarray:
+        if self.pixels:
+            return self._frames.copy()
+        return self.task.observe(self.state)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        """Draw the start state; ``options={"state": s}`` starts from ``s`` instead."""
+        super().reset(seed=seed)
+        if options and "state" in options:
+            state = np.asarray(options["state"], dtype=np.float64)
+            if state.shape != (self.params.state_dim,) or not np.all(np.isfinite(state)):
+                raise ValueError(
+                    f"options['state'] must be finite with shape ({self.params.state_dim},), got {state!r}"
+                )
+        else:
+            state = self.task.initial_state(self.np_random)
+        self.state = state
+        if self.pixels:
+            self._frames = self._draw(history_states(state, self.params), self.size)
+        if self.render_mode == "human":
+            self.render()
+        return self._observation(), {"state": self.state.copy()}
+
+    def step(self, action):
+        torque = self.task.torque(action)
+        prev = self.state
+        self.state = physics.rk4_step(prev, torque, self.params)
+        reward = float(self.task.reward(prev, torque, self.state))
+        terminated = bool(self.task.terminated(self.state))
+        if self.pixels:
+            self._frames[:-1] = self._frames[1:]
+            self._frames[-1] = self._draw(self.state, self.size)
+        if self.render_mode == "human":
+            self.render()
+        return self._observation(), reward, terminated, False, {"state": self.state.copy()}
+
+    def render(self):
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' to gym.make")
+            return None
+        frame = to_rgb(self._draw(self.state, self.render_size))
+        if self.render_mode == "rgb_array":
+            return frame
+        self._show(frame)
+        return None
+
+    def _show(self, frame: np.ndarray) -> None:
+        try:
+            import pygame
+        except ImportError as e:  # pragma: no cover - pygame is a dependency
+            raise gym.error.DependencyNotInstalled('render_mode="human" needs pygame: pip install pygame') from e
+        if self._window is None:
+            pygame.init()
+            pygame.display.init()
+            self._window = pygame.display.set_mode((self.render_size, self.render_size))
+            self._clock = pygame.time.Clock()
+        surface = pygame.surfarray.make_surface(frame.transpose(1, 0, 2))
+        self._window.blit(surface, (0, 0))
+        pygame.event.pump()
+        pygame.display.flip()
+        self._clock.tick(self.metadata["render_fps"])
+
+    def close(self) -> None:
+        if self._window is not None:
+            import pygame
+
+            pygame.display.quit()
+            pygame.quit()
+            self._window = None
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_window"] = state["_clock"] = None  # a pygame window does not pickle
+        return state
+
+
+_DOC_PENDULUM = """
+    ## Description
+    Gymnasium's Pendulum-v1 (a uniform rod of mass ``m`` and length ``l`` hinged at one
+    end, ``theta = 0`` upright), integrated with RK4 over ``dt`` with the torque held
+    constant, and without Pendulum-v1's velocity clipping.
+
+    ## Action Space
+    ``Box(-2, 2, (1,), float32)``: the torque at the hinge (N m); values outside are clipped.
+
+    ## Observation Space
+    {obs}
+
+    ## Rewards
+    ``-(theta^2 + 0.1 theta_dot^2 + 0.001 u^2)`` with ``theta`` wrapped to ``[-pi, pi)``,
+    computed on the state before the step; between about -16.3 and 0.
+
+    ## Starting State
+    ``theta ~ U(-pi, pi)``, ``theta_dot ~ U(-1, 1)``.
+
+    ## Episode End
+    Never terminates; truncated after 200 steps by ``TimeLimit``.
+
+    ## Arguments
+    ``gym.make("{id}", render_mode=None, size=32, arm_width=0.25, render_size=256,
+    g=10.0, m=1.0, l=1.0, dt=0.05, max_torque=2.0, substeps=1)``.
+    ``info["state"]`` is the true ``(theta, theta_dot)``.
+
+    ## Version History
+    * v0: initial version.
+"""
+
+_DOC_ACROBOT = """
+    ## Description
+    Gymnasium's Acrobot-v1 with its "book" dynamics: two links, the first hinged at the
+    pivot (``theta1 = 0`` hanging down), the torque on the second joint; RK4 over
+    ``dt = 0.2`` with the torque held constant and no velocity clipping.
+
+    ## Action Space
+    ``Discrete(3)``: torque ``-1, 0, +1`` N m; with ``continuous=True``,
+    ``Box(-1, 1, (1,), float32)`` (clipped).
+
+    ## Observation Space
+    {obs}
+
+    ## Rewards
+    -1 per step until the tip is one link length above the pivot, 0 on that step.
+
+    ## Starting State
+    All four state variables ``~ U(-0.1, 0.1)``.
+
+    ## Episode End
+    Terminated when ``-cos(theta1) - cos(theta1 + theta2) > 1``; truncated after 500 steps.
+
+    ## Arguments
+    ``gym.make("{id}", render_mode=None, size=32, arm_width=0.25, render_size=256,
+    continuous=False, m1=1, m2=1, l1=1, l2=1, lc1=0.5, lc2=0.5, i1=1, i2=1, g=9.8, dt=0.2,
+    max_torque=1, substeps=1)``. ``info["state"]`` is the true
+    ``(theta1, theta2, theta1_dot, theta2_dot)``.
+
+    ## Version History
+    * v0: initial version.
+"""
+
+_OBS_PIXELS = """``Box(0, 255, (3, 32, 32), uint8)``: the frames at ``t-2, t-1, t`` on the
+    channel axis, white arms on black. At reset the two history frames show the free
+    (zero-torque) motion that leads to the start state."""
+
+
+class LagPendulumEnv(LagEnv):
+    __doc__ = "The pendulum, observed as ``(cos theta, sin theta, theta_dot)``.\n" + _DOC_PENDULUM.format(
+        obs="``Box([-1, -1, -inf], [1, 1, inf], float32)``: ``(cos theta, sin theta, theta_dot)``.",
+        id="LagPendulum-v0",
+    )
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__("pendulum", pixels=False, **kwargs)
+
+
+class LagPendulumPixelEnv(LagEnv):
+    __doc__ = "The pendulum, observed as 3 stacked grayscale frames.\n" + _DOC_PENDULUM.format(
+        obs=_OBS_PIXELS, id="LagPendulumPixel-v0"
+    )
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__("pendulum", pixels=True, **kwargs)
+
+
+class LagAcrobotEnv(LagEnv):
+    __doc__ = "The acrobot, observed as cos/sin of the angles and the velocities.\n" + _DOC_ACROBOT.format(
+        obs="``Box(6,)`` float32: ``(cos t1, sin t1, cos t2, sin t2, t1_dot, t2_dot)``.",
+        id="LagAcrobot-v0",
+    )
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__("acrobot", pixels=False, **kwargs)
+
+
+class LagAcrobotPixelEnv(LagEnv):
+    __doc__ = "The acrobot, observed as 3 stacked grayscale frames.\n" + _DOC_ACROBOT.format(
+        obs=_OBS_PIXELS, id="LagAcrobotPixel-v0"
+    )
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__("acrobot", pixels=True, **kwargs)

@@ -1,0 +1,150 @@
+"""Tasks: what an episode is (start, actions, reward, termination), apart from physics.
+
+As in dm_control, the physics (:mod:`lagnet_envs.physics`) knows nothing of rewards; a
+task turns a physical system into gymnasium's Pendulum-v1 or Acrobot-v1. All functions
+take batched numpy arrays with any leading dimensions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from gymnasium import spaces
+
+from lagnet_envs import physics
+from lagnet_envs.physics import AcrobotParams, Params, PendulumParams
+
+__all__ = ["Task", "PendulumTask", "AcrobotTask", "task_for"]
+
+
+def angle_normalize(x: np.ndarray) -> np.ndarray:
+    """Wrap angles to ``[-pi, pi)``."""
+    return (x + np.pi) % (2 * np.pi) - np.pi
+
+
+@dataclass(frozen=True)
+class Task:
+    """The episode rules of one system.
+
+    Attributes:
+        params: the physical system.
+        continuous: Box torque actions (always true for the pendulum).
+    """
+
+    params: Params
+    continuous: bool = True
+
+    system = ""
+    max_episode_steps = 0
+
+    # ----------------------------------------------------------------- actions
+    def action_space(self) -> spaces.Space:
+        t = np.float32(self.params.max_torque)
+        return spaces.Box(-t, t, shape=(1,), dtype=np.float32)
+
+    def torque(self, action: np.ndarray, *, batch: tuple[int, ...] = ()) -> np.ndarray:
+        """Validate ``action`` (one per batch element) and map it to the input torque ``u``.
+
+        Box actions are clipped to the bounds (as gymnasium's Pendulum-v1 does); a wrong
+        shape, a non-finite value or an invalid discrete index raises ``ValueError``.
+
+        Returns:
+            ``batch``-shaped float64 torques.
+        """
+        a = np.asarray(action)
+        if self.continuous:
+            if a.shape != batch + (1,) and not (batch == () and a.shape == ()):
+                raise ValueError(f"action must have shape {batch + (1,)}, got shape {a.shape}")
+            if a.dtype.kind not in "fiu":
+                raise ValueError(f"action must be numeric, got dtype {a.dtype}")
+            a = a.reshape(batch).astype(np.float64)
+            if not np.all(np.isfinite(a)):
+                raise ValueError(f"action must be finite, got {action!r}")
+            t = self.params.max_torque
+            return np.clip(a, -t, t)
+        if a.shape != batch or a.dtype.kind not in "iu":
+            raise ValueError(
+                f"action must be an integer of shape {batch} in Discrete(3), got {action!r} "
+                f"(shape {a.shape}, dtype {a.dtype})"
+            )
+        if np.any((a < 0) | (a > 2)):
+            raise ValueError(f"action out of the action space Discrete(3): {action!r}")
+        return (a - 1).astype(np.float64) * self.params.max_torque
+
+    # ----------------------------------------------------------------- episodes
+    def initial_state(self, rng: np.random.Generator) -> np.ndarray:
+        raise NotImplementedError
+
+    def reward(self, state: np.ndarray, torque: np.ndarray, next_state: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def terminated(self, state: np.ndarray) -> np.ndarray:
+        return np.zeros(state.shape[:-1], dtype=bool)
+
+    def observation_space(self) -> spaces.Box:
+        raise NotImplementedError
+
+    def observe(self, state: np.ndarray) -> np.ndarray:
+        """The state observation (angles as cos/sin, velocities), float32."""
+        n = self.params.q_dim
+        q, qd = state[..., :n], state[..., n:]
+        trig = np.stack([np.cos(q), np.sin(q)], axis=-1).reshape(q.shape[:-1] + (2 * n,))
+        return np.concatenate([trig, qd], axis=-1).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class PendulumTask(Task):
+    """Gymnasium's Pendulum-v1: swing up and balance; reward in ``[-16.27, 0]``."""
+
+    params: PendulumParams = PendulumParams()
+    system = "pendulum"
+    max_episode_steps = 200
+
+    def initial_state(self, rng: np.random.Generator) -> np.ndarray:
+        return rng.uniform(low=[-np.pi, -1.0], high=[np.pi, 1.0])
+
+    def reward(self, state: np.ndarray, torque: np.ndarray, next_state: np.ndarray) -> np.ndarray:
+        th, thd = state[..., 0], state[..., 1]
+        return -(angle_normalize(th) ** 2 + 0.1 * thd**2 + 0.001 * torque**2)
+
+    def observation_space(self) -> spaces.Box:
+        high = np.array([1.0, 1.0, np.inf], dtype=np.float32)
+        return spaces.Box(-high, high, dtype=np.float32)
+
+
+@dataclass(frozen=True)
+class AcrobotTask(Task):
+    """Gymnasium's Acrobot-v1: raise the tip above one link length; -1 per step until then."""
+
+    params: AcrobotParams = AcrobotParams()
+    continuous: bool = False
+    system = "acrobot"
+    max_episode_steps = 500
+
+    def action_space(self) -> spaces.Space:
+        return super().action_space() if self.continuous else spaces.Discrete(3)
+
+    def initial_state(self, rng: np.random.Generator) -> np.ndarray:
+        return rng.uniform(low=-0.1, high=0.1, size=(4,))
+
+    def terminated(self, state: np.ndarray) -> np.ndarray:
+        t1, t2 = state[..., 0], state[..., 1]
+        return -np.cos(t1) - np.cos(t1 + t2) > 1.0
+
+    def reward(self, state: np.ndarray, torque: np.ndarray, next_state: np.ndarray) -> np.ndarray:
+        return np.where(self.terminated(next_state), 0.0, -1.0)
+
+    def observation_space(self) -> spaces.Box:
+        high = np.array([1.0] * 4 + [np.inf] * 2, dtype=np.float32)
+        return spaces.Box(-high, high, dtype=np.float32)
+
+
+def task_for(system: str, *, continuous: bool | None = None, **params: float) -> Task:
+    """The task of ``system`` with physical-parameter overrides (``TypeError`` if unknown)."""
+    p = physics.params_for(system, **params)
+    if system == "pendulum":
+        if continuous is False:
+            raise ValueError("the pendulum has continuous actions only; drop continuous=False")
+        return PendulumTask(p)
+    return AcrobotTask(p, continuous=bool(continuous))
