@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -120,15 +121,26 @@ def load(path: str | os.PathLike) -> Dataset:
     Raises:
         ValueError: the file is not a lagnet dataset or its arrays are inconsistent.
     """
+    # A truncated or corrupt archive raises zipfile.BadZipFile (not an OSError); a file that
+    # is not an archive at all makes np.load raise ValueError (pickled data) or return an array.
+    unreadable = (OSError, EOFError, KeyError, ValueError, zipfile.BadZipFile)
     try:
-        with np.load(path, allow_pickle=False) as f:
-            missing = [k for k in (*_ARRAYS, "meta") if k not in f.files]
-            if missing:
-                raise ValueError(f"{path} is not a lagnet dataset: missing arrays {missing}")
+        f = np.load(path, allow_pickle=False)
+    except unreadable as e:
+        raise ValueError(f"cannot read dataset {path}: {e}") from e
+    if not isinstance(f, np.lib.npyio.NpzFile):
+        raise ValueError(f"{path} is not a lagnet dataset: expected an .npz archive, got a single array")
+    with f:
+        missing = [k for k in (*_ARRAYS, "meta") if k not in f.files]
+        if missing:
+            raise ValueError(f"{path} is not a lagnet dataset: missing arrays {missing}")
+        try:
             arrays = {k: f[k] for k in _ARRAYS}
             meta = json.loads(str(f["meta"]))
-    except (OSError, EOFError, KeyError) as e:  # zipfile errors are OSError/BadZipFile subclasses
-        raise ValueError(f"cannot read dataset {path}: {e}") from e
+        except unreadable as e:  # json.JSONDecodeError is a ValueError
+            raise ValueError(f"cannot read dataset {path}: {e}") from e
+    if not isinstance(meta, dict):
+        raise ValueError(f"{path} is not a lagnet dataset: its meta is not a JSON object")
     return Dataset(**arrays, meta=meta)
 
 
@@ -193,7 +205,9 @@ def generate(
     rng = np.random.default_rng(seed)
     p = task.params
     state = _initial_states(task, init, n, rng)
-    torques = _policy_torques(task, policy, (n, t - 1), rng)
+    # Stored as float32: integrate the float32-rounded torques, so that replaying the stored
+    # actions in the environment reproduces the stored states exactly.
+    torques = _policy_torques(task, policy, (n, t - 1), rng).astype(np.float32).astype(np.float64)
     states = np.empty((n, t, p.state_dim))
     states[:, 0] = state
     for k in range(t - 1):

@@ -94,6 +94,9 @@ def draw(states: np.ndarray, params, *, size: int, arm_width: float) -> np.ndarr
     """
     from lagnet_envs.physics import positions
 
+    states = np.asarray(states)
+    if states.ndim < 1 or states.shape[-1] != params.state_dim:
+        raise ValueError(f"states must have shape (..., {params.state_dim}) for the {params.name}, got {states.shape}")
     width = arm_width * params.reach
     extent = params.reach + 0.5 * width + 0.05 * params.reach
     return rasterize(positions(states, params), size=size, width=width, extent=extent)

@@ -105,8 +105,10 @@ class PendulumTask(Task):
         return rng.uniform(low=[-np.pi, -1.0], high=[np.pi, 1.0])
 
     def reward(self, state: np.ndarray, torque: np.ndarray, next_state: np.ndarray) -> np.ndarray:
-        th, thd = state[..., 0], state[..., 1]
-        return -(angle_normalize(th) ** 2 + 0.1 * thd**2 + 0.001 * torque**2)
+        th, thd = angle_normalize(state[..., 0]), state[..., 1]
+        # x * x, not x**2: numpy's scalar power can differ from the array square by one ulp,
+        # and a single env (scalars) must reproduce the vector env (arrays) exactly.
+        return -(th * th + 0.1 * (thd * thd) + 0.001 * (torque * torque))
 
     def observation_space(self) -> spaces.Box:
         high = np.array([1.0, 1.0, np.inf], dtype=np.float32)

@@ -1,0 +1,21 @@
+"""LagNetViP: a Lagrangian world model for video prediction, and dreams to train agents in."""
+
+from world_model.checkpoint import CheckpointError, load, load_pretrained, save
+from world_model.config import PRESETS, Config, DataConfig, ModelConfig, TrainConfig, preset
+from world_model.lagrangian import LagrangianDynamics
+from world_model.model import LagNetViP
+
+__all__ = [
+    "LagNetViP",
+    "LagrangianDynamics",
+    "Config",
+    "ModelConfig",
+    "DataConfig",
+    "TrainConfig",
+    "PRESETS",
+    "preset",
+    "load",
+    "load_pretrained",
+    "save",
+    "CheckpointError",
+]

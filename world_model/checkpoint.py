@@ -1,0 +1,194 @@
+"""Checkpoints: safetensors weights, config and training metadata as JSON in the header.
+
+Never pickle: a checkpoint is tensors plus strings, so loading one cannot run code. Writes
+go to a temporary file in the same directory that is then renamed over the target, so a
+crash mid-write leaves the previous checkpoint intact.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from world_model.config import Config
+from world_model.model import LagNetViP
+
+__all__ = ["CheckpointError", "save", "load", "load_pretrained", "read_metadata", "PRETRAINED", "FORMAT_VERSION"]
+
+FORMAT = "lagnet-checkpoint"
+FORMAT_VERSION = 1
+PRETRAINED_DIR = Path(__file__).parent / "pretrained"
+#: Shipped checkpoints by name.
+PRETRAINED = {"pendulum": "pendulum.safetensors", "acrobot": "acrobot.safetensors"}
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used: corrupt, not lagnet's, of another system or shape."""
+
+
+def _flatten_optimizer(state: dict[str, Any]) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    tensors: dict[str, torch.Tensor] = {}
+    scalars: dict[str, dict[str, Any]] = {}
+    for idx, entry in state["state"].items():
+        for key, value in entry.items():
+            if isinstance(value, torch.Tensor):
+                tensors[f"optim.{idx}.{key}"] = value.detach().contiguous().clone()
+            else:
+                scalars.setdefault(str(idx), {})[key] = value
+    return tensors, {"param_groups": state["param_groups"], "scalars": scalars}
+
+
+def _unflatten_optimizer(tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> dict[str, Any]:
+    state: dict[int, dict[str, Any]] = {}
+    for name, value in tensors.items():
+        _, idx, key = name.split(".", 2)
+        state.setdefault(int(idx), {})[key] = value
+    for idx, entry in meta["scalars"].items():
+        state.setdefault(int(idx), {}).update(entry)
+    return {"state": state, "param_groups": meta["param_groups"]}
+
+
+def save(
+    path: str | os.PathLike,
+    model: LagNetViP,
+    config: Config,
+    *,
+    optimizer: torch.optim.Optimizer | None = None,
+    training: dict[str, Any] | None = None,
+) -> Path:
+    """Write ``model`` (and optionally the optimizer, for exact resumption) atomically.
+
+    Args:
+        path: target ``.safetensors`` file.
+        config: the run's full configuration (its ``model`` section must be ``model.config``).
+        training: JSON-serialisable metadata (epoch, history, timings, ...).
+    """
+    if config.model != model.config:
+        raise ValueError("config.model does not match the model being saved")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tensors = {f"model.{k}": v.detach().contiguous().clone() for k, v in model.state_dict().items()}
+    meta: dict[str, str] = {
+        "format": FORMAT,
+        "format_version": str(FORMAT_VERSION),
+        "system": config.model.system,
+        "config": config.to_json(),
+        "training": json.dumps(training or {}),
+    }
+    if optimizer is not None:
+        opt_tensors, opt_meta = _flatten_optimizer(optimizer.state_dict())
+        tensors.update(opt_tensors)
+        meta["optimizer"] = json.dumps(opt_meta)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        save_file(tensors, tmp, metadata=meta)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _read(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    if not path.is_file():
+        hint = f"; shipped models: {sorted(PRETRAINED)}" if path.suffix != ".safetensors" else ""
+        raise FileNotFoundError(f"no checkpoint at {path}{hint}")
+    with open(path, "rb") as f:
+        head = f.read(2)
+    if head[:1] == b"\x80" or head == b"PK":
+        raise CheckpointError(f"{path} looks like a pickle / torch.save file; lagnet only loads safetensors checkpoints")
+    try:
+        from safetensors import safe_open
+
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+        tensors = load_file(str(path))
+    except (SafetensorError, OSError, ValueError, RuntimeError) as e:
+        raise CheckpointError(f"{path} is not a readable safetensors file (corrupt or truncated?): {e}") from e
+    if meta.get("format") != FORMAT:
+        raise CheckpointError(f"{path} is a safetensors file but not a lagnet checkpoint (no '{FORMAT}' header)")
+    version = int(meta.get("format_version", "0"))
+    if version > FORMAT_VERSION:
+        raise CheckpointError(
+            f"{path} has checkpoint format version {version}; this lagnet reads up to {FORMAT_VERSION}: upgrade lagnet"
+        )
+    return tensors, meta
+
+
+def read_metadata(path: str | os.PathLike) -> tuple[Config, dict[str, Any]]:
+    """The config and training metadata of a checkpoint, validated like :func:`load`."""
+    _, meta = _read(Path(path))
+    return Config.from_dict(json.loads(meta["config"])), json.loads(meta.get("training", "{}"))
+
+
+def load(
+    path: str | os.PathLike,
+    *,
+    system: str | None = None,
+    optimizer: torch.optim.Optimizer | None = None,
+    model: LagNetViP | None = None,
+) -> LagNetViP:
+    """Load a checkpoint written by :func:`save`.
+
+    Args:
+        path: the ``.safetensors`` file.
+        system: if given, the checkpoint must be of this system.
+        optimizer: restore its state too (the checkpoint must carry one).
+        model: load into this model instead of a new one (its config must match).
+
+    Returns:
+        The model in eval mode, with ``model.run_config`` and ``model.training_meta`` set.
+
+    Raises:
+        FileNotFoundError: no such file.
+        CheckpointError: not a lagnet checkpoint, corrupt, another system or wrong shapes.
+    """
+    path = Path(path)
+    tensors, meta = _read(path)
+    try:
+        config = Config.from_dict(json.loads(meta["config"]))
+    except (KeyError, ValueError, TypeError) as e:
+        raise CheckpointError(f"{path} has an unreadable config: {e}") from e
+    if system is not None and config.model.system != system:
+        raise CheckpointError(f"{path} is a {config.model.system} checkpoint, but a {system} model was asked for")
+    if model is None:
+        model = LagNetViP(config.model)
+    elif model.config != config.model:
+        raise CheckpointError(f"{path} was saved with a different model config: {config.model} vs {model.config}")
+    weights = {k[len("model.") :]: v for k, v in tensors.items() if k.startswith("model.")}
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(weights))
+    unexpected = sorted(set(weights) - set(expected))
+    wrong = [f"{k}: file {tuple(weights[k].shape)} vs model {tuple(v.shape)}" for k, v in expected.items()
+             if k in weights and weights[k].shape != v.shape]
+    if missing or unexpected or wrong:
+        raise CheckpointError(
+            f"{path} does not fit its model config: missing {missing}, unexpected {unexpected}, wrong shapes {wrong}"
+        )
+    model.load_state_dict(weights)
+    if optimizer is not None:
+        if "optimizer" not in meta:
+            raise CheckpointError(f"{path} has no optimizer state (a weights-only checkpoint cannot resume training)")
+        opt_tensors = {k: v for k, v in tensors.items() if k.startswith("optim.")}
+        optimizer.load_state_dict(_unflatten_optimizer(opt_tensors, json.loads(meta["optimizer"])))
+    model.run_config = config
+    model.training_meta = json.loads(meta.get("training", "{}"))
+    return model.eval()
+
+
+def load_pretrained(name: str = "pendulum") -> LagNetViP:
+    """A shipped model: ``"pendulum"`` or ``"acrobot"``."""
+    if name not in PRETRAINED:
+        raise ValueError(f"no pretrained model {name!r}; shipped: {sorted(PRETRAINED)}")
+    path = PRETRAINED_DIR / PRETRAINED[name]
+    if not path.is_file():
+        raise FileNotFoundError(f"the shipped {name} checkpoint is missing from the install ({path}); reinstall lagnet")
+    return load(path, system=name)

@@ -1,0 +1,266 @@
+"""Training of LagNetViP (and its ablations and baseline): seeded, resumable, DDP-ready.
+
+Run ``lagnet train --preset pendulum --out runs/pendulum``; under
+``torchrun --nproc_per_node=N`` the same command trains with DistributedDataParallel
+(gloo on CPU, NCCL on GPU), each process taking a shard of every batch.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import Tensor, nn
+from tqdm.auto import tqdm
+
+from lagnet_envs import datasets
+from world_model import checkpoint
+from world_model.config import Config
+from world_model.model import Batch, LagNetViP, Losses
+
+__all__ = ["train", "TrainingDiverged", "TrainResult", "make_data", "TensorData", "evaluate_losses"]
+
+LOSS_NAMES = Losses._fields
+
+
+class TrainingDiverged(RuntimeError):
+    """The loss became NaN or infinite; the last good checkpoint is kept."""
+
+
+@dataclass
+class TrainResult:
+    model: LagNetViP
+    checkpoint: Path
+    history: list[dict[str, float]]
+
+
+class TensorData:
+    """A dataset as torch tensors, batches cut from the shared frames without copying them all.
+
+    Args:
+        data: a :class:`lagnet_envs.datasets.Dataset`.
+    """
+
+    def __init__(self, data: datasets.Dataset) -> None:
+        self.frames = torch.from_numpy(np.ascontiguousarray(data.frames))  # (N, T+2, H, W) uint8
+        self.actions = torch.from_numpy(np.ascontiguousarray(data.actions)).float()
+        self.rewards = torch.from_numpy(np.ascontiguousarray(data.rewards)).float()
+        self.terminated = torch.from_numpy(np.ascontiguousarray(data.terminated))
+        self.states = torch.from_numpy(np.ascontiguousarray(data.states))
+
+    def __len__(self) -> int:
+        return self.frames.shape[0]
+
+    def batch(self, idx: Tensor) -> Batch:
+        obs = self.frames[idx].unfold(1, 3, 1).permute(0, 1, 4, 2, 3)  # (B, T, 3, H, W)
+        return Batch(obs.contiguous(), self.actions[idx], self.rewards[idx], self.terminated[idx])
+
+
+def make_data(config: Config) -> tuple[datasets.Dataset, datasets.Dataset]:
+    """The run's train and test splits, generated from the config's data seed."""
+    d = config.data
+    data = datasets.generate(
+        config.model.system, d.num_trajectories, d.horizon, policy=d.policy, init=d.init, seed=d.seed
+    )
+    return data.split(d.test_fraction)
+
+
+class _LossModule(nn.Module):
+    """What DistributedDataParallel wraps: a forward pass that returns the losses."""
+
+    def __init__(self, model: LagNetViP, config: Config) -> None:
+        super().__init__()
+        self.model = model
+        self.train_config = config.train
+
+    def forward(self, batch: Batch) -> Losses:
+        t = self.train_config
+        return self.model.losses(batch, terms=t.terms, gamma=t.gamma, reward_weight=t.reward_weight)
+
+
+def _dist_info() -> tuple[int, int]:
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def _maybe_init_distributed() -> bool:
+    """Start the process group when launched by torchrun; returns whether we did."""
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+        return True
+    return False
+
+
+@torch.no_grad()
+def evaluate_losses(model: LagNetViP, data: TensorData, config: Config, *, max_items: int = 1000) -> dict[str, float]:
+    """Mean losses over (up to ``max_items`` of) ``data``, all terms computed."""
+    model.eval()
+    sums = dict.fromkeys(LOSS_NAMES, 0.0)
+    n = min(len(data), max_items)
+    bs = 250
+    for lo in range(0, n, bs):
+        idx = torch.arange(lo, min(n, lo + bs))
+        losses = model.losses(data.batch(idx), terms=("ae", "dyn", "lat"), gamma=config.train.gamma,
+                              reward_weight=config.train.reward_weight)
+        for k, v in zip(LOSS_NAMES, losses, strict=True):
+            sums[k] += float(v) * len(idx)
+    model.train()
+    return {k: v / n for k, v in sums.items()}
+
+
+def _write_csv(path: Path, history: list[dict[str, Any]]) -> None:
+    if not history:
+        return
+    tmp = path.with_suffix(".csv.tmp")
+    with open(tmp, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(history[0]))
+        writer.writeheader()
+        writer.writerows(history)
+    os.replace(tmp, path)
+
+
+def _tensorboard(out_dir: Path):
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:  # TensorBoard is optional: pip install lagnet[tensorboard]
+        return None
+    return SummaryWriter(str(out_dir / "tb"))
+
+
+def train(
+    config: Config,
+    out_dir: str | os.PathLike,
+    *,
+    resume: bool = False,
+    data: tuple[datasets.Dataset, datasets.Dataset] | None = None,
+    progress: bool = True,
+    stop_after_epochs: int | None = None,
+) -> TrainResult:
+    """Train ``config`` into ``out_dir/checkpoint.safetensors``, one checkpoint per epoch.
+
+    Args:
+        config: what to train (see :mod:`world_model.config`).
+        out_dir: run directory: ``checkpoint.safetensors``, ``metrics.csv`` (and ``tb/``).
+        resume: continue from the checkpoint in ``out_dir``; the result is the same as an
+            uninterrupted run (per-epoch shuffles are derived from the seed, and the
+            optimizer state is restored).
+        data: train and test splits (default: generated from ``config.data``).
+        stop_after_epochs: return after this many epochs of this call (for tests).
+
+    Raises:
+        TrainingDiverged: the loss became NaN/inf (the last good checkpoint is kept).
+    """
+    started_dist = _maybe_init_distributed()
+    rank, world = _dist_info()
+    out = Path(out_dir)
+    ckpt_path = out / "checkpoint.safetensors"
+    tc = config.train
+    threads = tc.threads or (max(1, (os.cpu_count() or 1) // world) if world > 1 else 0)
+    if threads:
+        torch.set_num_threads(threads)
+    torch.manual_seed(tc.seed)
+    model = LagNetViP(config.model)
+    optimizer = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    history: list[dict[str, Any]] = []
+    start_epoch = 0
+    if resume:
+        saved, meta = checkpoint.read_metadata(ckpt_path)
+        if saved.replace(train={"epochs": tc.epochs}) != config:
+            raise ValueError(
+                f"cannot resume {ckpt_path}: it was trained with a different config ({saved.name}); "
+                "only train.epochs may change on resume"
+            )
+        checkpoint.load(ckpt_path, optimizer=optimizer, model=model)
+        history, start_epoch = meta["history"], meta["epoch"]
+        model.train()
+    train_np, test_np = data if data is not None else make_data(config)
+    train_data, test_data = TensorData(train_np), TensorData(test_np)
+    if not resume:
+        model.reward_mean.fill_(float(train_data.rewards.mean()))
+        model.reward_std.fill_(float(train_data.rewards.std().clamp_min(1e-6)))
+    module: nn.Module = _LossModule(model, config)
+    if world > 1:
+        module = nn.parallel.DistributedDataParallel(module)
+    per_rank = tc.batch_size // world
+    if per_rank < 1:
+        raise ValueError(f"batch_size {tc.batch_size} is smaller than the number of processes {world}")
+    steps = len(train_data) // tc.batch_size
+    if steps < 1:
+        raise ValueError(f"{len(train_data)} training trajectories is fewer than one batch of {tc.batch_size}")
+    writer = _tensorboard(out) if rank == 0 else None
+    end_epoch = tc.epochs if stop_after_epochs is None else min(tc.epochs, start_epoch + stop_after_epochs)
+    model.train()
+    for epoch in range(start_epoch, end_epoch):
+        gen = torch.Generator().manual_seed(tc.seed * 1_000_003 + epoch)
+        perm = torch.randperm(len(train_data), generator=gen)
+        sums = dict.fromkeys(LOSS_NAMES, 0.0)
+        t0 = time.perf_counter()
+        bar = tqdm(range(steps), desc=f"epoch {epoch + 1}/{tc.epochs}", disable=not progress or rank != 0, leave=False)
+        for step in bar:
+            idx = perm[step * tc.batch_size : (step + 1) * tc.batch_size][rank * per_rank : (rank + 1) * per_rank]
+            losses = module(train_data.batch(idx))
+            if not torch.isfinite(losses.total):
+                raise TrainingDiverged(
+                    f"loss is {float(losses.total)} at epoch {epoch + 1}, step {step + 1} "
+                    f"({', '.join(f'{k}={float(v):.3g}' for k, v in zip(LOSS_NAMES, losses, strict=True))}); "
+                    f"the last good checkpoint is kept at {ckpt_path}. Lower train.lr or grad_clip."
+                )
+            optimizer.zero_grad(set_to_none=True)
+            losses.total.backward()
+            if tc.grad_clip:
+                nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
+            optimizer.step()
+            for k, v in zip(LOSS_NAMES, losses, strict=True):
+                sums[k] += float(v)
+            if step % 10 == 0:
+                bar.set_postfix(total=f"{float(losses.total):.4f}", dyn=f"{float(losses.dyn):.4f}")
+        seconds = time.perf_counter() - t0
+        row: dict[str, Any] = {"epoch": epoch + 1, "seconds": round(seconds, 3),
+                               "traj_per_s": round(steps * tc.batch_size / seconds, 1)}
+        row.update({f"train_{k}": v / steps for k, v in sums.items()})
+        if rank == 0:
+            row.update({f"test_{k}": v for k, v in evaluate_losses(model, test_data, config).items()})
+        history.append(row)
+        if rank == 0:
+            training = {"epoch": epoch + 1, "history": history, "world_size": world}
+            checkpoint.save(ckpt_path, model, config, optimizer=optimizer, training=training)
+            _write_csv(out / "metrics.csv", history)
+            if writer is not None:
+                for k, v in row.items():
+                    writer.add_scalar(k, v, epoch + 1)
+            if progress:
+                tqdm.write(
+                    f"epoch {epoch + 1}: train {row['train_total']:.5f} test dyn {row['test_dyn']:.5f} "
+                    f"ae {row['test_ae']:.5f} ({row['traj_per_s']:.0f} traj/s)"
+                )
+    if world > 1:
+        _check_replicas(model, ckpt_path, config, optimizer, history, rank)
+    if writer is not None:
+        writer.close()
+    if started_dist:
+        dist.destroy_process_group()
+    return TrainResult(model.eval(), ckpt_path, history)
+
+
+def _check_replicas(model: LagNetViP, path: Path, config: Config, optimizer, history, rank: int) -> None:
+    """Record the largest parameter difference between replicas (DDP must keep it 0)."""
+    flat = torch.cat([p.detach().flatten() for p in model.parameters()])
+    ref = flat.clone()
+    dist.broadcast(ref, src=0)
+    diff = torch.tensor([float((flat - ref).abs().max())])
+    dist.all_reduce(diff, op=dist.ReduceOp.MAX)
+    if rank == 0:
+        training = {"epoch": history[-1]["epoch"], "history": history, "world_size": dist.get_world_size(),
+                    "replica_max_abs_diff": float(diff)}
+        checkpoint.save(path, model, config, optimizer=optimizer, training=training)
+    if not math.isclose(float(diff), 0.0, abs_tol=0.0):
+        raise RuntimeError(f"DDP replicas diverged: max parameter difference {float(diff)}")
