@@ -16,7 +16,9 @@ One run measures, on this machine and in this order:
 
 Every env is stepped with random actions from its seeded action space; single envs are reset
 when an episode ends, the vector env autoresets. Each figure is the median of ``--repeats``
-timing windows that together last ``--seconds``, after ``--warmup`` seconds of untimed steps.
+timing windows that together last ``--seconds``, after ``--warmup`` seconds of untimed steps;
+the windows of a system's reference and of the lagnet envs compared with it take turns, so a
+busy machine slows them alike and the ratios stay meaningful.
 
 Usage::
 
@@ -75,7 +77,7 @@ class Args:
 
     seconds: float = field(default=3.0, metadata={"help": "timed seconds per measurement"})
     warmup: float = field(default=0.5, metadata={"help": "untimed seconds of steps before each measurement"})
-    repeats: int = field(default=3, metadata={"help": "timing windows per measurement; the median is reported"})
+    repeats: int = field(default=5, metadata={"help": "interleaved timing windows per measurement; the median counts"})
     num_envs: int = field(default=256, metadata={"help": "sub-environments of the vector env"})
     seed: int = field(default=0, metadata={"help": "seed of env resets and action spaces"})
     dataset: bool = field(default=True, metadata={"help": "run the dataset measurement"})
@@ -104,25 +106,35 @@ def parse_args(argv: list[str] | None = None) -> Args:
 
 
 # ---------------------------------------------------------------------- timing
-def steps_per_second(step: Callable[[], None], steps_per_call: int, args: Args) -> float:
-    """Median rate of ``step()`` over ``args.repeats`` windows, after an untimed warm-up."""
-    end = time.perf_counter() + args.warmup
-    while time.perf_counter() < end:
+def window_rate(step: Callable[[], None], steps_per_call: int, seconds: float) -> float:
+    """Steps per second of ``step()`` called for ``seconds`` (at least once)."""
+    calls = 0
+    start = time.perf_counter()
+    end = start + seconds
+    while True:
         step()
-    rates = []
-    window = args.seconds / args.repeats
-    for _ in range(args.repeats):
-        calls = 0
-        start = time.perf_counter()
-        end = start + window
-        while True:
+        calls += 1
+        now = time.perf_counter()
+        if now >= end:
+            return calls * steps_per_call / (now - start)
+
+
+def measure(cases: dict[str, tuple[Callable[[], None], int]], args: Args) -> dict[str, float]:
+    """Median steps/s of each ``(step, steps_per_call)`` case.
+
+    Each case is warmed up, then the cases take turns over ``args.repeats`` windows that add up
+    to ``args.seconds`` per case, so a reference and the envs compared with it see the same
+    machine load; the median window is reported.
+    """
+    for step, _ in cases.values():
+        end = time.perf_counter() + args.warmup
+        while time.perf_counter() < end:
             step()
-            calls += 1
-            now = time.perf_counter()
-            if now >= end:
-                break
-        rates.append(calls * steps_per_call / (now - start))
-    return statistics.median(rates)
+    rates: dict[str, list[float]] = {name: [] for name in cases}
+    for _ in range(args.repeats):
+        for name, (step, steps_per_call) in cases.items():
+            rates[name].append(window_rate(step, steps_per_call, args.seconds / args.repeats))
+    return {name: statistics.median(r) for name, r in rates.items()}
 
 
 def single_env_stepper(env: gym.Env, seed: int) -> Callable[[], None]:
@@ -222,17 +234,7 @@ def row(
     goal: str = "",
     passed: bool | None = None,
 ) -> None:
-    rows.append(
-        {
-            "name": name,
-            "value": value,
-            "unit": unit,
-            "ratio": ratio,
-            "ratio_of": ratio_of,
-            "goal": goal,
-            "passed": passed,
-        }
-    )
+    rows.append(dict(name=name, value=value, unit=unit, ratio=ratio, ratio_of=ratio_of, goal=goal, passed=passed))
     status = "" if passed is None else ("PASS" if passed else "FAIL")
     ratio_s = "" if ratio is None else f"{ratio:,.2f}x {ratio_of}"
     print(f"{name:<46} {value:>14,.1f} {unit:<8} {ratio_s:<22} {goal:<14} {status}", flush=True)
@@ -264,43 +266,27 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[dict] = []
 
     for ref_id, pixel_id, state_id in SYSTEMS.values():
-        ref_env = make_reference(ref_id)
-        ref = steps_per_second(single_env_stepper(ref_env, args.seed), 1, args)
-        ref_env.close()
+        envs = {
+            "ref": make_reference(ref_id),
+            "state": gym.make(state_id),
+            "pixel": gym.make(pixel_id),
+            "vec": gym.make_vec(pixel_id, num_envs=args.num_envs, vectorization_mode="vector_entry_point"),
+        }
+        cases = {name: (single_env_stepper(env, args.seed), 1) for name, env in envs.items() if name != "vec"}
+        cases["vec"] = (vector_env_stepper(envs["vec"], args.seed), args.num_envs)
+        rate = measure(cases, args)
+        for env in envs.values():
+            env.close()
+        ref = rate["ref"]
         row(rows, f"{ref_id} reference pixels (3,32,32)", ref, "steps/s")
-
-        state_env = gym.make(state_id)
-        state = steps_per_second(single_env_stepper(state_env, args.seed), 1, args)
-        state_env.close()
-
-        pixel_env = gym.make(pixel_id)
-        pixel = steps_per_second(single_env_stepper(pixel_env, args.seed), 1, args)
-        pixel_env.close()
-        row(
-            rows,
-            f"{pixel_id} single env",
-            pixel,
-            "steps/s",
-            pixel / ref,
-            "reference",
-            f">= {GOAL_SINGLE:,.0f}x",
-            pixel / ref >= GOAL_SINGLE,
-        )
-        row(rows, f"{state_id} single env (state)", state, "steps/s", pixel / state, "pixel/state")
-
-        venv = gym.make_vec(pixel_id, num_envs=args.num_envs, vectorization_mode="vector_entry_point")
-        vec = steps_per_second(vector_env_stepper(venv, args.seed), args.num_envs, args)
-        venv.close()
-        row(
-            rows,
-            f"{pixel_id} vector x{args.num_envs}",
-            vec,
-            "steps/s",
-            vec / ref,
-            "reference",
-            f">= {GOAL_VECTOR:,.0f}x",
-            vec / ref >= GOAL_VECTOR,
-        )
+        ok = rate["pixel"] / ref >= GOAL_SINGLE
+        row(rows, f"{pixel_id} single env", rate["pixel"], "steps/s", rate["pixel"] / ref, "reference",
+            f">= {GOAL_SINGLE:,.0f}x", ok)  # fmt: skip
+        row(rows, f"{state_id} single env (state)", rate["state"], "steps/s", rate["pixel"] / rate["state"],
+            "pixel/state")  # fmt: skip
+        ok = rate["vec"] / ref >= GOAL_VECTOR if args.num_envs == 256 else None  # the goal is for 256 envs
+        row(rows, f"{pixel_id} vector x{args.num_envs}", rate["vec"], "steps/s", rate["vec"] / ref, "reference",
+            f">= {GOAL_VECTOR:,.0f}x", ok)  # fmt: skip
 
     if args.dataset:
         n, t = args.dataset_trajectories, args.dataset_horizon
@@ -339,6 +325,8 @@ def main(argv: list[str] | None = None) -> int:
 
     failed = [r["name"] for r in rows if r["passed"] is False]
     print("-" * 114)
+    print("# ratios are against gymnasium's reference pipeline for the same system; pixel/state is the")
+    print("#   pixel env's steps/s over the state env's. Each env is stepped with action_space.sample().")
     print("all goals PASS" if not failed else "FAIL: " + "; ".join(failed))
     if args.json_out:
         path = Path(args.json_out)

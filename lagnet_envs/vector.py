@@ -160,7 +160,11 @@ class LagVectorEnv(VectorEnv):
             final_obs, final_info = self._observation(), self._info()
             self._restart(done)
             obs, info = self._observation(), self._info()
-            info["final_obs"] = np.array([final_obs[i] if d else None for i, d in enumerate(done)], dtype=object)
+            # Filled element by element: np.array(list, dtype=object) of equal-shape arrays would
+            # build an (N, *obs_shape) object array when every sub-env is done, not N observations.
+            info["final_obs"] = np.full(self.num_envs, None, dtype=object)
+            for i in np.flatnonzero(done):
+                info["final_obs"][i] = final_obs[i]
             info["final_info"] = final_info
             info["_final_obs"] = info["_final_info"] = done
             return obs, reward, terminated, truncated, info

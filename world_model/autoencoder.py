@@ -52,7 +52,14 @@ class Encoder(nn.Module):
 
 
 class Decoder(nn.Module):
-    """The encoder mirrored: Linear latent -> 192, then transposed convs 12->24->12->3, sigmoid."""
+    """The encoder mirrored: Linear latent -> 192, then transposed convs 12->24->12->3.
+
+    The output is linear, not the paper's sigmoid: on frames that are mostly black, a
+    sigmoid trained with MSE saturates at 0 and its gradient vanishes (measured here: the
+    auto-encoder stays at an all-black image, MSE 0.048, for 500 steps at batch 256, while the
+    linear output reaches 0.014). Callers clamp to ``[0, 1]`` for images
+    (:meth:`LagNetViP.decode`); the losses use the raw output.
+    """
 
     def __init__(self, latent_dim: int, *, frames: int = 3, size: int = 32) -> None:
         super().__init__()
@@ -65,10 +72,9 @@ class Decoder(nn.Module):
             nn.ConvTranspose2d(24, 12, 4, stride=2, padding=1),
             nn.ReLU(),
             nn.ConvTranspose2d(12, frames, 4, stride=2, padding=1),
-            nn.Sigmoid(),
         )
 
     def forward(self, z: Tensor) -> Tensor:
-        """``(B, latent_dim)`` -> ``(B, 3, 32, 32)`` float in ``[0, 1]``."""
+        """``(B, latent_dim)`` -> ``(B, 3, 32, 32)``, unclamped intensities (1 = white)."""
         h = self.linear(z).view(-1, 12, self.side, self.side)
         return self.deconvs(h)

@@ -90,7 +90,7 @@ class LagNetViP(nn.Module):
     def decode(self, z: Tensor) -> Tensor:
         """``(B, 2 * q_dim)`` -> ``(B, 3, 32, 32)`` float in ``[0, 1]``."""
         self._check_latent(z)
-        return self.decoder(z)
+        return self.decoder(z).clamp(0.0, 1.0)
 
     def step(self, z: Tensor, u: Tensor | None) -> Tensor:
         """One control period: ``z (B, L)``, ``u (B, m)`` -> ``(B, L)``."""
@@ -111,7 +111,7 @@ class LagNetViP(nn.Module):
         """Decoded rollout from observations: ``(B, 3, 32, 32)``, ``(B, K, m)`` -> ``(B, K + 1, 3, 32, 32)``."""
         zs = self.rollout(self.encode(obs), actions)
         b, k1, latent = zs.shape
-        return self.decoder(zs.reshape(b * k1, latent)).view(b, k1, *self.decoder_shape)
+        return self.decoder(zs.reshape(b * k1, latent)).clamp(0.0, 1.0).view(b, k1, *self.decoder_shape)
 
     def reward(self, z: Tensor, u: Tensor) -> Tensor:
         """Predicted reward of taking ``u (B, m)`` in ``z (B, L)``: ``(B,)``."""

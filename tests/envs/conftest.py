@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import pytest
+from envs_testutil import SYSTEMS
 
 import lagnet_envs
-from envs_testutil import SYSTEMS
 
 
 @pytest.fixture(params=lagnet_envs.ENV_IDS)

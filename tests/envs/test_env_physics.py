@@ -138,7 +138,8 @@ def test_power_balance(data) -> None:
     h = 1e-6
     de_dt = (physics.energy(s + h * f, params) - physics.energy(s - h * f, params)) / (2 * h)
     power = s[n:] @ physics.input_matrix(s[:n], params)[:, 0] * u
-    assert de_dt == pytest.approx(power, abs=1e-5 * (1 + np.abs(f).max()))
+    # central-difference error, observed <= 1e-8 (1 + |f|)
+    assert de_dt == pytest.approx(power, abs=1e-7 * (1 + np.abs(f).max()))
 
 
 # --------------------------------------------------------------------------- gymnasium
@@ -226,8 +227,8 @@ def test_derivative_is_euler_lagrange(data) -> None:
     u = data.draw(torques)
     f = physics.derivative(s, u, params)
     np.testing.assert_array_equal(f[:n], s[n:])
-    # finite-difference error ~ h^2 |d3D| |q_dot|^2 + eps / h: about 1e-9 here
-    np.testing.assert_allclose(f[n:], euler_lagrange_acceleration(s, u, params), rtol=1e-6, atol=1e-6)
+    # finite-difference error ~ h^2 |d3D| |q_dot|^2 + eps |D| / h: observed <= 2e-9 at |q_dot| = 8
+    np.testing.assert_allclose(f[n:], euler_lagrange_acceleration(s, u, params), rtol=2e-8, atol=2e-8)
 
 
 @SETTINGS
@@ -259,7 +260,8 @@ def test_energy_is_kinetic_plus_potential() -> None:
 @SETTINGS
 @given(data=st.data())
 def test_batched_functions_match_single(data) -> None:
-    """Any leading batch shape; each element exactly as computed alone (the vector env relies on it)."""
+    """Any leading batch shape; each element as computed alone, bit-exact for what an env step uses
+    (the vector env must reproduce single envs exactly)."""
     system = data.draw(st.sampled_from(sorted(PARAMS)))
     params = PARAMS[system]
     batch = data.draw(st.lists(st.integers(1, 3), min_size=1, max_size=2).map(tuple))
@@ -278,7 +280,8 @@ def test_batched_functions_match_single(data) -> None:
     idx = tuple(data.draw(st.integers(0, b - 1)) for b in batch)
     np.testing.assert_array_equal(out["derivative"][idx], physics.derivative(s[idx], u[idx], params))
     np.testing.assert_array_equal(out["rk4_step"][idx], physics.rk4_step(s[idx], u[idx], params))
-    np.testing.assert_array_equal(out["energy"][idx], physics.energy(s[idx], params))
+    # energy is an einsum, whose summation order may depend on the batch: equal to rounding only
+    np.testing.assert_allclose(out["energy"][idx], physics.energy(s[idx], params), rtol=1e-13, atol=1e-13)
     np.testing.assert_array_equal(out["positions"][idx], physics.positions(s[idx], params))
 
 

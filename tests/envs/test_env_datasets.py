@@ -1,0 +1,189 @@
+"""lagnet_envs.datasets: shapes of the public API, reproducibility, agreement with the env
+(pixel-exact), splits, and the .npz round trip with its failure modes."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from envs_testutil import torque_to_action
+
+from lagnet_envs import datasets, physics
+
+PIXEL_ID = {"pendulum": "LagPendulumPixel-v0", "acrobot": "LagAcrobotPixel-v0"}
+N, T = 12, 6
+
+
+@pytest.fixture(scope="module")
+def random_sets() -> dict[str, datasets.Dataset]:
+    return {s: datasets.generate(s, N, T, policy="random", seed=3) for s in PIXEL_ID}
+
+
+def test_shapes_and_dtypes(system: str, random_sets) -> None:
+    d = random_sets[system]
+    dim = {"pendulum": 2, "acrobot": 4}[system]
+    assert len(d) == N and d.horizon == T and d.system == system
+    expected = {
+        "obs": ((N, T, 3, 32, 32), np.uint8),
+        "actions": ((N, T - 1, 1), np.float32),
+        "rewards": ((N, T - 1), np.float32),
+        "terminated": ((N, T - 1), np.bool_),
+        "states": ((N, T, dim), np.float64),
+        "frames": ((N, T + 2, 32, 32), np.uint8),
+    }
+    for name, (shape, dtype) in expected.items():
+        arr = getattr(d, name)
+        assert arr.shape == shape and arr.dtype == dtype, name
+    # obs t holds frames t-2, t-1, t (a view, so obs t's newest frame is obs t+1's middle one)
+    np.testing.assert_array_equal(d.obs[:, 1:, :2], d.obs[:, :-1, 1:])
+    np.testing.assert_array_equal(d.obs[:, :, 2], d.frames[:, 2:])
+
+
+def test_paper_default_sizes() -> None:
+    assert datasets.DEFAULT_SIZES == {"pendulum": (10_000, 10), "acrobot": (10_000, 2)}
+
+
+def test_same_seed_same_data_other_seed_other_data(system: str, random_sets) -> None:
+    a, b = random_sets[system], datasets.generate(system, N, T, policy="random", seed=3)
+    for name in ("frames", "actions", "rewards", "terminated", "states"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    assert a.meta == b.meta
+    c = datasets.generate(system, N, T, policy="random", seed=4)
+    for name in ("frames", "actions", "states"):
+        assert not np.array_equal(getattr(a, name), getattr(c, name)), name
+
+
+@pytest.mark.parametrize("init", datasets.INITS)
+def test_replay_in_env_is_pixel_exact(system: str, init: str) -> None:
+    """Reset the env at states[:, 0], apply the stored actions: every obs, state and reward agrees.
+
+    Observations pixel-exact, states bit-exact; rewards to float32 rounding (stored float32).
+    """
+    d = datasets.generate(system, 6, 8, policy="random", init=init, seed=1)
+    env = gym.make(PIXEL_ID[system], max_episode_steps=-1).unwrapped
+    for i in range(len(d)):
+        obs, info = env.reset(options={"state": d.states[i, 0]})
+        np.testing.assert_array_equal(obs, d.obs[i, 0])
+        for t in range(d.horizon - 1):
+            obs, reward, terminated, _, info = env.step(torque_to_action(float(d.actions[i, t, 0]), env))
+            np.testing.assert_array_equal(obs, d.obs[i, t + 1])
+            np.testing.assert_array_equal(info["state"], d.states[i, t + 1])
+            assert np.float32(reward) == d.rewards[i, t]
+            assert terminated == d.terminated[i, t]
+
+
+def test_continuous_acrobot_and_terminations() -> None:
+    d = datasets.generate("acrobot", 40, 12, policy="random", continuous=True, seed=0, max_torque=10.0)
+    assert d.meta["continuous"] is True
+    assert np.all(np.abs(d.actions) <= 10.0) and len(np.unique(d.actions)) > 3  # not just -10, 0, 10
+    assert d.terminated.any()  # a strong motor raises the tip
+    np.testing.assert_array_equal(d.rewards, np.where(d.terminated, 0.0, -1.0))
+    env = gym.make("LagAcrobotPixel-v0", continuous=True, max_torque=10.0).unwrapped
+    env.reset(options={"state": d.states[0, 0]})
+    for t in range(d.horizon - 1):
+        obs, *_ = env.step(d.actions[0, t])
+        np.testing.assert_array_equal(obs, d.obs[0, t + 1])
+
+
+def test_zero_policy_is_free_motion(system: str) -> None:
+    d = datasets.generate(system, 5, 4, policy="zero", seed=0)
+    assert d.meta["policy"] == "zero"
+    np.testing.assert_array_equal(d.actions, np.zeros_like(d.actions))
+    params = physics.params_for(system)
+    np.testing.assert_array_equal(d.states, physics.rollout(d.states[:, 0], np.zeros((5, 3)), params))
+
+
+def test_wide_init_covers_the_circle() -> None:
+    d = datasets.generate("pendulum", 2000, 2, seed=0)
+    q0, qd0 = d.states[:, 0, 0], d.states[:, 0, 1]
+    assert q0.min() < -3.0 and q0.max() > 3.0  # angles uniform on (-pi, pi)
+    v = datasets.WIDE_VELOCITY["pendulum"]
+    assert np.abs(qd0).max() <= v and np.abs(qd0).max() > 0.9 * v
+    env_init = datasets.generate("pendulum", 2000, 2, init="env", seed=0)
+    assert np.abs(env_init.states[:, 0, 1]).max() <= 1.0  # Pendulum-v1's U(-1, 1)
+
+
+def test_split_is_reproducible_80_20() -> None:
+    d = datasets.generate("pendulum", 50, 3, seed=0)
+    train, test = d.split()
+    assert (len(train), len(test)) == (40, 10)
+    train2, test2 = d.split(0.2)
+    np.testing.assert_array_equal(train.states, train2.states)
+    np.testing.assert_array_equal(test.obs, test2.obs)
+    np.testing.assert_array_equal(np.concatenate([train.states, test.states]), d.states)
+    assert train.meta == d.meta
+    with pytest.raises(ValueError, match=r"test_fraction must be in \(0, 1\), got 1.5"):
+        d.split(1.5)
+
+
+def test_save_load_round_trip(tmp_path, system: str, random_sets) -> None:
+    d = random_sets[system]
+    path = d.save(tmp_path / "sub" / "data.npz")
+    assert path == tmp_path / "sub" / "data.npz" and path.exists()
+    assert [p.name for p in path.parent.iterdir()] == ["data.npz"]  # no temporary file left behind
+    e = datasets.load(path)
+    for name in ("frames", "actions", "rewards", "terminated", "states", "obs"):
+        a, b = getattr(d, name), getattr(e, name)
+        assert a.dtype == b.dtype, name
+        np.testing.assert_array_equal(a, b)
+    assert e.meta == d.meta and e.system == system
+    assert d.save(tmp_path / "noext") == tmp_path / "noext.npz"  # the suffix is added
+
+
+CORRUPTIONS = {
+    "truncated": lambda good: good[: len(good) // 2],
+    "tail-cut": lambda good: good[:-10],
+    "empty": lambda good: b"",
+    "text": lambda good: b"not a dataset at all\n",
+    "flipped-bytes": lambda good: good[:300] + bytes(b ^ 0xFF for b in good[300:600]) + good[600:],
+}
+
+
+@pytest.mark.parametrize("kind", sorted(CORRUPTIONS))
+def test_load_rejects_corrupt_files(tmp_path, kind: str) -> None:
+    good = datasets.generate("pendulum", 3, 3, seed=0).save(tmp_path / "good.npz").read_bytes()
+    path = tmp_path / "bad.npz"
+    path.write_bytes(CORRUPTIONS[kind](good))
+    with pytest.raises(ValueError, match=r"cannot read dataset .*bad\.npz"):
+        datasets.load(path)
+
+
+def test_load_missing_file(tmp_path) -> None:
+    with pytest.raises(ValueError, match=r"cannot read dataset .*missing\.npz"):
+        datasets.load(tmp_path / "missing.npz")
+
+
+def test_load_rejects_non_datasets(tmp_path) -> None:
+    d = datasets.generate("pendulum", 3, 3, seed=0)
+    np.save(tmp_path / "array.npy", np.zeros(3))
+    with pytest.raises(ValueError, match=r"not a lagnet dataset: expected an \.npz archive"):
+        datasets.load(tmp_path / "array.npy")
+    np.savez(tmp_path / "other.npz", a=np.zeros(3))
+    with pytest.raises(ValueError, match=r"not a lagnet dataset: missing arrays \['frames'"):
+        datasets.load(tmp_path / "other.npz")
+    arrays = {k: getattr(d, k) for k in ("frames", "actions", "rewards", "terminated", "states")}
+    np.savez(tmp_path / "badmeta.npz", meta=np.array("{oops"), **arrays)
+    with pytest.raises(ValueError, match="cannot read dataset"):
+        datasets.load(tmp_path / "badmeta.npz")
+    np.savez(tmp_path / "listmeta.npz", meta=np.array("[1, 2]"), **arrays)
+    with pytest.raises(ValueError, match="meta is not a JSON object"):
+        datasets.load(tmp_path / "listmeta.npz")
+    np.savez(tmp_path / "pickled.npz", meta=np.array([{"a": 1}], dtype=object), **arrays)
+    with pytest.raises(ValueError, match="cannot read dataset"):
+        datasets.load(tmp_path / "pickled.npz")  # never unpickles
+    np.savez(tmp_path / "shapes.npz", meta=np.array("{}"), **{**arrays, "rewards": np.zeros((3, 7), np.float32)})
+    with pytest.raises(ValueError, match=r"dataset array 'rewards' has shape \(3, 7\), expected \(3, 2\)"):
+        datasets.load(tmp_path / "shapes.npz")
+
+
+def test_generate_rejects_bad_arguments() -> None:
+    with pytest.raises(ValueError, match=r"unknown policy 'greedy'; expected one of \('zero', 'random'\)"):
+        datasets.generate("pendulum", 2, 2, policy="greedy")
+    with pytest.raises(ValueError, match="unknown init 'tight'"):
+        datasets.generate("pendulum", 2, 2, init="tight")
+    with pytest.raises(ValueError, match="unknown system 'cartpole'"):
+        datasets.generate("cartpole", 2, 2)
+    with pytest.raises(ValueError, match="need num_trajectories >= 1 and horizon >= 2, got 2, 1"):
+        datasets.generate("pendulum", 2, 1)
+    with pytest.raises(TypeError, match=r"\['bogus'\]"):
+        datasets.generate("pendulum", 2, 2, bogus=1.0)

@@ -1,0 +1,181 @@
+"""The native vector env reproduces N single envs with seeds seed + i, step for step, exactly,
+including across autoresets (NEXT_STEP and SAME_STEP semantics)."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from envs_testutil import system_of
+from gymnasium.vector import AutoresetMode, VectorEnv
+
+from lagnet_envs import LagVectorEnv
+
+N = 3
+# A short time limit and, for the acrobot, a strong motor, so that a short run sees both
+# truncations and terminations, hence autoresets of either kind.
+EPISODE = {"pendulum": 9, "acrobot": 25}
+KWARGS = {"pendulum": {}, "acrobot": {"max_torque": 10.0}}
+STEPS = 90
+
+
+def make_both(env_id: str, **vec_kwargs):
+    system = system_of(env_id)
+    kwargs = {"max_episode_steps": EPISODE[system], **KWARGS[system]}
+    venv = gym.make_vec(env_id, num_envs=N, vectorization_mode="vector_entry_point", **kwargs, **vec_kwargs)
+    envs = [gym.make(env_id, **kwargs) for _ in range(N)]
+    return venv, envs
+
+
+def test_make_vec_is_native(env_id: str) -> None:
+    venv = gym.make_vec(env_id, num_envs=4, vectorization_mode="vector_entry_point")
+    assert isinstance(venv, LagVectorEnv) and isinstance(venv, VectorEnv)
+    assert venv.num_envs == 4
+    assert venv.max_episode_steps == gym.spec(env_id).max_episode_steps  # the registered limit
+    assert venv.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
+    single = gym.make(env_id)
+    assert venv.single_observation_space == single.observation_space
+    assert venv.single_action_space == single.action_space
+    obs, info = venv.reset(seed=0)
+    assert obs.shape == (4, *single.observation_space.shape) and obs.dtype == single.observation_space.dtype
+    assert obs in venv.observation_space
+    assert info["state"].shape == (4, single.unwrapped.params.state_dim)
+
+
+def test_next_step_matches_single_envs(env_id: str) -> None:
+    """NEXT_STEP: the step after an episode's end resets that sub-env (reward 0, not done) and ignores its action."""
+    venv, envs = make_both(env_id)
+    seed = 11
+    obs, info = venv.reset(seed=seed)
+    for i, env in enumerate(envs):
+        o, inf = env.reset(seed=seed + i)
+        np.testing.assert_array_equal(obs[i], o)
+        np.testing.assert_array_equal(info["state"][i], inf["state"])
+    venv.action_space.seed(seed)
+    ended = np.zeros(N, dtype=bool)
+    counts = {"terminated": 0, "truncated": 0, "autoreset": 0}
+    for _ in range(STEPS):
+        actions = venv.action_space.sample()
+        obs, rew, term, trunc, info = venv.step(actions)
+        for i, env in enumerate(envs):
+            if ended[i]:
+                o, inf = env.reset()
+                r, te, tr = 0.0, False, False
+                counts["autoreset"] += 1
+            else:
+                o, r, te, tr, inf = env.step(actions[i])
+            np.testing.assert_array_equal(obs[i], o)
+            np.testing.assert_array_equal(info["state"][i], inf["state"])
+            assert rew[i] == r  # exactly
+            assert (term[i], trunc[i]) == (te, tr)
+            ended[i] = te or tr
+            counts["terminated"] += te
+            counts["truncated"] += tr
+    assert counts["truncated"] > 0 and counts["autoreset"] > 0
+    if system_of(env_id) == "acrobot":
+        assert counts["terminated"] > 0, counts
+
+
+def test_same_step_matches_single_envs(env_id: str) -> None:
+    """SAME_STEP: a finished sub-env is reset at once; its last observation is in info["final_obs"]."""
+    venv, envs = make_both(env_id, autoreset_mode="SameStep")
+    assert venv.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP
+    seed = 4
+    venv.reset(seed=seed)
+    for i, env in enumerate(envs):
+        env.reset(seed=seed + i)
+    venv.action_space.seed(seed)
+    finals = 0
+    for _ in range(STEPS):
+        actions = venv.action_space.sample()
+        obs, rew, term, trunc, info = venv.step(actions)
+        done = term | trunc
+        if done.any():
+            np.testing.assert_array_equal(info["_final_obs"], done)
+            assert info["final_obs"].shape == (N,) and info["final_obs"].dtype == object  # N observations
+            assert all((o is None) != d for o, d in zip(info["final_obs"], done, strict=True))
+        else:
+            assert "final_obs" not in info
+        for i, env in enumerate(envs):
+            o, r, te, tr, inf = env.step(actions[i])
+            assert rew[i] == r and (term[i], trunc[i]) == (te, tr)
+            if te or tr:
+                finals += 1
+                assert info["final_obs"][i].dtype == o.dtype and info["final_obs"][i].shape == o.shape
+                np.testing.assert_array_equal(info["final_obs"][i], o)
+                np.testing.assert_array_equal(info["final_info"]["state"][i], inf["state"])
+                o, inf = env.reset()
+            np.testing.assert_array_equal(obs[i], o)
+            np.testing.assert_array_equal(info["state"][i], inf["state"])
+    assert finals > 0
+
+
+def test_seed_list_and_reset_mask() -> None:
+    venv = gym.make_vec("LagPendulum-v0", num_envs=N, vectorization_mode="vector_entry_point")
+    _, info = venv.reset(seed=[7, None, 9])
+    for i in (0, 2):
+        np.testing.assert_array_equal(
+            info["state"][i], gym.make("LagPendulum-v0").reset(seed=[7, None, 9][i])[1]["state"]
+        )
+    before = info["state"].copy()
+    _, info = venv.reset(seed=20, options={"reset_mask": np.array([False, True, False])})
+    np.testing.assert_array_equal(info["state"][[0, 2]], before[[0, 2]])  # untouched
+    np.testing.assert_array_equal(info["state"][1], gym.make("LagPendulum-v0").reset(seed=21)[1]["state"])
+    with pytest.raises(ValueError, match=r"got 2 seeds for 3 environments"):
+        venv.reset(seed=[1, 2])
+    with pytest.raises(ValueError, match=r"options\['reset_mask'\] must have shape \(3,\)"):
+        venv.reset(options={"reset_mask": [True]})
+
+
+def test_vector_render_rgb_array() -> None:
+    venv = gym.make_vec(
+        "LagAcrobotPixel-v0",
+        num_envs=2,
+        vectorization_mode="vector_entry_point",
+        render_mode="rgb_array",
+        render_size=48,
+    )
+    venv.reset(seed=0)
+    frames = venv.render()
+    assert len(frames) == 2 and all(f.shape == (48, 48, 3) and f.dtype == np.uint8 for f in frames)
+
+
+def test_vector_bad_input() -> None:
+    venv = gym.make_vec("LagPendulumPixel-v0", num_envs=N, vectorization_mode="vector_entry_point")
+    venv.reset(seed=0)
+    with pytest.raises(ValueError, match=r"action must have shape \(3, 1\), got shape \(2, 1\)"):
+        venv.step(np.zeros((2, 1), np.float32))
+    with pytest.raises(ValueError, match="action must be finite"):
+        venv.step(np.array([[0.0], [np.nan], [0.0]], np.float32))
+    acro = gym.make_vec("LagAcrobot-v0", num_envs=N, vectorization_mode="vector_entry_point")
+    acro.reset(seed=0)
+    with pytest.raises(ValueError, match=r"out of the action space Discrete\(3\)"):
+        acro.step(np.array([0, 1, 5]))
+    with pytest.raises(ValueError, match="num_envs must be a positive int, got 0"):
+        LagVectorEnv("pendulum", num_envs=0)
+    with pytest.raises(ValueError, match="renders 'rgb_array' only"):
+        LagVectorEnv("pendulum", render_mode="human")
+    with pytest.raises(TypeError, match=r"\['bogus'\]"):
+        gym.make_vec("LagPendulum-v0", num_envs=2, vectorization_mode="vector_entry_point", bogus=1)
+    with pytest.raises(ValueError, match=r"\.g must be a finite positive number"):
+        gym.make_vec("LagAcrobot-v0", num_envs=2, vectorization_mode="vector_entry_point", g=-1.0)
+
+
+def test_task_batch_equals_single(system: str) -> None:
+    """Rewards, terminations and observations of a batch are bit-identical to one-at-a-time.
+
+    (Regression: ``x**2`` on a numpy scalar and on an array can differ by one ulp.)
+    """
+    env = gym.make({"pendulum": "LagPendulum-v0", "acrobot": "LagAcrobot-v0"}[system], continuous=True)
+    task = env.unwrapped.task
+    rng = np.random.default_rng(0)
+    n = 2000
+    params = task.params
+    s = np.concatenate([rng.uniform(-7, 7, (n, params.q_dim)), rng.uniform(-9, 9, (n, params.q_dim))], 1)
+    nxt = rng.uniform(-7, 7, s.shape)
+    u = task.torque(rng.uniform(-3, 3, (n, 1)).astype(np.float32), batch=(n,))
+    rew, term, obs = task.reward(s, u, nxt), task.terminated(nxt), task.observe(s)
+    for i in range(n):
+        assert task.reward(s[i], u[i], nxt[i]) == rew[i]
+        assert task.terminated(nxt[i]) == term[i]
+        np.testing.assert_array_equal(task.observe(s[i]), obs[i])

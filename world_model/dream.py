@@ -1,0 +1,312 @@
+"""``LagDream-v0``: a trained LagNetViP as a gymnasium environment, single and batched.
+
+An agent acts in the model's imagination: ``reset`` encodes a real first observation,
+``step`` maps the action to generalized forces, integrates the latent state with the
+learned Euler-Lagrange equations and decodes the next observation; the reward (and the
+acrobot's termination) come from heads trained with the model.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from lagnet_envs.envs import LagEnv
+from lagnet_envs.render import to_rgb
+from lagnet_envs.tasks import task_for
+from lagnet_envs.vector import LagVectorEnv
+from world_model.checkpoint import PRETRAINED, load, load_pretrained
+from world_model.model import LagNetViP
+
+__all__ = ["LagDreamEnv", "DreamVectorEnv", "DreamVecEnv", "make_dream_vec", "resolve_model", "OBS_TYPES"]
+
+OBS_TYPES = ("pixels", "latent")
+#: Episode length of each system (as the real environments).
+EPISODE_STEPS = {"pendulum": 200, "acrobot": 500}
+
+
+def resolve_model(checkpoint: str | os.PathLike | LagNetViP) -> LagNetViP:
+    """A model from a shipped name (``"pendulum"``, ``"acrobot"``), a path, or a model."""
+    if isinstance(checkpoint, LagNetViP):
+        if not hasattr(checkpoint, "run_config"):
+            raise ValueError("pass a model returned by world_model.load / load_pretrained (it carries its config)")
+        return checkpoint.eval()
+    if isinstance(checkpoint, str) and checkpoint in PRETRAINED:
+        return load_pretrained(checkpoint)
+    path = Path(checkpoint)
+    if not path.exists():
+        raise FileNotFoundError(
+            f"checkpoint {str(checkpoint)!r} is neither a shipped model {sorted(PRETRAINED)} nor an existing file"
+        )
+    return load(path)
+
+
+def _check_obs_type(obs_type: str) -> None:
+    if obs_type not in OBS_TYPES:
+        raise ValueError(f"obs_type must be one of {OBS_TYPES}, got {obs_type!r}")
+
+
+class _DreamCore:
+    """The batched imagination step shared by the single and the vector env."""
+
+    def __init__(self, model: LagNetViP, *, obs_type: str, divergence_threshold: float) -> None:
+        self.model = model
+        self.obs_type = obs_type
+        self.threshold = float(divergence_threshold)
+        c = model.config
+        self.task = task_for(c.system, continuous=None)
+        self.latent_space = spaces.Box(-np.inf, np.inf, (c.latent_dim,), np.float32)
+
+    @torch.inference_mode()
+    def encode(self, obs: np.ndarray) -> torch.Tensor:
+        return self.model.encode(torch.from_numpy(obs))
+
+    @torch.inference_mode()
+    def observe(self, z: torch.Tensor) -> np.ndarray:
+        if self.obs_type == "latent":
+            return z.numpy().astype(np.float32)
+        x = self.model.decoder(z)  # (B, 3, 32, 32), 1 = white
+        return x.mul_(255.0).add_(0.5).clamp_(0, 255).to(torch.uint8).numpy()
+
+    @torch.inference_mode()
+    def step(self, z: torch.Tensor, torque: np.ndarray):
+        """``z (B, L)``, ``torque (B,)`` -> next ``z``, reward, terminated, diverged (numpy bools)."""
+        u = torch.from_numpy(torque.astype(np.float32)).unsqueeze(-1)  # (B, 1)
+        reward = self.model.reward(z, u)
+        nz = self.model.step(z, u)
+        diverged = ~torch.isfinite(nz).all(-1) | (nz.abs().amax(-1) > self.threshold) | ~torch.isfinite(reward)
+        terminated = (self.model.termination_logit(nz) > 0) & ~diverged
+        nz = torch.where(diverged.unsqueeze(-1), z, nz)  # never hand out a non-finite state
+        reward = torch.where(diverged, torch.zeros_like(reward), reward)
+        return nz, reward.double().numpy(), terminated.numpy(), diverged.numpy()
+
+    def render(self, z: torch.Tensor, size: int) -> np.ndarray:
+        """The newest decoded frame, enlarged: ``(B, size, size, 3)`` uint8."""
+        with torch.inference_mode():
+            x = self.model.decoder(z)[:, -1:]  # (B, 1, 32, 32)
+            big = torch.nn.functional.interpolate(x, size=(size, size), mode="bilinear", align_corners=False)
+        return to_rgb((big[:, 0].clamp(0, 1) * 255 + 0.5).to(torch.uint8).numpy())
+
+
+class LagDreamEnv(gym.Env):
+    """A dream of a real Lag environment, stepped by a trained LagNetViP.
+
+    ## Action Space
+    The real environment's (pendulum ``Box(-2, 2, (1,))``, acrobot ``Discrete(3)``).
+
+    ## Observation Space
+    ``obs_type="pixels"``: the real env's ``Box(0, 255, (3, 32, 32), uint8)``, decoded frames;
+    ``obs_type="latent"``: ``Box(-inf, inf, (latent_dim,), float32)``, the latent ``(q, q_dot)``.
+
+    ## Rewards
+    The model's reward head ``r(z, u)``, trained on the real task's rewards.
+
+    ## Starting State
+    A real first observation drawn from the matching pixel environment with the given seed,
+    encoded; ``info["real_state"]`` is that environment's true state.
+
+    ## Episode End
+    Terminated when the termination head says so (acrobot); truncated after
+    ``max_episode_steps`` (200 pendulum, 500 acrobot), or as soon as the latent state is
+    non-finite or exceeds ``divergence_threshold`` in magnitude: then ``info["diverged"]``
+    is ``True`` and the observation is the last finite one.
+
+    ## Arguments
+    ``checkpoint``: a path or ``"pendulum"`` / ``"acrobot"`` (shipped; default pendulum) or a
+    loaded model; ``obs_type``; ``render_mode`` (``rgb_array``: the decoded frame enlarged to
+    ``render_size``; ``human``: a pygame window); ``max_episode_steps``; ``divergence_threshold``.
+
+    ## Version History
+    * v0: initial version.
+    """
+
+    metadata: dict[str, Any] = {"render_modes": ["rgb_array", "human"], "render_fps": 20}
+
+    def __init__(
+        self,
+        checkpoint: str | os.PathLike | LagNetViP = "pendulum",
+        *,
+        obs_type: str = "pixels",
+        render_mode: str | None = None,
+        max_episode_steps: int | None = None,
+        divergence_threshold: float = 1e3,
+        render_size: int = 256,
+    ) -> None:
+        _check_obs_type(obs_type)
+        self.model = resolve_model(checkpoint)
+        self.system = self.model.config.system
+        self.core = _DreamCore(self.model, obs_type=obs_type, divergence_threshold=divergence_threshold)
+        self.real = LagEnv(self.system, pixels=True, render_mode=render_mode, render_size=render_size)
+        self.render_mode = render_mode
+        self.render_size = render_size
+        self.metadata = {**self.metadata, "render_fps": self.real.metadata["render_fps"]}
+        self.action_space = self.real.action_space
+        self.observation_space = self.real.observation_space if obs_type == "pixels" else self.core.latent_space
+        self.max_episode_steps = max_episode_steps or EPISODE_STEPS[self.system]
+        self.z = torch.zeros(1, self.model.config.latent_dim)
+        self._elapsed = 0
+        self._last_obs: np.ndarray | None = None
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        # The real env draws the start from its own generator, seeded from ours.
+        real_seed = int(self.np_random.integers(2**31)) if seed is None else seed
+        obs, info = self.real.reset(seed=real_seed, options=options)
+        self.z = self.core.encode(obs[None])
+        self._elapsed = 0
+        self._last_obs = self.core.observe(self.z)[0]
+        if self.render_mode == "human":
+            self.render()
+        return self._last_obs.copy(), {"real_state": info["state"], "diverged": False}
+
+    def step(self, action):
+        if self._last_obs is None:
+            raise gym.error.ResetNeeded("call reset() before step()")
+        torque = self.real.task.torque(action)  # validates shape, NaN and range
+        z, reward, terminated, diverged = self.core.step(self.z, np.asarray(torque).reshape(1))
+        self.z = z
+        self._elapsed += 1
+        if not diverged[0]:
+            self._last_obs = self.core.observe(z)[0]
+        truncated = bool(diverged[0]) or self._elapsed >= self.max_episode_steps
+        if self.render_mode == "human":
+            self.render()
+        return self._last_obs.copy(), float(reward[0]), bool(terminated[0]), truncated, {"diverged": bool(diverged[0])}
+
+    def render(self):
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array'")
+            return None
+        frame = self.core.render(self.z, self.render_size)[0]
+        if self.render_mode == "rgb_array":
+            return frame
+        self.real._show(frame)
+        return None
+
+    def close(self) -> None:
+        self.real.close()
+
+
+class DreamVectorEnv(VectorEnv):
+    """``num_envs`` dreams stepped as one torch batch (a native gymnasium ``VectorEnv``).
+
+    Start observations come from a :class:`lagnet_envs.vector.LagVectorEnv`, so sub-env
+    ``i`` reset with ``seed`` starts exactly where ``LagDreamEnv`` reset with ``seed + i`` does.
+
+    Args:
+        num_envs: batch size.
+        checkpoint, obs_type, max_episode_steps, divergence_threshold: as :class:`LagDreamEnv`.
+        autoreset_mode: gymnasium's ``NEXT_STEP`` (default) or ``SAME_STEP`` (for SB3).
+    """
+
+    metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        checkpoint: str | os.PathLike | LagNetViP = "pendulum",
+        *,
+        obs_type: str = "pixels",
+        max_episode_steps: int | None = None,
+        divergence_threshold: float = 1e3,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+        render_mode: str | None = None,
+        render_size: int = 256,
+    ) -> None:
+        _check_obs_type(obs_type)
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"the dream vector env renders 'rgb_array' only, got {render_mode!r}")
+        self.model = resolve_model(checkpoint)
+        self.system = self.model.config.system
+        self.core = _DreamCore(self.model, obs_type=obs_type, divergence_threshold=divergence_threshold)
+        self.real = LagVectorEnv(self.system, num_envs=num_envs, pixels=True)
+        self.num_envs = self.real.num_envs
+        self.render_mode, self.render_size = render_mode, render_size
+        self.autoreset_mode = AutoresetMode(autoreset_mode)
+        self.metadata = {**self.metadata, "autoreset_mode": self.autoreset_mode,
+                         "render_fps": self.real.metadata["render_fps"]}
+        self.max_episode_steps = max_episode_steps or EPISODE_STEPS[self.system]
+        self.single_action_space = self.real.single_action_space
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.single_observation_space = (
+            self.real.single_observation_space if obs_type == "pixels" else self.core.latent_space
+        )
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.z = torch.zeros(self.num_envs, self.model.config.latent_dim)
+        self._obs = np.zeros(self.observation_space.shape, self.observation_space.dtype)
+        self._elapsed = np.zeros(self.num_envs, dtype=np.int64)
+        self._needs_reset = np.zeros(self.num_envs, dtype=bool)
+
+    def _restart(self, mask: np.ndarray, seed=None) -> None:
+        if not mask.any():
+            return
+        obs, _ = self.real.reset(seed=seed, options={"reset_mask": mask})
+        idx = torch.from_numpy(np.flatnonzero(mask))
+        z = self.core.encode(obs[mask])
+        self.z[idx] = z
+        self._obs[mask] = self.core.observe(z)
+        self._elapsed[mask] = 0
+        self._needs_reset[mask] = False
+
+    def reset(self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None):
+        mask = np.ones(self.num_envs, dtype=bool)
+        if options and "reset_mask" in options:
+            mask = np.asarray(options["reset_mask"], dtype=bool)
+        self._restart(mask, seed=seed)
+        return self._obs.copy(), {"diverged": np.zeros(self.num_envs, dtype=bool)}
+
+    def step(self, actions):
+        torque = self.real.task.torque(actions, batch=(self.num_envs,))
+        live = ~self._needs_reset
+        z, reward, terminated, diverged = self.core.step(self.z, torque)
+        live_t = torch.from_numpy(live).unsqueeze(-1)
+        self.z = torch.where(live_t, z, self.z)
+        reward = np.where(live, reward, 0.0)
+        terminated &= live
+        diverged &= live
+        self._elapsed += live
+        truncated = live & ~terminated & (diverged | (self._elapsed >= self.max_episode_steps))
+        ok = live & ~diverged
+        if ok.any():
+            self._obs[ok] = self.core.observe(self.z[torch.from_numpy(ok)])
+        self._restart(~live)
+        done = terminated | truncated
+        info: dict[str, Any] = {"diverged": diverged, "_diverged": np.ones(self.num_envs, dtype=bool)}
+        if self.autoreset_mode == AutoresetMode.SAME_STEP and done.any():
+            final = self._obs.copy()
+            self._restart(done)
+            final_obs = np.full(self.num_envs, None, dtype=object)  # a ragged object array, as gymnasium's
+            for i in np.flatnonzero(done):
+                final_obs[i] = final[i]
+            info["final_obs"] = final_obs
+            info["final_info"] = {"diverged": diverged.copy()}
+            info["_final_obs"] = info["_final_info"] = done
+        else:
+            self._needs_reset = done
+        return self._obs.copy(), reward, terminated, truncated, info
+
+    def render(self) -> tuple[np.ndarray, ...] | None:
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode")
+            return None
+        return tuple(self.core.render(self.z, self.render_size))
+
+
+def make_dream_vec(num_envs: int = 1, **kwargs: Any) -> DreamVectorEnv:
+    """``vector_entry_point`` of ``LagDream-v0``."""
+    return DreamVectorEnv(num_envs=num_envs, **kwargs)
+
+
+def DreamVecEnv(num_envs: int = 1024, checkpoint: str | os.PathLike | LagNetViP = "pendulum", **kwargs: Any):
+    """An SB3 ``VecEnv`` of ``num_envs`` batched dreams (same-step autoreset, as SB3 expects)."""
+    from lagnet_envs.sb3 import SB3VecEnv
+
+    return SB3VecEnv(DreamVectorEnv(num_envs, checkpoint, autoreset_mode=AutoresetMode.SAME_STEP, **kwargs))

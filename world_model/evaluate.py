@@ -1,0 +1,209 @@
+"""Evaluation on held-out trajectories: per-step pixel error, energy drift, latent quality.
+
+Every figure the README quotes comes from :func:`evaluate` (``lagnet evaluate``), written as
+JSON with a PNG plot of error against rollout step and a GIF of true and predicted frames.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from lagnet_envs import datasets
+from world_model.model import LagNetViP
+
+__all__ = ["EvalConfig", "evaluate", "rollout_errors", "energy_drift", "angle_r2", "eval_data", "HORIZONS"]
+
+#: Rollout steps evaluated: the pendulum's 10 in range + 10 extrapolated, the acrobot's 6.
+HORIZONS = {"pendulum": 20, "acrobot": 6}
+EVAL_SEED_OFFSET = 10_000  # evaluation data never shares a seed with training data
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    num_trajectories: int = 1000
+    horizon: int | None = None  # rollout steps; None: HORIZONS[system]
+    energy_steps: int = 100
+    batch_size: int = 250
+    gif_trajectories: int = 4
+
+
+def eval_data(model: LagNetViP, *, num_trajectories: int, horizon: int) -> datasets.Dataset:
+    """Held-out trajectories of ``horizon + 1`` observations, from the training distribution.
+
+    They are generated like the model's training data (policy, start states) but from the
+    seed ``data.seed + 10,000``, so no trajectory was seen in training, and long enough for
+    rollouts beyond the training horizon.
+    """
+    d = model.run_config.data
+    return datasets.generate(
+        model.config.system, num_trajectories, horizon + 1, policy=d.policy, init=d.init,
+        seed=d.seed + EVAL_SEED_OFFSET,
+    )
+
+
+@torch.no_grad()
+def rollout_errors(model: LagNetViP | None, data: datasets.Dataset, *, batch_size: int = 250) -> np.ndarray:
+    """Mean squared pixel error (images in [0, 1], mean per pixel) at rollout steps 1..K.
+
+    ``model=None`` is the baseline that copies the first observation.
+
+    Returns:
+        ``(K,)``.
+    """
+    obs, actions = data.obs, data.actions  # (N, K+1, 3, H, W), (N, K, 1)
+    sums = np.zeros(obs.shape[1] - 1)
+    for lo in range(0, len(data), batch_size):
+        o = torch.from_numpy(np.ascontiguousarray(obs[lo : lo + batch_size])).float() / 255.0
+        if model is None:
+            pred = o[:, :1].expand(-1, o.shape[1] - 1, -1, -1, -1)
+        else:
+            pred = model.predict(o[:, 0], torch.from_numpy(actions[lo : lo + batch_size]))[:, 1:]
+        sums += ((pred - o[:, 1:]) ** 2).mean(dim=(2, 3, 4)).sum(0).numpy()
+    return sums / len(data)
+
+
+@torch.no_grad()
+def energy_drift(model: LagNetViP, data: datasets.Dataset, *, steps: int = 100, method: str | None = None) -> float:
+    """Relative energy drift of free (zero-torque) latent rollouts of the learned Lagrangian.
+
+    ``mean_i |E_i(steps) - E_i(0)| / std_i E_i(0)``: the drift after ``steps`` periods in
+    units of the spread of energies over the start states (0 is perfect conservation).
+    """
+    from world_model.lagrangian import integrate
+
+    z = model.encode(torch.from_numpy(np.ascontiguousarray(data.obs[:, 0])))
+    e0 = model.energy(z)
+    method = method or model.config.integrator
+    for _ in range(steps):
+        z = integrate(model.dynamics, z, None, model.config.dt, method=method)
+    e1 = model.energy(z)
+    drift = (e1 - e0).abs()
+    drift = torch.where(torch.isfinite(drift), drift, torch.full_like(drift, float("inf")))
+    return float(drift.mean() / e0.std().clamp_min(1e-12))
+
+
+@torch.no_grad()
+def angle_r2(model: LagNetViP, data: datasets.Dataset) -> float:
+    """R^2 of the best linear map from the learned ``q`` to ``(cos, sin)`` of the true angles.
+
+    Fitted by least squares on the first half of the observations, scored on the second.
+    """
+    obs = np.ascontiguousarray(data.obs.reshape(-1, *data.obs.shape[2:]))
+    q = model.encode(torch.from_numpy(obs))[:, : model.config.q_dim].double().numpy()
+    n_q = data.states.shape[-1] // 2
+    angles = data.states[..., :n_q].reshape(-1, n_q)
+    target = np.concatenate([np.cos(angles), np.sin(angles)], axis=1)
+    features = np.concatenate([q, np.ones((len(q), 1))], axis=1)
+    half = len(q) // 2
+    coef, *_ = np.linalg.lstsq(features[:half], target[:half], rcond=None)
+    resid = target[half:] - features[half:] @ coef
+    total = target[half:] - target[half:].mean(0)
+    return float(1.0 - (resid**2).sum() / (total**2).sum())
+
+
+def _plot(path: Path, curves: dict[str, np.ndarray], *, train_horizon: int, system: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name, curve in curves.items():
+        ax.plot(np.arange(1, len(curve) + 1), curve, marker="o", ms=3, label=name)
+    ax.axvline(train_horizon - 0.5, color="gray", ls="--", lw=1)
+    ax.set_xlabel("rollout step")
+    ax.set_ylabel("pixel MSE")
+    ax.set_yscale("log")
+    ax.set_title(f"{system}: prediction error vs step (dashed: training horizon)")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def write_gif(path: Path, rows: list[np.ndarray], *, scale: int = 4, fps: int = 5) -> None:
+    """Write a GIF whose frames stack the given sequences side by side.
+
+    Args:
+        rows: each ``(T, H, W)`` float in [0, 1] or uint8; shown left to right, 2 px apart.
+    """
+    import imageio.v2 as imageio
+
+    seqs = [np.asarray(r, dtype=np.float32) / (255.0 if np.asarray(r).dtype == np.uint8 else 1.0) for r in rows]
+    t = min(len(s) for s in seqs)
+    h = seqs[0].shape[1]
+    gap = np.full((t, h, 2), 0.5, np.float32)
+    strip = np.concatenate([x for s in seqs for x in (s[:t], gap)][:-1], axis=2)
+    frames = (np.clip(strip, 0, 1) * 255).astype(np.uint8)
+    frames = frames.repeat(scale, axis=1).repeat(scale, axis=2)
+    imageio.mimsave(path, list(frames), duration=1.0 / fps, loop=0)
+
+
+@torch.no_grad()
+def evaluate(
+    model: LagNetViP,
+    out_dir: str | os.PathLike | None = None,
+    *,
+    config: EvalConfig = EvalConfig(),
+    baselines: dict[str, LagNetViP] | None = None,
+) -> dict[str, Any]:
+    """Evaluate ``model`` (and ``baselines``, e.g. the latent MLP) on held-out trajectories.
+
+    Writes ``metrics.json``, ``error_vs_step.png`` and ``rollout.gif`` into ``out_dir``.
+
+    Returns:
+        The metrics: per-step MSE for each model and for copying the last observation,
+        their means in range / extrapolated, energy drift per integrator, angle R^2.
+    """
+    model.eval()
+    system = model.config.system
+    horizon = config.horizon or HORIZONS[system]
+    train_horizon = model.run_config.data.horizon - 1  # steps seen in training
+    data = eval_data(model, num_trajectories=config.num_trajectories, horizon=horizon)
+    curves = {"lagnetvip": rollout_errors(model, data, batch_size=config.batch_size)}
+    for name, other in (baselines or {}).items():
+        curves[name] = rollout_errors(other.eval(), data, batch_size=config.batch_size)
+    curves["copy_last"] = rollout_errors(None, data, batch_size=config.batch_size)
+
+    def summary(curve: np.ndarray) -> dict[str, Any]:
+        s = {"per_step": [float(x) for x in curve], "mean": float(curve.mean()),
+             "mean_in_range": float(curve[:train_horizon].mean())}
+        if horizon > train_horizon:
+            s["mean_extrapolated"] = float(curve[train_horizon:].mean())
+        return s
+
+    metrics: dict[str, Any] = {
+        "system": system,
+        "checkpoint_config": model.run_config.name,
+        "num_trajectories": config.num_trajectories,
+        "horizon": horizon,
+        "train_horizon": train_horizon,
+        "mse": {name: summary(c) for name, c in curves.items()},
+        "angle_r2": angle_r2(model, data),
+    }
+    if model.config.transition == "lagrangian":
+        metrics["energy_drift"] = {
+            m: energy_drift(model, data, steps=config.energy_steps, method=m)
+            for m in ("euler", "semi_implicit", "rk4")
+        }
+        metrics["energy_steps"] = config.energy_steps
+    if out_dir is not None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+        _plot(out / "error_vs_step.png", curves, train_horizon=train_horizon, system=system)
+        k = config.gif_trajectories
+        pred = model.predict(torch.from_numpy(np.ascontiguousarray(data.obs[:k, 0])),
+                             torch.from_numpy(data.actions[:k])).numpy()  # (k, K+1, 3, H, W)
+        rows = []
+        for i in range(k):  # the newest frame of each observation: truth above, prediction below
+            rows += [data.obs[i, :, -1], pred[i, :, -1]]
+        write_gif(out / "rollout.gif", rows)
+    return metrics
