@@ -207,3 +207,15 @@ def evaluate(
             rows += [data.obs[i, :, -1], pred[i, :, -1]]
         write_gif(out / "rollout.gif", rows)
     return metrics
+
+
+def save_frames_png(path: str | os.PathLike, frames: np.ndarray, *, scale: int = 3) -> None:
+    """A grid picture of frames ``(rows, cols, H, W)`` uint8, one trajectory per row."""
+    import imageio.v2 as imageio
+
+    rows, cols, h, w = frames.shape
+    grid = np.full((rows * (h + 2), cols * (w + 2)), 128, np.uint8)
+    for r in range(rows):
+        for c in range(cols):
+            grid[r * (h + 2) : r * (h + 2) + h, c * (w + 2) : c * (w + 2) + w] = frames[r, c]
+    imageio.imwrite(path, grid.repeat(scale, 0).repeat(scale, 1))

@@ -1,0 +1,173 @@
+"""``lagnet bench``: training, evaluation and dream throughput, each beside its reference.
+
+Figures are medians of timed windows after a warm-up; ratios compare measurements taken
+in the same run, so that the machine's load affects both sides alike.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from world_model.config import preset
+from world_model.lagrangian import LagrangianDynamics
+from world_model.model import Batch, LagNetViP
+
+__all__ = ["run", "AutogradCoriolis", "throughput"]
+
+
+def throughput(fn: Callable[[], int], *, seconds: float, warmup: int = 2) -> float:
+    """Items per second of ``fn`` (which returns how many items it processed): median of 5 windows."""
+    for _ in range(warmup):
+        fn()
+    rates = []
+    for _ in range(5):
+        n, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds / 5:
+            n += fn()
+        rates.append(n / (time.perf_counter() - t0))
+    return float(np.median(rates))
+
+
+class AutogradCoriolis(nn.Module):
+    """The straightforward implementation, for reference: ``dD/dq`` and ``dV/dq`` by nested autograd.
+
+    Shares the networks of a :class:`LagrangianDynamics`, so both compute the same function.
+    """
+
+    def __init__(self, dyn: LagrangianDynamics) -> None:
+        super().__init__()
+        self.dyn = dyn
+
+    def forward(self, z: Tensor, u: Tensor | None = None) -> Tensor:
+        n = self.dyn.q_dim
+        q, qd = z[:, :n], z[:, n:]
+        if not q.requires_grad:
+            q = q.detach().requires_grad_(True)
+        j = self.dyn.inertia.net(q).view(-1, n, n)
+        d = j.transpose(1, 2) @ j + self.dyn.inertia.eps * torch.eye(n)
+        dd = torch.stack(
+            [torch.stack([torch.autograd.grad(d[:, a, b].sum(), q, create_graph=True)[0] for b in range(n)], 1)
+             for a in range(n)], 1)  # (B, n, n, n) [b, i, j, k] = dD_ij/dq_k
+        v = self.dyn.potential.net(q)[:, 0]
+        dv = torch.autograd.grad(v.sum(), q, create_graph=True)[0]
+        d_dot = torch.einsum("bkji,bi->bkj", dd, qd)
+        rhs = dv + (d_dot @ qd.unsqueeze(-1)).squeeze(-1) - 0.5 * torch.einsum("bijk,bi,bj->bk", dd, qd, qd)
+        if u is not None and self.dyn.forces is not None:
+            rhs = rhs - self.dyn.forces(q, u)
+        return torch.cat([qd, -torch.linalg.solve(d, rhs)], -1)
+
+
+def _paper_batch(batch: int = 64, horizon: int = 10, seed: int = 0) -> Batch:
+    from lagnet_envs import datasets
+    from world_model.train import TensorData
+
+    data = TensorData(datasets.generate("pendulum", batch, horizon, policy="random", seed=seed))
+    return data.batch(torch.arange(batch))
+
+
+def bench_train(seconds: float) -> dict[str, float]:
+    """Training trajectories/s, paper's pendulum configuration (batch 64, T = 10, fwd + bwd + Adam)."""
+    config = preset("paper-pendulum")
+    torch.manual_seed(0)
+    batch = _paper_batch()
+    out = {}
+    for name in ("forward-mode (lagnet)", "nested autograd (reference)"):
+        model = LagNetViP(config.model)
+        if name.startswith("nested"):
+            fast = model.dynamics
+            model.dynamics = AutogradCoriolis(fast)
+        opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+
+        def step(model=model, opt=opt) -> int:
+            losses = model.losses(batch, terms=("ae", "dyn", "lat"), gamma=0.1, reward_weight=0.1)
+            opt.zero_grad()
+            losses.total.backward()
+            opt.step()
+            return batch.obs.shape[0]
+
+        out[name] = throughput(step, seconds=seconds)
+    return out
+
+
+@torch.inference_mode()
+def bench_eval(seconds: float) -> dict[str, float]:
+    """Evaluation trajectories/s: 20-step decoded rollouts from one observation, batch 250."""
+    model = LagNetViP(preset("pendulum").model).eval()
+    obs = torch.randint(0, 255, (250, 3, 32, 32), dtype=torch.uint8)
+    actions = torch.rand(250, 20, 1) * 4 - 2
+    return {"predict 20 steps": throughput(lambda: model.predict(obs, actions).shape[0], seconds=seconds)}
+
+
+def bench_dream(seconds: float) -> dict[str, float]:
+    """Steps/s of one dream, 1,024 batched dreams (decoding included) and the real pixel env."""
+    import gymnasium as gym
+
+    import lagnet_envs  # noqa: F401 - registers the ids
+    from world_model.dream import DreamVectorEnv, LagDreamEnv
+    from world_model.model import LagNetViP as _M
+
+    try:
+        from world_model.checkpoint import load_pretrained
+
+        model = load_pretrained("pendulum")
+    except FileNotFoundError:  # before the shipped model exists: same architecture, random weights
+        model = _M(preset("pendulum").model).eval()
+        model.run_config = preset("pendulum")
+    out = {}
+    real = gym.make("LagPendulumPixel-v0")
+    real.reset(seed=0)
+    real.action_space.seed(0)
+
+    def real_step() -> int:
+        _, _, term, trunc, _ = real.step(real.action_space.sample())
+        if term or trunc:
+            real.reset()
+        return 1
+
+    out["real LagPendulumPixel-v0"] = throughput(real_step, seconds=seconds)
+    dream = LagDreamEnv(model)
+    dream.reset(seed=0)
+    action = np.zeros(1, np.float32)
+
+    def dream_step() -> int:
+        _, _, term, trunc, _ = dream.step(action)
+        if term or trunc:
+            dream.reset()
+        return 1
+
+    out["1 dream (pixels)"] = throughput(dream_step, seconds=seconds)
+    for n in (1024,):
+        venv = DreamVectorEnv(n, model)
+        venv.reset(seed=0)
+        actions = np.zeros((n, 1), np.float32)
+        out[f"{n} batched dreams (pixels), total"] = throughput(lambda v=venv, a=actions, n=n: (v.step(a), n)[1],
+                                                                 seconds=seconds)
+        venv = DreamVectorEnv(n, model, obs_type="latent")
+        venv.reset(seed=0)
+        out[f"{n} batched dreams (latent), total"] = throughput(lambda v=venv, a=actions, n=n: (v.step(a), n)[1],
+                                                                seconds=seconds)
+    return out
+
+
+def run(what: list[str], *, seconds: float = 5.0) -> dict[str, dict[str, float]]:
+    results = {}
+    print(f"# torch {torch.__version__}, {torch.get_num_threads()} threads")
+    if "train" in what:
+        r = results["train"] = bench_train(seconds)
+        fast, ref = r["forward-mode (lagnet)"], r["nested autograd (reference)"]
+        print(f"train  pendulum batch 64 T=10 fwd+bwd: lagnet {fast:.0f} traj/s, nested-autograd reference "
+              f"{ref:.0f} traj/s, ratio {fast / ref:.2f}x (goal >= 500 traj/s)")
+    if "eval" in what:
+        r = results["eval"] = bench_eval(seconds)
+        print(f"eval   20-step decoded rollouts: {r['predict 20 steps']:.0f} traj/s")
+    if "dream" in what:
+        r = results["dream"] = bench_dream(seconds)
+        real = r["real LagPendulumPixel-v0"]
+        for k, v in r.items():
+            print(f"dream  {k}: {v:,.0f} steps/s ({v / real:.2f}x the real pixel env)")
+    return results

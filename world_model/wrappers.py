@@ -1,0 +1,43 @@
+"""Wrappers that connect the real pixel environments to a trained world model."""
+
+from __future__ import annotations
+
+import os
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium import spaces
+
+from world_model.model import LagNetViP
+
+__all__ = ["EncodeObservation"]
+
+
+class EncodeObservation(gym.ObservationWrapper):
+    """Replace a real pixel observation by the model's latent ``z = (q, q_dot)``.
+
+    A policy trained in ``LagDream-v0`` with ``obs_type="latent"`` then acts in the real
+    environment: ``EncodeObservation(gym.make("LagPendulumPixel-v0"), "pendulum")``.
+
+    Args:
+        env: a pixel env with observations ``(3, 32, 32)`` uint8.
+        checkpoint: the model, a path, or a shipped name (``"pendulum"`` / ``"acrobot"``).
+    """
+
+    def __init__(self, env: gym.Env, checkpoint: str | os.PathLike | LagNetViP = "pendulum") -> None:
+        from world_model.dream import resolve_model
+
+        super().__init__(env)
+        self.model = resolve_model(checkpoint)
+        c = self.model.config
+        expected = (c.frames, c.image_size, c.image_size)
+        if env.observation_space.shape != expected:
+            raise ValueError(
+                f"EncodeObservation needs pixel observations of shape {expected}, got {env.observation_space.shape}"
+            )
+        self.observation_space = spaces.Box(-np.inf, np.inf, (c.latent_dim,), np.float32)
+
+    @torch.inference_mode()
+    def observation(self, observation: np.ndarray) -> np.ndarray:
+        return self.model.encode(torch.from_numpy(np.asarray(observation)[None]))[0].numpy().astype(np.float32)
