@@ -15,11 +15,19 @@ Conventions (as gymnasium):
 Each system is written as a Lagrangian ``L = 1/2 q_dot^T D(q) q_dot - V(q)`` with public
 :func:`mass_matrix`, :func:`potential` and :func:`energy` functions, so that a learned
 Lagrangian can be checked against the true one.
+
+A single environment steps one unbatched state at a time, where numpy's per-call overhead
+on tiny arrays costs more than the arithmetic; :func:`rk4_step` and :func:`positions` then
+take a scalar path that does the same float64 operations in the same order with Python
+floats and :mod:`math`. It is bit-identical to the batched path (so the vector env still
+reproduces single envs exactly) provided ``math.sin``/``math.cos`` round as numpy's do,
+which is checked once at import; where they do not, the batched path is used for all.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -236,6 +244,89 @@ def acrobot_derivative(state: np.ndarray, torque: np.ndarray, params: AcrobotPar
     return np.stack([d1_, d2_, dd1, dd2], axis=-1)
 
 
+def _math_matches_numpy() -> bool:
+    """Whether ``math.sin``/``math.cos`` give numpy's float64 results bit for bit.
+
+    Both usually call the C library, but numpy may use its own SIMD implementations, which
+    can differ by an ulp; the scalar fast paths are exact only if the two agree.
+    """
+    x = np.concatenate([np.linspace(-50.0, 50.0, 4001), np.geomspace(1e-9, 1e4, 500)])
+    x = np.concatenate([x, -x, x * np.pi])
+    xs = x.tolist()
+    return np.sin(x).tolist() == [math.sin(v) for v in xs] and np.cos(x).tolist() == [math.cos(v) for v in xs]
+
+
+_SCALAR_EXACT = _math_matches_numpy()
+_SCALAR_ERRORS = (ValueError, ZeroDivisionError, OverflowError)  # math.sin(inf), x / 0.0, ...
+
+
+def _as_float(x: object) -> float | None:
+    """``x`` as a Python float if it is a real scalar (or 0-d array), else None."""
+    if isinstance(x, (float, int, np.floating, np.integer)):
+        return float(x)
+    if isinstance(x, np.ndarray) and x.ndim == 0 and x.dtype.kind in "fiub":
+        return float(x)
+    return None
+
+
+def _unbatched(state: object, params: Params) -> list[float] | None:
+    """The state as Python floats if it is one float64 state and the scalar path is exact."""
+    if _SCALAR_EXACT and type(state) is np.ndarray and state.shape == (params.state_dim,) and state.dtype == np.float64:
+        return state.tolist()
+    return None
+
+
+def _pendulum_rk4_scalar(s: list[float], u: float, p: PendulumParams, h: float, substeps: int) -> list[float]:
+    # pendulum_derivative and rk4_step on Python floats, operation for operation
+    a, b = 1.5 * p.g / p.l, 3.0 / (p.m * p.l**2)
+    h2, h6 = 0.5 * h, h / 6.0
+    th, thd = s
+    for _ in range(substeps):
+        k1t, k1d = thd, a * math.sin(th) + b * u
+        t, d = th + h2 * k1t, thd + h2 * k1d
+        k2t, k2d = d, a * math.sin(t) + b * u
+        t, d = th + h2 * k2t, thd + h2 * k2d
+        k3t, k3d = d, a * math.sin(t) + b * u
+        t, d = th + h * k3t, thd + h * k3d
+        k4t, k4d = d, a * math.sin(t) + b * u
+        th, thd = th + h6 * (k1t + 2.0 * (k2t + k3t) + k4t), thd + h6 * (k1d + 2.0 * (k2d + k3d) + k4d)
+    return [th, thd]
+
+
+def _acrobot_scalar_derivative(
+    t1: float, t2: float, d1_: float, d2_: float, u: float, p: AcrobotParams
+) -> tuple[float, float, float, float]:
+    # acrobot_derivative on Python floats, operation for operation (the constants group as there)
+    s2, c2 = math.sin(t2), math.cos(t2)
+    h = p.m2 * p.l1 * p.lc2
+    d11 = p.m1 * p.lc1**2 + p.m2 * (p.l1**2 + p.lc2**2 + 2 * p.l1 * p.lc2 * c2) + p.i1 + p.i2
+    d12 = p.m2 * p.lc2**2 + h * c2 + p.i2
+    d22 = p.m2 * p.lc2**2 + p.i2
+    g1s = (p.m1 * p.lc1 + p.m2 * p.l1) * p.g * math.sin(t1)
+    g2 = p.m2 * p.lc2 * p.g * math.sin(t1 + t2)
+    f1 = -h * s2 * (d2_ * d2_ + 2.0 * d1_ * d2_) + g1s + g2
+    f2 = h * s2 * d1_ * d1_ + g2
+    det = d11 * d22 - d12 * d12
+    r1, r2 = -f1, u - f2
+    return d1_, d2_, (d22 * r1 - d12 * r2) / det, (d11 * r2 - d12 * r1) / det
+
+
+def _acrobot_rk4_scalar(s: list[float], u: float, p: AcrobotParams, h: float, substeps: int) -> list[float]:
+    f = _acrobot_scalar_derivative
+    h2, h6 = 0.5 * h, h / 6.0
+    t1, t2, w1, w2 = s
+    for _ in range(substeps):
+        a1, a2, a3, a4 = f(t1, t2, w1, w2, u, p)
+        b1, b2, b3, b4 = f(t1 + h2 * a1, t2 + h2 * a2, w1 + h2 * a3, w2 + h2 * a4, u, p)
+        c1, c2, c3, c4 = f(t1 + h2 * b1, t2 + h2 * b2, w1 + h2 * b3, w2 + h2 * b4, u, p)
+        d1, d2, d3, d4 = f(t1 + h * c1, t2 + h * c2, w1 + h * c3, w2 + h * c4, u, p)
+        t1 = t1 + h6 * (a1 + 2.0 * (b1 + c1) + d1)
+        t2 = t2 + h6 * (a2 + 2.0 * (b2 + c2) + d2)
+        w1 = w1 + h6 * (a3 + 2.0 * (b3 + c3) + d3)
+        w2 = w2 + h6 * (a4 + 2.0 * (b4 + c4) + d4)
+    return [t1, t2, w1, w2]
+
+
 def derivative(state: np.ndarray, torque: np.ndarray, params: Params) -> np.ndarray:
     """``d state / dt`` of either system; ``torque`` is the scalar input ``u``, shape ``(...)``."""
     if isinstance(params, PendulumParams):
@@ -265,6 +356,12 @@ def rk4_step(
     """
     dt = params.dt if dt is None else dt
     h = dt / params.substeps
+    if fn is derivative and (s := _unbatched(state, params)) is not None and (u := _as_float(torque)) is not None:
+        scalar = _pendulum_rk4_scalar if isinstance(params, PendulumParams) else _acrobot_rk4_scalar
+        try:
+            return np.array(scalar(s, u, params, h, params.substeps))
+        except _SCALAR_ERRORS:  # non-finite values: let numpy produce its inf / nan
+            pass
     torque = np.asarray(torque, dtype=np.float64)
     for _ in range(params.substeps):
         k1 = fn(state, torque, params)
@@ -298,6 +395,11 @@ def positions(state: np.ndarray, params: Params) -> np.ndarray:
     gymnasium draws it). Acrobot: ``theta1 = 0`` hangs down, as gymnasium draws it.
     """
     state = np.asarray(state, dtype=np.float64)
+    if state.ndim == 1 and _SCALAR_EXACT:
+        try:
+            return np.array(_positions_scalar(state.tolist(), params))
+        except _SCALAR_ERRORS:
+            pass
     zero = np.zeros(state.shape[:-1] + (2,))
     if isinstance(params, PendulumParams):
         th = state[..., 0]
@@ -307,3 +409,13 @@ def positions(state: np.ndarray, params: Params) -> np.ndarray:
     p1 = np.stack([params.l1 * np.sin(t1), -params.l1 * np.cos(t1)], -1)
     p2 = p1 + np.stack([params.l2 * np.sin(t1 + t2), -params.l2 * np.cos(t1 + t2)], -1)
     return np.stack([zero, p1, p2], -2)
+
+
+def _positions_scalar(s: list[float], params: Params) -> list[list[float]]:
+    # positions on Python floats, operation for operation
+    if isinstance(params, PendulumParams):
+        th = s[0]
+        return [[0.0, 0.0], [-params.l * math.sin(th), params.l * math.cos(th)]]
+    t1, t2 = s[0], s[1]
+    x1, y1 = params.l1 * math.sin(t1), -params.l1 * math.cos(t1)
+    return [[0.0, 0.0], [x1, y1], [x1 + params.l2 * math.sin(t1 + t2), y1 + -params.l2 * math.cos(t1 + t2)]]

@@ -2,20 +2,27 @@
 
 As in dm_control, the physics (:mod:`lagnet_envs.physics`) knows nothing of rewards; a
 task turns a physical system into gymnasium's Pendulum-v1 or Acrobot-v1. All functions
-take batched numpy arrays with any leading dimensions.
+take batched numpy arrays with any leading dimensions; one unbatched state or action (a
+single env's step) takes a Python-float path with the same float64 operations, so its
+results are bit-identical to the batched ones (see :mod:`lagnet_envs.physics`).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 from gymnasium import spaces
 
 from lagnet_envs import physics
-from lagnet_envs.physics import AcrobotParams, Params, PendulumParams
+from lagnet_envs.physics import _SCALAR_EXACT, AcrobotParams, Params, PendulumParams
 
 __all__ = ["Task", "PendulumTask", "AcrobotTask", "task_for"]
+
+
+def _is_float64_state(state: object, dim: int) -> bool:
+    return type(state) is np.ndarray and state.shape == (dim,) and state.dtype == np.float64
 
 
 def angle_normalize(x: np.ndarray) -> np.ndarray:
@@ -52,6 +59,10 @@ class Task:
         Returns:
             ``batch``-shaped float64 torques.
         """
+        if not batch:
+            u = self._scalar_torque(action)
+            if u is not None:
+                return u
         a = np.asarray(action)
         if self.continuous:
             if a.shape != batch + (1,) and not (batch == () and a.shape == ()):
@@ -70,7 +81,25 @@ class Task:
             )
         if np.any((a < 0) | (a > 2)):
             raise ValueError(f"action out of the action space Discrete(3): {action!r}")
-        return (a - 1).astype(np.float64) * self.params.max_torque
+        # in float64: an unsigned integer array minus 1 would wrap around at index 0
+        return (a.astype(np.float64) - 1.0) * self.params.max_torque
+
+    def _scalar_torque(self, action: object) -> np.float64 | None:
+        """:meth:`torque` of one action of the usual types, without numpy's per-call cost; else None."""
+        t = self.params.max_torque
+        if self.continuous:
+            if type(action) is not np.ndarray or action.shape != (1,) or action.dtype.kind not in "fiu":
+                return None
+            u = float(action[0])
+            if not math.isfinite(u):
+                raise ValueError(f"action must be finite, got {action!r}")
+            return np.float64(min(max(u, -t), t))  # np.clip, for a finite u
+        if not isinstance(action, (int, np.integer)) or isinstance(action, bool):
+            return None
+        i = int(action)
+        if not 0 <= i <= 2:
+            raise ValueError(f"action out of the action space Discrete(3): {action!r}")
+        return np.float64((float(i) - 1.0) * t)
 
     # ----------------------------------------------------------------- episodes
     def initial_state(self, rng: np.random.Generator) -> np.ndarray:
@@ -105,6 +134,11 @@ class PendulumTask(Task):
         return rng.uniform(low=[-np.pi, -1.0], high=[np.pi, 1.0])
 
     def reward(self, state: np.ndarray, torque: np.ndarray, next_state: np.ndarray) -> np.ndarray:
+        if _is_float64_state(state, 2) and isinstance(torque, float):  # np.float64 is a float
+            th, thd = state.tolist()
+            u = float(torque)
+            th = (th + math.pi) % (2 * math.pi) - math.pi  # angle_normalize: Python's % is numpy's
+            return np.float64(-(th * th + 0.1 * (thd * thd) + 0.001 * (u * u)))
         th, thd = angle_normalize(state[..., 0]), state[..., 1]
         # x * x, not x**2: numpy's scalar power can differ from the array square by one ulp,
         # and a single env (scalars) must reproduce the vector env (arrays) exactly.
@@ -131,10 +165,18 @@ class AcrobotTask(Task):
         return rng.uniform(low=-0.1, high=0.1, size=(4,))
 
     def terminated(self, state: np.ndarray) -> np.ndarray:
+        if _SCALAR_EXACT and _is_float64_state(state, 4):
+            t1, t2 = state.tolist()[:2]
+            try:
+                return np.bool_(-math.cos(t1) - math.cos(t1 + t2) > 1.0)
+            except ValueError:  # math.cos(inf); numpy returns nan, hence False
+                pass
         t1, t2 = state[..., 0], state[..., 1]
         return -np.cos(t1) - np.cos(t1 + t2) > 1.0
 
     def reward(self, state: np.ndarray, torque: np.ndarray, next_state: np.ndarray) -> np.ndarray:
+        if type(next_state) is np.ndarray and next_state.ndim == 1:
+            return np.float64(0.0 if self.terminated(next_state) else -1.0)
         return np.where(self.terminated(next_state), 0.0, -1.0)
 
     def observation_space(self) -> spaces.Box:

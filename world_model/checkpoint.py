@@ -125,8 +125,16 @@ def _read(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
 
 def read_metadata(path: str | os.PathLike) -> tuple[Config, dict[str, Any]]:
     """The config and training metadata of a checkpoint, validated like :func:`load`."""
-    _, meta = _read(Path(path))
-    return Config.from_dict(json.loads(meta["config"])), json.loads(meta.get("training", "{}"))
+    path = Path(path)
+    _, meta = _read(path)
+    return _config(path, meta), json.loads(meta.get("training", "{}"))
+
+
+def _config(path: Path, meta: dict[str, str]) -> Config:
+    try:
+        return Config.from_dict(json.loads(meta["config"]))
+    except (KeyError, ValueError, TypeError) as e:
+        raise CheckpointError(f"{path} has an unreadable config: {e}") from e
 
 
 def load(
@@ -153,10 +161,7 @@ def load(
     """
     path = Path(path)
     tensors, meta = _read(path)
-    try:
-        config = Config.from_dict(json.loads(meta["config"]))
-    except (KeyError, ValueError, TypeError) as e:
-        raise CheckpointError(f"{path} has an unreadable config: {e}") from e
+    config = _config(path, meta)
     if system is not None and config.model.system != system:
         raise CheckpointError(f"{path} is a {config.model.system} checkpoint, but a {system} model was asked for")
     if model is None:

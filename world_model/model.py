@@ -136,7 +136,9 @@ class LagNetViP(nn.Module):
         return (c.frames, c.image_size, c.image_size)
 
     # ------------------------------------------------------------------ training
-    def losses(self, batch: Batch, *, terms: tuple[str, ...], gamma: float, reward_weight: float) -> Losses:
+    def losses(
+        self, batch: Batch, *, terms: tuple[str, ...], gamma: float, reward_weight: float, freeze_encoder: bool = False
+    ) -> Losses:
         """The LagNetViP loss ``L_ae + L_dyn + gamma L_lat`` over the kept ``terms``, plus the heads.
 
         ``L_ae`` reconstructs every observation; ``L_dyn`` decodes the latent rollout from the
@@ -147,16 +149,18 @@ class LagNetViP(nn.Module):
         b, t = obs.shape[:2]
         x = as_float_images(obs.reshape(b * t, *obs.shape[2:]))  # (B*T, 3, 32, 32)
         z = self.encoder(x).view(b, t, -1)  # (B, T, L)
+        if freeze_encoder:
+            z = z.detach()
         zs = [z[:, 0]]
         for k in range(t - 1):
             zs.append(self.step(zs[-1], actions[:, k]))
-        roll = torch.stack(zs[1:], dim=1)  # (B, T-1, L)
+        roll = torch.stack(zs[1:], dim=1) if t > 1 else z[:, :0]  # (B, T-1, L)
         zero = x.new_zeros(())
         latents, targets = [], []
         if "ae" in terms:
             latents.append(z.reshape(b * t, -1))
             targets.append(x)
-        if "dyn" in terms:
+        if "dyn" in terms and t > 1:
             latents.append(roll.reshape(b * (t - 1), -1))
             targets.append(x.view(b, t, *x.shape[1:])[:, 1:].reshape(b * (t - 1), *x.shape[1:]))
         ae = dyn = zero
@@ -165,13 +169,14 @@ class LagNetViP(nn.Module):
             err = (self.decoder(torch.cat(latents)) - torch.cat(targets)).square().flatten(1).mean(1)
             if "ae" in terms:
                 ae = err[: b * t].mean()
-            if "dyn" in terms:
+            if "dyn" in terms and t > 1:
                 dyn = err[-b * (t - 1) :].mean()
-        lat = F.mse_loss(roll, z[:, 1:]) if "lat" in terms else zero
-        r_pred = self.reward_head(torch.cat([z[:, :-1], actions], dim=-1))[..., 0]
-        reward = F.mse_loss(r_pred, (batch.rewards - self.reward_mean) / self.reward_std)
-        done = zero
-        if self.done_head is not None:
+        lat = F.mse_loss(roll, z[:, 1:]) if "lat" in terms and t > 1 else zero
+        reward = done = zero
+        if t > 1:  # (a batch of single observations, T = 1, trains the auto-encoder only)
+            r_pred = self.reward_head(torch.cat([z[:, :-1], actions], dim=-1))[..., 0]
+            reward = F.mse_loss(r_pred, (batch.rewards - self.reward_mean) / self.reward_std)
+        if self.done_head is not None and t > 1:
             logits = self.done_head(z[:, 1:])[..., 0]
             done = F.binary_cross_entropy_with_logits(logits, batch.terminated.float())
         total = ae + dyn + gamma * lat + reward_weight * (reward + done)

@@ -59,6 +59,18 @@ class TensorData:
     def __len__(self) -> int:
         return self.frames.shape[0]
 
+    @property
+    def horizon(self) -> int:
+        return self.actions.shape[1] + 1
+
+    def observations(self, flat_idx: Tensor) -> Batch:
+        """Single observations ``t`` of trajectories ``n`` for ``flat_idx = n * T + t``: a batch with T = 1."""
+        traj, t = flat_idx // self.horizon, flat_idx % self.horizon
+        obs = self.frames[traj.unsqueeze(1), t.unsqueeze(1) + torch.arange(3)]  # (B, 3, H, W)
+        b = len(flat_idx)
+        return Batch(obs.unsqueeze(1), self.actions.new_zeros(b, 0, self.actions.shape[2]),
+                     self.rewards.new_zeros(b, 0), self.terminated.new_zeros(b, 0))
+
     def batch(self, idx: Tensor) -> Batch:
         obs = self.frames[idx].unfold(1, 3, 1).permute(0, 1, 4, 2, 3)  # (B, T, 3, H, W)
         return Batch(obs.contiguous(), self.actions[idx], self.rewards[idx], self.terminated[idx])
@@ -81,9 +93,10 @@ class _LossModule(nn.Module):
         self.model = model
         self.train_config = config.train
 
-    def forward(self, batch: Batch) -> Losses:
+    def forward(self, batch: Batch, terms: tuple[str, ...], freeze_encoder: bool = False) -> Losses:
         t = self.train_config
-        return self.model.losses(batch, terms=t.terms, gamma=t.gamma, reward_weight=t.reward_weight)
+        return self.model.losses(batch, terms=terms, gamma=t.gamma, reward_weight=t.reward_weight,
+                                 freeze_encoder=freeze_encoder)
 
 
 def _dist_info() -> tuple[int, int]:
@@ -169,6 +182,7 @@ def train(
         torch.set_num_threads(threads)
     torch.manual_seed(tc.seed)
     model = LagNetViP(config.model)
+    model.run_config = config  # as world_model.load sets it
     optimizer = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     history: list[dict[str, Any]] = []
     start_epoch = 0
@@ -189,25 +203,34 @@ def train(
         model.reward_std.fill_(float(train_data.rewards.std().clamp_min(1e-6)))
     module: nn.Module = _LossModule(model, config)
     if world > 1:
-        module = nn.parallel.DistributedDataParallel(module)
+        # The potential's output bias never gets a gradient (only dV/dq enters the equations of
+        # motion), and DDP refuses parameters without one unless told to look for them.
+        module = nn.parallel.DistributedDataParallel(module, find_unused_parameters=True)
     per_rank = tc.batch_size // world
     if per_rank < 1:
         raise ValueError(f"batch_size {tc.batch_size} is smaller than the number of processes {world}")
-    steps = len(train_data) // tc.batch_size
-    if steps < 1:
+    if len(train_data) < tc.batch_size:
         raise ValueError(f"{len(train_data)} training trajectories is fewer than one batch of {tc.batch_size}")
     writer = _tensorboard(out) if rank == 0 else None
     end_epoch = tc.epochs if stop_after_epochs is None else min(tc.epochs, start_epoch + stop_after_epochs)
     model.train()
     for epoch in range(start_epoch, end_epoch):
         gen = torch.Generator().manual_seed(tc.seed * 1_000_003 + epoch)
-        perm = torch.randperm(len(train_data), generator=gen)
+        phase = _phase(tc, epoch)
+        terms = ("ae",) if phase == "ae" else tc.terms
+        for group in optimizer.param_groups:
+            group["lr"] = tc.joint_lr if phase == "joint" and tc.joint_lr else tc.lr
+        # The auto-encoder warm-up draws single observations: ten times the steps per epoch.
+        get = train_data.observations if phase == "ae" else train_data.batch
+        n_items = len(train_data) * (train_data.horizon if phase == "ae" else 1)
+        perm = torch.randperm(n_items, generator=gen)
+        steps = n_items // tc.batch_size
         sums = dict.fromkeys(LOSS_NAMES, 0.0)
         t0 = time.perf_counter()
         bar = tqdm(range(steps), desc=f"epoch {epoch + 1}/{tc.epochs}", disable=not progress or rank != 0, leave=False)
         for step in bar:
             idx = perm[step * tc.batch_size : (step + 1) * tc.batch_size][rank * per_rank : (rank + 1) * per_rank]
-            losses = module(train_data.batch(idx))
+            losses = module(get(idx), terms, phase == "dynamics")
             if not torch.isfinite(losses.total):
                 raise TrainingDiverged(
                     f"loss is {float(losses.total)} at epoch {epoch + 1}, step {step + 1} "
@@ -224,8 +247,8 @@ def train(
             if step % 10 == 0:
                 bar.set_postfix(total=f"{float(losses.total):.4f}", dyn=f"{float(losses.dyn):.4f}")
         seconds = time.perf_counter() - t0
-        row: dict[str, Any] = {"epoch": epoch + 1, "seconds": round(seconds, 3),
-                               "traj_per_s": round(steps * tc.batch_size / seconds, 1)}
+        row: dict[str, Any] = {"epoch": epoch + 1, "phase": phase, "seconds": round(seconds, 3),
+                               "samples_per_s": round(steps * tc.batch_size / seconds, 1)}
         row.update({f"train_{k}": v / steps for k, v in sums.items()})
         if rank == 0:
             row.update({f"test_{k}": v for k, v in evaluate_losses(model, test_data, config).items()})
@@ -240,7 +263,7 @@ def train(
             if progress:
                 tqdm.write(
                     f"epoch {epoch + 1}: train {row['train_total']:.5f} test dyn {row['test_dyn']:.5f} "
-                    f"ae {row['test_ae']:.5f} ({row['traj_per_s']:.0f} traj/s)"
+                    f"ae {row['test_ae']:.5f} ({row['samples_per_s']:.0f} samples/s)"
                 )
     if world > 1:
         _check_replicas(model, ckpt_path, config, optimizer, history, rank)
@@ -248,7 +271,19 @@ def train(
         writer.close()
     if started_dist:
         dist.destroy_process_group()
+    model.training_meta = {"epoch": history[-1]["epoch"] if history else 0, "history": history}
     return TrainResult(model.eval(), ckpt_path, history)
+
+
+def _phase(tc, epoch: int) -> str:
+    """``ae`` (auto-encoder warm-up), ``dynamics`` (encoder frozen) or ``joint``; only with ``ae`` kept."""
+    if "ae" not in tc.terms:
+        return "joint"
+    if epoch < tc.warmup_epochs:
+        return "ae"
+    if epoch < tc.warmup_epochs + tc.dynamics_warmup_epochs:
+        return "dynamics"
+    return "joint"
 
 
 def _check_replicas(model: LagNetViP, path: Path, config: Config, optimizer, history, rank: int) -> None:

@@ -14,7 +14,7 @@ from world_model.model import LagNetViP
 __all__ = ["EncodeObservation"]
 
 
-class EncodeObservation(gym.ObservationWrapper):
+class EncodeObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
     """Replace a real pixel observation by the model's latent ``z = (q, q_dot)``.
 
     A policy trained in ``LagDream-v0`` with ``obs_type="latent"`` then acts in the real
@@ -28,7 +28,9 @@ class EncodeObservation(gym.ObservationWrapper):
     def __init__(self, env: gym.Env, checkpoint: str | os.PathLike | LagNetViP = "pendulum") -> None:
         from world_model.dream import resolve_model
 
-        super().__init__(env)
+        # Recorded so that env.spec can re-make the wrapped env (gymnasium's check_env does).
+        gym.utils.RecordConstructorArgs.__init__(self, checkpoint=checkpoint)
+        gym.ObservationWrapper.__init__(self, env)
         self.model = resolve_model(checkpoint)
         c = self.model.config
         expected = (c.frames, c.image_size, c.image_size)
@@ -36,6 +38,10 @@ class EncodeObservation(gym.ObservationWrapper):
             raise ValueError(
                 f"EncodeObservation needs pixel observations of shape {expected}, got {env.observation_space.shape}"
             )
+        # Both systems have (3, 32, 32) frames: only the task tells a pendulum from an acrobot.
+        env_system = getattr(getattr(env.unwrapped, "task", None), "system", None)
+        if env_system is not None and env_system != c.system:
+            raise ValueError(f"EncodeObservation got a {c.system} model for a {env_system} environment")
         self.observation_space = spaces.Box(-np.inf, np.inf, (c.latent_dim,), np.float32)
 
     @torch.inference_mode()

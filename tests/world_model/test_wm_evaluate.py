@@ -1,0 +1,190 @@
+"""world_model.evaluate (metrics, plot, GIF; the error measures on known answers) and the
+``lagnet`` command line (world_model.cli)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+from wm_testutil import REPO, subprocess_env
+
+import world_model as wm
+from lagnet_envs import datasets
+from world_model import cli
+from world_model.evaluate import HORIZONS, EvalConfig, angle_r2, energy_drift, eval_data, evaluate, rollout_errors
+
+SMALL = EvalConfig(num_trajectories=8, energy_steps=5, batch_size=3, gif_trajectories=2)
+PNG, GIF = b"\x89PNG\r\n\x1a\n", (b"GIF87a", b"GIF89a")
+
+
+def test_evaluate_writes_metrics_plot_and_gif(tiny_ckpt: Path, system: str, tmp_path: Path) -> None:
+    model = wm.load(tiny_ckpt)
+    baseline = wm.LagNetViP(wm.preset(f"tiny-{system}").replace(model={"transition": "mlp"}).model)
+    metrics = evaluate(model, tmp_path, config=SMALL, baselines={"latent_mlp": baseline})
+    assert json.loads((tmp_path / "metrics.json").read_text()) == metrics
+    assert (tmp_path / "error_vs_step.png").read_bytes()[:8] == PNG
+    assert (tmp_path / "rollout.gif").read_bytes()[:6] in GIF
+    horizon, train_horizon = HORIZONS[system], model.run_config.data.horizon - 1
+    assert (metrics["system"], metrics["horizon"], metrics["train_horizon"]) == (system, horizon, train_horizon)
+    assert set(metrics["mse"]) == {"lagnetvip", "latent_mlp", "copy_last"}
+    for s in metrics["mse"].values():
+        assert len(s["per_step"]) == horizon and all(x >= 0 for x in s["per_step"])
+        np.testing.assert_allclose(s["mean"], np.mean(s["per_step"]), rtol=1e-12)
+        np.testing.assert_allclose(s["mean_in_range"], np.mean(s["per_step"][:train_horizon]), rtol=1e-12)
+        assert "mean_extrapolated" in s  # both horizons reach beyond the tiny presets' training horizon
+    assert metrics["angle_r2"] <= 1.0
+    assert set(metrics["energy_drift"]) == {"euler", "semi_implicit", "rk4"}
+    assert all(np.isfinite(v) and v >= 0 for v in metrics["energy_drift"].values())
+
+
+def test_evaluate_without_output_dir(pendulum_ckpt: Path, tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    metrics = evaluate(wm.load(pendulum_ckpt), None, config=EvalConfig(num_trajectories=4, energy_steps=2, horizon=5))
+    assert len(metrics["mse"]["lagnetvip"]["per_step"]) == 5
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_eval_data_is_held_out(pendulum_ckpt: Path) -> None:
+    model = wm.load(pendulum_ckpt)
+    data = eval_data(model, num_trajectories=5, horizon=7)
+    assert data.obs.shape == (5, 8, 3, 32, 32) and data.actions.shape == (5, 7, 1)
+    d = model.run_config.data
+    train = datasets.generate("pendulum", 5, 8, policy=d.policy, init=d.init, seed=d.seed)
+    assert data.meta["seed"] != d.seed and not np.array_equal(data.states[:, 0], train.states[:, 0])
+
+
+# --------------------------------------------------------------------------- error measures on known answers
+
+
+@pytest.fixture(scope="module")
+def moving() -> datasets.Dataset:
+    return datasets.generate("pendulum", 7, 6, policy="random", seed=1)
+
+
+def static_copy(data: datasets.Dataset) -> datasets.Dataset:
+    """The same trajectories with every frame replaced by the first: nothing moves."""
+    frames = np.repeat(data.frames[:, :1], data.frames.shape[1], axis=1)
+    return datasets.Dataset(frames, data.actions, data.rewards, data.terminated, data.states, dict(data.meta))
+
+
+class Oracle:
+    """A "model" whose prediction is the truth: rollout_errors must then be exactly 0."""
+
+    def __init__(self, data: datasets.Dataset) -> None:
+        self.data, self.lo = data, 0
+
+    def predict(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        n = obs.shape[0]
+        truth = torch.from_numpy(np.ascontiguousarray(self.data.obs[self.lo : self.lo + n])).float() / 255.0
+        assert torch.equal(truth[:, 0], obs)  # it is given the first observation of its batch
+        assert torch.equal(actions, torch.from_numpy(self.data.actions[self.lo : self.lo + n]))
+        self.lo += n
+        return truth
+
+
+def test_rollout_errors(moving: datasets.Dataset, pendulum_ckpt: Path) -> None:
+    copy_last = rollout_errors(None, moving, batch_size=3)
+    assert copy_last.shape == (5,) and np.all(copy_last > 0)  # wide-velocity starts all move
+    assert np.all(rollout_errors(None, static_copy(moving), batch_size=3) == 0.0)
+    assert np.all(rollout_errors(Oracle(moving), moving, batch_size=3) == 0.0)
+    model = rollout_errors(wm.load(pendulum_ckpt), moving, batch_size=3)
+    assert model.shape == (5,) and np.all((model >= 0) & (model <= 1))
+    # batching does not change the result (float32 sums: 1e-6 relative)
+    np.testing.assert_allclose(rollout_errors(wm.load(pendulum_ckpt), moving, batch_size=7), model, rtol=1e-6)
+
+
+class AngleEncoder:
+    """A "model" whose q is (cos theta, sin theta) of the true angle, in the order angle_r2 asks."""
+
+    config = SimpleNamespace(q_dim=2)
+
+    def __init__(self, data: datasets.Dataset, noise: float = 0.0) -> None:
+        theta = data.states[..., 0].reshape(-1)
+        rng = np.random.default_rng(0)
+        q = np.stack([np.cos(theta), np.sin(theta)], 1) + noise * rng.standard_normal((len(theta), 2))
+        self.z = torch.from_numpy(np.concatenate([q, np.zeros_like(q)], 1))
+
+    def encode(self, obs: torch.Tensor) -> torch.Tensor:
+        assert obs.shape[0] == len(self.z)
+        return self.z
+
+
+def test_angle_r2(moving: datasets.Dataset, pendulum_ckpt: Path) -> None:
+    assert angle_r2(AngleEncoder(moving), moving) == pytest.approx(1.0, abs=1e-9)
+    noisy = angle_r2(AngleEncoder(moving, noise=0.3), moving)
+    assert 0.0 < noisy < 0.99
+    blind = AngleEncoder(moving)
+    blind.z = torch.zeros_like(blind.z)  # a q that says nothing about the angle
+    assert angle_r2(blind, moving) < 0.1
+    assert angle_r2(wm.load(pendulum_ckpt), moving) <= 1.0
+
+
+def test_energy_drift(pendulum_ckpt: Path, moving: datasets.Dataset) -> None:
+    model = wm.load(pendulum_ckpt)
+    assert energy_drift(model, moving, steps=0) == 0.0
+    for method in ("euler", "semi_implicit", "rk4"):
+        drift = energy_drift(model, moving, steps=10, method=method)
+        assert np.isfinite(drift) and drift >= 0.0
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def test_cli_generate(tmp_path: Path) -> None:
+    out = tmp_path / "d.npz"
+    cmd = [sys.executable, "-m", "world_model.cli", "generate", "pendulum", "-n", "8", "-t", "3", "--out", str(out)]
+    res = subprocess.run(cmd, cwd=REPO, env=subprocess_env(), capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert f"wrote {out}" in res.stdout
+    data = datasets.load(out)
+    assert data.obs.shape == (8, 3, 3, 32, 32) and data.system == "pendulum"
+    assert out.with_suffix(".png").read_bytes()[:8] == PNG
+
+
+def test_cli_train_evaluate_dream(tmp_path: Path, capsys) -> None:
+    run = tmp_path / "run"
+    assert cli.main(["train", "--preset", "tiny-pendulum", "--out", str(run), "--set", "train.epochs=1"]) == 0
+    ckpt = run / "checkpoint.safetensors"
+    out = capsys.readouterr().out  # per-epoch lines, then a JSON summary
+    summary = json.loads(out[out.index('{\n  "checkpoint"') :])
+    assert summary["checkpoint"] == str(ckpt) and summary["test_dyn"] >= 0
+    config, meta = wm.checkpoint.read_metadata(ckpt)
+    assert config.name == "tiny-pendulum" and config.train.epochs == 1 and meta["epoch"] == 1
+    assert cli.main(["train", "--preset", "tiny-pendulum", "--out", str(run), "--epochs", "2", "--resume"]) == 0
+    assert wm.checkpoint.read_metadata(ckpt)[1]["epoch"] == 2
+
+    ev = tmp_path / "eval"
+    assert cli.main(["evaluate", str(ckpt), "--num-trajectories", "6", "--out", str(ev)]) == 0
+    assert {p.name for p in ev.iterdir()} >= {"metrics.json", "error_vs_step.png", "rollout.gif"}
+    assert "pixel MSE in range" in capsys.readouterr().out
+
+    gif = tmp_path / "dream.gif"
+    assert cli.main(["dream", "--checkpoint", str(ckpt), "--steps", "4", "--out", str(gif)]) == 0
+    assert gif.read_bytes()[:6] in GIF
+
+
+@pytest.mark.parametrize(
+    ("argv", "match"),
+    [
+        (["train", "--preset", "tiny-pendulum", "--set", "epochs=3"], "--set expects section.field=value"),
+        (["train", "--preset", "tiny-pendulum", "--set", "train.epoch=3"], "--set train.epoch=3"),
+    ],
+)
+def test_cli_bad_overrides(argv: list[str], match: str, tmp_path: Path) -> None:
+    with pytest.raises(SystemExit, match=match):
+        cli.main([*argv, "--out", str(tmp_path)])
+
+
+def test_cli_usage_errors(capsys) -> None:
+    with pytest.raises(SystemExit) as e:
+        cli.main(["generate", "cartpole"])
+    assert e.value.code == 2 and "invalid choice: 'cartpole'" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        cli.main([])
+    assert e.value.code == 2
