@@ -85,13 +85,14 @@ class TrainConfig:
 
     Attributes:
         terms: loss terms kept (all three for LagNetViP; an ablation drops one).
-        warmup_epochs: epochs of ``L_ae`` alone before the full loss. From scratch, the
-            dynamics terms pull the latent towards a blurry code the decoder cannot leave:
-            measured on the pendulum, ``L_ae`` plateaus at 0.017 after 10 joint epochs, while
-            the auto-encoder alone passes 0.004 within 8,000 steps.
-        dynamics_warmup_epochs: epochs after that with the encoder frozen (its output
-            detached): switching straight to the joint loss, the untrained dynamics' errors
-            flow into the encoder and undo the warm-up (measured: ``L_ae`` 0.011 -> 0.034).
+        warmup_epochs: epochs of ``L_ae`` alone (on single observations, ten times the
+            steps of a trajectory epoch) before the full loss; an option, off in the presets.
+        dynamics_warmup_epochs: epochs after that with the encoder's output detached, so
+            that the dynamics catch up with a fixed latent; an option, off in the presets.
+            Measured on the pendulum (see the README): the warm-up auto-encoder reaches
+            ``L_ae`` 0.0033, but its free latent (scale ~50, ``q_dot`` uncorrelated with the
+            change of ``q``) does not suit the Lagrangian structure, and the joint phase
+            takes ``L_ae`` back to 0.03, no better than the paper's joint loss from the start.
         joint_lr: the learning rate of the joint phase.
         gamma: weight of the latent term ``L_lat``.
         reward_weight: weight of the reward (and termination) head losses.
@@ -186,13 +187,13 @@ PRESETS: dict[str, Config] = {
         "pendulum",
         _system_model("pendulum", integrator="semi_implicit"),
         DataConfig(10_000, 10, "random"),
-        TrainConfig(epochs=70, lr=1e-3, warmup_epochs=10, dynamics_warmup_epochs=10, joint_lr=3e-4),
+        TrainConfig(epochs=80, lr=1e-3),
     ),
     "acrobot": Config(
         "acrobot",
         _system_model("acrobot", integrator="rk4"),
         DataConfig(10_000, 4, "random"),
-        TrainConfig(epochs=50, lr=1e-3, warmup_epochs=10, dynamics_warmup_epochs=5, joint_lr=3e-4),
+        TrainConfig(epochs=40, lr=1e-3),
     ),
     # Tiny runs for tests and smoke checks.
     "tiny-pendulum": Config(

@@ -137,7 +137,13 @@ class LagNetViP(nn.Module):
 
     # ------------------------------------------------------------------ training
     def losses(
-        self, batch: Batch, *, terms: tuple[str, ...], gamma: float, reward_weight: float, freeze_encoder: bool = False
+        self,
+        batch: Batch,
+        *,
+        terms: tuple[str, ...],
+        gamma: float,
+        reward_weight: float,
+        freeze_encoder: bool = False,
     ) -> Losses:
         """The LagNetViP loss ``L_ae + L_dyn + gamma L_lat`` over the kept ``terms``, plus the heads.
 

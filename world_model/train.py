@@ -246,6 +246,13 @@ def train(
                 sums[k] += float(v)
             if step % 10 == 0:
                 bar.set_postfix(total=f"{float(losses.total):.4f}", dyn=f"{float(losses.dyn):.4f}")
+        if not all(bool(torch.isfinite(p).all()) for p in model.parameters()):
+            # A finite loss with a non-finite gradient (e.g. on an epoch's last step) would
+            # otherwise be saved over the last good checkpoint.
+            raise TrainingDiverged(
+                f"the weights became NaN/inf in epoch {epoch + 1} (a non-finite gradient); "
+                f"the last good checkpoint is kept at {ckpt_path}. Lower train.lr or grad_clip."
+            )
         seconds = time.perf_counter() - t0
         row: dict[str, Any] = {"epoch": epoch + 1, "phase": phase, "seconds": round(seconds, 3),
                                "samples_per_s": round(steps * tc.batch_size / seconds, 1)}

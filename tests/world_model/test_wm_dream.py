@@ -110,6 +110,16 @@ def test_default_episode_length(pendulum_ckpt: Path) -> None:
         assert not term and trunc == (t == 200)
 
 
+@pytest.mark.xfail(
+    reason="LagDream-v0 is registered with max_episode_steps=200 (lagnet_envs/__init__.py), so gym.make's "
+    "TimeLimit and make_vec cut acrobot dreams at 200 steps instead of the acrobot's 500",
+    strict=False,
+)
+def test_acrobot_dream_episode_length(acrobot_ckpt: Path) -> None:
+    assert make(acrobot_ckpt, "latent").spec.max_episode_steps == 500
+    assert make_vec(acrobot_ckpt, "latent").max_episode_steps == 500
+
+
 # --------------------------------------------------------------------------- determinism
 
 
@@ -217,14 +227,18 @@ def test_ppo_learns_in_the_dream(pendulum_ckpt: Path) -> None:
 @pytest.mark.parametrize("obs_type", OBS_TYPES)
 def test_divergence_truncates_without_nan(broken_ckpt: Path, nan_ckpt: Path, which: str, obs_type: str) -> None:
     ckpt = broken_ckpt if which == "exploding" else nan_ckpt
-    env = make(ckpt, obs_type)
+    env = make(ckpt, obs_type, render_mode="rgb_array", render_size=32)
     for seed in range(3):
         obs0, _ = env.reset(seed=seed)
+        frame0 = env.render()
         obs, reward, terminated, truncated, info = env.step(np.ones(1, np.float32))
         assert info["diverged"] is True and truncated is True and terminated is False
         assert np.all(np.isfinite(obs)) and np.isfinite(reward)
         np.testing.assert_array_equal(obs, obs0)  # the last finite observation
         assert obs in env.observation_space
+        # the env keeps the last finite latent state: rendering shows it, not a NaN image
+        assert torch.isfinite(env.unwrapped.z).all()
+        np.testing.assert_array_equal(env.render(), frame0)
 
 
 @pytest.mark.parametrize("obs_type", OBS_TYPES)
@@ -238,6 +252,7 @@ def test_divergence_in_a_batch(broken_ckpt: Path, nan_ckpt: Path, obs_type: str)
             assert not term.any()
             np.testing.assert_array_equal(info["diverged"], t % 2 == 0)
             np.testing.assert_array_equal(trunc, t % 2 == 0)
+            assert torch.isfinite(venv.unwrapped.z).all()
 
 
 def test_divergence_through_sb3(broken_ckpt: Path) -> None:

@@ -254,7 +254,8 @@ def test_rk4_conserves_the_energy_of_a_random_learned_lagrangian(n: int) -> None
 
 @pytest.mark.parametrize("n", [1, 2])
 def test_rk4_conserves_energy(n: int) -> None:
-    """Free rk4, dt = 0.01, 500 steps (several oscillations): relative energy drift < 1e-7 (observed 2e-9)."""
+    """Confined learned Lagrangian, free rk4, dt = 0.01, 500 steps (several oscillations): relative
+    energy drift < 1e-7 (observed 2e-9)."""
     drift = relative_energy_drift(random_confined_lagrangian(n), "rk4", dt=0.01, steps=500)
     assert drift.max() < 1e-7
 

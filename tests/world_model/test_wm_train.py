@@ -54,6 +54,25 @@ def test_two_epochs_equal_one_resume_one(tmp_path: Path, data) -> None:
     assert losses == [{k: v for k, v in row.items() if k.startswith(("train_", "test_"))} for row in straight.history]
 
 
+def test_resume_is_exact_across_training_phases(tmp_path: Path, data) -> None:
+    """Auto-encoder warm-up, encoder-frozen dynamics warm-up, joint phase at its own lr: stopping and
+    resuming at each phase boundary gives the uninterrupted run's weights bit for bit."""
+    config = CONFIG.replace(train={"epochs": 3, "warmup_epochs": 1, "dynamics_warmup_epochs": 1, "joint_lr": 5e-4})
+    straight = train(config, tmp_path / "straight", data=data, progress=False)
+    assert [row["phase"] for row in straight.history] == ["ae", "dynamics", "joint"]
+    for _ in range(3):
+        resumed = train(
+            config,
+            tmp_path / "resumed",
+            data=data,
+            progress=False,
+            stop_after_epochs=1,
+            resume=(tmp_path / "resumed" / "checkpoint.safetensors").exists(),
+        )
+    assert len(resumed.history) == 3
+    assert state_dicts_equal(resumed.model.state_dict(), straight.model.state_dict())
+
+
 def test_seeded_training_is_reproducible(tmp_path: Path, data) -> None:
     a = train(CONFIG, tmp_path / "a", data=data, progress=False).model.state_dict()
     b = train(CONFIG, tmp_path / "b", data=data, progress=False).model.state_dict()
@@ -90,6 +109,42 @@ def test_nan_loss_raises_and_keeps_the_last_checkpoint(tmp_path: Path, data, mon
     resumed = train(CONFIG, out, data=data, progress=False, resume=True)
     straight = train(CONFIG, tmp_path / "straight", data=data, progress=False)
     assert state_dicts_equal(resumed.model.state_dict(), straight.model.state_dict())
+
+
+class NanGradient(torch.autograd.Function):
+    """The identity, with a NaN gradient: a finite loss whose backward poisons the weights."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        return x.clone()
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        return grad * float("nan")
+
+
+def test_nan_gradient_on_the_last_step_is_not_saved(tmp_path: Path, data, monkeypatch) -> None:
+    """A finite loss with a NaN gradient on epoch 2's last step: TrainingDiverged, and the checkpoint
+    on disk is still epoch 1's finite one (not the NaN weights)."""
+    reference = train(CONFIG, tmp_path / "ref", data=data, progress=False, stop_after_epochs=1)
+    steps_per_epoch = len(data[0]) // CONFIG.train.batch_size
+    forward = train_module._LossModule.forward
+    calls = {"n": 0}
+
+    def nan_gradient_at_the_end(self, *args, **kwargs):
+        losses = forward(self, *args, **kwargs)
+        calls["n"] += 1
+        if calls["n"] == 2 * steps_per_epoch:
+            return losses._replace(total=NanGradient.apply(losses.total))
+        return losses
+
+    monkeypatch.setattr(train_module._LossModule, "forward", nan_gradient_at_the_end)
+    out = tmp_path / "run"
+    with pytest.raises(TrainingDiverged, match="weights became NaN/inf in epoch 2.*last good checkpoint is kept"):
+        train(CONFIG, out, data=data, progress=False)
+    model = wm.load(out / "checkpoint.safetensors")
+    assert model.training_meta["epoch"] == 1
+    assert state_dicts_equal(model.state_dict(), weights(reference.checkpoint))
 
 
 def test_resume_rejects_another_config(tmp_path: Path, data) -> None:
@@ -142,7 +197,7 @@ import sys
 import world_model as wm
 from world_model.train import train
 
-train(wm.preset("tiny-pendulum").replace(train={"epochs": 1}), sys.argv[1], progress=False)
+train(wm.preset("tiny-pendulum").replace(train={"epochs": 2, "warmup_epochs": 1}), sys.argv[1], progress=False)
 """
 
 
@@ -153,9 +208,10 @@ def free_port() -> int:
 
 
 def test_torchrun_two_processes_keep_replicas_identical(tmp_path: Path) -> None:
-    """``torchrun --nproc_per_node=2``: the replicas end identical (max |difference| == 0.0) and the
-    result is the one-process result up to float32 roundoff in the gradient all-reduce
-    (observed 4e-7; bound 1e-4, as Adam scales near-zero gradients up to lr-sized steps)."""
+    """``torchrun --nproc_per_node=2``, an auto-encoder warm-up epoch (the dynamics get no gradient)
+    then a joint one: the replicas end identical (max |difference| == 0.0) and the result is the
+    one-process result up to float32 roundoff in the gradient all-reduce (observed 4e-7 after one
+    joint epoch; bound 1e-4, as Adam scales near-zero gradients up to lr-sized steps)."""
     script = tmp_path / "ddp_train.py"
     script.write_text(DDP_SCRIPT)
     out = tmp_path / "ddp"
@@ -174,6 +230,7 @@ def test_torchrun_two_processes_keep_replicas_identical(tmp_path: Path) -> None:
     _, meta = checkpoint.read_metadata(out / "checkpoint.safetensors")
     assert meta["world_size"] == 2
     assert meta["replica_max_abs_diff"] == 0.0
-    assert [r["epoch"] for r in read_csv(out / "metrics.csv")] == ["1"]  # written by rank 0 only
-    single = train(wm.preset("tiny-pendulum").replace(train={"epochs": 1}), tmp_path / "single", progress=False)
+    assert [r["epoch"] for r in read_csv(out / "metrics.csv")] == ["1", "2"]  # written by rank 0 only
+    config = wm.preset("tiny-pendulum").replace(train={"epochs": 2, "warmup_epochs": 1})
+    single = train(config, tmp_path / "single", progress=False)
     assert max_abs_diff(weights(out / "checkpoint.safetensors"), single.model.state_dict()) < 1e-4
