@@ -52,9 +52,11 @@ for _id, (_cls, _vec, _steps) in _SPECS.items():
         )
 
 if "LagDream-v0" not in registry:
+    # No max_episode_steps here: the episode length is the checkpoint's system's (200 for the
+    # pendulum, 500 for the acrobot), so the dream env truncates itself; gym.make(...,
+    # max_episode_steps=N) still adds a TimeLimit.
     register(
         id="LagDream-v0",
         entry_point="world_model.dream:LagDreamEnv",
         vector_entry_point="world_model.dream:make_dream_vec",
-        max_episode_steps=200,
     )

@@ -163,7 +163,7 @@ def load(
     tensors, meta = _read(path)
     config = _config(path, meta)
     if system is not None and config.model.system != system:
-        raise CheckpointError(f"{path} is a {config.model.system} checkpoint, but a {system} model was asked for")
+        raise CheckpointError(f"{path} is a checkpoint of the {config.model.system}, but the {system} was asked for")
     if model is None:
         model = LagNetViP(config.model)
     elif model.config != config.model:

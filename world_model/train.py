@@ -125,7 +125,7 @@ def evaluate_losses(model: LagNetViP, data: TensorData, config: Config, *, max_i
         losses = model.losses(data.batch(idx), terms=("ae", "dyn", "lat"), gamma=config.train.gamma,
                               reward_weight=config.train.reward_weight)
         for k, v in zip(LOSS_NAMES, losses, strict=True):
-            sums[k] += float(v) * len(idx)
+            sums[k] += float(v.detach()) * len(idx)
     model.train()
     return {k: v / n for k, v in sums.items()}
 
@@ -233,8 +233,8 @@ def train(
             losses = module(get(idx), terms, phase == "dynamics")
             if not torch.isfinite(losses.total):
                 raise TrainingDiverged(
-                    f"loss is {float(losses.total)} at epoch {epoch + 1}, step {step + 1} "
-                    f"({', '.join(f'{k}={float(v):.3g}' for k, v in zip(LOSS_NAMES, losses, strict=True))}); "
+                    f"loss is {float(losses.total.detach())} at epoch {epoch + 1}, step {step + 1} "
+                    f"({', '.join(f'{k}={float(v.detach()):.3g}' for k, v in zip(LOSS_NAMES, losses, strict=True))}); "
                     f"the last good checkpoint is kept at {ckpt_path}. Lower train.lr or grad_clip."
                 )
             optimizer.zero_grad(set_to_none=True)
@@ -243,9 +243,9 @@ def train(
                 nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
             optimizer.step()
             for k, v in zip(LOSS_NAMES, losses, strict=True):
-                sums[k] += float(v)
+                sums[k] += float(v.detach())
             if step % 10 == 0:
-                bar.set_postfix(total=f"{float(losses.total):.4f}", dyn=f"{float(losses.dyn):.4f}")
+                bar.set_postfix(total=f"{float(losses.total.detach()):.4f}", dyn=f"{float(losses.dyn.detach()):.4f}")
         if not all(bool(torch.isfinite(p).all()) for p in model.parameters()):
             # A finite loss with a non-finite gradient (e.g. on an epoch's last step) would
             # otherwise be saved over the last good checkpoint.

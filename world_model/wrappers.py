@@ -41,7 +41,7 @@ class EncodeObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs)
         # Both systems have (3, 32, 32) frames: only the task tells a pendulum from an acrobot.
         env_system = getattr(getattr(env.unwrapped, "task", None), "system", None)
         if env_system is not None and env_system != c.system:
-            raise ValueError(f"EncodeObservation got a {c.system} model for a {env_system} environment")
+            raise ValueError(f"EncodeObservation got a model of the {c.system} for an environment of the {env_system}")
         self.observation_space = spaces.Box(-np.inf, np.inf, (c.latent_dim,), np.float32)
 
     @torch.inference_mode()

@@ -110,9 +110,9 @@ def test_pickle_is_refused(pendulum_ckpt: Path, tmp_path: Path, zipped: bool) ->
 
 
 def test_other_system(pendulum_ckpt: Path, acrobot_ckpt: Path) -> None:
-    with pytest.raises(CheckpointError, match="is a pendulum checkpoint, but an? acrobot model was asked for"):
+    with pytest.raises(CheckpointError, match="is a checkpoint of the pendulum, but the acrobot was asked for"):
         wm.load(pendulum_ckpt, system="acrobot")
-    with pytest.raises(CheckpointError, match="is an? acrobot checkpoint, but a pendulum model"):
+    with pytest.raises(CheckpointError, match="is a checkpoint of the acrobot, but the pendulum was asked for"):
         wm.load(acrobot_ckpt, system="pendulum")
     assert wm.load(acrobot_ckpt, system="acrobot").config.system == "acrobot"
 

@@ -110,13 +110,9 @@ def test_default_episode_length(pendulum_ckpt: Path) -> None:
         assert not term and trunc == (t == 200)
 
 
-@pytest.mark.xfail(
-    reason="LagDream-v0 is registered with max_episode_steps=200 (lagnet_envs/__init__.py), so gym.make's "
-    "TimeLimit and make_vec cut acrobot dreams at 200 steps instead of the acrobot's 500",
-    strict=False,
-)
 def test_acrobot_dream_episode_length(acrobot_ckpt: Path) -> None:
-    assert make(acrobot_ckpt, "latent").spec.max_episode_steps == 500
+    """The episode length follows the checkpoint's system (no registered TimeLimit of 200)."""
+    assert make(acrobot_ckpt, "latent").unwrapped.max_episode_steps == 500
     assert make_vec(acrobot_ckpt, "latent").max_episode_steps == 500
 
 

@@ -58,9 +58,9 @@ def test_encode_observation_rejects_mismatches(pendulum_ckpt: Path, acrobot_ckpt
     with pytest.raises(ValueError, match=r"needs pixel observations of shape \(3, 32, 32\), got \(3,\)"):
         EncodeObservation(gym.make("LagPendulum-v0"), pendulum_ckpt)
     # both systems draw (3, 32, 32) frames: the model's system must be the env's
-    with pytest.raises(ValueError, match="got a acrobot model for a pendulum environment"):
+    with pytest.raises(ValueError, match="got a model of the acrobot for an environment of the pendulum"):
         EncodeObservation(gym.make("LagPendulumPixel-v0"), acrobot_ckpt)
-    with pytest.raises(ValueError, match="got a pendulum model for a acrobot environment"):
+    with pytest.raises(ValueError, match="got a model of the pendulum for an environment of the acrobot"):
         EncodeObservation(gym.make("LagAcrobotPixel-v0"), pendulum_ckpt)
     with pytest.raises(FileNotFoundError, match="neither a shipped model"):
         EncodeObservation(gym.make("LagPendulumPixel-v0"), tmp_path / "nope.safetensors")
