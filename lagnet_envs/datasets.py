@@ -174,7 +174,7 @@ def generate(
     size: int = 32,
     arm_width: float = 0.25,
     continuous: bool | None = None,
-    chunk: int = 1024,
+    chunk: int = 256,
     progress: bool = False,
     **params: float,
 ) -> Dataset:

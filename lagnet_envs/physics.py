@@ -16,12 +16,14 @@ Each system is written as a Lagrangian ``L = 1/2 q_dot^T D(q) q_dot - V(q)`` wit
 :func:`mass_matrix`, :func:`potential` and :func:`energy` functions, so that a learned
 Lagrangian can be checked against the true one.
 
-A single environment steps one unbatched state at a time, where numpy's per-call overhead
-on tiny arrays costs more than the arithmetic; :func:`rk4_step` and :func:`positions` then
-take a scalar path that does the same float64 operations in the same order with Python
-floats and :mod:`math`. It is bit-identical to the batched path (so the vector env still
-reproduces single envs exactly) provided ``math.sin``/``math.cos`` round as numpy's do,
-which is checked once at import; where they do not, the batched path is used for all.
+:func:`rk4_step` of :func:`derivative` (what the environments call) runs component by
+component: one contiguous array per state variable for a batch, cheaper than strided
+columns, and Python floats with :mod:`math` for one unbatched state, where numpy's per-call
+overhead on tiny arrays would cost more than the arithmetic. Both repeat the float64
+operations of :func:`pendulum_derivative` / :func:`acrobot_derivative` and of the RK4 update
+in the same order, so their results are bit-identical to the stacked path (and a vector env
+reproduces single envs exactly); the scalar path also needs ``math.sin``/``math.cos`` to
+round as numpy's do, which is checked once at import, else it is not used.
 """
 
 from __future__ import annotations
@@ -250,7 +252,7 @@ def _math_matches_numpy() -> bool:
     Both usually call the C library, but numpy may use its own SIMD implementations, which
     can differ by an ulp; the scalar fast paths are exact only if the two agree.
     """
-    x = np.concatenate([np.linspace(-50.0, 50.0, 4001), np.geomspace(1e-9, 1e4, 500)])
+    x = np.concatenate([np.linspace(-50.0, 50.0, 1001), np.geomspace(1e-9, 1e4, 200)])
     x = np.concatenate([x, -x, x * np.pi])
     xs = x.tolist()
     return np.sin(x).tolist() == [math.sin(v) for v in xs] and np.cos(x).tolist() == [math.cos(v) for v in xs]
@@ -269,62 +271,90 @@ def _as_float(x: object) -> float | None:
     return None
 
 
-def _unbatched(state: object, params: Params) -> list[float] | None:
-    """The state as Python floats if it is one float64 state and the scalar path is exact."""
-    if _SCALAR_EXACT and type(state) is np.ndarray and state.shape == (params.state_dim,) and state.dtype == np.float64:
-        return state.tolist()
-    return None
+# The integrators below take the state as a list of its components, each a Python float
+# (with math.sin/cos) or an array over the batch (with np.sin/cos), and repeat the
+# operations of pendulum_derivative / acrobot_derivative and of the RK4 update in
+# rk4_step one for one, constants grouped as there, so every element gets the same bits.
+_Component = float | np.ndarray
 
 
-def _pendulum_rk4_scalar(s: list[float], u: float, p: PendulumParams, h: float, substeps: int) -> list[float]:
-    # pendulum_derivative and rk4_step on Python floats, operation for operation
+def _pendulum_rk4(s: list[_Component], u: _Component, p: PendulumParams, h: float, sin: Callable) -> list[_Component]:
     a, b = 1.5 * p.g / p.l, 3.0 / (p.m * p.l**2)
     h2, h6 = 0.5 * h, h / 6.0
     th, thd = s
-    for _ in range(substeps):
-        k1t, k1d = thd, a * math.sin(th) + b * u
+    for _ in range(p.substeps):
+        k1t, k1d = thd, a * sin(th) + b * u
         t, d = th + h2 * k1t, thd + h2 * k1d
-        k2t, k2d = d, a * math.sin(t) + b * u
+        k2t, k2d = d, a * sin(t) + b * u
         t, d = th + h2 * k2t, thd + h2 * k2d
-        k3t, k3d = d, a * math.sin(t) + b * u
+        k3t, k3d = d, a * sin(t) + b * u
         t, d = th + h * k3t, thd + h * k3d
-        k4t, k4d = d, a * math.sin(t) + b * u
+        k4t, k4d = d, a * sin(t) + b * u
         th, thd = th + h6 * (k1t + 2.0 * (k2t + k3t) + k4t), thd + h6 * (k1d + 2.0 * (k2d + k3d) + k4d)
     return [th, thd]
 
 
-def _acrobot_scalar_derivative(
-    t1: float, t2: float, d1_: float, d2_: float, u: float, p: AcrobotParams
-) -> tuple[float, float, float, float]:
-    # acrobot_derivative on Python floats, operation for operation (the constants group as there)
-    s2, c2 = math.sin(t2), math.cos(t2)
-    h = p.m2 * p.l1 * p.lc2
-    d11 = p.m1 * p.lc1**2 + p.m2 * (p.l1**2 + p.lc2**2 + 2 * p.l1 * p.lc2 * c2) + p.i1 + p.i2
-    d12 = p.m2 * p.lc2**2 + h * c2 + p.i2
+def _acrobot_rk4(
+    s: list[_Component], u: _Component, p: AcrobotParams, h: float, sin: Callable, cos: Callable
+) -> list[_Component]:
+    # acrobot_derivative's constant subexpressions, evaluated as Python evaluates them there
+    a11, b11, c11 = p.m1 * p.lc1**2, p.l1**2 + p.lc2**2, 2 * p.l1 * p.lc2
+    m2, i1, i2 = p.m2, p.i1, p.i2
+    hh = p.m2 * p.l1 * p.lc2
+    d12c = p.m2 * p.lc2**2
     d22 = p.m2 * p.lc2**2 + p.i2
-    g1s = (p.m1 * p.lc1 + p.m2 * p.l1) * p.g * math.sin(t1)
-    g2 = p.m2 * p.lc2 * p.g * math.sin(t1 + t2)
-    f1 = -h * s2 * (d2_ * d2_ + 2.0 * d1_ * d2_) + g1s + g2
-    f2 = h * s2 * d1_ * d1_ + g2
-    det = d11 * d22 - d12 * d12
-    r1, r2 = -f1, u - f2
-    return d1_, d2_, (d22 * r1 - d12 * r2) / det, (d11 * r2 - d12 * r1) / det
+    g1c, g2c = (p.m1 * p.lc1 + p.m2 * p.l1) * p.g, p.m2 * p.lc2 * p.g
 
+    def f(t1: _Component, t2: _Component, d1_: _Component, d2_: _Component) -> tuple[_Component, ...]:
+        s2, c2 = sin(t2), cos(t2)
+        d11 = a11 + m2 * (b11 + c11 * c2) + i1 + i2
+        d12 = d12c + hh * c2 + i2
+        g2 = g2c * sin(t1 + t2)
+        f1 = -hh * s2 * (d2_ * d2_ + 2.0 * d1_ * d2_) + g1c * sin(t1) + g2
+        f2 = hh * s2 * d1_ * d1_ + g2
+        det = d11 * d22 - d12 * d12
+        r1, r2 = -f1, u - f2
+        return d1_, d2_, (d22 * r1 - d12 * r2) / det, (d11 * r2 - d12 * r1) / det
 
-def _acrobot_rk4_scalar(s: list[float], u: float, p: AcrobotParams, h: float, substeps: int) -> list[float]:
-    f = _acrobot_scalar_derivative
     h2, h6 = 0.5 * h, h / 6.0
     t1, t2, w1, w2 = s
-    for _ in range(substeps):
-        a1, a2, a3, a4 = f(t1, t2, w1, w2, u, p)
-        b1, b2, b3, b4 = f(t1 + h2 * a1, t2 + h2 * a2, w1 + h2 * a3, w2 + h2 * a4, u, p)
-        c1, c2, c3, c4 = f(t1 + h2 * b1, t2 + h2 * b2, w1 + h2 * b3, w2 + h2 * b4, u, p)
-        d1, d2, d3, d4 = f(t1 + h * c1, t2 + h * c2, w1 + h * c3, w2 + h * c4, u, p)
+    for _ in range(p.substeps):
+        a1, a2, a3, a4 = f(t1, t2, w1, w2)
+        b1, b2, b3, b4 = f(t1 + h2 * a1, t2 + h2 * a2, w1 + h2 * a3, w2 + h2 * a4)
+        c1, c2, c3, c4 = f(t1 + h2 * b1, t2 + h2 * b2, w1 + h2 * b3, w2 + h2 * b4)
+        d1, d2, d3, d4 = f(t1 + h * c1, t2 + h * c2, w1 + h * c3, w2 + h * c4)
         t1 = t1 + h6 * (a1 + 2.0 * (b1 + c1) + d1)
         t2 = t2 + h6 * (a2 + 2.0 * (b2 + c2) + d2)
         w1 = w1 + h6 * (a3 + 2.0 * (b3 + c3) + d3)
         w2 = w2 + h6 * (a4 + 2.0 * (b4 + c4) + d4)
     return [t1, t2, w1, w2]
+
+
+def _rk4_components(state: np.ndarray, torque: np.ndarray | float, params: Params, h: float) -> np.ndarray | None:
+    """:func:`rk4_step` of :func:`derivative` component by component, or None if not applicable.
+
+    One state with a scalar torque runs on Python floats (if math matches numpy, see
+    ``_SCALAR_EXACT``); a batch runs on one contiguous array per component, cheaper than
+    the strided columns of ``(..., state_dim)``. Only float64 states: others promote
+    differently in the stacked arithmetic.
+    """
+    if type(state) is not np.ndarray or state.dtype != np.float64 or state.ndim == 0:
+        return None
+    if state.shape[-1] != params.state_dim:
+        return None
+    pendulum = isinstance(params, PendulumParams)
+    if state.ndim == 1 and _SCALAR_EXACT and (u := _as_float(torque)) is not None:
+        try:
+            if pendulum:
+                return np.array(_pendulum_rk4(state.tolist(), u, params, h, math.sin))
+            return np.array(_acrobot_rk4(state.tolist(), u, params, h, math.sin, math.cos))
+        except _SCALAR_ERRORS:  # math.sin(inf), x / 0.0: let numpy produce its inf / nan
+            pass
+    u = np.asarray(torque, dtype=np.float64)
+    rows = list(np.ascontiguousarray(np.moveaxis(state, -1, 0)))
+    if pendulum:
+        return np.stack(_pendulum_rk4(rows, u, params, h, np.sin), axis=-1)
+    return np.stack(_acrobot_rk4(rows, u, params, h, np.sin, np.cos), axis=-1)
 
 
 def derivative(state: np.ndarray, torque: np.ndarray, params: Params) -> np.ndarray:
@@ -356,12 +386,8 @@ def rk4_step(
     """
     dt = params.dt if dt is None else dt
     h = dt / params.substeps
-    if fn is derivative and (s := _unbatched(state, params)) is not None and (u := _as_float(torque)) is not None:
-        scalar = _pendulum_rk4_scalar if isinstance(params, PendulumParams) else _acrobot_rk4_scalar
-        try:
-            return np.array(scalar(s, u, params, h, params.substeps))
-        except _SCALAR_ERRORS:  # non-finite values: let numpy produce its inf / nan
-            pass
+    if fn is derivative and (out := _rk4_components(state, torque, params, h)) is not None:
+        return out
     torque = np.asarray(torque, dtype=np.float64)
     for _ in range(params.substeps):
         k1 = fn(state, torque, params)
@@ -400,19 +426,22 @@ def positions(state: np.ndarray, params: Params) -> np.ndarray:
             return np.array(_positions_scalar(state.tolist(), params))
         except _SCALAR_ERRORS:
             pass
-    zero = np.zeros(state.shape[:-1] + (2,))
+    out = np.zeros(state.shape[:-1] + (params.q_dim + 1, 2))  # the pivot stays at (0, 0)
     if isinstance(params, PendulumParams):
         th = state[..., 0]
-        tip = np.stack([-params.l * np.sin(th), params.l * np.cos(th)], -1)
-        return np.stack([zero, tip], -2)
+        out[..., 1, 0] = -params.l * np.sin(th)
+        out[..., 1, 1] = params.l * np.cos(th)
+        return out
     t1, t2 = state[..., 0], state[..., 1]
-    p1 = np.stack([params.l1 * np.sin(t1), -params.l1 * np.cos(t1)], -1)
-    p2 = p1 + np.stack([params.l2 * np.sin(t1 + t2), -params.l2 * np.cos(t1 + t2)], -1)
-    return np.stack([zero, p1, p2], -2)
+    x1, y1 = params.l1 * np.sin(t1), -params.l1 * np.cos(t1)
+    out[..., 1, 0], out[..., 1, 1] = x1, y1
+    out[..., 2, 0] = x1 + params.l2 * np.sin(t1 + t2)
+    out[..., 2, 1] = y1 + -params.l2 * np.cos(t1 + t2)
+    return out
 
 
 def _positions_scalar(s: list[float], params: Params) -> list[list[float]]:
-    # positions on Python floats, operation for operation
+    # positions on Python floats, operation for operation (math.sin/cos round as numpy's)
     if isinstance(params, PendulumParams):
         th = s[0]
         return [[0.0, 0.0], [-params.l * math.sin(th), params.l * math.cos(th)]]

@@ -4,12 +4,16 @@ One pure function, :func:`rasterize`, draws a batch of jointed arms at any image
 environments use it for their 32x32 observations and for larger ``rgb_array`` frames, so
 what an agent sees and what a user watches are the same picture.
 
-A capsule lights only pixels within its radius of the segment, so each arm is evaluated in
-a square window around its bounding box (about 13 x 13 of the 32 x 32 pixels for an acrobot
-link) and pasted into the image; pixels outside every window are exactly black. The window
-computes every pixel with the same float32 operations, in the same order, as a dense pass
-over the whole image would, and the final quantization is monotonic, so taking the maximum
-of the arms after quantizing gives the same bytes as quantizing their maximum.
+A capsule lights only pixels within its radius of its segment, so arms are evaluated in
+square windows and pasted into a black image: for a batch, one window per segment around
+its bounding box (about 12 x 12 of the 32 x 32 pixels for an acrobot link), laid out with
+the window index innermost so that numpy runs long contiguous loops; for a single image
+(an environment step, where numpy's per-call overhead dominates) one window around the
+whole chain, with as few calls as possible. Every pixel in a window goes through the same
+float32 operations, in the same order, as in a dense pass over the whole image (kept as
+the fallback for non-finite points), pixels outside all windows are exactly black in
+both, and the final quantization is monotonic, so taking the maximum of the arms after
+quantizing gives the same bytes: the images are identical to the dense pass's.
 """
 
 from __future__ import annotations
@@ -18,17 +22,18 @@ import math
 from functools import lru_cache
 
 import numpy as np
-from numpy.lib.stride_tricks import sliding_window_view
+from numpy.lib.stride_tricks import as_strided, sliding_window_view
 
 from lagnet_envs.physics import positions
 
 __all__ = ["rasterize", "to_rgb"]
 
-# Window pixels evaluated per vectorized pass: temporaries of 128 KiB stay in the CPU cache and
-# below malloc's mmap threshold (larger ones are page-faulted in afresh on every call).
+# Window pixels evaluated per vectorized pass of a batch: 128 KiB temporaries stay in the
+# CPU cache (measured fastest, against 2x smaller or larger, for 256 and 3072 images).
 _BLOCK = 32768
-# Single images up to this side take the overhead-lean path (its cached windows stay small).
-_ONE_MAX_SIZE = 64
+# Up to this image side, a single chain takes its windows' pixel coordinates from cached
+# contiguous tables (at most a few hundred KiB each); larger images slice them from the grid.
+_TABLE_MAX_SIZE = 64
 # Above this many elements one np.clip pass beats np.maximum + np.minimum (np.clip's Python
 # wrapper costs about 2 us, two bare ufunc calls about 0.6 us).
 _CLIP_UFUNC_MIN = 4096
@@ -84,29 +89,44 @@ def rasterize(points: np.ndarray, *, size: int, width: float, extent: float) -> 
         raise ValueError(f"need size >= 1 and finite width, extent > 0; got {size}, {width}, {extent}")
     batch = points.shape[:-2]
     scale = size / (2.0 * extent)  # pixels per world unit
-    pts = (points.reshape(-1, points.shape[-2], 2) * scale).astype(np.float32)  # (B, P, 2)
     radius = np.float32(0.5 * width * scale + 0.5)  # half the width plus the half-pixel ramp
-    if pts.shape[0] == 1 and size <= _ONE_MAX_SIZE:
-        coords = pts[0].tolist()
-        if math.isfinite(math.fsum(x + y for x, y in coords)):
-            return _rasterize_one(pts[0], coords, size, radius).reshape(batch + (size, size))
-    elif pts.shape[0] >= 1 and np.isfinite(pts.sum()):
+    if points.ndim == 2:  # one chain: the environments' step
+        pts = (points * scale).astype(np.float32)  # (P, 2)
+        coords = pts.tolist()
+        xs, ys = [p[0] for p in coords], [p[1] for p in coords]
+        if math.isfinite(sum(xs) + sum(ys)):
+            return _rasterize_one(pts, xs, ys, size, radius)
+        pts = pts[None]
+    else:
+        pts = (points.reshape(-1, points.shape[-2], 2) * scale).astype(np.float32)  # (B, P, 2)
+    if pts.shape[0] and np.isfinite(pts.sum()):
         return _rasterize_windows(pts, size, radius).reshape(batch + (size, size))
     # Empty batches and non-finite points (whose window cannot be placed) take the dense pass.
     return _rasterize_dense(pts, size, radius).reshape(batch + (size, size))
+
+
+# float32 constants: numpy converts a Python float operand on every call
+_ZERO, _HALF, _ONE, _LEVELS = np.float32(0.0), np.float32(0.5), np.float32(1.0), np.float32(255.0)
+# Slack (pixels) on window bounds, far above their float64 rounding and far below a pixel.
+_SLACK = 1e-3
 
 
 def _window_side(max_extent: float, radius: float, size: int) -> int:
     """Side of a square window that holds every pixel centre within ``radius`` of a segment.
 
     A segment whose bounding box is at most ``max_extent`` pixels on a side lights pixel
-    centres in an interval of length ``max_extent + 2 radius`` per axis, which meets at most
-    ``ceil(length) + 1`` pixel centres; 1e-3 pixel of slack absorbs the rounding of the bounds.
+    centres in an interval of length ``max_extent + 2 radius`` per axis, which holds at most
+    ``floor(length) + 1`` of them counted from the first one inside (:func:`_window_start`).
     """
-    return min(size, math.ceil(max_extent + 2.0 * radius + 1e-3) + 1)
+    return min(size, math.floor(max_extent + 2.0 * radius + 2.0 * _SLACK) + 1)
 
 
-@lru_cache(maxsize=2 * _ONE_MAX_SIZE)
+def _window_start(lo: float, w: int, size: int) -> int:
+    """First pixel index of a ``w``-wide window covering the pixel centres from ``lo`` on, kept in the image."""
+    return min(max(math.ceil(lo - _SLACK), 0), size - w)
+
+
+@lru_cache(maxsize=2 * _TABLE_MAX_SIZE)
 def _offset_tables(size: int, w: int) -> tuple[np.ndarray, np.ndarray]:
     """Contiguous ``(size - w + 1, w, w)`` pixel-centre x and y of every ``w x w`` window.
 
@@ -122,8 +142,8 @@ def _offset_tables(size: int, w: int) -> tuple[np.ndarray, np.ndarray]:
     return x, y
 
 
-def _rasterize_one(pts: np.ndarray, coords: list[list[float]], size: int, radius: np.float32) -> np.ndarray:
-    """One chain, ``pts (P, 2)`` float32 in pixels (``coords``: the same as Python floats).
+def _rasterize_one(pts: np.ndarray, xs: list[float], ys: list[float], size: int, radius: np.float32) -> np.ndarray:
+    """One chain, ``pts (P, 2)`` float32 in pixels, all finite (``xs``, ``ys``: its columns as Python floats).
 
     At this size numpy's per-call cost is what counts, and contiguous operations are the
     cheapest: all segments are evaluated on one ``(w, w)`` window around the whole chain,
@@ -132,15 +152,15 @@ def _rasterize_one(pts: np.ndarray, coords: list[list[float]], size: int, radius
     """
     r = float(radius)
     half = (size - 1) / 2.0
-    xs = [p[0] for p in coords]
-    ys = [p[1] for p in coords]
     w = _window_side(max(max(xs) - min(xs), max(ys) - min(ys)), r, size)
-    top = size - w
-    x0 = min(max(math.floor(min(xs) - r + half), 0), top)
-    r0 = min(max(math.floor(half - max(ys) - r), 0), top)
-    x_table, y_table = _offset_tables(size, w)
-    gx, gy = x_table[x0], y_table[r0]  # (w, w)
-    s_n = len(coords) - 1
+    x0 = _window_start(min(xs) - r + half, w, size)  # pixel centre x of column j: j - half
+    r0 = _window_start(half - max(ys) - r, w, size)  # pixel centre y of row i: half - i
+    if size <= _TABLE_MAX_SIZE:
+        x_table, y_table = _offset_tables(size, w)
+        gx, gy = x_table[x0], y_table[r0]  # (w, w)
+    else:
+        gx, gy = (g.reshape(size, size)[r0 : r0 + w, x0 : x0 + w] for g in _pixel_grid(size))
+    s_n = len(xs) - 1
     a = pts[:-1]  # (S, 2)
     v = pts[1:] - a
     if s_n == 1:
@@ -158,11 +178,12 @@ def _rasterize_one(pts: np.ndarray, coords: list[list[float]], size: int, radius
         dx = gx - a[:, 0]  # (S, w, w)
         dy = gy - a[:, 1]
     t = dx * vx
-    t += dy * vy
+    ex = np.multiply(dy, vy)
+    t += ex
     t *= inv
-    np.maximum(t, 0.0, out=t)
-    np.minimum(t, 1.0, out=t)
-    ex = t * vx
+    np.maximum(t, _ZERO, out=t)
+    np.minimum(t, _ONE, out=t)
+    np.multiply(t, vx, out=ex)
     np.subtract(dx, ex, out=ex)
     t *= vy
     np.subtract(dy, t, out=t)
@@ -174,10 +195,10 @@ def _rasterize_one(pts: np.ndarray, coords: list[list[float]], size: int, radius
     cov = ex if s_n == 1 else ex[0]
     for s in range(1, s_n):
         np.maximum(cov, ex[s], out=cov)  # overlapping arms take the maximum
-    np.maximum(cov, 0.0, out=cov)
-    np.minimum(cov, 1.0, out=cov)
-    cov *= 255.0
-    cov += 0.5
+    np.maximum(cov, _ZERO, out=cov)
+    np.minimum(cov, _ONE, out=cov)
+    cov *= _LEVELS
+    cov += _HALF
     out = np.zeros((size, size), np.uint8)
     np.copyto(out[r0 : r0 + w, x0 : x0 + w], cov, casting="unsafe")  # the cast of astype(uint8)
     return out
@@ -199,55 +220,54 @@ def _quantize(ex: np.ndarray, ey: np.ndarray, radius: np.float32) -> np.ndarray:
 def _rasterize_windows(pts: np.ndarray, size: int, radius: np.float32) -> np.ndarray:
     """A batch of chains, ``pts (B, P, 2)`` float32 in pixels, all finite."""
     n, s_n = pts.shape[0], pts.shape[1] - 1
-    c = _axis(size)
-    a = pts[:, :-1]  # (B, S, 2)
-    v = pts[:, 1:] - a
-    inv = 1.0 / np.maximum((v * v).sum(-1), np.float32(1e-12))  # (B, S)
+    num = n * s_n
+    # Window k is segment k // B of image k % B; its scalars are contiguous (K,) arrays.
+    pt = pts.transpose(1, 2, 0)  # (P, 2, B)
+    ax, ay = pt[:-1, 0].reshape(num), pt[:-1, 1].reshape(num)
+    vx, vy = (pt[1:, 0] - pt[:-1, 0]).reshape(num), (pt[1:, 1] - pt[:-1, 1]).reshape(num)
+    inv = 1.0 / np.maximum(vx * vx + vy * vy, np.float32(1e-12))
     r = float(radius)
     half = (size - 1) / 2.0
-    w = _window_side(float(np.abs(v).max()), r, size)
-    p64 = pts.astype(np.float64)
-    lo_x = np.minimum(p64[:, :-1, 0], p64[:, 1:, 0])
-    hi_y = np.maximum(p64[:, :-1, 1], p64[:, 1:, 1])
-    x0 = np.clip(np.floor(lo_x - r + half), 0, size - w).astype(np.intp)  # (B, S)
-    r0 = np.clip(np.floor(half - hi_y - r), 0, size - w).astype(np.intp)
-    # Windows are laid out (w, w, window) with the window index innermost, so that every
-    # elementwise pass runs over long contiguous rows; window k is segment k % S of image k // S.
-    k = np.arange(w)[:, None]
-    num = n * s_n
-    ax, ay = a[..., 0].reshape(num), a[..., 1].reshape(num)
-    vx, vy = v[..., 0].reshape(num).copy(), v[..., 1].reshape(num).copy()
-    inv = inv.reshape(num)
-    dx = c[k + x0.reshape(num)] - ax  # (w, K): column offsets from each segment's start
-    dy = -c[k + r0.reshape(num)] - ay  # (w, K): row offsets
+    w = _window_side(max(float(np.abs(vx).max()), float(np.abs(vy).max())), r, size)
+    p64 = pt.astype(np.float64)
+    lo_x = np.minimum(p64[:-1, 0], p64[1:, 0]).reshape(num)
+    hi_y = np.maximum(p64[:-1, 1], p64[1:, 1]).reshape(num)
+    # (K,) first column and row, as _window_start
+    x0 = np.clip(np.ceil(lo_x - (r - half + _SLACK)), 0, size - w).astype(np.intp)
+    r0 = np.clip(np.ceil((half - r - _SLACK) - hi_y), 0, size - w).astype(np.intp)
+    # Windows are laid out (w, w, K) with the window innermost, so that every elementwise
+    # pass runs over long contiguous rows. Pixel centre x of column x0 + j is exactly
+    # (x0 - half) + j in float32, y of row r0 + i is exactly -(r0 - half) - i.
+    c = _axis(size)
+    k = np.arange(w, dtype=np.float32)[:, None]
+    dx = (c[x0] + k) - ax  # (w, K): column offsets from each segment's start, as the dense pass
+    dy = (-c[r0] - k) - ay  # (w, K): row offsets
     tx, ty = dx * vx, dy * vy
     out = np.zeros((n, size, size), np.uint8)
-    view = sliding_window_view(out, (w, w), axis=(1, 2), writeable=True)  # (B, ., ., w, w)
-    per_block = max(1, _BLOCK // (w * w * s_n))  # images per pass
-    t_buf = np.empty((w, w, per_block * s_n), np.float32)
+    # view[b, i, j] is the w x w window of image b whose top-left pixel is (i, j)
+    view = as_strided(out, (n, size - w + 1, size - w + 1, w, w), (size * size, size, 1, size, 1))
+    per_block = min(n, max(1, _BLOCK // (w * w)))  # windows per pass
+    t_buf = np.empty((w, w, per_block), np.float32)
     e_buf = np.empty_like(t_buf)
-    for lo in range(0, n, per_block):
-        hi = min(n, lo + per_block)
-        ks = slice(lo * s_n, hi * s_n)
-        t = t_buf[:, :, : ks.stop - ks.start]
-        ex = e_buf[:, :, : ks.stop - ks.start]
-        np.add(tx[None, :, ks], ty[:, None, ks], out=t)
-        t *= inv[ks]
-        _clip01(t)
-        np.multiply(t, vx[ks], out=ex)
-        np.subtract(dx[None, :, ks], ex, out=ex)
-        t *= vy[ks]
-        np.subtract(dy[:, None, ks], t, out=t)
-        val = _quantize(ex, t, radius).reshape(w, w, hi - lo, s_n)
-        rows = np.arange(lo, hi)
-        for s in range(s_n):
-            seg = val[:, :, :, s].transpose(2, 0, 1)  # (images, w, w)
-            at = (rows, r0[lo:hi, s], x0[lo:hi, s])
+    for s in range(s_n):
+        for lo in range(0, n, per_block):
+            hi = min(n, lo + per_block)
+            ks = slice(s * n + lo, s * n + hi)
+            t, ex = t_buf[:, :, : hi - lo], e_buf[:, :, : hi - lo]
+            np.add(tx[None, :, ks], ty[:, None, ks], out=t)
+            t *= inv[ks]
+            _clip01(t)
+            np.multiply(t, vx[ks], out=ex)
+            np.subtract(dx[None, :, ks], ex, out=ex)
+            t *= vy[ks]
+            np.subtract(dy[:, None, ks], t, out=t)
+            val = _quantize(ex, t, radius).transpose(2, 0, 1)  # (images, w, w)
+            at = (np.arange(lo, hi), r0[ks], x0[ks])
             if s == 0:  # the image is still black there: max(0, val) = val
-                view[at] = seg
+                view[at] = val
             else:
                 cur = view[at]
-                np.maximum(cur, seg, out=cur)
+                np.maximum(cur, val, out=cur)
                 view[at] = cur
     return out
 

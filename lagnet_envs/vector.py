@@ -92,7 +92,10 @@ class LagVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         n = self.num_envs
         self.state = np.zeros((n, self.params.state_dim))
+        # A ring of frames per sub-env: slot self._head holds the newest, so a step writes one
+        # frame instead of shifting the stack; _observation() reads the slots oldest first.
         self._frames = np.zeros((n, FRAMES, self.size, self.size), np.uint8)
+        self._head = FRAMES - 1
         self._elapsed = np.zeros(n, dtype=np.int64)
         self._needs_reset = np.zeros(n, dtype=bool)
         self._rngs = [seeding.np_random(None)[0] for _ in range(n)]
@@ -101,6 +104,10 @@ class LagVectorEnv(VectorEnv):
     # ------------------------------------------------------------------ internals
     def _draw(self, states: np.ndarray, size: int) -> np.ndarray:
         return draw(states, self.params, size=size, arm_width=self.arm_width)
+
+    def _slots(self) -> np.ndarray:
+        """Ring slots of the frames at ``t-2, t-1, t``."""
+        return np.arange(self._head + 1, self._head + 1 + FRAMES) % FRAMES
 
     def _restart(self, mask: np.ndarray) -> None:
         """Draw new start states for the sub-environments in ``mask``, from their own RNGs."""
@@ -112,11 +119,11 @@ class LagVectorEnv(VectorEnv):
         self._elapsed[idx] = 0
         self._needs_reset[idx] = False
         if self.pixels:
-            self._frames[idx] = self._draw(history_states(states, self.params), self.size)
+            self._frames[idx[:, None], self._slots()] = self._draw(history_states(states, self.params), self.size)
 
     def _observation(self) -> np.ndarray:
         if self.pixels:
-            return self._frames.copy()
+            return self._frames.take(self._slots(), axis=1)  # a copy, oldest frame first
         return self.task.observe(self.state)
 
     def _info(self) -> dict[str, np.ndarray]:
@@ -147,12 +154,12 @@ class LagVectorEnv(VectorEnv):
         self._elapsed += live
         truncated = live & ~terminated & (self._elapsed >= self.max_episode_steps)
         if self.pixels:
+            # the oldest slot becomes the newest; sub-envs not live are restarted below, all slots
+            self._head = (self._head + 1) % FRAMES
             if live.all():
-                self._frames[:, :-1] = self._frames[:, 1:]
-                self._frames[:, -1] = self._draw(self.state, self.size)
+                self._frames[:, self._head] = self._draw(self.state, self.size)
             else:
-                self._frames[live, :-1] = self._frames[live, 1:]
-                self._frames[live, -1] = self._draw(self.state[live], self.size)
+                self._frames[live, self._head] = self._draw(self.state[live], self.size)
         # NEXT_STEP: sub-envs that ended on the previous step start anew now, ignoring the action.
         self._restart(~live)
         done = terminated | truncated

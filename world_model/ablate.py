@@ -37,7 +37,7 @@ def ablate(
     out_dir: str | os.PathLike,
     *,
     variants: tuple[str, ...] = tuple(VARIANTS),
-    eval_config: EvalConfig = EvalConfig(),
+    eval_config: EvalConfig | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Train every variant of ``base`` and evaluate all on the same held-out trajectories.
@@ -45,6 +45,7 @@ def ablate(
     Writes ``<out>/<variant>/checkpoint.safetensors``, ``ablation.json``, ``ablation.md`` and
     ``ablation.png``; a variant whose checkpoint is complete is not retrained.
     """
+    eval_config = eval_config or EvalConfig()
     out = Path(out_dir)
     data = make_data(base)
     models = {}

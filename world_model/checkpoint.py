@@ -104,7 +104,9 @@ def _read(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
     with open(path, "rb") as f:
         head = f.read(2)
     if head[:1] == b"\x80" or head == b"PK":
-        raise CheckpointError(f"{path} looks like a pickle / torch.save file; lagnet only loads safetensors checkpoints")
+        raise CheckpointError(
+            f"{path} looks like a pickle / torch.save file; lagnet only loads safetensors checkpoints"
+        )
     try:
         from safetensors import safe_open
 
@@ -172,8 +174,11 @@ def load(
     expected = model.state_dict()
     missing = sorted(set(expected) - set(weights))
     unexpected = sorted(set(weights) - set(expected))
-    wrong = [f"{k}: file {tuple(weights[k].shape)} vs model {tuple(v.shape)}" for k, v in expected.items()
-             if k in weights and weights[k].shape != v.shape]
+    wrong = [
+        f"{k}: file {tuple(weights[k].shape)} vs model {tuple(v.shape)}"
+        for k, v in expected.items()
+        if k in weights and weights[k].shape != v.shape
+    ]
     if missing or unexpected or wrong:
         raise CheckpointError(
             f"{path} does not fit its model config: missing {missing}, unexpected {unexpected}, wrong shapes {wrong}"

@@ -117,7 +117,9 @@ class TrainConfig:
         if bad or not self.terms:
             raise ValueError(f"terms must be a non-empty subset of {TERMS}, got {self.terms}")
         if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0:
-            raise ValueError(f"need epochs, batch_size >= 1 and lr > 0; got {self.epochs}, {self.batch_size}, {self.lr}")
+            raise ValueError(
+                f"need epochs, batch_size >= 1 and lr > 0; got {self.epochs}, {self.batch_size}, {self.lr}"
+            )
 
 
 @dataclass(frozen=True)

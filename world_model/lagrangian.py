@@ -165,7 +165,9 @@ class LagrangianDynamics(nn.Module):
     ) -> None:
         super().__init__()
         self.q_dim, self.action_dim = q_dim, action_dim
-        self.inertia: InertiaFn = LearnedInertia(q_dim, hidden=hidden) if inertia is None else _autograd_inertia(inertia)
+        self.inertia: InertiaFn = (
+            LearnedInertia(q_dim, hidden=hidden) if inertia is None else _autograd_inertia(inertia)
+        )
         self.potential: PotentialFn = (
             LearnedPotential(q_dim, hidden=hidden) if potential is None else _autograd_potential(potential)
         )
@@ -228,7 +230,9 @@ def _rk4(f, z, u, dt):
 INTEGRATORS = {"euler": _euler, "semi_implicit": _semi_implicit, "rk4": _rk4}
 
 
-def integrate(f: Callable[[Tensor, Tensor | None], Tensor], z: Tensor, u: Tensor | None, dt: float, *, method: str) -> Tensor:
+def integrate(
+    f: Callable[[Tensor, Tensor | None], Tensor], z: Tensor, u: Tensor | None, dt: float, *, method: str
+) -> Tensor:
     """One step of ``dz/dt = f(z, u)`` with the integrator ``method`` (a key of ``INTEGRATORS``)."""
     try:
         stepper = INTEGRATORS[method]
