@@ -100,12 +100,12 @@ def main(args: Args) -> dict:
         results["real_agent_real_returns"] = evaluate(act(real_agent), real, args.eval_episodes, eval_seed)
 
     print(f"{args.algo}, {args.total_timesteps} training steps, {args.eval_episodes} real evaluation episodes")
-    for key, label in (("dream_agent_real_returns", "trained in the dream"),
-                       ("real_agent_real_returns", "trained on the real env"),
-                       ("random_real_returns", "random policy")):
+    for key, label, wall_key in (("dream_agent_real_returns", "trained in the dream", "dream_train_seconds"),
+                                 ("real_agent_real_returns", "trained on the real env", "real_train_seconds"),
+                                 ("random_real_returns", "random policy", None)):
         if key in results:
             r = np.array(results[key])
-            wall = results.get(key.replace("agent_real_returns", "train_seconds"))
+            wall = results.get(wall_key)
             extra = f"  (trained in {wall:.0f} s)" if wall else ""
             print(f"  {label:>24}: mean return {r.mean():8.1f} +- {r.std():6.1f}{extra}")
     if args.json_out:
