@@ -108,6 +108,7 @@ class Dataset:
         try:
             with os.fdopen(fd, "wb") as f:
                 np.savez(f, meta=np.array(json.dumps(self.meta)), **{k: getattr(self, k) for k in _ARRAYS})
+            os.chmod(tmp, 0o644)  # mkstemp makes it private; a dataset is an ordinary file
             os.replace(tmp, path)
         except BaseException:
             os.unlink(tmp)
