@@ -117,7 +117,7 @@ def _plot(path: Path, curves: dict[str, np.ndarray], *, train_horizon: int, syst
     fig, ax = plt.subplots(figsize=(6, 4))
     for name, curve in curves.items():
         ax.plot(np.arange(1, len(curve) + 1), curve, marker="o", ms=3, label=name)
-    ax.axvline(train_horizon - 0.5, color="gray", ls="--", lw=1)
+    ax.axvline(train_horizon + 0.5, color="gray", ls="--", lw=1)
     ax.set_xlabel("rollout step")
     ax.set_ylabel("pixel MSE")
     ax.set_yscale("log")
