@@ -54,13 +54,28 @@ def _check_obs_type(obs_type: str) -> None:
         raise ValueError(f"obs_type must be one of {OBS_TYPES}, got {obs_type!r}")
 
 
+@torch.inference_mode()
+def _latent_bound(model: LagNetViP, *, factor: float = 3.0) -> float:
+    """``factor`` times the largest latent magnitude of real observations (a fixed, seeded sample).
+
+    A dream that leaves this range is extrapolating far beyond anything the model was fitted
+    on: its rewards mean nothing there, and an agent would learn to exploit them.
+    """
+    from lagnet_envs import datasets
+
+    d = model.run_config.data
+    data = datasets.generate(model.config.system, 256, 2, policy=d.policy, init=d.init, seed=12_345)
+    z = model.encode(torch.from_numpy(np.ascontiguousarray(data.obs.reshape(-1, *data.obs.shape[2:]))))
+    return factor * float(z.abs().max())
+
+
 class _DreamCore:
     """The batched imagination step shared by the single and the vector env."""
 
-    def __init__(self, model: LagNetViP, *, obs_type: str, divergence_threshold: float) -> None:
+    def __init__(self, model: LagNetViP, *, obs_type: str, divergence_threshold: float | None) -> None:
         self.model = model
         self.obs_type = obs_type
-        self.threshold = float(divergence_threshold)
+        self.threshold = float(divergence_threshold or _latent_bound(model))
         c = model.config
         self.task = task_for(c.system, continuous=None)
         self.latent_space = spaces.Box(-np.inf, np.inf, (c.latent_dim,), np.float32)
@@ -116,7 +131,9 @@ class LagDreamEnv(gym.Env):
     ## Episode End
     Terminated when the termination head says so (acrobot); truncated after
     ``max_episode_steps`` (200 pendulum, 500 acrobot), or as soon as the latent state is
-    non-finite or exceeds ``divergence_threshold`` in magnitude: then ``info["diverged"]``
+    non-finite or exceeds ``divergence_threshold`` in magnitude (default: 3 times the largest
+    latent magnitude of real observations, beyond which the model only extrapolates and an
+    agent would exploit its errors): then ``info["diverged"]``
     is ``True`` and the observation is the last finite one.
 
     ## Arguments
@@ -137,7 +154,7 @@ class LagDreamEnv(gym.Env):
         obs_type: str = "pixels",
         render_mode: str | None = None,
         max_episode_steps: int | None = None,
-        divergence_threshold: float = 1e3,
+        divergence_threshold: float | None = None,
         render_size: int = 256,
     ) -> None:
         _check_obs_type(obs_type)
@@ -216,7 +233,7 @@ class DreamVectorEnv(VectorEnv):
         *,
         obs_type: str = "pixels",
         max_episode_steps: int | None = None,
-        divergence_threshold: float = 1e3,
+        divergence_threshold: float | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
         render_mode: str | None = None,
         render_size: int = 256,

@@ -32,8 +32,13 @@ LATENT = {"pendulum": 4, "acrobot": 6}
 N = 3
 
 
+# The tiny test models are barely trained: their dreams soon leave the default bound (3x the
+# latent range of real data), so tests about episodes use a fixed magnitude bound instead.
+LOOSE = {"divergence_threshold": 1e3}
+
+
 def make(ckpt: Path, obs_type: str = "pixels", **kwargs) -> gym.Env:
-    return gym.make("LagDream-v0", checkpoint=str(ckpt), obs_type=obs_type, **kwargs)
+    return gym.make("LagDream-v0", checkpoint=str(ckpt), obs_type=obs_type, **{**LOOSE, **kwargs})
 
 
 def make_vec(ckpt: Path, obs_type: str = "pixels", num_envs: int = N, **kwargs) -> DreamVectorEnv:
@@ -43,7 +48,7 @@ def make_vec(ckpt: Path, obs_type: str = "pixels", num_envs: int = N, **kwargs) 
         vectorization_mode="vector_entry_point",
         checkpoint=str(ckpt),
         obs_type=obs_type,
-        **kwargs,
+        **{**LOOSE, **kwargs},
     )
 
 
@@ -396,3 +401,15 @@ def test_soak_does_not_grow_memory(pendulum_ckpt: Path) -> None:
     growth = sum(s.size_diff for s in after.compare_to(before, "filename"))
     assert growth < 256 * 1024, after.compare_to(before, "lineno")[:5]
     assert rss1 - rss0 < 16.0
+
+
+def test_default_divergence_bound_comes_from_real_latents(pendulum_ckpt: Path) -> None:
+    """The default bound is 3x the largest |z| of a seeded sample of real observations."""
+    from world_model.dream import _latent_bound
+
+    env = gym.make("LagDream-v0", checkpoint=str(pendulum_ckpt), obs_type="latent").unwrapped
+    bound = _latent_bound(env.model)
+    assert np.isfinite(bound) and bound > 0
+    assert env.core.threshold == bound == _latent_bound(env.model)  # deterministic
+    obs, _ = env.reset(seed=0)
+    assert np.abs(obs).max() <= bound / 3 * 1.5  # a real start lies well inside it
