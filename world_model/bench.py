@@ -155,6 +155,7 @@ def bench_dream(seconds: float) -> dict[str, float]:
 
 
 def run(what: list[str], *, seconds: float = 5.0) -> dict[str, dict[str, float]]:
+    torch.set_flush_denormal(True)  # as world_model.train does
     results = {}
     print(f"# torch {torch.__version__}, {torch.get_num_threads()} threads")
     if "train" in what:

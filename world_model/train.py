@@ -172,6 +172,9 @@ def train(
     Raises:
         TrainingDiverged: the loss became NaN/inf (the last good checkpoint is kept).
     """
+    # Late in training many gradients are subnormal floats, which x86 CPUs handle ~100x
+    # slower; flushing them to zero doubled the step rate of the pendulum preset (measured).
+    torch.set_flush_denormal(True)
     started_dist = _maybe_init_distributed()
     rank, world = _dist_info()
     out = Path(out_dir)
