@@ -155,7 +155,13 @@ def bench_dream(seconds: float) -> dict[str, float]:
 
 
 def run(what: list[str], *, seconds: float = 5.0) -> dict[str, dict[str, float]]:
-    torch.set_flush_denormal(True)  # as world_model.train does
+    from world_model.train import flush_denormal
+
+    with flush_denormal():  # as training runs
+        return _run(what, seconds=seconds)
+
+
+def _run(what: list[str], *, seconds: float) -> dict[str, dict[str, float]]:
     results = {}
     print(f"# torch {torch.__version__}, {torch.get_num_threads()} threads")
     if "train" in what:

@@ -7,6 +7,7 @@ Run ``lagnet train --preset pendulum --out runs/pendulum``; under
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import math
 import os
@@ -172,9 +173,28 @@ def train(
     Raises:
         TrainingDiverged: the loss became NaN/inf (the last good checkpoint is kept).
     """
-    # Late in training many gradients are subnormal floats, which x86 CPUs handle ~100x
-    # slower; flushing them to zero doubled the step rate of the pendulum preset (measured).
+    with flush_denormal():
+        return _train(config, out_dir, resume=resume, data=data, progress=progress, stop_after_epochs=stop_after_epochs)
+
+
+@contextlib.contextmanager
+def flush_denormal():
+    """Flush subnormal floats to zero inside the block, restoring the previous mode after.
+
+    Late in training many gradients are subnormal, which x86 CPUs handle far slower;
+    flushing them doubled the step rate of the pendulum preset (measured). The mode is
+    global to the process, hence restored (libraries such as hypothesis check it).
+    """
+    tiny = torch.tensor([1e-30], dtype=torch.float32)
+    was_on = bool((tiny * 1e-10).item() == 0.0)  # 1e-40 is subnormal: zero only when flushed
     torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(was_on)
+
+
+def _train(config, out_dir, *, resume, data, progress, stop_after_epochs) -> TrainResult:
     started_dist = _maybe_init_distributed()
     rank, world = _dist_info()
     out = Path(out_dir)
