@@ -113,7 +113,11 @@ def cmd_demo(args) -> None:
 def cmd_bench(args) -> None:
     from world_model.bench import run
 
-    run(args.what, seconds=args.seconds)
+    what = args.what or ["train", "eval", "dream"]
+    unknown = set(what) - {"train", "eval", "dream"}
+    if unknown:
+        raise SystemExit(f"lagnet bench: unknown measurement(s) {sorted(unknown)}; choose from train, eval, dream")
+    run(what, seconds=args.seconds)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -168,7 +172,7 @@ def build_parser() -> argparse.ArgumentParser:
     m.set_defaults(fn=cmd_demo)
 
     b = sub.add_parser("bench", help="training, evaluation and dream throughput")
-    b.add_argument("what", nargs="*", default=["train", "eval", "dream"], choices=["train", "eval", "dream"])
+    b.add_argument("what", nargs="*", metavar="{train,eval,dream}", help="what to measure (default: all three)")
     b.add_argument("--seconds", type=float, default=5.0)
     b.set_defaults(fn=cmd_bench)
     return p
