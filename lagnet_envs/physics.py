@@ -53,7 +53,10 @@ __all__ = [
 ]
 
 
-def _check_positive(params: object, *names: str) -> None:
+def _check_params(params: object, *names: str) -> None:
+    """Every field in ``names`` finite and positive, and ``substeps`` an int >= 1."""
+    if not isinstance(params.substeps, int) or params.substeps < 1:
+        raise ValueError(f"{type(params).__name__}.substeps must be an int >= 1, got {params.substeps!r}")
     for name in names:
         value = getattr(params, name)
         if not np.isfinite(value) or value <= 0:
@@ -83,9 +86,7 @@ class PendulumParams:
     substeps: int = 1
 
     def __post_init__(self) -> None:
-        _check_positive(self, "g", "m", "l", "dt", "max_torque")
-        if not isinstance(self.substeps, int) or self.substeps < 1:
-            raise ValueError(f"PendulumParams.substeps must be an int >= 1, got {self.substeps!r}")
+        _check_params(self, "g", "m", "l", "dt", "max_torque")
 
     state_dim = 2
     q_dim = 1
@@ -126,9 +127,7 @@ class AcrobotParams:
     substeps: int = 1
 
     def __post_init__(self) -> None:
-        _check_positive(self, "m1", "m2", "l1", "l2", "lc1", "lc2", "i1", "i2", "g", "dt", "max_torque")
-        if not isinstance(self.substeps, int) or self.substeps < 1:
-            raise ValueError(f"AcrobotParams.substeps must be an int >= 1, got {self.substeps!r}")
+        _check_params(self, "m1", "m2", "l1", "l2", "lc1", "lc2", "i1", "i2", "g", "dt", "max_torque")
 
     state_dim = 4
     q_dim = 2
