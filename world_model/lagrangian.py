@@ -226,7 +226,8 @@ def _rk4(f, z, u, dt):
     return z + (dt / 6.0) * (k1 + 2 * (k2 + k3) + k4)
 
 
-#: Latent integrators by name: the paper's explicit Euler, semi-implicit (symplectic) Euler, RK4.
+#: Latent integrators by name: the paper's explicit Euler, semi-implicit Euler, RK4. (Semi-implicit
+#: Euler is symplectic only for separable Hamiltonians; with a q-dependent D(q) it is not.)
 INTEGRATORS = {"euler": _euler, "semi_implicit": _semi_implicit, "rk4": _rk4}
 
 
