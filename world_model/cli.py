@@ -91,10 +91,9 @@ def cmd_ablate(args) -> None:
                         train={"epochs": args.epochs})
     base = _apply_overrides(base, args.set or [])
     out = Path(args.out or f"runs/ablate-{args.system}")
-    result = ablate(base, out, eval_config=EvalConfig(num_trajectories=args.eval_trajectories))
+    ablate(base, out, eval_config=EvalConfig(num_trajectories=args.eval_trajectories))
     print((out / "ablation.md").read_text())
     print(f"wrote {out}/ablation.json, ablation.md, ablation.png")
-    del result
 
 
 def cmd_dream(args) -> None:
