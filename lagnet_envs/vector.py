@@ -16,7 +16,7 @@ from lagnet_envs.envs import FRAMES, check_render_args, history_states
 from lagnet_envs.render import draw, to_rgb
 from lagnet_envs.tasks import Task, task_for
 
-__all__ = ["LagVectorEnv", "seeds_for"]
+__all__ = ["LagVectorEnv", "seeds_for", "final_obs_array"]
 
 
 def seeds_for(seed: int | list[int | None] | None, num_envs: int) -> list[int | None]:
@@ -27,6 +27,18 @@ def seeds_for(seed: int | list[int | None] | None, num_envs: int) -> list[int | 
     if len(seeds) != num_envs:
         raise ValueError(f"got {len(seeds)} seeds for {num_envs} environments")
     return seeds
+
+
+def final_obs_array(obs: np.ndarray, done: np.ndarray) -> np.ndarray:
+    """SAME_STEP's ``info["final_obs"]``: an ``(N,)`` object array, ``obs[i]`` where ``done[i]``, else None.
+
+    Filled element by element: ``np.array(list, dtype=object)`` of equal-shape arrays would
+    build an ``(N, *obs_shape)`` object array when every sub-env is done, not N observations.
+    """
+    out = np.full(len(done), None, dtype=object)
+    for i in np.flatnonzero(done):
+        out[i] = obs[i]
+    return out
 
 
 class LagVectorEnv(VectorEnv):
@@ -167,11 +179,7 @@ class LagVectorEnv(VectorEnv):
             final_obs, final_info = self._observation(), self._info()
             self._restart(done)
             obs, info = self._observation(), self._info()
-            # Filled element by element: np.array(list, dtype=object) of equal-shape arrays would
-            # build an (N, *obs_shape) object array when every sub-env is done, not N observations.
-            info["final_obs"] = np.full(self.num_envs, None, dtype=object)
-            for i in np.flatnonzero(done):
-                info["final_obs"][i] = final_obs[i]
+            info["final_obs"] = final_obs_array(final_obs, done)
             info["final_info"] = final_info
             info["_final_obs"] = info["_final_info"] = done
             return obs, reward, terminated, truncated, info

@@ -21,8 +21,7 @@ from gymnasium.vector.utils import batch_space
 
 from lagnet_envs.envs import LagEnv
 from lagnet_envs.render import to_rgb
-from lagnet_envs.tasks import task_for
-from lagnet_envs.vector import LagVectorEnv
+from lagnet_envs.vector import LagVectorEnv, final_obs_array
 from world_model.checkpoint import PRETRAINED, load, load_pretrained
 from world_model.model import LagNetViP
 
@@ -69,6 +68,11 @@ def _latent_bound(model: LagNetViP, *, factor: float = 3.0) -> float:
     return factor * float(z.abs().max())
 
 
+def _to_uint8(x: torch.Tensor) -> np.ndarray:
+    """Decoded intensities (1 = white, unclamped) -> uint8 images, rounded."""
+    return x.mul(255.0).add_(0.5).clamp_(0, 255).to(torch.uint8).numpy()
+
+
 class _DreamCore:
     """The batched imagination step shared by the single and the vector env."""
 
@@ -76,9 +80,7 @@ class _DreamCore:
         self.model = model
         self.obs_type = obs_type
         self.threshold = float(divergence_threshold or _latent_bound(model))
-        c = model.config
-        self.task = task_for(c.system, continuous=None)
-        self.latent_space = spaces.Box(-np.inf, np.inf, (c.latent_dim,), np.float32)
+        self.latent_space = spaces.Box(-np.inf, np.inf, (model.config.latent_dim,), np.float32)
 
     @torch.inference_mode()
     def encode(self, obs: np.ndarray) -> torch.Tensor:
@@ -88,8 +90,7 @@ class _DreamCore:
     def observe(self, z: torch.Tensor) -> np.ndarray:
         if self.obs_type == "latent":
             return z.numpy().astype(np.float32)
-        x = self.model.decoder(z)  # (B, 3, 32, 32), 1 = white
-        return x.mul_(255.0).add_(0.5).clamp_(0, 255).to(torch.uint8).numpy()
+        return _to_uint8(self.model.decoder(z))  # (B, 3, 32, 32)
 
     @torch.inference_mode()
     def step(self, z: torch.Tensor, torque: np.ndarray):
@@ -108,7 +109,7 @@ class _DreamCore:
         with torch.inference_mode():
             x = self.model.decoder(z)[:, -1:]  # (B, 1, 32, 32)
             big = torch.nn.functional.interpolate(x, size=(size, size), mode="bilinear", align_corners=False)
-        return to_rgb((big[:, 0].clamp(0, 1) * 255 + 0.5).to(torch.uint8).numpy())
+        return to_rgb(_to_uint8(big[:, 0]))
 
 
 class LagDreamEnv(gym.Env):
@@ -300,10 +301,7 @@ class DreamVectorEnv(VectorEnv):
         if self.autoreset_mode == AutoresetMode.SAME_STEP and done.any():
             final = self._obs.copy()
             self._restart(done)
-            final_obs = np.full(self.num_envs, None, dtype=object)  # a ragged object array, as gymnasium's
-            for i in np.flatnonzero(done):
-                final_obs[i] = final[i]
-            info["final_obs"] = final_obs
+            info["final_obs"] = final_obs_array(final, done)
             info["final_info"] = {"diverged": diverged.copy()}
             info["_final_obs"] = info["_final_info"] = done
         else:

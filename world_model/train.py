@@ -218,7 +218,6 @@ def _train(config, out_dir, *, resume, data, progress, stop_after_epochs) -> Tra
             )
         checkpoint.load(ckpt_path, optimizer=optimizer, model=model)
         history, start_epoch = meta["history"], meta["epoch"]
-        model.train()
     train_np, test_np = data if data is not None else make_data(config)
     train_data, test_data = TensorData(train_np), TensorData(test_np)
     if not resume:
@@ -280,16 +279,16 @@ def _train(config, out_dir, *, resume, data, progress, stop_after_epochs) -> Tra
         row: dict[str, Any] = {"epoch": epoch + 1, "phase": phase, "seconds": round(seconds, 3),
                                "samples_per_s": round(steps * tc.batch_size / seconds, 1)}
         row.update({f"train_{k}": v / steps for k, v in sums.items()})
-        if rank == 0:
-            row.update({f"test_{k}": v for k, v in evaluate_losses(model, test_data, config).items()})
         history.append(row)
-        if rank == 0:
+        if rank == 0:  # only rank 0 evaluates and writes
+            row.update({f"test_{k}": v for k, v in evaluate_losses(model, test_data, config).items()})
             training = {"epoch": epoch + 1, "history": history, "world_size": world}
             checkpoint.save(ckpt_path, model, config, optimizer=optimizer, training=training)
             _write_csv(out / "metrics.csv", history)
             if writer is not None:
                 for k, v in row.items():
-                    writer.add_scalar(k, v, epoch + 1)
+                    if k != "phase":  # the one non-numeric column
+                        writer.add_scalar(k, v, epoch + 1)
             if progress:
                 tqdm.write(
                     f"epoch {epoch + 1}: train {row['train_total']:.5f} test dyn {row['test_dyn']:.5f} "
