@@ -11,8 +11,9 @@ import os
 from pathlib import Path
 from typing import Any
 
+from world_model.checkpoint import load, read_metadata
 from world_model.config import TERMS, Config
-from world_model.evaluate import EvalConfig, _plot, eval_data, rollout_errors
+from world_model.evaluate import HORIZONS, EvalConfig, _plot, eval_data, rollout_errors
 from world_model.train import make_data, train
 
 __all__ = ["VARIANTS", "variant_config", "ablate"]
@@ -55,17 +56,15 @@ def ablate(
         ckpt = run / "checkpoint.safetensors"
         resume = ckpt.exists()
         if resume:
-            from world_model.checkpoint import read_metadata
 
             _, meta = read_metadata(ckpt)
             if meta.get("epoch") == cfg.train.epochs:
-                from world_model.checkpoint import load
 
                 models[v] = load(ckpt)
                 continue
         models[v] = train(cfg, run, resume=resume, data=data, progress=progress).model
     first = models[variants[0]]
-    horizon = eval_config.horizon or {"pendulum": 20, "acrobot": 6}[base.model.system]
+    horizon = eval_config.horizon or HORIZONS[base.model.system]
     test = eval_data(first, num_trajectories=eval_config.num_trajectories, horizon=horizon)
     curves = {v: rollout_errors(m, test, batch_size=eval_config.batch_size) for v, m in models.items()}
     curves["copy-last"] = rollout_errors(None, test, batch_size=eval_config.batch_size)
