@@ -56,10 +56,8 @@ def ablate(
         ckpt = run / "checkpoint.safetensors"
         resume = ckpt.exists()
         if resume:
-
             _, meta = read_metadata(ckpt)
             if meta.get("epoch") == cfg.train.epochs:
-
                 models[v] = load(ckpt)
                 continue
         models[v] = train(cfg, run, resume=resume, data=data, progress=progress).model
