@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["Encoder", "Decoder", "as_float_images"]
+__all__ = ["Encoder", "Decoder", "FrameEncoder", "CoordinateDecoder", "GenericFrameDecoder", "as_float_images"]
 
 
 def as_float_images(obs: Tensor, *, frames: int = 3, size: int = 32) -> Tensor:
@@ -77,4 +78,128 @@ class Decoder(nn.Module):
     def forward(self, z: Tensor) -> Tensor:
         """``(B, latent_dim)`` -> ``(B, 3, 32, 32)``, unclamped intensities (1 = white)."""
         h = self.linear(z).view(-1, 12, self.side, self.side)
+        return self.deconvs(h)
+
+
+# ---------------------------------------------------------------------------- angle coordinates
+# An "angles" model encodes and decodes single frames: one configuration per frame, each joint
+# an angle on the circle. An observation (3 stacked frames) is three configurations.
+
+
+class FrameEncoder(nn.Module):
+    """One frame ``(B, 1, 32, 32)`` -> one unit vector ``(cos q_i, sin q_i)`` per joint, and features.
+
+    The normalisation puts the bottleneck on the circle, the configuration space of a
+    revolute joint, so the encoder cannot spend latent capacity off the physical manifold.
+
+    Args:
+        joints: number of angles ``n``.
+        extra: size of an additional unconstrained output (features for a direct velocity
+            head; 0 for none).
+    """
+
+    def __init__(self, joints: int, *, size: int = 32, extra: int = 0) -> None:
+        super().__init__()
+        self.joints, self.extra = joints, extra
+        self.convs = nn.Sequential(
+            nn.Conv2d(1, 16, 4, stride=2, padding=1),
+            nn.ReLU(),
+            nn.Conv2d(16, 32, 4, stride=2, padding=1),
+            nn.ReLU(),
+            nn.Conv2d(32, 32, 4, stride=2, padding=1),
+            nn.ReLU(),
+            nn.Flatten(),
+        )
+        with torch.no_grad():
+            flat = self.convs(torch.zeros(1, 1, size, size)).shape[1]
+        self.head = nn.Sequential(nn.Linear(flat, 128), nn.ReLU(), nn.Linear(128, 2 * joints + extra))
+
+    def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """``(B, 1, H, W)`` -> ``angle (B, n)`` in ``(-pi, pi]``, ``extra (B, extra)``."""
+        out = self.head(self.convs(x))
+        cs = out[:, : 2 * self.joints].view(-1, self.joints, 2)
+        cs = cs / cs.norm(dim=-1, keepdim=True).clamp_min(1e-6)  # on the circle
+        return torch.atan2(cs[..., 1], cs[..., 0]), out[:, 2 * self.joints :]
+
+
+def _rotation_grid(angle: Tensor, centre: Tensor, size: int) -> Tensor:
+    """Sampling grid that draws a template rotated by ``angle (B,)`` about ``centre (B, 2)``.
+
+    Coordinates are ``affine_grid``'s normalised ones (x right, y down, in [-1, 1]); the
+    template's own origin is the image centre. Output pixel ``p`` samples the template at
+    ``R(-angle) (p - centre)``.
+    """
+    c, s = torch.cos(angle), torch.sin(angle)
+    rot = torch.stack([torch.stack([c, s], -1), torch.stack([-s, c], -1)], -2)  # R(-angle): (B, 2, 2)
+    shift = -torch.matmul(rot, centre.unsqueeze(-1))  # (B, 2, 1)
+    theta = torch.cat([rot, shift], dim=-1)  # (B, 2, 3)
+    return F.affine_grid(theta, [angle.shape[0], 1, size, size], align_corners=False)
+
+
+class CoordinateDecoder(nn.Module):
+    """A configuration ``q (B, n)`` -> one frame ``(B, 1, 32, 32)``: a learned image per link,
+    placed by the joint angles.
+
+    Link 1's image is rotated by ``q_1`` about the image centre (the pivot); link ``k``'s by
+    ``q_1 + ... + q_k`` (relative joint angles, as the acrobot's state) about the end of
+    link ``k - 1``, whose offset from the previous pivot is a learned vector rotated with
+    that link. The chart is continuous by construction: a small change of ``q`` moves the
+    drawn arms a little, so the angle the encoder learns is the joint angle up to an
+    offset and a sign.
+    """
+
+    def __init__(self, joints: int, *, size: int = 32) -> None:
+        super().__init__()
+        self.joints, self.size = joints, size
+        # Initial templates: a soft bar from the centre upwards, so that the angle gets a
+        # gradient from the first step (a blank template would give none).
+        ys, xs = torch.meshgrid(torch.linspace(-1, 1, size), torch.linspace(-1, 1, size), indexing="ij")
+        reach = 0.9 / joints
+        bar = torch.exp(-(xs / 0.12) ** 2) * torch.sigmoid((-ys) / 0.05) * torch.sigmoid((ys + reach) / 0.05)
+        self.templates = nn.Parameter(bar.expand(joints, size, size).clone() * 0.5)
+        self.bias = nn.Parameter(torch.zeros(1, 1, size, size))
+        # Offset of each further pivot from the previous one, in the previous link's frame.
+        self.links = nn.Parameter(torch.tensor([[0.0, -reach]] * max(joints - 1, 0)).view(-1, 2))
+
+    def forward(self, q: Tensor) -> Tensor:
+        """``q (B, n)`` (rad) -> ``(B, 1, H, W)`` unclamped intensities."""
+        b = q.shape[0]
+        centre = q.new_zeros(b, 2)
+        absolute = torch.cumsum(q, dim=-1)
+        out = self.bias.expand(b, -1, -1, -1)
+        for k in range(self.joints):
+            if k > 0:  # the pivot moves to the end of the previous link
+                a = absolute[:, k - 1]
+                c, s = torch.cos(a), torch.sin(a)
+                lx, ly = self.links[k - 1]
+                centre = centre + torch.stack([c * lx - s * ly, s * lx + c * ly], dim=-1)
+            grid = _rotation_grid(absolute[:, k], centre, self.size)
+            template = self.templates[k].expand(b, 1, -1, -1)
+            out = out + F.grid_sample(template, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        return out
+
+
+class GenericFrameDecoder(nn.Module):
+    """A configuration ``q (B, n)`` -> one frame ``(B, 1, 32, 32)`` through a generic network of
+    ``(cos q, sin q)``: linear layers to ``4 x 4 x 32``, then transposed convolutions.
+
+    Nothing makes its chart continuous; the comparison with :class:`CoordinateDecoder` is
+    what the prior buys.
+    """
+
+    def __init__(self, joints: int, *, size: int = 32) -> None:
+        super().__init__()
+        self.side = size // 8
+        self.linear = nn.Sequential(nn.Linear(2 * joints, 256), nn.ReLU(), nn.Linear(256, 32 * self.side**2))
+        self.deconvs = nn.Sequential(
+            nn.ReLU(),
+            nn.ConvTranspose2d(32, 32, 4, stride=2, padding=1),
+            nn.ReLU(),
+            nn.ConvTranspose2d(32, 16, 4, stride=2, padding=1),
+            nn.ReLU(),
+            nn.ConvTranspose2d(16, 1, 4, stride=2, padding=1),
+        )
+
+    def forward(self, q: Tensor) -> Tensor:
+        h = self.linear(torch.cat([torch.cos(q), torch.sin(q)], dim=-1)).view(-1, 32, self.side, self.side)
         return self.deconvs(h)

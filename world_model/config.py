@@ -7,12 +7,25 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["ModelConfig", "DataConfig", "TrainConfig", "Config", "PRESETS", "preset", "TERMS", "TRANSITIONS"]
+__all__ = [
+    "ModelConfig", "DataConfig", "TrainConfig", "Config", "PRESETS", "preset",
+    "TERMS", "TRANSITIONS", "COORDINATES", "VELOCITIES", "DECODERS", "JOINTS",
+]
 
 #: Loss terms of LagNetViP; an ablation drops one (``-dyn``, ``-lat``, ``-ae``).
 TERMS = ("ae", "dyn", "lat")
 #: ``lagrangian``: LagNetViP; ``mlp``: the unstructured latent-transition baseline.
 TRANSITIONS = ("lagrangian", "mlp")
+#: ``euclidean``: the paper's latent, q in R^n; ``angles``: one revolute joint angle per degree of freedom.
+COORDINATES = ("euclidean", "angles")
+#: How an angle model gets ``q_dot``: ``kinematic`` (backward difference of the encoded angles of
+#: consecutive frames) or ``encoder`` (a free output of the encoder, as the paper's latent).
+VELOCITIES = ("kinematic", "encoder")
+#: The per-frame decoder of an angle model: ``coordinate`` (learned link images placed by the
+#: angles) or ``generic`` (a network of (cos q, sin q)).
+DECODERS = ("coordinate", "generic")
+#: Number of joints (angles) of each system.
+JOINTS = {"pendulum": 1, "acrobot": 2}
 _SYSTEM_DEFAULTS = {
     "pendulum": {"latent_dim": 4, "dt": 0.05, "action_dim": 1, "termination_head": False},
     "acrobot": {"latent_dim": 6, "dt": 0.2, "action_dim": 1, "termination_head": True},
@@ -34,6 +47,9 @@ class ModelConfig:
         head_hidden: width of the reward / termination heads.
         termination_head: learn ``P(terminated | z')`` (the acrobot's episodes end).
         image_size, frames: the observation ``(frames, image_size, image_size)``.
+        coordinates: ``euclidean`` (the paper's) or ``angles`` (``latent_dim = 2 * joints``).
+        velocity: angle models only: ``kinematic`` or ``encoder`` (see ``VELOCITIES``).
+        decoder: angle models only: ``coordinate`` or ``generic`` (see ``DECODERS``).
     """
 
     system: str = "pendulum"
@@ -47,6 +63,9 @@ class ModelConfig:
     termination_head: bool = False
     image_size: int = 32
     frames: int = 3
+    coordinates: str = "euclidean"
+    velocity: str = "kinematic"
+    decoder: str = "coordinate"
 
     def __post_init__(self) -> None:
         if self.system not in _SYSTEM_DEFAULTS:
@@ -59,6 +78,14 @@ class ModelConfig:
 
         if self.integrator not in INTEGRATORS:
             raise ValueError(f"unknown integrator {self.integrator!r}; expected one of {sorted(INTEGRATORS)}")
+        for name, allowed in (("coordinates", COORDINATES), ("velocity", VELOCITIES), ("decoder", DECODERS)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"unknown {name} {getattr(self, name)!r}; expected one of {allowed}")
+        if self.coordinates == "angles" and self.latent_dim != 2 * JOINTS[self.system]:
+            raise ValueError(
+                f"an angle model of the {self.system} has latent_dim 2 * {JOINTS[self.system]} joints = "
+                f"{2 * JOINTS[self.system]}, got {self.latent_dim}"
+            )
         if self.image_size != 32:
             raise ValueError(f"the paper's auto-encoder reads 32x32 frames, got image_size={self.image_size}")
 
@@ -105,6 +132,8 @@ class TrainConfig:
     gamma: float = 0.1
     terms: tuple[str, ...] = TERMS
     reward_weight: float = 0.1
+    rollout_starts: int = 1  # angle models: L_lat rolls out from this many start points per sequence
+    lr_decay: float = 1.0  # learning rate multiplied by this at the end of training (cosine)
     grad_clip: float = 10.0
     warmup_epochs: int = 0  # first epochs train the auto-encoder (and heads) alone, if "ae" is kept
     dynamics_warmup_epochs: int = 0  # then epochs with the encoder frozen, so the dynamics catch up
@@ -196,6 +225,23 @@ PRESETS: dict[str, Config] = {
         _system_model("acrobot", integrator="rk4"),
         DataConfig(10_000, 4, "random"),
         TrainConfig(epochs=40, lr=1e-3),
+    ),
+    # Angle coordinates (the configuration space of revolute joints), kinematic velocity,
+    # coordinate-aware per-frame decoder; auto-encoder, then dynamics on frozen encodings,
+    # then everything jointly (see docs/experiments.md for how this recipe was chosen).
+    "pendulum-angles": Config(
+        "pendulum-angles",
+        _system_model("pendulum", coordinates="angles", latent_dim=2, integrator="rk4", hidden=64),
+        DataConfig(10_000, 10, "random"),
+        TrainConfig(epochs=10, batch_size=256, lr=3e-3, warmup_epochs=2, dynamics_warmup_epochs=6,
+                    joint_lr=3e-4, rollout_starts=1, gamma=1.0),
+    ),
+    "acrobot-angles": Config(
+        "acrobot-angles",
+        _system_model("acrobot", coordinates="angles", latent_dim=4, integrator="rk4", hidden=64),
+        DataConfig(10_000, 4, "random"),
+        TrainConfig(epochs=10, batch_size=256, lr=3e-3, warmup_epochs=2, dynamics_warmup_epochs=6,
+                    joint_lr=3e-4, rollout_starts=1, gamma=1.0),
     ),
     # Tiny runs for tests and smoke checks.
     "tiny-pendulum": Config(

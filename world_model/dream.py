@@ -74,40 +74,65 @@ def _to_uint8(x: torch.Tensor) -> np.ndarray:
 
 
 class _DreamCore:
-    """The batched imagination step shared by the single and the vector env."""
+    """The batched imagination step shared by the single and the vector env.
+
+    The dream's state is the latent ``z (B, L)`` and, for angle models, the two previous
+    configurations ``history (B, 2, n)``, so that a pixel observation shows the last three
+    configurations of the imagined motion (euclidean models decode ``z`` alone and ignore it).
+    """
 
     def __init__(self, model: LagNetViP, *, obs_type: str, divergence_threshold: float | None) -> None:
         self.model = model
         self.obs_type = obs_type
         self.threshold = float(divergence_threshold or _latent_bound(model))
-        self.latent_space = spaces.Box(-np.inf, np.inf, (model.config.latent_dim,), np.float32)
+        size = model.latent_observation(torch.zeros(1, model.config.latent_dim)).shape[1]
+        self.latent_space = spaces.Box(-np.inf, np.inf, (size,), np.float32)
+
+    def empty(self, batch: int) -> tuple[torch.Tensor, torch.Tensor]:
+        c = self.model.config
+        return torch.zeros(batch, c.latent_dim), torch.zeros(batch, c.frames - 1, c.q_dim)
 
     @torch.inference_mode()
-    def encode(self, obs: np.ndarray) -> torch.Tensor:
-        return self.model.encode(torch.from_numpy(obs))
+    def encode(self, obs: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """Real observations ``(B, 3, 32, 32)`` uint8 -> ``z (B, L)``, ``history (B, 2, n)``."""
+        model = self.model
+        if not model.angles:
+            z = model.encode(torch.from_numpy(obs))
+            return z, torch.zeros(len(z), model.config.frames - 1, model.config.q_dim)
+        q, extra = model.encode_frames(torch.from_numpy(obs).float() / 255.0)
+        return model._window_latents(q, extra)[:, 0], q[:, :-1]
 
     @torch.inference_mode()
-    def observe(self, z: torch.Tensor) -> np.ndarray:
+    def observe(self, z: torch.Tensor, history: torch.Tensor) -> np.ndarray:
         if self.obs_type == "latent":
-            return z.numpy().astype(np.float32)
-        return _to_uint8(self.model.decoder(z))  # (B, 3, 32, 32)
+            return self.model.latent_observation(z).numpy().astype(np.float32)
+        return _to_uint8(self._frames(z, history))  # (B, 3, 32, 32)
+
+    def _frames(self, z: torch.Tensor, history: torch.Tensor) -> torch.Tensor:
+        model = self.model
+        if not model.angles:
+            return model.decoder(z)
+        return model.decode_configurations(torch.cat([history, z[:, None, : model.config.q_dim]], dim=1))
 
     @torch.inference_mode()
-    def step(self, z: torch.Tensor, torque: np.ndarray):
-        """``z (B, L)``, ``torque (B,)`` -> next ``z``, reward, terminated, diverged (numpy bools)."""
+    def step(self, z: torch.Tensor, history: torch.Tensor, torque: np.ndarray):
+        """``z (B, L)``, ``history``, ``torque (B,)`` -> next ``z``, next history, reward, terminated,
+        diverged (numpy bools)."""
         u = torch.from_numpy(torque.astype(np.float32)).unsqueeze(-1)  # (B, 1)
         reward = self.model.reward(z, u)
         nz = self.model.step(z, u)
         diverged = ~torch.isfinite(nz).all(-1) | (nz.abs().amax(-1) > self.threshold) | ~torch.isfinite(reward)
         terminated = (self.model.termination_logit(nz) > 0) & ~diverged
         nz = torch.where(diverged.unsqueeze(-1), z, nz)  # never hand out a non-finite state
+        q = z[:, None, : self.model.config.q_dim]
+        nhist = torch.where(diverged.view(-1, 1, 1), history, torch.cat([history[:, 1:], q], dim=1))
         reward = torch.where(diverged, torch.zeros_like(reward), reward)
-        return nz, reward.double().numpy(), terminated.numpy(), diverged.numpy()
+        return nz, nhist, reward.double().numpy(), terminated.numpy(), diverged.numpy()
 
-    def render(self, z: torch.Tensor, size: int) -> np.ndarray:
+    def render(self, z: torch.Tensor, history: torch.Tensor, size: int) -> np.ndarray:
         """The newest decoded frame, enlarged: ``(B, size, size, 3)`` uint8."""
         with torch.inference_mode():
-            x = self.model.decoder(z)[:, -1:]  # (B, 1, 32, 32)
+            x = self._frames(z, history)[:, -1:]  # (B, 1, 32, 32)
             big = torch.nn.functional.interpolate(x, size=(size, size), mode="bilinear", align_corners=False)
         return to_rgb(_to_uint8(big[:, 0]))
 
@@ -169,7 +194,7 @@ class LagDreamEnv(gym.Env):
         self.action_space = self.real.action_space
         self.observation_space = self.real.observation_space if obs_type == "pixels" else self.core.latent_space
         self.max_episode_steps = max_episode_steps or EPISODE_STEPS[self.system]
-        self.z = torch.zeros(1, self.model.config.latent_dim)
+        self.z, self.history = self.core.empty(1)
         self._elapsed = 0
         self._last_obs: np.ndarray | None = None
 
@@ -178,9 +203,9 @@ class LagDreamEnv(gym.Env):
         # The real env draws the start from its own generator, seeded from ours.
         real_seed = int(self.np_random.integers(2**31)) if seed is None else seed
         obs, info = self.real.reset(seed=real_seed, options=options)
-        self.z = self.core.encode(obs[None])
+        self.z, self.history = self.core.encode(obs[None])
         self._elapsed = 0
-        self._last_obs = self.core.observe(self.z)[0]
+        self._last_obs = self.core.observe(self.z, self.history)[0]
         if self.render_mode == "human":
             self.render()
         return self._last_obs.copy(), {"real_state": info["state"], "diverged": False}
@@ -189,11 +214,11 @@ class LagDreamEnv(gym.Env):
         if self._last_obs is None:
             raise gym.error.ResetNeeded("call reset() before step()")
         torque = self.real.task.torque(action)  # validates shape, NaN and range
-        z, reward, terminated, diverged = self.core.step(self.z, np.asarray(torque).reshape(1))
-        self.z = z
+        z, history, reward, terminated, diverged = self.core.step(self.z, self.history, np.asarray(torque).reshape(1))
+        self.z, self.history = z, history
         self._elapsed += 1
         if not diverged[0]:
-            self._last_obs = self.core.observe(z)[0]
+            self._last_obs = self.core.observe(z, history)[0]
         truncated = bool(diverged[0]) or self._elapsed >= self.max_episode_steps
         if self.render_mode == "human":
             self.render()
@@ -203,7 +228,7 @@ class LagDreamEnv(gym.Env):
         if self.render_mode is None:
             gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array'")
             return None
-        frame = self.core.render(self.z, self.render_size)[0]
+        frame = self.core.render(self.z, self.history, self.render_size)[0]
         if self.render_mode == "rgb_array":
             return frame
         self.real._show(frame)
@@ -258,7 +283,7 @@ class DreamVectorEnv(VectorEnv):
             self.real.single_observation_space if obs_type == "pixels" else self.core.latent_space
         )
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
-        self.z = torch.zeros(self.num_envs, self.model.config.latent_dim)
+        self.z, self.history = self.core.empty(self.num_envs)
         self._obs = np.zeros(self.observation_space.shape, self.observation_space.dtype)
         self._elapsed = np.zeros(self.num_envs, dtype=np.int64)
         self._needs_reset = np.zeros(self.num_envs, dtype=bool)
@@ -268,9 +293,9 @@ class DreamVectorEnv(VectorEnv):
             return
         obs, _ = self.real.reset(seed=seed, options={"reset_mask": mask})
         idx = torch.from_numpy(np.flatnonzero(mask))
-        z = self.core.encode(obs[mask])
-        self.z[idx] = z
-        self._obs[mask] = self.core.observe(z)
+        z, history = self.core.encode(obs[mask])
+        self.z[idx], self.history[idx] = z, history
+        self._obs[mask] = self.core.observe(z, history)
         self._elapsed[mask] = 0
         self._needs_reset[mask] = False
 
@@ -284,9 +309,10 @@ class DreamVectorEnv(VectorEnv):
     def step(self, actions):
         torque = self.real.task.torque(actions, batch=(self.num_envs,))
         live = ~self._needs_reset
-        z, reward, terminated, diverged = self.core.step(self.z, torque)
+        z, history, reward, terminated, diverged = self.core.step(self.z, self.history, torque)
         live_t = torch.from_numpy(live).unsqueeze(-1)
         self.z = torch.where(live_t, z, self.z)
+        self.history = torch.where(live_t.unsqueeze(-1), history, self.history)
         reward = np.where(live, reward, 0.0)
         terminated &= live
         diverged &= live
@@ -294,7 +320,8 @@ class DreamVectorEnv(VectorEnv):
         truncated = live & ~terminated & (diverged | (self._elapsed >= self.max_episode_steps))
         ok = live & ~diverged
         if ok.any():
-            self._obs[ok] = self.core.observe(self.z[torch.from_numpy(ok)])
+            ok_t = torch.from_numpy(ok)
+            self._obs[ok] = self.core.observe(self.z[ok_t], self.history[ok_t])
         self._restart(~live)
         done = terminated | truncated
         info: dict[str, Any] = {"diverged": diverged, "_diverged": np.ones(self.num_envs, dtype=bool)}
@@ -312,7 +339,7 @@ class DreamVectorEnv(VectorEnv):
         if self.render_mode is None:
             gym.logger.warn("render() called without a render_mode")
             return None
-        return tuple(self.core.render(self.z, self.render_size))
+        return tuple(self.core.render(self.z, self.history, self.render_size))
 
 
 def make_dream_vec(num_envs: int = 1, **kwargs: Any) -> DreamVectorEnv:

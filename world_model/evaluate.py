@@ -18,10 +18,17 @@ import torch
 from lagnet_envs import datasets
 from world_model.model import LagNetViP
 
-__all__ = ["EvalConfig", "evaluate", "rollout_errors", "energy_drift", "angle_r2", "eval_data", "HORIZONS"]
+__all__ = [
+    "EvalConfig", "evaluate", "rollout_errors", "energy_drift", "angle_r2", "angle_recovery", "valid_horizon",
+    "eval_data", "HORIZONS", "WINDOWS",
+]
 
-#: Rollout steps evaluated: the pendulum's 10 in range + 10 extrapolated, the acrobot's 6.
-HORIZONS = {"pendulum": 20, "acrobot": 6}
+#: Rollout steps evaluated (the pendulum's training sequences cover 9, the acrobot's 3).
+HORIZONS = {"pendulum": 100, "acrobot": 20}
+#: Reported windows of rollout steps, ``(first, last)`` inclusive.
+WINDOWS = {"pendulum": ((1, 9), (10, 20), (21, 100)), "acrobot": ((1, 3), (4, 6), (7, 20))}
+#: The valid prediction horizon counts the steps before the per-step MSE first exceeds this.
+VALID_MSE = 1e-2
 EVAL_SEED_OFFSET = 10_000  # evaluation data never shares a seed with training data
 
 
@@ -34,18 +41,60 @@ class EvalConfig:
     gif_trajectories: int = 4
 
 
-def eval_data(model: LagNetViP, *, num_trajectories: int, horizon: int) -> datasets.Dataset:
+def eval_data(
+    model: LagNetViP, *, num_trajectories: int, horizon: int, init: str | None = None
+) -> datasets.Dataset:
     """Held-out trajectories of ``horizon + 1`` observations, from the training distribution.
 
     They are generated like the model's training data (policy, start states) but from the
     seed ``data.seed + 10,000``, so no trajectory was seen in training, and long enough for
-    rollouts beyond the training horizon.
+    rollouts beyond the training horizon. ``init="env"`` draws the start states from the
+    real environment's own reset distribution instead (what the dream resets into).
     """
     d = model.run_config.data
     return datasets.generate(
-        model.config.system, num_trajectories, horizon + 1, policy=d.policy, init=d.init,
+        model.config.system, num_trajectories, horizon + 1, policy=d.policy, init=init or d.init,
         seed=d.seed + EVAL_SEED_OFFSET,
     )
+
+
+def valid_horizon(curve: np.ndarray, threshold: float = VALID_MSE) -> int:
+    """Steps before the per-step error ``curve (K,)`` (step 1 first) first exceeds ``threshold``
+    (``K`` if it never does)."""
+    over = np.flatnonzero(np.asarray(curve) > threshold)
+    return int(over[0]) if len(over) else len(curve)
+
+
+@torch.no_grad()
+def angle_recovery(model: LagNetViP, data: datasets.Dataset) -> dict[str, list[float]]:
+    """How well an angle model's ``z = (q, q_dot)`` recovers the true joint angles and velocities.
+
+    For each joint, over all observations of ``data``: the sign ``s`` and offset ``c`` that
+    best align ``q`` with the true angle ``theta`` (``q ~ s theta + c`` on the circle), the
+    median of ``|wrap(q - s theta - c)|`` in degrees, and the correlation of ``q_dot`` with
+    ``s theta_dot``.
+    """
+    obs = np.ascontiguousarray(data.obs.reshape(-1, *data.obs.shape[2:]))
+    z = torch.cat([model.encode(torch.from_numpy(obs[i : i + 1000])) for i in range(0, len(obs), 1000)])
+    z = z.double().numpy()
+    n = model.config.q_dim
+    states = data.states.reshape(-1, data.states.shape[-1])
+    out: dict[str, list[float]] = {"median_angle_error_deg": [], "velocity_corr": [], "sign": []}
+    for i in range(n):
+        q, qd, theta, theta_dot = z[:, i], z[:, n + i], states[:, i], states[:, n + i]
+        best = None
+        for sign in (1.0, -1.0):
+            diff = q - sign * theta
+            offset = np.arctan2(np.sin(diff).mean(), np.cos(diff).mean())  # circular mean
+            err = np.abs(np.angle(np.exp(1j * (diff - offset))))
+            if best is None or np.median(err) < best[0]:
+                best = (float(np.median(err)), sign)
+        err, sign = best
+        corr = float(np.corrcoef(qd, sign * theta_dot)[0, 1]) if qd.std() > 0 else 0.0
+        out["median_angle_error_deg"].append(float(np.degrees(err)))
+        out["velocity_corr"].append(corr)
+        out["sign"].append(sign)
+    return out
 
 
 @torch.no_grad()
@@ -91,12 +140,16 @@ def energy_drift(model: LagNetViP, data: datasets.Dataset, *, steps: int = 100, 
 
 @torch.no_grad()
 def angle_r2(model: LagNetViP, data: datasets.Dataset) -> float:
-    """R^2 of the best linear map from the learned ``q`` to ``(cos, sin)`` of the true angles.
+    """R^2 of the best linear map from the learned ``q`` (an angle model's ``(cos q, sin q)``) to
+    ``(cos, sin)`` of the true angles.
 
     Fitted by least squares on the first half of the observations, scored on the second.
     """
     obs = np.ascontiguousarray(data.obs.reshape(-1, *data.obs.shape[2:]))
-    q = model.encode(torch.from_numpy(obs))[:, : model.config.q_dim].double().numpy()
+    z = model.encode(torch.from_numpy(obs))
+    # An angle model's q is a point on the circle: its linear features are (cos q, sin q).
+    q = (model.latent_observation(z)[:, : 2 * model.config.q_dim] if model.angles else z[:, : model.config.q_dim])
+    q = q.double().numpy()
     n_q = data.states.shape[-1] // 2
     angles = data.states[..., :n_q].reshape(-1, n_q)
     target = np.concatenate([np.cos(angles), np.sin(angles)], axis=1)
@@ -106,6 +159,20 @@ def angle_r2(model: LagNetViP, data: datasets.Dataset) -> float:
     resid = target[half:] - features[half:] @ coef
     total = target[half:] - target[half:].mean(0)
     return float(1.0 - (resid**2).sum() / (total**2).sum())
+
+
+def _curves(models: dict[str, LagNetViP], data: datasets.Dataset, batch_size: int) -> dict[str, np.ndarray]:
+    curves = {name: rollout_errors(m, data, batch_size=batch_size) for name, m in models.items()}
+    curves["copy_last"] = rollout_errors(None, data, batch_size=batch_size)
+    return curves
+
+
+@torch.no_grad()
+def reconstruction_error(model: LagNetViP, data: datasets.Dataset, *, max_items: int = 1000) -> float:
+    """Pixel MSE of the first observations through the auto-encoder (rollout step 0)."""
+    obs = np.ascontiguousarray(data.obs[:max_items, 0])
+    pred = model.predict(torch.from_numpy(obs), torch.zeros(len(obs), 0, model.config.action_dim))[:, 0]
+    return float((pred - torch.from_numpy(obs).float() / 255.0).square().mean())
 
 
 def _plot(path: Path, curves: dict[str, np.ndarray], *, train_horizon: int, system: str) -> None:
@@ -166,28 +233,42 @@ def evaluate(
     system = model.config.system
     horizon = config.horizon or HORIZONS[system]
     train_horizon = model.run_config.data.horizon - 1  # steps seen in training
+    models = {"lagnetvip": model, **{name: other.eval() for name, other in (baselines or {}).items()}}
     data = eval_data(model, num_trajectories=config.num_trajectories, horizon=horizon)
-    curves = {"lagnetvip": rollout_errors(model, data, batch_size=config.batch_size)}
-    for name, other in (baselines or {}).items():
-        curves[name] = rollout_errors(other.eval(), data, batch_size=config.batch_size)
-    curves["copy_last"] = rollout_errors(None, data, batch_size=config.batch_size)
+    curves = _curves(models, data, config.batch_size)
+    windows = [(lo, min(hi, horizon)) for lo, hi in WINDOWS[system] if lo <= horizon]
 
-    def summary(curve: np.ndarray) -> dict[str, Any]:
+    def summary(curve: np.ndarray, recon: float) -> dict[str, Any]:
         s = {"per_step": [float(x) for x in curve], "mean": float(curve.mean()),
-             "mean_in_range": float(curve[:train_horizon].mean())}
+             "mean_in_range": float(curve[:train_horizon].mean()), "reconstruction": recon,
+             "valid_horizon": valid_horizon(curve),
+             "windows": {f"{lo}-{hi}": float(curve[lo - 1 : hi].mean()) for lo, hi in windows}}
         if horizon > train_horizon:
             s["mean_extrapolated"] = float(curve[train_horizon:].mean())
         return s
 
+    recon = {name: reconstruction_error(m, data) for name, m in models.items()} | {"copy_last": 0.0}
     metrics: dict[str, Any] = {
         "system": system,
         "checkpoint_config": model.run_config.name,
+        "coordinates": model.config.coordinates,
         "num_trajectories": config.num_trajectories,
         "horizon": horizon,
         "train_horizon": train_horizon,
-        "mse": {name: summary(c) for name, c in curves.items()},
+        "valid_mse": VALID_MSE,
+        "mse": {name: summary(c, recon[name]) for name, c in curves.items()},
         "angle_r2": angle_r2(model, data),
     }
+    if model.angles:
+        metrics["angle_recovery"] = angle_recovery(model, data.subset(slice(0, 200)))
+    # The real environment's own reset distribution (what LagDream-v0 resets into).
+    reset = eval_data(model, num_trajectories=config.num_trajectories, horizon=horizon, init="env")
+    reset_recon = {name: reconstruction_error(m, reset) for name, m in models.items()} | {"copy_last": 0.0}
+    metrics["env_reset"] = {
+        "mse": {name: summary(c, reset_recon[name]) for name, c in _curves(models, reset, config.batch_size).items()}
+    }
+    if model.angles:
+        metrics["env_reset"]["angle_recovery"] = angle_recovery(model, reset.subset(slice(0, 200)))
     if model.config.transition == "lagrangian":
         metrics["energy_drift"] = {
             m: energy_drift(model, data, steps=config.energy_steps, method=m)

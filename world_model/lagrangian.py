@@ -13,6 +13,7 @@ extra matmuls, and the training backward pass is a single ordinary one.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import torch
@@ -24,6 +25,7 @@ __all__ = [
     "LearnedPotential",
     "ControlAffineForces",
     "LagrangianDynamics",
+    "wrap_angle",
     "INTEGRATORS",
     "integrate",
 ]
@@ -67,22 +69,39 @@ class JacobianMLP(nn.Module):
         return y, torch.matmul(jac_t, last.weight.t()).transpose(1, 2)
 
 
+def wrap_angle(x: Tensor) -> Tensor:
+    """Angles (rad) mapped to ``[-pi, pi)``; differentiable (slope 1) away from the cut."""
+    return torch.remainder(x + math.pi, 2 * math.pi) - math.pi
+
+
+def _net_of_q(net: JacobianMLP, q: Tensor, periodic: bool) -> tuple[Tensor, Tensor]:
+    """``net(q)`` (or ``net(cos q, sin q)``) and its Jacobian w.r.t. ``q``: ``(B, out)``, ``(B, out, n)``."""
+    if not periodic:
+        return net.with_jacobian(q)
+    c, s = torch.cos(q), torch.sin(q)
+    y, jac = net.with_jacobian(torch.cat([c, s], dim=-1))  # jac (B, out, 2n)
+    n = q.shape[-1]
+    # chain rule: d/dq_i = -sin q_i d/dcos_i + cos q_i d/dsin_i
+    return y, jac[..., :n] * (-s).unsqueeze(1) + jac[..., n:] * c.unsqueeze(1)
+
+
 class LearnedInertia(nn.Module):
     """``D(q) = J(q)^T J(q) + lambda I`` with ``J`` a tanh MLP; ``lambda = q_dim`` (the paper's).
 
-    Symmetric positive definite by construction, with eigenvalues ``>= lambda``.
+    Symmetric positive definite by construction, with eigenvalues ``>= lambda``. With
+    ``periodic=True`` the network reads ``(cos q, sin q)``, so ``D`` is periodic in each angle.
     """
 
-    def __init__(self, q_dim: int, *, hidden: int = 200, eps: float | None = None) -> None:
+    def __init__(self, q_dim: int, *, hidden: int = 200, eps: float | None = None, periodic: bool = False) -> None:
         super().__init__()
-        self.q_dim = q_dim
+        self.q_dim, self.periodic = q_dim, periodic
         self.eps = float(q_dim if eps is None else eps)
-        self.net = JacobianMLP(q_dim, q_dim * q_dim, hidden=hidden)
+        self.net = JacobianMLP(q_dim * (2 if periodic else 1), q_dim * q_dim, hidden=hidden)
 
     def forward(self, q: Tensor) -> tuple[Tensor, Tensor]:
         """``q (B, n)`` -> ``D (B, n, n)``, ``dD/dq (B, n, n, n)`` indexed ``[b, i, j, k] = dD_ij/dq_k``."""
         n = self.q_dim
-        flat, dflat = self.net.with_jacobian(q)
+        flat, dflat = _net_of_q(self.net, q, self.periodic)
         j = flat.view(-1, n, n)
         dj = dflat.view(-1, n, n, n)  # [b, a, j, k] = dJ_aj / dq_k
         d = torch.matmul(j.transpose(1, 2), j) + self.eps * torch.eye(n, dtype=q.dtype, device=q.device)
@@ -91,29 +110,31 @@ class LearnedInertia(nn.Module):
 
 
 class LearnedPotential(nn.Module):
-    """``V(q)``, a scalar tanh MLP."""
+    """``V(q)``, a scalar tanh MLP (of ``(cos q, sin q)`` with ``periodic=True``)."""
 
-    def __init__(self, q_dim: int, *, hidden: int = 200) -> None:
+    def __init__(self, q_dim: int, *, hidden: int = 200, periodic: bool = False) -> None:
         super().__init__()
-        self.net = JacobianMLP(q_dim, 1, hidden=hidden)
+        self.periodic = periodic
+        self.net = JacobianMLP(q_dim * (2 if periodic else 1), 1, hidden=hidden)
 
     def forward(self, q: Tensor) -> tuple[Tensor, Tensor]:
         """``q (B, n)`` -> ``V (B,)``, ``dV/dq (B, n)``."""
-        v, dv = self.net.with_jacobian(q)
+        v, dv = _net_of_q(self.net, q, self.periodic)
         return v[:, 0], dv[:, 0, :]
 
 
 class ControlAffineForces(nn.Module):
     """Generalized forces ``tau = B(q) u``, exact for fully or under-actuated rigid bodies."""
 
-    def __init__(self, q_dim: int, action_dim: int, *, hidden: int = 200) -> None:
+    def __init__(self, q_dim: int, action_dim: int, *, hidden: int = 200, periodic: bool = False) -> None:
         super().__init__()
-        self.q_dim, self.action_dim = q_dim, action_dim
-        self.net = JacobianMLP(q_dim, q_dim * action_dim, hidden=hidden)
+        self.q_dim, self.action_dim, self.periodic = q_dim, action_dim, periodic
+        self.net = JacobianMLP(q_dim * (2 if periodic else 1), q_dim * action_dim, hidden=hidden)
 
     def forward(self, q: Tensor, u: Tensor) -> Tensor:
         """``q (B, n)``, ``u (B, m)`` -> ``tau (B, n)``."""
-        b = self.net(q).view(-1, self.q_dim, self.action_dim)
+        x = torch.cat([torch.cos(q), torch.sin(q)], dim=-1) if self.periodic else q
+        b = self.net(x).view(-1, self.q_dim, self.action_dim)
         return torch.matmul(b, u.unsqueeze(-1)).squeeze(-1)
 
 
@@ -151,6 +172,7 @@ class LagrangianDynamics(nn.Module):
             and ``V(q) (B, n) -> (B,)`` (their derivatives are taken with autograd), used
             to check the module against known equations of motion.
         forces: a given ``tau(q, u)``; by default control-affine ``B(q) u``.
+        periodic: the learned networks read ``(cos q, sin q)`` (``q`` are joint angles).
     """
 
     def __init__(
@@ -162,19 +184,22 @@ class LagrangianDynamics(nn.Module):
         inertia: Callable[[Tensor], Tensor] | None = None,
         potential: Callable[[Tensor], Tensor] | None = None,
         forces: ForcesFn | None = None,
+        periodic: bool = False,
     ) -> None:
         super().__init__()
         self.q_dim, self.action_dim = q_dim, action_dim
         self.inertia: InertiaFn = (
-            LearnedInertia(q_dim, hidden=hidden) if inertia is None else _autograd_inertia(inertia)
+            LearnedInertia(q_dim, hidden=hidden, periodic=periodic) if inertia is None else _autograd_inertia(inertia)
         )
         self.potential: PotentialFn = (
-            LearnedPotential(q_dim, hidden=hidden) if potential is None else _autograd_potential(potential)
+            LearnedPotential(q_dim, hidden=hidden, periodic=periodic)
+            if potential is None
+            else _autograd_potential(potential)
         )
         if forces is not None:
             self.forces: ForcesFn | None = forces
         elif action_dim > 0:
-            self.forces = ControlAffineForces(q_dim, action_dim, hidden=hidden)
+            self.forces = ControlAffineForces(q_dim, action_dim, hidden=hidden, periodic=periodic)
         else:
             self.forces = None
 

@@ -9,11 +9,18 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from world_model.autoencoder import Decoder, Encoder, as_float_images
+from world_model.autoencoder import (
+    CoordinateDecoder,
+    Decoder,
+    Encoder,
+    FrameEncoder,
+    GenericFrameDecoder,
+    as_float_images,
+)
 from world_model.config import Config, ModelConfig
-from world_model.lagrangian import LagrangianDynamics, integrate
+from world_model.lagrangian import LagrangianDynamics, integrate, wrap_angle
 
-__all__ = ["LagNetViP", "LatentMLP", "Batch", "Losses", "to_tensor"]
+__all__ = ["LagNetViP", "LatentMLP", "Batch", "Losses", "to_tensor", "angle_features", "build"]
 
 
 class Batch(NamedTuple):
@@ -24,6 +31,9 @@ class Batch(NamedTuple):
     actions: Tensor
     rewards: Tensor
     terminated: Tensor
+    #: Angle models: the frames' encodings ``(angles (B, T + 2, n), features (B, T + 2, e))``, when
+    #: a frozen encoder has computed them already (the dynamics phase); ``None``: encode ``obs``.
+    encoded: tuple[Tensor, Tensor] | None = None
 
 
 class Losses(NamedTuple):
@@ -47,36 +57,84 @@ def _mlp(sizes: list[int]) -> nn.Sequential:
     return nn.Sequential(*layers[:-1])
 
 
-class LatentMLP(nn.Module):
-    """The baseline "opaque" transition: ``z' = z + dt * f(z, u)`` with ``f`` an MLP."""
+def angle_features(z: Tensor) -> Tensor:
+    """``z = (q, q_dot) (..., 2n)`` of an angle model -> ``(cos q_1, sin q_1, ..., cos q_n, sin q_n, q_dot)``.
 
-    def __init__(self, latent_dim: int, action_dim: int, *, hidden: int = 200) -> None:
+    The layout of the state environments' observations (``LagPendulum-v0``: ``(cos, sin, theta_dot)``).
+    """
+    n = z.shape[-1] // 2
+    q, qd = z[..., :n], z[..., n:]
+    return torch.cat([torch.stack([torch.cos(q), torch.sin(q)], dim=-1).flatten(-2), qd], dim=-1)
+
+
+class LatentMLP(nn.Module):
+    """The baseline "opaque" transition: ``z' = z + dt * f(z, u)`` with ``f`` an MLP.
+
+    With ``periodic=True`` (angle coordinates) ``f`` reads :func:`angle_features` of ``z``.
+    """
+
+    def __init__(self, latent_dim: int, action_dim: int, *, hidden: int = 200, periodic: bool = False) -> None:
         super().__init__()
-        self.net = _mlp([latent_dim + action_dim, hidden, hidden, latent_dim])
+        self.periodic = periodic
+        in_dim = latent_dim + latent_dim // 2 if periodic else latent_dim
+        self.net = _mlp([in_dim + action_dim, hidden, hidden, latent_dim])
 
     def forward(self, z: Tensor, u: Tensor | None = None) -> Tensor:
-        return self.net(z if u is None else torch.cat([z, u], dim=-1))
+        x = angle_features(z) if self.periodic else z
+        return self.net(x if u is None else torch.cat([x, u], dim=-1))
 
 
 class LagNetViP(nn.Module):
     """The world model.
 
+    With ``config.coordinates == "angles"`` the latent is ``z = (q, q_dot)`` with one joint
+    angle per degree of freedom: a shared :class:`FrameEncoder` maps each of the three frames
+    of an observation to its angles, ``q_dot`` is their backward difference on the circle
+    (``velocity="kinematic"``), a per-frame decoder draws one configuration, and the learned
+    ``D``, ``V``, ``B`` are periodic. See ``DESIGN.md``, "configuration coordinates".
+
     Args:
         config: the architecture (stored in checkpoints; ``model.config`` gives it back).
+        run_config: the full run configuration (data, training) the model comes from; default:
+            ``config`` with the default data and training sections (a fresh model).
+        training_meta: what training recorded (epoch, history); default: untrained.
     """
 
-    def __init__(self, config: ModelConfig) -> None:
+    #: Size of the extra per-frame features that feed the direct velocity head (``velocity="encoder"``).
+    VELOCITY_FEATURES = 16
+
+    def __init__(
+        self, config: ModelConfig, *, run_config: Config | None = None, training_meta: dict | None = None
+    ) -> None:
         super().__init__()
         self.config = config
+        if run_config is not None and run_config.model != config:
+            raise ValueError("run_config.model differs from config")
+        self.run_config = run_config if run_config is not None else Config(name="untrained", model=config)
+        self.training_meta: dict = training_meta if training_meta is not None else {"epoch": 0, "history": []}
         c = config
-        self.encoder = Encoder(c.latent_dim, frames=c.frames, size=c.image_size)
-        self.decoder = Decoder(c.latent_dim, frames=c.frames, size=c.image_size)
-        if c.transition == "lagrangian":
-            self.dynamics: nn.Module = LagrangianDynamics(c.q_dim, c.action_dim, hidden=c.hidden)
+        self.angles = c.coordinates == "angles"
+        n = c.q_dim
+        if self.angles:
+            extra = self.VELOCITY_FEATURES if c.velocity == "encoder" else 0
+            self.encoder: nn.Module = FrameEncoder(n, size=c.image_size, extra=extra)
+            self.decoder: nn.Module = (CoordinateDecoder if c.decoder == "coordinate" else GenericFrameDecoder)(
+                n, size=c.image_size
+            )
+            self.velocity_head = (
+                _mlp([c.frames * (2 * n + extra), 64, 64, n]) if c.velocity == "encoder" else None
+            )
         else:
-            self.dynamics = LatentMLP(c.latent_dim, c.action_dim, hidden=c.hidden)
-        self.reward_head = _mlp([c.latent_dim + c.action_dim, c.head_hidden, c.head_hidden, 1])
-        self.done_head = _mlp([c.latent_dim, c.head_hidden, c.head_hidden, 1]) if c.termination_head else None
+            self.encoder = Encoder(c.latent_dim, frames=c.frames, size=c.image_size)
+            self.decoder = Decoder(c.latent_dim, frames=c.frames, size=c.image_size)
+            self.velocity_head = None
+        if c.transition == "lagrangian":
+            self.dynamics: nn.Module = LagrangianDynamics(n, c.action_dim, hidden=c.hidden, periodic=self.angles)
+        else:
+            self.dynamics = LatentMLP(c.latent_dim, c.action_dim, hidden=c.hidden, periodic=self.angles)
+        feat = c.latent_dim + (n if self.angles else 0)  # size of latent_observation(z)
+        self.reward_head = _mlp([feat + c.action_dim, c.head_hidden, c.head_hidden, 1])
+        self.done_head = _mlp([feat, c.head_hidden, c.head_hidden, 1]) if c.termination_head else None
         # Reward normalisation, fitted on the training data (restored from checkpoints).
         self.register_buffer("reward_mean", torch.zeros(()))
         self.register_buffer("reward_std", torch.ones(()))
@@ -85,18 +143,68 @@ class LagNetViP(nn.Module):
     def encode(self, obs: Tensor | np.ndarray) -> Tensor:
         """``(B, 3, 32, 32)`` uint8 or float in ``[0, 1]`` -> ``z (B, 2 * q_dim)``."""
         x = as_float_images(to_tensor(obs), frames=self.config.frames, size=self.config.image_size)
-        return self.encoder(x)
+        if not self.angles:
+            return self.encoder(x)
+        return self._window_latents(*self.encode_frames(x))[:, 0]
+
+    def encode_frames(self, frames: Tensor) -> tuple[Tensor, Tensor]:
+        """Angle models: frames ``(B, F, H, W)`` float in [0, 1] -> angles ``(B, F, n)``, features ``(B, F, e)``."""
+        b, f, h, w = frames.shape
+        q, extra = self.encoder(frames.reshape(b * f, 1, h, w))
+        return q.view(b, f, -1), extra.view(b, f, -1)
+
+    def _window_latents(self, q: Tensor, extra: Tensor) -> Tensor:
+        """Angles of consecutive frames ``(B, T + 2, n)`` -> latents of the ``T`` 3-frame windows ``(B, T, 2n)``.
+
+        ``q_dot`` at the newest frame of each window is the second-order backward difference
+        ``(3 q_t - 4 q_{t-1} + q_{t-2}) / (2 dt)`` of the angles, with each difference wrapped
+        to ``[-pi, pi)`` (valid while a joint turns by less than half a turn per period).
+        """
+        d1 = wrap_angle(q[:, 2:] - q[:, 1:-1])
+        d2 = wrap_angle(q[:, 1:-1] - q[:, :-2])
+        if self.velocity_head is None:
+            qd = (1.5 * d1 - 0.5 * d2) / self.config.dt
+        else:
+            per_frame = torch.cat([torch.cos(q), torch.sin(q), extra], dim=-1)  # (B, T + 2, 2n + e)
+            window = torch.cat([per_frame[:, :-2], per_frame[:, 1:-1], per_frame[:, 2:]], dim=-1)
+            qd = self.velocity_head(window)
+        return torch.cat([q[:, 2:], qd], dim=-1)
+
+    def decode_configurations(self, q: Tensor) -> Tensor:
+        """Angle models: configurations ``(B, F, n)`` -> frames ``(B, F, H, W)``, unclamped."""
+        b, f, n = q.shape
+        size = self.config.image_size
+        return self.decoder(q.reshape(b * f, n)).view(b, f, size, size)
 
     def decode(self, z: Tensor) -> Tensor:
-        """``(B, 2 * q_dim)`` -> ``(B, 3, 32, 32)`` float in ``[0, 1]``."""
+        """``(B, 2 * q_dim)`` -> ``(B, 3, 32, 32)`` float in ``[0, 1]``.
+
+        For an angle model the two history frames are drawn at ``q - k dt q_dot`` (k = 2, 1):
+        a lone latent carries no older configurations.
+        """
         self._check_latent(z)
-        return self.decoder(z).clamp(0.0, 1.0)
+        if not self.angles:
+            return self.decoder(z).clamp(0.0, 1.0)
+        n, dt = self.config.q_dim, self.config.dt
+        q, qd = z[:, :n], z[:, n:]
+        history = torch.stack([q - k * dt * qd for k in range(self.config.frames - 1, -1, -1)], dim=1)
+        return self.decode_configurations(history).clamp(0.0, 1.0)
+
+    def latent_observation(self, z: Tensor) -> Tensor:
+        """What an agent sees of ``z (B, L)``: ``z`` itself, or for an angle model
+        ``(cos q, sin q, q_dot)`` per joint (the layout of ``LagPendulum-v0`` / ``LagAcrobot-v0``)."""
+        return angle_features(z) if self.angles else z
 
     def step(self, z: Tensor, u: Tensor | None) -> Tensor:
-        """One control period: ``z (B, L)``, ``u (B, m)`` -> ``(B, L)``."""
+        """One control period: ``z (B, L)``, ``u (B, m)`` -> ``(B, L)`` (angles wrapped to ``[-pi, pi)``)."""
         if self.config.transition == "mlp":
-            return z + self.config.dt * self.dynamics(z, u)
-        return integrate(self.dynamics, z, u, self.config.dt, method=self.config.integrator)
+            nz = z + self.config.dt * self.dynamics(z, u)
+        else:
+            nz = integrate(self.dynamics, z, u, self.config.dt, method=self.config.integrator)
+        if not self.angles:
+            return nz
+        n = self.config.q_dim
+        return torch.cat([wrap_angle(nz[:, :n]), nz[:, n:]], dim=-1)
 
     def rollout(self, z: Tensor, actions: Tensor | np.ndarray) -> Tensor:
         """``z (B, L)``, ``actions (B, K, m)`` -> ``(B, K + 1, L)``, ``z`` first."""
@@ -108,21 +216,32 @@ class LagNetViP(nn.Module):
         return torch.stack(zs, dim=1)
 
     def predict(self, obs: Tensor | np.ndarray, actions: Tensor | np.ndarray) -> Tensor:
-        """Decoded rollout from observations: ``(B, 3, 32, 32)``, ``(B, K, m)`` -> ``(B, K + 1, 3, 32, 32)``."""
-        zs = self.rollout(self.encode(obs), actions)
-        b, k1, latent = zs.shape
-        return self.decoder(zs.reshape(b * k1, latent)).clamp(0.0, 1.0).view(b, k1, *self.decoder_shape)
+        """Decoded rollout from observations: ``(B, 3, 32, 32)``, ``(B, K, m)`` -> ``(B, K + 1, 3, 32, 32)``.
+
+        For an angle model, predicted observation ``k`` holds the frames of configurations
+        ``k - 2, k - 1, k``: the encoded history frames, then the rollout's.
+        """
+        if not self.angles:
+            zs = self.rollout(self.encode(obs), actions)
+            b, k1, latent = zs.shape
+            return self.decoder(zs.reshape(b * k1, latent)).clamp(0.0, 1.0).view(b, k1, *self.decoder_shape)
+        x = as_float_images(to_tensor(obs), frames=self.config.frames, size=self.config.image_size)
+        q, extra = self.encode_frames(x)
+        zs = self.rollout(self._window_latents(q, extra)[:, 0], actions)  # (B, K + 1, L)
+        configs = torch.cat([q[:, :-1], zs[:, :, : self.config.q_dim]], dim=1)  # (B, K + 3, n)
+        frames = self.decode_configurations(configs).clamp(0.0, 1.0)  # (B, K + 3, H, W)
+        return frames.unfold(1, self.config.frames, 1).permute(0, 1, 4, 2, 3)
 
     def reward(self, z: Tensor, u: Tensor) -> Tensor:
         """Predicted reward of taking ``u (B, m)`` in ``z (B, L)``: ``(B,)``."""
-        r = self.reward_head(torch.cat([z, u], dim=-1))[:, 0]
+        r = self.reward_head(torch.cat([self.latent_observation(z), u], dim=-1))[..., 0]
         return r * self.reward_std + self.reward_mean
 
     def termination_logit(self, z: Tensor) -> Tensor:
         """Logit of ``P(terminated)`` on arriving in ``z (B, L)``: ``(B,)`` (zeros' logit -inf if no head)."""
         if self.done_head is None:
             return torch.full(z.shape[:1], -torch.inf, device=z.device)
-        return self.done_head(z)[:, 0]
+        return self.done_head(self.latent_observation(z))[..., 0]
 
     def energy(self, z: Tensor) -> Tensor:
         """Energy of the learned Lagrangian at ``z (B, L)``: ``(B,)``."""
@@ -144,13 +263,18 @@ class LagNetViP(nn.Module):
         gamma: float,
         reward_weight: float,
         freeze_encoder: bool = False,
+        rollout_starts: int = 1,
     ) -> Losses:
         """The LagNetViP loss ``L_ae + L_dyn + gamma L_lat`` over the kept ``terms``, plus the heads.
 
         ``L_ae`` reconstructs every observation; ``L_dyn`` decodes the latent rollout from the
         first encoded observation against observations 1..T-1; ``L_lat`` compares that
-        rollout with the encodings. All are means of squared errors.
+        rollout with the encodings. All are means of squared errors. Angle models: see
+        :meth:`_angle_losses` (``rollout_starts`` applies to them).
         """
+        if self.angles:
+            return self._angle_losses(batch, terms=terms, gamma=gamma, reward_weight=reward_weight,
+                                      freeze_encoder=freeze_encoder, rollout_starts=rollout_starts)
         obs, actions = batch.obs, batch.actions
         b, t = obs.shape[:2]
         x = as_float_images(obs.reshape(b * t, *obs.shape[2:]))  # (B*T, 3, 32, 32)
@@ -188,6 +312,61 @@ class LagNetViP(nn.Module):
         total = ae + dyn + gamma * lat + reward_weight * (reward + done)
         return Losses(total, ae, dyn, lat, reward, done)
 
+    def _angle_losses(
+        self, batch: Batch, *, terms: tuple[str, ...], gamma: float, reward_weight: float,
+        freeze_encoder: bool, rollout_starts: int,
+    ) -> Losses:
+        """The three terms for angle coordinates, on frames rather than stacked observations.
+
+        Each of the ``T + 2`` frames of a sequence is encoded once. ``L_ae``: every frame
+        through its encoded configuration. ``L_dyn``: the newest frame of observations
+        1..T-1 drawn from the rollout's configurations (from observation 0). ``L_lat``: the
+        rollout's angles against the encoded ones by wrapped difference (rad^2), from the
+        first ``rollout_starts`` observations, so that each sequence trains several horizons.
+        With ``freeze_encoder`` the encodings are fixed targets (the dynamics catch up).
+        """
+        obs, actions = batch.obs, batch.actions
+        b, t = obs.shape[:2]
+        n = self.config.q_dim
+        frames = torch.cat([obs[:, 0, :-1], obs[:, :, -1]], dim=1)  # (B, T + 2, H, W)
+        x = frames.float() / 255.0 if frames.dtype == torch.uint8 else frames.float()
+        q, extra = self.encode_frames(x) if batch.encoded is None else batch.encoded  # (B, T + 2, n)
+        if freeze_encoder:
+            q, extra = q.detach(), extra.detach()
+        z = self._window_latents(q, extra)  # (B, T, 2n)
+        zero = x.new_zeros(())
+        ae = dyn = lat = reward = done = zero
+        if "ae" in terms:
+            ae = (self.decode_configurations(q) - x).square().mean()
+        if t > 1 and ("dyn" in terms or "lat" in terms):
+            k = t - 1
+            s = max(1, min(rollout_starts, k)) if "lat" in terms else 1
+            # Roll out from starts 0..s-1 together; start j has k - j valid steps.
+            padded = torch.cat([actions, actions.new_zeros(b, s - 1, actions.shape[2])], dim=1)
+            zc = z[:, :s].reshape(b * s, -1)
+            acts = torch.stack([padded[:, j : j + k] for j in range(s)], dim=1).reshape(b * s, k, -1)
+            rolled = []
+            for i in range(k):
+                zc = self.step(zc, acts[:, i])
+                rolled.append(zc)
+            roll = torch.stack(rolled, dim=1).view(b, s, k, -1)  # (B, s, K, 2n): z at obs j + i + 1
+            if "dyn" in terms:
+                dyn = (self.decode_configurations(roll[:, 0, :, :n]) - x[:, 3:]).square().mean()
+            if "lat" in terms:
+                target = torch.stack([torch.cat([q[:, j + 3 :], q.new_zeros(b, j, n)], dim=1) for j in range(s)], 1)
+                valid = (torch.arange(s).view(s, 1) + torch.arange(k).view(1, k) < k).to(x.dtype)  # (s, K)
+                err = wrap_angle(roll[..., :n] - target).square().mean(-1)  # (B, s, K)
+                lat = (err * valid).sum() / (b * valid.sum())
+        if t > 1:
+            features = self.latent_observation(z)
+            r_pred = self.reward_head(torch.cat([features[:, :-1], actions], dim=-1))[..., 0]
+            reward = F.mse_loss(r_pred, (batch.rewards - self.reward_mean) / self.reward_std)
+            if self.done_head is not None:
+                logits = self.done_head(features[:, 1:])[..., 0]
+                done = F.binary_cross_entropy_with_logits(logits, batch.terminated.float())
+        total = ae + dyn + gamma * lat + reward_weight * (reward + done)
+        return Losses(total, ae, dyn, lat, reward, done)
+
     # ------------------------------------------------------------------ checks
     def _check_latent(self, z: Tensor) -> None:
         if not isinstance(z, Tensor) or z.ndim != 2 or z.shape[1] != self.config.latent_dim:
@@ -205,5 +384,7 @@ class LagNetViP(nn.Module):
 
 
 def build(config: Config | ModelConfig) -> LagNetViP:
-    """A freshly initialised model for ``config``."""
-    return LagNetViP(config.model if isinstance(config, Config) else config)
+    """A freshly initialised model for ``config`` (a full :class:`Config` becomes its ``run_config``)."""
+    if isinstance(config, Config):
+        return LagNetViP(config.model, run_config=config)
+    return LagNetViP(config)

@@ -56,6 +56,13 @@ class TensorData:
         self.rewards = torch.from_numpy(np.ascontiguousarray(data.rewards)).float()
         self.terminated = torch.from_numpy(np.ascontiguousarray(data.terminated))
         self.states = torch.from_numpy(np.ascontiguousarray(data.states))
+        self.encoded: tuple[Tensor, Tensor] | None = None  # see cache_encodings
+
+    @torch.no_grad()
+    def cache_encodings(self, model: LagNetViP, *, chunk: int = 256) -> None:
+        """Encode every frame once with an angle model's (frozen) encoder; batches then carry them."""
+        parts = [model.encode_frames(self.frames[i : i + chunk].float() / 255.0) for i in range(0, len(self), chunk)]
+        self.encoded = (torch.cat([q for q, _ in parts]), torch.cat([e for _, e in parts]))
 
     def __len__(self) -> int:
         return self.frames.shape[0]
@@ -74,7 +81,8 @@ class TensorData:
 
     def batch(self, idx: Tensor) -> Batch:
         obs = self.frames[idx].unfold(1, 3, 1).permute(0, 1, 4, 2, 3)  # (B, T, 3, H, W)
-        return Batch(obs.contiguous(), self.actions[idx], self.rewards[idx], self.terminated[idx])
+        encoded = None if self.encoded is None else (self.encoded[0][idx], self.encoded[1][idx])
+        return Batch(obs.contiguous(), self.actions[idx], self.rewards[idx], self.terminated[idx], encoded)
 
 
 def make_data(config: Config) -> tuple[datasets.Dataset, datasets.Dataset]:
@@ -97,7 +105,7 @@ class _LossModule(nn.Module):
     def forward(self, batch: Batch, terms: tuple[str, ...], freeze_encoder: bool = False) -> Losses:
         t = self.train_config
         return self.model.losses(batch, terms=terms, gamma=t.gamma, reward_weight=t.reward_weight,
-                                 freeze_encoder=freeze_encoder)
+                                 freeze_encoder=freeze_encoder, rollout_starts=t.rollout_starts)
 
 
 def _dist_info() -> tuple[int, int]:
@@ -204,8 +212,7 @@ def _train(config, out_dir, *, resume, data, progress, stop_after_epochs) -> Tra
     if threads:
         torch.set_num_threads(threads)
     torch.manual_seed(tc.seed)
-    model = LagNetViP(config.model)
-    model.run_config = config  # as world_model.load sets it
+    model = LagNetViP(config.model, run_config=config)
     optimizer = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     history: list[dict[str, Any]] = []
     start_epoch = 0
@@ -239,9 +246,14 @@ def _train(config, out_dir, *, resume, data, progress, stop_after_epochs) -> Tra
     for epoch in range(start_epoch, end_epoch):
         gen = torch.Generator().manual_seed(tc.seed * 1_000_003 + epoch)
         phase = _phase(tc, epoch)
-        terms = ("ae",) if phase == "ae" else tc.terms
+        terms = _phase_terms(tc, phase, angles=model.angles)
         for group in optimizer.param_groups:
-            group["lr"] = tc.joint_lr if phase == "joint" and tc.joint_lr else tc.lr
+            group["lr"] = _learning_rate(tc, epoch, phase)
+        # An angle model's dynamics phase reads the frozen encoder's angles, computed once.
+        if phase == "dynamics" and model.angles and train_data.encoded is None:
+            train_data.cache_encodings(model)
+        elif phase != "dynamics":
+            train_data.encoded = None
         # The auto-encoder warm-up draws single observations: ten times the steps per epoch.
         get = train_data.observations if phase == "ae" else train_data.batch
         n_items = len(train_data) * (train_data.horizon if phase == "ae" else 1)
@@ -313,6 +325,31 @@ def _phase(tc, epoch: int) -> str:
     if epoch < tc.warmup_epochs + tc.dynamics_warmup_epochs:
         return "dynamics"
     return "joint"
+
+
+def _phase_terms(tc, phase: str, *, angles: bool) -> tuple[str, ...]:
+    """Loss terms of a phase: the warm-up reconstructs only; an angle model's dynamics phase
+    fits the rollout to the frozen encodings (``lat``) without decoding."""
+    if phase == "ae":
+        return ("ae",)
+    if phase == "dynamics" and angles and "lat" in tc.terms:
+        return ("lat",)
+    return tc.terms
+
+
+def _learning_rate(tc, epoch: int, phase: str) -> float:
+    """The phase's base rate (``joint_lr`` once joint), cosine-decayed over the phase's epochs
+    to ``lr_decay`` times it."""
+    base = tc.joint_lr if phase == "joint" and tc.joint_lr else tc.lr
+    if tc.lr_decay == 1.0:
+        return base
+    starts = {"ae": 0, "dynamics": tc.warmup_epochs, "joint": tc.warmup_epochs + tc.dynamics_warmup_epochs}
+    ends = {"ae": tc.warmup_epochs, "dynamics": starts["joint"], "joint": tc.epochs}
+    if "ae" not in tc.terms:
+        starts["joint"] = 0
+    span = max(1, ends[phase] - starts[phase])
+    progress = min(1.0, (epoch - starts[phase]) / span)
+    return base * (tc.lr_decay + (1.0 - tc.lr_decay) * 0.5 * (1.0 + math.cos(math.pi * progress)))
 
 
 def _check_replicas(model: LagNetViP, path: Path, config: Config, optimizer, history, rank: int) -> None:

@@ -15,7 +15,8 @@ __all__ = ["EncodeObservation"]
 
 
 class EncodeObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
-    """Replace a real pixel observation by the model's latent ``z = (q, q_dot)``.
+    """Replace a real pixel observation by the model's latent observation: ``z = (q, q_dot)``, or
+    for an angle model ``(cos q, sin q, q_dot)`` per joint (as ``LagDream-v0``'s ``obs_type="latent"``).
 
     A policy trained in ``LagDream-v0`` with ``obs_type="latent"`` then acts in the real
     environment: ``EncodeObservation(gym.make("LagPendulumPixel-v0"), "pendulum")``.
@@ -42,8 +43,10 @@ class EncodeObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs)
         env_system = getattr(getattr(env.unwrapped, "task", None), "system", None)
         if env_system is not None and env_system != c.system:
             raise ValueError(f"EncodeObservation got a model of the {c.system} for an environment of the {env_system}")
-        self.observation_space = spaces.Box(-np.inf, np.inf, (c.latent_dim,), np.float32)
+        size = self.model.latent_observation(torch.zeros(1, c.latent_dim)).shape[1]
+        self.observation_space = spaces.Box(-np.inf, np.inf, (size,), np.float32)
 
     @torch.inference_mode()
     def observation(self, observation: np.ndarray) -> np.ndarray:
-        return self.model.encode(torch.from_numpy(np.asarray(observation)[None]))[0].numpy().astype(np.float32)
+        z = self.model.encode(torch.from_numpy(np.asarray(observation)[None]))
+        return self.model.latent_observation(z)[0].numpy().astype(np.float32)
