@@ -31,8 +31,8 @@ RECIPES: dict[str, dict] = {
     "angles-joint": {"train": {"epochs": 10, "warmup_epochs": 0}},
     # Angle coordinates: auto-encoder, then dynamics on frozen encodings (the prototype).
     "angles-2stage": {"train": {"warmup_epochs": 2, "dynamics_warmup_epochs": 6, "epochs": 8}},
-    # ... then a joint fine-tune.
-    "angles-3stage": {"train": {"warmup_epochs": 2, "dynamics_warmup_epochs": 6, "epochs": 10, "joint_lr": 3e-4}},
+    # ... then a joint fine-tune (the preset as it stands).
+    "angles-3stage": {},
 }
 
 
@@ -48,6 +48,7 @@ class Args:
     out: str = "/tmp/lagnet-recipes"
     log: str = "docs/experiments.jsonl"
     set: tuple[str, ...] = ()
+    resume: bool = False
 
 
 def base_config(system: str) -> Config:
@@ -70,7 +71,7 @@ def run(args: Args) -> dict:
     config = config.replace(name=f"recipe-{args.recipe}", **sections)
     out = Path(args.out) / f"{args.system}-{args.recipe}"
     t0 = time.perf_counter()
-    result = train(config, out, progress=False)
+    result = train(config, out, progress=False, resume=args.resume)
     seconds = time.perf_counter() - t0
     model = result.model
     row: dict = {"recipe": args.recipe, "system": args.system, "n": args.n, "horizon": args.horizon,
@@ -110,8 +111,9 @@ def main() -> None:
     p.add_argument("--out", default="/tmp/lagnet-recipes")
     p.add_argument("--log", default="docs/experiments.jsonl")
     p.add_argument("--set", action="append", default=[], help="section.field=JSON value")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out (only train.epochs may change)")
     a = p.parse_args()
-    run(Args(a.recipe, a.system, a.n, a.horizon, a.seed, a.eval_n, a.threads, a.out, a.log, tuple(a.set)))
+    run(Args(a.recipe, a.system, a.n, a.horizon, a.seed, a.eval_n, a.threads, a.out, a.log, tuple(a.set), a.resume))
 
 
 if __name__ == "__main__":

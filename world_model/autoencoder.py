@@ -143,20 +143,22 @@ class CoordinateDecoder(nn.Module):
     Link 1's image is rotated by ``q_1`` about the image centre (the pivot); link ``k``'s by
     ``q_1 + ... + q_k`` (relative joint angles, as the acrobot's state) about the end of
     link ``k - 1``, whose offset from the previous pivot is a learned vector rotated with
-    that link. The chart is continuous by construction: a small change of ``q`` moves the
+    that link. Drawing happens at ``supersample`` times the resolution and is box-filtered
+    down (a rotated 32 x 32 image would blur by half a pixel). The chart is continuous by construction: a small change of ``q`` moves the
     drawn arms a little, so the angle the encoder learns is the joint angle up to an
     offset and a sign.
     """
 
-    def __init__(self, joints: int, *, size: int = 32) -> None:
+    def __init__(self, joints: int, *, size: int = 32, supersample: int = 2) -> None:
         super().__init__()
-        self.joints, self.size = joints, size
+        self.joints, self.size, self.supersample = joints, size, supersample
+        fine = size * supersample  # templates and drawing at this resolution, then box-filtered down
         # Initial templates: a soft bar from the centre upwards, so that the angle gets a
         # gradient from the first step (a blank template would give none).
-        ys, xs = torch.meshgrid(torch.linspace(-1, 1, size), torch.linspace(-1, 1, size), indexing="ij")
+        ys, xs = torch.meshgrid(torch.linspace(-1, 1, fine), torch.linspace(-1, 1, fine), indexing="ij")
         reach = 0.9 / joints
         bar = torch.exp(-(xs / 0.12) ** 2) * torch.sigmoid((-ys) / 0.05) * torch.sigmoid((ys + reach) / 0.05)
-        self.templates = nn.Parameter(bar.expand(joints, size, size).clone() * 0.5)
+        self.templates = nn.Parameter(bar.expand(joints, fine, fine).clone() * 0.5)
         self.bias = nn.Parameter(torch.zeros(1, 1, size, size))
         # Offset of each further pivot from the previous one, in the previous link's frame.
         self.links = nn.Parameter(torch.tensor([[0.0, -reach]] * max(joints - 1, 0)).view(-1, 2))
@@ -164,19 +166,23 @@ class CoordinateDecoder(nn.Module):
     def forward(self, q: Tensor) -> Tensor:
         """``q (B, n)`` (rad) -> ``(B, 1, H, W)`` unclamped intensities."""
         b = q.shape[0]
+        fine = self.size * self.supersample
         centre = q.new_zeros(b, 2)
         absolute = torch.cumsum(q, dim=-1)
-        out = self.bias.expand(b, -1, -1, -1)
+        out = None
         for k in range(self.joints):
             if k > 0:  # the pivot moves to the end of the previous link
                 a = absolute[:, k - 1]
                 c, s = torch.cos(a), torch.sin(a)
                 lx, ly = self.links[k - 1]
                 centre = centre + torch.stack([c * lx - s * ly, s * lx + c * ly], dim=-1)
-            grid = _rotation_grid(absolute[:, k], centre, self.size)
+            grid = _rotation_grid(absolute[:, k], centre, fine)
             template = self.templates[k].expand(b, 1, -1, -1)
-            out = out + F.grid_sample(template, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-        return out
+            drawn = F.grid_sample(template, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+            out = drawn if out is None else out + drawn
+        if self.supersample > 1:  # anti-aliasing, as the renderer's coverage-based edges
+            out = F.avg_pool2d(out, self.supersample)
+        return out + self.bias
 
 
 class GenericFrameDecoder(nn.Module):

@@ -19,8 +19,10 @@ TRANSITIONS = ("lagrangian", "mlp")
 #: ``euclidean``: the paper's latent, q in R^n; ``angles``: one revolute joint angle per degree of freedom.
 COORDINATES = ("euclidean", "angles")
 #: How an angle model gets ``q_dot``: ``kinematic`` (backward difference of the encoded angles of
-#: consecutive frames) or ``encoder`` (a free output of the encoder, as the paper's latent).
-VELOCITIES = ("kinematic", "encoder")
+#: consecutive frames), ``fitted`` (that difference refined so that the learned dynamics, run
+#: backwards, pass through the three frames' angles) or ``encoder`` (a free output of the encoder,
+#: as the paper's latent).
+VELOCITIES = ("kinematic", "fitted", "encoder")
 #: The per-frame decoder of an angle model: ``coordinate`` (learned link images placed by the
 #: angles) or ``generic`` (a network of (cos q, sin q)).
 DECODERS = ("coordinate", "generic")
@@ -231,17 +233,19 @@ PRESETS: dict[str, Config] = {
     # then everything jointly (see docs/experiments.md for how this recipe was chosen).
     "pendulum-angles": Config(
         "pendulum-angles",
-        _system_model("pendulum", coordinates="angles", latent_dim=2, integrator="rk4", hidden=64),
+        _system_model("pendulum", coordinates="angles", latent_dim=2, integrator="rk4", hidden=64,
+                      velocity="fitted"),
         DataConfig(10_000, 10, "random"),
-        TrainConfig(epochs=10, batch_size=256, lr=3e-3, warmup_epochs=2, dynamics_warmup_epochs=6,
-                    joint_lr=3e-4, rollout_starts=1, gamma=1.0),
+        TrainConfig(epochs=30, batch_size=256, lr=3e-3, warmup_epochs=6, dynamics_warmup_epochs=20,
+                    joint_lr=3e-4, rollout_starts=1, gamma=1.0, lr_decay=0.05),
     ),
     "acrobot-angles": Config(
         "acrobot-angles",
-        _system_model("acrobot", coordinates="angles", latent_dim=4, integrator="rk4", hidden=64),
-        DataConfig(10_000, 4, "random"),
-        TrainConfig(epochs=10, batch_size=256, lr=3e-3, warmup_epochs=2, dynamics_warmup_epochs=6,
-                    joint_lr=3e-4, rollout_starts=1, gamma=1.0),
+        _system_model("acrobot", coordinates="angles", latent_dim=4, integrator="rk4", hidden=64,
+                      velocity="fitted"),
+        DataConfig(10_000, 6, "random"),
+        TrainConfig(epochs=30, batch_size=256, lr=3e-3, warmup_epochs=10, dynamics_warmup_epochs=16,
+                    joint_lr=3e-4, rollout_starts=1, gamma=1.0, lr_decay=0.05),
     ),
     # Tiny runs for tests and smoke checks.
     "tiny-pendulum": Config(

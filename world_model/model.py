@@ -153,22 +153,51 @@ class LagNetViP(nn.Module):
         q, extra = self.encoder(frames.reshape(b * f, 1, h, w))
         return q.view(b, f, -1), extra.view(b, f, -1)
 
-    def _window_latents(self, q: Tensor, extra: Tensor) -> Tensor:
+    #: Gauss-Newton iterations of the ``fitted`` velocity.
+    FIT_ITERATIONS = 2
+
+    def _window_latents(self, q: Tensor, extra: Tensor, torques: Tensor | None = None, *, fit: bool = True) -> Tensor:
         """Angles of consecutive frames ``(B, T + 2, n)`` -> latents of the ``T`` 3-frame windows ``(B, T, 2n)``.
 
         ``q_dot`` at the newest frame of each window is the second-order backward difference
         ``(3 q_t - 4 q_{t-1} + q_{t-2}) / (2 dt)`` of the angles, with each difference wrapped
         to ``[-pi, pi)`` (valid while a joint turns by less than half a turn per period).
+
+        With ``velocity="fitted"`` that estimate (whose truncation error, ``dt^2 / 3`` times the
+        third derivative of q, reaches 0.1 rad/s on a fast pendulum) is refined by Gauss-Newton on
+        the residuals of running the learned dynamics back over the window: from ``(q_t, q_dot)``
+        one and two periods back should land on ``q_{t-1}`` and ``q_{t-2}``. ``torques (B, T + 1, m)``
+        are the actions held between consecutive frames (default zero, as before a reset);
+        ``fit=False`` skips the refinement.
         """
         d1 = wrap_angle(q[:, 2:] - q[:, 1:-1])
         d2 = wrap_angle(q[:, 1:-1] - q[:, :-2])
         if self.velocity_head is None:
             qd = (1.5 * d1 - 0.5 * d2) / self.config.dt
+            if self.config.velocity == "fitted" and fit:
+                qd = self._fit_velocity(q, qd, torques)
         else:
             per_frame = torch.cat([torch.cos(q), torch.sin(q), extra], dim=-1)  # (B, T + 2, 2n + e)
             window = torch.cat([per_frame[:, :-2], per_frame[:, 1:-1], per_frame[:, 2:]], dim=-1)
             qd = self.velocity_head(window)
         return torch.cat([q[:, 2:], qd], dim=-1)
+
+    def _fit_velocity(self, q: Tensor, qd: Tensor, torques: Tensor | None) -> Tensor:
+        b, t, n = qd.shape
+        dt, m = self.config.dt, self.config.action_dim
+        if torques is None:
+            torques = q.new_zeros(b, t + 1, m)
+        newer = torques[:, 1:].reshape(b * t, m)  # held from frame t-1 to t
+        older = torques[:, :-1].reshape(b * t, m)  # from t-2 to t-1
+        q_t, q_1, q_2 = (x.reshape(b * t, n) for x in (q[:, 2:], q[:, 1:-1], q[:, :-2]))
+        v = qd.reshape(b * t, n)
+        for _ in range(self.FIT_ITERATIONS):
+            back1 = self._step_by(torch.cat([q_t, v], -1), newer, -dt)
+            back2 = self._step_by(back1, older, -dt)
+            r1, r2 = wrap_angle(back1[:, :n] - q_1), wrap_angle(back2[:, :n] - q_2)
+            # d(back_k)/dv ~ -k dt: the least-squares step for both residuals
+            v = v + (r1 + 2 * r2) / (5 * dt)
+        return v.view(b, t, n)
 
     def decode_configurations(self, q: Tensor) -> Tensor:
         """Angle models: configurations ``(B, F, n)`` -> frames ``(B, F, H, W)``, unclamped."""
@@ -197,10 +226,13 @@ class LagNetViP(nn.Module):
 
     def step(self, z: Tensor, u: Tensor | None) -> Tensor:
         """One control period: ``z (B, L)``, ``u (B, m)`` -> ``(B, L)`` (angles wrapped to ``[-pi, pi)``)."""
+        return self._step_by(z, u, self.config.dt)
+
+    def _step_by(self, z: Tensor, u: Tensor | None, dt: float) -> Tensor:
         if self.config.transition == "mlp":
-            nz = z + self.config.dt * self.dynamics(z, u)
+            nz = z + dt * self.dynamics(z, u)
         else:
-            nz = integrate(self.dynamics, z, u, self.config.dt, method=self.config.integrator)
+            nz = integrate(self.dynamics, z, u, dt, method=self.config.integrator)
         if not self.angles:
             return nz
         n = self.config.q_dim
@@ -333,7 +365,10 @@ class LagNetViP(nn.Module):
         q, extra = self.encode_frames(x) if batch.encoded is None else batch.encoded  # (B, T + 2, n)
         if freeze_encoder:
             q, extra = q.detach(), extra.detach()
-        z = self._window_latents(q, extra)  # (B, T, 2n)
+        # Torques held between consecutive frames: zero before observation 0 (the free history), then the actions.
+        torques = torch.cat([actions.new_zeros(b, 2, actions.shape[2]), actions], dim=1)  # (B, T + 1, m)
+        # The heads read every window; the backward difference is enough for them.
+        z = self._window_latents(q, extra, torques, fit=False)  # (B, T, 2n)
         zero = x.new_zeros(())
         ae = dyn = lat = reward = done = zero
         if "ae" in terms:
@@ -343,7 +378,7 @@ class LagNetViP(nn.Module):
             s = max(1, min(rollout_starts, k)) if "lat" in terms else 1
             # Roll out from starts 0..s-1 together; start j has k - j valid steps.
             padded = torch.cat([actions, actions.new_zeros(b, s - 1, actions.shape[2])], dim=1)
-            zc = z[:, :s].reshape(b * s, -1)
+            zc = self._window_latents(q[:, : s + 2], extra[:, : s + 2], torques[:, : s + 1]).reshape(b * s, -1)
             acts = torch.stack([padded[:, j : j + k] for j in range(s)], dim=1).reshape(b * s, k, -1)
             rolled = []
             for i in range(k):

@@ -206,3 +206,21 @@ def test_euclidean_checkpoint_without_the_new_fields_still_loads(pendulum_ckpt, 
     model = wm.load(old)
     assert model.config.coordinates == "euclidean" and not model.angles
     assert model.encode(np.zeros((1, 3, 32, 32), np.uint8)).shape == (1, 4)
+
+
+def test_fitted_velocity_with_true_dynamics_removes_the_truncation_error() -> None:
+    """Exact angles of fast free swings: the backward difference is off by its truncation error
+    (up to ~0.1 rad/s), the velocity fitted through the true dynamics is within 1e-4 rad/s."""
+    model, params = analytic_angle_model("pendulum")
+    model.config = ModelConfig(**{**model.config.__dict__, "velocity": "fitted"})
+    rng = np.random.default_rng(2)
+    state = np.stack([rng.uniform(-np.pi, np.pi, 100), rng.uniform(-8, 8, 100)], 1)
+    history = [state]
+    for _ in range(2):
+        history.append(physics.rk4_step(history[-1], np.zeros(100), params, dt=-params.dt))
+    q = torch.from_numpy(np.stack([h[:, 0] for h in history[::-1]], 1))[..., None]  # (100, 3, 1), oldest first
+    fitted = model._window_latents(q, q[..., :0])[:, 0, 1].numpy()
+    model.config = ModelConfig(**{**model.config.__dict__, "velocity": "kinematic"})
+    kinematic = model._window_latents(q, q[..., :0])[:, 0, 1].numpy()
+    assert np.abs(kinematic - state[:, 1]).max() > 0.02
+    np.testing.assert_allclose(fitted, state[:, 1], atol=1e-4)
