@@ -144,9 +144,9 @@ class CoordinateDecoder(nn.Module):
     ``q_1 + ... + q_k`` (relative joint angles, as the acrobot's state) about the end of
     link ``k - 1``, whose offset from the previous pivot is a learned vector rotated with
     that link. Drawing happens at ``supersample`` times the resolution and is box-filtered
-    down (a rotated 32 x 32 image would blur by half a pixel). The chart is continuous by construction: a small change of ``q`` moves the
-    drawn arms a little, so the angle the encoder learns is the joint angle up to an
-    offset and a sign.
+    down (a rotated 32 x 32 image would blur by half a pixel). The chart is continuous by
+    construction: a small change of ``q`` moves the drawn arms a little, so the angle the
+    encoder learns is the joint angle up to an offset and a sign.
     """
 
     def __init__(self, joints: int, *, size: int = 32, supersample: int = 2) -> None:
