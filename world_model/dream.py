@@ -28,6 +28,8 @@ from world_model.model import LagNetViP
 __all__ = ["LagDreamEnv", "DreamVectorEnv", "DreamVecEnv", "make_dream_vec", "resolve_model", "OBS_TYPES"]
 
 OBS_TYPES = ("pixels", "latent")
+#: The real tasks' reward ranges: Pendulum-v1's ``-(pi^2 + 0.1 * 8^2 + 0.001 * 2^2)`` to 0, Acrobot-v1's -1 or 0.
+REWARD_RANGES = {"pendulum": (-16.2736044, 0.0), "acrobot": (-1.0, 0.0)}
 #: Episode length of each system (as the real environments).
 EPISODE_STEPS = {"pendulum": 200, "acrobot": 500}
 
@@ -35,8 +37,6 @@ EPISODE_STEPS = {"pendulum": 200, "acrobot": 500}
 def resolve_model(checkpoint: str | os.PathLike | LagNetViP) -> LagNetViP:
     """A model from a shipped name (``"pendulum"``, ``"acrobot"``), a path, or a model."""
     if isinstance(checkpoint, LagNetViP):
-        if not hasattr(checkpoint, "run_config"):
-            raise ValueError("pass a model returned by world_model.load / load_pretrained (it carries its config)")
         return checkpoint.eval()
     if isinstance(checkpoint, str) and checkpoint in PRETRAINED:
         return load_pretrained(checkpoint)
@@ -51,6 +51,15 @@ def resolve_model(checkpoint: str | os.PathLike | LagNetViP) -> LagNetViP:
 def _check_obs_type(obs_type: str) -> None:
     if obs_type not in OBS_TYPES:
         raise ValueError(f"obs_type must be one of {OBS_TYPES}, got {obs_type!r}")
+
+
+def _check_dream_options(clip_reward: object, latent_noise: object) -> None:
+    if not isinstance(clip_reward, (bool, np.bool_)):
+        raise TypeError(f"clip_reward must be True or False, got {clip_reward!r}")
+    if isinstance(latent_noise, bool) or not isinstance(latent_noise, (int, float, np.floating, np.integer)):
+        raise TypeError(f"latent_noise must be a number (rad/s per step), got {latent_noise!r}")
+    if not np.isfinite(latent_noise) or latent_noise < 0:
+        raise ValueError(f"latent_noise must be finite and >= 0 (rad/s per step), got {latent_noise!r}")
 
 
 @torch.inference_mode()
@@ -81,10 +90,17 @@ class _DreamCore:
     configurations of the imagined motion (euclidean models decode ``z`` alone and ignore it).
     """
 
-    def __init__(self, model: LagNetViP, *, obs_type: str, divergence_threshold: float | None) -> None:
+    def __init__(
+        self, model: LagNetViP, *, obs_type: str, divergence_threshold: float | None,
+        clip_reward: bool = True, latent_noise: float = 0.0,
+    ) -> None:
+        _check_dream_options(clip_reward, latent_noise)
         self.model = model
         self.obs_type = obs_type
         self.threshold = float(divergence_threshold or _latent_bound(model))
+        self.reward_range = REWARD_RANGES[model.config.system] if clip_reward else (-np.inf, np.inf)
+        self.latent_noise = float(latent_noise)
+        self.generator = torch.Generator().manual_seed(0)
         size = model.latent_observation(torch.zeros(1, model.config.latent_dim)).shape[1]
         self.latent_space = spaces.Box(-np.inf, np.inf, (size,), np.float32)
 
@@ -114,13 +130,25 @@ class _DreamCore:
             return model.decoder(z)
         return model.decode_configurations(torch.cat([history, z[:, None, : model.config.q_dim]], dim=1))
 
+    def seed(self, seed: int) -> None:
+        self.generator.manual_seed(int(seed))
+
     @torch.inference_mode()
     def step(self, z: torch.Tensor, history: torch.Tensor, torque: np.ndarray):
         """``z (B, L)``, ``history``, ``torque (B,)`` -> next ``z``, next history, reward, terminated,
-        diverged (numpy bools)."""
+        diverged (numpy bools).
+
+        The reward is clipped to the real task's range (``clip_reward``); ``latent_noise`` adds
+        Gaussian noise of that standard deviation (rad/s per step) to the velocities, so that
+        an agent cannot rely on the model's exact trajectories.
+        """
         u = torch.from_numpy(torque.astype(np.float32)).unsqueeze(-1)  # (B, 1)
-        reward = self.model.reward(z, u)
+        reward = self.model.reward(z, u).clamp(*self.reward_range)
         nz = self.model.step(z, u)
+        if self.latent_noise > 0:
+            n = self.model.config.q_dim
+            noise = torch.randn(nz.shape[0], n, generator=self.generator) * self.latent_noise
+            nz = torch.cat([nz[:, :n], nz[:, n:] + noise], dim=-1)
         diverged = ~torch.isfinite(nz).all(-1) | (nz.abs().amax(-1) > self.threshold) | ~torch.isfinite(reward)
         terminated = (self.model.termination_logit(nz) > 0) & ~diverged
         nz = torch.where(diverged.unsqueeze(-1), z, nz)  # never hand out a non-finite state
@@ -145,10 +173,13 @@ class LagDreamEnv(gym.Env):
 
     ## Observation Space
     ``obs_type="pixels"``: the real env's ``Box(0, 255, (3, 32, 32), uint8)``, decoded frames;
-    ``obs_type="latent"``: ``Box(-inf, inf, (latent_dim,), float32)``, the latent ``(q, q_dot)``.
+    ``obs_type="latent"``: ``Box(-inf, inf, (size,), float32)``: the latent ``(q, q_dot)`` of a
+    euclidean model; for an angle model ``(cos q, sin q, q_dot)`` per joint, the layout of
+    ``LagPendulum-v0`` / ``LagAcrobot-v0`` (so a policy can be compared with one trained there).
 
     ## Rewards
-    The model's reward head ``r(z, u)``, trained on the real task's rewards.
+    The model's reward head ``r(z, u)``, trained on the real task's rewards, clipped to the real
+    task's range (``REWARD_RANGES``) unless ``clip_reward=False``.
 
     ## Starting State
     A real first observation drawn from the matching pixel environment with the given seed,
@@ -165,7 +196,9 @@ class LagDreamEnv(gym.Env):
     ## Arguments
     ``checkpoint``: a path or ``"pendulum"`` / ``"acrobot"`` (shipped; default pendulum) or a
     loaded model; ``obs_type``; ``render_mode`` (``rgb_array``: the decoded frame enlarged to
-    ``render_size``; ``human``: a pygame window); ``max_episode_steps``; ``divergence_threshold``.
+    ``render_size``; ``human``: a pygame window); ``max_episode_steps``; ``divergence_threshold``;
+    ``clip_reward``; ``latent_noise`` (std of Gaussian noise added to the latent velocities each
+    step, rad/s; 0 by default; seeded by ``reset(seed=...)``).
 
     ## Version History
     * v0: initial version.
@@ -182,11 +215,14 @@ class LagDreamEnv(gym.Env):
         max_episode_steps: int | None = None,
         divergence_threshold: float | None = None,
         render_size: int = 256,
+        clip_reward: bool = True,
+        latent_noise: float = 0.0,
     ) -> None:
         _check_obs_type(obs_type)
         self.model = resolve_model(checkpoint)
         self.system = self.model.config.system
-        self.core = _DreamCore(self.model, obs_type=obs_type, divergence_threshold=divergence_threshold)
+        self.core = _DreamCore(self.model, obs_type=obs_type, divergence_threshold=divergence_threshold,
+                               clip_reward=clip_reward, latent_noise=latent_noise)
         self.real = LagEnv(self.system, pixels=True, render_mode=render_mode, render_size=render_size)
         self.render_mode = render_mode
         self.render_size = render_size
@@ -203,6 +239,7 @@ class LagDreamEnv(gym.Env):
         # The real env draws the start from its own generator, seeded from ours.
         real_seed = int(self.np_random.integers(2**31)) if seed is None else seed
         obs, info = self.real.reset(seed=real_seed, options=options)
+        self.core.seed(int(self.np_random.integers(2**31)))
         self.z, self.history = self.core.encode(obs[None])
         self._elapsed = 0
         self._last_obs = self.core.observe(self.z, self.history)[0]
@@ -263,13 +300,16 @@ class DreamVectorEnv(VectorEnv):
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
         render_mode: str | None = None,
         render_size: int = 256,
+        clip_reward: bool = True,
+        latent_noise: float = 0.0,
     ) -> None:
         _check_obs_type(obs_type)
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"the dream vector env renders 'rgb_array' only, got {render_mode!r}")
         self.model = resolve_model(checkpoint)
         self.system = self.model.config.system
-        self.core = _DreamCore(self.model, obs_type=obs_type, divergence_threshold=divergence_threshold)
+        self.core = _DreamCore(self.model, obs_type=obs_type, divergence_threshold=divergence_threshold,
+                               clip_reward=clip_reward, latent_noise=latent_noise)
         self.real = LagVectorEnv(self.system, num_envs=num_envs, pixels=True)
         self.num_envs = self.real.num_envs
         self.render_mode, self.render_size = render_mode, render_size
@@ -303,6 +343,9 @@ class DreamVectorEnv(VectorEnv):
         mask = np.ones(self.num_envs, dtype=bool)
         if options and "reset_mask" in options:
             mask = np.asarray(options["reset_mask"], dtype=bool)
+        if seed is not None:
+            first = seed if isinstance(seed, (int, np.integer)) else next((x for x in seed if x is not None), 0)
+            self.core.seed(int(first) + 7_919)
         self._restart(mask, seed=seed)
         return self._obs.copy(), {"diverged": np.zeros(self.num_envs, dtype=bool)}
 

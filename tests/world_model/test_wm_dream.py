@@ -327,8 +327,13 @@ def test_bad_checkpoints_say_what_is_wrong(tmp_path: Path, pendulum_ckpt: Path) 
         make(plain)
     with pytest.raises(ValueError, match=r"obs_type must be one of \('pixels', 'latent'\), got 'rgb'"):
         make(pendulum_ckpt, "rgb")
-    with pytest.raises(ValueError, match="carries its config"):
-        LagDreamEnv(wm.LagNetViP(wm.preset("tiny-pendulum").model))  # a bare model: which task?
+
+
+def test_fresh_model_dreams() -> None:
+    """A freshly built model declares its run config, so the dream works with it untrained."""
+    env = LagDreamEnv(wm.LagNetViP(wm.preset("tiny-pendulum").model), obs_type="latent")
+    obs, _ = env.reset(seed=0)
+    assert np.isfinite(env.step(env.action_space.sample())[0]).all() and obs.shape == (4,)
 
 
 def test_loaded_model_as_checkpoint(pendulum_ckpt: Path) -> None:

@@ -103,6 +103,7 @@ class AngleEncoder:
     """A "model" whose q is (cos theta, sin theta) of the true angle, in the order angle_r2 asks."""
 
     config = SimpleNamespace(q_dim=2)
+    angles = False  # a euclidean q: angle_r2 maps q itself
 
     def __init__(self, data: datasets.Dataset, noise: float = 0.0) -> None:
         theta = data.states[..., 0].reshape(-1)

@@ -14,7 +14,7 @@ from lagnet_envs import datasets
 from world_model import ablate as ablate_module
 from world_model.ablate import VARIANTS, ablate, variant_config
 from world_model.config import TERMS
-from world_model.evaluate import EvalConfig
+from world_model.evaluate import HORIZONS, EvalConfig
 from world_model.model import Batch, LagNetViP, Losses
 from world_model.train import TensorData
 
@@ -148,7 +148,7 @@ def test_ablate_smoke(tmp_path: Path, monkeypatch) -> None:
     result = ablate(base, tmp_path, eval_config=EvalConfig(num_trajectories=6), progress=False)
     assert set(result["results"]) == {*VARIANTS, "copy-last"}
     for row in result["results"].values():
-        assert len(row["per_step"]) == result["horizon"] == 20
+        assert len(row["per_step"]) == result["horizon"] == HORIZONS["pendulum"]
         assert all(x >= 0 for x in row["per_step"])
         assert {"in_range", "extrapolated", "all"} <= set(row)
     assert json.loads((tmp_path / "ablation.json").read_text()) == json.loads(json.dumps(result))
