@@ -11,12 +11,15 @@ import os
 from pathlib import Path
 from typing import Any
 
-from world_model.checkpoint import load, read_metadata
+from world_model.checkpoint import CheckpointError, atomic_paths, load, read_metadata
 from world_model.config import TERMS, Config
-from world_model.evaluate import HORIZONS, EvalConfig, _plot, eval_data, rollout_errors
+from world_model.evaluate import HORIZONS, EvalConfig, eval_data, plot_error_curves, rollout_errors
 from world_model.train import make_data, train
 
-__all__ = ["VARIANTS", "variant_config", "ablate"]
+__all__ = ["VARIANTS", "variant_config", "ablation_plan", "ablate"]
+
+#: What :func:`ablate` does with a variant: reuse its checkpoint, resume it, or train it afresh.
+REUSE, RESUME, TRAIN = "reuse", "resume", "train"
 
 #: Variant name -> (kept loss terms, transition).
 VARIANTS: dict[str, tuple[tuple[str, ...], str]] = {
@@ -33,6 +36,54 @@ def variant_config(base: Config, variant: str) -> Config:
     return base.replace(name=f"{base.name}/{variant}", model={"transition": transition}, train={"terms": terms})
 
 
+def _run_dir(out: Path, variant: str) -> Path:
+    return out / {"-dyn": "no_dyn", "-lat": "no_lat", "-ae": "no_ae"}.get(variant, variant)
+
+
+def ablation_plan(
+    base: Config, out_dir: str | os.PathLike, *, variants: tuple[str, ...] = tuple(VARIANTS), overwrite: bool = False
+) -> dict[str, str]:
+    """What :func:`ablate` will do with each variant, from the checkpoints already in ``out_dir``.
+
+    A checkpoint is reused only if its stored config equals the variant's config and it has
+    all the epochs; one with the same config but fewer epochs (interrupted, or trained for
+    a smaller budget) is resumed.
+
+    Returns:
+        ``{variant: "reuse" | "resume" | "train"}``.
+
+    Raises:
+        ValueError: a variant's checkpoint was trained with another config (or cannot be
+            read), and ``overwrite`` is false.
+    """
+    plan = {}
+    for v in variants:
+        cfg = variant_config(base, v)
+        ckpt = _run_dir(Path(out_dir), v) / "checkpoint.safetensors"
+        if not ckpt.exists():
+            plan[v] = TRAIN
+            continue
+        try:
+            saved, meta = read_metadata(ckpt)
+        except (CheckpointError, OSError) as e:
+            saved, meta, why = None, {}, f"unreadable ({e})"
+        else:
+            why = f"trained with another config or budget ({saved.name}, {meta.get('epoch')} epochs)"
+        done = meta.get("epoch")
+        if saved == cfg and done == cfg.train.epochs:
+            plan[v] = REUSE
+        elif saved is not None and saved.replace(train={"epochs": cfg.train.epochs}) == cfg and (
+            isinstance(done, int) and done < cfg.train.epochs
+        ):
+            plan[v] = RESUME  # interrupted, or asked for more epochs: train resumes exactly
+        elif overwrite:
+            plan[v] = TRAIN
+        else:
+            raise ValueError(f"{ckpt} is {why}, not the requested {cfg.name}; "
+                             "use another output directory, or overwrite=True (--overwrite) to retrain it")
+    return plan
+
+
 def ablate(
     base: Config,
     out_dir: str | os.PathLike,
@@ -40,27 +91,27 @@ def ablate(
     variants: tuple[str, ...] = tuple(VARIANTS),
     eval_config: EvalConfig | None = None,
     progress: bool = True,
+    overwrite: bool = False,
 ) -> dict[str, Any]:
     """Train every variant of ``base`` and evaluate all on the same held-out trajectories.
 
     Writes ``<out>/<variant>/checkpoint.safetensors``, ``ablation.json``, ``ablation.md`` and
-    ``ablation.png``; a variant whose checkpoint is complete is not retrained.
+    ``ablation.png``. A variant whose checkpoint has its config and all its epochs is not
+    retrained; see :func:`ablation_plan`, which runs first (so a mismatch is refused before
+    any data is generated) and whose ``overwrite`` this passes on.
     """
     eval_config = eval_config or EvalConfig()
     out = Path(out_dir)
-    data = make_data(base)
+    plan = ablation_plan(base, out, variants=variants, overwrite=overwrite)
+    data = make_data(base) if any(step != REUSE for step in plan.values()) else None
     models = {}
     for v in variants:
-        cfg = variant_config(base, v)
-        run = out / {"-dyn": "no_dyn", "-lat": "no_lat", "-ae": "no_ae"}.get(v, v)
-        ckpt = run / "checkpoint.safetensors"
-        resume = ckpt.exists()
-        if resume:
-            _, meta = read_metadata(ckpt)
-            if meta.get("epoch") == cfg.train.epochs:
-                models[v] = load(ckpt)
-                continue
-        models[v] = train(cfg, run, resume=resume, data=data, progress=progress).model
+        run = _run_dir(out, v)
+        if plan[v] == REUSE:
+            models[v] = load(run / "checkpoint.safetensors")
+        else:
+            cfg = variant_config(base, v)
+            models[v] = train(cfg, run, resume=plan[v] == RESUME, data=data, progress=progress).model
     first = models[variants[0]]
     horizon = eval_config.horizon or HORIZONS[base.model.system]
     test = eval_data(first, num_trajectories=eval_config.num_trajectories, horizon=horizon)
@@ -74,10 +125,10 @@ def ablate(
         if horizon > train_horizon:
             rows[v]["extrapolated"] = float(c[train_horizon:].mean())
     result = {"base": base.to_dict(), "horizon": horizon, "train_horizon": train_horizon, "results": rows}
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "ablation.json").write_text(json.dumps(result, indent=2))
-    (out / "ablation.md").write_text(markdown_table(result))
-    _plot(out / "ablation.png", curves, train_horizon=train_horizon, system=base.model.system)
+    with atomic_paths(out / "ablation.json", out / "ablation.md", out / "ablation.png") as (js, md, png):
+        js.write_text(json.dumps(result, indent=2))
+        md.write_text(markdown_table(result))
+        plot_error_curves(png, curves, train_horizon=train_horizon, system=base.model.system)
     return result
 
 

@@ -21,15 +21,23 @@ __all__ = ["run", "AutogradCoriolis", "throughput"]
 
 
 def throughput(fn: Callable[[], int], *, seconds: float, warmup: int = 2) -> float:
-    """Items per second of ``fn`` (which returns how many items it processed): median of 5 windows."""
+    """Items per second of ``fn`` (which returns how many items it processed): median of 5 windows.
+
+    Each window calls ``fn`` at least once, so every rate is measured (and positive).
+    """
+    if not seconds > 0 or seconds == float("inf"):
+        raise ValueError(f"seconds must be a finite number > 0, got {seconds}")
     for _ in range(warmup):
         fn()
     rates = []
     for _ in range(5):
         n, t0 = 0, time.perf_counter()
-        while time.perf_counter() - t0 < seconds / 5:
+        while True:
             n += fn()
-        rates.append(n / (time.perf_counter() - t0))
+            elapsed = time.perf_counter() - t0
+            if elapsed >= seconds / 5:
+                break
+        rates.append(n / elapsed)
     return float(np.median(rates))
 
 
@@ -156,6 +164,9 @@ def bench_dream(seconds: float) -> dict[str, float]:
 
 def run(what: list[str], *, seconds: float = 5.0) -> dict[str, dict[str, float]]:
     from world_model.train import flush_denormal
+
+    if not seconds > 0 or seconds == float("inf"):
+        raise ValueError(f"seconds must be a finite number > 0, got {seconds}")
 
     with flush_denormal():  # as training runs
         return _run(what, seconds=seconds)

@@ -7,9 +7,12 @@ crash mid-write leaves the previous checkpoint intact.
 
 from __future__ import annotations
 
+import contextlib
+import glob
 import json
 import os
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +23,10 @@ from safetensors.torch import load_file, save_file
 from world_model.config import Config
 from world_model.model import LagNetViP
 
-__all__ = ["CheckpointError", "save", "load", "load_pretrained", "read_metadata", "PRETRAINED", "FORMAT_VERSION"]
+__all__ = [
+    "CheckpointError", "save", "load", "load_pretrained", "resolve_model", "read_metadata", "PRETRAINED",
+    "FORMAT_VERSION",
+]
 
 FORMAT = "lagnet-checkpoint"
 FORMAT_VERSION = 1
@@ -55,6 +61,38 @@ def _unflatten_optimizer(tensors: dict[str, torch.Tensor], meta: dict[str, Any])
     return {"state": state, "param_groups": meta["param_groups"]}
 
 
+@contextlib.contextmanager
+def atomic_paths(*paths: str | os.PathLike) -> Iterator[list[Path]]:
+    """Temporary files beside ``paths``, renamed over them only if the block succeeds.
+
+    Each temporary file is ``.NAME.XXXXXXXX.tmpSUFFIX`` in the target's directory (so the
+    rename is atomic and writers that go by the suffix still see it); on any error they are
+    all removed and the targets are left as they were. Temporary files of an earlier,
+    interrupted write of the same targets (killed before it could clean up) are removed
+    first, which assumes one writer per target at a time (training writes on rank 0 only).
+
+    Yields:
+        The temporary paths, in the order of ``paths``.
+    """
+    targets = [Path(p) for p in paths]
+    tmps: list[Path] = []
+    try:
+        for target in targets:
+            target.parent.mkdir(parents=True, exist_ok=True)
+            for stale in target.parent.glob(glob.escape(f".{target.name}.") + "*.tmp*"):
+                stale.unlink(missing_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=f".tmp{target.suffix}")
+            os.close(fd)
+            tmps.append(Path(tmp))
+        yield tmps
+        for tmp, target in zip(tmps, targets, strict=True):
+            os.chmod(tmp, 0o644)  # mkstemp makes it private; these are ordinary files
+            os.replace(tmp, target)
+    finally:
+        for tmp in tmps:
+            tmp.unlink(missing_ok=True)
+
+
 def save(
     path: str | os.PathLike,
     model: LagNetViP,
@@ -86,15 +124,8 @@ def save(
         opt_tensors, opt_meta = _flatten_optimizer(optimizer.state_dict())
         tensors.update(opt_tensors)
         meta["optimizer"] = json.dumps(opt_meta)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        save_file(tensors, tmp, metadata=meta)
-        os.chmod(tmp, 0o644)  # mkstemp makes it private; a checkpoint is an ordinary file
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_paths(path) as (tmp,):
+        save_file(tensors, str(tmp), metadata=meta)
     return path
 
 
@@ -203,3 +234,19 @@ def load_pretrained(name: str = "pendulum") -> LagNetViP:
     if not path.is_file():
         raise FileNotFoundError(f"the shipped {name} checkpoint is missing from the install ({path}); reinstall lagnet")
     return load(path, system=name)
+
+
+def resolve_model(checkpoint: str | os.PathLike | LagNetViP) -> LagNetViP:
+    """A model from a shipped name (``"pendulum"``, ``"acrobot"``), a path, or a model."""
+    if isinstance(checkpoint, LagNetViP):
+        if not hasattr(checkpoint, "run_config"):
+            raise ValueError("pass a model returned by world_model.load / load_pretrained (it carries its config)")
+        return checkpoint.eval()
+    if isinstance(checkpoint, str) and checkpoint in PRETRAINED:
+        return load_pretrained(checkpoint)
+    path = Path(checkpoint)
+    if not path.exists():
+        raise FileNotFoundError(
+            f"checkpoint {str(checkpoint)!r} is neither a shipped model {sorted(PRETRAINED)} nor an existing file"
+        )
+    return load(path)

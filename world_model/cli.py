@@ -1,35 +1,230 @@
-"""The ``lagnet`` command line: generate, train, evaluate, ablate, dream, demo, bench."""
+"""The ``lagnet`` command line: generate, train, evaluate, ablate, dream, demo, bench.
+
+Every argument is checked before any work starts (no data generated, no epoch trained):
+a bad value is a usage error, exit status 2, with a message naming the argument, as
+argparse reports its own errors.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
+import tempfile
 import time
+import types
+import typing
 from pathlib import Path
+from typing import Any
 
-__all__ = ["main"]
+__all__ = ["main", "build_parser", "UsageError"]
+
+SYSTEMS = ("pendulum", "acrobot")
 
 
-def _parse_value(text: str):
+class UsageError(SystemExit):
+    """A bad command line: exits with status 2; ``str()`` is the message (also printed to stderr)."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(2)
+        self.message = message
+
+    def __str__(self) -> str:
+        return self.message
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse's usage errors (and ours, through :meth:`error`) as :class:`UsageError`."""
+
+    def error(self, message: str) -> typing.NoReturn:
+        self.print_usage(sys.stderr)
+        text = f"{self.prog}: error: {message}"
+        print(text, file=sys.stderr)
+        raise UsageError(text)
+
+
+# --------------------------------------------------------------------------- argument types
+
+
+def _int_at_least(low: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be >= {low}, got {value}")
+        return value
+
+    return parse
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
+
+
+# --------------------------------------------------------------------------- --set overrides
+
+
+def _parse_value(text: str) -> Any:
     try:
         return json.loads(text)
     except json.JSONDecodeError:
         return text
 
 
-def _apply_overrides(config, overrides: list[str]):
-    """``section.field=value`` overrides, e.g. ``train.epochs=5`` or ``model.integrator=rk4``."""
+def _typed(hint: Any, value: Any) -> Any:
+    """``value`` as the dataclass field type ``hint`` says, or ``TypeError`` / ``ValueError``."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        for option in args:
+            try:
+                return _typed(option, value)
+            except TypeError:
+                continue
+        raise TypeError(f"expected {' or '.join(getattr(a, '__name__', str(a)) for a in args)}, got {value!r}")
+    if hint is type(None):
+        if value is None:
+            return None
+    elif hint is bool:
+        if isinstance(value, bool):
+            return value
+    elif hint is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+    elif hint is float:
+        if isinstance(value, str):
+            try:
+                value = float(value)  # so that nan / inf are named as such below
+            except ValueError:
+                pass
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            if not math.isfinite(value):
+                raise ValueError(f"must be a finite number, got {value}")
+            return float(value)
+    elif hint is str:
+        if isinstance(value, str):
+            return value
+    elif origin is tuple:
+        if isinstance(value, list):
+            return tuple(_typed(args[0], v) for v in value)
+    else:  # pragma: no cover - a field type this parser does not know yet
+        return value
+    name = "null" if hint is type(None) else getattr(hint, "__name__", str(hint))
+    raise TypeError(f"expected {name}, got {value!r}")
+
+
+def _apply_overrides(parser: argparse.ArgumentParser, config, overrides: list[str]):
+    """``section.field=value`` overrides, e.g. ``train.epochs=5`` or ``model.integrator=rk4``.
+
+    Values are JSON (a bare word is a string) and must have the field's declared type.
+    """
     for item in overrides:
-        key, sep, value = item.partition("=")
+        key, sep, text = item.partition("=")
         section, dot, name = key.partition(".")
         if not sep or not dot or section not in ("model", "data", "train"):
-            raise SystemExit(f"--set expects section.field=value with section model/data/train, got {item!r}")
+            parser.error(f"--set expects section.field=value with section model/data/train, got {item!r}")
+        kind = type(getattr(config, section))
+        hints = typing.get_type_hints(kind)
+        if name not in hints:
+            parser.error(f"--set {item}: unknown {kind.__name__} field {name!r}; fields: {', '.join(hints)}")
         try:
-            config = config.replace(**{section: {name: _parse_value(value)}})
-        except TypeError as e:
-            raise SystemExit(f"--set {item}: {e}") from None
+            value = _typed(hints[name], _parse_value(text))
+            config = config.replace(**{section: {name: value}})
+        except (TypeError, ValueError) as e:
+            parser.error(f"--set {item}: {kind.__name__}.{name}: {e}")
     return config
+
+
+def _check_config(parser: argparse.ArgumentParser, config) -> None:
+    """What the dataset and the trainer would refuse only after starting."""
+    from lagnet_envs import datasets
+
+    d, flag = config.data, "--set data"
+    if d.num_trajectories < 1 or d.horizon < 2:
+        parser.error(f"{flag}: need num_trajectories >= 1 and horizon >= 2, got {d.num_trajectories}, {d.horizon}")
+    if d.policy not in datasets.POLICIES:
+        parser.error(f"{flag}.policy: unknown {d.policy!r}; expected one of {datasets.POLICIES}")
+    if d.init not in datasets.INITS:
+        parser.error(f"{flag}.init: unknown {d.init!r}; expected one of {datasets.INITS}")
+    if not 0 < d.test_fraction < 1:
+        parser.error(f"{flag}.test_fraction: must be in (0, 1), got {d.test_fraction}")
+    n_train = int(round(d.num_trajectories * (1 - d.test_fraction)))
+    if n_train < config.train.batch_size or n_train == d.num_trajectories:
+        parser.error(
+            f"data.num_trajectories={d.num_trajectories} gives {n_train} training and "
+            f"{d.num_trajectories - n_train} test trajectories; need at least one batch "
+            f"(train.batch_size={config.train.batch_size}) and one test trajectory"
+        )
+    if not config.model.dt > 0:
+        parser.error(f"--set model.dt: must be > 0, got {config.model.dt}")
+
+
+def _preset(parser: argparse.ArgumentParser, name: str):
+    from world_model.config import preset
+
+    try:
+        return preset(name)
+    except ValueError as e:
+        parser.error(f"--preset: {e}")
+
+
+# --------------------------------------------------------------------------- paths and models
+
+
+def _check_writable(parser: argparse.ArgumentParser, flag: str, path: Path, *, is_dir: bool) -> None:
+    """``path`` can be written: a directory (``is_dir``) or a file, in a directory we can write to.
+
+    Checked with a probe file in the nearest existing ancestor, so nothing is created here.
+    """
+    if path.exists() and path.is_dir() != is_dir:
+        kind = "is a directory; give a file name" if path.is_dir() else "exists and is not a directory"
+        parser.error(f"{flag} {path}: {kind}")
+    base = path if is_dir else path.parent
+    while not base.exists() and base != base.parent:
+        base = base.parent
+    if not base.is_dir():
+        parser.error(f"{flag} {path}: {base} is not a directory")
+    try:
+        with tempfile.TemporaryFile(dir=base):
+            pass
+    except OSError as e:
+        parser.error(f"{flag} {path}: cannot write in {base} ({e.strerror or e})")
+
+
+def _model(parser: argparse.ArgumentParser, flag: str, name_or_path: str):
+    from world_model.checkpoint import CheckpointError, resolve_model
+
+    try:
+        return resolve_model(name_or_path)
+    except (FileNotFoundError, CheckpointError) as e:
+        parser.error(f"{flag}: {e}")
+
+
+def _stat(path: Path) -> tuple[int, int, int] | None:
+    try:
+        s = path.stat()
+    except FileNotFoundError:
+        return None
+    return s.st_ino, s.st_size, s.st_mtime_ns
+
+
+# --------------------------------------------------------------------------- generate
+
+
+def check_generate(args) -> None:
+    out = Path(args.out or f"data/{args.system}-{args.policy}-{args.seed}.npz")
+    if out.is_dir():
+        args.parser.error(f"--out {out}: is a directory; give a file name such as {out / 'data.npz'}")
+    args.out_path = out if out.suffix == ".npz" else out.with_suffix(".npz")
+    _check_writable(args.parser, "--out", args.out_path, is_dir=False)
 
 
 def cmd_generate(args) -> None:
@@ -39,41 +234,120 @@ def cmd_generate(args) -> None:
     t0 = time.perf_counter()
     data = datasets.generate(args.system, args.num_trajectories, args.horizon, policy=args.policy,
                              init=args.init, seed=args.seed, progress=True)
-    path = data.save(args.out or f"data/{args.system}-{args.policy}-{args.seed}.npz")
+    path = data.save(args.out_path)
     print(f"wrote {path}: obs {data.obs.shape} in {time.perf_counter() - t0:.1f} s")
     png = path.with_suffix(".png")
     save_frames_png(png, data.frames[: min(6, len(data)), : min(10, data.frames.shape[1])])
     print(f"wrote {png}")
 
 
-def cmd_train(args) -> None:
-    import world_model as wm
-    from world_model.train import train
+# --------------------------------------------------------------------------- train
 
-    config = _apply_overrides(wm.preset(args.preset), args.set or [])
-    if args.epochs:
+
+def _check_resume(parser: argparse.ArgumentParser, ckpt: Path, config) -> None:
+    from world_model.checkpoint import CheckpointError, read_metadata
+
+    if not ckpt.is_file():
+        parser.error(f"--resume: no checkpoint at {ckpt} to resume; drop --resume to start a new run")
+    try:
+        saved, meta = read_metadata(ckpt)
+    except (CheckpointError, OSError) as e:
+        parser.error(f"--resume: {e}")
+    if saved.replace(train={"epochs": config.train.epochs}) != config:
+        diff = _config_diff(saved, config)
+        parser.error(f"--resume: {ckpt} was trained with a different config ({diff}); "
+                     "only --epochs may change on resume")
+    done = int(meta.get("epoch", 0))
+    if done > config.train.epochs:
+        parser.error(f"--epochs {config.train.epochs}: the run in {ckpt.parent} already has {done} epochs")
+
+
+def _config_diff(saved, wanted) -> str:
+    a, b = saved.to_dict(), wanted.to_dict()
+    out = [f"name {a['name']!r} vs {b['name']!r}"] if a["name"] != b["name"] else []
+    for section in ("model", "data", "train"):
+        for k, v in a[section].items():
+            if section == "train" and k == "epochs":
+                continue
+            if b[section].get(k) != v:
+                out.append(f"{section}.{k} {v!r} vs {b[section].get(k)!r}")
+    return "; ".join(out) or "equal"
+
+
+def check_train(args) -> None:
+    p = args.parser
+    config = _apply_overrides(p, _preset(p, args.preset), args.set or [])
+    if args.epochs is not None:
         config = config.replace(train={"epochs": args.epochs})
+    _check_config(p, config)
     out = Path(args.out or f"runs/{args.preset}")
+    ckpt = out / "checkpoint.safetensors"
+    if args.resume:
+        _check_resume(p, ckpt, config)
+    elif ckpt.exists() and not args.overwrite:
+        p.error(f"--out {out} already holds a run ({ckpt}); pass --resume to continue it, "
+                "--overwrite to replace it, or another --out")
+    _check_writable(p, "--out", out, is_dir=True)
+    args.config, args.out_dir = config, out
+
+
+def _diverged_message(error: Exception, ckpt: Path, before: tuple | None, *, resume: bool) -> str:
+    """The trainer's message, with what it says of the last good checkpoint made true."""
+    msg = str(error)
+    now = _stat(ckpt)
+    if now is None:
+        fact = f"no checkpoint was written to {ckpt} (training diverged before the first epoch ended)"
+    elif now == before and not resume:
+        fact = f"{ckpt} is unchanged: it still holds the previous run, not this one"
+    else:
+        return msg
+    claim = f"the last good checkpoint is kept at {ckpt}"
+    return msg.replace(claim, fact) if claim in msg else f"{msg} (in fact {fact})"
+
+
+def cmd_train(args) -> None:
+    from world_model.train import TrainingDiverged, train
+
+    ckpt = args.out_dir / "checkpoint.safetensors"
+    before = _stat(ckpt)
     t0 = time.perf_counter()
-    result = train(config, out, resume=args.resume)
+    try:
+        result = train(args.config, args.out_dir, resume=args.resume)
+    except TrainingDiverged as e:
+        raise SystemExit(f"lagnet train: {_diverged_message(e, ckpt, before, resume=args.resume)}") from None
     last = result.history[-1] if result.history else {}
     print(json.dumps({"checkpoint": str(result.checkpoint), "minutes": round((time.perf_counter() - t0) / 60, 2),
                       **{k: last[k] for k in last if k.startswith("test_")}}, indent=2))
 
 
-def _load(name_or_path: str):
-    from world_model.dream import resolve_model
+# --------------------------------------------------------------------------- evaluate
 
-    return resolve_model(name_or_path)
+
+def check_evaluate(args) -> None:
+    p = args.parser
+    model = _model(p, "checkpoint", args.checkpoint)
+    system = model.config.system
+    args.baselines = {}
+    if args.baseline:
+        base = _model(p, "--baseline", args.baseline)
+        if base.config.system != system:
+            p.error(f"--baseline {args.baseline} is a model of the {base.config.system}, but checkpoint "
+                    f"{args.checkpoint} is of the {system}; pass a {system} baseline")
+        if base.config.transition != "mlp":
+            p.error(f"--baseline {args.baseline} has a {base.config.transition!r} transition, not a latent MLP "
+                    "(its results would be labelled latent_mlp); train one with --set model.transition=mlp")
+        args.baselines = {"latent_mlp": base}
+    args.model = model
+    args.out_dir = Path(args.out or f"eval/{system}")
+    _check_writable(p, "--out", args.out_dir, is_dir=True)
 
 
 def cmd_evaluate(args) -> None:
     from world_model.evaluate import EvalConfig, evaluate
 
-    model = _load(args.checkpoint)
-    baselines = {"latent_mlp": _load(args.baseline)} if args.baseline else {}
-    out = Path(args.out or f"eval/{model.config.system}")
-    metrics = evaluate(model, out, config=EvalConfig(num_trajectories=args.num_trajectories), baselines=baselines)
+    out = args.out_dir
+    metrics = evaluate(args.model, out, config=EvalConfig(num_trajectories=args.num_trajectories),
+                       baselines=args.baselines)
     print(json.dumps({k: v for k, v in metrics.items() if k != "mse"}, indent=2))
     for name, s in metrics["mse"].items():
         extra = f", extrapolated {s['mean_extrapolated']:.2e}" if "mean_extrapolated" in s else ""
@@ -81,26 +355,63 @@ def cmd_evaluate(args) -> None:
     print(f"wrote {out}/metrics.json, error_vs_step.png, rollout.gif")
 
 
+# --------------------------------------------------------------------------- ablate
+
+
+def check_ablate(args) -> None:
+    from world_model.ablate import ablation_plan
+
+    p = args.parser
+    base = _preset(p, args.preset or args.system)
+    if base.model.system != args.system:
+        p.error(f"--preset {args.preset} is a {base.model.system} preset, but the ablation is of the "
+                f"{args.system}; pass a {args.system} preset")
+    base = base.replace(name=f"ablate-{args.system}", data={"num_trajectories": args.num_trajectories},
+                        train={"epochs": args.epochs})
+    base = _apply_overrides(p, base, args.set or [])
+    if base.model.system != args.system:
+        p.error(f"--set model.system={base.model.system}: the ablation is of the {args.system}")
+    _check_config(p, base)
+    out = Path(args.out or f"runs/ablate-{args.system}")
+    try:
+        ablation_plan(base, out, overwrite=args.overwrite)
+    except ValueError as e:
+        p.error(f"--out {out}: {e}")
+    _check_writable(p, "--out", out, is_dir=True)
+    args.base, args.out_dir = base, out
+
+
 def cmd_ablate(args) -> None:
-    import world_model as wm
     from world_model.ablate import ablate
     from world_model.evaluate import EvalConfig
 
-    base = wm.preset(args.preset or args.system)
-    base = base.replace(name=f"ablate-{args.system}", data={"num_trajectories": args.num_trajectories},
-                        train={"epochs": args.epochs})
-    base = _apply_overrides(base, args.set or [])
-    out = Path(args.out or f"runs/ablate-{args.system}")
-    ablate(base, out, eval_config=EvalConfig(num_trajectories=args.eval_trajectories))
+    out = args.out_dir
+    ablate(args.base, out, eval_config=EvalConfig(num_trajectories=args.eval_trajectories),
+           overwrite=args.overwrite)
     print((out / "ablation.md").read_text())
     print(f"wrote {out}/ablation.json, ablation.md, ablation.png")
+
+
+# --------------------------------------------------------------------------- dream, demo, bench
+
+
+def check_dream(args) -> None:
+    args.model = _model(args.parser, "--checkpoint", args.checkpoint)
+    out = Path(args.out)
+    if out.suffix.lower() != ".gif":
+        args.parser.error(f"--out {out}: the dream is written as a GIF; give a name ending in .gif")
+    _check_writable(args.parser, "--out", out, is_dir=False)
 
 
 def cmd_dream(args) -> None:
     from world_model.dream_gif import dream_gif
 
-    path = dream_gif(args.checkpoint, args.out, steps=args.steps, seed=args.seed)
+    path = dream_gif(args.model, args.out, steps=args.steps, seed=args.seed)
     print(f"wrote {path}")
+
+
+def check_demo(args) -> None:
+    _check_writable(args.parser, "--out", Path(args.out), is_dir=True)
 
 
 def cmd_demo(args) -> None:
@@ -109,76 +420,92 @@ def cmd_demo(args) -> None:
     demo(args.out, num_trajectories=args.num_trajectories)
 
 
+BENCHES = ("train", "eval", "dream")
+
+
+def check_bench(args) -> None:
+    unknown = sorted(set(args.what) - set(BENCHES))
+    if unknown:
+        args.parser.error(f"what: unknown measurement(s) {unknown}; choose from {', '.join(BENCHES)}")
+
+
 def cmd_bench(args) -> None:
     from world_model.bench import run
 
-    what = args.what or ["train", "eval", "dream"]
-    unknown = set(what) - {"train", "eval", "dream"}
-    if unknown:
-        raise SystemExit(f"lagnet bench: unknown measurement(s) {sorted(unknown)}; choose from train, eval, dream")
-    run(what, seconds=args.seconds)
+    run(args.what or list(BENCHES), seconds=args.seconds)
+
+
+# --------------------------------------------------------------------------- parser
+
+
+def _command(sub, name: str, fn, check, **kwargs) -> argparse.ArgumentParser:
+    p = sub.add_parser(name, **kwargs)
+    p.set_defaults(fn=fn, check=check, parser=p)
+    return p
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="lagnet", description=__doc__)
+    p = _Parser(prog="lagnet", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
+    count, seed = _int_at_least(1), _int_at_least(0)
 
-    g = sub.add_parser("generate", help="generate a dataset (.npz) and a picture of its frames")
-    g.add_argument("system", choices=["pendulum", "acrobot"])
-    g.add_argument("--num-trajectories", "-n", type=int, default=None, help="default: the paper's 10,000")
-    g.add_argument("--horizon", "-t", type=int, default=None, help="default: the paper's (10 / 2)")
+    g = _command(sub, "generate", cmd_generate, check_generate, help="generate a dataset (.npz) and a picture of it")
+    g.add_argument("system", choices=SYSTEMS)
+    g.add_argument("--num-trajectories", "-n", type=count, default=None, help="default: the paper's 10,000")
+    g.add_argument("--horizon", "-t", type=_int_at_least(2), default=None, help="default: the paper's (10 / 2)")
     g.add_argument("--policy", choices=["zero", "random"], default="zero")
     g.add_argument("--init", choices=["wide", "env"], default="wide")
-    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--seed", type=seed, default=0)
     g.add_argument("--out", help="output .npz (default data/SYSTEM-POLICY-SEED.npz)")
-    g.set_defaults(fn=cmd_generate)
 
-    t = sub.add_parser("train", help="train a preset (checkpoint every epoch)")
+    t = _command(sub, "train", cmd_train, check_train, help="train a preset (checkpoint every epoch)")
     t.add_argument("--preset", default="pendulum", help="paper-pendulum, paper-acrobot, pendulum, acrobot, tiny-*")
     t.add_argument("--out", help="run directory (default runs/PRESET)")
-    t.add_argument("--epochs", type=int)
-    t.add_argument("--resume", action="store_true", help="continue the run in --out exactly")
+    t.add_argument("--epochs", type=count)
+    again = t.add_mutually_exclusive_group()
+    again.add_argument("--resume", action="store_true", help="continue the run in --out exactly")
+    again.add_argument("--overwrite", action="store_true", help="replace the run in --out with a new one")
     t.add_argument("--set", action="append", metavar="SECTION.FIELD=VALUE", help="override a config field")
-    t.set_defaults(fn=cmd_train)
 
-    e = sub.add_parser("evaluate", help="per-step pixel MSE, energy drift, angle R^2 on held-out data")
+    e = _command(sub, "evaluate", cmd_evaluate, check_evaluate,
+                 help="per-step pixel MSE, energy drift, angle R^2 on held-out data")
     e.add_argument("checkpoint", nargs="?", default="pendulum", help="a path, or pendulum / acrobot (shipped)")
-    e.add_argument("--baseline", help="a latent-MLP checkpoint to compare with")
-    e.add_argument("--num-trajectories", type=int, default=1000)
+    e.add_argument("--baseline", help="a latent-MLP checkpoint of the same system to compare with")
+    e.add_argument("--num-trajectories", type=count, default=1000)
     e.add_argument("--out")
-    e.set_defaults(fn=cmd_evaluate)
 
-    a = sub.add_parser("ablate", help="LagNetViP, -dyn, -lat, -ae and latent MLP on the same data and budget")
-    a.add_argument("system", choices=["pendulum", "acrobot"])
-    a.add_argument("--preset", help="base preset (default: the shipped recipe of SYSTEM)")
-    a.add_argument("--num-trajectories", type=int, default=2500)
-    a.add_argument("--epochs", type=int, default=20)
-    a.add_argument("--eval-trajectories", type=int, default=500)
+    a = _command(sub, "ablate", cmd_ablate, check_ablate,
+                 help="LagNetViP, -dyn, -lat, -ae and latent MLP on the same data and budget")
+    a.add_argument("system", choices=SYSTEMS)
+    a.add_argument("--preset", help="base preset of SYSTEM (default: the shipped recipe of SYSTEM)")
+    a.add_argument("--num-trajectories", type=count, default=2500)
+    a.add_argument("--epochs", type=count, default=20)
+    a.add_argument("--eval-trajectories", type=count, default=500)
     a.add_argument("--set", action="append", metavar="SECTION.FIELD=VALUE")
+    a.add_argument("--overwrite", action="store_true", help="retrain variants whose checkpoints have another config")
     a.add_argument("--out")
-    a.set_defaults(fn=cmd_ablate)
 
-    d = sub.add_parser("dream", help="GIF of the real env and the dream side by side under the same actions")
+    d = _command(sub, "dream", cmd_dream, check_dream,
+                 help="GIF of the real env and the dream side by side under the same actions")
     d.add_argument("--checkpoint", default="pendulum")
-    d.add_argument("--steps", type=int, default=60)
-    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--steps", type=count, default=60)
+    d.add_argument("--seed", type=seed, default=0)
     d.add_argument("--out", default="dream.gif")
-    d.set_defaults(fn=cmd_dream)
 
-    m = sub.add_parser("demo", help="the shipped pendulum model: prediction metrics, a dream GIF and a plot")
+    m = _command(sub, "demo", cmd_demo, check_demo,
+                 help="the shipped pendulum model: prediction metrics, a dream GIF and a plot")
     m.add_argument("--out", default="demo")
-    m.add_argument("--num-trajectories", type=int, default=300)
-    m.set_defaults(fn=cmd_demo)
+    m.add_argument("--num-trajectories", type=count, default=300)
 
-    b = sub.add_parser("bench", help="training, evaluation and dream throughput")
+    b = _command(sub, "bench", cmd_bench, check_bench, help="training, evaluation and dream throughput")
     b.add_argument("what", nargs="*", metavar="{train,eval,dream}", help="what to measure (default: all three)")
-    b.add_argument("--seconds", type=float, default=5.0)
-    b.set_defaults(fn=cmd_bench)
+    b.add_argument("--seconds", type=_positive_float, default=5.0)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    args.check(args)  # every usage error before any work
     args.fn(args)
     return 0
 

@@ -7,9 +7,9 @@ import os
 import time
 from pathlib import Path
 
-from world_model.checkpoint import load_pretrained
-from world_model.dream_gif import dream_gif
-from world_model.evaluate import EvalConfig, evaluate
+from world_model.checkpoint import atomic_paths, load_pretrained
+from world_model.dream_gif import paired_rollout
+from world_model.evaluate import EvalConfig, evaluate, write_gif
 
 __all__ = ["demo"]
 
@@ -19,15 +19,18 @@ def demo(out: str | os.PathLike = "demo", *, num_trajectories: int = 300) -> dic
 
     Writes ``metrics.json``, ``error_vs_step.png`` (pixel MSE per rollout step against
     copying the last observation), ``rollout.gif`` (true above predicted) and
-    ``dream.gif`` (the real env beside the dream under the same random actions).
+    ``dream.gif`` (the real env beside the dream under the same random actions) and
+    ``summary.json``; each atomically, and only once everything before it has succeeded.
     """
+    if num_trajectories < 1:
+        raise ValueError(f"num_trajectories must be >= 1, got {num_trajectories}")
     t0 = time.perf_counter()
     out = Path(out)
     model = load_pretrained("pendulum")
     meta = model.training_meta
     print(f"shipped pendulum model: preset {model.run_config.name!r}, {meta.get('epoch')} epochs")
+    real, dream, _ = paired_rollout(model, steps=60, seed=0)  # before anything is written
     metrics = evaluate(model, out, config=EvalConfig(num_trajectories=num_trajectories))
-    dream_gif(model, out / "dream.gif", steps=60, seed=0)
     m = metrics["mse"]
     lines = [
         f"held-out trajectories: {num_trajectories}, {metrics['horizon']} steps "
@@ -38,9 +41,11 @@ def demo(out: str | os.PathLike = "demo", *, num_trajectories: int = 300) -> dic
         f"LagNetViP {m['lagnetvip']['mean_extrapolated']:.2e}  copy-last {m['copy_last']['mean_extrapolated']:.2e}",
         f"angle R^2 of a linear map of q: {metrics['angle_r2']:.3f}",
         "energy drift of free rollouts (" + str(metrics["energy_steps"]) + " steps): "
-        + ", ".join(f"{k} {v:.3f}" for k, v in metrics["energy_drift"].items()),
+        + ", ".join(f"{k} {'n/a' if v is None else f'{v:.3f}'}" for k, v in metrics["energy_drift"].items()),
     ]
+    with atomic_paths(out / "dream.gif", out / "summary.json") as (gif, summary):
+        write_gif(gif, [real, dream], scale=6, fps=10)
+        summary.write_text(json.dumps({"lines": lines}, indent=2))
     print("\n".join(lines))
     print(f"wrote {out}/metrics.json, error_vs_step.png, rollout.gif, dream.gif in {time.perf_counter() - t0:.0f} s")
-    (out / "summary.json").write_text(json.dumps({"lines": lines}, indent=2))
     return metrics

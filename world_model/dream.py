@@ -9,7 +9,6 @@ acrobot's termination) come from heads trained with the model.
 from __future__ import annotations
 
 import os
-from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -22,7 +21,7 @@ from gymnasium.vector.utils import batch_space
 from lagnet_envs.envs import LagEnv
 from lagnet_envs.render import to_rgb
 from lagnet_envs.vector import LagVectorEnv, final_obs_array
-from world_model.checkpoint import PRETRAINED, load, load_pretrained
+from world_model.checkpoint import resolve_model
 from world_model.model import LagNetViP
 
 __all__ = ["LagDreamEnv", "DreamVectorEnv", "DreamVecEnv", "make_dream_vec", "resolve_model", "OBS_TYPES"]
@@ -30,22 +29,6 @@ __all__ = ["LagDreamEnv", "DreamVectorEnv", "DreamVecEnv", "make_dream_vec", "re
 OBS_TYPES = ("pixels", "latent")
 #: Episode length of each system (as the real environments).
 EPISODE_STEPS = {"pendulum": 200, "acrobot": 500}
-
-
-def resolve_model(checkpoint: str | os.PathLike | LagNetViP) -> LagNetViP:
-    """A model from a shipped name (``"pendulum"``, ``"acrobot"``), a path, or a model."""
-    if isinstance(checkpoint, LagNetViP):
-        if not hasattr(checkpoint, "run_config"):
-            raise ValueError("pass a model returned by world_model.load / load_pretrained (it carries its config)")
-        return checkpoint.eval()
-    if isinstance(checkpoint, str) and checkpoint in PRETRAINED:
-        return load_pretrained(checkpoint)
-    path = Path(checkpoint)
-    if not path.exists():
-        raise FileNotFoundError(
-            f"checkpoint {str(checkpoint)!r} is neither a shipped model {sorted(PRETRAINED)} nor an existing file"
-        )
-    return load(path)
 
 
 def _check_obs_type(obs_type: str) -> None:

@@ -7,7 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from world_model.dream import LagDreamEnv, resolve_model
+from world_model.checkpoint import atomic_paths, resolve_model
+from world_model.dream import LagDreamEnv
 from world_model.evaluate import write_gif
 
 __all__ = ["dream_gif", "paired_rollout"]
@@ -44,9 +45,11 @@ def paired_rollout(checkpoint, *, steps: int, seed: int) -> tuple[np.ndarray, np
 
 def dream_gif(checkpoint: str | os.PathLike = "pendulum", out: str | os.PathLike = "dream.gif", *,
               steps: int = 60, seed: int = 0) -> Path:
-    """Write a GIF: left the real env, right the dream, under the same random actions."""
+    """Write a GIF (atomically): left the real env, right the dream, under the same random actions."""
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
     real, dream, _ = paired_rollout(checkpoint, steps=steps, seed=seed)
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    write_gif(out, [real, dream], scale=6, fps=10)
+    with atomic_paths(out) as (tmp,):
+        write_gif(tmp, [real, dream], scale=6, fps=10)
     return out

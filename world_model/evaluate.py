@@ -16,9 +16,11 @@ import numpy as np
 import torch
 
 from lagnet_envs import datasets
+from world_model.checkpoint import atomic_paths
 from world_model.model import LagNetViP
 
-__all__ = ["EvalConfig", "evaluate", "rollout_errors", "energy_drift", "angle_r2", "eval_data", "HORIZONS"]
+__all__ = ["EvalConfig", "evaluate", "rollout_errors", "energy_drift", "angle_r2", "eval_data", "HORIZONS",
+           "plot_error_curves", "write_gif"]
 
 #: Rollout steps evaluated: the pendulum's 10 in range + 10 extrapolated, the acrobot's 6.
 HORIZONS = {"pendulum": 20, "acrobot": 6}
@@ -108,7 +110,8 @@ def angle_r2(model: LagNetViP, data: datasets.Dataset) -> float:
     return float(1.0 - (resid**2).sum() / (total**2).sum())
 
 
-def _plot(path: Path, curves: dict[str, np.ndarray], *, train_horizon: int, system: str) -> None:
+def plot_error_curves(path: Path, curves: dict[str, np.ndarray], *, train_horizon: int, system: str) -> None:
+    """A PNG of pixel MSE against rollout step, one curve per model, the training horizon dashed."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -124,8 +127,11 @@ def _plot(path: Path, curves: dict[str, np.ndarray], *, train_horizon: int, syst
     ax.set_title(f"{system}: prediction error vs step (dashed: training horizon)")
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=120, format="png")
     plt.close(fig)
+
+
+_plot = plot_error_curves  # the name it had before it was public
 
 
 def write_gif(path: Path, rows: list[np.ndarray], *, scale: int = 4, fps: int = 5) -> None:
@@ -164,6 +170,9 @@ def evaluate(
     """
     model.eval()
     system = model.config.system
+    for name, other in (baselines or {}).items():
+        if other.config.system != system:
+            raise ValueError(f"baseline {name!r} is a model of the {other.config.system}, not the {system}")
     horizon = config.horizon or HORIZONS[system]
     train_horizon = model.run_config.data.horizon - 1  # steps seen in training
     data = eval_data(model, num_trajectories=config.num_trajectories, horizon=horizon)
@@ -190,22 +199,24 @@ def evaluate(
     }
     if model.config.transition == "lagrangian":
         metrics["energy_drift"] = {
-            m: energy_drift(model, data, steps=config.energy_steps, method=m)
+            # null for a single trajectory: the drift is in units of the spread of start energies
+            m: energy_drift(model, data, steps=config.energy_steps, method=m) if len(data) > 1 else None
             for m in ("euler", "semi_implicit", "rk4")
         }
         metrics["energy_steps"] = config.energy_steps
     if out_dir is not None:
         out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
-        _plot(out / "error_vs_step.png", curves, train_horizon=train_horizon, system=system)
-        k = config.gif_trajectories
+        k = min(config.gif_trajectories, len(data))
         pred = model.predict(torch.from_numpy(np.ascontiguousarray(data.obs[:k, 0])),
                              torch.from_numpy(data.actions[:k])).numpy()  # (k, K+1, 3, H, W)
         rows = []
         for i in range(k):  # the newest frame of each observation: truth above, prediction below
             rows += [data.obs[i, :, -1], pred[i, :, -1]]
-        write_gif(out / "rollout.gif", rows)
+        # All three or none, each replaced atomically (a failure leaves earlier results intact).
+        with atomic_paths(out / "metrics.json", out / "error_vs_step.png", out / "rollout.gif") as (js, png, gif):
+            js.write_text(json.dumps(metrics, indent=2))
+            _plot(png, curves, train_horizon=train_horizon, system=system)
+            write_gif(gif, rows)
     return metrics
 
 
