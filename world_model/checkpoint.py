@@ -17,8 +17,8 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import save_file
 
 from world_model.config import Config
 from world_model.model import LagNetViP
@@ -129,7 +129,19 @@ def save(
     return path
 
 
-def _read(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+#: safetensors' names of the torch dtypes a checkpoint may hold.
+_DTYPE_NAMES = {
+    torch.float64: "F64", torch.float32: "F32", torch.float16: "F16", torch.bfloat16: "BF16",
+    torch.int64: "I64", torch.int32: "I32", torch.int16: "I16", torch.int8: "I8", torch.uint8: "U8",
+    torch.bool: "BOOL",
+}
+_FLOAT_NAMES = ("F64", "F32", "F16", "BF16")
+#: ``name -> (safetensors dtype name, shape)`` of the tensors of a file or of a model.
+Layout = dict[str, tuple[str, tuple[int, ...]]]
+
+
+def _read_header(path: Path) -> tuple[dict[str, str], Layout]:
+    """The header metadata and the tensor layout of ``path``, without reading any tensor."""
     if not path.is_file():
         hint = f"; shipped models: {sorted(PRETRAINED)}" if path.suffix != ".safetensors" else ""
         raise FileNotFoundError(f"no checkpoint at {path}{hint}")
@@ -140,35 +152,113 @@ def _read(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
             f"{path} looks like a pickle / torch.save file; lagnet only loads safetensors checkpoints"
         )
     try:
-        from safetensors import safe_open
-
         with safe_open(str(path), framework="pt") as f:
             meta = f.metadata() or {}
-        tensors = load_file(str(path))
+            layout = {}
+            for name in f.keys():
+                piece = f.get_slice(name)
+                layout[name] = (piece.get_dtype(), tuple(piece.get_shape()))
     except (SafetensorError, OSError, ValueError, RuntimeError) as e:
         raise CheckpointError(f"{path} is not a readable safetensors file (corrupt or truncated?): {e}") from e
     if meta.get("format") != FORMAT:
         raise CheckpointError(f"{path} is a safetensors file but not a lagnet checkpoint (no '{FORMAT}' header)")
-    version = int(meta.get("format_version", "0"))
+    try:
+        version = int(meta.get("format_version", "0"))
+    except ValueError:
+        raise CheckpointError(
+            f"{path} has a non-numeric format_version {meta['format_version']!r}; it was not written by lagnet"
+        ) from None
     if version > FORMAT_VERSION:
         raise CheckpointError(
             f"{path} has checkpoint format version {version}; this lagnet reads up to {FORMAT_VERSION}: upgrade lagnet"
         )
-    return tensors, meta
+    return meta, layout
+
+
+def _read_tensors(path: Path, names: list[str]) -> dict[str, torch.Tensor]:
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            return {name: f.get_tensor(name) for name in names}
+    except (SafetensorError, OSError, ValueError, RuntimeError) as e:
+        raise CheckpointError(f"{path} is not a readable safetensors file (corrupt or truncated?): {e}") from e
+
+
+def _json_object(path: Path, meta: dict[str, str], key: str, *, what: str) -> dict[str, Any]:
+    try:
+        value = json.loads(meta.get(key, "{}"))
+    except ValueError as e:
+        raise CheckpointError(f"{path} has unreadable {what} (not JSON): {e}") from e
+    if not isinstance(value, dict):
+        raise CheckpointError(f"{path} has unreadable {what}: a JSON {type(value).__name__}, not an object")
+    return value
 
 
 def read_metadata(path: str | os.PathLike) -> tuple[Config, dict[str, Any]]:
     """The config and training metadata of a checkpoint, validated like :func:`load`."""
     path = Path(path)
-    _, meta = _read(path)
-    return _config(path, meta), json.loads(meta.get("training", "{}"))
+    meta, _ = _read_header(path)
+    return _config(path, meta), _json_object(path, meta, "training", what="training metadata")
 
 
 def _config(path: Path, meta: dict[str, str]) -> Config:
     try:
-        return Config.from_dict(json.loads(meta["config"]))
-    except (KeyError, ValueError, TypeError) as e:
+        value = json.loads(meta["config"])
+        if not isinstance(value, dict):
+            raise TypeError(f"a JSON {type(value).__name__}, not an object")
+        config = Config.from_dict(value)
+    except (KeyError, ValueError, TypeError, AttributeError) as e:
         raise CheckpointError(f"{path} has an unreadable config: {e}") from e
+    if meta.get("system", config.model.system) != config.model.system:
+        raise CheckpointError(f"{path} has an unreadable config: header system {meta['system']!r} "
+                              f"but a config of the {config.model.system}")
+    return config
+
+
+def _model_layout(model_config) -> Layout | None:
+    """The layout of a model of ``model_config``, built on the meta device (no memory allocated).
+
+    ``None`` if the model cannot be built there; the caller then checks after building it.
+    """
+    try:
+        with torch.device("meta"):
+            state = LagNetViP(model_config).state_dict()
+    except (NotImplementedError, RuntimeError, TypeError):  # an operation the meta device lacks
+        return None
+    return _layout(state)
+
+
+def _layout(state: dict[str, torch.Tensor]) -> Layout:
+    return {k: (_DTYPE_NAMES.get(v.dtype, str(v.dtype)), tuple(v.shape)) for k, v in state.items()}
+
+
+def _check_layout(path: Path, found: Layout, expected: Layout) -> None:
+    missing = sorted(set(expected) - set(found))
+    unexpected = sorted(set(found) - set(expected))
+    both = [k for k in expected if k in found]
+    wrong = [f"{k}: file {found[k][1]} vs model {expected[k][1]}" for k in both if found[k][1] != expected[k][1]]
+    dtypes = [f"{k}: file {found[k][0]} vs model {expected[k][0]}" for k in both if found[k][0] != expected[k][0]]
+    if missing or unexpected or wrong or dtypes:
+        raise CheckpointError(
+            f"{path} does not fit its model config: missing {missing}, unexpected {unexpected}, "
+            f"wrong shapes {wrong}" + (f", wrong dtypes {dtypes}" if dtypes else "")
+        )
+
+
+def _check_optimizer_layout(path: Path, found: Layout, optimizer: torch.optim.Optimizer) -> None:
+    """Each ``optim.<i>.<key>`` state tensor is a float scalar or has the shape of parameter ``i``."""
+    params = [p for group in optimizer.param_groups for p in group["params"]]
+    bad = []
+    for name, (dtype, shape) in found.items():
+        parts = name.split(".", 2)
+        idx = parts[1] if len(parts) == 3 else ""
+        if not idx.isdigit() or int(idx) >= len(params):
+            bad.append(f"{name}: no parameter {idx!r}")
+        elif dtype not in _FLOAT_NAMES:
+            bad.append(f"{name}: dtype {dtype}")
+        elif shape and shape != tuple(params[int(idx)].shape):
+            bad.append(f"{name}: file {shape} vs parameter {tuple(params[int(idx)].shape)}")
+    if bad:
+        raise CheckpointError(f"{path} has optimizer state that does not fit the model: {bad}")
 
 
 def load(
@@ -179,6 +269,10 @@ def load(
     model: LagNetViP | None = None,
 ) -> LagNetViP:
     """Load a checkpoint written by :func:`save`.
+
+    Everything is checked against the header before any weight is read or any model is
+    built: the config, the training metadata, and each tensor's name, shape and dtype
+    against a model of that config (so a corrupted ``hidden`` cannot ask for terabytes).
 
     Args:
         path: the ``.safetensors`` file.
@@ -191,38 +285,42 @@ def load(
 
     Raises:
         FileNotFoundError: no such file.
-        CheckpointError: not a lagnet checkpoint, corrupt, another system or wrong shapes.
+        CheckpointError: not a lagnet checkpoint, corrupt, another system, wrong shapes or dtypes.
     """
     path = Path(path)
-    tensors, meta = _read(path)
+    meta, layout = _read_header(path)
     config = _config(path, meta)
+    training = _json_object(path, meta, "training", what="training metadata")
     if system is not None and config.model.system != system:
         raise CheckpointError(f"{path} is a checkpoint of the {config.model.system}, but the {system} was asked for")
-    if model is None:
-        model = LagNetViP(config.model)
-    elif model.config != config.model:
+    if model is not None and model.config != config.model:
         raise CheckpointError(f"{path} was saved with a different model config: {config.model} vs {model.config}")
-    weights = {k[len("model.") :]: v for k, v in tensors.items() if k.startswith("model.")}
-    expected = model.state_dict()
-    missing = sorted(set(expected) - set(weights))
-    unexpected = sorted(set(weights) - set(expected))
-    wrong = [
-        f"{k}: file {tuple(weights[k].shape)} vs model {tuple(v.shape)}"
-        for k, v in expected.items()
-        if k in weights and weights[k].shape != v.shape
-    ]
-    if missing or unexpected or wrong:
-        raise CheckpointError(
-            f"{path} does not fit its model config: missing {missing}, unexpected {unexpected}, wrong shapes {wrong}"
-        )
-    model.load_state_dict(weights)
+    found = {k[len("model.") :]: v for k, v in layout.items() if k.startswith("model.")}
+    expected = _layout(model.state_dict()) if model is not None else _model_layout(config.model)
+    if expected is not None:
+        _check_layout(path, found, expected)
+    opt_meta = None
+    opt_layout = {k: v for k, v in layout.items() if k.startswith("optim.")}
     if optimizer is not None:
         if "optimizer" not in meta:
             raise CheckpointError(f"{path} has no optimizer state (a weights-only checkpoint cannot resume training)")
+        opt_meta = _json_object(path, meta, "optimizer", what="optimizer state")
+    if model is None:
+        model = LagNetViP(config.model)
+    if expected is None:
+        _check_layout(path, found, _layout(model.state_dict()))
+    if optimizer is not None:
+        _check_optimizer_layout(path, opt_layout, optimizer)
+    tensors = _read_tensors(path, [f"model.{k}" for k in found] + (list(opt_layout) if optimizer else []))
+    model.load_state_dict({k[len("model.") :]: v for k, v in tensors.items() if k.startswith("model.")})
+    if optimizer is not None:
         opt_tensors = {k: v for k, v in tensors.items() if k.startswith("optim.")}
-        optimizer.load_state_dict(_unflatten_optimizer(opt_tensors, json.loads(meta["optimizer"])))
+        try:
+            optimizer.load_state_dict(_unflatten_optimizer(opt_tensors, opt_meta))
+        except (KeyError, ValueError, TypeError, IndexError) as e:
+            raise CheckpointError(f"{path} has optimizer state that does not fit the optimizer: {e!r}") from e
     model.run_config = config
-    model.training_meta = json.loads(meta.get("training", "{}"))
+    model.training_meta = training
     return model.eval()
 
 

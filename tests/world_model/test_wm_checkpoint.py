@@ -198,3 +198,124 @@ def test_load_pretrained() -> None:
         else:  # not shipped (yet): the error says how to get it
             with pytest.raises(FileNotFoundError, match="missing from the install"):
                 wm.load_pretrained(name)
+
+
+# --------------------------------------------------------------------------- hand-edited headers
+
+
+def rewrite(src: Path, dst: Path, *, tensors: dict | None = None, **meta_changes: str) -> Path:
+    """``src`` saved again with some header fields (or the tensors) replaced."""
+    raw, meta = read_raw(src)
+    save_file(raw if tensors is None else tensors, str(dst), metadata={**meta, **meta_changes})
+    return dst
+
+
+@pytest.mark.parametrize("version", ["one", "", "1.5"])
+def test_non_numeric_format_version(pendulum_ckpt: Path, tmp_path: Path, version: str) -> None:
+    path = rewrite(pendulum_ckpt, tmp_path / "v.safetensors", format_version=version)
+    with pytest.raises(CheckpointError, match=f"non-numeric format_version '{version}'"):
+        wm.load(path)
+    with pytest.raises(CheckpointError, match="non-numeric format_version"):
+        checkpoint.read_metadata(path)
+
+
+@pytest.mark.parametrize("config", ["[1, 2]", '"pendulum"', "null", "3", '{"model": [1]}', '{"model": null}'])
+def test_config_that_is_not_an_object(pendulum_ckpt: Path, tmp_path: Path, config: str) -> None:
+    path = rewrite(pendulum_ckpt, tmp_path / "c.safetensors", config=config)
+    for read in (wm.load, checkpoint.read_metadata):
+        with pytest.raises(CheckpointError, match="unreadable config"):
+            read(path)
+
+
+@pytest.mark.parametrize("training", ["{oops", "[]", '"text"', "7"])
+def test_bad_training_metadata(pendulum_ckpt: Path, tmp_path: Path, training: str) -> None:
+    path = rewrite(pendulum_ckpt, tmp_path / "t.safetensors", training=training)
+    for read in (wm.load, checkpoint.read_metadata):
+        with pytest.raises(CheckpointError, match="unreadable training metadata"):
+            read(path)
+
+
+def test_bad_optimizer_metadata(pendulum_ckpt: Path, tmp_path: Path) -> None:
+    path = rewrite(pendulum_ckpt, tmp_path / "o.safetensors", optimizer="{oops")
+    model = wm.load(pendulum_ckpt)
+    with pytest.raises(CheckpointError, match="unreadable optimizer state"):
+        checkpoint.load(path, optimizer=torch.optim.Adam(model.parameters()), model=model)
+    wm.load(path)  # the weights alone are still fine
+
+
+def test_header_system_must_match_the_config(pendulum_ckpt: Path, tmp_path: Path) -> None:
+    path = rewrite(pendulum_ckpt, tmp_path / "s.safetensors", system="acrobot")
+    with pytest.raises(CheckpointError, match="header system 'acrobot' but a config of the pendulum"):
+        wm.load(path)
+
+
+def test_wrong_dtypes(pendulum_ckpt: Path, tmp_path: Path) -> None:
+    tensors, _ = read_raw(pendulum_ckpt)
+    for dtype, name in ((torch.float64, "F64"), (torch.int32, "I32"), (torch.float16, "F16")):
+        changed = {**tensors, "model.encoder.linear.bias": tensors["model.encoder.linear.bias"].to(dtype)}
+        path = rewrite(pendulum_ckpt, tmp_path / f"{name}.safetensors", tensors=changed)
+        with pytest.raises(CheckpointError, match=rf"wrong dtypes \['encoder.linear.bias: file {name} vs model F32'\]"):
+            wm.load(path)
+
+
+def test_optimizer_state_of_the_wrong_shape(pendulum_ckpt: Path, tmp_path: Path) -> None:
+    tensors, _ = read_raw(pendulum_ckpt)
+    name = next(k for k in tensors if k.startswith("optim.") and k.endswith(".exp_avg"))
+    bad = {**tensors, name: torch.zeros(3, 3)}
+    path = rewrite(pendulum_ckpt, tmp_path / "opt.safetensors", tensors=bad)
+    model = wm.load(pendulum_ckpt)
+    match = rf"optimizer state that does not fit the model: \['{name}: file \(3, 3\)"
+    with pytest.raises(CheckpointError, match=match):
+        checkpoint.load(path, optimizer=torch.optim.Adam(model.parameters()), model=model)
+
+
+def test_shapes_are_checked_before_allocating(pendulum_ckpt: Path, tmp_path: Path, monkeypatch) -> None:
+    """A header claiming ``hidden=10**7`` (a 400 TB model) is refused from the header alone."""
+    config = json.loads(read_raw(pendulum_ckpt)[1]["config"])
+    config["model"]["hidden"] = 10**7
+    path = rewrite(pendulum_ckpt, tmp_path / "huge.safetensors", config=json.dumps(config))
+    real_init = checkpoint.LagNetViP.__init__
+
+    def only_on_meta(self, *args, **kwargs):
+        assert torch.empty(0).device.type == "meta", "a real model was built before the shapes were checked"
+        real_init(self, *args, **kwargs)
+
+    monkeypatch.setattr(checkpoint.LagNetViP, "__init__", only_on_meta)
+    with pytest.raises(CheckpointError, match=r"wrong shapes .*file \(16, 16\) vs model \(10000000, 10000000\)"):
+        wm.load(path)
+
+
+def test_model_builds_on_the_meta_device() -> None:
+    """The header check builds the model on torch's meta device; it must stay buildable there."""
+    for name in ("tiny-pendulum", "tiny-acrobot", "pendulum", "acrobot"):
+        config = wm.preset(name).model
+        assert checkpoint._model_layout(config) == checkpoint._layout(wm.LagNetViP(config).state_dict())
+
+
+def test_stale_temporary_files_are_removed_at_the_next_save(pendulum_ckpt: Path, tmp_path: Path) -> None:
+    """A save killed mid-write (no chance to clean up) leaves a temporary file; the next save removes it."""
+    model = wm.load(pendulum_ckpt)
+    target = tmp_path / "checkpoint.safetensors"
+    stale = [tmp_path / ".checkpoint.safetensors.k1ll3d.tmp", tmp_path / ".checkpoint.safetensors.x9.tmp.safetensors"]
+    for p in stale:
+        p.write_bytes(b"half a file")
+    other = tmp_path / ".other.safetensors.abc.tmp"  # another target's: left alone
+    other.write_bytes(b"x")
+    checkpoint.save(target, model, model.run_config)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [other.name, target.name]
+
+
+def test_atomic_paths_all_or_nothing(tmp_path: Path) -> None:
+    a, b = tmp_path / "a.json", tmp_path / "sub" / "b.png"
+    a.write_text("old")
+    with pytest.raises(RuntimeError, match="late failure"), checkpoint.atomic_paths(a, b) as (ta, tb):
+        assert ta.parent == a.parent and ta.suffix == ".json" and tb.suffix == ".png"
+        ta.write_text("new")
+        tb.write_bytes(b"new")
+        raise RuntimeError("late failure")
+    assert a.read_text() == "old" and not b.exists()
+    assert sorted(p.name for p in tmp_path.rglob("*") if p.is_file()) == ["a.json"]
+    with checkpoint.atomic_paths(a, b) as (ta, tb):
+        ta.write_text("new")
+        tb.write_bytes(b"new")
+    assert a.read_text() == "new" and b.read_bytes() == b"new" and oct(a.stat().st_mode & 0o777) == "0o644"
