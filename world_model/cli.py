@@ -80,6 +80,32 @@ def _parse_value(text: str) -> Any:
         return text
 
 
+#: Whether a parsed JSON value fits a scalar field type (bools are not ints here).
+_FITS = {
+    bool: lambda v: isinstance(v, bool),
+    int: lambda v: isinstance(v, int) and not isinstance(v, bool),
+    str: lambda v: isinstance(v, str),
+    type(None): lambda v: v is None,
+}
+
+
+def _type_name(hint: Any) -> str:
+    return "null" if hint is type(None) else getattr(hint, "__name__", str(hint))
+
+
+def _typed_float(value: Any) -> float:
+    if isinstance(value, str):
+        try:
+            value = float(value)  # so that nan / inf are named as such below
+        except ValueError:
+            pass
+    if not (isinstance(value, (int, float)) and not isinstance(value, bool)):
+        raise TypeError(f"expected float, got {value!r}")
+    if not math.isfinite(value):
+        raise ValueError(f"must be a finite number, got {value}")
+    return float(value)
+
+
 def _typed(hint: Any, value: Any) -> Any:
     """``value`` as the dataclass field type ``hint`` says, or ``TypeError`` / ``ValueError``."""
     origin, args = typing.get_origin(hint), typing.get_args(hint)
@@ -89,36 +115,17 @@ def _typed(hint: Any, value: Any) -> Any:
                 return _typed(option, value)
             except TypeError:
                 continue
-        raise TypeError(f"expected {' or '.join(getattr(a, '__name__', str(a)) for a in args)}, got {value!r}")
-    if hint is type(None):
-        if value is None:
-            return None
-    elif hint is bool:
-        if isinstance(value, bool):
-            return value
-    elif hint is int:
-        if isinstance(value, int) and not isinstance(value, bool):
-            return value
-    elif hint is float:
-        if isinstance(value, str):
-            try:
-                value = float(value)  # so that nan / inf are named as such below
-            except ValueError:
-                pass
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
-            if not math.isfinite(value):
-                raise ValueError(f"must be a finite number, got {value}")
-            return float(value)
-    elif hint is str:
-        if isinstance(value, str):
-            return value
-    elif origin is tuple:
-        if isinstance(value, list):
-            return tuple(_typed(args[0], v) for v in value)
-    else:  # pragma: no cover - a field type this parser does not know yet
+        raise TypeError(f"expected {' or '.join(map(_type_name, args))}, got {value!r}")
+    if origin is tuple and isinstance(value, list):
+        return tuple(_typed(args[0], v) for v in value)
+    if hint is float:
+        return _typed_float(value)
+    fits = _FITS.get(hint)
+    if fits is None and origin is not tuple:  # a field type this parser does not know: the config checks it
         return value
-    name = "null" if hint is type(None) else getattr(hint, "__name__", str(hint))
-    raise TypeError(f"expected {name}, got {value!r}")
+    if fits is not None and fits(value):
+        return value
+    raise TypeError(f"expected {_type_name(hint)}, got {value!r}")
 
 
 def _apply_overrides(parser: argparse.ArgumentParser, config, overrides: list[str]):

@@ -207,7 +207,7 @@ def evaluate(
     if out_dir is not None:
         out = Path(out_dir)
         k = min(config.gif_trajectories, len(data))
-        pred = model.predict(torch.from_numpy(np.ascontiguousarray(data.obs[:k, 0])),
+        pred = model.predict(torch.from_numpy(np.array(data.obs[:k, 0])),  # a copy: obs may be read-only
                              torch.from_numpy(data.actions[:k])).numpy()  # (k, K+1, 3, H, W)
         rows = []
         for i in range(k):  # the newest frame of each observation: truth above, prediction below
