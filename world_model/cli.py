@@ -301,6 +301,9 @@ def check_train(args) -> None:
 def _diverged_message(error: Exception, ckpt: Path, before: tuple | None, *, resume: bool) -> str:
     """The trainer's message, with what it says of the last good checkpoint made true."""
     msg = str(error)
+    claim = f"the last good checkpoint is kept at {ckpt}"
+    if claim not in msg:  # the trainer already says what happened
+        return msg
     now = _stat(ckpt)
     if now is None:
         fact = f"no checkpoint was written to {ckpt} (training diverged before the first epoch ended)"
@@ -308,8 +311,7 @@ def _diverged_message(error: Exception, ckpt: Path, before: tuple | None, *, res
         fact = f"{ckpt} is unchanged: it still holds the previous run, not this one"
     else:
         return msg
-    claim = f"the last good checkpoint is kept at {ckpt}"
-    return msg.replace(claim, fact) if claim in msg else f"{msg} (in fact {fact})"
+    return msg.replace(claim, fact)
 
 
 def cmd_train(args) -> None:
