@@ -373,7 +373,7 @@ def check_ablate(args) -> None:
     p = args.parser
     base = _preset(p, args.preset or args.system)
     if base.model.system != args.system:
-        p.error(f"--preset {args.preset} is a {base.model.system} preset, but the ablation is of the "
+        p.error(f"--preset {args.preset} is a preset of the {base.model.system}, but the ablation is of the "
                 f"{args.system}; pass a {args.system} preset")
     base = base.replace(name=f"ablate-{args.system}", data={"num_trajectories": args.num_trajectories},
                         train={"epochs": args.epochs})

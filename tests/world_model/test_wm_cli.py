@@ -282,7 +282,7 @@ def test_ablation_plan(tmp_path: Path) -> None:
 
 def test_ablate_system_mismatch_is_refused(tmp_path: Path, capsys, no_work) -> None:
     err = usage_error(["ablate", "pendulum", "--preset", "tiny-acrobot", "--out", str(tmp_path)], capsys)
-    assert "--preset tiny-acrobot is a acrobot preset, but the ablation is of the pendulum" in err
+    assert "--preset tiny-acrobot is a preset of the acrobot, but the ablation is of the pendulum" in err
     err = usage_error(["ablate", "acrobot", "--preset", "tiny-acrobot", "--set", "model.system=pendulum",
                        "--out", str(tmp_path)], capsys)
     assert "model.system" in err
