@@ -306,7 +306,7 @@ def load(
             raise CheckpointError(f"{path} has no optimizer state (a weights-only checkpoint cannot resume training)")
         opt_meta = _json_object(path, meta, "optimizer", what="optimizer state")
     if model is None:
-        model = LagNetViP(config.model)
+        model = LagNetViP(config.model, run_config=config, training_meta=training)
     if expected is None:
         _check_layout(path, found, _layout(model.state_dict()))
     if optimizer is not None:

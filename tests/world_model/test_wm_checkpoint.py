@@ -3,6 +3,7 @@ ValueError) for every kind of unusable file."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -287,9 +288,10 @@ def test_shapes_are_checked_before_allocating(pendulum_ckpt: Path, tmp_path: Pat
 
 def test_model_builds_on_the_meta_device() -> None:
     """The header check builds the model on torch's meta device; it must stay buildable there."""
-    for name in ("tiny-pendulum", "tiny-acrobot", "pendulum", "acrobot"):
-        config = wm.preset(name).model
-        assert checkpoint._model_layout(config) == checkpoint._layout(wm.LagNetViP(config).state_dict())
+    configs = [c.model for c in wm.PRESETS.values()]
+    configs += [dataclasses.replace(c, decoder="generic") for c in configs if c.coordinates == "angles"]
+    for config in configs:
+        assert checkpoint._model_layout(config) == checkpoint._layout(wm.LagNetViP(config).state_dict()), config
 
 
 def test_stale_temporary_files_are_removed_at_the_next_save(pendulum_ckpt: Path, tmp_path: Path) -> None:
