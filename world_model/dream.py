@@ -343,9 +343,10 @@ class DreamVecEnv(SB3VecEnv):
     ``DummyVecEnv`` over lone :class:`LagDreamEnv` would:
 
     - ``get_attr(name)``: a value given to that env by ``set_attr``; else the row's own
-      (``observation_space`` / ``action_space``: the single spaces, ``z``: its ``(1, L)``
-      latent state); else the batch's, which all rows share (``model``,
-      ``max_episode_steps``, ``render_mode``, ...); else ``AttributeError``.
+      (``observation_space`` / ``action_space``: the single spaces, ``z`` / ``history``: its
+      ``(1, L)`` latent state and ``(1, 2, q_dim)`` configuration history); else the
+      batch's, which all rows share (``model``, ``max_episode_steps``, ``render_mode``, ...);
+      else ``AttributeError``.
     - ``set_attr(name, value)``: an attribute of the batch is shared by every row, so it can
       be set only for all of them (``indices=None``), and then takes effect; ``z`` sets the
       rows' latent states; any other name is stored per env.
@@ -358,7 +359,7 @@ class DreamVecEnv(SB3VecEnv):
     """
 
     #: What each row answers itself, as a lone LagDreamEnv would.
-    ROW_ATTRS = ("observation_space", "action_space", "z")
+    ROW_ATTRS = ("observation_space", "action_space", "z", "history")
     #: Per-environment methods of a row.
     ROW_METHODS = ("reset", "render", "get_wrapper_attr", "set_wrapper_attr", "has_wrapper_attr")
 
@@ -379,8 +380,8 @@ class DreamVecEnv(SB3VecEnv):
             return self.venv.single_observation_space
         if name == "action_space":
             return self.venv.single_action_space
-        if name == "z":
-            return self.venv.z[i : i + 1].clone()
+        if name in ("z", "history"):
+            return getattr(self.venv, name)[i : i + 1].clone()
         try:
             return getattr(self.venv, name)
         except AttributeError:
@@ -395,8 +396,8 @@ class DreamVecEnv(SB3VecEnv):
             z = torch.as_tensor(value, dtype=self.venv.z.dtype).reshape(1, -1)
             for i in rows:
                 self.venv.z[i] = z[0]
-        elif attr_name in self.ROW_ATTRS[:2]:
-            raise ValueError(f"{attr_name} is fixed by the model; the dream's spaces cannot be set")
+        elif attr_name in self.ROW_ATTRS:
+            raise ValueError(f"{attr_name} is fixed by the model or follows from z; it cannot be set per env")
         elif hasattr(self.venv, attr_name):
             if rows and sorted(set(rows)) != list(range(self.num_envs)):
                 raise ValueError(

@@ -54,12 +54,14 @@ def test_get_attr(pair, name: str, indices) -> None:
     assert a == b and len(a) == len(b)
 
 
-def test_get_attr_of_each_latent_state(pair) -> None:
-    a, b = both(pair, "get_attr", "z")
-    assert len(a) == N and all(x.shape == (1, 4) for x in a)
+@pytest.mark.parametrize(("name", "shape"), [("z", (1, 4)), ("history", (1, 2, 2))])
+def test_get_attr_of_each_latent_state(pair, name: str, shape: tuple) -> None:
+    a, b = both(pair, "get_attr", name)
+    assert len(a) == N and all(x.shape == shape for x in a)
     for x, y in zip(a, b, strict=True):
         torch.testing.assert_close(x, y, atol=1e-5, rtol=0)
-    assert not torch.equal(a[0], a[1])  # per env, not the batch's first row repeated
+    if name == "z":
+        assert not torch.equal(a[0], a[1])  # per env, not the batch's first row repeated
 
 
 def test_missing_attributes_and_bad_indices(pair) -> None:
@@ -94,8 +96,9 @@ def test_set_attr_of_the_batch(pendulum_ckpt: Path) -> None:
     venv.reset()
     with pytest.raises(ValueError, match="'max_episode_steps' is shared by all 3 batched dreams; set it for all"):
         venv.set_attr("max_episode_steps", 3, indices=[0])
-    with pytest.raises(ValueError, match="cannot be set"):
-        venv.set_attr("observation_space", None)
+    for name in ("observation_space", "history"):
+        with pytest.raises(ValueError, match="cannot be set per env"):
+            venv.set_attr(name, None)
     venv.set_attr("max_episode_steps", 3)
     assert venv.get_attr("max_episode_steps") == [3] * N
     actions = np.zeros((N, 1), np.float32)
