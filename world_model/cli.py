@@ -215,14 +215,6 @@ def _model(parser: argparse.ArgumentParser, flag: str, name_or_path: str):
         parser.error(f"{flag}: {e}")
 
 
-def _stat(path: Path) -> tuple[int, int, int] | None:
-    try:
-        s = path.stat()
-    except FileNotFoundError:
-        return None
-    return s.st_ino, s.st_size, s.st_mtime_ns
-
-
 # --------------------------------------------------------------------------- generate
 
 
@@ -298,32 +290,14 @@ def check_train(args) -> None:
     args.config, args.out_dir = config, out
 
 
-def _diverged_message(error: Exception, ckpt: Path, before: tuple | None, *, resume: bool) -> str:
-    """The trainer's message, with what it says of the last good checkpoint made true."""
-    msg = str(error)
-    claim = f"the last good checkpoint is kept at {ckpt}"
-    if claim not in msg:  # the trainer already says what happened
-        return msg
-    now = _stat(ckpt)
-    if now is None:
-        fact = f"no checkpoint was written to {ckpt} (training diverged before the first epoch ended)"
-    elif now == before and not resume:
-        fact = f"{ckpt} is unchanged: it still holds the previous run, not this one"
-    else:
-        return msg
-    return msg.replace(claim, fact)
-
-
 def cmd_train(args) -> None:
     from world_model.train import TrainingDiverged, train
 
-    ckpt = args.out_dir / "checkpoint.safetensors"
-    before = _stat(ckpt)
     t0 = time.perf_counter()
     try:
         result = train(args.config, args.out_dir, resume=args.resume)
-    except TrainingDiverged as e:
-        raise SystemExit(f"lagnet train: {_diverged_message(e, ckpt, before, resume=args.resume)}") from None
+    except TrainingDiverged as e:  # its message says which checkpoint, if any, is kept
+        raise SystemExit(f"lagnet train: {e}") from None
     last = result.history[-1] if result.history else {}
     print(json.dumps({"checkpoint": str(result.checkpoint), "minutes": round((time.perf_counter() - t0) / 60, 2),
                       **{k: last[k] for k in last if k.startswith("test_")}}, indent=2))

@@ -24,7 +24,7 @@ from tqdm.auto import tqdm
 
 from lagnet_envs import datasets
 from world_model import checkpoint
-from world_model.config import Config
+from world_model.config import Config, TrainConfig
 from world_model.model import Batch, LagNetViP, Losses
 
 __all__ = ["train", "TrainingDiverged", "TrainResult", "make_data", "TensorData", "evaluate_losses"]
@@ -33,7 +33,7 @@ LOSS_NAMES = Losses._fields
 
 
 class TrainingDiverged(RuntimeError):
-    """The loss became NaN or infinite; the last good checkpoint is kept."""
+    """The loss became NaN or infinite; a checkpoint this run already wrote is kept."""
 
 
 @dataclass
@@ -179,7 +179,7 @@ def train(
         stop_after_epochs: return after this many epochs of this call (for tests).
 
     Raises:
-        TrainingDiverged: the loss became NaN/inf (the last good checkpoint is kept).
+        TrainingDiverged: the loss became NaN/inf (a checkpoint this run already wrote is kept).
     """
     with flush_denormal():
         return _train(config, out_dir, resume=resume, data=data, progress=progress, stop_after_epochs=stop_after_epochs)
@@ -202,29 +202,67 @@ def flush_denormal():
         torch.set_flush_denormal(was_on)
 
 
-def _train(config, out_dir, *, resume, data, progress, stop_after_epochs) -> TrainResult:
-    started_dist = _maybe_init_distributed()
-    rank, world = _dist_info()
-    out = Path(out_dir)
-    ckpt_path = out / "checkpoint.safetensors"
-    tc = config.train
+@dataclass
+class _Run:
+    """The state of one training run, shared by its steps."""
+
+    config: Config
+    out: Path
+    model: LagNetViP
+    optimizer: torch.optim.Optimizer
+    module: nn.Module  # what computes the losses (DistributedDataParallel-wrapped under torchrun)
+    train_data: TensorData
+    test_data: TensorData
+    history: list[dict[str, Any]]
+    start_epoch: int
+    rank: int
+    world: int
+    saved: bool  # a checkpoint of this run is on disk (resumed, or an epoch finished)
+
+    @property
+    def ckpt_path(self) -> Path:
+        return self.out / "checkpoint.safetensors"
+
+    def kept(self) -> str:
+        """What a divergence leaves behind, for the error message."""
+        if self.saved:
+            return f"the last good checkpoint is kept at {self.ckpt_path}"
+        if self.ckpt_path.exists():
+            return f"this run wrote no checkpoint; {self.ckpt_path} still holds an earlier run"
+        return f"no checkpoint was written ({self.ckpt_path} does not exist)"
+
+
+def _set_threads(tc: TrainConfig, world: int) -> None:
     threads = tc.threads or (max(1, (os.cpu_count() or 1) // world) if world > 1 else 0)
     if threads:
         torch.set_num_threads(threads)
+
+
+def _build(config: Config, ckpt_path: Path, *, resume: bool) -> tuple[LagNetViP, torch.optim.Optimizer, list, int]:
+    """A fresh model and optimizer, or both restored from ``ckpt_path``; and the history so far."""
+    tc = config.train
     torch.manual_seed(tc.seed)
     model = LagNetViP(config.model, run_config=config)
     optimizer = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
-    history: list[dict[str, Any]] = []
-    start_epoch = 0
-    if resume:
-        saved, meta = checkpoint.read_metadata(ckpt_path)
-        if saved.replace(train={"epochs": tc.epochs}) != config:
-            raise ValueError(
-                f"cannot resume {ckpt_path}: it was trained with a different config ({saved.name}); "
-                "only train.epochs may change on resume"
-            )
-        checkpoint.load(ckpt_path, optimizer=optimizer, model=model)
-        history, start_epoch = meta["history"], meta["epoch"]
+    if not resume:
+        return model, optimizer, [], 0
+    saved, meta = checkpoint.read_metadata(ckpt_path)
+    if saved.replace(train={"epochs": tc.epochs}) != config:
+        raise ValueError(
+            f"cannot resume {ckpt_path}: it was trained with a different config ({saved.name}); "
+            "only train.epochs may change on resume"
+        )
+    checkpoint.load(ckpt_path, optimizer=optimizer, model=model)
+    return model, optimizer, meta["history"], meta["epoch"]
+
+
+def _setup(
+    config: Config, out: Path, *, resume: bool, data: tuple[datasets.Dataset, datasets.Dataset] | None,
+    rank: int, world: int,
+) -> _Run:
+    tc = config.train
+    _set_threads(tc, world)
+    model, optimizer, history, start_epoch = _build(config, out / "checkpoint.safetensors", resume=resume)
     train_np, test_np = data if data is not None else make_data(config)
     train_data, test_data = TensorData(train_np), TensorData(test_np)
     if not resume:
@@ -235,88 +273,131 @@ def _train(config, out_dir, *, resume, data, progress, stop_after_epochs) -> Tra
         # The potential's output bias never gets a gradient (only dV/dq enters the equations of
         # motion), and DDP refuses parameters without one unless told to look for them.
         module = nn.parallel.DistributedDataParallel(module, find_unused_parameters=True)
-    per_rank = tc.batch_size // world
-    if per_rank < 1:
+    if tc.batch_size // world < 1:
         raise ValueError(f"batch_size {tc.batch_size} is smaller than the number of processes {world}")
     if len(train_data) < tc.batch_size:
         raise ValueError(f"{len(train_data)} training trajectories is fewer than one batch of {tc.batch_size}")
-    writer = _tensorboard(out) if rank == 0 else None
-    end_epoch = tc.epochs if stop_after_epochs is None else min(tc.epochs, start_epoch + stop_after_epochs)
-    model.train()
-    for epoch in range(start_epoch, end_epoch):
-        gen = torch.Generator().manual_seed(tc.seed * 1_000_003 + epoch)
-        phase = _phase(tc, epoch)
-        terms = _phase_terms(tc, phase, angles=model.angles)
-        for group in optimizer.param_groups:
-            group["lr"] = _learning_rate(tc, epoch, phase)
-        # An angle model's dynamics phase reads the frozen encoder's angles, computed once.
-        if phase == "dynamics" and model.angles and train_data.encoded is None:
-            train_data.cache_encodings(model)
-        elif phase != "dynamics":
-            train_data.encoded = None
-        # The auto-encoder warm-up draws single observations: ten times the steps per epoch.
-        get = train_data.observations if phase == "ae" else train_data.batch
-        n_items = len(train_data) * (train_data.horizon if phase == "ae" else 1)
-        perm = torch.randperm(n_items, generator=gen)
-        steps = n_items // tc.batch_size
-        sums = dict.fromkeys(LOSS_NAMES, 0.0)
-        t0 = time.perf_counter()
-        bar = tqdm(range(steps), desc=f"epoch {epoch + 1}/{tc.epochs}", disable=not progress or rank != 0, leave=False)
-        for step in bar:
-            idx = perm[step * tc.batch_size : (step + 1) * tc.batch_size][rank * per_rank : (rank + 1) * per_rank]
-            losses = module(get(idx), terms, phase == "dynamics")
-            if not torch.isfinite(losses.total):
-                raise TrainingDiverged(
-                    f"loss is {float(losses.total.detach())} at epoch {epoch + 1}, step {step + 1} "
-                    f"({', '.join(f'{k}={float(v.detach()):.3g}' for k, v in zip(LOSS_NAMES, losses, strict=True))}); "
-                    f"the last good checkpoint is kept at {ckpt_path}. Lower train.lr or grad_clip."
-                )
-            optimizer.zero_grad(set_to_none=True)
-            losses.total.backward()
-            if tc.grad_clip:
-                nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
-            optimizer.step()
-            for k, v in zip(LOSS_NAMES, losses, strict=True):
-                sums[k] += float(v.detach())
-            if step % 10 == 0:
-                bar.set_postfix(total=f"{float(losses.total.detach()):.4f}", dyn=f"{float(losses.dyn.detach()):.4f}")
-        if not all(bool(torch.isfinite(p).all()) for p in model.parameters()):
-            # A finite loss with a non-finite gradient (e.g. on an epoch's last step) would
-            # otherwise be saved over the last good checkpoint.
-            raise TrainingDiverged(
-                f"the weights became NaN/inf in epoch {epoch + 1} (a non-finite gradient); "
-                f"the last good checkpoint is kept at {ckpt_path}. Lower train.lr or grad_clip."
-            )
-        seconds = time.perf_counter() - t0
-        row: dict[str, Any] = {"epoch": epoch + 1, "phase": phase, "seconds": round(seconds, 3),
-                               "samples_per_s": round(steps * tc.batch_size / seconds, 1)}
-        row.update({f"train_{k}": v / steps for k, v in sums.items()})
-        history.append(row)
+    return _Run(config, out, model, optimizer, module, train_data, test_data, history, start_epoch,
+                rank, world, saved=resume)
+
+
+def _train(
+    config: Config, out_dir: str | os.PathLike, *, resume: bool,
+    data: tuple[datasets.Dataset, datasets.Dataset] | None, progress: bool, stop_after_epochs: int | None,
+) -> TrainResult:
+    started_dist = _maybe_init_distributed()
+    rank, world = _dist_info()
+    run = _setup(config, Path(out_dir), resume=resume, data=data, rank=rank, world=world)
+    tc = config.train
+    writer = _tensorboard(run.out) if rank == 0 else None
+    end_epoch = tc.epochs if stop_after_epochs is None else min(tc.epochs, run.start_epoch + stop_after_epochs)
+    run.model.train()
+    for epoch in range(run.start_epoch, end_epoch):
+        row = _train_epoch(run, epoch, progress=progress)
+        run.history.append(row)
         if rank == 0:  # only rank 0 evaluates and writes
-            row.update({f"test_{k}": v for k, v in evaluate_losses(model, test_data, config).items()})
-            training = {"epoch": epoch + 1, "history": history, "world_size": world}
-            checkpoint.save(ckpt_path, model, config, optimizer=optimizer, training=training)
-            _write_csv(out / "metrics.csv", history)
-            if writer is not None:
-                for k, v in row.items():
-                    if k != "phase":  # the one non-numeric column
-                        writer.add_scalar(k, v, epoch + 1)
-            if progress:
-                tqdm.write(
-                    f"epoch {epoch + 1}: train {row['train_total']:.5f} test dyn {row['test_dyn']:.5f} "
-                    f"ae {row['test_ae']:.5f} ({row['samples_per_s']:.0f} samples/s)"
-                )
+            _record(run, row, writer, progress=progress)
+        run.saved = True
     if world > 1:
-        _check_replicas(model, ckpt_path, config, optimizer, history, rank)
+        _check_replicas(run.model, run.ckpt_path, config, run.optimizer, run.history, rank)
     if writer is not None:
         writer.close()
     if started_dist:
         dist.destroy_process_group()
-    model.training_meta = {"epoch": history[-1]["epoch"] if history else 0, "history": history}
-    return TrainResult(model.eval(), ckpt_path, history)
+    run.model.training_meta = {"epoch": run.history[-1]["epoch"] if run.history else 0, "history": run.history}
+    return TrainResult(run.model.eval(), run.ckpt_path, run.history)
 
 
-def _phase(tc, epoch: int) -> str:
+def _start_phase(run: _Run, epoch: int) -> tuple[str, tuple[str, ...]]:
+    """Set the learning rate and data of ``epoch``'s phase; its name and loss terms."""
+    tc = run.config.train
+    phase = _phase(tc, epoch)
+    for group in run.optimizer.param_groups:
+        group["lr"] = _learning_rate(tc, epoch, phase)
+    # An angle model's dynamics phase reads the frozen encoder's angles, computed once.
+    if phase == "dynamics" and run.model.angles and run.train_data.encoded is None:
+        run.train_data.cache_encodings(run.model)
+    elif phase != "dynamics":
+        run.train_data.encoded = None
+    return phase, _phase_terms(tc, phase, angles=run.model.angles)
+
+
+def _train_epoch(run: _Run, epoch: int, *, progress: bool) -> dict[str, Any]:
+    """One pass over the shuffled training data; the epoch's row of ``metrics.csv`` (train columns)."""
+    tc = run.config.train
+    phase, terms = _start_phase(run, epoch)
+    gen = torch.Generator().manual_seed(tc.seed * 1_000_003 + epoch)
+    # The auto-encoder warm-up draws single observations: ten times the steps per epoch.
+    data = run.train_data
+    get = data.observations if phase == "ae" else data.batch
+    n_items = len(data) * (data.horizon if phase == "ae" else 1)
+    perm = torch.randperm(n_items, generator=gen)
+    steps = n_items // tc.batch_size
+    per_rank = tc.batch_size // run.world
+    sums = dict.fromkeys(LOSS_NAMES, 0.0)
+    t0 = time.perf_counter()
+    bar = tqdm(range(steps), desc=f"epoch {epoch + 1}/{tc.epochs}", disable=not progress or run.rank != 0,
+               leave=False)
+    for step in bar:
+        idx = perm[step * tc.batch_size : (step + 1) * tc.batch_size][run.rank * per_rank : (run.rank + 1) * per_rank]
+        losses = _optimizer_step(run, get(idx), terms, freeze_encoder=phase == "dynamics", where=(epoch, step))
+        for k, v in zip(LOSS_NAMES, losses, strict=True):
+            sums[k] += v
+        if step % 10 == 0:
+            bar.set_postfix(total=f"{losses[0]:.4f}", dyn=f"{losses[2]:.4f}")
+    if not all(bool(torch.isfinite(p).all()) for p in run.model.parameters()):
+        # A finite loss with a non-finite gradient (e.g. on an epoch's last step) would
+        # otherwise be saved over the last good checkpoint.
+        raise TrainingDiverged(
+            f"the weights became NaN/inf in epoch {epoch + 1} (a non-finite gradient); "
+            f"{run.kept()}. Lower train.lr or grad_clip."
+        )
+    seconds = time.perf_counter() - t0
+    row: dict[str, Any] = {"epoch": epoch + 1, "phase": phase, "seconds": round(seconds, 3),
+                           "samples_per_s": round(steps * tc.batch_size / seconds, 1)}
+    row.update({f"train_{k}": v / steps for k, v in sums.items()})
+    return row
+
+
+def _optimizer_step(
+    run: _Run, batch: Batch, terms: tuple[str, ...], *, freeze_encoder: bool, where: tuple[int, int]
+) -> list[float]:
+    """Losses, backward, clip, Adam step; the loss values (``TrainingDiverged`` if not finite)."""
+    losses = run.module(batch, terms, freeze_encoder)
+    values = [float(v.detach()) for v in losses]
+    if not math.isfinite(values[0]):
+        epoch, step = where
+        raise TrainingDiverged(
+            f"loss is {values[0]} at epoch {epoch + 1}, step {step + 1} "
+            f"({', '.join(f'{k}={v:.3g}' for k, v in zip(LOSS_NAMES, values, strict=True))}); "
+            f"{run.kept()}. Lower train.lr or grad_clip."
+        )
+    run.optimizer.zero_grad(set_to_none=True)
+    losses.total.backward()
+    if run.config.train.grad_clip:
+        nn.utils.clip_grad_norm_(run.model.parameters(), run.config.train.grad_clip)
+    run.optimizer.step()
+    return values
+
+
+def _record(run: _Run, row: dict[str, Any], writer, *, progress: bool) -> None:
+    """Rank 0 after an epoch: test losses into ``row``, checkpoint, ``metrics.csv``, TensorBoard."""
+    row.update({f"test_{k}": v for k, v in evaluate_losses(run.model, run.test_data, run.config).items()})
+    training = {"epoch": row["epoch"], "history": run.history, "world_size": run.world}
+    checkpoint.save(run.ckpt_path, run.model, run.config, optimizer=run.optimizer, training=training)
+    _write_csv(run.out / "metrics.csv", run.history)
+    if writer is not None:
+        for k, v in row.items():
+            if k != "phase":  # the one non-numeric column
+                writer.add_scalar(k, v, row["epoch"])
+    if progress:
+        tqdm.write(
+            f"epoch {row['epoch']}: train {row['train_total']:.5f} test dyn {row['test_dyn']:.5f} "
+            f"ae {row['test_ae']:.5f} ({row['samples_per_s']:.0f} samples/s)"
+        )
+
+
+def _phase(tc: TrainConfig, epoch: int) -> str:
     """``ae`` (auto-encoder warm-up), ``dynamics`` (encoder frozen) or ``joint``; only with ``ae`` kept."""
     if "ae" not in tc.terms:
         return "joint"
@@ -327,7 +408,7 @@ def _phase(tc, epoch: int) -> str:
     return "joint"
 
 
-def _phase_terms(tc, phase: str, *, angles: bool) -> tuple[str, ...]:
+def _phase_terms(tc: TrainConfig, phase: str, *, angles: bool) -> tuple[str, ...]:
     """Loss terms of a phase: the warm-up reconstructs only; an angle model's dynamics phase
     fits the rollout to the frozen encodings (``lat``) without decoding."""
     if phase == "ae":
@@ -337,7 +418,7 @@ def _phase_terms(tc, phase: str, *, angles: bool) -> tuple[str, ...]:
     return tc.terms
 
 
-def _learning_rate(tc, epoch: int, phase: str) -> float:
+def _learning_rate(tc: TrainConfig, epoch: int, phase: str) -> float:
     """The phase's base rate (``joint_lr`` once joint), cosine-decayed over the phase's epochs
     to ``lr_decay`` times it."""
     base = tc.joint_lr if phase == "joint" and tc.joint_lr else tc.lr

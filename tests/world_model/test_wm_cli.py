@@ -183,7 +183,7 @@ def test_read_only_out_directory(tmp_path: Path, capsys, no_work) -> None:
 
 
 def test_nan_message_does_not_claim_a_checkpoint(tmp_path: Path, capsys) -> None:
-    """Diverging in the first epoch: the trainer says a last good checkpoint is kept; there is none."""
+    """Diverging in the first epoch: the message must not claim a last good checkpoint; there is none."""
     run = tmp_path / "run"
     with pytest.raises(SystemExit) as e:
         cli.main(["train", "--preset", "tiny-pendulum", "--out", str(run), "--epochs", "1",
@@ -191,7 +191,7 @@ def test_nan_message_does_not_claim_a_checkpoint(tmp_path: Path, capsys) -> None
     msg = str(e.value)
     assert e.value.code == msg and msg.startswith("lagnet train: loss is nan")  # exit status 1, with the message
     assert "last good checkpoint is kept" not in msg
-    assert f"no checkpoint was written to {run / 'checkpoint.safetensors'}" in msg
+    assert f"no checkpoint was written ({run / 'checkpoint.safetensors'} does not exist)" in msg
     assert not (run / "checkpoint.safetensors").exists()
 
 
@@ -202,7 +202,7 @@ def test_nan_message_after_overwrite_names_the_previous_run(tmp_path: Path) -> N
     with pytest.raises(SystemExit) as e:
         cli.main(["train", "--preset", "tiny-pendulum", "--out", str(run), "--epochs", "1", "--overwrite",
                   "--set", "train.lr=1e30"])
-    assert f"{ckpt} is unchanged: it still holds the previous run, not this one" in str(e.value)
+    assert f"this run wrote no checkpoint; {ckpt} still holds an earlier run" in str(e.value)
     assert ckpt.read_bytes() == before
 
 
