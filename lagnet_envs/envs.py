@@ -9,8 +9,8 @@ import numpy as np
 from gymnasium import spaces
 
 from lagnet_envs import physics
-from lagnet_envs.render import draw, to_rgb
-from lagnet_envs.tasks import Task, task_for
+from lagnet_envs.render import check_render_args, draw, to_rgb
+from lagnet_envs.tasks import STEP_STATE_MAX, Task, check_step, task_for
 
 __all__ = [
     "LagEnv",
@@ -20,7 +20,6 @@ __all__ = [
     "LagAcrobotPixelEnv",
     "FRAMES",
     "history_states",
-    "check_render_args",
 ]
 
 FRAMES = 3  # an observation stacks the frames at t-2, t-1, t
@@ -37,21 +36,20 @@ def history_states(state: np.ndarray, params: physics.Params) -> np.ndarray:
 
     Returns:
         ``(..., 3, state_dim)``, oldest first.
+
+    Raises:
+        ValueError: that motion diverges (a state beyond :data:`lagnet_envs.tasks.STEP_STATE_MAX`).
     """
     out = [state]
     for _ in range(FRAMES - 1):
         out.append(physics.rk4_step(out[-1], 0.0, params, dt=-params.dt))
-    return np.stack(out[::-1], axis=-2)
-
-
-def check_render_args(render_mode: str | None, size: int, render_size: int, arm_width: float) -> None:
-    if render_mode not in (None, "rgb_array", "human"):
-        raise ValueError(f"render_mode must be None, 'rgb_array' or 'human', got {render_mode!r}")
-    for name, value in (("size", size), ("render_size", render_size)):
-        if not isinstance(value, (int, np.integer)) or value < 8:
-            raise ValueError(f"{name} must be an int >= 8 (pixels), got {value!r}")
-    if not np.isfinite(arm_width) or not 0 < arm_width <= 1:
-        raise ValueError(f"arm_width must be in (0, 1] (a fraction of the arm reach), got {arm_width!r}")
+    history = np.stack(out[::-1], axis=-2)
+    if not np.all(np.abs(history) <= STEP_STATE_MAX):  # also catches nan
+        raise ValueError(
+            "the free motion that leads to the start state diverges when integrated back "
+            f"{FRAMES - 1} steps; start closer to rest, or use a smaller dt or more substeps"
+        )
+    return history
 
 
 class LagEnv(gym.Env):
@@ -82,7 +80,7 @@ class LagEnv(gym.Env):
         continuous: bool | None = None,
         **params: float,
     ) -> None:
-        check_render_args(render_mode, size, render_size, arm_width)
+        check_render_args(size=size, arm_width=arm_width, render_size=render_size, render_mode=render_mode)
         self.task: Task = task_for(system, continuous=continuous, **params)
         self.params = self.task.params
         self.pixels = pixels
@@ -100,6 +98,7 @@ class LagEnv(gym.Env):
         self._frames = np.zeros((FRAMES, self.size, self.size), np.uint8)
         self._window = None
         self._clock = None
+        self._has_reset = False  # step() needs a state that reset() set
 
     def _draw(self, states: np.ndarray, size: int) -> np.ndarray:
         return draw(states, self.params, size=size, arm_width=self.arm_width)
@@ -113,14 +112,11 @@ class LagEnv(gym.Env):
         """Draw the start state; ``options={"state": s}`` starts from ``s`` instead."""
         super().reset(seed=seed)
         if options and "state" in options:
-            state = np.asarray(options["state"], dtype=np.float64)
-            if state.shape != (self.params.state_dim,) or not np.all(np.isfinite(state)):
-                raise ValueError(
-                    f"options['state'] must be finite with shape ({self.params.state_dim},), got {state!r}"
-                )
+            state = physics.check_state(options["state"], self.params, name="options['state']")
         else:
             state = self.task.initial_state(self.np_random)
         self.state = state
+        self._has_reset = True
         if self.pixels:
             self._frames = self._draw(history_states(state, self.params), self.size)
         if self.render_mode == "human":
@@ -128,10 +124,14 @@ class LagEnv(gym.Env):
         return self._observation(), {"state": self.state.copy()}
 
     def step(self, action):
+        if not self._has_reset:
+            raise gym.error.ResetNeeded("call reset() before step()")
         torque = self.task.torque(action)
         prev = self.state
-        self.state = physics.rk4_step(prev, torque, self.params)
-        reward = float(self.task.reward(prev, torque, self.state))
+        state = physics.rk4_step(prev, torque, self.params)
+        reward = float(self.task.reward(prev, torque, state))
+        check_step(prev, state, reward)
+        self.state = state
         terminated = bool(self.task.terminated(self.state))
         if self.pixels:
             self._frames[:-1] = self._frames[1:]

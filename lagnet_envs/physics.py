@@ -40,6 +40,9 @@ __all__ = [
     "AcrobotParams",
     "Params",
     "params_for",
+    "check_state",
+    "PARAM_RANGE",
+    "MAX_STATE",
     "derivative",
     "rk4_step",
     "rollout",
@@ -53,16 +56,55 @@ __all__ = [
 ]
 
 
+#: Every physical parameter (SI units) must lie in this range: far wider than any real
+#: pendulum or acrobot, and narrow enough that one RK4 step of float64 arithmetic cannot overflow.
+PARAM_RANGE = (1e-6, 1e6)
+#: The largest magnitude of a state variable (rad, rad/s) an episode may start from.
+MAX_STATE = 1e6
+
+
+def _is_real(value: object) -> bool:
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+
+
 def _check_params(params: object, *names: str) -> None:
-    """Every field in ``names`` finite and positive, and ``substeps`` an int >= 1."""
-    if not isinstance(params.substeps, int) or params.substeps < 1:
-        raise ValueError(f"{type(params).__name__}.substeps must be an int >= 1, got {params.substeps!r}")
+    """Every field in ``names`` a real number in :data:`PARAM_RANGE`, and ``substeps`` an int >= 1.
+
+    Numpy scalars are stored as Python ``float`` / ``int``, so parameters serialize to JSON.
+    """
+    cls = type(params).__name__
+    substeps = params.substeps
+    if not isinstance(substeps, (int, np.integer)) or isinstance(substeps, (bool, np.bool_)):
+        raise TypeError(f"{cls}.substeps must be an int >= 1, got {substeps!r}")
+    if substeps < 1:
+        raise ValueError(f"{cls}.substeps must be an int >= 1, got {substeps!r}")
+    object.__setattr__(params, "substeps", int(substeps))
+    lo, hi = PARAM_RANGE
     for name in names:
         value = getattr(params, name)
-        if not np.isfinite(value) or value <= 0:
-            raise ValueError(
-                f"{type(params).__name__}.{name} must be a finite positive number, got {value!r}"
-            )
+        if not _is_real(value):
+            raise TypeError(f"{cls}.{name} must be a real number, got {value!r}")
+        if not lo <= value <= hi:  # also rejects nan
+            raise ValueError(f"{cls}.{name} must be a finite positive number in [{lo:g}, {hi:g}], got {value!r}")
+        object.__setattr__(params, name, float(value))
+
+
+def check_state(state: object, params: Params, *, name: str = "state") -> np.ndarray:
+    """``state`` as a new float64 array of shape ``(state_dim,)``, finite and within :data:`MAX_STATE`.
+
+    Raises:
+        ValueError: another shape, or a non-numeric, non-finite or too large value.
+    """
+    bad = ValueError(
+        f"{name} must be finite with shape ({params.state_dim},) and within +-{MAX_STATE:g}, got {state!r}"
+    )
+    try:
+        out = np.array(state, dtype=np.float64)  # a copy: the caller's array stays theirs
+    except (TypeError, ValueError) as e:
+        raise bad from e
+    if out.shape != (params.state_dim,) or not np.all(np.abs(out) <= MAX_STATE):  # also rejects nan
+        raise bad
+    return out
 
 
 @dataclass(frozen=True)

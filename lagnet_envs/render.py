@@ -26,7 +26,12 @@ from numpy.lib.stride_tricks import as_strided, sliding_window_view
 
 from lagnet_envs.physics import positions
 
-__all__ = ["rasterize", "to_rgb"]
+__all__ = ["rasterize", "draw", "to_rgb", "check_render_args", "RENDER_MODES"]
+
+#: The render modes of the single environments (the vector envs render ``"rgb_array"`` only).
+RENDER_MODES = ("rgb_array", "human")
+#: Smallest image side (pixels) an environment or a dataset draws.
+MIN_SIZE = 8
 
 # Window pixels evaluated per vectorized pass of a batch: 128 KiB temporaries stay in the
 # CPU cache (measured fastest, against 2x smaller or larger, for 256 and 3072 images).
@@ -298,6 +303,45 @@ def _rasterize_dense(pts: np.ndarray, size: int, radius: np.float32) -> np.ndarr
     out *= 255.0
     out += 0.5
     return out.astype(np.uint8).reshape(-1, size, size)
+
+
+def check_render_args(
+    *,
+    size: object,
+    arm_width: object,
+    render_size: object = None,
+    render_mode: object = None,
+    render_modes: tuple[str, ...] = RENDER_MODES,
+) -> None:
+    """Validate drawing arguments, for the environments and the datasets alike.
+
+    Args:
+        size: the side of observed frames, an int >= 8.
+        arm_width: the arm width as a fraction of the reach, in ``(0, 1]``.
+        render_size: the side of ``render()`` frames, an int >= 8, or None when not rendering.
+        render_mode: None or one of ``render_modes``.
+
+    Raises:
+        TypeError: a value of the wrong type (named in the message).
+        ValueError: a value out of range (named in the message).
+    """
+    if render_mode is not None and render_mode not in render_modes:
+        choices = ["None", *map(repr, render_modes)]
+        listed = ", ".join(choices[:-1]) + " or " + choices[-1]
+        raise ValueError(f"render_mode must be {listed}, got {render_mode!r}")
+    for name, value in (("size", size), ("render_size", render_size)):
+        if name == "render_size" and value is None:
+            continue
+        message = f"{name} must be an int >= {MIN_SIZE} (pixels), got {value!r}"
+        if not isinstance(value, (int, np.integer)) or isinstance(value, (bool, np.bool_)):
+            raise TypeError(message)
+        if value < MIN_SIZE:
+            raise ValueError(message)
+    message = f"arm_width must be a real number in (0, 1] (a fraction of the arm reach), got {arm_width!r}"
+    if not isinstance(arm_width, (int, float, np.integer, np.floating)) or isinstance(arm_width, (bool, np.bool_)):
+        raise TypeError(message)
+    if not 0 < arm_width <= 1:  # also rejects nan
+        raise ValueError(message)
 
 
 def to_rgb(gray: np.ndarray) -> np.ndarray:

@@ -18,7 +18,7 @@ from gymnasium import spaces
 from lagnet_envs import physics
 from lagnet_envs.physics import _SCALAR_EXACT, AcrobotParams, Params, PendulumParams
 
-__all__ = ["Task", "PendulumTask", "AcrobotTask", "task_for"]
+__all__ = ["Task", "PendulumTask", "AcrobotTask", "task_for", "check_step", "angle_normalize", "STEP_STATE_MAX"]
 
 
 def _is_float64_state(state: object, dim: int) -> bool:
@@ -184,8 +184,44 @@ class AcrobotTask(Task):
         return spaces.Box(-high, high, dtype=np.float32)
 
 
+#: The largest state magnitude a step may reach: the state observations are float32.
+STEP_STATE_MAX = float(np.finfo(np.float32).max)
+
+
+def check_step(prev: np.ndarray, state: np.ndarray, reward: float | np.ndarray) -> None:
+    """Raise ``ValueError`` if a step from ``prev`` diverged: a non-finite reward, or a state
+    that is not finite or beyond :data:`STEP_STATE_MAX`.
+
+    ``prev`` and ``state`` are ``(state_dim,)`` with a float ``reward`` (one env), or
+    ``(N, state_dim)`` with ``(N,)`` rewards (a batch, whose message names the sub-envs).
+    Checked after every step, so nothing downstream sees a NaN state or an infinite reward.
+    """
+    if state.ndim == 1:  # one env: Python floats beat numpy's per-call cost on 2 or 4 numbers
+        if math.isfinite(reward) and all(-STEP_STATE_MAX <= x <= STEP_STATE_MAX for x in state.tolist()):
+            return
+        where, before, after = "", prev.tolist(), f"state {state.tolist()}, reward {reward}"
+    else:
+        bad = ~((np.abs(state) <= STEP_STATE_MAX).all(axis=-1) & np.isfinite(reward))
+        if not bad.any():
+            return
+        i = np.flatnonzero(bad)
+        where = f" of sub-environments {i.tolist()}"
+        before, after = prev[i].tolist(), f"states {state[i].tolist()}, rewards {np.asarray(reward)[i].tolist()}"
+    raise ValueError(
+        f"the integration diverged in the step{where} from state {before} ({after}): "
+        "use a smaller dt or more substeps, or a start state closer to rest"
+    )
+
+
 def task_for(system: str, *, continuous: bool | None = None, **params: float) -> Task:
-    """The task of ``system`` with physical-parameter overrides (``TypeError`` if unknown)."""
+    """The task of ``system`` with physical-parameter overrides.
+
+    Raises:
+        TypeError: an unknown parameter name, a wrongly typed value, or a ``continuous`` that is not a bool.
+        ValueError: an unknown system, a value out of range, or ``continuous=False`` for the pendulum.
+    """
+    if continuous is not None and not isinstance(continuous, (bool, np.bool_)):
+        raise TypeError(f"continuous must be a bool, got {continuous!r}")
     p = physics.params_for(system, **params)
     if system == "pendulum":
         if continuous is False:

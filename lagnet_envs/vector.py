@@ -12,11 +12,11 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from lagnet_envs import physics
-from lagnet_envs.envs import FRAMES, check_render_args, history_states
-from lagnet_envs.render import draw, to_rgb
-from lagnet_envs.tasks import Task, task_for
+from lagnet_envs.envs import FRAMES, history_states
+from lagnet_envs.render import check_render_args, draw, to_rgb
+from lagnet_envs.tasks import Task, check_step, task_for
 
-__all__ = ["LagVectorEnv", "seeds_for", "final_obs_array"]
+__all__ = ["LagVectorEnv", "seeds_for", "final_obs_array", "masked_info", "autoreset_mode_of"]
 
 
 def seeds_for(seed: int | list[int | None] | None, num_envs: int) -> list[int | None]:
@@ -41,21 +41,49 @@ def final_obs_array(obs: np.ndarray, done: np.ndarray) -> np.ndarray:
     return out
 
 
+def masked_info(info: dict[str, np.ndarray], mask: np.ndarray) -> dict[str, np.ndarray]:
+    """``info`` for the sub-envs in ``mask`` only, as gymnasium's vector envs batch infos.
+
+    Each batched array keeps its rows where ``mask`` is true and is zero elsewhere, and its
+    ``"_key"`` entry becomes ``mask`` (SAME_STEP's ``final_info``, a masked reset's info).
+    """
+    out: dict[str, np.ndarray] = {}
+    for key, value in info.items():
+        if key.startswith("_"):
+            continue
+        out[key] = np.where(mask.reshape(mask.shape + (1,) * (value.ndim - 1)), value, np.zeros_like(value))
+        out["_" + key] = mask.copy()
+    return out
+
+
+def autoreset_mode_of(value: object) -> AutoresetMode:
+    """``value`` (an ``AutoresetMode`` or its string value) as an ``AutoresetMode``, else ``ValueError``."""
+    try:
+        return AutoresetMode(value)
+    except ValueError:
+        known = ", ".join(repr(m.value) for m in AutoresetMode)
+        raise ValueError(f"autoreset_mode must be one of {known} (or an AutoresetMode), got {value!r}") from None
+
+
 class LagVectorEnv(VectorEnv):
     """``num_envs`` copies of a Lag environment stepped as one numpy batch.
 
     Sub-environment ``i`` owns its own generator, seeded ``seed + i`` on ``reset(seed=...)``,
     so the batch reproduces single environments with the same seeds exactly. Episodes end
-    by the task's termination or after ``max_episode_steps``; the default autoreset mode is
-    gymnasium's ``NEXT_STEP`` (``SAME_STEP`` puts ``final_obs`` / ``final_info`` in the info,
-    as SB3 needs).
+    by the task's termination or after ``max_episode_steps``. The autoreset modes are
+    gymnasium's: ``NEXT_STEP`` (the default) restarts a sub-env that ended on the step after,
+    ignoring its action; ``SAME_STEP`` restarts it at once and puts its last observation and
+    info in ``info["final_obs"]`` / ``info["final_info"]`` (masked to the sub-envs that ended),
+    as SB3 needs; ``DISABLED`` never restarts: reset the sub-envs that ended with
+    ``reset(options={"reset_mask": mask})`` before the next step, which otherwise raises
+    ``gymnasium.error.ResetNeeded``. ``step`` before any ``reset`` raises it too.
 
     Args:
         system: ``"pendulum"`` or ``"acrobot"``.
         num_envs: batch size.
         pixels: stacked-frame observations ``(num_envs, 3, size, size)`` uint8.
         max_episode_steps: truncation horizon (the registered one through ``make_vec``).
-        autoreset_mode: ``AutoresetMode.NEXT_STEP`` or ``AutoresetMode.SAME_STEP``.
+        autoreset_mode: an ``AutoresetMode`` or its value (``"NextStep"``, ``"SameStep"``, ``"Disabled"``).
         render_mode: ``None`` or ``"rgb_array"`` (a tuple of frames, one per sub-env).
         size, arm_width, render_size, continuous, **params: as the single environments.
     """
@@ -80,16 +108,24 @@ class LagVectorEnv(VectorEnv):
         if not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
         if render_mode == "human":
-            raise ValueError("the vector environment renders 'rgb_array' only")
-        check_render_args(render_mode, size, render_size, arm_width)
+            raise ValueError("the vector environment renders 'rgb_array' only: render_mode must be None or "
+                             f"'rgb_array', got {render_mode!r}")  # fmt: skip
+        check_render_args(size=size, arm_width=arm_width, render_size=render_size,
+                          render_mode=render_mode, render_modes=("rgb_array",))  # fmt: skip
+        if max_episode_steps is not None and (
+            not isinstance(max_episode_steps, (int, np.integer)) or isinstance(max_episode_steps, bool)
+        ):
+            raise TypeError(f"max_episode_steps must be a positive int or None, got {max_episode_steps!r}")
+        if max_episode_steps is not None and max_episode_steps < 1:
+            raise ValueError(f"max_episode_steps must be a positive int or None, got {max_episode_steps!r}")
+        self.autoreset_mode = autoreset_mode_of(autoreset_mode)
         self.task: Task = task_for(system, continuous=continuous, **params)
         self.params = self.task.params
         self.num_envs = int(num_envs)
         self.pixels = pixels
         self.size, self.arm_width, self.render_size = int(size), float(arm_width), int(render_size)
         self.render_mode = render_mode
-        self.max_episode_steps = max_episode_steps or self.task.max_episode_steps
-        self.autoreset_mode = AutoresetMode(autoreset_mode)
+        self.max_episode_steps = int(max_episode_steps or self.task.max_episode_steps)
         self.metadata = {
             **self.metadata,
             "autoreset_mode": self.autoreset_mode,
@@ -109,7 +145,8 @@ class LagVectorEnv(VectorEnv):
         self._frames = np.zeros((n, FRAMES, self.size, self.size), np.uint8)
         self._head = FRAMES - 1
         self._elapsed = np.zeros(n, dtype=np.int64)
-        self._needs_reset = np.zeros(n, dtype=bool)
+        self._needs_reset = np.zeros(n, dtype=bool)  # ended: restarted on the next step (NEXT_STEP)
+        self._started = np.zeros(n, dtype=bool)  # step() needs states that reset() set
         self._rngs = [seeding.np_random(None)[0] for _ in range(n)]
         self._batch = (n,)
 
@@ -138,12 +175,18 @@ class LagVectorEnv(VectorEnv):
             return self._frames.take(self._slots(), axis=1)  # a copy, oldest frame first
         return self.task.observe(self.state)
 
-    def _info(self) -> dict[str, np.ndarray]:
-        return {"state": self.state.copy(), "_state": np.ones(self.num_envs, dtype=bool)}
+    def _info(self, mask: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """The batched info, of every sub-env or (masked as gymnasium does) of those in ``mask``."""
+        info = {"state": self.state.copy(), "_state": np.ones(self.num_envs, dtype=bool)}
+        return info if mask is None else masked_info(info, mask)
 
     # ------------------------------------------------------------------ API
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None):
-        """Reset all sub-environments, or those in ``options["reset_mask"]``."""
+        """Reset all sub-environments, or those in ``options["reset_mask"]``.
+
+        ``info["state"]`` holds the current state of every sub-env either way (a superset of
+        gymnasium's masked reset info).
+        """
         mask = np.ones(self.num_envs, dtype=bool)
         if options and "reset_mask" in options:
             mask = np.asarray(options["reset_mask"], dtype=bool)
@@ -153,30 +196,34 @@ class LagVectorEnv(VectorEnv):
             if mask[i] and s is not None:
                 self._rngs[i] = seeding.np_random(s)[0]
         self._restart(mask)
+        self._started |= mask
         return self._observation(), self._info()
 
     def step(self, actions):
+        self._check_can_step()
         torque = self.task.torque(actions, batch=self._batch)
         live = ~self._needs_reset
         prev = self.state
-        new = physics.rk4_step(prev, torque, self.params)
-        self.state = np.where(live[:, None], new, prev)
-        reward = np.where(live, self.task.reward(prev, torque, self.state), 0.0)
-        terminated = live & self.task.terminated(self.state)
+        new = np.where(live[:, None], physics.rk4_step(prev, torque, self.params), prev)
+        reward = np.where(live, self.task.reward(prev, torque, new), 0.0)
+        check_step(prev, new, reward)
+        self.state = new
+        terminated = live & self.task.terminated(new)
         self._elapsed += live
-        truncated = live & ~terminated & (self._elapsed >= self.max_episode_steps)
+        # as gymnasium's TimeLimit: the last step of the limit is truncated, terminated or not
+        truncated = live & (self._elapsed >= self.max_episode_steps)
         if self.pixels:
             # the oldest slot becomes the newest; sub-envs not live are restarted below, all slots
             self._head = (self._head + 1) % FRAMES
             if live.all():
-                self._frames[:, self._head] = self._draw(self.state, self.size)
+                self._frames[:, self._head] = self._draw(new, self.size)
             else:
-                self._frames[live, self._head] = self._draw(self.state[live], self.size)
+                self._frames[live, self._head] = self._draw(new[live], self.size)
         # NEXT_STEP: sub-envs that ended on the previous step start anew now, ignoring the action.
         self._restart(~live)
         done = terminated | truncated
         if self.autoreset_mode == AutoresetMode.SAME_STEP and done.any():
-            final_obs, final_info = self._observation(), self._info()
+            final_obs, final_info = self._observation(), self._info(done)
             self._restart(done)
             obs, info = self._observation(), self._info()
             info["final_obs"] = final_obs_array(final_obs, done)
@@ -185,6 +232,16 @@ class LagVectorEnv(VectorEnv):
             return obs, reward, terminated, truncated, info
         self._needs_reset = done
         return self._observation(), reward, terminated, truncated, self._info()
+
+    def _check_can_step(self) -> None:
+        if not self._started.all():
+            raise gym.error.ResetNeeded("call reset() before step()")
+        if self.autoreset_mode == AutoresetMode.DISABLED and self._needs_reset.any():
+            ended = np.flatnonzero(self._needs_reset).tolist()
+            raise gym.error.ResetNeeded(
+                f"sub-environments {ended} ended and autoreset_mode is DISABLED: reset them with "
+                "reset(options={'reset_mask': mask}) before the next step"
+            )
 
     def render(self) -> tuple[np.ndarray, ...] | None:
         if self.render_mode is None:

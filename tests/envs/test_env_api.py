@@ -20,7 +20,7 @@ from gymnasium.utils.env_checker import check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import lagnet_envs
-from lagnet_envs import physics, render
+from lagnet_envs import physics, render, tasks
 from lagnet_envs.envs import history_states
 
 REPO = Path(__file__).resolve().parents[2]
@@ -314,11 +314,11 @@ def test_bad_actions() -> None:
     ("kwargs", "error", "match"),
     [
         ({"bogus": 1}, TypeError, r"unknown .* parameter\(s\) \['bogus'\]"),
-        ({"g": -1.0}, ValueError, r"\.g must be a finite positive number, got -1\.0"),
-        ({"dt": 0.0}, ValueError, r"\.dt must be a finite positive number, got 0\.0"),
+        ({"g": -1.0}, ValueError, r"\.g must be a finite positive number in \[.*\], got -1\.0"),
+        ({"dt": 0.0}, ValueError, r"\.dt must be a finite positive number in \[.*\], got 0\.0"),
         ({"size": 3}, ValueError, r"size must be an int >= 8 \(pixels\), got 3"),
-        ({"render_size": 4.5}, ValueError, r"render_size must be an int >= 8"),
-        ({"arm_width": 0.0}, ValueError, r"arm_width must be in \(0, 1\]"),
+        ({"render_size": 4.5}, TypeError, r"render_size must be an int >= 8"),
+        ({"arm_width": 0.0}, ValueError, r"arm_width must be a real number in \(0, 1\]"),
         ({"substeps": 0}, ValueError, r"substeps must be an int >= 1"),
     ],
 )
@@ -342,3 +342,106 @@ def test_bad_reset_state(env_id: str) -> None:
         env.reset(options={"state": np.zeros(dim + 1)})
     with pytest.raises(ValueError, match=r"options\['state'\] must be finite"):
         env.reset(options={"state": np.full(dim, np.nan)})
+
+
+def test_reset_state_is_copied(env_id: str) -> None:
+    """``options={"state": s}`` copies ``s``: changing ``s`` afterwards does not move the env."""
+    env = gym.make(env_id)
+    dim = env.unwrapped.params.state_dim
+    s = np.full(dim, 0.25)
+    env.reset(seed=0, options={"state": s})
+    s[:] = 3.0
+    np.testing.assert_array_equal(env.unwrapped.state, np.full(dim, 0.25))
+    zero = np.zeros(1, np.float32) if isinstance(env.action_space, spaces.Box) else 1
+    env.step(zero)
+    np.testing.assert_array_equal(s, np.full(dim, 3.0))  # and the env does not write into it
+
+
+def test_raw_step_before_reset_raises(env_id: str) -> None:
+    """The bare env (no OrderEnforcing wrapper) refuses to step from a state nobody set."""
+    env = gym.make(env_id).unwrapped
+    zero = np.zeros(1, np.float32) if isinstance(env.action_space, spaces.Box) else 1
+    with pytest.raises(gym.error.ResetNeeded, match=r"call reset\(\) before step\(\)"):
+        env.step(zero)
+    env.reset(seed=0)
+    env.step(zero)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "error", "match"),
+    [
+        ({"g": "10"}, TypeError, r"\.g must be a real number, got '10'"),
+        ({"g": True}, TypeError, r"\.g must be a real number, got True"),
+        ({"g": None}, TypeError, r"\.g must be a real number, got None"),
+        ({"dt": [0.1]}, TypeError, r"\.dt must be a real number"),
+        ({"g": 1e308}, ValueError, r"\.g must be a finite positive number in \[1e-06, 1e\+06\], got 1e\+308"),
+        ({"max_torque": 1e-300}, ValueError, r"\.max_torque must be a finite positive number in \[1e-06, 1e\+06\]"),
+        ({"substeps": True}, TypeError, r"\.substeps must be an int >= 1, got True"),
+        ({"substeps": "2"}, TypeError, r"\.substeps must be an int >= 1, got '2'"),
+        ({"size": "32"}, TypeError, r"size must be an int >= 8 \(pixels\), got '32'"),
+        ({"arm_width": "0.3"}, TypeError, r"arm_width must be a real number in \(0, 1\]"),
+        ({"render_size": True}, TypeError, r"render_size must be an int >= 8"),
+    ],
+)
+def test_wrong_typed_or_out_of_range_kwargs(env_id: str, kwargs: dict, error: type, match: str) -> None:
+    with pytest.raises(error, match=match):
+        gym.make(env_id, **kwargs)
+
+
+def test_numpy_scalar_params_are_plain_floats() -> None:
+    params = gym.make("LagPendulum-v0", g=np.float32(9.5), substeps=np.int64(2)).unwrapped.params
+    assert type(params.g) is float and params.g == 9.5
+    assert type(params.substeps) is int and params.substeps == 2
+
+
+@pytest.mark.parametrize("env_id", ["LagAcrobot-v0", "LagAcrobotPixel-v0"])
+@pytest.mark.parametrize("continuous", ["no", 1, 0.0])
+def test_continuous_must_be_a_bool(env_id: str, continuous: object) -> None:
+    with pytest.raises(TypeError, match=rf"continuous must be a bool, got {continuous!r}"):
+        gym.make(env_id, continuous=continuous)
+
+
+def test_huge_reset_state_is_refused(env_id: str) -> None:
+    env = gym.make(env_id)
+    dim = env.unwrapped.params.state_dim
+    for value in (1e300, -2e6):
+        with pytest.raises(ValueError, match=r"options\['state'\] must be finite with shape \(\d,\) and within \+-"):
+            env.reset(options={"state": np.full(dim, value)})
+
+
+def test_diverging_step_raises_instead_of_nan() -> None:
+    """A step whose state would leave float32's range (the observation's) raises; the env keeps its last state.
+
+    The acrobot's centrifugal terms are quadratic in the velocities, so a fast start blows up
+    within a few RK4 steps. (The pendulum's acceleration is bounded: it cannot diverge within
+    the parameter range, so its check is tested on ``check_step`` below.)
+    """
+    env = gym.make("LagAcrobot-v0")
+    env.reset(seed=0, options={"state": np.array([0.0, 1.0, 1e5, -1e5])})
+    with pytest.raises(ValueError, match=r"integration diverged in the step from state .* smaller dt or more substeps"):
+        for _ in range(50):
+            obs, reward, *_ = env.step(1)
+            assert np.isfinite(reward) and np.all(np.isfinite(env.unwrapped.state)) and np.all(np.isfinite(obs))
+    assert np.all(np.abs(env.unwrapped.state) < np.finfo(np.float32).max)
+
+
+def test_diverging_history_raises_at_reset() -> None:
+    """A pixel env draws the free motion before the start state: if that diverges, reset says so."""
+    env = gym.make("LagAcrobotPixel-v0")
+    with pytest.raises(ValueError, match=r"the free motion that leads to the start state diverges"):
+        env.reset(seed=0, options={"state": np.array([0.0, 1.0, 1e5, -1e5])})
+    env.reset(seed=0, options={"state": np.array([0.0, 1.0, 1.0, -1.0])})
+
+
+def test_check_step() -> None:
+    prev = np.zeros(2)
+    tasks.check_step(prev, np.array([1.0, 2.0]), -1.0)
+    for state, reward in (([np.nan, 0.0], -1.0), ([0.0, np.inf], -1.0), ([0.0, 1e39], -1.0), ([0.0, 0.0], -np.inf)):
+        with pytest.raises(ValueError, match=r"the integration diverged in the step from state \[0\.0, 0\.0\]"):
+            tasks.check_step(prev, np.array(state), reward)
+    batch = np.zeros((3, 2))
+    tasks.check_step(batch, batch + 1.0, np.zeros(3))
+    with pytest.raises(ValueError, match=r"diverged in the step of sub-environments \[1\] from state \[\[0\.0, 0\.0"):
+        tasks.check_step(batch, np.array([[0.0, 0.0], [np.nan, 0.0], [0.0, 0.0]]), np.zeros(3))
+    with pytest.raises(ValueError, match=r"sub-environments \[0, 2\]"):
+        tasks.check_step(batch, batch, np.array([np.nan, 0.0, -np.inf]))

@@ -179,3 +179,127 @@ def test_task_batch_equals_single(system: str) -> None:
         assert task.reward(s[i], u[i], nxt[i]) == rew[i]
         assert task.terminated(nxt[i]) == term[i]
         np.testing.assert_array_equal(task.observe(s[i]), obs[i])
+
+
+def run_against_sync(env_id: str, mode: AutoresetMode, steps: int = STEPS):
+    """Step the native vector env and gymnasium's ``SyncVectorEnv`` of the same single envs side by side.
+
+    Yields ``(native step, sync step)`` for every step; when ``mode`` is DISABLED, the sub-envs
+    that ended are reset through ``reset(options={"reset_mask": done})`` in both.
+    """
+    system = system_of(env_id)
+    kwargs = {"max_episode_steps": EPISODE[system], **KWARGS[system]}
+    ours = gym.make_vec(env_id, N, vectorization_mode="vector_entry_point", autoreset_mode=mode, **kwargs)
+    sync = gym.make_vec(env_id, N, vectorization_mode="sync", vector_kwargs={"autoreset_mode": mode}, **kwargs)
+    for a, b in zip(ours.reset(seed=5), sync.reset(seed=5), strict=True):
+        yield a, b
+    ours.action_space.seed(5)
+    for _ in range(steps):
+        actions = ours.action_space.sample()
+        a, b = ours.step(actions), sync.step(actions)
+        yield a, b
+        done = a[2] | a[3]
+        if mode == AutoresetMode.DISABLED and done.any():
+            (obs, info), (sync_obs, sync_info) = (
+                ours.reset(options={"reset_mask": done}),
+                sync.reset(options={"reset_mask": done}),
+            )
+            # gymnasium gives the info of the reset sub-envs only; ours, every sub-env's state
+            np.testing.assert_array_equal(sync_info["_state"], done)
+            np.testing.assert_array_equal(info["state"][done], sync_info["state"][done])
+            yield (obs,), (sync_obs,)
+
+
+def assert_same_nested(a, b) -> None:
+    if isinstance(a, dict):
+        assert a.keys() == b.keys()
+        for k in a:
+            assert_same_nested(a[k], b[k])
+    elif isinstance(a, np.ndarray) and a.dtype == object:
+        assert a.shape == b.shape
+        for x, y in zip(a, b, strict=True):
+            assert (x is None) == (y is None)
+            if x is not None:
+                np.testing.assert_array_equal(x, y)
+    else:
+        np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("mode", [AutoresetMode.DISABLED, AutoresetMode.SAME_STEP, AutoresetMode.NEXT_STEP])
+def test_matches_gymnasium_sync_vector_env(env_id: str, mode: AutoresetMode) -> None:
+    """Every output of every step, infos included (SAME_STEP's ``final_info`` masked to the done
+    sub-envs), equals gymnasium's ``SyncVectorEnv`` over the single envs, exactly."""
+    ended = 0
+    for a, b in run_against_sync(env_id, mode):
+        assert len(a) == len(b)
+        for x, y in zip(a, b, strict=True):
+            assert_same_nested(x, y)
+        if len(a) == 5:
+            ended += int((a[2] | a[3]).sum())
+    assert ended > 0
+
+
+def test_disabled_mode_does_not_autoreset() -> None:
+    venv = gym.make_vec("LagPendulum-v0", N, vectorization_mode="vector_entry_point", max_episode_steps=3,
+                        autoreset_mode=AutoresetMode.DISABLED)  # fmt: skip
+    assert venv.metadata["autoreset_mode"] == AutoresetMode.DISABLED
+    venv.reset(seed=0)
+    actions = np.zeros((N, 1), np.float32)
+    for _ in range(3):
+        obs, _, _, trunc, info = venv.step(actions)
+    assert trunc.all()
+    with pytest.raises(gym.error.ResetNeeded, match=r"sub-environments \[0, 1, 2\] ended.*reset_mask"):
+        venv.step(actions)
+    np.testing.assert_array_equal(venv.state, info["state"])  # nothing moved
+    obs2, info2 = venv.reset(options={"reset_mask": np.array([True, False, False])})
+    np.testing.assert_array_equal(obs2[1:], obs[1:])
+    with pytest.raises(gym.error.ResetNeeded, match=r"sub-environments \[1, 2\] ended"):
+        venv.step(actions)
+    venv.reset(options={"reset_mask": np.array([False, True, True])})
+    venv.step(actions)
+
+
+def test_step_before_reset_raises() -> None:
+    venv = LagVectorEnv("acrobot", num_envs=2)
+    with pytest.raises(gym.error.ResetNeeded, match=r"call reset\(\) before step\(\)"):
+        venv.step(np.ones(2, dtype=np.int64))
+    venv.reset(seed=0)
+    venv.step(np.ones(2, dtype=np.int64))
+
+
+def test_vector_divergence_names_the_sub_env() -> None:
+    venv = LagVectorEnv("acrobot", num_envs=3, pixels=False)
+    venv.reset(seed=0)
+    venv.state[1] = [0.0, 1.0, 1e5, -1e5]
+    with pytest.raises(ValueError, match=r"diverged in the step of sub-environments \[1\]"):
+        for _ in range(50):
+            venv.step(np.ones(3, dtype=np.int64))
+    assert np.all(np.isfinite(venv.state))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "error", "match"),
+    [
+        ({"continuous": "no"}, TypeError, "continuous must be a bool, got 'no'"),
+        ({"g": "10"}, TypeError, r"\.g must be a real number, got '10'"),
+        ({"g": 1e308}, ValueError, r"\.g must be a finite positive number in"),
+        ({"max_episode_steps": 0}, ValueError, "max_episode_steps must be a positive int or None, got 0"),
+        ({"max_episode_steps": 2.5}, TypeError, "max_episode_steps must be a positive int or None, got 2.5"),
+        ({"autoreset_mode": "Sometimes"}, ValueError, r"autoreset_mode must be one of .*'NextStep'.*got 'Sometimes'"),
+        ({"arm_width": "0.3"}, TypeError, r"arm_width must be a real number"),
+        ({"render_mode": "human"}, ValueError, r"render_mode must be None or 'rgb_array', got 'human'"),
+        ({"render_mode": "ansi"}, ValueError, r"render_mode must be None or 'rgb_array', got 'ansi'"),
+    ],
+)
+def test_vector_bad_kwargs(kwargs: dict, error: type, match: str) -> None:
+    with pytest.raises(error, match=match):
+        LagVectorEnv("acrobot", num_envs=2, **kwargs)
+
+
+def test_step_after_partial_first_reset_raises() -> None:
+    venv = LagVectorEnv("pendulum", num_envs=2, pixels=False)
+    venv.reset(seed=0, options={"reset_mask": np.array([True, False])})
+    with pytest.raises(gym.error.ResetNeeded, match=r"call reset\(\) before step\(\)"):
+        venv.step(np.zeros((2, 1), np.float32))
+    venv.reset(options={"reset_mask": np.array([False, True])})
+    venv.step(np.zeros((2, 1), np.float32))
