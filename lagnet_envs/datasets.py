@@ -20,8 +20,8 @@ from tqdm.auto import tqdm
 
 from lagnet_envs import physics
 from lagnet_envs.envs import FRAMES, history_states
-from lagnet_envs.render import draw
-from lagnet_envs.tasks import task_for
+from lagnet_envs.render import check_render_args, draw
+from lagnet_envs.tasks import STEP_STATE_MAX, task_for
 
 __all__ = ["Dataset", "generate", "load", "POLICIES", "INITS", "DEFAULT_SIZES"]
 
@@ -32,6 +32,13 @@ DEFAULT_SIZES = {"pendulum": (10_000, 10), "acrobot": (10_000, 2)}
 #: Velocity range (rad/s) of ``init="wide"`` start states, angles being uniform on the circle.
 WIDE_VELOCITY = {"pendulum": 8.0, "acrobot": 4.0}
 _ARRAYS = ("frames", "actions", "rewards", "terminated", "states")
+_DTYPES = {
+    "frames": np.uint8,
+    "actions": np.float32,
+    "rewards": np.float32,
+    "terminated": np.bool_,
+    "states": np.float64,
+}
 
 
 @dataclass
@@ -55,6 +62,26 @@ class Dataset:
     meta: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        self._check_arrays()
+        self._check_meta()
+        for name in ("actions", "rewards", "states"):
+            if not np.all(np.isfinite(getattr(self, name))):
+                raise ValueError(f"dataset array {name!r} must be finite, it holds nan or inf")
+
+    def _check_arrays(self) -> None:
+        """dtypes, then shapes consistent with each other (and with the system, if ``meta`` names a known one)."""
+        for name, dtype in _DTYPES.items():
+            arr = getattr(self, name)
+            if not isinstance(arr, np.ndarray) or arr.dtype != dtype:
+                got = arr.dtype if isinstance(arr, np.ndarray) else type(arr).__name__
+                raise ValueError(f"dataset array {name!r} must be {np.dtype(dtype).name}, got {got}")
+        system = self.meta.get("system") if isinstance(self.meta, dict) else None
+        dim = physics.SYSTEMS[system].state_dim if system in physics.SYSTEMS else None
+        if self.states.ndim != 3 or (dim is not None and self.states.shape[-1] != dim):
+            which = f"{dim}) for the {system}" if dim is not None else "state_dim)"
+            raise ValueError(f"dataset array 'states' must have shape (N, T, {which}, got {self.states.shape}")
+        if self.frames.ndim != 4:
+            raise ValueError(f"dataset array 'frames' must have shape (N, T + 2, H, W), got {self.frames.shape}")
         n, t = self.states.shape[:2]
         expected = {
             "frames": (n, t + FRAMES - 1) + self.frames.shape[2:],
@@ -65,6 +92,16 @@ class Dataset:
         for name, shape in expected.items():
             if getattr(self, name).shape != shape:
                 raise ValueError(f"dataset array {name!r} has shape {getattr(self, name).shape}, expected {shape}")
+
+    def _check_meta(self) -> None:
+        if not isinstance(self.meta, dict):
+            raise ValueError(f"dataset meta must be a dict, got {type(self.meta).__name__}")
+        if "system" not in self.meta:
+            raise ValueError("dataset meta has no 'system' (expected 'pendulum' or 'acrobot')")
+        if self.meta["system"] not in physics.SYSTEMS:
+            raise ValueError(
+                f"dataset meta['system'] must be one of {sorted(physics.SYSTEMS)}, got {self.meta['system']!r}"
+            )
 
     @property
     def system(self) -> str:
@@ -120,7 +157,9 @@ def load(path: str | os.PathLike) -> Dataset:
     """Read a dataset written by :meth:`Dataset.save`.
 
     Raises:
-        ValueError: the file is not a lagnet dataset or its arrays are inconsistent.
+        ValueError: the file is not a lagnet dataset, or a field is wrong (named in the message):
+            an array of another dtype or shape, non-finite actions, rewards or states, or a
+            meta without a known ``system``.
     """
     # A truncated or corrupt archive raises zipfile.BadZipFile (not an OSError); a file that
     # is not an archive at all makes np.load raise ValueError (pickled data) or return an array.
@@ -197,12 +236,20 @@ def generate(
         raise ValueError(f"unknown policy {policy!r}; expected one of {POLICIES}")
     if init not in INITS:
         raise ValueError(f"unknown init {init!r}; expected one of {INITS}")
-    default_n, default_t = DEFAULT_SIZES.get(system, (None, None))
+    check_render_args(size=size, arm_width=arm_width)  # the environments' own check
     task = task_for(system, continuous=continuous, **params)
-    n = default_n if num_trajectories is None else int(num_trajectories)
-    t = default_t if horizon is None else int(horizon)
+    default_n, default_t = DEFAULT_SIZES[system]
+    n = default_n if num_trajectories is None else num_trajectories
+    t = default_t if horizon is None else horizon
+    for name, value, low in (("num_trajectories", n, 1), ("horizon", t, 2), ("seed", seed, 0), ("chunk", chunk, 1)):
+        if not isinstance(value, (int, np.integer)) or isinstance(value, (bool, np.bool_)):
+            raise TypeError(f"{name} must be an int >= {low}, got {value!r}")
     if n < 1 or t < 2:
         raise ValueError(f"need num_trajectories >= 1 and horizon >= 2, got {n}, {t}")
+    if seed < 0 or chunk < 1:
+        name, value, low = ("seed", seed, 0) if seed < 0 else ("chunk", chunk, 1)
+        raise ValueError(f"{name} must be an int >= {low}, got {value!r}")
+    n, t = int(n), int(t)
     rng = np.random.default_rng(seed)
     p = task.params
     state = _initial_states(task, init, n, rng)
@@ -213,6 +260,8 @@ def generate(
     states[:, 0] = state
     for k in range(t - 1):
         states[:, k + 1] = physics.rk4_step(states[:, k], torques[:, k], p)
+    if not np.all(np.abs(states) <= STEP_STATE_MAX):
+        raise ValueError(f"the {system} integration diverged: use a smaller dt or more substeps, or a shorter horizon")
     rewards = task.reward(states[:, :-1], torques, states[:, 1:]).astype(np.float32)
     terminated = task.terminated(states[:, 1:])
     history = history_states(states[:, 0], p)[:, : FRAMES - 1]  # (N, 2, state_dim)
@@ -225,9 +274,9 @@ def generate(
         "system": system,
         "policy": policy,
         "init": init,
-        "seed": seed,
-        "size": size,
-        "arm_width": arm_width,
+        "seed": int(seed),
+        "size": int(size),
+        "arm_width": float(arm_width),
         "continuous": task.continuous,
         "params": {k: getattr(p, k) for k in p.__dataclass_fields__},
     }

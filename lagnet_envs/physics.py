@@ -39,6 +39,7 @@ __all__ = [
     "PendulumParams",
     "AcrobotParams",
     "Params",
+    "SYSTEMS",
     "params_for",
     "check_state",
     "PARAM_RANGE",
@@ -181,6 +182,8 @@ class AcrobotParams:
 
 
 Params = PendulumParams | AcrobotParams
+#: The parameter class of each system, by name.
+SYSTEMS: dict[str, type[PendulumParams] | type[AcrobotParams]] = {"pendulum": PendulumParams, "acrobot": AcrobotParams}
 
 
 def params_for(system: str, **overrides: float) -> Params:
@@ -190,10 +193,9 @@ def params_for(system: str, **overrides: float) -> Params:
         ValueError: unknown system.
         TypeError: unknown parameter name.
     """
-    classes = {"pendulum": PendulumParams, "acrobot": AcrobotParams}
-    if system not in classes:
-        raise ValueError(f"unknown system {system!r}; expected one of {sorted(classes)}")
-    cls = classes[system]
+    if system not in SYSTEMS:
+        raise ValueError(f"unknown system {system!r}; expected one of {sorted(SYSTEMS)}")
+    cls = SYSTEMS[system]
     known = {f.name for f in dataclasses.fields(cls)}
     unknown = set(overrides) - known
     if unknown:

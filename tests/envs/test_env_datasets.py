@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import json
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -187,3 +189,72 @@ def test_generate_rejects_bad_arguments() -> None:
         datasets.generate("pendulum", 2, 1)
     with pytest.raises(TypeError, match=r"\['bogus'\]"):
         datasets.generate("pendulum", 2, 2, bogus=1.0)
+
+
+def _save_edited(tmp_path, name: str, **edits) -> object:
+    """A valid pendulum dataset saved with some arrays (or ``meta``, a dict) replaced."""
+    d = datasets.generate("pendulum", 3, 3, seed=0)
+    arrays = {k: getattr(d, k) for k in ("frames", "actions", "rewards", "terminated", "states")}
+    meta = edits.pop("meta", d.meta)
+    arrays.update(edits)
+    path = tmp_path / f"{name}.npz"
+    np.savez(path, meta=np.array(json.dumps(meta)), **arrays)
+    return path
+
+
+def _nan_at(a: np.ndarray, index: tuple) -> np.ndarray:
+    a = a.copy()
+    a[index] = np.nan
+    return a
+
+
+@pytest.mark.parametrize(
+    ("name", "edit", "match"),
+    [
+        ("float-frames", lambda d: {"frames": d.frames / np.float32(255)}, r"'frames' must be uint8, got float32"),
+        ("int-actions", lambda d: {"actions": d.actions.astype(np.int64)}, r"'actions' must be float32, got int64"),
+        ("nan-actions", lambda d: {"actions": _nan_at(d.actions, (1, 0, 0))}, r"'actions' must be finite"),
+        ("inf-rewards", lambda d: {"rewards": d.rewards + np.float32(np.inf)}, r"'rewards' must be finite"),
+        ("nan-states", lambda d: {"states": _nan_at(d.states, (0, 1, 1))}, r"'states' must be finite"),
+        ("int-terminated", lambda d: {"terminated": d.terminated.astype(np.int8)}, r"'terminated' must be bool"),
+        ("flat-states", lambda d: {"states": d.states[..., 0]}, r"'states' must have shape \(N, T, 2\).*got \(3, 3\)"),
+        ("acrobot-states", lambda d: {"states": np.zeros((3, 3, 4))}, r"'states' must have shape \(N, T, 2\) for"),
+        ("flat-frames", lambda d: {"frames": d.frames[:, :, 0]}, r"'frames' must have shape \(N, T \+ 2, H, W\)"),
+        ("no-system", lambda d: {"meta": {k: v for k, v in d.meta.items() if k != "system"}}, r"meta has no 'system'"),
+        ("bad-system", lambda d: {"meta": {**d.meta, "system": "cartpole"}}, r"meta\['system'\] must be one of"),
+    ],
+)
+def test_load_rejects_inconsistent_fields(tmp_path, name: str, edit, match: str) -> None:
+    d = datasets.generate("pendulum", 3, 3, seed=0)
+    path = _save_edited(tmp_path, name, **edit(d))
+    with pytest.raises(ValueError, match=match):
+        datasets.load(path)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "error", "match"),
+    [
+        ({"size": 4}, ValueError, r"size must be an int >= 8 \(pixels\), got 4"),
+        ({"size": 32.0}, TypeError, r"size must be an int >= 8"),
+        ({"arm_width": 0.0}, ValueError, r"arm_width must be a real number in \(0, 1\]"),
+        ({"arm_width": 1.5}, ValueError, r"arm_width must be a real number in \(0, 1\]"),
+        ({"arm_width": float("nan")}, ValueError, r"arm_width must be a real number in \(0, 1\]"),
+        ({"arm_width": "0.3"}, TypeError, r"arm_width must be a real number"),
+        ({"continuous": "yes"}, TypeError, r"continuous must be a bool"),
+        ({"g": "10"}, TypeError, r"\.g must be a real number"),
+        ({"num_trajectories": 2.5}, TypeError, r"num_trajectories must be an int >= 1, got 2\.5"),
+        ({"horizon": True}, TypeError, r"horizon must be an int >= 2, got True"),
+        ({"seed": -1}, ValueError, r"seed must be an int >= 0, got -1"),
+        ({"chunk": 0}, ValueError, r"chunk must be an int >= 1, got 0"),
+    ],
+)
+def test_generate_rejects_what_the_envs_reject(kwargs: dict, error: type, match: str) -> None:
+    """generate() validates its drawing arguments with the envs' own check (one function)."""
+    args = {"num_trajectories": 2, "horizon": 2, **kwargs}
+    with pytest.raises(error, match=match):
+        datasets.generate("pendulum", **args)
+    env_kwargs = {k: v for k, v in kwargs.items() if k in ("size", "arm_width", "continuous", "g")}
+    if env_kwargs:
+        env_id = "LagAcrobotPixel-v0" if "continuous" in env_kwargs else "LagPendulumPixel-v0"
+        with pytest.raises(error, match=match):
+            gym.make(env_id, **env_kwargs)
