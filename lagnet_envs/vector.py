@@ -16,7 +16,7 @@ from lagnet_envs.envs import FRAMES, history_states
 from lagnet_envs.render import check_render_args, draw, to_rgb
 from lagnet_envs.tasks import Task, check_step, task_for
 
-__all__ = ["LagVectorEnv", "seeds_for", "final_obs_array", "masked_info", "autoreset_mode_of"]
+__all__ = ["LagVectorEnv", "SubEnv", "LagSubEnv", "seeds_for", "final_obs_array", "masked_info", "autoreset_mode_of"]
 
 
 def seeds_for(seed: int | list[int | None] | None, num_envs: int) -> list[int | None]:
@@ -63,6 +63,126 @@ def autoreset_mode_of(value: object) -> AutoresetMode:
     except ValueError:
         known = ", ".join(repr(m.value) for m in AutoresetMode)
         raise ValueError(f"autoreset_mode must be one of {known} (or an AutoresetMode), got {value!r}") from None
+
+
+class SubEnv:
+    """Sub-environment ``index`` of a batched ``VectorEnv``, as SB3's ``get_attr`` / ``env_method`` see it.
+
+    A native batch has no per-env objects, so this view answers for one: its
+    ``observation_space`` / ``action_space`` are the batch's single spaces, and any other
+    public attribute is the batch's own, shared by every sub-environment (the physical
+    parameters, ``render_mode``, ...). Subclasses add the per-environment attributes, as
+    properties; only those can be set on a view (a shared one is set on the batch).
+    """
+
+    def __init__(self, venv: VectorEnv, index: int) -> None:
+        if not 0 <= index < venv.num_envs:
+            raise IndexError(f"sub-environment index {index} out of range for {venv.num_envs} environments")
+        object.__setattr__(self, "_venv", venv)
+        object.__setattr__(self, "_index", int(index))
+
+    @classmethod
+    def is_per_env(cls, name: str) -> bool:
+        """Whether ``name`` is a per-environment attribute that a view can set (a property with a setter)."""
+        attr = getattr(cls, name, None)
+        return isinstance(attr, property) and attr.fset is not None
+
+    @property
+    def observation_space(self) -> spaces.Space:
+        return self._venv.single_observation_space
+
+    @property
+    def action_space(self) -> spaces.Space:
+        return self._venv.single_action_space
+
+    @property
+    def unwrapped(self) -> SubEnv:
+        return self
+
+    def get_wrapper_attr(self, name: str) -> Any:
+        """``getattr(self, name)``, as ``gymnasium.Env.get_wrapper_attr`` (what SB3's ``DummyVecEnv`` calls)."""
+        return getattr(self, name)
+
+    def __getattr__(self, name: str) -> Any:  # only for names the view does not define
+        if name.startswith("_"):
+            raise AttributeError(f"{type(self).__name__} has no attribute {name!r}")
+        try:
+            return getattr(self._venv, name)
+        except AttributeError:
+            raise AttributeError(f"{type(self._venv).__name__} has no attribute {name!r}") from None
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        if hasattr(type(self), name) and not self.is_per_env(name):
+            raise AttributeError(f"{name!r} of a {type(self).__name__} is read-only")
+        if not self.is_per_env(name):
+            raise AttributeError(
+                f"{name!r} is not a per-environment attribute of a {type(self._venv).__name__}; "
+                "it is shared by the batch, so set it on the vector env for all sub-environments"
+            )
+        object.__setattr__(self, name, value)
+
+    def __repr__(self) -> str:
+        return f"<{type(self).__name__} {self._index} of {type(self._venv).__name__}(num_envs={self._venv.num_envs})>"
+
+
+class LagSubEnv(SubEnv):
+    """Sub-environment ``index`` of a :class:`LagVectorEnv`: what a single ``LagEnv`` would answer.
+
+    Per environment: ``state`` (a copy; setting it moves this sub-env only, as setting a
+    single env's ``state`` does, without redrawing its frames), ``np_random`` (its own
+    generator), ``elapsed_steps`` (read-only), ``render()`` and ``reset(seed=...)``. The
+    rest (``params``, ``task``, ``render_mode``, ``size``, ``arm_width``, ...) is shared by
+    the batch. ``step`` is refused: a sub-environment steps with its batch.
+    """
+
+    _venv: LagVectorEnv
+
+    @property
+    def state(self) -> np.ndarray:
+        return self._venv.state[self._index].copy()
+
+    @state.setter
+    def state(self, value: object) -> None:
+        self._venv.state[self._index] = physics.check_state(value, self._venv.params, name="state")
+
+    @property
+    def np_random(self) -> np.random.Generator:
+        return self._venv._rngs[self._index]
+
+    @np_random.setter
+    def np_random(self, value: np.random.Generator) -> None:
+        if not isinstance(value, np.random.Generator):
+            raise TypeError(f"np_random must be a numpy.random.Generator, got {type(value).__name__}")
+        self._venv._rngs[self._index] = value
+
+    @property
+    def elapsed_steps(self) -> int:
+        """Steps taken in the current episode."""
+        return int(self._venv._elapsed[self._index])
+
+    def render(self) -> np.ndarray | None:
+        """This sub-env's ``rgb_array`` frame ``(render_size, render_size, 3)`` uint8."""
+        venv = self._venv
+        if venv.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array'")
+            return None
+        return to_rgb(venv._draw(venv.state[self._index], venv.render_size))
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        """Reset this sub-env only (``reset_mask``), from ``seed`` if given; returns ``(obs, info)``."""
+        if options:
+            raise ValueError(f"a sub-environment of a LagVectorEnv resets without options, got {options!r}")
+        venv = self._venv
+        mask = np.arange(venv.num_envs) == self._index
+        seeds = [seed if i == self._index else None for i in range(venv.num_envs)]
+        obs, info = venv.reset(seed=seeds, options={"reset_mask": mask})
+        return obs[self._index], {"state": info["state"][self._index]}
+
+    def step(self, action: Any):
+        raise TypeError(
+            "a sub-environment of a LagVectorEnv steps with its batch: call the vector env's step "
+            "(or SB3VecEnv.step) with one action per sub-environment"
+        )
 
 
 class LagVectorEnv(VectorEnv):
@@ -248,6 +368,10 @@ class LagVectorEnv(VectorEnv):
             gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array'")
             return None
         return tuple(to_rgb(self._draw(self.state, self.render_size)))
+
+    def sub_env(self, index: int) -> LagSubEnv:
+        """A view of sub-environment ``index`` (see :class:`LagSubEnv`), for SB3's per-env calls."""
+        return LagSubEnv(self, index)
 
 
 def make_vector(system: str, pixels: bool):
