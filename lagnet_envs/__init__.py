@@ -14,7 +14,8 @@ from __future__ import annotations
 from gymnasium.envs.registration import register, registry
 
 from lagnet_envs import datasets, physics, render, tasks
-from lagnet_envs.envs import LagAcrobotEnv, LagAcrobotPixelEnv, LagPendulumEnv, LagPendulumPixelEnv
+from lagnet_envs.envs import FRAMES, LagAcrobotEnv, LagAcrobotPixelEnv, LagPendulumEnv, LagPendulumPixelEnv
+from lagnet_envs.tasks import EPISODE_STEPS
 from lagnet_envs.vector import LagVectorEnv
 
 __all__ = [
@@ -28,6 +29,8 @@ __all__ = [
     "LagAcrobotPixelEnv",
     "LagVectorEnv",
     "ENV_IDS",
+    "EPISODE_STEPS",
+    "FRAMES",
 ]
 
 __version__ = "0.1.0"
@@ -35,25 +38,25 @@ __version__ = "0.1.0"
 #: The ids of the real environments (the dream, ``LagDream-v0``, is registered too).
 ENV_IDS = ("LagPendulumPixel-v0", "LagAcrobotPixel-v0", "LagPendulum-v0", "LagAcrobot-v0")
 
-_SPECS = {
-    "LagPendulumPixel-v0": ("LagPendulumPixelEnv", "pendulum_pixel", 200),
-    "LagAcrobotPixel-v0": ("LagAcrobotPixelEnv", "acrobot_pixel", 500),
-    "LagPendulum-v0": ("LagPendulumEnv", "pendulum_state", 200),
-    "LagAcrobot-v0": ("LagAcrobotEnv", "acrobot_state", 500),
+_SPECS = {  # id: (entry point class, vector entry point, system)
+    "LagPendulumPixel-v0": ("LagPendulumPixelEnv", "pendulum_pixel", "pendulum"),
+    "LagAcrobotPixel-v0": ("LagAcrobotPixelEnv", "acrobot_pixel", "acrobot"),
+    "LagPendulum-v0": ("LagPendulumEnv", "pendulum_state", "pendulum"),
+    "LagAcrobot-v0": ("LagAcrobotEnv", "acrobot_state", "acrobot"),
 }
 
-for _id, (_cls, _vec, _steps) in _SPECS.items():
+for _id, (_cls, _vec, _system) in _SPECS.items():
     if _id not in registry:
         register(
             id=_id,
             entry_point=f"lagnet_envs.envs:{_cls}",
             vector_entry_point=f"lagnet_envs.vector:{_vec}",
-            max_episode_steps=_steps,
+            max_episode_steps=EPISODE_STEPS[_system],
         )
 
 if "LagDream-v0" not in registry:
-    # No max_episode_steps here: the episode length is the checkpoint's system's (200 for the
-    # pendulum, 500 for the acrobot), so the dream env truncates itself; gym.make(...,
+    # No max_episode_steps here: the episode length is the checkpoint's system's
+    # (EPISODE_STEPS), so the dream env truncates itself; gym.make(...,
     # max_episode_steps=N) still adds a TimeLimit.
     register(
         id="LagDream-v0",

@@ -1,8 +1,8 @@
 """Image-sequence datasets of the pixel environments, generated in batch.
 
 A dataset holds N trajectories of T observations. Frames are stored once,
-``frames (N, T + 2, H, W)``, and ``obs`` is a zero-copy sliding window over them, so the
-paper's pendulum set (10,000 x 10 observations of 3 x 32 x 32) takes 123 MB, not 307 MB.
+``frames (N, T + 2, H, W)``, and ``obs`` is a zero-copy sliding window over them: T + 2
+frames per trajectory instead of 3 T (the README gives the size of the paper's sets).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from tqdm.auto import tqdm
 
 from lagnet_envs import physics
 from lagnet_envs.envs import FRAMES, history_states
-from lagnet_envs.render import check_render_args, draw
+from lagnet_envs.render import ARM_WIDTH, SIZE, check_render_args, draw
 from lagnet_envs.tasks import STEP_STATE_MAX, task_for
 
 __all__ = ["Dataset", "generate", "load", "POLICIES", "INITS", "DEFAULT_SIZES"]
@@ -211,8 +211,8 @@ def generate(
     policy: str = "zero",
     init: str = "wide",
     seed: int = 0,
-    size: int = 32,
-    arm_width: float = 0.25,
+    size: int = SIZE,
+    arm_width: float = ARM_WIDTH,
     continuous: bool | None = None,
     chunk: int = 256,
     progress: bool = False,

@@ -9,10 +9,20 @@ import numpy as np
 from gymnasium import spaces
 
 from lagnet_envs import physics
-from lagnet_envs.render import check_render_args, draw, to_rgb
-from lagnet_envs.tasks import STEP_STATE_MAX, Task, check_step, task_for
+from lagnet_envs.render import (
+    ARM_WIDTH,
+    RENDER_MODES,
+    RENDER_SIZE,
+    SIZE,
+    PygameWindow,
+    check_render_args,
+    draw,
+    to_rgb,
+)
+from lagnet_envs.tasks import EPISODE_STEPS, STEP_STATE_MAX, Task, check_step, task_for
 
 __all__ = [
+    "LagShell",
     "LagEnv",
     "LagPendulumEnv",
     "LagAcrobotEnv",
@@ -22,7 +32,8 @@ __all__ = [
     "history_states",
 ]
 
-FRAMES = 3  # an observation stacks the frames at t-2, t-1, t
+#: Frames per observation: the frames at t-2, t-1 and t, stacked on the channel axis.
+FRAMES = 3
 
 
 def history_states(state: np.ndarray, params: physics.Params) -> np.ndarray:
@@ -52,8 +63,47 @@ def history_states(state: np.ndarray, params: physics.Params) -> np.ndarray:
     return history
 
 
-class LagEnv(gym.Env):
-    """Common shell: spaces, RNG and the current state; the rules live in a :class:`Task`.
+class LagShell:
+    """What a single Lag environment and a batch of them share: the validated arguments, the
+    task, the spaces of one environment, the frame rate and drawing. The rules live in a :class:`Task`.
+    """
+
+    metadata: dict[str, Any]
+
+    def _setup(
+        self,
+        system: str,
+        *,
+        pixels: bool,
+        render_mode: str | None,
+        size: int,
+        arm_width: float,
+        render_size: int,
+        continuous: bool | None,
+        params: dict[str, float],
+        render_modes: tuple[str, ...],
+    ) -> tuple[spaces.Space, spaces.Space]:
+        """Validate and store the arguments; returns one environment's ``(action_space, observation_space)``."""
+        if not isinstance(pixels, (bool, np.bool_)):
+            raise TypeError(f"pixels must be a bool, got {pixels!r}")
+        check_render_args(size=size, arm_width=arm_width, render_size=render_size, render_mode=render_mode,
+                          render_modes=render_modes)  # fmt: skip
+        self.task: Task = task_for(system, continuous=continuous, **params)
+        self.params = self.task.params
+        self.pixels = bool(pixels)
+        self.size, self.arm_width, self.render_size = int(size), float(arm_width), int(render_size)
+        self.render_mode = render_mode
+        self.metadata = {**self.metadata, "render_fps": max(1, round(1.0 / self.params.dt))}
+        if self.pixels:
+            return self.task.action_space(), spaces.Box(0, 255, (FRAMES, self.size, self.size), np.uint8)
+        return self.task.action_space(), self.task.observation_space()
+
+    def _draw(self, states: np.ndarray, size: int) -> np.ndarray:
+        return draw(states, self.params, size=size, arm_width=self.arm_width)
+
+
+class LagEnv(LagShell, gym.Env):
+    """One environment: RNG and the current state around a :class:`LagShell`.
 
     Args:
         system: ``"pendulum"`` or ``"acrobot"``.
@@ -74,41 +124,29 @@ class LagEnv(gym.Env):
         *,
         pixels: bool,
         render_mode: str | None = None,
-        size: int = 32,
-        arm_width: float = 0.25,
-        render_size: int = 256,
+        size: int = SIZE,
+        arm_width: float = ARM_WIDTH,
+        render_size: int = RENDER_SIZE,
         continuous: bool | None = None,
         **params: float,
     ) -> None:
-        check_render_args(size=size, arm_width=arm_width, render_size=render_size, render_mode=render_mode)
-        self.task: Task = task_for(system, continuous=continuous, **params)
-        self.params = self.task.params
-        self.pixels = pixels
-        self.size = int(size)
-        self.arm_width = float(arm_width)
-        self.render_size = int(render_size)
-        self.render_mode = render_mode
-        self.metadata = {**self.metadata, "render_fps": max(1, round(1.0 / self.params.dt))}
-        self.action_space = self.task.action_space()
-        if pixels:
-            self.observation_space = spaces.Box(0, 255, (FRAMES, self.size, self.size), np.uint8)
-        else:
-            self.observation_space = self.task.observation_space()
+        self.action_space, self.observation_space = self._setup(
+            system, pixels=pixels, render_mode=render_mode, size=size, arm_width=arm_width, render_size=render_size,
+            continuous=continuous, params=params, render_modes=RENDER_MODES,
+        )  # fmt: skip
         self.state = np.zeros(self.params.state_dim)
         self._frames = np.zeros((FRAMES, self.size, self.size), np.uint8)
-        self._window = None
-        self._clock = None
+        self._window: PygameWindow | None = None  # opened by the first render() in "human" mode
         self._has_reset = False  # step() needs a state that reset() set
-
-    def _draw(self, states: np.ndarray, size: int) -> np.ndarray:
-        return draw(states, self.params, size=size, arm_width=self.arm_width)
 
     def _observation(self) -> np.ndarray:
         if self.pixels:
             return self._frames.copy()
         return self.task.observe(self.state)
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         """Draw the start state; ``options={"state": s}`` starts from ``s`` instead."""
         super().reset(seed=seed)
         if options and "state" in options:
@@ -123,7 +161,7 @@ class LagEnv(gym.Env):
             self.render()
         return self._observation(), {"state": self.state.copy()}
 
-    def step(self, action):
+    def step(self, action: np.ndarray | int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if not self._has_reset:
             raise gym.error.ResetNeeded("call reset() before step()")
         torque = self.task.torque(action)
@@ -140,44 +178,31 @@ class LagEnv(gym.Env):
             self.render()
         return self._observation(), reward, terminated, False, {"state": self.state.copy()}
 
-    def render(self):
+    def render(self) -> np.ndarray | None:
         if self.render_mode is None:
             gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' to gym.make")
             return None
         frame = to_rgb(self._draw(self.state, self.render_size))
         if self.render_mode == "rgb_array":
             return frame
-        self._show(frame)
+        self.show(frame)
         return None
 
-    def _show(self, frame: np.ndarray) -> None:
-        try:
-            import pygame
-        except ImportError as e:  # pragma: no cover - pygame is a dependency
-            raise gym.error.DependencyNotInstalled('render_mode="human" needs pygame: pip install pygame') from e
+    def show(self, frame: np.ndarray) -> None:
+        """Show an RGB ``frame (render_size, render_size, 3)`` in this env's pygame window (opened on first use)."""
         if self._window is None:
-            pygame.init()
-            pygame.display.init()
-            self._window = pygame.display.set_mode((self.render_size, self.render_size))
-            self._clock = pygame.time.Clock()
-        surface = pygame.surfarray.make_surface(frame.transpose(1, 0, 2))
-        self._window.blit(surface, (0, 0))
-        pygame.event.pump()
-        pygame.display.flip()
-        self._clock.tick(self.metadata["render_fps"])
+            self._window = PygameWindow(self.render_size, self.metadata["render_fps"])
+        self._window.show(frame)
+
+    _show = show  # the name world_model.dream used before show was public
 
     def close(self) -> None:
         if self._window is not None:
-            import pygame
-
-            pygame.display.quit()
-            pygame.quit()
+            self._window.close()
             self._window = None
 
-    def __getstate__(self):
-        state = self.__dict__.copy()
-        state["_window"] = state["_clock"] = None  # a pygame window does not pickle
-        return state
+    def __getstate__(self) -> dict[str, Any]:
+        return {**self.__dict__, "_window": None}  # a pygame window does not pickle
 
 
 _DOC_PENDULUM = """
@@ -190,7 +215,7 @@ _DOC_PENDULUM = """
     ``Box(-2, 2, (1,), float32)``: the torque at the hinge (N m); values outside are clipped.
 
     ## Observation Space
-    {obs}
+    {{obs}}
 
     ## Rewards
     ``-(theta^2 + 0.1 theta_dot^2 + 0.001 u^2)`` with ``theta`` wrapped to ``[-pi, pi)``,
@@ -200,16 +225,16 @@ _DOC_PENDULUM = """
     ``theta ~ U(-pi, pi)``, ``theta_dot ~ U(-1, 1)``.
 
     ## Episode End
-    Never terminates; truncated after 200 steps by ``TimeLimit``.
+    Never terminates; truncated after {steps} steps by ``TimeLimit``.
 
     ## Arguments
-    ``gym.make("{id}", render_mode=None, size=32, arm_width=0.25, render_size=256,
+    ``gym.make("{{id}}", render_mode=None, size=32, arm_width=0.25, render_size=256,
     g=10.0, m=1.0, l=1.0, dt=0.05, max_torque=2.0, substeps=1)``.
     ``info["state"]`` is the true ``(theta, theta_dot)``.
 
     ## Version History
     * v0: initial version.
-"""
+""".format(steps=EPISODE_STEPS["pendulum"])
 
 _DOC_ACROBOT = """
     ## Description
@@ -222,7 +247,7 @@ _DOC_ACROBOT = """
     ``Box(-1, 1, (1,), float32)`` (clipped).
 
     ## Observation Space
-    {obs}
+    {{obs}}
 
     ## Rewards
     -1 per step until the tip is one link length above the pivot, 0 on that step.
@@ -231,17 +256,17 @@ _DOC_ACROBOT = """
     All four state variables ``~ U(-0.1, 0.1)``.
 
     ## Episode End
-    Terminated when ``-cos(theta1) - cos(theta1 + theta2) > 1``; truncated after 500 steps.
+    Terminated when ``-cos(theta1) - cos(theta1 + theta2) > 1``; truncated after {steps} steps.
 
     ## Arguments
-    ``gym.make("{id}", render_mode=None, size=32, arm_width=0.25, render_size=256,
+    ``gym.make("{{id}}", render_mode=None, size=32, arm_width=0.25, render_size=256,
     continuous=False, m1=1, m2=1, l1=1, l2=1, lc1=0.5, lc2=0.5, i1=1, i2=1, g=9.8, dt=0.2,
     max_torque=1, substeps=1)``. ``info["state"]`` is the true
     ``(theta1, theta2, theta1_dot, theta2_dot)``.
 
     ## Version History
     * v0: initial version.
-"""
+""".format(steps=EPISODE_STEPS["acrobot"])
 
 _OBS_PIXELS = """``Box(0, 255, (3, 32, 32), uint8)``: the frames at ``t-2, t-1, t`` on the
     channel axis, white arms on black. At reset the two history frames show the free

@@ -68,8 +68,8 @@ def _is_real(value: object) -> bool:
     return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
 
 
-def _check_params(params: object, *names: str) -> None:
-    """Every field in ``names`` a real number in :data:`PARAM_RANGE`, and ``substeps`` an int >= 1.
+def _check_params(params: object) -> None:
+    """Every field a real number in :data:`PARAM_RANGE`, but ``substeps``, an int >= 1.
 
     Numpy scalars are stored as Python ``float`` / ``int``, so parameters serialize to JSON.
     """
@@ -81,7 +81,7 @@ def _check_params(params: object, *names: str) -> None:
         raise ValueError(f"{cls}.substeps must be an int >= 1, got {substeps!r}")
     object.__setattr__(params, "substeps", int(substeps))
     lo, hi = PARAM_RANGE
-    for name in names:
+    for name in (f.name for f in dataclasses.fields(params) if f.name != "substeps"):
         value = getattr(params, name)
         if not _is_real(value):
             raise TypeError(f"{cls}.{name} must be a real number, got {value!r}")
@@ -129,7 +129,7 @@ class PendulumParams:
     substeps: int = 1
 
     def __post_init__(self) -> None:
-        _check_params(self, "g", "m", "l", "dt", "max_torque")
+        _check_params(self)
 
     state_dim = 2
     q_dim = 1
@@ -170,7 +170,7 @@ class AcrobotParams:
     substeps: int = 1
 
     def __post_init__(self) -> None:
-        _check_params(self, "m1", "m2", "l1", "l2", "lc1", "lc2", "i1", "i2", "g", "dt", "max_torque")
+        _check_params(self)
 
     state_dim = 4
     q_dim = 2
@@ -203,6 +203,103 @@ def params_for(system: str, **overrides: float) -> Params:
     return cls(**overrides)
 
 
+# --------------------------------------------------------------------------- formulas
+#
+# Each formula is written once, on the components of the state: Python floats (one unbatched
+# state, with ``xp=ScalarMath``) or arrays over a batch (``xp=numpy``). Plain arithmetic treats
+# both alike, so both paths perform the same float64 operations in the same order, and a
+# vector env reproduces single envs bit for bit (the scalar path is used only if math's sin and
+# cos round as numpy's, see SCALAR_EXACT).
+
+_Component = float | np.ndarray
+
+
+class ScalarMath:
+    """The few functions the formulas call, on Python floats (numpy's per-call cost would
+    dominate the arithmetic of one unbatched state); ``numpy`` is the batched counterpart."""
+
+    sin = staticmethod(math.sin)
+    cos = staticmethod(math.cos)
+    minimum = staticmethod(min)
+    maximum = staticmethod(max)
+
+
+def _math_matches_numpy() -> bool:
+    """Whether ``math.sin``/``math.cos`` give numpy's float64 results bit for bit.
+
+    Both usually call the C library, but numpy may use its own SIMD implementations, which
+    can differ by an ulp; the scalar fast paths are exact only if the two agree.
+    """
+    x = np.concatenate([np.linspace(-50.0, 50.0, 1001), np.geomspace(1e-9, 1e4, 200)])
+    x = np.concatenate([x, -x, x * np.pi])
+    xs = x.tolist()
+    return np.sin(x).tolist() == [math.sin(v) for v in xs] and np.cos(x).tolist() == [math.cos(v) for v in xs]
+
+
+#: Whether the Python-float paths (:class:`ScalarMath`) are bit-identical to numpy's and so used.
+SCALAR_EXACT = _math_matches_numpy()
+#: What Python floats raise where numpy returns inf or nan (``math.sin(inf)``, ``x / 0.0``, ...):
+#: a scalar path that meets one falls back to numpy.
+SCALAR_ERRORS = (ValueError, ZeroDivisionError, OverflowError)
+
+
+def pendulum_inertia(p: PendulumParams) -> float:
+    """The pendulum's moment of inertia about the hinge (kg m^2), its 1 x 1 mass matrix."""
+    return p.m * p.l**2 / 3.0
+
+
+def acrobot_inertia(c2: _Component, p: AcrobotParams) -> tuple[_Component, _Component, float]:
+    """The entries ``(d11, d12, d22)`` of the acrobot's mass matrix, from ``c2 = cos(theta2)``."""
+    d11 = p.m1 * p.lc1**2 + p.m2 * (p.l1**2 + p.lc2**2 + 2 * p.l1 * p.lc2 * c2) + p.i1 + p.i2
+    d12 = p.m2 * (p.lc2**2 + p.l1 * p.lc2 * c2) + p.i2
+    return d11, d12, p.m2 * p.lc2**2 + p.i2
+
+
+def pendulum_rates(s: list[_Component], u: _Component, p: PendulumParams, xp=np) -> list[_Component]:
+    """``d/dt (theta, theta_dot)``: gravity's torque about the hinge plus ``u``, over the inertia."""
+    th, thd = s
+    return [thd, (0.5 * p.m * p.g * p.l * xp.sin(th) + u) / pendulum_inertia(p)]
+
+
+def acrobot_rates(s: list[_Component], u: _Component, p: AcrobotParams, xp=np) -> list[_Component]:
+    """``d/dt (theta1, theta2, theta1_dot, theta2_dot)`` of the book dynamics, torque ``u`` at the elbow."""
+    t1, t2, w1, w2 = s
+    s2 = xp.sin(t2)
+    d11, d12, d22 = acrobot_inertia(xp.cos(t2), p)
+    h = p.m2 * p.l1 * p.lc2
+    g2 = p.m2 * p.lc2 * p.g * xp.sin(t1 + t2)  # dV/dtheta2; dV/dtheta1 adds the first link's
+    # Coriolis/centrifugal plus gravity, per joint (the book's phi1, and phi2 + centrifugal).
+    f1 = -h * s2 * (w2 * w2 + 2.0 * w1 * w2) + (p.m1 * p.lc1 + p.m2 * p.l1) * p.g * xp.sin(t1) + g2
+    f2 = h * s2 * w1 * w1 + g2
+    # Solve [[d11, d12], [d12, d22]] q_ddot = (-f1, u - f2) in closed form.
+    det = d11 * d22 - d12 * d12
+    r1, r2 = -f1, u - f2
+    return [w1, w2, (d22 * r1 - d12 * r2) / det, (d11 * r2 - d12 * r1) / det]
+
+
+def joint_positions(s: list[_Component], p: Params, xp=np) -> list[tuple[_Component, _Component]]:
+    """``(x, y)`` of the pivot and of each link's end (m), y up.
+
+    Pendulum: ``theta = 0`` points up and positive angles turn counter-clockwise (as
+    gymnasium draws it). Acrobot: ``theta1 = 0`` hangs down, as gymnasium draws it.
+    """
+    if isinstance(p, PendulumParams):
+        th = s[0]
+        return [(0.0, 0.0), (-p.l * xp.sin(th), p.l * xp.cos(th))]
+    t1, t2 = s[0], s[1]
+    x1, y1 = p.l1 * xp.sin(t1), -p.l1 * xp.cos(t1)
+    return [(0.0, 0.0), (x1, y1), (x1 + p.l2 * xp.sin(t1 + t2), y1 + -p.l2 * xp.cos(t1 + t2))]
+
+
+def _rates(p: Params) -> Callable[..., list[_Component]]:
+    return pendulum_rates if isinstance(p, PendulumParams) else acrobot_rates
+
+
+def _columns(x: np.ndarray) -> list[np.ndarray]:
+    """The components of ``x (..., k)``, each ``(...)``."""
+    return [x[..., i] for i in range(x.shape[-1])]
+
+
 # --------------------------------------------------------------------------- Lagrangians
 
 
@@ -218,13 +315,9 @@ def mass_matrix(q: np.ndarray, params: Params) -> np.ndarray:
     """
     q = np.asarray(q, dtype=np.float64)
     if isinstance(params, PendulumParams):
-        inertia = params.m * params.l**2 / 3.0
-        return np.full(q.shape[:-1] + (1, 1), inertia)
-    p = params
-    c2 = np.cos(q[..., 1])
-    d11 = p.m1 * p.lc1**2 + p.m2 * (p.l1**2 + p.lc2**2 + 2 * p.l1 * p.lc2 * c2) + p.i1 + p.i2
-    d12 = p.m2 * (p.lc2**2 + p.l1 * p.lc2 * c2) + p.i2
-    d22 = np.full_like(c2, p.m2 * p.lc2**2 + p.i2)
+        return np.full(q.shape[:-1] + (1, 1), pendulum_inertia(params))
+    d11, d12, d22 = acrobot_inertia(np.cos(q[..., 1]), params)
+    d22 = np.full_like(d11, d22)
     return np.stack([np.stack([d11, d12], -1), np.stack([d12, d22], -1)], -2)
 
 
@@ -262,47 +355,31 @@ def energy(state: np.ndarray, params: Params) -> np.ndarray:
 
 def pendulum_derivative(state: np.ndarray, torque: np.ndarray, params: PendulumParams) -> np.ndarray:
     """``d state / dt`` of the pendulum; ``state (..., 2)``, ``torque (...)`` -> ``(..., 2)``."""
-    th, thd = state[..., 0], state[..., 1]
-    thdd = 1.5 * params.g / params.l * np.sin(th) + 3.0 / (params.m * params.l**2) * torque
-    return np.stack([thd, thdd], axis=-1)
+    return np.stack(pendulum_rates(_columns(state), torque, params), axis=-1)
 
 
 def acrobot_derivative(state: np.ndarray, torque: np.ndarray, params: AcrobotParams) -> np.ndarray:
     """``d state / dt`` of the acrobot (book dynamics); ``state (..., 4)``, ``torque (...)``."""
-    p = params
-    t1, t2, d1_, d2_ = state[..., 0], state[..., 1], state[..., 2], state[..., 3]
-    s2, c2 = np.sin(t2), np.cos(t2)
-    h = p.m2 * p.l1 * p.lc2
-    d11 = p.m1 * p.lc1**2 + p.m2 * (p.l1**2 + p.lc2**2 + 2 * p.l1 * p.lc2 * c2) + p.i1 + p.i2
-    d12 = p.m2 * p.lc2**2 + h * c2 + p.i2
-    d22 = p.m2 * p.lc2**2 + p.i2
-    g1s = (p.m1 * p.lc1 + p.m2 * p.l1) * p.g * np.sin(t1)
-    g2 = p.m2 * p.lc2 * p.g * np.sin(t1 + t2)
-    # Coriolis/centrifugal plus gravity, per joint (the book's phi1, and phi2 + centrifugal).
-    f1 = -h * s2 * (d2_ * d2_ + 2.0 * d1_ * d2_) + g1s + g2
-    f2 = h * s2 * d1_ * d1_ + g2
-    # Solve [[d11, d12], [d12, d22]] q_ddot = (-f1, torque - f2) in closed form.
-    det = d11 * d22 - d12 * d12
-    r1, r2 = -f1, torque - f2
-    dd1 = (d22 * r1 - d12 * r2) / det
-    dd2 = (d11 * r2 - d12 * r1) / det
-    return np.stack([d1_, d2_, dd1, dd2], axis=-1)
+    return np.stack(acrobot_rates(_columns(state), torque, params), axis=-1)
 
 
-def _math_matches_numpy() -> bool:
-    """Whether ``math.sin``/``math.cos`` give numpy's float64 results bit for bit.
-
-    Both usually call the C library, but numpy may use its own SIMD implementations, which
-    can differ by an ulp; the scalar fast paths are exact only if the two agree.
-    """
-    x = np.concatenate([np.linspace(-50.0, 50.0, 1001), np.geomspace(1e-9, 1e4, 200)])
-    x = np.concatenate([x, -x, x * np.pi])
-    xs = x.tolist()
-    return np.sin(x).tolist() == [math.sin(v) for v in xs] and np.cos(x).tolist() == [math.cos(v) for v in xs]
+def derivative(state: np.ndarray, torque: np.ndarray, params: Params) -> np.ndarray:
+    """``d state / dt`` of either system; ``torque`` is the scalar input ``u``, shape ``(...)``."""
+    if isinstance(params, PendulumParams):
+        return pendulum_derivative(state, torque, params)
+    return acrobot_derivative(state, torque, params)
 
 
-_SCALAR_EXACT = _math_matches_numpy()
-_SCALAR_ERRORS = (ValueError, ZeroDivisionError, OverflowError)  # math.sin(inf), x / 0.0, ...
+def _rk4(f: Callable[[list], list], s: list, h: float, substeps: int) -> list:
+    """Classic RK4 of ``ds/dt = f(s)`` for ``substeps`` steps of ``h``; ``s`` a list of components."""
+    h2, h6 = 0.5 * h, h / 6.0
+    for _ in range(substeps):
+        k1 = f(s)
+        k2 = f([x + h2 * k for x, k in zip(s, k1, strict=True)])
+        k3 = f([x + h2 * k for x, k in zip(s, k2, strict=True)])
+        k4 = f([x + h * k for x, k in zip(s, k3, strict=True)])
+        s = [x + h6 * (a + 2.0 * (b + c) + d) for x, a, b, c, d in zip(s, k1, k2, k3, k4, strict=True)]
+    return s
 
 
 def _as_float(x: object) -> float | None:
@@ -312,99 +389,6 @@ def _as_float(x: object) -> float | None:
     if isinstance(x, np.ndarray) and x.ndim == 0 and x.dtype.kind in "fiub":
         return float(x)
     return None
-
-
-# The integrators below take the state as a list of its components, each a Python float
-# (with math.sin/cos) or an array over the batch (with np.sin/cos), and repeat the
-# operations of pendulum_derivative / acrobot_derivative and of the RK4 update in
-# rk4_step one for one, constants grouped as there, so every element gets the same bits.
-_Component = float | np.ndarray
-
-
-def _pendulum_rk4(s: list[_Component], u: _Component, p: PendulumParams, h: float, sin: Callable) -> list[_Component]:
-    a, b = 1.5 * p.g / p.l, 3.0 / (p.m * p.l**2)
-    h2, h6 = 0.5 * h, h / 6.0
-    th, thd = s
-    for _ in range(p.substeps):
-        k1t, k1d = thd, a * sin(th) + b * u
-        t, d = th + h2 * k1t, thd + h2 * k1d
-        k2t, k2d = d, a * sin(t) + b * u
-        t, d = th + h2 * k2t, thd + h2 * k2d
-        k3t, k3d = d, a * sin(t) + b * u
-        t, d = th + h * k3t, thd + h * k3d
-        k4t, k4d = d, a * sin(t) + b * u
-        th, thd = th + h6 * (k1t + 2.0 * (k2t + k3t) + k4t), thd + h6 * (k1d + 2.0 * (k2d + k3d) + k4d)
-    return [th, thd]
-
-
-def _acrobot_rk4(
-    s: list[_Component], u: _Component, p: AcrobotParams, h: float, sin: Callable, cos: Callable
-) -> list[_Component]:
-    # acrobot_derivative's constant subexpressions, evaluated as Python evaluates them there
-    a11, b11, c11 = p.m1 * p.lc1**2, p.l1**2 + p.lc2**2, 2 * p.l1 * p.lc2
-    m2, i1, i2 = p.m2, p.i1, p.i2
-    hh = p.m2 * p.l1 * p.lc2
-    d12c = p.m2 * p.lc2**2
-    d22 = p.m2 * p.lc2**2 + p.i2
-    g1c, g2c = (p.m1 * p.lc1 + p.m2 * p.l1) * p.g, p.m2 * p.lc2 * p.g
-
-    def f(t1: _Component, t2: _Component, d1_: _Component, d2_: _Component) -> tuple[_Component, ...]:
-        s2, c2 = sin(t2), cos(t2)
-        d11 = a11 + m2 * (b11 + c11 * c2) + i1 + i2
-        d12 = d12c + hh * c2 + i2
-        g2 = g2c * sin(t1 + t2)
-        f1 = -hh * s2 * (d2_ * d2_ + 2.0 * d1_ * d2_) + g1c * sin(t1) + g2
-        f2 = hh * s2 * d1_ * d1_ + g2
-        det = d11 * d22 - d12 * d12
-        r1, r2 = -f1, u - f2
-        return d1_, d2_, (d22 * r1 - d12 * r2) / det, (d11 * r2 - d12 * r1) / det
-
-    h2, h6 = 0.5 * h, h / 6.0
-    t1, t2, w1, w2 = s
-    for _ in range(p.substeps):
-        a1, a2, a3, a4 = f(t1, t2, w1, w2)
-        b1, b2, b3, b4 = f(t1 + h2 * a1, t2 + h2 * a2, w1 + h2 * a3, w2 + h2 * a4)
-        c1, c2, c3, c4 = f(t1 + h2 * b1, t2 + h2 * b2, w1 + h2 * b3, w2 + h2 * b4)
-        d1, d2, d3, d4 = f(t1 + h * c1, t2 + h * c2, w1 + h * c3, w2 + h * c4)
-        t1 = t1 + h6 * (a1 + 2.0 * (b1 + c1) + d1)
-        t2 = t2 + h6 * (a2 + 2.0 * (b2 + c2) + d2)
-        w1 = w1 + h6 * (a3 + 2.0 * (b3 + c3) + d3)
-        w2 = w2 + h6 * (a4 + 2.0 * (b4 + c4) + d4)
-    return [t1, t2, w1, w2]
-
-
-def _rk4_components(state: np.ndarray, torque: np.ndarray | float, params: Params, h: float) -> np.ndarray | None:
-    """:func:`rk4_step` of :func:`derivative` component by component, or None if not applicable.
-
-    One state with a scalar torque runs on Python floats (if math matches numpy, see
-    ``_SCALAR_EXACT``); a batch runs on one contiguous array per component, cheaper than
-    the strided columns of ``(..., state_dim)``. Only float64 states: others promote
-    differently in the stacked arithmetic.
-    """
-    if type(state) is not np.ndarray or state.dtype != np.float64 or state.ndim == 0:
-        return None
-    if state.shape[-1] != params.state_dim:
-        return None
-    pendulum = isinstance(params, PendulumParams)
-    if state.ndim == 1 and _SCALAR_EXACT and (u := _as_float(torque)) is not None:
-        try:
-            if pendulum:
-                return np.array(_pendulum_rk4(state.tolist(), u, params, h, math.sin))
-            return np.array(_acrobot_rk4(state.tolist(), u, params, h, math.sin, math.cos))
-        except _SCALAR_ERRORS:  # math.sin(inf), x / 0.0: let numpy produce its inf / nan
-            pass
-    u = np.asarray(torque, dtype=np.float64)
-    rows = list(np.ascontiguousarray(np.moveaxis(state, -1, 0)))
-    if pendulum:
-        return np.stack(_pendulum_rk4(rows, u, params, h, np.sin), axis=-1)
-    return np.stack(_acrobot_rk4(rows, u, params, h, np.sin, np.cos), axis=-1)
-
-
-def derivative(state: np.ndarray, torque: np.ndarray, params: Params) -> np.ndarray:
-    """``d state / dt`` of either system; ``torque`` is the scalar input ``u``, shape ``(...)``."""
-    if isinstance(params, PendulumParams):
-        return pendulum_derivative(state, torque, params)
-    return acrobot_derivative(state, torque, params)
 
 
 def rk4_step(
@@ -417,6 +401,11 @@ def rk4_step(
 ) -> np.ndarray:
     """Advance ``state`` by one control period with the torque held constant (zero-order hold).
 
+    With the default ``fn``, the formulas run component by component: on Python floats for
+    one unbatched float64 state with a scalar torque, else on one contiguous array per state
+    variable (cheaper than the strided columns of ``(..., state_dim)``); both give the bits
+    of the stacked computation.
+
     Args:
         state: ``(..., state_dim)`` float64.
         torque: ``(...)`` or scalar, the input ``u`` held over the period.
@@ -427,18 +416,20 @@ def rk4_step(
     Returns:
         The state after ``dt``, same shape as ``state``.
     """
-    dt = params.dt if dt is None else dt
-    h = dt / params.substeps
-    if fn is derivative and (out := _rk4_components(state, torque, params, h)) is not None:
-        return out
+    h = (params.dt if dt is None else dt) / params.substeps
+    fast = fn is derivative and type(state) is np.ndarray and state.dtype == np.float64 and state.ndim > 0
+    if fast and state.shape[-1] == params.state_dim:
+        rates = _rates(params)
+        if state.ndim == 1 and SCALAR_EXACT and (u := _as_float(torque)) is not None:
+            try:
+                return np.array(_rk4(lambda s: rates(s, u, params, ScalarMath), state.tolist(), h, params.substeps))
+            except SCALAR_ERRORS:  # math.sin(inf), x / 0.0: let numpy produce its inf / nan
+                pass
+        u = np.asarray(torque, dtype=np.float64)
+        rows = list(np.ascontiguousarray(np.moveaxis(state, -1, 0)))
+        return np.stack(_rk4(lambda s: rates(s, u, params, np), rows, h, params.substeps), axis=-1)
     torque = np.asarray(torque, dtype=np.float64)
-    for _ in range(params.substeps):
-        k1 = fn(state, torque, params)
-        k2 = fn(state + (0.5 * h) * k1, torque, params)
-        k3 = fn(state + (0.5 * h) * k2, torque, params)
-        k4 = fn(state + h * k3, torque, params)
-        state = state + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
-    return state
+    return _rk4(lambda s: [fn(s[0], torque, params)], [state], h, params.substeps)[0]
 
 
 def rollout(state: np.ndarray, torques: np.ndarray, params: Params) -> np.ndarray:
@@ -458,36 +449,14 @@ def rollout(state: np.ndarray, torques: np.ndarray, params: Params) -> np.ndarra
 
 
 def positions(state: np.ndarray, params: Params) -> np.ndarray:
-    """Joint positions in metres, pivot at the origin, y up: ``(..., n_links + 1, 2)``.
-
-    Pendulum: ``theta = 0`` points up and positive angles turn counter-clockwise (as
-    gymnasium draws it). Acrobot: ``theta1 = 0`` hangs down, as gymnasium draws it.
-    """
+    """Joint positions (m) of :func:`joint_positions`, pivot at the origin: ``(..., n_links + 1, 2)``."""
     state = np.asarray(state, dtype=np.float64)
-    if state.ndim == 1 and _SCALAR_EXACT:
+    if state.ndim == 1 and SCALAR_EXACT:
         try:
-            return np.array(_positions_scalar(state.tolist(), params))
-        except _SCALAR_ERRORS:
+            return np.array(joint_positions(state.tolist(), params, ScalarMath))
+        except SCALAR_ERRORS:
             pass
-    out = np.zeros(state.shape[:-1] + (params.q_dim + 1, 2))  # the pivot stays at (0, 0)
-    if isinstance(params, PendulumParams):
-        th = state[..., 0]
-        out[..., 1, 0] = -params.l * np.sin(th)
-        out[..., 1, 1] = params.l * np.cos(th)
-        return out
-    t1, t2 = state[..., 0], state[..., 1]
-    x1, y1 = params.l1 * np.sin(t1), -params.l1 * np.cos(t1)
-    out[..., 1, 0], out[..., 1, 1] = x1, y1
-    out[..., 2, 0] = x1 + params.l2 * np.sin(t1 + t2)
-    out[..., 2, 1] = y1 + -params.l2 * np.cos(t1 + t2)
+    out = np.zeros(state.shape[:-1] + (params.q_dim + 1, 2))
+    for k, (x, y) in enumerate(joint_positions(_columns(state), params)):
+        out[..., k, 0], out[..., k, 1] = x, y
     return out
-
-
-def _positions_scalar(s: list[float], params: Params) -> list[list[float]]:
-    # positions on Python floats, operation for operation (math.sin/cos round as numpy's)
-    if isinstance(params, PendulumParams):
-        th = s[0]
-        return [[0.0, 0.0], [-params.l * math.sin(th), params.l * math.cos(th)]]
-    t1, t2 = s[0], s[1]
-    x1, y1 = params.l1 * math.sin(t1), -params.l1 * math.cos(t1)
-    return [[0.0, 0.0], [x1, y1], [x1 + params.l2 * math.sin(t1 + t2), y1 + -params.l2 * math.cos(t1 + t2)]]

@@ -26,21 +26,24 @@ from numpy.lib.stride_tricks import as_strided, sliding_window_view
 
 from lagnet_envs.physics import positions
 
-__all__ = ["rasterize", "draw", "to_rgb", "check_render_args", "RENDER_MODES"]
+__all__ = ["rasterize", "draw", "to_rgb", "PygameWindow"]
 
 #: The render modes of the single environments (the vector envs render ``"rgb_array"`` only).
 RENDER_MODES = ("rgb_array", "human")
 #: Smallest image side (pixels) an environment or a dataset draws.
 MIN_SIZE = 8
+#: Defaults of the environments and datasets: observed frame side (pixels), arm width (a
+#: fraction of the reach), and side of ``render()`` frames (pixels).
+SIZE, ARM_WIDTH, RENDER_SIZE = 32, 0.25, 256
 
 # Window pixels evaluated per vectorized pass of a batch: 128 KiB temporaries stay in the
-# CPU cache (measured fastest, against 2x smaller or larger, for 256 and 3072 images).
+# CPU cache (tuned with benchmarks/bench_envs.py; the README has its figures).
 _BLOCK = 32768
 # Up to this image side, a single chain takes its windows' pixel coordinates from cached
 # contiguous tables (at most a few hundred KiB each); larger images slice them from the grid.
 _TABLE_MAX_SIZE = 64
-# Above this many elements one np.clip pass beats np.maximum + np.minimum (np.clip's Python
-# wrapper costs about 2 us, two bare ufunc calls about 0.6 us).
+# Above this many elements one np.clip pass beats np.maximum + np.minimum; below, np.clip's
+# Python wrapper costs more than two bare ufunc calls.
 _CLIP_UFUNC_MIN = 4096
 
 
@@ -342,6 +345,52 @@ def check_render_args(
         raise TypeError(message)
     if not 0 < arm_width <= 1:  # also rejects nan
         raise ValueError(message)
+
+
+class PygameWindow:
+    """A window that shows RGB frames at a given rate (``render_mode="human"``).
+
+    pygame is imported when the first frame is shown, with an install hint if it is missing.
+    """
+
+    def __init__(self, size: int, fps: float) -> None:
+        self.size, self.fps = int(size), fps
+        self._window = None
+        self._clock = None
+
+    def show(self, frame: np.ndarray) -> None:
+        """Show ``frame (size, size, 3)`` uint8 and wait for the frame period."""
+        try:
+            import pygame
+        except ImportError as e:  # pragma: no cover - pygame is a dependency
+            import gymnasium as gym
+
+            raise gym.error.DependencyNotInstalled('render_mode="human" needs pygame: pip install pygame') from e
+        if self._window is None:
+            pygame.init()
+            pygame.display.init()
+            self._window = pygame.display.set_mode((self.size, self.size))
+            self._clock = pygame.time.Clock()
+        surface = pygame.surfarray.make_surface(frame.transpose(1, 0, 2))
+        self._window.blit(surface, (0, 0))
+        pygame.event.pump()
+        pygame.display.flip()
+        self._clock.tick(self.fps)
+
+    @property
+    def is_open(self) -> bool:
+        return self._window is not None
+
+    def close(self) -> None:
+        if self._window is not None:
+            import pygame
+
+            pygame.display.quit()
+            pygame.quit()
+            self._window = self._clock = None
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "_window": None, "_clock": None}  # a pygame window does not pickle
 
 
 def to_rgb(gray: np.ndarray) -> np.ndarray:

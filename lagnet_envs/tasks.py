@@ -3,8 +3,8 @@
 As in dm_control, the physics (:mod:`lagnet_envs.physics`) knows nothing of rewards; a
 task turns a physical system into gymnasium's Pendulum-v1 or Acrobot-v1. All functions
 take batched numpy arrays with any leading dimensions; one unbatched state or action (a
-single env's step) takes a Python-float path with the same float64 operations, so its
-results are bit-identical to the batched ones (see :mod:`lagnet_envs.physics`).
+single env's step) runs the same formula on Python floats, so its results are
+bit-identical to the batched ones (see :mod:`lagnet_envs.physics`).
 """
 
 from __future__ import annotations
@@ -16,18 +16,36 @@ import numpy as np
 from gymnasium import spaces
 
 from lagnet_envs import physics
-from lagnet_envs.physics import _SCALAR_EXACT, AcrobotParams, Params, PendulumParams
+from lagnet_envs.physics import SCALAR_ERRORS, SCALAR_EXACT, AcrobotParams, Params, PendulumParams, ScalarMath
 
-__all__ = ["Task", "PendulumTask", "AcrobotTask", "task_for", "check_step", "angle_normalize", "STEP_STATE_MAX"]
+__all__ = ["Task", "PendulumTask", "AcrobotTask", "task_for", "EPISODE_STEPS"]
+
+
+#: Steps after which ``TimeLimit`` truncates an episode, as gymnasium's Pendulum-v1 / Acrobot-v1.
+EPISODE_STEPS = {"pendulum": 200, "acrobot": 500}
 
 
 def _is_float64_state(state: object, dim: int) -> bool:
     return type(state) is np.ndarray and state.shape == (dim,) and state.dtype == np.float64
 
 
-def angle_normalize(x: np.ndarray) -> np.ndarray:
-    """Wrap angles to ``[-pi, pi)``."""
+def angle_normalize(x: float | np.ndarray) -> float | np.ndarray:
+    """Wrap angles to ``[-pi, pi)`` (Python's float ``%`` rounds as numpy's)."""
     return (x + np.pi) % (2 * np.pi) - np.pi
+
+
+def pendulum_reward(th: float | np.ndarray, thd: float | np.ndarray, u: float | np.ndarray) -> float | np.ndarray:
+    """Pendulum-v1's reward ``-(theta^2 + 0.1 theta_dot^2 + 0.001 u^2)``, ``theta`` wrapped.
+
+    ``x * x``, not ``x**2``: numpy's scalar power can differ from the array square by one ulp.
+    """
+    th = angle_normalize(th)
+    return -(th * th + 0.1 * (thd * thd) + 0.001 * (u * u))
+
+
+def acrobot_tip_up(t1: float | np.ndarray, t2: float | np.ndarray, xp=np) -> bool | np.ndarray:
+    """Acrobot-v1's goal: the tip more than one link length above the pivot."""
+    return -xp.cos(t1) - xp.cos(t1 + t2) > 1.0
 
 
 @dataclass(frozen=True)
@@ -43,14 +61,18 @@ class Task:
     continuous: bool = True
 
     system = ""
-    max_episode_steps = 0
+
+    @property
+    def max_episode_steps(self) -> int:
+        """The registered time limit, :data:`EPISODE_STEPS` of the system."""
+        return EPISODE_STEPS[self.system]
 
     # ----------------------------------------------------------------- actions
     def action_space(self) -> spaces.Space:
         t = np.float32(self.params.max_torque)
         return spaces.Box(-t, t, shape=(1,), dtype=np.float32)
 
-    def torque(self, action: np.ndarray, *, batch: tuple[int, ...] = ()) -> np.ndarray:
+    def torque(self, action: np.ndarray | int, *, batch: tuple[int, ...] = ()) -> np.ndarray:
         """Validate ``action`` (one per batch element) and map it to the input torque ``u``.
 
         Box actions are clipped to the bounds (as gymnasium's Pendulum-v1 does); a wrong
@@ -59,10 +81,35 @@ class Task:
         Returns:
             ``batch``-shaped float64 torques.
         """
-        if not batch:
-            u = self._scalar_torque(action)
-            if u is not None:
-                return u
+        a = None if batch else self._scalar_action(action)
+        if a is not None:  # one action of the usual types, without numpy's per-call cost
+            return np.float64(self._action_torque(a, ScalarMath))
+        return self._action_torque(self._array_action(action, batch), np)
+
+    def _action_torque(self, a: float | np.ndarray, xp) -> float | np.ndarray:
+        """The torque of validated float64 action values: clipped Box values, or Discrete(3) indices."""
+        t = self.params.max_torque
+        if self.continuous:
+            return xp.minimum(xp.maximum(a, -t), t)  # np.clip, for finite values
+        return (a - 1.0) * t
+
+    def _scalar_action(self, action: object) -> float | None:
+        """One action as a validated Python float, if it has one of the usual types; else None."""
+        if self.continuous:
+            if type(action) is not np.ndarray or action.shape != (1,) or action.dtype.kind not in "fiu":
+                return None
+            u = float(action[0])
+            if not math.isfinite(u):
+                raise ValueError(f"action must be finite, got {action!r}")
+            return u
+        if not isinstance(action, (int, np.integer)) or isinstance(action, bool):
+            return None
+        if not 0 <= action <= 2:
+            raise ValueError(f"action out of the action space Discrete(3): {action!r}")
+        return float(action)
+
+    def _array_action(self, action: object, batch: tuple[int, ...]) -> np.ndarray:
+        """Actions as a validated ``batch``-shaped float64 array (indices for Discrete(3))."""
         a = np.asarray(action)
         if self.continuous:
             if a.shape != batch + (1,) and not (batch == () and a.shape == ()):
@@ -72,8 +119,7 @@ class Task:
             a = a.reshape(batch).astype(np.float64)
             if not np.all(np.isfinite(a)):
                 raise ValueError(f"action must be finite, got {action!r}")
-            t = self.params.max_torque
-            return np.clip(a, -t, t)
+            return a
         if a.shape != batch or a.dtype.kind not in "iu":
             raise ValueError(
                 f"action must be an integer of shape {batch} in Discrete(3), got {action!r} "
@@ -82,24 +128,7 @@ class Task:
         if np.any((a < 0) | (a > 2)):
             raise ValueError(f"action out of the action space Discrete(3): {action!r}")
         # in float64: an unsigned integer array minus 1 would wrap around at index 0
-        return (a.astype(np.float64) - 1.0) * self.params.max_torque
-
-    def _scalar_torque(self, action: object) -> np.float64 | None:
-        """:meth:`torque` of one action of the usual types, without numpy's per-call cost; else None."""
-        t = self.params.max_torque
-        if self.continuous:
-            if type(action) is not np.ndarray or action.shape != (1,) or action.dtype.kind not in "fiu":
-                return None
-            u = float(action[0])
-            if not math.isfinite(u):
-                raise ValueError(f"action must be finite, got {action!r}")
-            return np.float64(min(max(u, -t), t))  # np.clip, for a finite u
-        if not isinstance(action, (int, np.integer)) or isinstance(action, bool):
-            return None
-        i = int(action)
-        if not 0 <= i <= 2:
-            raise ValueError(f"action out of the action space Discrete(3): {action!r}")
-        return np.float64((float(i) - 1.0) * t)
+        return a.astype(np.float64)
 
     # ----------------------------------------------------------------- episodes
     def initial_state(self, rng: np.random.Generator) -> np.ndarray:
@@ -128,7 +157,6 @@ class PendulumTask(Task):
 
     params: PendulumParams = PendulumParams()
     system = "pendulum"
-    max_episode_steps = 200
 
     def initial_state(self, rng: np.random.Generator) -> np.ndarray:
         return rng.uniform(low=[-np.pi, -1.0], high=[np.pi, 1.0])
@@ -136,13 +164,8 @@ class PendulumTask(Task):
     def reward(self, state: np.ndarray, torque: np.ndarray, next_state: np.ndarray) -> np.ndarray:
         if _is_float64_state(state, 2) and isinstance(torque, float):  # np.float64 is a float
             th, thd = state.tolist()
-            u = float(torque)
-            th = (th + math.pi) % (2 * math.pi) - math.pi  # angle_normalize: Python's % is numpy's
-            return np.float64(-(th * th + 0.1 * (thd * thd) + 0.001 * (u * u)))
-        th, thd = angle_normalize(state[..., 0]), state[..., 1]
-        # x * x, not x**2: numpy's scalar power can differ from the array square by one ulp,
-        # and a single env (scalars) must reproduce the vector env (arrays) exactly.
-        return -(th * th + 0.1 * (thd * thd) + 0.001 * (torque * torque))
+            return np.float64(pendulum_reward(th, thd, float(torque)))
+        return pendulum_reward(state[..., 0], state[..., 1], torque)
 
     def observation_space(self) -> spaces.Box:
         high = np.array([1.0, 1.0, np.inf], dtype=np.float32)
@@ -156,7 +179,6 @@ class AcrobotTask(Task):
     params: AcrobotParams = AcrobotParams()
     continuous: bool = False
     system = "acrobot"
-    max_episode_steps = 500
 
     def action_space(self) -> spaces.Space:
         return super().action_space() if self.continuous else spaces.Discrete(3)
@@ -165,19 +187,17 @@ class AcrobotTask(Task):
         return rng.uniform(low=-0.1, high=0.1, size=(4,))
 
     def terminated(self, state: np.ndarray) -> np.ndarray:
-        if _SCALAR_EXACT and _is_float64_state(state, 4):
+        if SCALAR_EXACT and _is_float64_state(state, 4):
             t1, t2 = state.tolist()[:2]
             try:
-                return np.bool_(-math.cos(t1) - math.cos(t1 + t2) > 1.0)
-            except ValueError:  # math.cos(inf); numpy returns nan, hence False
+                return np.bool_(acrobot_tip_up(t1, t2, ScalarMath))
+            except SCALAR_ERRORS:  # math.cos(inf); numpy returns nan, hence False
                 pass
-        t1, t2 = state[..., 0], state[..., 1]
-        return -np.cos(t1) - np.cos(t1 + t2) > 1.0
+        return acrobot_tip_up(state[..., 0], state[..., 1])
 
     def reward(self, state: np.ndarray, torque: np.ndarray, next_state: np.ndarray) -> np.ndarray:
-        if type(next_state) is np.ndarray and next_state.ndim == 1:
-            return np.float64(0.0 if self.terminated(next_state) else -1.0)
-        return np.where(self.terminated(next_state), 0.0, -1.0)
+        """-1 per step, 0 on the step that reaches the goal."""
+        return self.terminated(next_state) - 1.0
 
     def observation_space(self) -> spaces.Box:
         high = np.array([1.0] * 4 + [np.inf] * 2, dtype=np.float32)

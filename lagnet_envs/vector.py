@@ -12,11 +12,11 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from lagnet_envs import physics
-from lagnet_envs.envs import FRAMES, history_states
-from lagnet_envs.render import check_render_args, draw, to_rgb
-from lagnet_envs.tasks import Task, check_step, task_for
+from lagnet_envs.envs import FRAMES, LagShell, history_states
+from lagnet_envs.render import ARM_WIDTH, RENDER_SIZE, SIZE, to_rgb
+from lagnet_envs.tasks import check_step
 
-__all__ = ["LagVectorEnv", "SubEnv", "LagSubEnv", "seeds_for", "final_obs_array", "masked_info", "autoreset_mode_of"]
+__all__ = ["LagVectorEnv", "LagSubEnv", "SubEnv"]
 
 
 def seeds_for(seed: int | list[int | None] | None, num_envs: int) -> list[int | None]:
@@ -168,7 +168,9 @@ class LagSubEnv(SubEnv):
             return None
         return to_rgb(venv._draw(venv.state[self._index], venv.render_size))
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         """Reset this sub-env only (``reset_mask``), from ``seed`` if given; returns ``(obs, info)``."""
         if options:
             raise ValueError(f"a sub-environment of a LagVectorEnv resets without options, got {options!r}")
@@ -178,14 +180,14 @@ class LagSubEnv(SubEnv):
         obs, info = venv.reset(seed=seeds, options={"reset_mask": mask})
         return obs[self._index], {"state": info["state"][self._index]}
 
-    def step(self, action: Any):
+    def step(self, action: Any) -> None:
         raise TypeError(
             "a sub-environment of a LagVectorEnv steps with its batch: call the vector env's step "
             "(or SB3VecEnv.step) with one action per sub-environment"
         )
 
 
-class LagVectorEnv(VectorEnv):
+class LagVectorEnv(LagShell, VectorEnv):
     """``num_envs`` copies of a Lag environment stepped as one numpy batch.
 
     Sub-environment ``i`` owns its own generator, seeded ``seed + i`` on ``reset(seed=...)``,
@@ -219,9 +221,9 @@ class LagVectorEnv(VectorEnv):
         max_episode_steps: int | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
         render_mode: str | None = None,
-        size: int = 32,
-        arm_width: float = 0.25,
-        render_size: int = 256,
+        size: int = SIZE,
+        arm_width: float = ARM_WIDTH,
+        render_size: int = RENDER_SIZE,
         continuous: bool | None = None,
         **params: float,
     ) -> None:
@@ -230,8 +232,6 @@ class LagVectorEnv(VectorEnv):
         if render_mode == "human":
             raise ValueError("the vector environment renders 'rgb_array' only: render_mode must be None or "
                              f"'rgb_array', got {render_mode!r}")  # fmt: skip
-        check_render_args(size=size, arm_width=arm_width, render_size=render_size,
-                          render_mode=render_mode, render_modes=("rgb_array",))  # fmt: skip
         if max_episode_steps is not None and (
             not isinstance(max_episode_steps, (int, np.integer)) or isinstance(max_episode_steps, bool)
         ):
@@ -239,24 +239,14 @@ class LagVectorEnv(VectorEnv):
         if max_episode_steps is not None and max_episode_steps < 1:
             raise ValueError(f"max_episode_steps must be a positive int or None, got {max_episode_steps!r}")
         self.autoreset_mode = autoreset_mode_of(autoreset_mode)
-        self.task: Task = task_for(system, continuous=continuous, **params)
-        self.params = self.task.params
+        self.single_action_space, self.single_observation_space = self._setup(
+            system, pixels=pixels, render_mode=render_mode, size=size, arm_width=arm_width, render_size=render_size,
+            continuous=continuous, params=params, render_modes=("rgb_array",),
+        )  # fmt: skip
+        self.metadata["autoreset_mode"] = self.autoreset_mode
         self.num_envs = int(num_envs)
-        self.pixels = pixels
-        self.size, self.arm_width, self.render_size = int(size), float(arm_width), int(render_size)
-        self.render_mode = render_mode
         self.max_episode_steps = int(max_episode_steps or self.task.max_episode_steps)
-        self.metadata = {
-            **self.metadata,
-            "autoreset_mode": self.autoreset_mode,
-            "render_fps": max(1, round(1.0 / self.params.dt)),
-        }
-        self.single_action_space = self.task.action_space()
         self.action_space = batch_space(self.single_action_space, self.num_envs)
-        if pixels:
-            self.single_observation_space = spaces.Box(0, 255, (FRAMES, self.size, self.size), np.uint8)
-        else:
-            self.single_observation_space = self.task.observation_space()
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         n = self.num_envs
         self.state = np.zeros((n, self.params.state_dim))
@@ -271,9 +261,6 @@ class LagVectorEnv(VectorEnv):
         self._batch = (n,)
 
     # ------------------------------------------------------------------ internals
-    def _draw(self, states: np.ndarray, size: int) -> np.ndarray:
-        return draw(states, self.params, size=size, arm_width=self.arm_width)
-
     def _slots(self) -> np.ndarray:
         """Ring slots of the frames at ``t-2, t-1, t``."""
         return np.arange(self._head + 1, self._head + 1 + FRAMES) % FRAMES
@@ -301,7 +288,9 @@ class LagVectorEnv(VectorEnv):
         return info if mask is None else masked_info(info, mask)
 
     # ------------------------------------------------------------------ API
-    def reset(self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None):
+    def reset(
+        self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         """Reset all sub-environments, or those in ``options["reset_mask"]``.
 
         ``info["state"]`` holds the current state of every sub-env either way (a superset of
@@ -319,7 +308,7 @@ class LagVectorEnv(VectorEnv):
         self._started |= mask
         return self._observation(), self._info()
 
-    def step(self, actions):
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         self._check_can_step()
         torque = self.task.torque(actions, batch=self._batch)
         live = ~self._needs_reset
