@@ -194,7 +194,7 @@ def flush_denormal():
         torch.set_flush_denormal(was_on)
 
 
-def _train(config, out_dir, *, resume, data, progress, stop_after_epochs) -> TrainResult:
+def _train(config, out_dir, *, resume, data, progress, stop_after_epochs) -> TrainResult:  # noqa: C901
     started_dist = _maybe_init_distributed()
     rank, world = _dist_info()
     out = Path(out_dir)
