@@ -29,9 +29,11 @@ round as numpy's do, which is checked once at import, else it is not used.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -39,6 +41,8 @@ __all__ = [
     "PendulumParams",
     "AcrobotParams",
     "Params",
+    "PendulumCoefficients",
+    "AcrobotCoefficients",
     "SYSTEMS",
     "params_for",
     "check_state",
@@ -108,6 +112,24 @@ def check_state(state: object, params: Params, *, name: str = "state") -> np.nda
     return out
 
 
+class PendulumCoefficients(NamedTuple):
+    """The pendulum's Lagrangian in two numbers: ``D = inertia``, ``V = gravity cos(theta)``."""
+
+    inertia: float  # m l^2 / 3, the rod's moment of inertia about the hinge (kg m^2)
+    gravity: float  # m g l / 2 (J)
+
+
+class AcrobotCoefficients(NamedTuple):
+    """The acrobot's Lagrangian: ``D11 = d11 + 2 coupling cos(theta2)``, ``D12 = d22 + coupling
+    cos(theta2)``, ``D22 = d22``; ``V = -(gravity1 cos(theta1) + gravity2 cos(theta1 + theta2))``."""
+
+    d11: float  # m1 lc1^2 + m2 (l1^2 + lc2^2) + i1 + i2 (kg m^2)
+    d22: float  # m2 lc2^2 + i2 (kg m^2)
+    coupling: float  # m2 l1 lc2 (kg m^2)
+    gravity1: float  # (m1 lc1 + m2 l1) g (J)
+    gravity2: float  # m2 lc2 g (J)
+
+
 @dataclass(frozen=True)
 class PendulumParams:
     """Physical constants of the pendulum (gymnasium's Pendulum-v1 defaults).
@@ -139,6 +161,11 @@ class PendulumParams:
     def reach(self) -> float:
         """Distance from the pivot to the farthest point of the arm (m)."""
         return self.l
+
+    @functools.cached_property
+    def coefficients(self) -> PendulumCoefficients:
+        """The constants of the Lagrangian (computed once; the dynamics read them every step)."""
+        return PendulumCoefficients(inertia=self.m * self.l**2 / 3.0, gravity=self.m * self.g * self.l / 2.0)
 
 
 @dataclass(frozen=True)
@@ -179,6 +206,17 @@ class AcrobotParams:
     @property
     def reach(self) -> float:
         return self.l1 + self.l2
+
+    @functools.cached_property
+    def coefficients(self) -> AcrobotCoefficients:
+        """The constants of the Lagrangian (computed once; the dynamics read them every step)."""
+        return AcrobotCoefficients(
+            d11=self.m1 * self.lc1**2 + self.m2 * (self.l1**2 + self.lc2**2) + self.i1 + self.i2,
+            d22=self.m2 * self.lc2**2 + self.i2,
+            coupling=self.m2 * self.l1 * self.lc2,
+            gravity1=(self.m1 * self.lc1 + self.m2 * self.l1) * self.g,
+            gravity2=self.m2 * self.lc2 * self.g,
+        )
 
 
 Params = PendulumParams | AcrobotParams
@@ -243,33 +281,28 @@ SCALAR_EXACT = _math_matches_numpy()
 SCALAR_ERRORS = (ValueError, ZeroDivisionError, OverflowError)
 
 
-def pendulum_inertia(p: PendulumParams) -> float:
-    """The pendulum's moment of inertia about the hinge (kg m^2), its 1 x 1 mass matrix."""
-    return p.m * p.l**2 / 3.0
+def acrobot_inertia(c2: _Component, k: AcrobotCoefficients) -> tuple[_Component, _Component, float]:
+    """The entries ``(D11, D12, D22)`` of the acrobot's mass matrix, from ``c2 = cos(theta2)``."""
+    d11, d22, h = k[:3]  # unpacked: a NamedTuple's attribute access costs more, once per RK4 stage
+    return d11 + 2.0 * h * c2, d22 + h * c2, d22
 
 
-def acrobot_inertia(c2: _Component, p: AcrobotParams) -> tuple[_Component, _Component, float]:
-    """The entries ``(d11, d12, d22)`` of the acrobot's mass matrix, from ``c2 = cos(theta2)``."""
-    d11 = p.m1 * p.lc1**2 + p.m2 * (p.l1**2 + p.lc2**2 + 2 * p.l1 * p.lc2 * c2) + p.i1 + p.i2
-    d12 = p.m2 * (p.lc2**2 + p.l1 * p.lc2 * c2) + p.i2
-    return d11, d12, p.m2 * p.lc2**2 + p.i2
-
-
-def pendulum_rates(s: list[_Component], u: _Component, p: PendulumParams, xp=np) -> list[_Component]:
+def pendulum_rates(s: list[_Component], u: _Component, k: PendulumCoefficients, xp=np) -> list[_Component]:
     """``d/dt (theta, theta_dot)``: gravity's torque about the hinge plus ``u``, over the inertia."""
     th, thd = s
-    return [thd, (0.5 * p.m * p.g * p.l * xp.sin(th) + u) / pendulum_inertia(p)]
+    inertia, gravity = k
+    return [thd, (gravity * xp.sin(th) + u) / inertia]
 
 
-def acrobot_rates(s: list[_Component], u: _Component, p: AcrobotParams, xp=np) -> list[_Component]:
+def acrobot_rates(s: list[_Component], u: _Component, k: AcrobotCoefficients, xp=np) -> list[_Component]:
     """``d/dt (theta1, theta2, theta1_dot, theta2_dot)`` of the book dynamics, torque ``u`` at the elbow."""
     t1, t2, w1, w2 = s
+    h, gravity1, gravity2 = k[2:]
     s2 = xp.sin(t2)
-    d11, d12, d22 = acrobot_inertia(xp.cos(t2), p)
-    h = p.m2 * p.l1 * p.lc2
-    g2 = p.m2 * p.lc2 * p.g * xp.sin(t1 + t2)  # dV/dtheta2; dV/dtheta1 adds the first link's
+    d11, d12, d22 = acrobot_inertia(xp.cos(t2), k)
+    g2 = gravity2 * xp.sin(t1 + t2)  # dV/dtheta2; dV/dtheta1 adds the first link's
     # Coriolis/centrifugal plus gravity, per joint (the book's phi1, and phi2 + centrifugal).
-    f1 = -h * s2 * (w2 * w2 + 2.0 * w1 * w2) + (p.m1 * p.lc1 + p.m2 * p.l1) * p.g * xp.sin(t1) + g2
+    f1 = -h * s2 * (w2 * w2 + 2.0 * w1 * w2) + gravity1 * xp.sin(t1) + g2
     f2 = h * s2 * w1 * w1 + g2
     # Solve [[d11, d12], [d12, d22]] q_ddot = (-f1, u - f2) in closed form.
     det = d11 * d22 - d12 * d12
@@ -289,10 +322,6 @@ def joint_positions(s: list[_Component], p: Params, xp=np) -> list[tuple[_Compon
     t1, t2 = s[0], s[1]
     x1, y1 = p.l1 * xp.sin(t1), -p.l1 * xp.cos(t1)
     return [(0.0, 0.0), (x1, y1), (x1 + p.l2 * xp.sin(t1 + t2), y1 + -p.l2 * xp.cos(t1 + t2))]
-
-
-def _rates(p: Params) -> Callable[..., list[_Component]]:
-    return pendulum_rates if isinstance(p, PendulumParams) else acrobot_rates
 
 
 def _columns(x: np.ndarray) -> list[np.ndarray]:
@@ -315,8 +344,8 @@ def mass_matrix(q: np.ndarray, params: Params) -> np.ndarray:
     """
     q = np.asarray(q, dtype=np.float64)
     if isinstance(params, PendulumParams):
-        return np.full(q.shape[:-1] + (1, 1), pendulum_inertia(params))
-    d11, d12, d22 = acrobot_inertia(np.cos(q[..., 1]), params)
+        return np.full(q.shape[:-1] + (1, 1), params.coefficients.inertia)
+    d11, d12, d22 = acrobot_inertia(np.cos(q[..., 1]), params.coefficients)
     d22 = np.full_like(d11, d22)
     return np.stack([np.stack([d11, d12], -1), np.stack([d12, d22], -1)], -2)
 
@@ -324,11 +353,11 @@ def mass_matrix(q: np.ndarray, params: Params) -> np.ndarray:
 def potential(q: np.ndarray, params: Params) -> np.ndarray:
     """The potential energy ``V(q)`` (J), shape ``(...)``; zero with the arms horizontal."""
     q = np.asarray(q, dtype=np.float64)
+    k = params.coefficients
     if isinstance(params, PendulumParams):
-        return params.m * params.g * params.l / 2.0 * np.cos(q[..., 0])
-    p = params
+        return k.gravity * np.cos(q[..., 0])
     t1, t2 = q[..., 0], q[..., 1]
-    return -p.g * ((p.m1 * p.lc1 + p.m2 * p.l1) * np.cos(t1) + p.m2 * p.lc2 * np.cos(t1 + t2))
+    return -(k.gravity1 * np.cos(t1) + k.gravity2 * np.cos(t1 + t2))
 
 
 def input_matrix(q: np.ndarray, params: Params) -> np.ndarray:
@@ -355,12 +384,12 @@ def energy(state: np.ndarray, params: Params) -> np.ndarray:
 
 def pendulum_derivative(state: np.ndarray, torque: np.ndarray, params: PendulumParams) -> np.ndarray:
     """``d state / dt`` of the pendulum; ``state (..., 2)``, ``torque (...)`` -> ``(..., 2)``."""
-    return np.stack(pendulum_rates(_columns(state), torque, params), axis=-1)
+    return np.stack(pendulum_rates(_columns(state), torque, params.coefficients), axis=-1)
 
 
 def acrobot_derivative(state: np.ndarray, torque: np.ndarray, params: AcrobotParams) -> np.ndarray:
     """``d state / dt`` of the acrobot (book dynamics); ``state (..., 4)``, ``torque (...)``."""
-    return np.stack(acrobot_rates(_columns(state), torque, params), axis=-1)
+    return np.stack(acrobot_rates(_columns(state), torque, params.coefficients), axis=-1)
 
 
 def derivative(state: np.ndarray, torque: np.ndarray, params: Params) -> np.ndarray:
@@ -370,15 +399,15 @@ def derivative(state: np.ndarray, torque: np.ndarray, params: Params) -> np.ndar
     return acrobot_derivative(state, torque, params)
 
 
-def _rk4(f: Callable[[list], list], s: list, h: float, substeps: int) -> list:
-    """Classic RK4 of ``ds/dt = f(s)`` for ``substeps`` steps of ``h``; ``s`` a list of components."""
+def _rk4(f: Callable[..., list], s: list, args: tuple, h: float, substeps: int) -> list:
+    """Classic RK4 of ``ds/dt = f(s, *args)`` for ``substeps`` steps of ``h``; ``s`` a list of components."""
     h2, h6 = 0.5 * h, h / 6.0
     for _ in range(substeps):
-        k1 = f(s)
-        k2 = f([x + h2 * k for x, k in zip(s, k1, strict=True)])
-        k3 = f([x + h2 * k for x, k in zip(s, k2, strict=True)])
-        k4 = f([x + h * k for x, k in zip(s, k3, strict=True)])
-        s = [x + h6 * (a + 2.0 * (b + c) + d) for x, a, b, c, d in zip(s, k1, k2, k3, k4, strict=True)]
+        k1 = f(s, *args)
+        k2 = f([x + h2 * k for x, k in zip(s, k1)], *args)  # noqa: B905 - equal lengths by construction
+        k3 = f([x + h2 * k for x, k in zip(s, k2)], *args)  # noqa: B905
+        k4 = f([x + h * k for x, k in zip(s, k3)], *args)  # noqa: B905
+        s = [x + h6 * (a + 2.0 * (b + c) + d) for x, a, b, c, d in zip(s, k1, k2, k3, k4)]  # noqa: B905
     return s
 
 
@@ -419,17 +448,18 @@ def rk4_step(
     h = (params.dt if dt is None else dt) / params.substeps
     fast = fn is derivative and type(state) is np.ndarray and state.dtype == np.float64 and state.ndim > 0
     if fast and state.shape[-1] == params.state_dim:
-        rates = _rates(params)
+        rates = pendulum_rates if isinstance(params, PendulumParams) else acrobot_rates
+        k = params.coefficients
         if state.ndim == 1 and SCALAR_EXACT and (u := _as_float(torque)) is not None:
             try:
-                return np.array(_rk4(lambda s: rates(s, u, params, ScalarMath), state.tolist(), h, params.substeps))
+                return np.array(_rk4(rates, state.tolist(), (u, k, ScalarMath), h, params.substeps))
             except SCALAR_ERRORS:  # math.sin(inf), x / 0.0: let numpy produce its inf / nan
                 pass
         u = np.asarray(torque, dtype=np.float64)
         rows = list(np.ascontiguousarray(np.moveaxis(state, -1, 0)))
-        return np.stack(_rk4(lambda s: rates(s, u, params, np), rows, h, params.substeps), axis=-1)
+        return np.stack(_rk4(rates, rows, (u, k, np), h, params.substeps), axis=-1)
     torque = np.asarray(torque, dtype=np.float64)
-    return _rk4(lambda s: [fn(s[0], torque, params)], [state], h, params.substeps)[0]
+    return _rk4(lambda s: [fn(s[0], torque, params)], [state], (), h, params.substeps)[0]
 
 
 def rollout(state: np.ndarray, torques: np.ndarray, params: Params) -> np.ndarray:

@@ -48,6 +48,11 @@ def acrobot_tip_up(t1: float | np.ndarray, t2: float | np.ndarray, xp=np) -> boo
     return -xp.cos(t1) - xp.cos(t1 + t2) > 1.0
 
 
+def acrobot_reward(done: bool | np.ndarray) -> float | np.ndarray:
+    """Acrobot-v1's reward: -1 per step, 0 on the step that reaches the goal."""
+    return done - 1.0
+
+
 @dataclass(frozen=True)
 class Task:
     """The episode rules of one system.
@@ -196,8 +201,10 @@ class AcrobotTask(Task):
         return acrobot_tip_up(state[..., 0], state[..., 1])
 
     def reward(self, state: np.ndarray, torque: np.ndarray, next_state: np.ndarray) -> np.ndarray:
-        """-1 per step, 0 on the step that reaches the goal."""
-        return self.terminated(next_state) - 1.0
+        done = self.terminated(next_state)
+        if done.ndim == 0:  # one state: a Python bool, as numpy's scalar arithmetic costs more
+            return np.float64(acrobot_reward(bool(done)))
+        return acrobot_reward(done)
 
     def observation_space(self) -> spaces.Box:
         high = np.array([1.0] * 4 + [np.inf] * 2, dtype=np.float32)
@@ -217,7 +224,9 @@ def check_step(prev: np.ndarray, state: np.ndarray, reward: float | np.ndarray) 
     Checked after every step, so nothing downstream sees a NaN state or an infinite reward.
     """
     if state.ndim == 1:  # one env: Python floats beat numpy's per-call cost on 2 or 4 numbers
-        if math.isfinite(reward) and all(-STEP_STATE_MAX <= x <= STEP_STATE_MAX for x in state.tolist()):
+        values = state.tolist()
+        # a finite sum means no nan or inf (a few values <= STEP_STATE_MAX cannot overflow it)
+        if math.isfinite(reward + sum(values)) and max(map(abs, values)) <= STEP_STATE_MAX:
             return
         where, before, after = "", prev.tolist(), f"state {state.tolist()}, reward {reward}"
     else:
