@@ -19,11 +19,11 @@ Lagrangian can be checked against the true one.
 :func:`rk4_step` of :func:`derivative` (what the environments call) runs component by
 component: one contiguous array per state variable for a batch, cheaper than strided
 columns, and Python floats with :mod:`math` for one unbatched state, where numpy's per-call
-overhead on tiny arrays would cost more than the arithmetic. Both repeat the float64
-operations of :func:`pendulum_derivative` / :func:`acrobot_derivative` and of the RK4 update
-in the same order, so their results are bit-identical to the stacked path (and a vector env
-reproduces single envs exactly); the scalar path also needs ``math.sin``/``math.cos`` to
-round as numpy's do, which is checked once at import, else it is not used.
+overhead on tiny arrays would cost more than the arithmetic. Each formula (the Lagrangian's
+constants, the mass matrix, the rates, the RK4 update, the joint positions) is written once
+and called by every path, so their results are bit-identical (and a vector env reproduces
+single envs exactly); the scalar path also needs ``math.sin``/``math.cos`` to round as
+numpy's do, which is checked once at import (:data:`SCALAR_EXACT`), else it is not used.
 """
 
 from __future__ import annotations
@@ -62,7 +62,8 @@ __all__ = [
 
 
 #: Every physical parameter (SI units) must lie in this range: far wider than any real
-#: pendulum or acrobot, and narrow enough that one RK4 step of float64 arithmetic cannot overflow.
+#: pendulum or acrobot, and narrow enough to keep the float64 arithmetic of a step far from
+#: overflow (an integration that still diverges is caught by the envs' step check).
 PARAM_RANGE = (1e-6, 1e6)
 #: The largest magnitude of a state variable (rad, rad/s) an episode may start from.
 MAX_STATE = 1e6
