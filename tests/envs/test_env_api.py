@@ -445,3 +445,22 @@ def test_check_step() -> None:
         tasks.check_step(batch, np.array([[0.0, 0.0], [np.nan, 0.0], [0.0, 0.0]]), np.zeros(3))
     with pytest.raises(ValueError, match=r"sub-environments \[0, 2\]"):
         tasks.check_step(batch, batch, np.array([np.nan, 0.0, -np.inf]))
+
+
+def test_one_home_for_episode_lengths_and_frames(env_id: str) -> None:
+    """register(), the tasks and the vector env read EPISODE_STEPS and FRAMES (public, defined once)."""
+    assert lagnet_envs.EPISODE_STEPS == STEPS and lagnet_envs.FRAMES == 3
+    system = system_of(env_id)
+    assert gym.spec(env_id).max_episode_steps == lagnet_envs.EPISODE_STEPS[system]
+    env = gym.make(env_id).unwrapped
+    assert env.task.max_episode_steps == lagnet_envs.EPISODE_STEPS[system]
+    assert lagnet_envs.LagVectorEnv(system).max_episode_steps == lagnet_envs.EPISODE_STEPS[system]
+    if env_id in PIXEL_IDS:
+        assert env.observation_space.shape[0] == lagnet_envs.FRAMES
+
+
+def test_public_homes_of_shared_helpers() -> None:
+    """What other modules use has a public name (the old private ones stay as aliases where world_model used them)."""
+    assert isinstance(physics.SCALAR_EXACT, bool)
+    assert lagnet_envs.envs.LagEnv._show is lagnet_envs.envs.LagEnv.show
+    assert set(lagnet_envs.__all__) >= {"EPISODE_STEPS", "FRAMES", "LagVectorEnv", "datasets", "physics"}
