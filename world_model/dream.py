@@ -19,6 +19,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices
 
+from lagnet_envs import EPISODE_STEPS
 from lagnet_envs.envs import LagEnv
 from lagnet_envs.render import to_rgb
 from lagnet_envs.sb3 import SB3VecEnv
@@ -31,8 +32,6 @@ __all__ = ["LagDreamEnv", "DreamVectorEnv", "DreamVecEnv", "make_dream_vec", "re
 OBS_TYPES = ("pixels", "latent")
 #: The real tasks' reward ranges: Pendulum-v1's ``-(pi^2 + 0.1 * 8^2 + 0.001 * 2^2)`` to 0, Acrobot-v1's -1 or 0.
 REWARD_RANGES = {"pendulum": (-16.2736044, 0.0), "acrobot": (-1.0, 0.0)}
-#: Episode length of each system (as the real environments).
-EPISODE_STEPS = {"pendulum": 200, "acrobot": 500}
 
 
 def _check_obs_type(obs_type: str) -> None:
@@ -255,7 +254,7 @@ class LagDreamEnv(gym.Env):
         frame = self.core.render(self.z, self.history, self.render_size)[0]
         if self.render_mode == "rgb_array":
             return frame
-        self.real._show(frame)
+        self.real.show(frame)
         return None
 
     def close(self) -> None:
@@ -347,7 +346,8 @@ class DreamVectorEnv(VectorEnv):
         terminated &= live
         diverged &= live
         self._elapsed += live
-        truncated = live & ~terminated & (diverged | (self._elapsed >= self.max_episode_steps))
+        # As gymnasium's TimeLimit: a terminating last step is reported as both.
+        truncated = live & (diverged | (self._elapsed >= self.max_episode_steps))
         ok = live & ~diverged
         if ok.any():
             ok_t = torch.from_numpy(ok)
