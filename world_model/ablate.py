@@ -12,11 +12,11 @@ from pathlib import Path
 from typing import Any
 
 from world_model.checkpoint import CheckpointError, atomic_paths, load, read_metadata
-from world_model.config import TERMS, Config
+from world_model.config import DECODERS, PRESETS, TERMS, VELOCITIES, Config
 from world_model.evaluate import HORIZONS, EvalConfig, eval_data, plot_error_curves, rollout_errors
 from world_model.train import make_data, train
 
-__all__ = ["VARIANTS", "variant_config", "ablation_plan", "ablate"]
+__all__ = ["VARIANTS", "variants_for", "variant_config", "ablation_plan", "ablate"]
 
 #: What :func:`ablate` does with a variant: reuse its checkpoint, resume it, or train it afresh.
 REUSE, RESUME, TRAIN = "reuse", "resume", "train"
@@ -31,9 +31,36 @@ VARIANTS: dict[str, tuple[tuple[str, ...], str]] = {
 }
 
 
+def _angle_variants(base: Config) -> dict[str, dict[str, Any]]:
+    """Variants of an angle model that switch one prior: the velocity, the decoder, or the
+    coordinates themselves (the paper's euclidean latent, same data and budget)."""
+    m = base.model
+    out: dict[str, dict[str, Any]] = {}
+    for v in VELOCITIES:
+        if v != m.velocity:
+            out[f"{v}-velocity"] = {"velocity": v}
+    for d in DECODERS:
+        if d != m.decoder:
+            out[f"{d}-decoder"] = {"decoder": d}
+    out["euclidean"] = {"coordinates": "euclidean", "latent_dim": PRESETS[f"paper-{m.system}"].model.latent_dim}
+    return out
+
+
+def variants_for(base: Config) -> tuple[str, ...]:
+    """The variants :func:`ablate` trains for ``base``: the loss ablations and the latent MLP, and
+    for an angle model also one per switched prior (velocity, decoder, coordinates)."""
+    extra = tuple(_angle_variants(base)) if base.model.coordinates == "angles" else ()
+    return tuple(VARIANTS) + extra
+
+
 def variant_config(base: Config, variant: str) -> Config:
-    terms, transition = VARIANTS[variant]
-    return base.replace(name=f"{base.name}/{variant}", model={"transition": transition}, train={"terms": terms})
+    if variant in VARIANTS:
+        terms, transition = VARIANTS[variant]
+        return base.replace(name=f"{base.name}/{variant}", model={"transition": transition}, train={"terms": terms})
+    switches = _angle_variants(base) if base.model.coordinates == "angles" else {}
+    if variant not in switches:
+        raise ValueError(f"unknown variant {variant!r} of {base.name}; expected one of {variants_for(base)}")
+    return base.replace(name=f"{base.name}/{variant}", model=switches[variant])
 
 
 def _run_dir(out: Path, variant: str) -> Path:
@@ -41,7 +68,7 @@ def _run_dir(out: Path, variant: str) -> Path:
 
 
 def ablation_plan(
-    base: Config, out_dir: str | os.PathLike, *, variants: tuple[str, ...] = tuple(VARIANTS), overwrite: bool = False
+    base: Config, out_dir: str | os.PathLike, *, variants: tuple[str, ...] | None = None, overwrite: bool = False
 ) -> dict[str, str]:
     """What :func:`ablate` will do with each variant, from the checkpoints already in ``out_dir``.
 
@@ -57,7 +84,7 @@ def ablation_plan(
             read), and ``overwrite`` is false.
     """
     plan = {}
-    for v in variants:
+    for v in variants or variants_for(base):
         cfg = variant_config(base, v)
         ckpt = _run_dir(Path(out_dir), v) / "checkpoint.safetensors"
         if not ckpt.exists():
@@ -88,7 +115,7 @@ def ablate(
     base: Config,
     out_dir: str | os.PathLike,
     *,
-    variants: tuple[str, ...] = tuple(VARIANTS),
+    variants: tuple[str, ...] | None = None,
     eval_config: EvalConfig | None = None,
     progress: bool = True,
     overwrite: bool = False,
@@ -101,6 +128,7 @@ def ablate(
     any data is generated) and whose ``overwrite`` this passes on.
     """
     eval_config = eval_config or EvalConfig()
+    variants = variants or variants_for(base)
     out = Path(out_dir)
     plan = ablation_plan(base, out, variants=variants, overwrite=overwrite)
     data = make_data(base) if any(step != REUSE for step in plan.values()) else None

@@ -224,3 +224,24 @@ def test_fitted_velocity_with_true_dynamics_removes_the_truncation_error() -> No
     kinematic = model._window_latents(q, q[..., :0])[:, 0, 1].numpy()
     assert np.abs(kinematic - state[:, 1]).max() > 0.02
     np.testing.assert_allclose(fitted, state[:, 1], atol=1e-4)
+
+
+def test_ablate_covers_the_angle_switches(tmp_path) -> None:
+    """An angle base adds one variant per switched prior, each differing from the base in that
+    field only; all train and are evaluated on the same held-out data."""
+    from world_model.ablate import ablate, variant_config, variants_for
+    from world_model.evaluate import EvalConfig
+
+    base = wm.preset("tiny-pendulum").replace(
+        model=dict(coordinates="angles", latent_dim=2, integrator="rk4", velocity="fitted"),
+        train=dict(warmup_epochs=1, dynamics_warmup_epochs=1, epochs=2),
+    )
+    names = variants_for(base)
+    assert {"kinematic-velocity", "encoder-velocity", "generic-decoder", "euclidean"} <= set(names)
+    assert variant_config(base, "generic-decoder").model == base.model.__class__(
+        **{**base.model.__dict__, "decoder": "generic"})
+    assert variant_config(base, "euclidean").model.latent_dim == 4
+    with pytest.raises(ValueError, match="unknown variant"):
+        variant_config(base, "bogus")
+    result = ablate(base, tmp_path, eval_config=EvalConfig(num_trajectories=3, horizon=5), progress=False)
+    assert set(result["results"]) == {*names, "copy-last"}
