@@ -326,15 +326,12 @@ def check_evaluate(args) -> None:
 
 
 def cmd_evaluate(args) -> None:
-    from world_model.evaluate import EvalConfig, evaluate
+    from world_model.evaluate import EvalConfig, evaluate, summary_lines
 
     out = args.out_dir
     metrics = evaluate(args.model, out, config=EvalConfig(num_trajectories=args.num_trajectories),
                        baselines=args.baselines)
-    print(json.dumps({k: v for k, v in metrics.items() if k != "mse"}, indent=2))
-    for name, s in metrics["mse"].items():
-        extra = f", extrapolated {s['mean_extrapolated']:.2e}" if "mean_extrapolated" in s else ""
-        print(f"{name:>12}: pixel MSE in range {s['mean_in_range']:.2e}{extra}")
+    print("\n".join(summary_lines(metrics)))
     print(f"wrote {out}/metrics.json, error_vs_step.png, rollout.gif")
 
 
@@ -345,7 +342,7 @@ def check_ablate(args) -> None:
     from world_model.ablate import ablation_plan
 
     p = args.parser
-    base = _preset(p, args.preset or args.system)
+    base = _preset(p, args.preset or f"{args.system}-angles")
     if base.model.system != args.system:
         p.error(f"--preset {args.preset} is a preset of the {base.model.system}, but the ablation is of the "
                 f"{args.system}; pass a {args.system} preset")

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from world_model.checkpoint import atomic_paths, load_pretrained
 from world_model.dream_gif import paired_rollout
-from world_model.evaluate import EvalConfig, evaluate, write_gif
+from world_model.evaluate import EvalConfig, evaluate, summary_lines, write_gif
 
 __all__ = ["demo"]
 
@@ -31,18 +31,7 @@ def demo(out: str | os.PathLike = "demo", *, num_trajectories: int = 300) -> dic
     print(f"shipped pendulum model: preset {model.run_config.name!r}, {meta.get('epoch')} epochs")
     real, dream, _ = paired_rollout(model, steps=60, seed=0)  # before anything is written
     metrics = evaluate(model, out, config=EvalConfig(num_trajectories=num_trajectories))
-    m = metrics["mse"]
-    lines = [
-        f"held-out trajectories: {num_trajectories}, {metrics['horizon']} steps "
-        f"(trained on {metrics['train_horizon']})",
-        f"pixel MSE, steps 1-{metrics['train_horizon']}: LagNetViP {m['lagnetvip']['mean_in_range']:.2e}  "
-        f"copy-last {m['copy_last']['mean_in_range']:.2e}",
-        f"pixel MSE, steps {metrics['train_horizon'] + 1}-{metrics['horizon']} (extrapolated): "
-        f"LagNetViP {m['lagnetvip']['mean_extrapolated']:.2e}  copy-last {m['copy_last']['mean_extrapolated']:.2e}",
-        f"angle R^2 of a linear map of q: {metrics['angle_r2']:.3f}",
-        "energy drift of free rollouts (" + str(metrics["energy_steps"]) + " steps): "
-        + ", ".join(f"{k} {'n/a' if v is None else f'{v:.3f}'}" for k, v in metrics["energy_drift"].items()),
-    ]
+    lines = summary_lines(metrics)
     with atomic_paths(out / "dream.gif", out / "summary.json") as (gif, summary):
         write_gif(gif, [real, dream], scale=6, fps=10)
         summary.write_text(json.dumps({"lines": lines}, indent=2))

@@ -300,6 +300,28 @@ def evaluate(
     return metrics
 
 
+def summary_lines(metrics: dict[str, Any]) -> list[str]:
+    """The headline numbers of :func:`evaluate`'s metrics, one line each (``lagnet evaluate``/``demo``)."""
+    lines = [f"held-out trajectories: {metrics['num_trajectories']}, {metrics['horizon']} rollout steps "
+             f"(trained on {metrics['train_horizon']}); pixel MSE per pixel; horizon: steps until the "
+             f"per-step MSE first exceeds {metrics['valid_mse']:g}"]
+    for label, block in (("wide starts", metrics), ("the env's reset distribution", metrics["env_reset"])):
+        lines.append(f"{label}:")
+        for name, s in block["mse"].items():
+            windows = "  ".join(f"steps {w} {v:.2e}" for w, v in s["windows"].items())
+            recon = f"recon {s['reconstruction']:.2e}  " if name != "copy_last" else ""
+            lines.append(f"  {name:>10}: {recon}{windows}  horizon {s['valid_horizon']}")
+        if "angle_recovery" in block:
+            rec = block["angle_recovery"]
+            lines.append("  angles: median error " + ", ".join(f"{x:.2f}" for x in rec["median_angle_error_deg"])
+                         + " deg; q_dot correlation " + ", ".join(f"{x:.4f}" for x in rec["velocity_corr"]))
+    lines.append(f"angle R^2 of a linear map of q: {metrics['angle_r2']:.3f}")
+    if "energy_drift" in metrics:
+        lines.append(f"energy drift of free rollouts ({metrics['energy_steps']} steps): " + ", ".join(
+            f"{k} {'n/a' if v is None else f'{v:.4f}'}" for k, v in metrics["energy_drift"].items()))
+    return lines
+
+
 def save_frames_png(path: str | os.PathLike, frames: np.ndarray, *, scale: int = 3) -> None:
     """A grid picture of frames ``(rows, cols, H, W)`` uint8, one trajectory per row."""
     import imageio.v2 as imageio

@@ -163,7 +163,7 @@ def test_cli_train_evaluate_dream(tmp_path: Path, capsys) -> None:
     ev = tmp_path / "eval"
     assert cli.main(["evaluate", str(ckpt), "--num-trajectories", "6", "--out", str(ev)]) == 0
     assert {p.name for p in ev.iterdir()} >= {"metrics.json", "error_vs_step.png", "rollout.gif"}
-    assert "pixel MSE in range" in capsys.readouterr().out
+    assert "the env's reset distribution:" in capsys.readouterr().out
 
     gif = tmp_path / "dream.gif"
     assert cli.main(["dream", "--checkpoint", str(ckpt), "--steps", "4", "--out", str(gif)]) == 0
