@@ -44,11 +44,14 @@ class JacobianMLP(nn.Module):
         super().__init__()
         dims = [in_dim] + [hidden] * (layers - 1) + [out_dim]
         self.linears = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:], strict=True))
+        # The same modules as a plain tuple: slicing a ModuleList builds a new one per call, which
+        # costs more than the arithmetic for the batch of one a single dream steps.
+        self._layers = tuple(self.linears)  # a tuple is not registered: no new state_dict keys
 
     def forward(self, x: Tensor) -> Tensor:
-        for lin in self.linears[:-1]:
+        for lin in self._layers[:-1]:
             x = torch.tanh(lin(x))
-        return self.linears[-1](x)
+        return self._layers[-1](x)
 
     def with_jacobian(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """``x (B, in)`` -> ``y (B, out)``, ``dy/dx (B, out, in)``.
@@ -58,11 +61,11 @@ class JacobianMLP(nn.Module):
         """
         h = x
         jac_t: Tensor | None = None  # (B, in, width) = (dh/dx)^T
-        for lin in self.linears[:-1]:
+        for lin in self._layers[:-1]:
             h = torch.tanh(lin(h))
             w_t = lin.weight.t() if jac_t is None else torch.matmul(jac_t, lin.weight.t())
             jac_t = w_t * (1 - h * h).unsqueeze(-2)
-        last = self.linears[-1]
+        last = self._layers[-1]
         y = last(h)
         if jac_t is None:
             return y, last.weight.expand(x.shape[0], -1, -1)
@@ -216,7 +219,7 @@ class LagrangianDynamics(nn.Module):
         rhs = dv + first - second
         if u is not None and self.forces is not None:
             rhs = rhs - self.forces(q, u)
-        qdd = -torch.linalg.solve(d, rhs)
+        qdd = -_solve(d, rhs)
         return torch.cat([qd, qdd], dim=-1)
 
     def energy(self, z: Tensor) -> Tensor:
@@ -230,6 +233,21 @@ class LagrangianDynamics(nn.Module):
     def step(self, z: Tensor, u: Tensor | None, dt: float, *, method: str = "euler") -> Tensor:
         """Advance ``z`` by ``dt`` with ``u`` held; see :func:`integrate`."""
         return integrate(self, z, u, dt, method=method)
+
+
+def _solve(d: Tensor, rhs: Tensor) -> Tensor:
+    """``D^-1 rhs`` for a batch of SPD ``D (B, n, n)``: closed form for n <= 2 (one and two joints),
+    where a batched LAPACK call costs far more than the arithmetic."""
+    n = d.shape[-1]
+    if n == 1:
+        return rhs / d[:, 0]
+    if n == 2:
+        a, b, c = d[:, 0, 0], d[:, 0, 1], d[:, 1, 1]
+        det = a * c - b * d[:, 1, 0]
+        x0 = (c * rhs[:, 0] - b * rhs[:, 1]) / det
+        x1 = (a * rhs[:, 1] - d[:, 1, 0] * rhs[:, 0]) / det
+        return torch.stack([x0, x1], dim=-1)
+    return torch.linalg.solve(d, rhs)
 
 
 def _euler(f, z, u, dt):
