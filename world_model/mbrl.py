@@ -1,0 +1,722 @@
+"""The model-based loop: act in the real env, fit the world model to everything seen, train the agent in the dream.
+
+``lagnet mbrl pendulum --out runs/mbrl-pendulum`` runs :func:`run`. Iteration ``k``:
+
+1. **collect**: ``episodes`` real episodes (``initial_episodes`` in iteration 0) in the real
+   pixel env, through :class:`~world_model.wrappers.EncodeObservation` with the current
+   model; the actions come from the current agent (stochastic), or are uniform random while
+   there is no agent yet. Each episode is stored whole, as a one-trajectory
+   :class:`lagnet_envs.datasets.Dataset` (``data/real-KKK-EE.npz``).
+2. **model**: all real episodes so far are cut into sequences of ``sequence_length``
+   observations (every ``stride``-th start) and the world model is optimised on them for
+   ``model_steps`` Adam steps of ``model.losses`` with the config's terms (and the angle
+   model's arguments). A fresh model first trains from scratch for ``initial_model_steps``,
+   split over the config's phases (auto-encoder warm-up, dynamics on frozen encodings,
+   joint) in proportion to their epochs (see :func:`phase_plan`).
+3. **dream**: the agent (created in iteration 0) continues learning for ``dream_steps``
+   steps in ``LagDream-v0`` (``obs_type="latent"``, the model object as ``checkpoint``).
+4. **evaluate** (optional): ``eval_episodes`` held-out real episodes, the same seeds in every
+   iteration, deterministic actions. These steps are reported but not counted as used:
+   nothing learns from them.
+
+Outputs in ``out``: ``mbrl.csv`` (one row per iteration: real steps used so far, the mean
+return of the collected and of the held-out episodes, the model losses), ``mbrl.png`` (the
+curve), ``timings.csv`` (wall-clock seconds per stage, kept apart so that ``mbrl.csv`` is
+reproducible), ``model.safetensors`` and ``agent.zip`` (the latest), and ``state.json``.
+
+Exact resumption: every random draw of iteration ``k`` comes from seeds derived from
+``(seed, k, stage)`` (:func:`stage_seed`), and each iteration starts from what is on disk
+(model and optimizer, agent and replay buffer, the real episodes), in a fresh run as in a
+resumed one, so there is no RNG state to carry: ``state.json``, written last and
+atomically, commits an iteration and names its files.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import gymnasium as gym
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from lagnet_envs import datasets
+from world_model import checkpoint
+from world_model.config import Config, preset
+from world_model.model import LagNetViP, build
+from world_model.train import LOSS_NAMES, TensorData, TrainingDiverged, flush_denormal
+from world_model.wrappers import EncodeObservation
+
+__all__ = [
+    "MBRLConfig", "MBRLConfigError", "MBRLResult", "run", "default_config", "SIZES", "ALGOS", "REAL_ENV_IDS",
+    "phase_plan", "stage_seed", "to_sequences",
+]
+
+#: The real pixel env of each system.
+REAL_ENV_IDS = {"pendulum": "LagPendulumPixel-v0", "acrobot": "LagAcrobotPixel-v0"}
+#: SB3 algorithms the loop can train; the first three need a Box action space, DQN a Discrete one.
+ALGOS = ("SAC", "TD3", "DDPG", "PPO", "A2C", "DQN")
+_CONTINUOUS_ONLY = ("SAC", "TD3", "DDPG")
+_DISCRETE_ONLY = ("DQN",)
+#: Named sizes of :func:`default_config`.
+SIZES = ("default", "tiny")
+#: The random streams of one iteration (see :func:`stage_seed`).
+STAGES = ("collect", "model", "agent", "dream", "init")
+#: Held-out evaluation episodes are seeded ``EVAL_SEED + seed + i``, apart from the collection seeds.
+EVAL_SEED = 10_000
+STATE_FORMAT = "lagnet-mbrl"
+STATE_VERSION = 1
+
+
+class MBRLConfigError(ValueError):
+    """A bad :class:`MBRLConfig` value; ``field`` names it (the CLI turns it into the flag)."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(f"{field}: {message}")
+        self.field = field
+
+
+@dataclass(frozen=True)
+class MBRLConfig:
+    """The options of :func:`run`; the defaults (``default_config("pendulum")``) aim at the
+    pendulum target of issue 8: at most 5,000 real steps (12 iterations x 2 episodes x 200
+    steps = 4,800) in at most 15 minutes on 2 cores.
+
+    Attributes:
+        system: ``"pendulum"`` or ``"acrobot"``.
+        model_preset: world-model preset of ``system`` (architecture and optimiser); ignored
+            with ``checkpoint``.
+        checkpoint: start from this model (a path or a shipped name) instead of a fresh one.
+        algo: the SB3 agent (``ALGOS``), with SB3's default hyperparameters.
+        iterations: loop iterations (may grow on resume).
+        initial_episodes: random-policy real episodes of iteration 0.
+        episodes: real episodes per later iteration, acted by the agent.
+        sequence_length: observations per training sequence (``T``, >= 2).
+        stride: start of one sequence to the next within an episode (1: every window).
+        initial_model_steps: Adam steps that train a fresh model in iteration 0, over the phases.
+        model_steps: Adam steps of fine-tuning per iteration (after the initial training).
+        batch_size: sequences per Adam step (0: the model preset's).
+        dream_steps: agent steps in the dream per iteration.
+        latent_noise, clip_reward: the dream's options (see ``LagDream-v0``).
+        learning_starts, buffer_size: off-policy agents' (SAC, TD3, DDPG, DQN) replay settings.
+        eval_episodes: held-out real episodes after each iteration (0: none).
+        seed: the only source of randomness of the run.
+    """
+
+    system: str = "pendulum"
+    model_preset: str = "pendulum-angles"
+    checkpoint: str = ""
+    algo: str = "SAC"
+    iterations: int = 12
+    initial_episodes: int = 2
+    episodes: int = 2
+    sequence_length: int = 10
+    stride: int = 1
+    initial_model_steps: int = 1500
+    model_steps: int = 30
+    batch_size: int = 64
+    dream_steps: int = 1500
+    latent_noise: float = 0.0
+    clip_reward: bool = True
+    learning_starts: int = 1000
+    buffer_size: int = 100_000
+    eval_episodes: int = 5
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.system not in REAL_ENV_IDS:
+            raise MBRLConfigError("system", f"unknown {self.system!r}; expected one of {sorted(REAL_ENV_IDS)}")
+        if self.algo not in ALGOS:
+            raise MBRLConfigError("algo", f"unknown {self.algo!r}; expected one of {ALGOS}")
+        for name, low in (("iterations", 1), ("initial_episodes", 1), ("episodes", 1), ("sequence_length", 2),
+                          ("stride", 1), ("initial_model_steps", 0), ("model_steps", 0), ("batch_size", 0),
+                          ("dream_steps", 1), ("learning_starts", 0), ("buffer_size", 1), ("eval_episodes", 0),
+                          ("seed", 0)):
+            value = getattr(self, name)
+            if not isinstance(value, (int, np.integer)) or isinstance(value, (bool, np.bool_)) or value < low:
+                raise MBRLConfigError(name, f"must be an integer >= {low}, got {value!r}")
+        if isinstance(self.latent_noise, bool) or not isinstance(self.latent_noise, (int, float)) or not (
+            np.isfinite(self.latent_noise) and self.latent_noise >= 0
+        ):
+            raise MBRLConfigError("latent_noise", f"must be a finite number >= 0 (rad/s per step), got "
+                                                  f"{self.latent_noise!r}")
+        if not isinstance(self.clip_reward, bool):
+            raise MBRLConfigError("clip_reward", f"must be True or False, got {self.clip_reward!r}")
+        self._check_model_source()
+        if self.algo in _CONTINUOUS_ONLY and self.system == "acrobot":
+            raise MBRLConfigError("algo", f"{self.algo} needs continuous actions; the acrobot's are Discrete(3): "
+                                          "use DQN, PPO or A2C")
+        if self.algo in _DISCRETE_ONLY and self.system == "pendulum":
+            raise MBRLConfigError("algo", f"{self.algo} needs discrete actions; the pendulum's are a Box: "
+                                          "use SAC, TD3, DDPG, PPO or A2C")
+
+    def _check_model_source(self) -> None:
+        from lagnet_envs import EPISODE_STEPS
+
+        if self.sequence_length > EPISODE_STEPS[self.system] + 1:
+            raise MBRLConfigError("sequence_length", f"a {self.system} episode has at most "
+                                  f"{EPISODE_STEPS[self.system] + 1} observations, got {self.sequence_length}")
+        if not isinstance(self.checkpoint, str):
+            raise MBRLConfigError("checkpoint", f"must be a path or a shipped name (a str), got {self.checkpoint!r}")
+        if self.checkpoint:
+            return
+        try:
+            system = preset(self.model_preset).model.system
+        except ValueError as e:
+            raise MBRLConfigError("model_preset", str(e)) from None
+        if system != self.system:
+            raise MBRLConfigError("model_preset", f"{self.model_preset!r} is a preset of the {system}, not of the "
+                                  f"{self.system}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def default_config(system: str = "pendulum", size: str = "default", **overrides: Any) -> MBRLConfig:
+    """The loop's options for ``system``: ``size="default"`` (the issue's target) or ``"tiny"``
+    (tests: the tiny model preset, one 200-step episode per iteration, tiny budgets)."""
+    if size not in SIZES:
+        raise MBRLConfigError("size", f"unknown {size!r}; expected one of {SIZES}")
+    base: dict[str, Any] = {"system": system}
+    if system == "acrobot":  # episodes last up to 500 steps; discrete torques
+        base.update(model_preset="acrobot-angles", algo="DQN", initial_episodes=1, episodes=1, sequence_length=6)
+    if size == "tiny":
+        base.update(model_preset=f"tiny-{system}", iterations=2, initial_episodes=1, episodes=1, sequence_length=4,
+                    stride=4, initial_model_steps=8, model_steps=4, batch_size=8, dream_steps=128,
+                    learning_starts=32, buffer_size=1_000, eval_episodes=1)
+    return MBRLConfig(**{**base, **overrides})
+
+
+@dataclass
+class MBRLResult:
+    """What :func:`run` leaves: the rows of ``mbrl.csv`` and the latest model and agent."""
+
+    history: list[dict[str, Any]]
+    model_path: Path
+    agent_path: Path
+    out: Path
+
+
+# --------------------------------------------------------------------------- seeds and files
+
+
+def stage_seed(seed: int, iteration: int, stage: str) -> int:
+    """The seed of ``stage`` (``STAGES``) of ``iteration``: independent streams, a function of the run's seed."""
+    state = np.random.SeedSequence([seed, iteration, STAGES.index(stage)]).generate_state(1)[0]
+    return int(state >> 1)  # < 2**31, as SB3 and gymnasium accept
+
+
+def _write_json(path: Path, value: Any) -> None:
+    with checkpoint.atomic_paths(path) as (tmp,):
+        tmp.write_text(json.dumps(value, indent=1))
+
+
+def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+    with checkpoint.atomic_paths(path) as (tmp,):
+        with open(tmp, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
+
+
+def _copy(src: Path, dst: Path) -> None:
+    with checkpoint.atomic_paths(dst) as (tmp,):
+        shutil.copyfile(src, tmp)
+
+
+def plot_curve(path: Path, history: list[dict[str, Any]], *, title: str) -> None:
+    """A PNG of real return against real environment steps used (collected and held-out episodes)."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError as e:  # pragma: no cover - matplotlib is an install requirement
+        raise ImportError("plotting the curve needs matplotlib: pip install matplotlib") from e
+    steps = [row["real_steps"] for row in history]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(steps, [row["collect_return"] for row in history], marker="o", ms=3, label="collected episodes")
+    if any(np.isfinite(row["eval_return"]) for row in history):
+        ax.errorbar(steps, [row["eval_return"] for row in history], yerr=[row["eval_return_std"] for row in history],
+                    marker="s", ms=3, capsize=2, label="held-out episodes (after the iteration)")
+    ax.set_xlabel("real environment steps used")
+    ax.set_ylabel("mean real return")
+    ax.set_title(title)
+    ax.legend()
+    fig.tight_layout()
+    with checkpoint.atomic_paths(path) as (tmp,):
+        fig.savefig(tmp, dpi=100, format="png")
+    plt.close(fig)
+
+
+# --------------------------------------------------------------------------- real episodes
+
+
+class EpisodeRecorder(gym.Wrapper):
+    """Records the current episode of a real pixel env: its frames, torques, rewards,
+    terminations and true states, in the layout of a one-trajectory :class:`Dataset`.
+
+    Wrap it in :class:`EncodeObservation` so that the agent sees latents while the raw
+    frames are kept.
+    """
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.frames: list[np.ndarray] = []
+        self.torques: list[float] = []
+        self.rewards: list[float] = []
+        self.terminated: list[bool] = []
+        self.states: list[np.ndarray] = []
+
+    def reset(self, **kwargs: Any):
+        obs, info = self.env.reset(**kwargs)
+        self.frames, self.states = list(obs), [info["state"]]  # the 3 frames of the first observation
+        self.torques, self.rewards, self.terminated = [], [], []
+        return obs, info
+
+    def step(self, action):
+        torque = float(np.asarray(self.env.unwrapped.task.torque(action)).reshape(()))
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.frames.append(obs[-1])
+        self.torques.append(torque)
+        self.rewards.append(float(reward))
+        self.terminated.append(bool(terminated))
+        self.states.append(info["state"])
+        return obs, reward, terminated, truncated, info
+
+    def episode(self, meta: dict[str, Any]) -> datasets.Dataset:
+        """The episode so far as a Dataset of one trajectory (``T`` = its observations)."""
+        return datasets.Dataset(
+            np.stack(self.frames)[None],
+            np.asarray(self.torques, np.float32).reshape(1, -1, 1),
+            np.asarray(self.rewards, np.float32)[None],
+            np.asarray(self.terminated, np.bool_)[None],
+            np.stack(self.states).astype(np.float64)[None],
+            meta={"system": self.env.unwrapped.task.system, **meta},
+        )
+
+
+def _real_env(model: LagNetViP, system: str) -> tuple[gym.Env, EpisodeRecorder]:
+    recorder = EpisodeRecorder(gym.make(REAL_ENV_IDS[system]))
+    return EncodeObservation(recorder, model), recorder
+
+
+def _play(env: gym.Env, policy, seed: int) -> float:
+    obs, _ = env.reset(seed=seed)
+    done, total = False, 0.0
+    while not done:
+        obs, reward, terminated, truncated, _ = env.step(policy(obs))
+        total += float(reward)
+        done = terminated or truncated
+    return total
+
+
+class Collected(NamedTuple):
+    episodes: list[datasets.Dataset]
+    returns: list[float]
+
+
+def collect(model: LagNetViP, agent, config: MBRLConfig, iteration: int, episodes: int) -> Collected:
+    """``episodes`` real episodes with ``agent`` (stochastic actions; uniform random if ``None``)."""
+    from stable_baselines3.common.utils import set_random_seed
+
+    seed = stage_seed(config.seed, iteration, "collect")
+    set_random_seed(seed)  # SB3 samples its stochastic actions from torch's global generator
+    env, recorder = _real_env(model, config.system)
+    env.action_space.seed(seed)
+    if agent is None:
+        policy, source = (lambda obs: env.action_space.sample()), "random"
+    else:
+        policy, source = (lambda obs: agent.predict(obs, deterministic=False)[0]), config.algo
+    reset_seeds = np.random.default_rng(seed).integers(2**31, size=episodes)
+    out, returns = [], []
+    for e, s in enumerate(reset_seeds):
+        returns.append(_play(env, policy, int(s)))
+        out.append(recorder.episode({"policy": source, "iteration": iteration, "episode": e, "seed": int(s)}))
+    env.close()
+    return Collected(out, returns)
+
+
+def evaluate_agent(model: LagNetViP, agent, config: MBRLConfig) -> list[float]:
+    """Returns of ``eval_episodes`` held-out real episodes (seeds ``EVAL_SEED + seed + i``), deterministic actions."""
+    env, _ = _real_env(model, config.system)
+    returns = [_play(env, lambda obs: agent.predict(obs, deterministic=True)[0], EVAL_SEED + config.seed + i)
+               for i in range(config.eval_episodes)]
+    env.close()
+    return returns
+
+
+def to_sequences(episodes: list[datasets.Dataset], length: int, stride: int = 1) -> datasets.Dataset:
+    """Cut trajectories into sequences of ``length`` observations starting every ``stride`` steps.
+
+    A trajectory of ``T`` observations gives the windows starting at ``0, stride, ...,
+    T - length``; one shorter than ``length`` (an acrobot episode that ended early) gives none.
+
+    Raises:
+        ValueError: no trajectory is long enough.
+    """
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("frames", "actions", "rewards", "terminated", "states")}
+    for ep in episodes:
+        starts = np.arange(0, ep.horizon - length + 1, stride)
+        if not len(starts):
+            continue
+        for n in range(len(ep)):
+            obs = starts[:, None] + np.arange(length)  # (S, T)
+            parts["frames"].append(ep.frames[n][starts[:, None] + np.arange(length + 2)])
+            parts["actions"].append(ep.actions[n][obs[:, :-1]])
+            parts["rewards"].append(ep.rewards[n][obs[:, :-1]])
+            parts["terminated"].append(ep.terminated[n][obs[:, :-1]])
+            parts["states"].append(ep.states[n][obs])
+    if not parts["frames"]:
+        longest = max((ep.horizon for ep in episodes), default=0)
+        raise ValueError(f"no trajectory has {length} observations (the longest has {longest}); "
+                         "lower sequence_length")
+    meta = {"system": episodes[0].system, "source": "mbrl", "sequence_length": length, "stride": stride}
+    return datasets.Dataset(*(np.concatenate(v) for v in parts.values()), meta=meta)
+
+
+# --------------------------------------------------------------------------- the world model
+
+
+def phase_plan(config: Config, steps: int) -> list[tuple[str, int]]:
+    """How a fresh model spends ``steps`` Adam steps: the config's phases (``ae`` warm-up,
+    ``dynamics`` with the encoder frozen, ``joint``) in proportion to their epochs.
+
+    Without ``ae`` in the terms, or without warm-up epochs, all steps are joint.
+    """
+    tc = config.train
+    if "ae" not in tc.terms:
+        return [("joint", steps)]
+    ae = round(steps * min(tc.warmup_epochs, tc.epochs) / tc.epochs)
+    dyn = round(steps * min(tc.dynamics_warmup_epochs, tc.epochs - tc.warmup_epochs) / tc.epochs)
+    plan = [("ae", ae), ("dynamics", dyn), ("joint", steps - ae - dyn)]
+    return [(phase, n) for phase, n in plan if n > 0]
+
+
+def _phase_terms(config: Config, phase: str, *, angles: bool) -> tuple[str, ...]:
+    """As training does: the warm-up reconstructs only; an angle model's dynamics phase fits ``L_lat``."""
+    if phase == "ae":
+        return ("ae",)
+    if phase == "dynamics" and angles and "lat" in config.train.terms:
+        return ("lat",)
+    return config.train.terms
+
+
+def fit_model(
+    model: LagNetViP, optimizer: torch.optim.Optimizer, data: TensorData, *, phase: str, steps: int,
+    batch_size: int, seed: int,
+) -> dict[str, float]:
+    """``steps`` Adam steps of ``phase`` on batches drawn with replacement; the mean losses.
+
+    Raises:
+        TrainingDiverged: a loss or a weight became NaN/inf.
+    """
+    config = model.run_config
+    tc = config.train
+    terms = _phase_terms(config, phase, angles=model.angles)
+    for group in optimizer.param_groups:
+        group["lr"] = tc.joint_lr if phase == "joint" and tc.joint_lr else tc.lr
+    if phase == "dynamics" and model.angles:
+        data.cache_encodings(model)
+    gen = torch.Generator().manual_seed(seed)
+    sums = dict.fromkeys(LOSS_NAMES, 0.0)
+    model.train()
+    for _ in range(steps):
+        if phase == "ae":
+            batch = data.observations(torch.randint(len(data) * data.horizon, (batch_size,), generator=gen))
+        else:
+            batch = data.batch(torch.randint(len(data), (batch_size,), generator=gen))
+        losses = model.losses(batch, terms=terms, gamma=tc.gamma, reward_weight=tc.reward_weight,
+                              freeze_encoder=phase == "dynamics", rollout_starts=tc.rollout_starts)
+        if not torch.isfinite(losses.total):
+            raise TrainingDiverged(f"the world model's {phase} loss became {float(losses.total)}; "
+                                   "the last committed iteration is kept. Lower the preset's lr or grad_clip")
+        optimizer.zero_grad(set_to_none=True)
+        losses.total.backward()
+        if tc.grad_clip:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
+        optimizer.step()
+        for k, v in zip(LOSS_NAMES, losses, strict=True):
+            sums[k] += float(v.detach())
+    data.encoded = None
+    model.eval()
+    return {k: v / max(1, steps) for k, v in sums.items()}
+
+
+def _fresh_model(config: MBRLConfig) -> LagNetViP:
+    if config.checkpoint:
+        model = checkpoint.resolve_model(config.checkpoint)
+        if model.config.system != config.system:
+            raise MBRLConfigError("checkpoint", f"{config.checkpoint} is a model of the {model.config.system}, "
+                                  f"not of the {config.system}")
+        model.training_meta = {"epoch": 0, "history": [], "mbrl_start": config.checkpoint}
+        return model
+    run_config = preset(config.model_preset)
+    torch.manual_seed(stage_seed(config.seed, 0, "init"))
+    return build(run_config.replace(name=f"mbrl-{run_config.name}"))
+
+
+def _optimizer(model: LagNetViP) -> torch.optim.Optimizer:
+    tc = model.run_config.train
+    return torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+
+
+def train_model(
+    model: LagNetViP, optimizer: torch.optim.Optimizer, data: TensorData, config: MBRLConfig, iteration: int,
+    *, fresh: bool,
+) -> dict[str, float]:
+    """The model stage: the phases from scratch (a fresh model), then ``model_steps`` of fine-tuning."""
+    seed = stage_seed(config.seed, iteration, "model")
+    batch = config.batch_size or model.run_config.train.batch_size
+    plan = phase_plan(model.run_config, config.initial_model_steps) if fresh else []
+    if fresh:  # the reward head predicts normalised rewards, fitted on the first data (as training does)
+        model.reward_mean.fill_(float(data.rewards.mean()))
+        model.reward_std.fill_(float(data.rewards.std().clamp_min(1e-6)))
+    plan.append(("joint", config.model_steps))
+    losses: dict[str, float] = {}
+    with flush_denormal():
+        for i, (phase, steps) in enumerate(plan):
+            if steps:
+                losses = fit_model(model, optimizer, data, phase=phase, steps=steps, batch_size=batch, seed=seed + i)
+    return losses
+
+
+# --------------------------------------------------------------------------- the agent
+
+
+def _dream_vec_env(model: LagNetViP, config: MBRLConfig):
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    kwargs = {"checkpoint": model, "obs_type": "latent", "latent_noise": config.latent_noise,
+              "clip_reward": config.clip_reward}
+    return DummyVecEnv([lambda: gym.make("LagDream-v0", **kwargs)])
+
+
+def _agent_class(algo: str):
+    import stable_baselines3 as sb3
+
+    return getattr(sb3, algo)
+
+
+def _new_agent(config: MBRLConfig, venv, seed: int):
+    extra: dict[str, Any] = {}
+    if config.algo not in ("PPO", "A2C"):
+        extra = {"learning_starts": config.learning_starts, "buffer_size": config.buffer_size}
+    return _agent_class(config.algo)("MlpPolicy", venv, seed=seed, verbose=0, device="cpu", **extra)
+
+
+def _has_buffer(agent) -> bool:
+    return getattr(agent, "replay_buffer", None) is not None
+
+
+def train_agent(agent, model: LagNetViP, config: MBRLConfig, iteration: int):
+    """The dream stage: ``dream_steps`` more steps of ``agent`` (created if ``None``) in ``LagDream-v0``."""
+    venv = _dream_vec_env(model, config)
+    seed = stage_seed(config.seed, iteration, "dream")
+    if agent is None:
+        agent = _new_agent(config, venv, stage_seed(config.seed, iteration, "agent"))
+    else:
+        agent.set_env(venv)  # force_reset: the episode starts from a fresh, seeded dream
+    agent.set_random_seed(seed)  # global generators, the action space and the dream's resets
+    agent.learn(total_timesteps=config.dream_steps, reset_num_timesteps=False)
+    return agent
+
+
+# --------------------------------------------------------------------------- state on disk
+
+
+@dataclass
+class _State:
+    """What an iteration starts from (everything read from ``out``)."""
+
+    iteration: int
+    model: LagNetViP
+    optimizer: torch.optim.Optimizer
+    agent: Any  # an SB3 algorithm, or None before the first dream stage
+    episodes: list[datasets.Dataset]
+    history: list[dict[str, Any]]
+    timings: list[dict[str, Any]]
+    files: dict[str, Any]
+    fresh: bool  # the model has not been trained yet
+
+
+def _load_state(out: Path, config: MBRLConfig) -> _State:
+    state_path = out / "state.json"
+    if not state_path.exists():
+        model = _fresh_model(config)
+        return _State(0, model, _optimizer(model), None, [], [], [], {"data": []}, fresh=not config.checkpoint)
+    saved = json.loads(state_path.read_text())
+    files = saved["files"]
+    run_config, training = checkpoint.read_metadata(out / files["model"])
+    model = LagNetViP(run_config.model, run_config=run_config, training_meta=training)
+    optimizer = _optimizer(model)
+    checkpoint.load(out / files["model"], optimizer=optimizer, model=model)
+    agent = _agent_class(config.algo).load(out / files["agent"], device="cpu")
+    if files.get("replay_buffer"):
+        agent.load_replay_buffer(out / files["replay_buffer"])
+    episodes = [datasets.load(out / name) for name in files["data"]]
+    return _State(saved["iteration"], model, optimizer, agent, episodes, saved["history"], saved["timings"], files,
+                  fresh=False)
+
+
+def read_state(out: str | os.PathLike) -> dict[str, Any]:
+    """The committed ``state.json`` of a run directory (its config, iteration, history and files)."""
+    path = Path(out) / "state.json"
+    state = json.loads(path.read_text())
+    if state.get("format") != STATE_FORMAT:
+        raise ValueError(f"{path} is not the state of a lagnet mbrl run")
+    return state
+
+
+def check_resumable(out: str | os.PathLike, config: MBRLConfig) -> dict[str, Any]:
+    """The run in ``out`` can continue with ``config`` (only ``iterations`` may change); its state.
+
+    Raises:
+        FileNotFoundError: no committed iteration in ``out``.
+        ValueError: another config, or already ``config.iterations`` iterations done.
+    """
+    path = Path(out) / "state.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"no mbrl run to resume in {out} (no state.json); drop --resume to start one")
+    state = read_state(out)
+    saved = MBRLConfig(**state["config"])
+    if dataclasses.replace(saved, iterations=config.iterations) != config:
+        diff = [f"{k} {v!r} vs {getattr(config, k)!r}" for k, v in state["config"].items()
+                if k != "iterations" and getattr(config, k) != v]
+        raise ValueError(f"the run in {out} was started with other options ({'; '.join(diff)}); "
+                         "only iterations may change on resume")
+    if state["iteration"] >= config.iterations:
+        raise ValueError(f"the run in {out} already has {state['iteration']} iterations; "
+                         f"pass more than {state['iteration']} iterations to continue it")
+    return state
+
+
+def _save_agent(agent, out: Path, k: int) -> dict[str, str]:
+    files = {"agent": f"ckpt/agent-{k:03d}.zip"}
+    with checkpoint.atomic_paths(out / files["agent"]) as (tmp,):
+        agent.save(tmp)
+    if _has_buffer(agent):
+        files["replay_buffer"] = f"ckpt/replay-{k:03d}.pkl"
+        with checkpoint.atomic_paths(out / files["replay_buffer"]) as (tmp,):
+            agent.save_replay_buffer(tmp)
+    return files
+
+
+def _commit(out: Path, config: MBRLConfig, st: _State, k: int, new_files: dict[str, Any]) -> None:
+    """Write the outputs of iteration ``k``, then ``state.json`` (the commit), then drop stale files."""
+    _write_csv(out / "mbrl.csv", st.history)
+    _write_csv(out / "timings.csv", st.timings)
+    plot_curve(out / "mbrl.png", st.history, title=f"lagnet mbrl {config.system} ({config.algo}, seed {config.seed})")
+    state = {"format": STATE_FORMAT, "version": STATE_VERSION, "config": config.to_dict(), "iteration": k + 1,
+             "real_steps": st.history[-1]["real_steps"], "seeds": {s: stage_seed(config.seed, k, s) for s in STAGES},
+             "files": new_files, "history": st.history, "timings": st.timings}
+    _write_json(out / "state.json", state)
+    for key in ("model", "agent", "replay_buffer"):
+        old = st.files.get(key)
+        if old and old != new_files.get(key):
+            (out / old).unlink(missing_ok=True)
+    _copy(out / new_files["model"], out / "model.safetensors")
+    _copy(out / new_files["agent"], out / "agent.zip")
+    st.files = new_files
+
+
+# --------------------------------------------------------------------------- the loop
+
+
+def _iteration(out: Path, config: MBRLConfig, st: _State) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Run iteration ``st.iteration`` from ``st``: its ``mbrl.csv`` row, its timings, and it commits."""
+    k = st.iteration
+    clock = [time.perf_counter()]
+
+    def lap() -> float:
+        clock.append(time.perf_counter())
+        return round(clock[-1] - clock[-2], 3)
+
+    n_episodes = config.initial_episodes if k == 0 else config.episodes
+    got = collect(st.model, st.agent, config, k, n_episodes)
+    data_files = list(st.files["data"])
+    for e, ep in enumerate(got.episodes):
+        name = f"data/real-{k:03d}-{e:02d}.npz"
+        ep.save(out / name)
+        data_files.append(name)
+    st.episodes += got.episodes
+    t_collect = lap()
+    data = TensorData(to_sequences(st.episodes, config.sequence_length, config.stride))
+    losses = train_model(st.model, st.optimizer, data, config, k, fresh=st.fresh)
+    st.fresh = False
+    model_file = f"ckpt/model-{k:03d}.safetensors"
+    training = {"epoch": 0, "history": [], "mbrl_iteration": k + 1, "sequences": len(data)}
+    checkpoint.save(out / model_file, st.model, st.model.run_config, optimizer=st.optimizer, training=training)
+    t_model = lap()
+    st.agent = train_agent(st.agent, st.model, config, k)
+    files = {"data": data_files, "model": model_file, **_save_agent(st.agent, out, k)}
+    t_dream = lap()
+    evals = evaluate_agent(st.model, st.agent, config) if config.eval_episodes else []
+    t_eval = lap()
+    real_steps = sum(ep.horizon - 1 for ep in st.episodes)
+    row: dict[str, Any] = {
+        "iteration": k + 1, "real_steps": real_steps, "episodes": len(st.episodes),
+        "collect_policy": "random" if k == 0 else config.algo,
+        "collect_return": float(np.mean(got.returns)), "collect_return_std": float(np.std(got.returns)),
+        "eval_return": float(np.mean(evals)) if evals else float("nan"),
+        "eval_return_std": float(np.std(evals)) if evals else float("nan"),
+        "dream_steps": (k + 1) * config.dream_steps, "sequences": len(data),
+        **{f"model_{name}": value for name, value in losses.items()},
+    }
+    timing = {"iteration": k + 1, "collect_s": t_collect, "model_s": t_model, "dream_s": t_dream, "eval_s": t_eval,
+              "total_s": round(clock[-1] - clock[0], 3)}
+    st.history.append(row)
+    st.timings.append(timing)
+    _commit(out, config, st, k, files)
+    return row, timing
+
+
+def run(
+    config: MBRLConfig, out_dir: str | os.PathLike, *, resume: bool = False, overwrite: bool = False,
+    progress: bool = True, stop_after: int | None = None,
+) -> MBRLResult:
+    """Run the model-based loop of ``config`` in ``out_dir`` (see the module docstring).
+
+    Args:
+        config: the options.
+        out_dir: run directory.
+        resume: continue the committed run in ``out_dir``; the result is that of an
+            uninterrupted run (only ``config.iterations`` may differ from the first call's).
+        overwrite: replace a run already in ``out_dir`` (its files are deleted first).
+        progress: a tqdm bar over the iterations.
+        stop_after: return after this many iterations of this call (for tests).
+
+    Raises:
+        ValueError: a run exists and neither ``resume`` nor ``overwrite``; or it cannot be resumed.
+        TrainingDiverged: the world model's loss became NaN/inf (the last committed iteration is kept).
+    """
+    out = Path(out_dir)
+    if resume:
+        check_resumable(out, config)
+    elif (out / "state.json").exists():
+        if not overwrite:
+            raise ValueError(f"{out} already holds an mbrl run; pass resume=True to continue it or overwrite=True")
+        for name in ("state.json", "data", "ckpt", "mbrl.csv", "timings.csv", "mbrl.png", "model.safetensors",
+                     "agent.zip"):
+            path = out / name
+            shutil.rmtree(path) if path.is_dir() else path.unlink(missing_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
+    st = _load_state(out, config)
+    end = config.iterations if stop_after is None else min(config.iterations, st.iteration + stop_after)
+    bar = tqdm(range(st.iteration, end), desc=f"mbrl {config.system}", disable=not progress, unit="iter")
+    for _ in bar:
+        row, timing = _iteration(out, config, st)
+        st.iteration += 1
+        bar.set_postfix(real_steps=row["real_steps"], ret=f"{row['collect_return']:.0f}",
+                        eval=f"{row['eval_return']:.0f}", s=f"{timing['total_s']:.0f}")
+        if st.iteration < end:  # the next iteration starts from what is on disk, as a resumed one does
+            st = _load_state(out, config)
+    return MBRLResult(st.history, out / "model.safetensors", out / "agent.zip", out)
