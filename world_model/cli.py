@@ -1,4 +1,4 @@
-"""The ``lagnet`` command line: generate, train, evaluate, ablate, dream, demo, bench.
+"""The ``lagnet`` command line: generate, train, evaluate, ablate, dream, demo, bench, mbrl.
 
 Every argument is checked before any work starts (no data generated, no epoch trained):
 a bad value is a usage error, exit status 2, with a message naming the argument, as
@@ -418,6 +418,89 @@ def cmd_bench(args) -> None:
     run(args.what or list(BENCHES), seconds=args.seconds)
 
 
+# --------------------------------------------------------------------------- mbrl
+
+#: Flags of ``lagnet mbrl`` that override :class:`world_model.mbrl.MBRLConfig` fields (all but ``system``).
+_MBRL_TYPES = {"int": _int_at_least(0), "float": float, "str": str}
+
+
+def _mbrl_fields() -> list:
+    import dataclasses
+
+    from world_model.mbrl import MBRLConfig
+
+    return [f for f in dataclasses.fields(MBRLConfig) if f.name != "system"]
+
+
+def _mbrl_flag(field: str) -> str:
+    return {"size": "--preset", "system": "system"}.get(field, "--" + field.replace("_", "-"))
+
+
+def check_mbrl(args) -> None:
+    from world_model.mbrl import MBRLConfigError, check_resumable, default_config
+
+    p = args.parser
+    overrides = {f.name: getattr(args, f.name) for f in _mbrl_fields() if getattr(args, f.name) is not None}
+    try:
+        config = default_config(args.system, args.preset, **overrides)
+    except MBRLConfigError as e:
+        p.error(f"{_mbrl_flag(e.field)}: {str(e).partition(': ')[2]}")
+    if config.checkpoint:
+        model = _model(p, "--checkpoint", config.checkpoint)
+        if model.config.system != args.system:
+            p.error(f"--checkpoint {config.checkpoint} is a model of the {model.config.system}, not of the "
+                    f"{args.system}")
+    out = Path(args.out or f"runs/mbrl-{args.system}")
+    if args.resume:
+        try:
+            check_resumable(out, config)
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            p.error(f"--resume: {e}")
+    elif (out / "state.json").exists() and not args.overwrite:
+        p.error(f"--out {out} already holds an mbrl run; pass --resume to continue it, --overwrite to replace it, "
+                "or another --out")
+    _check_writable(p, "--out", out, is_dir=True)
+    args.config, args.out_dir = config, out
+
+
+def cmd_mbrl(args) -> None:
+    from world_model.mbrl import run
+    from world_model.train import TrainingDiverged
+
+    t0 = time.perf_counter()
+    try:
+        result = run(args.config, args.out_dir, resume=args.resume, overwrite=args.overwrite)
+    except TrainingDiverged as e:
+        raise SystemExit(f"lagnet mbrl: {e}") from None
+    last = result.history[-1]
+    print(json.dumps({"out": str(result.out), "model": str(result.model_path), "agent": str(result.agent_path),
+                      "minutes": round((time.perf_counter() - t0) / 60, 2),
+                      **{k: last[k] for k in ("iteration", "real_steps", "collect_return", "eval_return")}},
+                     indent=2))
+    print(f"wrote {result.out}/mbrl.csv, mbrl.png, timings.csv, state.json")
+
+
+def _add_mbrl(sub) -> None:
+    from world_model.mbrl import SIZES
+
+    r = _command(sub, "mbrl", cmd_mbrl, check_mbrl,
+                 help="model-based RL: real episodes, world-model fine-tuning, agent training in the dream, repeated")
+    r.add_argument("system", choices=SYSTEMS)
+    r.add_argument("--preset", choices=SIZES, default="default",
+                   help="option sizes: default (the issue's target) or tiny (tests); flags below override them")
+    for f in _mbrl_fields():
+        flag = _mbrl_flag(f.name)
+        if f.type == "bool":
+            r.add_argument(flag, action=argparse.BooleanOptionalAction, default=None)
+        else:
+            r.add_argument(flag, type=_MBRL_TYPES[f.type], default=None, help="default: the --preset's")
+    r.add_argument("--out", help="run directory (default runs/mbrl-SYSTEM)")
+    again = r.add_mutually_exclusive_group()
+    again.add_argument("--resume", action="store_true",
+                       help="continue the run in --out exactly (--iterations may grow)")
+    again.add_argument("--overwrite", action="store_true", help="replace the run in --out with a new one")
+
+
 # --------------------------------------------------------------------------- parser
 
 
@@ -483,6 +566,8 @@ def build_parser() -> argparse.ArgumentParser:
     b = _command(sub, "bench", cmd_bench, check_bench, help="training, evaluation and dream throughput")
     b.add_argument("what", nargs="*", metavar="{train,eval,dream}", help="what to measure (default: all three)")
     b.add_argument("--seconds", type=_positive_float, default=5.0)
+
+    _add_mbrl(sub)
     return p
 
 

@@ -1,0 +1,197 @@
+"""``lagnet mbrl`` (world_model.mbrl): two iterations on the tiny options, an exact resume,
+seeded runs, and usage errors before any work."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import pickle
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+from safetensors import safe_open
+
+import world_model as wm
+from lagnet_envs import datasets
+from world_model import cli, mbrl
+
+PNG = b"\x89PNG\r\n\x1a\n"
+#: The agent's learned state in SB3's zip (``data`` also holds a wall-clock start time).
+AGENT_PARTS = ("policy.pth", "pytorch_variables.pth", "actor.optimizer.pth", "critic.optimizer.pth",
+               "ent_coef_optimizer.pth")
+
+
+def run_cli(out: Path, *extra: str) -> None:
+    assert cli.main(["mbrl", "pendulum", "--preset", "tiny", "--out", str(out), *extra]) == 0
+
+
+def rows(out: Path) -> list[dict[str, str]]:
+    return list(csv.DictReader(io.StringIO((out / "mbrl.csv").read_text())))
+
+
+def tensors(path: Path) -> dict[str, np.ndarray]:
+    with safe_open(str(path), "np") as f:
+        return {k: f.get_tensor(k) for k in f.keys()}
+
+
+def assert_same_run(a: Path, b: Path) -> None:
+    """Same mbrl.csv bytes, same model and optimizer tensors, same agent and replay buffer."""
+    assert (a / "mbrl.csv").read_text() == (b / "mbrl.csv").read_text()
+    ta, tb = tensors(a / "model.safetensors"), tensors(b / "model.safetensors")
+    assert ta.keys() == tb.keys() and all(np.array_equal(ta[k], tb[k]) for k in ta)
+    za, zb = zipfile.ZipFile(a / "agent.zip"), zipfile.ZipFile(b / "agent.zip")
+    for part in AGENT_PARTS:
+        assert za.read(part) == zb.read(part), part
+    sa, sb = json.loads((a / "state.json").read_text()), json.loads((b / "state.json").read_text())
+    assert sa["history"] == sb["history"] and sa["files"] == sb["files"]
+    buf_a = pickle.loads((a / sa["files"]["replay_buffer"]).read_bytes())
+    buf_b = pickle.loads((b / sb["files"]["replay_buffer"]).read_bytes())
+    for name in ("observations", "actions", "rewards", "next_observations", "dones"):
+        assert np.array_equal(getattr(buf_a, name), getattr(buf_b, name)), name
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Two uninterrupted iterations of ``lagnet mbrl pendulum --preset tiny``."""
+    out = tmp_path_factory.mktemp("mbrl") / "full"
+    run_cli(out)
+    return out
+
+
+def test_two_iterations_write_every_output(full_run: Path) -> None:
+    table = rows(full_run)
+    assert [int(r["iteration"]) for r in table] == [1, 2]
+    # One 200-step episode per iteration; iteration 0 acts at random, then the agent.
+    assert [int(r["real_steps"]) for r in table] == [200, 400]
+    assert [r["collect_policy"] for r in table] == ["random", "SAC"]
+    for r in table:
+        for key in ("collect_return", "eval_return", "model_total"):
+            assert np.isfinite(float(r[key])), key
+        assert -16.3 * 200 <= float(r["collect_return"]) <= 0  # a real pendulum episode's range
+    assert (full_run / "mbrl.png").read_bytes()[:8] == PNG
+    assert len((full_run / "timings.csv").read_text().splitlines()) == 3
+    state = mbrl.read_state(full_run)
+    assert state["iteration"] == 2 and state["real_steps"] == 400
+    # Only the last iteration's checkpoints are kept; every real episode is.
+    assert sorted(p.name for p in (full_run / "ckpt").iterdir()) == [
+        "agent-001.zip", "model-001.safetensors", "replay-001.pkl"]
+    assert len(state["files"]["data"]) == 2
+    episode = datasets.load(full_run / state["files"]["data"][0])
+    assert episode.frames.shape == (1, 203, 32, 32) and episode.horizon == 201
+    model = wm.load(full_run / "model.safetensors")
+    assert model.config.system == "pendulum" and model.training_meta["mbrl_iteration"] == 2
+
+
+def test_resume_after_one_iteration_is_exact(full_run: Path, tmp_path: Path) -> None:
+    out = tmp_path / "resumed"
+    run_cli(out, "--iterations", "1")
+    first = rows(out)
+    assert first == rows(full_run)[:1]  # same seed, same run
+    run_cli(out, "--resume")  # the tiny preset's 2 iterations
+    assert_same_run(full_run, out)
+
+
+def test_another_seed_gives_another_run(full_run: Path, tmp_path: Path) -> None:
+    out = tmp_path / "seed1"
+    run_cli(out, "--iterations", "1", "--seed", "1", "--eval-episodes", "0")
+    assert rows(out)[0]["collect_return"] != rows(full_run)[0]["collect_return"]
+
+
+# --------------------------------------------------------------------------- usage errors
+
+
+@pytest.fixture
+def no_work(monkeypatch: pytest.MonkeyPatch) -> None:
+    def forbidden(*args, **kwargs):
+        raise AssertionError("work started before the arguments were checked")
+
+    monkeypatch.setattr(mbrl, "run", forbidden)
+
+
+def usage_error(argv: list[str], capsys: pytest.CaptureFixture) -> str:
+    with pytest.raises(SystemExit) as e:
+        cli.main(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "usage: lagnet" in err
+    return err
+
+
+@pytest.mark.parametrize(
+    ("extra", "names"),
+    [
+        (["--dream-steps", "0"], ["--dream-steps", ">= 1"]),
+        (["--iterations", "x"], ["--iterations", "integer"]),
+        (["--algo", "DQN"], ["--algo", "discrete", "SAC"]),
+        (["--algo", "XYZ"], ["--algo", "unknown", "SAC"]),
+        (["--model-preset", "tiny-acrobot"], ["--model-preset", "acrobot"]),
+        (["--model-preset", "nope"], ["--model-preset", "unknown preset"]),
+        (["--sequence-length", "1"], ["--sequence-length", ">= 2"]),
+        (["--sequence-length", "500"], ["--sequence-length", "201"]),
+        (["--latent-noise", "nan"], ["--latent-noise", "finite"]),
+        (["--latent-noise", "-1"], ["--latent-noise", ">= 0"]),
+        (["--preset", "huge"], ["--preset", "invalid choice"]),
+        (["--checkpoint", "/nonexistent/model.safetensors"], ["--checkpoint", "neither a shipped model"]),
+        (["--resume", "--overwrite"], ["--overwrite", "not allowed with"]),
+    ],
+)
+def test_bad_options_are_usage_errors(extra, names, tmp_path: Path, capsys, no_work) -> None:
+    err = usage_error(["mbrl", "pendulum", "--preset", "tiny", "--out", str(tmp_path / "run"), *extra], capsys)
+    for name in names:
+        assert name in err
+
+
+def test_checkpoint_of_another_system_is_refused(acrobot_ckpt: Path, tmp_path: Path, capsys, no_work) -> None:
+    err = usage_error(["mbrl", "pendulum", "--checkpoint", str(acrobot_ckpt), "--out", str(tmp_path)], capsys)
+    assert "--checkpoint" in err and "acrobot" in err
+
+
+def test_resume_and_overwrite_rules(full_run: Path, tmp_path: Path, capsys, no_work) -> None:
+    argv = ["mbrl", "pendulum", "--preset", "tiny", "--out"]
+    assert "--resume" in usage_error([*argv, str(tmp_path / "empty"), "--resume"], capsys)
+    err = usage_error([*argv, str(full_run)], capsys)  # a run is there
+    assert "--resume" in err and "--overwrite" in err
+    err = usage_error([*argv, str(full_run), "--resume"], capsys)  # its 2 iterations are done
+    assert "already has 2 iterations" in err
+    err = usage_error([*argv, str(full_run), "--resume", "--iterations", "3", "--dream-steps", "64"], capsys)
+    assert "dream_steps 128 vs 64" in err
+
+
+def test_config_errors_name_the_field() -> None:
+    with pytest.raises(mbrl.MBRLConfigError, match="episodes") as e:
+        mbrl.default_config("pendulum", "tiny", episodes=0)
+    assert e.value.field == "episodes"
+    with pytest.raises(mbrl.MBRLConfigError, match="algo"):
+        mbrl.MBRLConfig(system="acrobot", model_preset="tiny-acrobot")  # SAC cannot act on Discrete(3)
+    assert mbrl.default_config("acrobot").algo == "DQN"
+
+
+# --------------------------------------------------------------------------- pieces
+
+
+def test_to_sequences_cuts_windows_of_the_episode() -> None:
+    ep = datasets.generate("pendulum", 2, 12, policy="random", seed=3)
+    seq = mbrl.to_sequences([ep], length=4, stride=3)
+    assert len(seq) == 2 * 3 and seq.horizon == 4  # starts 0, 3, 6 (a window must fit in 12 observations)
+    for i, (n, s) in enumerate((n, s) for n in range(2) for s in (0, 3, 6)):
+        np.testing.assert_array_equal(seq.obs[i], ep.obs[n, s : s + 4])
+        np.testing.assert_array_equal(seq.actions[i], ep.actions[n, s : s + 3])
+        np.testing.assert_array_equal(seq.states[i], ep.states[n, s : s + 4])
+    with pytest.raises(ValueError, match="no trajectory has 20 observations"):
+        mbrl.to_sequences([ep], length=20)
+
+
+def test_phase_plan_follows_the_preset_epochs() -> None:
+    # pendulum-angles: 6 auto-encoder, 20 dynamics, then 4 joint epochs out of 30.
+    assert mbrl.phase_plan(wm.preset("pendulum-angles"), 300) == [("ae", 60), ("dynamics", 200), ("joint", 40)]
+    assert mbrl.phase_plan(wm.preset("tiny-pendulum"), 10) == [("joint", 10)]
+    assert mbrl.phase_plan(wm.preset("pendulum-angles"), 0) == []
+
+
+def test_stage_seeds_are_distinct_and_stable() -> None:
+    seeds = {mbrl.stage_seed(0, k, s) for k in range(3) for s in mbrl.STAGES}
+    assert len(seeds) == 3 * len(mbrl.STAGES)
+    assert mbrl.stage_seed(0, 1, "dream") == mbrl.stage_seed(0, 1, "dream") < 2**31
