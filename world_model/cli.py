@@ -481,7 +481,7 @@ def cmd_mbrl(args) -> None:
 
 
 def _add_mbrl(sub) -> None:
-    from world_model.mbrl import SIZES
+    from world_model.mbrl import OPTION_HELP, SIZES
 
     r = _command(sub, "mbrl", cmd_mbrl, check_mbrl,
                  help="model-based RL: real episodes, world-model fine-tuning, agent training in the dream, repeated")
@@ -490,10 +490,11 @@ def _add_mbrl(sub) -> None:
                    help="option sizes: default (the issue's target) or tiny (tests); flags below override them")
     for f in _mbrl_fields():
         flag = _mbrl_flag(f.name)
+        text = f"{OPTION_HELP[f.name]} (default: the --preset's)"
         if f.type == "bool":
-            r.add_argument(flag, action=argparse.BooleanOptionalAction, default=None)
+            r.add_argument(flag, action=argparse.BooleanOptionalAction, default=None, help=text)
         else:
-            r.add_argument(flag, type=_MBRL_TYPES[f.type], default=None, help="default: the --preset's")
+            r.add_argument(flag, type=_MBRL_TYPES[f.type], default=None, help=text)
     r.add_argument("--out", help="run directory (default runs/mbrl-SYSTEM)")
     again = r.add_mutually_exclusive_group()
     again.add_argument("--resume", action="store_true",

@@ -76,6 +76,29 @@ STATE_FORMAT = "lagnet-mbrl"
 STATE_VERSION = 1
 
 
+#: One line per :class:`MBRLConfig` field, for ``lagnet mbrl --help``.
+OPTION_HELP = {
+    "model_preset": "world-model preset of SYSTEM (architecture, optimiser, phases)",
+    "checkpoint": "start from this model (a path, or a shipped name) instead of a fresh one",
+    "algo": f"SB3 agent, one of {', '.join(ALGOS)}",
+    "iterations": "loop iterations (may grow on --resume)",
+    "initial_episodes": "random-policy real episodes of the first iteration",
+    "episodes": "real episodes per later iteration, acted by the agent",
+    "sequence_length": "observations per world-model training sequence",
+    "stride": "steps from one training sequence's start to the next within an episode",
+    "initial_model_steps": "Adam steps that train a fresh model in the first iteration, over the preset's phases",
+    "model_steps": "Adam steps of world-model fine-tuning per iteration",
+    "batch_size": "sequences per Adam step (0: the model preset's)",
+    "dream_steps": "agent steps in LagDream-v0 per iteration",
+    "latent_noise": "LagDream-v0's latent_noise (rad/s per step)",
+    "clip_reward": "clip dream rewards to the real task's range",
+    "learning_starts": "off-policy agents: random steps before learning (first iteration)",
+    "buffer_size": "off-policy agents: replay buffer size",
+    "eval_episodes": "held-out real episodes after each iteration (not counted as used; 0: none)",
+    "seed": "the only source of randomness of the run",
+}
+
+
 class MBRLConfigError(ValueError):
     """A bad :class:`MBRLConfig` value; ``field`` names it (the CLI turns it into the flag)."""
 

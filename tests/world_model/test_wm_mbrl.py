@@ -195,3 +195,13 @@ def test_stage_seeds_are_distinct_and_stable() -> None:
     seeds = {mbrl.stage_seed(0, k, s) for k in range(3) for s in mbrl.STAGES}
     assert len(seeds) == 3 * len(mbrl.STAGES)
     assert mbrl.stage_seed(0, 1, "dream") == mbrl.stage_seed(0, 1, "dream") < 2**31
+
+
+def test_every_option_is_a_documented_flag() -> None:
+    import dataclasses
+
+    fields = {f.name for f in dataclasses.fields(mbrl.MBRLConfig)} - {"system"}
+    assert set(mbrl.OPTION_HELP) == fields
+    text = cli.build_parser()._subparsers._group_actions[0].choices["mbrl"].format_help()
+    for name in fields:
+        assert "--" + name.replace("_", "-") in text
