@@ -7,12 +7,15 @@ import csv
 import io
 import json
 import pickle
+import subprocess
+import sys
 import zipfile
 from pathlib import Path
 
 import numpy as np
 import pytest
 from safetensors import safe_open
+from wm_testutil import REPO, subprocess_env
 
 import world_model as wm
 from lagnet_envs import datasets
@@ -90,7 +93,11 @@ def test_resume_after_one_iteration_is_exact(full_run: Path, tmp_path: Path) -> 
     run_cli(out, "--iterations", "1")
     first = rows(out)
     assert first == rows(full_run)[:1]  # same seed, same run
-    run_cli(out, "--resume")  # the tiny preset's 2 iterations
+    # A new process resumes, as after a session that died: nothing but the files carries over.
+    cmd = [sys.executable, "-m", "world_model.cli", "mbrl", "pendulum", "--preset", "tiny", "--out", str(out),
+           "--resume"]  # the tiny preset's 2 iterations
+    res = subprocess.run(cmd, cwd=REPO, env=subprocess_env(), capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
     assert_same_run(full_run, out)
 
 
