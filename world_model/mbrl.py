@@ -416,10 +416,10 @@ def phase_plan(config: Config, steps: int) -> list[tuple[str, int]]:
     Without ``ae`` in the terms, or without warm-up epochs, all steps are joint.
     """
     tc = config.train
-    if "ae" not in tc.terms:
-        return [("joint", steps)]
-    ae = round(steps * min(tc.warmup_epochs, tc.epochs) / tc.epochs)
-    dyn = round(steps * min(tc.dynamics_warmup_epochs, tc.epochs - tc.warmup_epochs) / tc.epochs)
+    ae = dyn = 0
+    if "ae" in tc.terms:
+        ae = round(steps * min(tc.warmup_epochs, tc.epochs) / tc.epochs)
+        dyn = round(steps * max(0, min(tc.dynamics_warmup_epochs, tc.epochs - tc.warmup_epochs)) / tc.epochs)
     plan = [("ae", ae), ("dynamics", dyn), ("joint", steps - ae - dyn)]
     return [(phase, n) for phase, n in plan if n > 0]
 

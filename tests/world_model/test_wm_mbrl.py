@@ -212,3 +212,28 @@ def test_every_option_is_a_documented_flag() -> None:
     text = cli.build_parser()._subparsers._group_actions[0].choices["mbrl"].format_help()
     for name in fields:
         assert "--" + name.replace("_", "-") in text
+
+
+def test_recorder_keeps_what_the_real_env_did() -> None:
+    """An acrobot episode of discrete actions: torques -1/0/+1, states that replay exactly, its frames."""
+    import gymnasium as gym
+
+    from lagnet_envs import physics
+
+    env = mbrl.EpisodeRecorder(gym.make("LagAcrobotPixel-v0", max_episode_steps=12))
+    obs, info = env.reset(seed=5)
+    env.action_space.seed(5)
+    seen = [obs]
+    done = False
+    while not done:
+        obs, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        seen.append(obs)
+        done = terminated or truncated
+    ep = env.episode({"policy": "random"})
+    assert ep.system == "acrobot" and ep.horizon == 13 and ep.meta["policy"] == "random"
+    assert set(np.unique(ep.actions)) <= {-1.0, 0.0, 1.0}
+    params = env.unwrapped.params
+    for t in range(12):  # the integration is deterministic: replaying the torques gives the states bit for bit
+        np.testing.assert_array_equal(physics.rk4_step(ep.states[0, t], float(ep.actions[0, t, 0]), params),
+                                      ep.states[0, t + 1])
+    np.testing.assert_array_equal(ep.obs[0], np.stack(seen))
