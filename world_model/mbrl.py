@@ -111,7 +111,8 @@ class MBRLConfigError(ValueError):
 class MBRLConfig:
     """The options of :func:`run`; the defaults (``default_config("pendulum")``) aim at the
     pendulum target of issue 8: at most 5,000 real steps (12 iterations x 2 episodes x 200
-    steps = 4,800) in at most 15 minutes on 2 cores.
+    steps = 4,800) in at most 15 minutes on one core. The step budgets follow from the CPU
+    time per step of each stage (``timings.csv`` of a run reports the seconds per stage).
 
     Attributes:
         system: ``"pendulum"`` or ``"acrobot"``.
@@ -143,7 +144,7 @@ class MBRLConfig:
     episodes: int = 2
     sequence_length: int = 10
     stride: int = 1
-    initial_model_steps: int = 1500
+    initial_model_steps: int = 600
     model_steps: int = 30
     batch_size: int = 64
     dream_steps: int = 1500
@@ -151,7 +152,7 @@ class MBRLConfig:
     clip_reward: bool = True
     learning_starts: int = 1000
     buffer_size: int = 100_000
-    eval_episodes: int = 5
+    eval_episodes: int = 3
     seed: int = 0
 
     def __post_init__(self) -> None:
