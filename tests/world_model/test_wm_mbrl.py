@@ -237,3 +237,15 @@ def test_recorder_keeps_what_the_real_env_did() -> None:
         np.testing.assert_array_equal(physics.rk4_step(ep.states[0, t], float(ep.actions[0, t, 0]), params),
                                       ep.states[0, t + 1])
     np.testing.assert_array_equal(ep.obs[0], np.stack(seen))
+
+
+def test_start_from_a_checkpoint_fine_tunes_it(pendulum_ckpt: Path, tmp_path: Path) -> None:
+    out = tmp_path / "from-ckpt"
+    run_cli(out, "--checkpoint", str(pendulum_ckpt), "--iterations", "1", "--eval-episodes", "0",
+            "--dream-steps", "64")
+    start, tuned = wm.load(pendulum_ckpt), wm.load(out / "model.safetensors")
+    assert tuned.run_config == start.run_config  # the checkpoint's config, not the --model-preset's
+    assert float(tuned.reward_mean) == float(start.reward_mean)  # kept: the reward head was fitted with it
+    before, after = start.state_dict(), tuned.state_dict()
+    assert any(not np.array_equal(before[k].numpy(), after[k].numpy()) for k in before)  # fine-tuned
+    assert rows(out)[0]["collect_policy"] == "random"
