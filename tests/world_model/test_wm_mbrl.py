@@ -249,3 +249,11 @@ def test_start_from_a_checkpoint_fine_tunes_it(pendulum_ckpt: Path, tmp_path: Pa
     before, after = start.state_dict(), tuned.state_dict()
     assert any(not np.array_equal(before[k].numpy(), after[k].numpy()) for k in before)  # fine-tuned
     assert rows(out)[0]["collect_policy"] == "random"
+
+
+def test_out_that_is_a_file_fails_first(tmp_path: Path, capsys, no_work) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    err = usage_error(["mbrl", "pendulum", "--preset", "tiny", "--out", str(blocker)], capsys)
+    assert "--out" in err and "not a directory" in err
+    assert blocker.read_text() == "not a directory"
