@@ -655,8 +655,9 @@ def _commit(out: Path, config: MBRLConfig, st: _State, k: int, new_files: dict[s
 # --------------------------------------------------------------------------- the loop
 
 
-def _iteration(out: Path, config: MBRLConfig, st: _State) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Run iteration ``st.iteration`` from ``st``: its ``mbrl.csv`` row, its timings, and it commits."""
+def _iteration(out: Path, config: MBRLConfig, st: _State, note) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Run iteration ``st.iteration`` from ``st`` (``note(stage)`` as each stage starts): its
+    ``mbrl.csv`` row and its timings, committed."""
     k = st.iteration
     clock = [time.perf_counter()]
 
@@ -665,6 +666,7 @@ def _iteration(out: Path, config: MBRLConfig, st: _State) -> tuple[dict[str, Any
         return round(clock[-1] - clock[-2], 3)
 
     n_episodes = config.initial_episodes if k == 0 else config.episodes
+    note("collecting real episodes")
     got = collect(st.model, st.agent, config, k, n_episodes)
     data_files = list(st.files["data"])
     for e, ep in enumerate(got.episodes):
@@ -673,6 +675,7 @@ def _iteration(out: Path, config: MBRLConfig, st: _State) -> tuple[dict[str, Any
         data_files.append(name)
     st.episodes += got.episodes
     t_collect = lap()
+    note("training the world model")
     data = TensorData(to_sequences(st.episodes, config.sequence_length, config.stride))
     losses = train_model(st.model, st.optimizer, data, config, k, fresh=st.fresh)
     st.fresh = False
@@ -680,9 +683,11 @@ def _iteration(out: Path, config: MBRLConfig, st: _State) -> tuple[dict[str, Any
     training = {"epoch": 0, "history": [], "mbrl_iteration": k + 1, "sequences": len(data)}
     checkpoint.save(out / model_file, st.model, st.model.run_config, optimizer=st.optimizer, training=training)
     t_model = lap()
+    note("training the agent in the dream")
     st.agent = train_agent(st.agent, st.model, config, k)
     files = {"data": data_files, "model": model_file, **_save_agent(st.agent, out, k)}
     t_dream = lap()
+    note("evaluating")
     evals = evaluate_agent(st.model, st.agent, config) if config.eval_episodes else []
     t_eval = lap()
     real_steps = sum(ep.horizon - 1 for ep in st.episodes)
@@ -737,7 +742,7 @@ def run(
     end = config.iterations if stop_after is None else min(config.iterations, st.iteration + stop_after)
     bar = tqdm(range(st.iteration, end), desc=f"mbrl {config.system}", disable=not progress, unit="iter")
     for _ in bar:
-        row, timing = _iteration(out, config, st)
+        row, timing = _iteration(out, config, st, lambda stage: bar.set_postfix_str(stage))
         st.iteration += 1
         bar.set_postfix(real_steps=row["real_steps"], ret=f"{row['collect_return']:.0f}",
                         eval=f"{row['eval_return']:.0f}", s=f"{timing['total_s']:.0f}")
