@@ -56,8 +56,8 @@ from world_model.train import LOSS_NAMES, TensorData, TrainingDiverged, flush_de
 from world_model.wrappers import EncodeObservation
 
 __all__ = [
-    "MBRLConfig", "MBRLConfigError", "MBRLResult", "run", "default_config", "SIZES", "ALGOS", "REAL_ENV_IDS",
-    "phase_plan", "stage_seed", "to_sequences",
+    "MBRLConfig", "MBRLConfigError", "MBRLResult", "run", "default_config", "read_state", "EpisodeRecorder",
+    "to_sequences", "ALGOS",
 ]
 
 #: The real pixel env of each system.
@@ -472,6 +472,9 @@ def fit_model(
             sums[k] += float(v.detach())
     data.encoded = None
     model.eval()
+    if not all(bool(torch.isfinite(p).all()) for p in model.parameters()):
+        raise TrainingDiverged(f"the world model's weights became NaN/inf in its {phase} phase (a non-finite "
+                               "gradient); the last committed iteration is kept. Lower the preset's lr or grad_clip")
     return {k: v / max(1, steps) for k, v in sums.items()}
 
 
