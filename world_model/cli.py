@@ -475,7 +475,8 @@ def cmd_mbrl(args) -> None:
     last = result.history[-1]
     print(json.dumps({"out": str(result.out), "model": str(result.model_path), "agent": str(result.agent_path),
                       "minutes": round((time.perf_counter() - t0) / 60, 2),
-                      **{k: last[k] for k in ("iteration", "real_steps", "collect_return", "eval_return")}},
+                      **{k: None if last[k] != last[k] else last[k]  # NaN (no held-out episodes): null
+                         for k in ("iteration", "real_steps", "collect_return", "eval_return")}},
                      indent=2))
     print(f"wrote {result.out}/mbrl.csv, mbrl.png, timings.csv, state.json")
 
