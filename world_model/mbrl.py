@@ -84,6 +84,7 @@ OPTION_HELP = {
     "iterations": "loop iterations (may grow on --resume)",
     "initial_episodes": "random-policy real episodes of the first iteration",
     "episodes": "real episodes per later iteration, acted by the agent",
+    "real_steps": "if > 0: real steps per iteration instead of whole episodes (the last one cut short)",
     "sequence_length": "observations per world-model training sequence",
     "stride": "steps from one training sequence's start to the next within an episode",
     "initial_model_steps": "Adam steps that train a fresh model in the first iteration, over the preset's phases",
@@ -107,6 +108,14 @@ class MBRLConfigError(ValueError):
         self.field = field
 
 
+#: The smallest value of each integer option.
+_INT_MINIMUM = {
+    "iterations": 1, "initial_episodes": 1, "episodes": 1, "real_steps": 0, "sequence_length": 2, "stride": 1,
+    "initial_model_steps": 0, "model_steps": 0, "batch_size": 0, "dream_steps": 1, "learning_starts": 0,
+    "buffer_size": 1, "eval_episodes": 0, "seed": 0,
+}
+
+
 @dataclass(frozen=True)
 class MBRLConfig:
     """The options of :func:`run`; the defaults (``default_config("pendulum")``) aim at the
@@ -123,6 +132,8 @@ class MBRLConfig:
         iterations: loop iterations (may grow on resume).
         initial_episodes: random-policy real episodes of iteration 0.
         episodes: real episodes per later iteration, acted by the agent.
+        real_steps: if > 0, collect this many real steps in every iteration instead (the last
+            episode cut short; the mean return is over the episodes that ended, NaN if none did).
         sequence_length: observations per training sequence (``T``, >= 2).
         stride: start of one sequence to the next within an episode (1: every window).
         initial_model_steps: Adam steps that train a fresh model in iteration 0, over the phases.
@@ -142,6 +153,7 @@ class MBRLConfig:
     iterations: int = 12
     initial_episodes: int = 2
     episodes: int = 2
+    real_steps: int = 0
     sequence_length: int = 10
     stride: int = 1
     initial_model_steps: int = 600
@@ -160,10 +172,7 @@ class MBRLConfig:
             raise MBRLConfigError("system", f"unknown {self.system!r}; expected one of {sorted(REAL_ENV_IDS)}")
         if self.algo not in ALGOS:
             raise MBRLConfigError("algo", f"unknown {self.algo!r}; expected one of {ALGOS}")
-        for name, low in (("iterations", 1), ("initial_episodes", 1), ("episodes", 1), ("sequence_length", 2),
-                          ("stride", 1), ("initial_model_steps", 0), ("model_steps", 0), ("batch_size", 0),
-                          ("dream_steps", 1), ("learning_starts", 0), ("buffer_size", 1), ("eval_episodes", 0),
-                          ("seed", 0)):
+        for name, low in _INT_MINIMUM.items():
             value = getattr(self, name)
             if not isinstance(value, (int, np.integer)) or isinstance(value, (bool, np.bool_)) or value < low:
                 raise MBRLConfigError(name, f"must be an integer >= {low}, got {value!r}")
@@ -185,6 +194,9 @@ class MBRLConfig:
     def _check_model_source(self) -> None:
         from lagnet_envs import EPISODE_STEPS
 
+        if 0 < self.real_steps < self.sequence_length - 1:
+            raise MBRLConfigError("real_steps", f"{self.real_steps} steps give no sequence of sequence_length "
+                                  f"{self.sequence_length} observations; collect at least {self.sequence_length - 1}")
         if self.sequence_length > EPISODE_STEPS[self.system] + 1:
             raise MBRLConfigError("sequence_length", f"a {self.system} episode has at most "
                                   f"{EPISODE_STEPS[self.system] + 1} observations, got {self.sequence_length}")
@@ -333,23 +345,26 @@ def _real_env(model: LagNetViP, system: str) -> tuple[gym.Env, EpisodeRecorder]:
     return EncodeObservation(recorder, model), recorder
 
 
-def _play(env: gym.Env, policy, seed: int) -> float:
+def _play(env: gym.Env, policy, seed: int, max_steps: int | None = None) -> tuple[float, bool]:
+    """The return of one episode, and whether it ended (``False``: cut after ``max_steps``)."""
     obs, _ = env.reset(seed=seed)
-    done, total = False, 0.0
-    while not done:
+    done, total, steps = False, 0.0, 0
+    while not done and (max_steps is None or steps < max_steps):
         obs, reward, terminated, truncated, _ = env.step(policy(obs))
         total += float(reward)
         done = terminated or truncated
-    return total
+        steps += 1
+    return total, done
 
 
 class Collected(NamedTuple):
-    episodes: list[datasets.Dataset]
-    returns: list[float]
+    episodes: list[datasets.Dataset]  # the last one cut short when collecting a number of steps
+    returns: list[float]  # of the episodes that ended
 
 
-def collect(model: LagNetViP, agent, config: MBRLConfig, iteration: int, episodes: int) -> Collected:
-    """``episodes`` real episodes with ``agent`` (stochastic actions; uniform random if ``None``)."""
+def collect(model: LagNetViP, agent, config: MBRLConfig, iteration: int) -> Collected:
+    """Real episodes with ``agent`` (stochastic actions; uniform random if ``None``): ``initial_episodes``
+    in iteration 0, ``episodes`` later, or ``real_steps`` steps in every iteration if that is set."""
     from stable_baselines3.common.utils import set_random_seed
 
     seed = stage_seed(config.seed, iteration, "collect")
@@ -360,11 +375,19 @@ def collect(model: LagNetViP, agent, config: MBRLConfig, iteration: int, episode
         policy, source = (lambda obs: env.action_space.sample()), "random"
     else:
         policy, source = (lambda obs: agent.predict(obs, deterministic=False)[0]), config.algo
-    reset_seeds = np.random.default_rng(seed).integers(2**31, size=episodes)
-    out, returns = [], []
-    for e, s in enumerate(reset_seeds):
-        returns.append(_play(env, policy, int(s)))
-        out.append(recorder.episode({"policy": source, "iteration": iteration, "episode": e, "seed": int(s)}))
+    episodes = config.initial_episodes if iteration == 0 else config.episodes
+    rng = np.random.default_rng(seed)
+    out: list[datasets.Dataset] = []
+    returns: list[float] = []
+    used = 0
+    while (used < config.real_steps) if config.real_steps else (len(out) < episodes):
+        s = int(rng.integers(2**31))
+        total, ended = _play(env, policy, s, (config.real_steps - used) if config.real_steps else None)
+        out.append(recorder.episode({"policy": source, "iteration": iteration, "episode": len(out), "seed": s,
+                                     "ended": ended}))
+        used += out[-1].horizon - 1
+        if ended:
+            returns.append(total)
     env.close()
     return Collected(out, returns)
 
@@ -372,7 +395,7 @@ def collect(model: LagNetViP, agent, config: MBRLConfig, iteration: int, episode
 def evaluate_agent(model: LagNetViP, agent, config: MBRLConfig) -> list[float]:
     """Returns of ``eval_episodes`` held-out real episodes (seeds ``EVAL_SEED + seed + i``), deterministic actions."""
     env, _ = _real_env(model, config.system)
-    returns = [_play(env, lambda obs: agent.predict(obs, deterministic=True)[0], EVAL_SEED + config.seed + i)
+    returns = [_play(env, lambda obs: agent.predict(obs, deterministic=True)[0], EVAL_SEED + config.seed + i)[0]
                for i in range(config.eval_episodes)]
     env.close()
     return returns
@@ -668,9 +691,8 @@ def _iteration(out: Path, config: MBRLConfig, st: _State, note) -> tuple[dict[st
         clock.append(time.perf_counter())
         return round(clock[-1] - clock[-2], 3)
 
-    n_episodes = config.initial_episodes if k == 0 else config.episodes
     note("collecting real episodes")
-    got = collect(st.model, st.agent, config, k, n_episodes)
+    got = collect(st.model, st.agent, config, k)
     data_files = list(st.files["data"])
     for e, ep in enumerate(got.episodes):
         name = f"data/real-{k:03d}-{e:02d}.npz"
@@ -697,7 +719,8 @@ def _iteration(out: Path, config: MBRLConfig, st: _State, note) -> tuple[dict[st
     row: dict[str, Any] = {
         "iteration": k + 1, "real_steps": real_steps, "episodes": len(st.episodes),
         "collect_policy": "random" if k == 0 else config.algo,
-        "collect_return": float(np.mean(got.returns)), "collect_return_std": float(np.std(got.returns)),
+        "collect_return": float(np.mean(got.returns)) if got.returns else float("nan"),
+        "collect_return_std": float(np.std(got.returns)) if got.returns else float("nan"),
         "eval_return": float(np.mean(evals)) if evals else float("nan"),
         "eval_return_std": float(np.std(evals)) if evals else float("nan"),
         "dream_steps": (k + 1) * config.dream_steps, "sequences": len(data),

@@ -137,6 +137,8 @@ def usage_error(argv: list[str], capsys: pytest.CaptureFixture) -> str:
         (["--model-preset", "tiny-acrobot"], ["--model-preset", "acrobot"]),
         (["--model-preset", "nope"], ["--model-preset", "unknown preset"]),
         (["--sequence-length", "1"], ["--sequence-length", ">= 2"]),
+        (["--real-steps", "2"], ["--real-steps", "at least 3"]),
+        (["--real-steps", "-1"], ["--real-steps", ">= 0"]),
         (["--sequence-length", "500"], ["--sequence-length", "201"]),
         (["--latent-noise", "nan"], ["--latent-noise", "finite"]),
         (["--latent-noise", "-1"], ["--latent-noise", ">= 0"]),
@@ -257,3 +259,14 @@ def test_out_that_is_a_file_fails_first(tmp_path: Path, capsys, no_work) -> None
     err = usage_error(["mbrl", "pendulum", "--preset", "tiny", "--out", str(blocker)], capsys)
     assert "--out" in err and "not a directory" in err
     assert blocker.read_text() == "not a directory"
+
+
+def test_a_number_of_real_steps_cuts_the_last_episode(tmp_path: Path) -> None:
+    out = tmp_path / "steps"
+    run_cli(out, "--iterations", "1", "--real-steps", "250", "--eval-episodes", "0", "--dream-steps", "64")
+    (row,) = rows(out)
+    assert int(row["real_steps"]) == 250 and int(row["episodes"]) == 2  # 200 steps, then 50 of a second episode
+    files = mbrl.read_state(out)["files"]["data"]
+    full, cut = (datasets.load(out / name) for name in files)
+    assert (full.horizon, cut.horizon) == (201, 51) and (full.meta["ended"], cut.meta["ended"]) == (True, False)
+    assert -16.3 * 200 <= float(row["collect_return"]) <= 0  # the return of the episode that ended
