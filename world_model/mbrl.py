@@ -2,10 +2,11 @@
 
 ``lagnet mbrl pendulum --out runs/mbrl-pendulum`` runs :func:`run`. Iteration ``k``:
 
-1. **collect**: ``episodes`` real episodes (``initial_episodes`` in iteration 0) in the real
-   pixel env, through :class:`~world_model.wrappers.EncodeObservation` with the current
-   model; the actions come from the current agent (stochastic), or are uniform random while
-   there is no agent yet. Each episode is stored whole, as a one-trajectory
+1. **collect**: ``episodes`` real episodes (``initial_episodes`` in iteration 0; or
+   ``real_steps`` steps, the last episode cut short) in the real pixel env, through
+   :class:`~world_model.wrappers.EncodeObservation` with the current model; the actions
+   come from the current agent (stochastic), or are uniform random while there is no agent
+   yet. Each episode is stored whole, as a one-trajectory
    :class:`lagnet_envs.datasets.Dataset` (``data/real-KKK-EE.npz``).
 2. **model**: all real episodes so far are cut into sequences of ``sequence_length``
    observations (every ``stride``-th start) and the world model is optimised on them for
@@ -16,13 +17,16 @@
 3. **dream**: the agent (created in iteration 0) continues learning for ``dream_steps``
    steps in ``LagDream-v0`` (``obs_type="latent"``, the model object as ``checkpoint``).
 4. **evaluate** (optional): ``eval_episodes`` held-out real episodes, the same seeds in every
-   iteration, deterministic actions. These steps are reported but not counted as used:
-   nothing learns from them.
+   iteration, deterministic actions. Their steps are not counted as used: nothing learns
+   from them.
 
 Outputs in ``out``: ``mbrl.csv`` (one row per iteration: real steps used so far, the mean
 return of the collected and of the held-out episodes, the model losses), ``mbrl.png`` (the
 curve), ``timings.csv`` (wall-clock seconds per stage, kept apart so that ``mbrl.csv`` is
 reproducible), ``model.safetensors`` and ``agent.zip`` (the latest), and ``state.json``.
+The checkpoints of the last committed iteration are in ``ckpt/``: the model (safetensors,
+with its optimizer), the SB3 agent (its zip) and, for off-policy agents, the replay buffer
+(SB3's ``save_replay_buffer``, a pickle: load only run directories you wrote).
 
 Exact resumption: every random draw of iteration ``k`` comes from seeds derived from
 ``(seed, k, stage)`` (:func:`stage_seed`), and each iteration starts from what is on disk
