@@ -244,7 +244,7 @@ PRESETS: dict[str, Config] = {
         _system_model("acrobot", coordinates="angles", latent_dim=4, integrator="rk4", hidden=64,
                       velocity="fitted"),
         DataConfig(10_000, 6, "random"),
-        TrainConfig(epochs=28, batch_size=256, lr=3e-3, warmup_epochs=12, dynamics_warmup_epochs=16,
+        TrainConfig(epochs=72, batch_size=256, lr=3e-3, warmup_epochs=12, dynamics_warmup_epochs=60,
                     joint_lr=3e-4, rollout_starts=1, gamma=1.0, lr_decay=0.05),
     ),
     # Tiny runs for tests and smoke checks.
