@@ -195,7 +195,8 @@ def test_to_sequences_cuts_windows_of_the_episode() -> None:
 
 def test_phase_plan_follows_the_preset_epochs() -> None:
     # 6 auto-encoder, 20 dynamics, then 4 joint epochs out of 30.
-    phased = wm.preset("pendulum-angles").replace(train={"warmup_epochs": 6, "dynamics_warmup_epochs": 20, "epochs": 30})
+    phased = wm.preset("pendulum-angles").replace(
+        train={"warmup_epochs": 6, "dynamics_warmup_epochs": 20, "epochs": 30})
     assert mbrl.phase_plan(phased, 300) == [("ae", 60), ("dynamics", 200), ("joint", 40)]
     assert mbrl.phase_plan(wm.preset("pendulum-angles"), 230) == [("ae", 30), ("dynamics", 200)]
     assert mbrl.phase_plan(wm.preset("tiny-pendulum"), 10) == [("joint", 10)]
