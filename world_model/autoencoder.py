@@ -56,9 +56,8 @@ class Decoder(nn.Module):
     """The encoder mirrored: Linear latent -> 192, then transposed convs 12->24->12->3.
 
     The output is linear, not the paper's sigmoid: on frames that are mostly black, a
-    sigmoid trained with MSE saturates at 0 and its gradient vanishes (measured here: the
-    auto-encoder stays at an all-black image, MSE 0.048, for 500 steps at batch 256, while the
-    linear output reaches 0.014). Callers clamp to ``[0, 1]`` for images
+    sigmoid trained with MSE saturates at 0 and its gradient vanishes (the README's
+    "Deviations" gives the measurement). Callers clamp to ``[0, 1]`` for images
     (:meth:`LagNetViP.decode`); the losses use the raw output.
     """
 

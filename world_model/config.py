@@ -115,13 +115,11 @@ class TrainConfig:
     Attributes:
         terms: loss terms kept (all three for LagNetViP; an ablation drops one).
         warmup_epochs: epochs of ``L_ae`` alone (on single observations, ten times the
-            steps of a trajectory epoch) before the full loss; an option, off in the presets.
+            steps of a trajectory epoch) before the full loss (the angle presets use it; the
+            README's "Deviations" says why the euclidean ones do not).
         dynamics_warmup_epochs: epochs after that with the encoder's output detached, so
-            that the dynamics catch up with a fixed latent; an option, off in the presets.
-            Measured on the pendulum (see the README): the warm-up auto-encoder reaches
-            ``L_ae`` 0.0033, but its free latent (scale ~50, ``q_dot`` uncorrelated with the
-            change of ``q``) does not suit the Lagrangian structure, and the joint phase
-            takes ``L_ae`` back to 0.03, no better than the paper's joint loss from the start.
+            that the dynamics catch up with a fixed latent (an angle model's dynamics phase
+            fits ``L_lat`` to the frozen encoder's angles, encoded once).
         joint_lr: the learning rate of the joint phase.
         gamma: weight of the latent term ``L_lat``.
         reward_weight: weight of the reward (and termination) head losses.

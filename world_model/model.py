@@ -163,8 +163,8 @@ class LagNetViP(nn.Module):
         ``(3 q_t - 4 q_{t-1} + q_{t-2}) / (2 dt)`` of the angles, with each difference wrapped
         to ``[-pi, pi)`` (valid while a joint turns by less than half a turn per period).
 
-        With ``velocity="fitted"`` that estimate (whose truncation error, ``dt^2 / 3`` times the
-        third derivative of q, reaches 0.1 rad/s on a fast pendulum) is refined by Gauss-Newton on
+        With ``velocity="fitted"`` that estimate (whose truncation error is ``dt^2 / 3`` times the
+        third derivative of q) is refined by Gauss-Newton on
         the residuals of running the learned dynamics back over the window: from ``(q_t, q_dot)``
         one and two periods back should land on ``q_{t-1}`` and ``q_{t-2}``. ``torques (B, T + 1, m)``
         are the actions held between consecutive frames (default zero, as before a reset);

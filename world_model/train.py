@@ -190,7 +190,7 @@ def flush_denormal():
     """Flush subnormal floats to zero inside the block, restoring the previous mode after.
 
     Late in training many gradients are subnormal, which x86 CPUs handle far slower;
-    flushing them doubled the step rate of the pendulum preset (measured). The mode is
+    flushing them speeds training up late in a run. The mode is
     global to the process, hence restored (libraries such as hypothesis check it).
     """
     tiny = torch.tensor([1e-30], dtype=torch.float32)
