@@ -171,7 +171,7 @@ def _curves(models: dict[str, LagNetViP], data: datasets.Dataset, batch_size: in
 @torch.no_grad()
 def reconstruction_error(model: LagNetViP, data: datasets.Dataset, *, max_items: int = 1000) -> float:
     """Pixel MSE of the first observations through the auto-encoder (rollout step 0)."""
-    obs = np.ascontiguousarray(data.obs[:max_items, 0])
+    obs = np.array(data.obs[:max_items, 0])  # a writable copy (obs is a read-only window)
     pred = model.predict(torch.from_numpy(obs), torch.zeros(len(obs), 0, model.config.action_dim))[:, 0]
     return float((pred - torch.from_numpy(obs).float() / 255.0).square().mean())
 
