@@ -102,7 +102,7 @@ class _DreamCore:
             z = model.encode(torch.from_numpy(obs))
             return z, torch.zeros(len(z), model.config.frames - 1, model.config.q_dim)
         q, extra = model.encode_frames(torch.from_numpy(obs).float() / 255.0)
-        return model._window_latents(q, extra)[:, 0], q[:, :-1]
+        return model.window_latents(q, extra)[:, 0], q[:, :-1]
 
     @torch.inference_mode()
     def observe(self, z: torch.Tensor, history: torch.Tensor) -> np.ndarray:

@@ -145,7 +145,7 @@ class LagNetViP(nn.Module):
         x = as_float_images(to_tensor(obs), frames=self.config.frames, size=self.config.image_size)
         if not self.angles:
             return self.encoder(x)
-        return self._window_latents(*self.encode_frames(x))[:, 0]
+        return self.window_latents(*self.encode_frames(x))[:, 0]
 
     def encode_frames(self, frames: Tensor) -> tuple[Tensor, Tensor]:
         """Angle models: frames ``(B, F, H, W)`` float in [0, 1] -> angles ``(B, F, n)``, features ``(B, F, e)``."""
@@ -156,7 +156,7 @@ class LagNetViP(nn.Module):
     #: Gauss-Newton iterations of the ``fitted`` velocity.
     FIT_ITERATIONS = 2
 
-    def _window_latents(self, q: Tensor, extra: Tensor, torques: Tensor | None = None, *, fit: bool = True) -> Tensor:
+    def window_latents(self, q: Tensor, extra: Tensor, torques: Tensor | None = None, *, fit: bool = True) -> Tensor:
         """Angles of consecutive frames ``(B, T + 2, n)`` -> latents of the ``T`` 3-frame windows ``(B, T, 2n)``.
 
         ``q_dot`` at the newest frame of each window is the second-order backward difference
@@ -259,7 +259,7 @@ class LagNetViP(nn.Module):
             return self.decoder(zs.reshape(b * k1, latent)).clamp(0.0, 1.0).view(b, k1, *self.decoder_shape)
         x = as_float_images(to_tensor(obs), frames=self.config.frames, size=self.config.image_size)
         q, extra = self.encode_frames(x)
-        zs = self.rollout(self._window_latents(q, extra)[:, 0], actions)  # (B, K + 1, L)
+        zs = self.rollout(self.window_latents(q, extra)[:, 0], actions)  # (B, K + 1, L)
         configs = torch.cat([q[:, :-1], zs[:, :, : self.config.q_dim]], dim=1)  # (B, K + 3, n)
         frames = self.decode_configurations(configs).clamp(0.0, 1.0)  # (B, K + 3, H, W)
         return frames.unfold(1, self.config.frames, 1).permute(0, 1, 4, 2, 3)
@@ -368,7 +368,7 @@ class LagNetViP(nn.Module):
         # Torques held between consecutive frames: zero before observation 0 (the free history), then the actions.
         torques = torch.cat([actions.new_zeros(b, 2, actions.shape[2]), actions], dim=1)  # (B, T + 1, m)
         # The heads read every window; the backward difference is enough for them.
-        z = self._window_latents(q, extra, torques, fit=False)  # (B, T, 2n)
+        z = self.window_latents(q, extra, torques, fit=False)  # (B, T, 2n)
         zero = x.new_zeros(())
         ae = dyn = lat = reward = done = zero
         if "ae" in terms:
@@ -378,7 +378,7 @@ class LagNetViP(nn.Module):
             s = max(1, min(rollout_starts, k)) if "lat" in terms else 1
             # Roll out from starts 0..s-1 together; start j has k - j valid steps.
             padded = torch.cat([actions, actions.new_zeros(b, s - 1, actions.shape[2])], dim=1)
-            zc = self._window_latents(q[:, : s + 2], extra[:, : s + 2], torques[:, : s + 1]).reshape(b * s, -1)
+            zc = self.window_latents(q[:, : s + 2], extra[:, : s + 2], torques[:, : s + 1]).reshape(b * s, -1)
             acts = torch.stack([padded[:, j : j + k] for j in range(s)], dim=1).reshape(b * s, k, -1)
             rolled = []
             for i in range(k):

@@ -95,7 +95,7 @@ def test_backward_difference_velocity_from_rendered_frames() -> None:
     state = physics.rk4_step(state, np.zeros(200), params, dt=-params.dt)  # the state at the newest frame
     seen = torch.from_numpy(centroid_angle(np.stack(frames, 1)))[..., None]  # (200, 3, 1)
     model = LagNetViP(angle_config("pendulum")).double()
-    z = model._window_latents(seen, seen[..., :0])[:, 0]
+    z = model.window_latents(seen, seen[..., :0])[:, 0]
     np.testing.assert_allclose(np.angle(np.exp(1j * (z[:, 0].numpy() - state[:, 0]))), 0, atol=0.02)
     err = np.abs(z[:, 1].numpy() - state[:, 1])
     assert np.median(err) < 0.05 and err.max() < 0.4
@@ -219,9 +219,9 @@ def test_fitted_velocity_with_true_dynamics_removes_the_truncation_error() -> No
     for _ in range(2):
         history.append(physics.rk4_step(history[-1], np.zeros(100), params, dt=-params.dt))
     q = torch.from_numpy(np.stack([h[:, 0] for h in history[::-1]], 1))[..., None]  # (100, 3, 1), oldest first
-    fitted = model._window_latents(q, q[..., :0])[:, 0, 1].numpy()
+    fitted = model.window_latents(q, q[..., :0])[:, 0, 1].numpy()
     model.config = ModelConfig(**{**model.config.__dict__, "velocity": "kinematic"})
-    kinematic = model._window_latents(q, q[..., :0])[:, 0, 1].numpy()
+    kinematic = model.window_latents(q, q[..., :0])[:, 0, 1].numpy()
     assert np.abs(kinematic - state[:, 1]).max() > 0.02
     np.testing.assert_allclose(fitted, state[:, 1], atol=1e-4)
 
