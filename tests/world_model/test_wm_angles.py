@@ -245,3 +245,16 @@ def test_ablate_covers_the_angle_switches(tmp_path) -> None:
         variant_config(base, "bogus")
     result = ablate(base, tmp_path, eval_config=EvalConfig(num_trajectories=3, horizon=5), progress=False)
     assert set(result["results"]) == {*names, "copy-last"}
+
+
+@pytest.mark.parametrize("system", ["pendulum", "acrobot"])
+def test_latent_observation_layout_equals_the_state_env(system: str) -> None:
+    """A perfect encoder stand-in (z = the true (q, q_dot)): the dream's latent observation is the
+    state env's observation of the same state, so policies move between them unchanged."""
+    env = gym.make(f"Lag{system.capitalize()}-v0")
+    model = LagNetViP(angle_config(system))
+    for seed in range(5):
+        obs, info = env.reset(seed=seed)
+        z = torch.from_numpy(info["state"][None]).float()
+        np.testing.assert_allclose(model.latent_observation(z)[0].numpy(), obs, atol=1e-6)
+        assert env.observation_space.contains(model.latent_observation(z)[0].numpy())
