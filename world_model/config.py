@@ -145,6 +145,10 @@ class TrainConfig:
         bad = set(self.terms) - set(TERMS)
         if bad or not self.terms:
             raise ValueError(f"terms must be a non-empty subset of {TERMS}, got {self.terms}")
+        if self.rollout_starts < 1 or not 0 < self.lr_decay <= 1:
+            raise ValueError(
+                f"need rollout_starts >= 1 and 0 < lr_decay <= 1; got {self.rollout_starts}, {self.lr_decay}"
+            )
         if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0:
             raise ValueError(
                 f"need epochs, batch_size >= 1 and lr > 0; got {self.epochs}, {self.batch_size}, {self.lr}"

@@ -258,3 +258,9 @@ def test_latent_observation_layout_equals_the_state_env(system: str) -> None:
         z = torch.from_numpy(info["state"][None]).float()
         np.testing.assert_allclose(model.latent_observation(z)[0].numpy(), obs, atol=1e-6)
         assert env.observation_space.contains(model.latent_observation(z)[0].numpy())
+
+
+@pytest.mark.parametrize("bad", [{"rollout_starts": 0}, {"lr_decay": 0.0}, {"lr_decay": 1.5}])
+def test_new_train_options_are_checked(bad: dict) -> None:
+    with pytest.raises(ValueError, match="rollout_starts >= 1 and 0 < lr_decay <= 1"):
+        wm.preset("pendulum-angles").replace(train=bad)
