@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from wm_testutil import REPO, subprocess_env
+from wm_testutil import REPO, subprocess_env, usage_error
 
 import world_model as wm
 from lagnet_envs import datasets
@@ -35,15 +35,6 @@ def no_work(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(ablate_mod, "train", forbidden)
     monkeypatch.setattr(ablate_mod, "make_data", forbidden)
 
-
-def usage_error(argv: list[str], capsys: pytest.CaptureFixture) -> str:
-    """Run the CLI, expect exit status 2; the message printed to stderr."""
-    with pytest.raises(SystemExit) as e:
-        cli.main(argv)
-    assert e.value.code == 2
-    err = capsys.readouterr().err
-    assert "usage: lagnet" in err
-    return err
 
 
 def train_tiny(out: Path, *extra: str, epochs: int = 1) -> Path:

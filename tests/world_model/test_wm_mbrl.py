@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from safetensors import safe_open
-from wm_testutil import REPO, subprocess_env
+from wm_testutil import REPO, subprocess_env, usage_error
 
 import world_model as wm
 from lagnet_envs import datasets
@@ -117,14 +117,6 @@ def no_work(monkeypatch: pytest.MonkeyPatch) -> None:
 
     monkeypatch.setattr(mbrl, "run", forbidden)
 
-
-def usage_error(argv: list[str], capsys: pytest.CaptureFixture) -> str:
-    with pytest.raises(SystemExit) as e:
-        cli.main(argv)
-    assert e.value.code == 2
-    err = capsys.readouterr().err
-    assert "usage: lagnet" in err
-    return err
 
 
 @pytest.mark.parametrize(

@@ -6,12 +6,13 @@ import os
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 from torch import Tensor
 
 import world_model as wm
 from lagnet_envs import physics
-from world_model import checkpoint
+from world_model import checkpoint, cli
 
 SYSTEMS = ("pendulum", "acrobot")
 REPO = Path(__file__).resolve().parents[2]
@@ -105,3 +106,13 @@ def state_dicts_equal(a: dict[str, Tensor], b: dict[str, Tensor]) -> bool:
 def max_abs_diff(a: dict[str, Tensor], b: dict[str, Tensor]) -> float:
     assert a.keys() == b.keys()
     return max(float((a[k].double() - b[k].double()).abs().max()) for k in a)
+
+
+def usage_error(argv: list[str], capsys: pytest.CaptureFixture) -> str:
+    """Run the CLI, expect exit status 2; the message printed to stderr."""
+    with pytest.raises(SystemExit) as e:
+        cli.main(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "usage: lagnet" in err
+    return err
