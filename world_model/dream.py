@@ -87,8 +87,7 @@ class _DreamCore:
         self.reward_range = REWARD_RANGES[model.config.system] if clip_reward else (-np.inf, np.inf)
         self.latent_noise = float(latent_noise)
         self.generator = torch.Generator().manual_seed(0)
-        size = model.latent_observation(torch.zeros(1, model.config.latent_dim)).shape[1]
-        self.latent_space = spaces.Box(-np.inf, np.inf, (size,), np.float32)
+        self.latent_space = spaces.Box(-np.inf, np.inf, (model.observation_dim,), np.float32)
 
     def empty(self, batch: int) -> tuple[torch.Tensor, torch.Tensor]:
         c = self.model.config
@@ -97,24 +96,13 @@ class _DreamCore:
     @torch.inference_mode()
     def encode(self, obs: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """Real observations ``(B, 3, 32, 32)`` uint8 -> ``z (B, L)``, ``history (B, 2, n)``."""
-        model = self.model
-        if not model.angles:
-            z = model.encode(torch.from_numpy(obs))
-            return z, torch.zeros(len(z), model.config.frames - 1, model.config.q_dim)
-        q, extra = model.encode_frames(torch.from_numpy(obs).float() / 255.0)
-        return model.window_latents(q, extra)[:, 0], q[:, :-1]
+        return self.model.encode_window(torch.from_numpy(obs))
 
     @torch.inference_mode()
     def observe(self, z: torch.Tensor, history: torch.Tensor) -> np.ndarray:
         if self.obs_type == "latent":
             return self.model.latent_observation(z).numpy().astype(np.float32)
-        return _to_uint8(self._frames(z, history))  # (B, 3, 32, 32)
-
-    def _frames(self, z: torch.Tensor, history: torch.Tensor) -> torch.Tensor:
-        model = self.model
-        if not model.angles:
-            return model.decoder(z)
-        return model.decode_configurations(torch.cat([history, z[:, None, : model.config.q_dim]], dim=1))
+        return _to_uint8(self.model.decode_window(z, history))  # (B, 3, 32, 32)
 
     def seed(self, seed: int) -> None:
         self.generator.manual_seed(int(seed))
@@ -146,7 +134,7 @@ class _DreamCore:
     def render(self, z: torch.Tensor, history: torch.Tensor, size: int) -> np.ndarray:
         """The newest decoded frame, enlarged: ``(B, size, size, 3)`` uint8."""
         with torch.inference_mode():
-            x = self._frames(z, history)[:, -1:]  # (B, 1, 32, 32)
+            x = self.model.decode_window(z, history)[:, -1:]  # (B, 1, 32, 32)
             big = torch.nn.functional.interpolate(x, size=(size, size), mode="bilinear", align_corners=False)
         return to_rgb(_to_uint8(big[:, 0]))
 

@@ -132,7 +132,7 @@ class LagNetViP(nn.Module):
             self.dynamics: nn.Module = LagrangianDynamics(n, c.action_dim, hidden=c.hidden, periodic=self.angles)
         else:
             self.dynamics = LatentMLP(c.latent_dim, c.action_dim, hidden=c.hidden, periodic=self.angles)
-        feat = c.latent_dim + (n if self.angles else 0)  # size of latent_observation(z)
+        feat = self.observation_dim
         self.reward_head = _mlp([feat + c.action_dim, c.head_hidden, c.head_hidden, 1])
         self.done_head = _mlp([feat, c.head_hidden, c.head_hidden, 1]) if c.termination_head else None
         # Reward normalisation, fitted on the training data (restored from checkpoints).
@@ -142,10 +142,25 @@ class LagNetViP(nn.Module):
     # ------------------------------------------------------------------ public API
     def encode(self, obs: Tensor | np.ndarray) -> Tensor:
         """``(B, 3, 32, 32)`` uint8 or float in ``[0, 1]`` -> ``z (B, 2 * q_dim)``."""
-        x = as_float_images(to_tensor(obs), frames=self.config.frames, size=self.config.image_size)
+        return self.encode_window(obs)[0]
+
+    def encode_window(self, obs: Tensor | np.ndarray) -> tuple[Tensor, Tensor]:
+        """``(B, 3, 32, 32)`` -> ``z (B, 2 * q_dim)`` and the older frames' configurations
+        ``history (B, 2, q_dim)`` (an angle model's; zeros for a euclidean one, which has none)."""
+        c = self.config
+        x = as_float_images(to_tensor(obs), frames=c.frames, size=c.image_size)
         if not self.angles:
-            return self.encoder(x)
-        return self.window_latents(*self.encode_frames(x))[:, 0]
+            z = self.encoder(x)
+            return z, z.new_zeros(len(z), c.frames - 1, c.q_dim)
+        q, extra = self.encode_frames(x)
+        return self.window_latents(q, extra)[:, 0], q[:, :-1]
+
+    def decode_window(self, z: Tensor, history: Tensor) -> Tensor:
+        """``z (B, L)`` and ``history (B, 2, q_dim)`` (see :meth:`encode_window`) -> the observation
+        ``(B, 3, 32, 32)``, unclamped: an angle model draws the history's and ``z``'s configurations."""
+        if not self.angles:
+            return self.decoder(z)
+        return self.decode_configurations(torch.cat([history, z[:, None, : self.config.q_dim]], dim=1))
 
     def encode_frames(self, frames: Tensor) -> tuple[Tensor, Tensor]:
         """Angle models: frames ``(B, F, H, W)`` float in [0, 1] -> angles ``(B, F, n)``, features ``(B, F, e)``."""
@@ -224,6 +239,11 @@ class LagNetViP(nn.Module):
         ``(cos q, sin q, q_dot)`` per joint (the layout of ``LagPendulum-v0`` / ``LagAcrobot-v0``)."""
         return angle_features(z) if self.angles else z
 
+    @property
+    def observation_dim(self) -> int:
+        """Size of :meth:`latent_observation`: ``(cos q, sin q, q_dot)`` is 3 numbers per joint."""
+        return self.config.latent_dim + (self.config.q_dim if self.angles else 0)
+
     def step(self, z: Tensor, u: Tensor | None) -> Tensor:
         """One control period: ``z (B, L)``, ``u (B, m)`` -> ``(B, L)`` (angles wrapped to ``[-pi, pi)``)."""
         return self._step_by(z, u, self.config.dt)
@@ -257,10 +277,9 @@ class LagNetViP(nn.Module):
             zs = self.rollout(self.encode(obs), actions)
             b, k1, latent = zs.shape
             return self.decoder(zs.reshape(b * k1, latent)).clamp(0.0, 1.0).view(b, k1, *self.decoder_shape)
-        x = as_float_images(to_tensor(obs), frames=self.config.frames, size=self.config.image_size)
-        q, extra = self.encode_frames(x)
-        zs = self.rollout(self.window_latents(q, extra)[:, 0], actions)  # (B, K + 1, L)
-        configs = torch.cat([q[:, :-1], zs[:, :, : self.config.q_dim]], dim=1)  # (B, K + 3, n)
+        z, history = self.encode_window(obs)
+        zs = self.rollout(z, actions)  # (B, K + 1, L)
+        configs = torch.cat([history, zs[:, :, : self.config.q_dim]], dim=1)  # (B, K + 3, n)
         frames = self.decode_configurations(configs).clamp(0.0, 1.0)  # (B, K + 3, H, W)
         return frames.unfold(1, self.config.frames, 1).permute(0, 1, 4, 2, 3)
 

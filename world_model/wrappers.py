@@ -43,8 +43,7 @@ class EncodeObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs)
         env_system = getattr(getattr(env.unwrapped, "task", None), "system", None)
         if env_system is not None and env_system != c.system:
             raise ValueError(f"EncodeObservation got a model of the {c.system} for an environment of the {env_system}")
-        size = self.model.latent_observation(torch.zeros(1, c.latent_dim)).shape[1]
-        self.observation_space = spaces.Box(-np.inf, np.inf, (size,), np.float32)
+        self.observation_space = spaces.Box(-np.inf, np.inf, (self.model.observation_dim,), np.float32)
 
     @torch.inference_mode()
     def observation(self, observation: np.ndarray) -> np.ndarray:
