@@ -14,14 +14,12 @@ batches and learning rates) that the Lagrangian model had on top of the same enc
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import torch
 
 import world_model as wm
-from world_model import checkpoint
 from world_model.model import LagNetViP
-from world_model.train import train
+from world_model.train import train_after_autoencoder
 
 
 def main() -> None:
@@ -42,12 +40,7 @@ def main() -> None:
     shared = {k: v for k, v in source.state_dict().items() if not k.startswith("dynamics.")}
     missing, _ = model.load_state_dict(shared, strict=False)
     assert all(k.startswith("dynamics.") for k in missing), missing
-    optimizer = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
-    ae_history = [row for row in source.training_meta["history"] if row["phase"] == "ae"]
-    out = Path(a.out)
-    checkpoint.save(out / "checkpoint.safetensors", model, config, optimizer=optimizer,
-                    training={"epoch": tc.warmup_epochs, "history": ae_history, "world_size": 1})
-    result = train(config, out, resume=True)
+    result = train_after_autoencoder(model, source, a.out)
     print(f"latent-MLP baseline: {result.checkpoint}")
 
 

@@ -13,14 +13,10 @@ from its start with the new cosine schedule. Used for the shipped acrobot, whose
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
-
-import torch
 
 import world_model as wm
-from world_model import checkpoint
 from world_model.model import LagNetViP
-from world_model.train import train
+from world_model.train import train_after_autoencoder
 
 
 def main() -> None:
@@ -37,14 +33,7 @@ def main() -> None:
         "threads": a.threads or tc.threads})
     model = LagNetViP(config.model, run_config=config)
     model.load_state_dict(source.state_dict())
-    optimizer = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
-    ae_history = [row for row in source.training_meta["history"] if row["phase"] == "ae"]
-    first = [row for row in source.training_meta["history"] if row["phase"] != "ae"]
-    training = {"epoch": tc.warmup_epochs, "history": ae_history, "world_size": 1,
-                "dynamics_initialised_from": {"checkpoint": str(a.source), "history": first}}
-    out = Path(a.out)
-    checkpoint.save(out / "checkpoint.safetensors", model, config, optimizer=optimizer, training=training)
-    result = train(config, out, resume=True)
+    result = train_after_autoencoder(model, source, a.out)
     print(f"continued: {result.checkpoint}")
 
 

@@ -27,7 +27,8 @@ from world_model import checkpoint
 from world_model.config import Config, TrainConfig
 from world_model.model import Batch, LagNetViP, Losses
 
-__all__ = ["train", "TrainingDiverged", "TrainResult", "make_data", "TensorData", "evaluate_losses"]
+__all__ = ["train", "train_after_autoencoder", "TrainingDiverged", "TrainResult", "make_data", "TensorData",
+           "evaluate_losses"]
 
 LOSS_NAMES = Losses._fields
 
@@ -230,6 +231,28 @@ class _Run:
         if self.ckpt_path.exists():
             return f"this run wrote no checkpoint; {self.ckpt_path} still holds an earlier run"
         return f"no checkpoint was written ({self.ckpt_path} does not exist)"
+
+
+def train_after_autoencoder(
+    model: LagNetViP, source: LagNetViP, out_dir: str | os.PathLike, *, progress: bool = True
+) -> TrainResult:
+    """Train ``model`` (its ``run_config``) from the end of ``source``'s auto-encoder phase.
+
+    Writes a checkpoint at epoch ``warmup_epochs`` holding ``model``'s weights, a fresh Adam
+    and ``source``'s auto-encoder epochs as history, then resumes it: the phases after the
+    auto-encoder run exactly as in a full run of ``model.run_config``. Used to give a variant
+    (the latent MLP, a longer dynamics phase) the same auto-encoder as a trained model.
+    """
+    config = model.run_config
+    tc = config.train
+    if tc.warmup_epochs < 1:
+        raise ValueError("the run has no auto-encoder phase (train.warmup_epochs >= 1)")
+    optimizer = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    history = [row for row in source.training_meta["history"] if row["phase"] == "ae"]
+    out = Path(out_dir)
+    checkpoint.save(out / "checkpoint.safetensors", model, config, optimizer=optimizer,
+                    training={"epoch": tc.warmup_epochs, "history": history, "world_size": 1})
+    return train(config, out, resume=True, progress=progress)
 
 
 def _set_threads(tc: TrainConfig, world: int) -> None:

@@ -264,3 +264,21 @@ def test_latent_observation_layout_equals_the_state_env(system: str) -> None:
 def test_new_train_options_are_checked(bad: dict) -> None:
     with pytest.raises(ValueError, match="rollout_starts >= 1 and 0 < lr_decay <= 1"):
         wm.preset("pendulum-angles").replace(train=bad)
+
+
+def test_train_after_autoencoder_keeps_the_source_auto_encoder(angle_ckpt, tmp_path) -> None:
+    """The latent-MLP baseline on the same auto-encoder: only the phases after it train (the
+    dynamics phase freezes the encoder, so its weights stay the source's exactly)."""
+    from world_model.train import train_after_autoencoder
+
+    source = wm.load(angle_ckpt)
+    config = source.run_config.replace(model={"transition": "mlp"}, train={"epochs": 2})  # AE + dynamics
+    model = LagNetViP(config.model, run_config=config)
+    model.load_state_dict({k: v for k, v in source.state_dict().items() if not k.startswith("dynamics.")},
+                          strict=False)
+    result = train_after_autoencoder(model, source, tmp_path, progress=False)
+    assert [row["phase"] for row in result.history] == ["ae", "dynamics"]
+    for k, v in source.encoder.state_dict().items():
+        torch.testing.assert_close(result.model.encoder.state_dict()[k], v, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="no auto-encoder phase"):
+        train_after_autoencoder(LagNetViP(angle_config("pendulum")), source, tmp_path / "x")
