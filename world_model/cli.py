@@ -1,4 +1,4 @@
-"""The ``lagnet`` command line: generate, train, evaluate, ablate, dream, demo, bench, mbrl.
+"""The ``lagnet`` command line: generate, train, evaluate, ablate, dream, demo, bench, mbrl, plan, inspect.
 
 Every argument is checked before any work starts (no data generated, no epoch trained):
 a bad value is a usage error, exit status 2, with a message naming the argument, as
@@ -500,6 +500,93 @@ def _add_mbrl(sub) -> None:
     again.add_argument("--overwrite", action="store_true", help="replace the run in --out with a new one")
 
 
+# --------------------------------------------------------------------------- plan, inspect
+
+
+def _system_model(parser: argparse.ArgumentParser, system: str, checkpoint: str | None):
+    """The checkpoint (default: the shipped model of ``system``), checked to be of ``system``."""
+    model = _model(parser, "--checkpoint", checkpoint or system)
+    if model.config.system != system:
+        parser.error(f"--checkpoint {checkpoint} is a model of the {model.config.system}, not of the {system}")
+    return model
+
+
+def check_plan(args) -> None:
+    from world_model.control import CONTROLLERS, DEFAULT_CONTROLLER
+
+    p = args.parser
+    name = args.controller or DEFAULT_CONTROLLER[args.system]
+    if name not in CONTROLLERS:
+        p.error(f"--controller: unknown {name!r}; choose from {', '.join(sorted(CONTROLLERS))}")
+    model = _system_model(p, args.system, args.checkpoint)
+    try:
+        from world_model.control import make_controller
+
+        make_controller(name, model)  # the controller refuses a model it cannot use (e.g. no Lagrangian)
+    except (TypeError, ValueError) as e:
+        p.error(f"--controller {name}: {e}")
+    args.out_dir = Path(args.out or f"plan/{args.system}-{name}")
+    _check_writable(p, "--out", args.out_dir, is_dir=True)
+    args.model, args.controller_name = model, name
+
+
+def cmd_plan(args) -> None:
+    import torch
+
+    from world_model.plan import PlanOptions, run
+
+    torch.set_num_threads(args.threads)
+    options = PlanOptions(system=args.system, checkpoint=args.checkpoint or "", controller=args.controller_name,
+                          episodes=args.episodes, seed=args.seed, gif=not args.no_gif)
+    result = run(options, args.out_dir, model=args.model)
+    print(json.dumps({k: result[k] for k in ("controller", "mean", "std", "ci95", "ms_per_action")}, indent=2))
+    print(f"wrote {args.out_dir}/plan.json" + ("" if args.no_gif else ", plan.gif"))
+
+
+def check_inspect(args) -> None:
+    p = args.parser
+    model = _system_model(p, args.system, args.checkpoint)
+    if model.config.coordinates != "angles" or model.config.transition != "lagrangian":
+        p.error(f"--checkpoint {args.checkpoint}: inspect needs a Lagrangian angle model "
+                f"(coordinates={model.config.coordinates!r}, transition={model.config.transition!r})")
+    args.out_dir = Path(args.out)
+    _check_writable(p, "--out", args.out_dir, is_dir=True)
+    args.model = model
+
+
+def cmd_inspect(args) -> None:
+    from world_model.inspection import inspect
+
+    report = inspect(args.model, args.out_dir, configurations=args.configurations, seed=args.seed)
+    err = report["median_relative_error"]
+    print(json.dumps({"scale": report["scale"], "median_relative_error": err,
+                      "own_scale_over_common": report["own_scale_over_common"], "gauge": report["gauge"]}, indent=2))
+    print(f"wrote {args.out_dir}/inspect.json, inspect.png")
+
+
+def _add_control(sub) -> None:
+    count, seed = _int_at_least(1), _int_at_least(0)
+    r = _command(sub, "plan", cmd_plan, check_plan,
+                 help="control the real pixel env with the model's physics (planners, energy control); no training")
+    r.add_argument("system", choices=SYSTEMS)
+    r.add_argument("--checkpoint", help="a model path (default: the shipped model of SYSTEM)")
+    r.add_argument("--controller", help="mppi, mppi-energy, shooting, cem-energy or energy "
+                                        "(default: the best measured for SYSTEM)")
+    r.add_argument("--episodes", type=count, default=20)
+    r.add_argument("--seed", type=seed, default=10_000, help="episode i is seeded SEED + i")
+    r.add_argument("--threads", type=count, default=1, help="torch intra-op threads (default 1)")
+    r.add_argument("--no-gif", action="store_true", help="skip the GIF of the first episode")
+    r.add_argument("--out", help="output directory (default plan/SYSTEM-CONTROLLER)")
+
+    i = _command(sub, "inspect", cmd_inspect, check_inspect,
+                 help="the learned mass matrix, potential and input matrix against the true ones")
+    i.add_argument("system", choices=SYSTEMS)
+    i.add_argument("--checkpoint", help="a model path (default: the shipped model of SYSTEM)")
+    i.add_argument("--configurations", type=count, default=2000)
+    i.add_argument("--seed", type=seed, default=0)
+    i.add_argument("--out", required=True, help="output directory")
+
+
 # --------------------------------------------------------------------------- parser
 
 
@@ -567,6 +654,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seconds", type=_positive_float, default=5.0)
 
     _add_mbrl(sub)
+    _add_control(sub)
     return p
 
 
