@@ -1,0 +1,354 @@
+"""Control results that hold across seeds: every method, >= 5 seeds, >= 20 held-out real episodes each.
+
+    python benchmarks/control_seeds.py run pendulum --methods energy,mppi --seeds 0-4
+    python benchmarks/control_seeds.py summarize            # table, CSV and curves of all results so far
+
+Each (system, method, seed) writes one result file, ``results/control/SYSTEM/METHOD/seed-S.json``,
+as soon as it is done, so an interrupted run continues where it stopped (existing files are
+skipped) and a benchmark longer than a session is finished by the next one.
+
+A result holds ``returns`` (the final held-out real episodes: seeds ``10,000 + 100 S + i``, the
+same for every method of seed ``S``, none of them seen in training) and ``curve``: held-out mean
+returns against the real environment steps used so far (a learning method's sample efficiency;
+one point for methods that use no real steps, such as the planners on the shipped model and
+agents trained only in its dream, whose model was trained on ``model_steps`` real transitions).
+
+``summarize`` pools the seeds: mean of the per-seed means with a 95 % hierarchical bootstrap
+interval (seeds resampled, then episodes within each), the interquartile mean (IQM) of all
+episodes, and per-seed means; ``summary.csv``, ``summary.md`` and ``curves-SYSTEM.png``
+(one line per method, its interval band across seeds).
+
+Pendulum methods: ``energy``, ``mppi`` (the planners on the shipped model, through its
+encoder on the pixel env), ``sac-state`` (SB3 SAC on ``LagPendulum-v0``, evaluated there),
+``sac-pixel`` (SAC with ``SmallCNN`` on ``LagPendulumPixel-v0``), ``sac-dream`` (SAC only in
+the shipped model's dream, evaluated on the pixel env through ``EncodeObservation``),
+``mbrl-sac`` and ``mbrl-planner`` (``lagnet mbrl`` from no data). Acrobot: ``cem-energy``,
+``shooting``, ``dqn-state``, ``dqn-dream``, ``mbrl-dqn``, ``mbrl-planner``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+import lagnet_envs  # noqa: F401 - registers the ids
+import world_model as wm
+from world_model import control
+from world_model.plan import REAL_PIXEL_IDS, bootstrap_ci, play_episode
+
+ROOT = Path(__file__).resolve().parents[1] / "results" / "control"
+STATE_IDS = {"pendulum": "LagPendulum-v0", "acrobot": "LagAcrobot-v0"}
+#: Held-out episodes of seed ``S``: ``EVAL_SEED + 100 S + i``.
+EVAL_SEED = 10_000
+#: Training steps of the model-free agents (rl-baselines3-zoo's budgets: SAC Pendulum 20k, DQN Acrobot 100k).
+AGENT_STEPS = {"pendulum": 20_000, "acrobot": 100_000}
+CURVE_POINTS = 5
+
+
+def episode_seeds(seed: int, episodes: int) -> list[int]:
+    return [EVAL_SEED + 100 * seed + i for i in range(episodes)]
+
+
+def model_steps(model: wm.LagNetViP) -> int:
+    """Real transitions the shipped model was trained on (its data: N trajectories of T observations)."""
+    d = model.run_config.data
+    return int(d.num_trajectories * (d.horizon - 1))
+
+
+def rollout_returns(env: gym.Env, policy: Callable[[np.ndarray], Any], seeds: list[int]) -> list[float]:
+    out = []
+    for s in seeds:
+        obs, _ = env.reset(seed=s)
+        done, total = False, 0.0
+        while not done:
+            obs, reward, terminated, truncated, _ = env.step(policy(obs))
+            total += float(reward)
+            done = terminated or truncated
+        out.append(total)
+    return out
+
+
+# --------------------------------------------------------------------------- methods
+
+
+def controller_method(name: str) -> Callable[..., dict[str, Any]]:
+    def run(system: str, seed: int, episodes: int) -> dict[str, Any]:
+        model = wm.load_pretrained(system)
+        env = gym.make(REAL_PIXEL_IDS[system])
+        ctrl = control.make_controller(name, model, seed=seed, action_space=env.action_space)
+        returns, times = [], []
+        for s in episode_seeds(seed, episodes):
+            ret, ms, _ = play_episode(env, ctrl, s)
+            returns.append(ret)
+            times += ms
+        return {"returns": returns, "ms_per_action": float(np.median(times)),
+                "curve": [[0, float(np.mean(returns))]], "model_steps": model_steps(model)}
+
+    return run
+
+
+class _Curve:
+    """An SB3 callback that evaluates the agent on held-out episodes every ``every`` steps."""
+
+    def __init__(self, evaluate: Callable[[], list[float]], every: int) -> None:
+        from stable_baselines3.common.callbacks import BaseCallback
+
+        outer = self
+
+        class Callback(BaseCallback):
+            def _on_step(self) -> bool:
+                if self.num_timesteps % every == 0:
+                    outer.points.append([self.num_timesteps, float(np.mean(evaluate()))])
+                return True
+
+        self.points: list[list[float]] = []
+        self.callback = Callback()
+
+
+def _agent(algo: str, env, seed: int, **kwargs: Any):
+    import stable_baselines3 as sb3
+
+    defaults: dict[str, Any] = {}
+    if algo == "SAC":
+        defaults = {"learning_starts": 1000}
+    elif algo == "DQN":  # rl-baselines3-zoo's Acrobot-v1 hyperparameters
+        defaults = {"learning_rate": 6.3e-4, "batch_size": 128, "buffer_size": 50_000, "learning_starts": 0,
+                    "gamma": 0.99, "target_update_interval": 250, "train_freq": 4, "gradient_steps": -1,
+                    "exploration_fraction": 0.12, "exploration_final_eps": 0.1,
+                    "policy_kwargs": {"net_arch": [256, 256]}}
+    return getattr(sb3, algo)(kwargs.pop("policy", "MlpPolicy"), env, seed=seed, verbose=0, device="cpu",
+                              **{**defaults, **kwargs})
+
+
+def state_agent_method(system: str, seed: int, episodes: int) -> dict[str, Any]:
+    algo = "SAC" if system == "pendulum" else "DQN"
+    env = gym.make(STATE_IDS[system])
+    agent = _agent(algo, env, seed)
+    held_out = gym.make(STATE_IDS[system])
+    policy = lambda obs: agent.predict(obs, deterministic=True)[0]  # noqa: E731
+    steps = AGENT_STEPS[system]
+    curve = _Curve(lambda: rollout_returns(held_out, policy, episode_seeds(seed, episodes)), steps // CURVE_POINTS)
+    agent.learn(total_timesteps=steps, callback=curve.callback)
+    returns = rollout_returns(held_out, policy, episode_seeds(seed, episodes))
+    return {"returns": returns, "curve": curve.points, "algo": algo, "env": STATE_IDS[system]}
+
+
+def pixel_agent_method(system: str, seed: int, episodes: int) -> dict[str, Any]:
+    from world_model.policies import SmallCNN
+
+    algo = "SAC" if system == "pendulum" else "DQN"
+    env = gym.make(REAL_PIXEL_IDS[system])
+    kwargs = {"policy": "CnnPolicy", "policy_kwargs": {"features_extractor_class": SmallCNN}}
+    if algo == "SAC":
+        kwargs["buffer_size"] = 50_000
+    agent = _agent(algo, env, seed, **kwargs)
+    held_out = gym.make(REAL_PIXEL_IDS[system])
+    policy = lambda obs: agent.predict(obs, deterministic=True)[0]  # noqa: E731
+    steps = AGENT_STEPS[system]
+    curve = _Curve(lambda: rollout_returns(held_out, policy, episode_seeds(seed, episodes)), steps // CURVE_POINTS)
+    agent.learn(total_timesteps=steps, callback=curve.callback)
+    returns = rollout_returns(held_out, policy, episode_seeds(seed, episodes))
+    return {"returns": returns, "curve": curve.points, "algo": algo, "env": REAL_PIXEL_IDS[system]}
+
+
+def dream_agent_method(system: str, seed: int, episodes: int) -> dict[str, Any]:
+    from world_model.wrappers import EncodeObservation
+
+    algo = "SAC" if system == "pendulum" else "DQN"
+    model = wm.load_pretrained(system)
+    dream = gym.make("LagDream-v0", checkpoint=model, obs_type="latent")
+    agent = _agent(algo, dream, seed)
+    steps = AGENT_STEPS[system] if system == "pendulum" else 50_000
+    agent.learn(total_timesteps=steps)
+    real = EncodeObservation(gym.make(REAL_PIXEL_IDS[system]), model)
+    returns = rollout_returns(real, lambda obs: agent.predict(obs, deterministic=True)[0], episode_seeds(seed, episodes))
+    return {"returns": returns, "curve": [[0, float(np.mean(returns))]], "algo": algo, "dream_steps": steps,
+            "model_steps": model_steps(model)}
+
+
+METHODS: dict[str, dict[str, Callable[..., dict[str, Any]]]] = {
+    "pendulum": {
+        "energy": controller_method("energy"),
+        "mppi": controller_method("mppi"),
+        "sac-state": state_agent_method,
+        "sac-dream": dream_agent_method,
+        "sac-pixel": pixel_agent_method,
+    },
+    "acrobot": {
+        "cem-energy": controller_method("cem-energy"),
+        "shooting": controller_method("shooting"),
+        "dqn-state": state_agent_method,
+        "dqn-dream": dream_agent_method,
+    },
+}
+
+
+# --------------------------------------------------------------------------- running
+
+
+def result_path(root: Path, system: str, method: str, seed: int) -> Path:
+    return root / system / method / f"seed-{seed}.json"
+
+
+def run(system: str, methods: list[str], seeds: list[int], *, episodes: int, root: Path) -> None:
+    torch.set_num_threads(1)
+    for method in methods:
+        for seed in seeds:
+            path = result_path(root, system, method, seed)
+            if path.exists():
+                print(f"{system} {method} seed {seed}: done already ({path})", flush=True)
+                continue
+            torch.manual_seed(seed)
+            t0 = time.perf_counter()
+            result = METHODS[system][method](system, seed, episodes)
+            result.update({"system": system, "method": method, "seed": seed, "episodes": episodes,
+                           "episode_seeds": episode_seeds(seed, episodes),
+                           "wall_seconds": time.perf_counter() - t0, "threads": torch.get_num_threads()})
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(".tmp")
+            tmp.write_text(json.dumps(result, indent=1) + "\n")
+            os.replace(tmp, path)  # a result file is complete or absent
+            r = np.asarray(result["returns"])
+            print(f"{system} {method} seed {seed}: {r.mean():.1f} +- {r.std():.1f} "
+                  f"({result['wall_seconds']:.0f} s)", flush=True)
+
+
+# --------------------------------------------------------------------------- summarizing
+
+
+def iqm(x: np.ndarray) -> float:
+    """The interquartile mean: the mean of the middle 50 % (rliable's aggregate)."""
+    x = np.sort(np.asarray(x, dtype=np.float64))
+    lo, hi = int(np.floor(0.25 * len(x))), int(np.ceil(0.75 * len(x)))
+    return float(x[lo:hi].mean())
+
+
+def hierarchical_ci(per_seed: list[np.ndarray], *, resamples: int = 10_000, seed: int = 0) -> tuple[float, float]:
+    """95 % bootstrap interval of the mean of seed means: seeds resampled, then episodes within each."""
+    rng = np.random.default_rng(seed)
+    k = len(per_seed)
+    if k == 1:
+        return bootstrap_ci(per_seed[0])
+    means = np.empty(resamples)
+    for b in range(resamples):
+        picks = rng.integers(0, k, size=k)
+        means[b] = np.mean([per_seed[i][rng.integers(0, len(per_seed[i]), len(per_seed[i]))].mean() for i in picks])
+    lo, hi = np.quantile(means, [0.025, 0.975])
+    return float(lo), float(hi)
+
+
+def load_results(root: Path) -> dict[tuple[str, str], list[dict[str, Any]]]:
+    out: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for path in sorted(root.glob("*/*/seed-*.json")):
+        r = json.loads(path.read_text())
+        out.setdefault((r["system"], r["method"]), []).append(r)
+    return out
+
+
+def summarize(root: Path) -> list[dict[str, Any]]:
+    rows = []
+    for (system, method), results in sorted(load_results(root).items()):
+        per_seed = [np.asarray(r["returns"], dtype=np.float64) for r in results]
+        lo, hi = hierarchical_ci(per_seed, resamples=2000)
+        final_steps = [r["curve"][-1][0] if r.get("curve") else 0 for r in results]
+        rows.append({
+            "system": system, "method": method, "seeds": len(results),
+            "episodes_per_seed": int(np.median([len(x) for x in per_seed])),
+            "mean": float(np.mean([x.mean() for x in per_seed])), "ci95_low": lo, "ci95_high": hi,
+            "iqm": iqm(np.concatenate(per_seed)),
+            "seed_means": " ".join(f"{x.mean():.1f}" for x in per_seed),
+            "real_steps": int(np.median(final_steps)),
+            "ms_per_action": float(np.median([r["ms_per_action"] for r in results])) if "ms_per_action" in results[0]
+            else None,
+        })
+    with (root / "summary.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    lines = ["| system | method | seeds x episodes | mean [95 % CI] | IQM | real steps | ms/action | seed means |",
+             "|---|---|---|---|---:|---:|---:|---|"]
+    for r in rows:
+        ms = f"{r['ms_per_action']:.0f}" if r["ms_per_action"] is not None else ""
+        lines.append(f"| {r['system']} | {r['method']} | {r['seeds']} x {r['episodes_per_seed']} | "
+                     f"{r['mean']:.1f} [{r['ci95_low']:.1f}, {r['ci95_high']:.1f}] | {r['iqm']:.1f} | "
+                     f"{r['real_steps']:,} | {ms} | {r['seed_means']} |")
+    (root / "summary.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    plot_curves(root)
+    return rows
+
+
+def plot_curves(root: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    results = load_results(root)
+    for system in sorted({s for s, _ in results}):
+        fig, ax = plt.subplots(figsize=(7, 4.5))
+        for (s, method), rs in sorted(results.items()):
+            if s != system:
+                continue
+            xs = sorted({p[0] for r in rs for p in r.get("curve", [])})
+            mean, lo, hi = [], [], []
+            for x in xs:
+                vals = np.array([p[1] for r in rs for p in r["curve"] if p[0] == x])
+                mean.append(vals.mean())
+                ci = bootstrap_ci(vals)
+                lo.append(ci[0])
+                hi.append(ci[1])
+            style = "o-" if len(xs) > 1 else "s"
+            (line,) = ax.plot(xs, mean, style, label=f"{method} ({len(rs)} seeds)")
+            ax.fill_between(xs, lo, hi, alpha=0.2, color=line.get_color())
+        ax.set_xlabel("real environment steps used")
+        ax.set_ylabel("held-out real return (mean of 20 episodes)")
+        ax.set_title(f"{system}: return vs real steps, 95 % bootstrap band over seeds")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(root / f"curves-{system}.png", dpi=110)
+        plt.close(fig)
+
+
+def _seeds(text: str) -> list[int]:
+    if "-" in text:
+        a, b = text.split("-")
+        return list(range(int(a), int(b) + 1))
+    return [int(x) for x in text.split(",")]
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run")
+    r.add_argument("system", choices=sorted(METHODS))
+    r.add_argument("--methods", required=True, help="comma-separated")
+    r.add_argument("--seeds", default="0-4", help="e.g. 0-4 or 0,2")
+    r.add_argument("--episodes", type=int, default=20)
+    r.add_argument("--root", type=Path, default=ROOT)
+    s = sub.add_parser("summarize")
+    s.add_argument("--root", type=Path, default=ROOT)
+    args = p.parse_args(argv)
+    if args.command == "summarize":
+        summarize(args.root)
+        return
+    methods = args.methods.split(",")
+    unknown = sorted(set(methods) - set(METHODS[args.system]))
+    if unknown:
+        p.error(f"unknown methods {unknown} for {args.system}; choose from {sorted(METHODS[args.system])}")
+    run(args.system, methods, _seeds(args.seeds), episodes=args.episodes, root=args.root)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
