@@ -39,26 +39,49 @@ class CheckpointError(ValueError):
     """A checkpoint that cannot be used: corrupt, not lagnet's, of another system or shape."""
 
 
-def _flatten_optimizer(state: dict[str, Any]) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+def flatten_optimizer_state(state: dict[str, Any], prefix: str = "optim.") -> tuple[dict[str, torch.Tensor],
+                                                                                   dict[str, Any]]:
+    """A torch optimizer's ``state_dict()`` as tensors named ``PREFIX<param index>.<key>`` and a
+    JSON-serialisable rest (``param_groups`` and the non-tensor per-parameter entries), so that it
+    can be stored in a safetensors file instead of a pickle."""
     tensors: dict[str, torch.Tensor] = {}
     scalars: dict[str, dict[str, Any]] = {}
     for idx, entry in state["state"].items():
         for key, value in entry.items():
             if isinstance(value, torch.Tensor):
-                tensors[f"optim.{idx}.{key}"] = value.detach().contiguous().clone()
+                tensors[f"{prefix}{idx}.{key}"] = value.detach().contiguous().clone()
             else:
                 scalars.setdefault(str(idx), {})[key] = value
     return tensors, {"param_groups": state["param_groups"], "scalars": scalars}
 
 
-def _unflatten_optimizer(tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> dict[str, Any]:
+def unflatten_optimizer_state(tensors: dict[str, torch.Tensor], meta: dict[str, Any],
+                              prefix: str = "optim.") -> dict[str, Any]:
+    """The inverse of :func:`flatten_optimizer_state` (tensors without ``prefix`` are ignored).
+
+    Raises:
+        KeyError, ValueError, TypeError: a malformed ``meta`` or tensor name.
+    """
     state: dict[int, dict[str, Any]] = {}
     for name, value in tensors.items():
-        _, idx, key = name.split(".", 2)
-        state.setdefault(int(idx), {})[key] = value
+        if name.startswith(prefix):
+            idx, key = name[len(prefix) :].split(".", 1)
+            state.setdefault(int(idx), {})[key] = value
     for idx, entry in meta["scalars"].items():
         state.setdefault(int(idx), {}).update(entry)
     return {"state": state, "param_groups": meta["param_groups"]}
+
+
+def check_finite(path: str | os.PathLike, tensors: dict[str, torch.Tensor]) -> None:
+    """Refuse a floating tensor with a NaN or an infinity, naming it.
+
+    Raises:
+        CheckpointError: the first such tensor.
+    """
+    for name, value in tensors.items():
+        if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+            raise CheckpointError(f"{path}: tensor {name!r} holds non-finite values (NaN or inf); the file is "
+                                  "corrupt or was saved from a diverged run")
 
 
 @contextlib.contextmanager
@@ -121,7 +144,7 @@ def save(
         "training": json.dumps(training or {}),
     }
     if optimizer is not None:
-        opt_tensors, opt_meta = _flatten_optimizer(optimizer.state_dict())
+        opt_tensors, opt_meta = flatten_optimizer_state(optimizer.state_dict())
         tensors.update(opt_tensors)
         meta["optimizer"] = json.dumps(opt_meta)
     with atomic_paths(path) as (tmp,):
@@ -206,7 +229,7 @@ def _config(path: Path, meta: dict[str, str]) -> Config:
         if not isinstance(value, dict):
             raise TypeError(f"a JSON {type(value).__name__}, not an object")
         config = Config.from_dict(value)
-    except (KeyError, ValueError, TypeError, AttributeError) as e:
+    except (KeyError, ValueError, TypeError, AttributeError) as e:  # ConfigError (a ValueError) names the field
         raise CheckpointError(f"{path} has an unreadable config: {e}") from e
     if meta.get("system", config.model.system) != config.model.system:
         raise CheckpointError(f"{path} has an unreadable config: header system {meta['system']!r} "
@@ -312,11 +335,12 @@ def load(
     if optimizer is not None:
         _check_optimizer_layout(path, opt_layout, optimizer)
     tensors = _read_tensors(path, [f"model.{k}" for k in found] + (list(opt_layout) if optimizer else []))
+    check_finite(path, tensors)
     model.load_state_dict({k[len("model.") :]: v for k, v in tensors.items() if k.startswith("model.")})
     if optimizer is not None:
         opt_tensors = {k: v for k, v in tensors.items() if k.startswith("optim.")}
         try:
-            optimizer.load_state_dict(_unflatten_optimizer(opt_tensors, opt_meta))
+            optimizer.load_state_dict(unflatten_optimizer_state(opt_tensors, opt_meta))
         except (KeyError, ValueError, TypeError, IndexError) as e:
             raise CheckpointError(f"{path} has optimizer state that does not fit the optimizer: {e!r}") from e
     model.run_config = config

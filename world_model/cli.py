@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import tempfile
 import time
@@ -21,6 +22,12 @@ from typing import Any
 __all__ = ["main", "build_parser", "UsageError"]
 
 SYSTEMS = ("pendulum", "acrobot")
+#: What ``lagnet --help`` tells a user (the module docstring is for developers).
+DESCRIPTION = (
+    "LagNetViP world models of pixel pendulum and acrobot environments: generate datasets, train and "
+    "evaluate models, compare ablations, watch and benchmark the learned dream, and run model-based RL. "
+    "'lagnet COMMAND --help' lists a command's options. A bad option exits with status 2 before any work starts."
+)
 
 
 class UsageError(SystemExit):
@@ -131,8 +138,11 @@ def _typed(hint: Any, value: Any) -> Any:
 def _apply_overrides(parser: argparse.ArgumentParser, config, overrides: list[str]):
     """``section.field=value`` overrides, e.g. ``train.epochs=5`` or ``model.integrator=rk4``.
 
-    Values are JSON (a bare word is a string) and must have the field's declared type.
+    Values are JSON (a bare word is a string) and must have the field's declared type; the
+    config types check the ranges (:class:`world_model.config.ConfigError` names the field).
     """
+    from world_model.config import ConfigError
+
     for item in overrides:
         key, sep, text = item.partition("=")
         section, dot, name = key.partition(".")
@@ -145,33 +155,57 @@ def _apply_overrides(parser: argparse.ArgumentParser, config, overrides: list[st
         try:
             value = _typed(hints[name], _parse_value(text))
             config = config.replace(**{section: {name: value}})
+        except ConfigError as e:
+            parser.error(f"--set {item}: {e}")
         except (TypeError, ValueError) as e:
             parser.error(f"--set {item}: {kind.__name__}.{name}: {e}")
     return config
 
 
-def _check_config(parser: argparse.ArgumentParser, config) -> None:
-    """What the dataset and the trainer would refuse only after starting."""
-    from lagnet_envs import datasets
+def _memory_limit() -> int:
+    """The most a dataset may take in memory: half of this machine's RAM (8 GiB where it cannot be read)."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") // 2
+    except (ValueError, OSError, AttributeError):  # no sysconf names on this platform
+        return 8 * 2**30
 
-    d, flag = config.data, "--set data"
-    if d.num_trajectories < 1 or d.horizon < 2:
-        parser.error(f"{flag}: need num_trajectories >= 1 and horizon >= 2, got {d.num_trajectories}, {d.horizon}")
-    if d.policy not in datasets.POLICIES:
-        parser.error(f"{flag}.policy: unknown {d.policy!r}; expected one of {datasets.POLICIES}")
-    if d.init not in datasets.INITS:
-        parser.error(f"{flag}.init: unknown {d.init!r}; expected one of {datasets.INITS}")
-    if not 0 < d.test_fraction < 1:
-        parser.error(f"{flag}.test_fraction: must be in (0, 1), got {d.test_fraction}")
-    n_train = int(round(d.num_trajectories * (1 - d.test_fraction)))
-    if n_train < config.train.batch_size or n_train == d.num_trajectories:
-        parser.error(
-            f"data.num_trajectories={d.num_trajectories} gives {n_train} training and "
-            f"{d.num_trajectories - n_train} test trajectories; need at least one batch "
-            f"(train.batch_size={config.train.batch_size}) and one test trajectory"
-        )
-    if not config.model.dt > 0:
-        parser.error(f"--set model.dt: must be > 0, got {config.model.dt}")
+
+def _gib(nbytes: float) -> str:
+    return f"{nbytes / 2**30:,.1f} GiB" if nbytes < 2**40 else f"{nbytes / 2**40:,.1f} TiB"
+
+
+def dataset_bytes(system: str, num_trajectories: int, horizon: int, *, size: int = 32) -> int:
+    """Bytes that generating ``num_trajectories`` x ``horizon`` observations of ``system`` holds at once:
+    the uint8 frames (``T + 2`` per trajectory), the float64 states, and the torques, rewards and
+    terminations with their float64 intermediates."""
+    from lagnet_envs import physics
+
+    state_dim = physics.params_for(system).state_dim
+    per_trajectory = (horizon + 2) * size * size + 8 * state_dim * horizon + 29 * (horizon - 1)
+    return num_trajectories * per_trajectory
+
+
+def _check_dataset_size(parser: argparse.ArgumentParser, system: str, n: int, t: int, *, flags: str) -> None:
+    """Refuse a dataset that cannot fit in memory before generating any of it (``flags`` name the sizes)."""
+    need, limit = dataset_bytes(system, n, t), _memory_limit()
+    if need > limit:
+        parser.error(f"{flags}: {n:,} {system} trajectories of {t:,} observations need about {_gib(need)} in "
+                     f"memory, more than the {_gib(limit)} (half of this machine's RAM) a dataset may take; "
+                     "lower them")
+
+
+def _check_config(parser: argparse.ArgumentParser, config) -> None:
+    """What the trainer would refuse only after starting: a split without one batch or one test
+    trajectory (the config types check each value), or data that do not fit in memory."""
+    from world_model.config import ConfigError
+
+    try:
+        config.check_trainable()
+    except ConfigError as e:
+        parser.error(f"--set {e.field}: {e}")
+    d = config.data
+    _check_dataset_size(parser, config.model.system, d.num_trajectories, d.horizon,
+                        flags=f"data.num_trajectories={d.num_trajectories}, data.horizon={d.horizon}")
 
 
 def _preset(parser: argparse.ArgumentParser, name: str):
@@ -219,6 +253,11 @@ def _model(parser: argparse.ArgumentParser, flag: str, name_or_path: str):
 
 
 def check_generate(args) -> None:
+    from lagnet_envs.datasets import DEFAULT_SIZES
+
+    n, t = (given or default for given, default in zip((args.num_trajectories, args.horizon),
+                                                         DEFAULT_SIZES[args.system], strict=True))
+    _check_dataset_size(args.parser, args.system, n, t, flags=f"--num-trajectories {n} --horizon {t}")
     out = Path(args.out or f"data/{args.system}-{args.policy}-{args.seed}.npz")
     if out.is_dir():
         args.parser.error(f"--out {out}: is a directory; give a file name such as {out / 'data.npz'}")
@@ -274,8 +313,16 @@ def _config_diff(saved, wanted) -> str:
 
 
 def check_train(args) -> None:
+    from world_model.config import PRESETS
+
     p = args.parser
-    config = _apply_overrides(p, _preset(p, args.preset), args.set or [])
+    base = _preset(p, args.preset)
+    config = _apply_overrides(p, base, args.set or [])
+    if config.model.system != base.model.system:  # the preset's dt, latent size and data are its system's
+        others = ", ".join(n for n, c in PRESETS.items() if c.model.system == config.model.system)
+        p.error(f"--set model.system={config.model.system}: --preset {args.preset} is a preset of the "
+                f"{base.model.system} (its dt, latent size and data are the {base.model.system}'s); "
+                f"pass a preset of the {config.model.system} instead: {others}")
     if args.epochs is not None:
         config = config.replace(train={"epochs": args.epochs})
     _check_config(p, config)
@@ -504,13 +551,14 @@ def _add_mbrl(sub) -> None:
 
 
 def _command(sub, name: str, fn, check, **kwargs) -> argparse.ArgumentParser:
+    kwargs.setdefault("description", kwargs.get("help"))  # `lagnet NAME --help` says what NAME does
     p = sub.add_parser(name, **kwargs)
     p.set_defaults(fn=fn, check=check, parser=p)
     return p
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="lagnet", description=__doc__)
+    p = _Parser(prog="lagnet", description=DESCRIPTION)
     sub = p.add_subparsers(dest="command", required=True)
     count, seed = _int_at_least(1), _int_at_least(0)
 

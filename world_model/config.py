@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import numbers
 from dataclasses import dataclass, field
 from typing import Any
 
 __all__ = [
-    "ModelConfig", "DataConfig", "TrainConfig", "Config", "PRESETS", "preset",
-    "TERMS", "TRANSITIONS", "COORDINATES", "VELOCITIES", "DECODERS", "JOINTS",
+    "ModelConfig", "DataConfig", "TrainConfig", "Config", "ConfigError", "PRESETS", "preset",
+    "TERMS", "TRANSITIONS", "COORDINATES", "VELOCITIES", "DECODERS", "JOINTS", "FRAMES", "MAX_HIDDEN",
+    "MAX_LATENT_DIM", "MAX_ACTION_DIM",
 ]
 
 #: Loss terms of LagNetViP; an ablation drops one (``-dyn``, ``-lat``, ``-ae``).
@@ -32,6 +35,47 @@ _SYSTEM_DEFAULTS = {
     "pendulum": {"latent_dim": 4, "dt": 0.05, "action_dim": 1, "termination_head": False},
     "acrobot": {"latent_dim": 6, "dt": 0.2, "action_dim": 1, "termination_head": True},
 }
+#: Frames per observation: the environments stack the 3 most recent (the only supported value).
+FRAMES = 3
+#: Widest MLP (``hidden``, ``head_hidden``): its 4096 x 4096 layers and their Adam state take
+#: well under 1 GiB per network, so any valid config builds on an ordinary machine.
+MAX_HIDDEN = 4096
+#: Largest ``latent_dim`` and ``action_dim``: far above any system here, small enough that the
+#: ``q_dim x q_dim`` inertia and ``q_dim x action_dim`` input networks stay small.
+MAX_LATENT_DIM = 64
+MAX_ACTION_DIM = 64
+
+
+class ConfigError(ValueError):
+    """A bad config value (of a wrong type too, so that one class is caught); ``field`` names it as
+    ``section.name`` (``"model.hidden"``), and so does the message."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(message)
+        self.field = field
+
+
+def _check_int(name: str, value: Any, low: int, high: int | None = None) -> None:
+    if not isinstance(value, numbers.Integral) or isinstance(value, bool) or not (
+        low <= value and (high is None or value <= high)
+    ):
+        bounds = f">= {low}" if high is None else f"in [{low}, {high}]"
+        raise ConfigError(name, f"{name} must be an integer {bounds}, got {value!r}")
+
+
+def _check_real(name: str, value: Any, *, low: float, high: float = math.inf, low_open: bool = True,
+                unit: str = "") -> None:
+    """``value`` is a finite number above ``low`` (or at it, unless ``low_open``) and at most ``high``."""
+    ok = isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
+    if not ok or not (value > low if low_open else value >= low) or value > high:
+        cond = f"{'>' if low_open else '>='} {low:g}" + (f" and <= {high:g}" if high < math.inf else "")
+        raise ConfigError(name, f"need a finite {name} {cond}{unit}, got {value!r}")
+
+
+def _check_choice(name: str, value: Any, allowed, *, what: str | None = None) -> None:
+    if not isinstance(value, str) or value not in allowed:
+        where = f" for {name}" if what else ""
+        raise ConfigError(name, f"unknown {what or name} {value!r}{where}; expected one of {allowed}")
 
 
 @dataclass(frozen=True)
@@ -70,26 +114,38 @@ class ModelConfig:
     decoder: str = "coordinate"
 
     def __post_init__(self) -> None:
-        if self.system not in _SYSTEM_DEFAULTS:
-            raise ValueError(f"unknown system {self.system!r}; expected one of {sorted(_SYSTEM_DEFAULTS)}")
-        if self.latent_dim < 2 or self.latent_dim % 2:
-            raise ValueError(f"latent_dim must be even and >= 2 (z = (q, q_dot)), got {self.latent_dim}")
-        if self.transition not in TRANSITIONS:
-            raise ValueError(f"unknown transition {self.transition!r}; expected one of {TRANSITIONS}")
+        """Types and ranges, before anything is built from the config (a checkpoint's header
+        may carry any value: ``hidden = 10**12`` must not reach an allocation)."""
         from world_model.lagrangian import INTEGRATORS
 
-        if self.integrator not in INTEGRATORS:
-            raise ValueError(f"unknown integrator {self.integrator!r}; expected one of {sorted(INTEGRATORS)}")
+        _check_choice("model.system", self.system, tuple(sorted(_SYSTEM_DEFAULTS)), what="system")
+        if isinstance(self.latent_dim, bool) or not isinstance(self.latent_dim, numbers.Integral) or not (
+            2 <= self.latent_dim <= MAX_LATENT_DIM and self.latent_dim % 2 == 0
+        ):
+            raise ConfigError("model.latent_dim", f"model.latent_dim must be even and >= 2 (z = (q, q_dot)) and "
+                                                  f"<= {MAX_LATENT_DIM}, got {self.latent_dim!r}")
+        _check_int("model.action_dim", self.action_dim, 0, MAX_ACTION_DIM)
+        _check_real("model.dt", self.dt, low=0.0, unit=" (s, the control period)")
+        _check_choice("model.integrator", self.integrator, tuple(sorted(INTEGRATORS)), what="integrator")
+        _check_choice("model.transition", self.transition, TRANSITIONS, what="transition")
+        _check_int("model.hidden", self.hidden, 1, MAX_HIDDEN)
+        _check_int("model.head_hidden", self.head_hidden, 1, MAX_HIDDEN)
+        if not isinstance(self.termination_head, bool):
+            raise ConfigError("model.termination_head", f"model.termination_head must be true or false, got "
+                                                        f"{self.termination_head!r}")
+        if self.image_size != 32 or isinstance(self.image_size, bool):
+            raise ConfigError("model.image_size", f"the paper's auto-encoder reads 32x32 frames, got "
+                                                  f"model.image_size={self.image_size!r}")
+        if self.frames != FRAMES or isinstance(self.frames, bool) or not isinstance(self.frames, numbers.Integral):
+            raise ConfigError("model.frames", f"model.frames must be {FRAMES} (an observation stacks the "
+                                              f"{FRAMES} most recent frames), got {self.frames!r}")
         for name, allowed in (("coordinates", COORDINATES), ("velocity", VELOCITIES), ("decoder", DECODERS)):
-            if getattr(self, name) not in allowed:
-                raise ValueError(f"unknown {name} {getattr(self, name)!r}; expected one of {allowed}")
+            _check_choice(f"model.{name}", getattr(self, name), allowed, what=name)
         if self.coordinates == "angles" and self.latent_dim != 2 * JOINTS[self.system]:
-            raise ValueError(
+            raise ConfigError("model.latent_dim",
                 f"an angle model of the {self.system} has latent_dim 2 * {JOINTS[self.system]} joints = "
                 f"{2 * JOINTS[self.system]}, got {self.latent_dim}"
             )
-        if self.image_size != 32:
-            raise ValueError(f"the paper's auto-encoder reads 32x32 frames, got image_size={self.image_size}")
 
     @property
     def q_dim(self) -> int:
@@ -98,7 +154,11 @@ class ModelConfig:
 
 @dataclass(frozen=True)
 class DataConfig:
-    """The training data, generated by :func:`lagnet_envs.datasets.generate`."""
+    """The training data, generated by :func:`lagnet_envs.datasets.generate`.
+
+    Its sizes are bounded here only from below: how much fits in memory is the machine's
+    business (``lagnet train`` and ``lagnet generate`` check that before generating).
+    """
 
     num_trajectories: int = 10_000
     horizon: int = 10
@@ -106,6 +166,23 @@ class DataConfig:
     init: str = "wide"
     seed: int = 0
     test_fraction: float = 0.2
+
+    def __post_init__(self) -> None:
+        from lagnet_envs.datasets import INITS, POLICIES
+
+        _check_int("data.num_trajectories", self.num_trajectories, 1)
+        _check_int("data.horizon", self.horizon, 2)
+        _check_choice("data.policy", self.policy, POLICIES)
+        _check_choice("data.init", self.init, INITS)
+        _check_int("data.seed", self.seed, 0)
+        _check_real("data.test_fraction", self.test_fraction, low=0.0, high=1.0)
+        if self.test_fraction == 1:
+            raise ConfigError("data.test_fraction", f"data.test_fraction must be in (0, 1), got {self.test_fraction}")
+
+    def split_sizes(self) -> tuple[int, int]:
+        """The numbers of training and test trajectories (as ``Dataset.split`` cuts them)."""
+        n_train = int(round(self.num_trajectories * (1 - self.test_fraction)))
+        return n_train, self.num_trajectories - n_train
 
 
 @dataclass(frozen=True)
@@ -142,17 +219,20 @@ class TrainConfig:
     threads: int = 0  # torch threads per process; 0 leaves torch's default
 
     def __post_init__(self) -> None:
-        bad = set(self.terms) - set(TERMS)
-        if bad or not self.terms:
-            raise ValueError(f"terms must be a non-empty subset of {TERMS}, got {self.terms}")
-        if self.rollout_starts < 1 or not 0 < self.lr_decay <= 1:
-            raise ValueError(
-                f"need rollout_starts >= 1 and 0 < lr_decay <= 1; got {self.rollout_starts}, {self.lr_decay}"
-            )
-        if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0:
-            raise ValueError(
-                f"need epochs, batch_size >= 1 and lr > 0; got {self.epochs}, {self.batch_size}, {self.lr}"
-            )
+        terms = self.terms
+        if isinstance(terms, str) or not isinstance(terms, (tuple, list)) or not terms or not all(
+            isinstance(t, str) and t in TERMS for t in terms
+        ):
+            raise ConfigError("train.terms", f"train.terms must be a non-empty subset of {TERMS}, got {terms!r}")
+        for name, low in (("epochs", 1), ("batch_size", 1), ("rollout_starts", 1), ("warmup_epochs", 0),
+                          ("dynamics_warmup_epochs", 0), ("seed", 0), ("threads", 0)):
+            _check_int(f"train.{name}", getattr(self, name), low)
+        _check_real("train.lr", self.lr, low=0.0)
+        for name in ("weight_decay", "gamma", "reward_weight", "grad_clip"):
+            _check_real(f"train.{name}", getattr(self, name), low=0.0, low_open=False)
+        _check_real("train.lr_decay", self.lr_decay, low=0.0, high=1.0)
+        if self.joint_lr is not None:
+            _check_real("train.joint_lr", self.joint_lr, low=0.0)
 
 
 @dataclass(frozen=True)
@@ -187,6 +267,21 @@ class Config:
             data=build(DataConfig, d.get("data", {})),
             train=build(TrainConfig, d.get("train", {})),
         )
+
+    def check_trainable(self) -> None:
+        """The generated data give at least one training batch and one test trajectory.
+
+        Raises:
+            ConfigError: they do not (``field`` is ``data.num_trajectories``).
+        """
+        d = self.data
+        n_train, n_test = d.split_sizes()
+        if n_train < self.train.batch_size or n_test < 1:
+            raise ConfigError("data.num_trajectories",
+                f"data.num_trajectories={d.num_trajectories} gives {n_train} training and {n_test} test "
+                f"trajectories; need at least one batch (train.batch_size={self.train.batch_size}) and one test "
+                "trajectory"
+            )
 
     def replace(self, **sections: dict[str, Any]) -> Config:
         """A copy with fields of ``model`` / ``data`` / ``train`` (or ``name``) changed."""

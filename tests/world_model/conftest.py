@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from wm_testutil import break_checkpoint
+from wm_testutil import break_checkpoint, overflow_checkpoint
 
 import world_model as wm
 from world_model.train import train
@@ -72,5 +72,5 @@ def broken_ckpt(pendulum_ckpt: Path, tmp_path_factory: pytest.TempPathFactory) -
 
 @pytest.fixture(scope="session")
 def nan_ckpt(pendulum_ckpt: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The tiny pendulum with NaN potential and forces outputs: the first step is non-finite."""
-    return break_checkpoint(pendulum_ckpt, tmp_path_factory.mktemp("nan") / "nan.safetensors", float("nan"))
+    """The tiny pendulum with finite weights whose inertia overflows: the first step is non-finite."""
+    return overflow_checkpoint(pendulum_ckpt, tmp_path_factory.mktemp("nan") / "nan.safetensors")

@@ -271,9 +271,10 @@ def test_optimizer_state_of_the_wrong_shape(pendulum_ckpt: Path, tmp_path: Path)
 
 
 def test_shapes_are_checked_before_allocating(pendulum_ckpt: Path, tmp_path: Path, monkeypatch) -> None:
-    """A header claiming ``hidden=10**7`` (a 400 TB model) is refused from the header alone."""
+    """A header claiming the widest ``hidden`` the config allows is refused from the header alone
+    (a wider one is refused by the config itself: test_wm_probe_config.py)."""
     config = json.loads(read_raw(pendulum_ckpt)[1]["config"])
-    config["model"]["hidden"] = 10**7
+    config["model"]["hidden"] = wm.config.MAX_HIDDEN
     path = rewrite(pendulum_ckpt, tmp_path / "huge.safetensors", config=json.dumps(config))
     real_init = checkpoint.LagNetViP.__init__
 
@@ -282,7 +283,7 @@ def test_shapes_are_checked_before_allocating(pendulum_ckpt: Path, tmp_path: Pat
         real_init(self, *args, **kwargs)
 
     monkeypatch.setattr(checkpoint.LagNetViP, "__init__", only_on_meta)
-    with pytest.raises(CheckpointError, match=r"wrong shapes .*file \(16, 16\) vs model \(10000000, 10000000\)"):
+    with pytest.raises(CheckpointError, match=r"wrong shapes .*file \(16, 16\) vs model \(4096, 4096\)"):
         wm.load(path)
 
 

@@ -99,6 +99,18 @@ def break_checkpoint(src: Path, dst: Path, scale: float) -> Path:
     return checkpoint.save(dst, model, model.run_config, training=model.training_meta)
 
 
+def overflow_checkpoint(src: Path, dst: Path) -> Path:
+    """Save ``src`` with the inertia network's output bias at float32's largest finite value.
+
+    Every weight is finite, so the checkpoint loads (a NaN or inf weight is refused), but
+    ``D = J^T J + lambda I`` overflows to inf and the first latent step is NaN.
+    """
+    model = wm.load(src)
+    with torch.no_grad():
+        model.dynamics.inertia.net.linears[-1].bias.fill_(torch.finfo(torch.float32).max)
+    return checkpoint.save(dst, model, model.run_config, training=model.training_meta)
+
+
 def state_dicts_equal(a: dict[str, Tensor], b: dict[str, Tensor]) -> bool:
     return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
