@@ -481,7 +481,14 @@ def _mbrl_flag(field: str) -> str:
 
 
 def check_mbrl(args) -> None:
-    from world_model.mbrl import MBRLConfigError, check_resumable, default_config
+    from world_model.mbrl import (
+        MBRLConfigError,
+        RunDirectoryError,
+        check_not_in_use,
+        check_resumable,
+        default_config,
+        sync_outputs,
+    )
 
     p = args.parser
     overrides = {f.name: getattr(args, f.name) for f in _mbrl_fields() if getattr(args, f.name) is not None}
@@ -495,8 +502,15 @@ def check_mbrl(args) -> None:
             p.error(f"--checkpoint {config.checkpoint} is a model of the {model.config.system}, not of the "
                     f"{args.system}")
     out = Path(args.out or f"runs/mbrl-{args.system}")
+    if out.is_dir():
+        try:
+            check_not_in_use(out)
+        except RunDirectoryError as e:
+            p.error(f"--out: {e}")
     if args.resume:
         try:
+            if (out / "state.json").is_file():
+                sync_outputs(out)  # the committed iteration's outputs, whatever an interruption left
             check_resumable(out, config)
         except (OSError, ValueError, KeyError, TypeError) as e:
             p.error(f"--resume: {e}")
@@ -508,7 +522,7 @@ def check_mbrl(args) -> None:
 
 
 def cmd_mbrl(args) -> None:
-    from world_model.mbrl import run
+    from world_model.mbrl import RunDirectoryError, run
     from world_model.train import TrainingDiverged
 
     t0 = time.perf_counter()
@@ -516,6 +530,8 @@ def cmd_mbrl(args) -> None:
         result = run(args.config, args.out_dir, resume=args.resume, overwrite=args.overwrite)
     except TrainingDiverged as e:
         raise SystemExit(f"lagnet mbrl: {e}") from None
+    except RunDirectoryError as e:  # a file of the run that cannot be used, or another process in --out
+        args.parser.error(f"--out {args.out_dir}: {e}")
     last = result.history[-1]
     print(json.dumps({"out": str(result.out), "model": str(result.model_path), "agent": str(result.agent_path),
                       "minutes": round((time.perf_counter() - t0) / 60, 2),

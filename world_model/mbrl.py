@@ -23,28 +23,44 @@
 Outputs in ``out``: ``mbrl.csv`` (one row per iteration: real steps used so far, the mean
 return of the collected and of the held-out episodes, the model losses), ``mbrl.png`` (the
 curve), ``timings.csv`` (wall-clock seconds per stage, kept apart so that ``mbrl.csv`` is
-reproducible), ``model.safetensors`` and ``agent.zip`` (the latest), and ``state.json``.
-The checkpoints of the last committed iteration are in ``ckpt/``: the model (safetensors,
-with its optimizer), the SB3 agent (its zip) and, for off-policy agents, the replay buffer
-(SB3's ``save_replay_buffer``, a pickle: load only run directories you wrote).
+reproducible), ``model.safetensors`` and ``agent.safetensors`` (the latest: load them with
+:func:`world_model.load` and :func:`world_model.agent_checkpoint.load_agent`), and
+``state.json``. The checkpoints of the last committed iteration are in ``ckpt/``: the model
+(safetensors, with its optimizer), the agent (safetensors: its policy's and optimizers'
+state dicts, with its constructor's arguments and training counters as JSON in the header)
+and, for off-policy agents, the replay buffer (``.npz`` arrays). No SB3 zip is written.
+
+**Nothing in a run directory executes code when loaded.** Every file is tensors, arrays or
+JSON, read without pickle (``allow_pickle=False``; SB3's ``load`` and
+``load_replay_buffer`` are never called): a file planted in a run directory can make a
+resume fail, never run code (``docs/security.md``). A run directory of an older lagnet (an
+SB3 ``agent-*.zip`` and a pickled ``replay-*.pkl``) is refused with a message saying so.
 
 Exact resumption: every random draw of iteration ``k`` comes from seeds derived from
 ``(seed, k, stage)`` (:func:`stage_seed`), and each iteration starts from what is on disk
 (model and optimizer, agent and replay buffer, the real episodes), in a fresh run as in a
-resumed one, so there is no RNG state to carry: ``state.json``, written last and
-atomically, commits an iteration and names its files.
+resumed one, so there is no RNG state to carry: ``state.json``, written atomically, commits
+an iteration and names its files. The other outputs (``mbrl.csv``, ``timings.csv``,
+``mbrl.png``, the top-level model and agent) are derived from the committed state after it,
+and again whenever a run starts on the directory, so after any interruption they are the
+last committed iteration's. One process at a time: a run holds ``out/.lock`` (``flock``)
+while it works, and another ``lagnet mbrl`` on the same directory is refused.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
+import io
 import json
 import os
 import shutil
 import time
+import zipfile
+from collections.abc import Iterator
 from dataclasses import dataclass
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any, NamedTuple
 
 import gymnasium as gym
@@ -53,7 +69,9 @@ import torch
 from tqdm.auto import tqdm
 
 from lagnet_envs import datasets
-from world_model import checkpoint
+from world_model import agent_checkpoint, checkpoint
+from world_model.agent_checkpoint import ALGOS
+from world_model.checkpoint import CheckpointError
 from world_model.config import Config, preset
 from world_model.model import LagNetViP, build
 from world_model.train import LOSS_NAMES, TensorData, TrainingDiverged, flush_denormal
@@ -61,13 +79,12 @@ from world_model.wrappers import EncodeObservation
 
 __all__ = [
     "MBRLConfig", "MBRLConfigError", "MBRLResult", "run", "default_config", "read_state", "EpisodeRecorder",
-    "to_sequences", "ALGOS",
+    "to_sequences", "ALGOS", "RunDirectoryError", "RunInUseError", "sync_outputs",
 ]
 
 #: The real pixel env of each system.
 REAL_ENV_IDS = {"pendulum": "LagPendulumPixel-v0", "acrobot": "LagAcrobotPixel-v0"}
-#: SB3 algorithms the loop can train; the first three need a Box action space, DQN a Discrete one.
-ALGOS = ("SAC", "TD3", "DDPG", "PPO", "A2C", "DQN")
+# ALGOS: the SB3 algorithms the loop can train; SAC, TD3, DDPG need a Box action space, DQN a Discrete one.
 _CONTINUOUS_ONLY = ("SAC", "TD3", "DDPG")
 _DISCRETE_ONLY = ("DQN",)
 #: Named sizes of :func:`default_config`.
@@ -77,7 +94,15 @@ STAGES = ("collect", "model", "agent", "dream", "init")
 #: Held-out evaluation episodes are seeded ``EVAL_SEED + seed + i``, apart from the collection seeds.
 EVAL_SEED = 10_000
 STATE_FORMAT = "lagnet-mbrl"
-STATE_VERSION = 1
+#: 2: agent and replay buffer as safetensors and .npz; 1 (refused): an SB3 zip and a pickle.
+STATE_VERSION = 2
+#: The latest model and agent, copied from ``ckpt/`` after each commit.
+MODEL_OUT, AGENT_OUT = "model.safetensors", "agent.safetensors"
+#: Held (``flock``) by the process running in a directory.
+LOCK_NAME = ".lock"
+#: Files of an iteration, by kind: where they live and how they end.
+_FILE_KINDS = {"model": ("ckpt", ".safetensors"), "agent": ("ckpt", ".safetensors"),
+               "replay_buffer": ("ckpt", ".npz"), "data": ("data", ".npz")}
 
 
 #: One line per :class:`MBRLConfig` field, for ``lagnet mbrl --help``.
@@ -112,12 +137,27 @@ class MBRLConfigError(ValueError):
         self.field = field
 
 
+class RunDirectoryError(ValueError):
+    """A run directory that cannot be used as asked: a missing, truncated, tampered or old-format
+    file (``path`` names it), or a run that cannot be resumed with these options."""
+
+    def __init__(self, message: str, *, path: os.PathLike | str | None = None) -> None:
+        super().__init__(message)
+        self.path = None if path is None else Path(path)
+
+
+class RunInUseError(RunDirectoryError):
+    """Another process is running in the directory (it holds ``out/.lock``)."""
+
+
 #: The smallest value of each integer option.
 _INT_MINIMUM = {
     "iterations": 1, "initial_episodes": 1, "episodes": 1, "real_steps": 0, "sequence_length": 2, "stride": 1,
     "initial_model_steps": 0, "model_steps": 0, "batch_size": 0, "dream_steps": 1, "learning_starts": 0,
     "buffer_size": 1, "eval_episodes": 0, "seed": 0,
 }
+#: The largest value of integer options that size an allocation.
+_INT_MAXIMUM = {"buffer_size": agent_checkpoint.MAX_BUFFER_SIZE}
 
 
 @dataclass(frozen=True)
@@ -177,9 +217,12 @@ class MBRLConfig:
         if self.algo not in ALGOS:
             raise MBRLConfigError("algo", f"unknown {self.algo!r}; expected one of {ALGOS}")
         for name, low in _INT_MINIMUM.items():
-            value = getattr(self, name)
-            if not isinstance(value, (int, np.integer)) or isinstance(value, (bool, np.bool_)) or value < low:
-                raise MBRLConfigError(name, f"must be an integer >= {low}, got {value!r}")
+            value, high = getattr(self, name), _INT_MAXIMUM.get(name)
+            if not isinstance(value, (int, np.integer)) or isinstance(value, (bool, np.bool_)) or value < low or (
+                high is not None and value > high
+            ):
+                bounds = f">= {low}" if high is None else f"in [{low}, {high}]"
+                raise MBRLConfigError(name, f"must be an integer {bounds}, got {value!r}")
         if isinstance(self.latent_noise, bool) or not isinstance(self.latent_noise, (int, float)) or not (
             np.isfinite(self.latent_noise) and self.latent_noise >= 0
         ):
@@ -237,7 +280,7 @@ def default_config(system: str = "pendulum", size: str = "default", **overrides:
 
 @dataclass
 class MBRLResult:
-    """What :func:`run` leaves: the rows of ``mbrl.csv`` and the latest model and agent."""
+    """What :func:`run` leaves: the rows of ``mbrl.csv`` and the latest model and agent (safetensors files)."""
 
     history: list[dict[str, Any]]
     model_path: Path
@@ -259,15 +302,28 @@ def _write_json(path: Path, value: Any) -> None:
         tmp.write_text(json.dumps(value, indent=1))
 
 
-def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+def _csv_text(rows: list[dict[str, Any]]) -> str:
+    f = io.StringIO(newline="")
+    writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+    writer.writeheader()
+    writer.writerows(rows)
+    return f.getvalue()
+
+
+def _write_text(path: Path, text: str) -> bool:
+    """Write ``text`` atomically unless ``path`` already holds it; whether it was written."""
+    if path.is_file() and path.read_bytes() == text.encode():
+        return False
     with checkpoint.atomic_paths(path) as (tmp,):
         with open(tmp, "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-            writer.writeheader()
-            writer.writerows(rows)
+            f.write(text)
+    return True
 
 
 def _copy(src: Path, dst: Path) -> None:
+    """Copy atomically unless ``dst`` already holds the same bytes."""
+    if dst.is_file() and dst.stat().st_size == src.stat().st_size and dst.read_bytes() == src.read_bytes():
+        return
     with checkpoint.atomic_paths(dst) as (tmp,):
         shutil.copyfile(src, tmp)
 
@@ -554,17 +610,22 @@ def _dream_vec_env(model: LagNetViP, config: MBRLConfig):
     return DummyVecEnv([lambda: gym.make("LagDream-v0", **kwargs)])
 
 
-def _agent_class(algo: str):
+#: The SB3 policy of every agent of the loop.
+POLICY = "MlpPolicy"
+
+
+def _agent_kwargs(config: MBRLConfig) -> dict[str, Any]:
+    """The constructor's keyword arguments of the loop's agent (stored in its file, checked on load)."""
+    kwargs: dict[str, Any] = {"seed": stage_seed(config.seed, 0, "agent")}
+    if config.algo not in ("PPO", "A2C"):
+        kwargs.update(learning_starts=config.learning_starts, buffer_size=config.buffer_size)
+    return kwargs
+
+
+def _new_agent(config: MBRLConfig, venv):
     import stable_baselines3 as sb3
 
-    return getattr(sb3, algo)
-
-
-def _new_agent(config: MBRLConfig, venv, seed: int):
-    extra: dict[str, Any] = {}
-    if config.algo not in ("PPO", "A2C"):
-        extra = {"learning_starts": config.learning_starts, "buffer_size": config.buffer_size}
-    return _agent_class(config.algo)("MlpPolicy", venv, seed=seed, verbose=0, device="cpu", **extra)
+    return getattr(sb3, config.algo)(POLICY, venv, verbose=0, device="cpu", **_agent_kwargs(config))
 
 
 def _has_buffer(agent) -> bool:
@@ -576,12 +637,216 @@ def train_agent(agent, model: LagNetViP, config: MBRLConfig, iteration: int):
     venv = _dream_vec_env(model, config)
     seed = stage_seed(config.seed, iteration, "dream")
     if agent is None:
-        agent = _new_agent(config, venv, stage_seed(config.seed, iteration, "agent"))
+        agent = _new_agent(config, venv)
     else:
         agent.set_env(venv)  # force_reset: the episode starts from a fresh, seeded dream
     agent.set_random_seed(seed)  # global generators, the action space and the dream's resets
     agent.learn(total_timesteps=config.dream_steps, reset_num_timesteps=False)
     return agent
+
+
+# --------------------------------------------------------------------------- the run directory
+
+
+@contextlib.contextmanager
+def lock_run(out: str | os.PathLike) -> Iterator[None]:
+    """Hold ``out/.lock`` (``flock``, created with ``out`` if need be) for the block: one process per run.
+
+    Raises:
+        RunInUseError: another process holds it (the lock is not waited for).
+    """
+    import fcntl
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    fd = os.open(out / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise _in_use(out, fd) from None
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def _in_use(out: Path, fd: int) -> RunInUseError:
+    holder = os.pread(fd, 32, 0).decode(errors="replace").strip()
+    who = f"process {holder}" if holder.isdigit() else "another process"
+    return RunInUseError(f"{out} is in use: {who} is running lagnet mbrl there (it holds {out / LOCK_NAME}); "
+                         "wait for it to finish, or pass another --out", path=out / LOCK_NAME)
+
+
+def check_not_in_use(out: str | os.PathLike) -> None:
+    """Raise :class:`RunInUseError` if a process is running in ``out`` (nothing is created)."""
+    if (Path(out) / LOCK_NAME).is_file():
+        with lock_run(out):
+            pass
+
+
+def _state_error(path: Path, message: str) -> RunDirectoryError:
+    return RunDirectoryError(f"{path} {message}; restore it, or start the run again with --overwrite (or another "
+                             "--out)", path=path)
+
+
+_OLD_FORMAT = (
+    "is the state of a run of an older lagnet (state version 1), which kept the agent as an SB3 zip and the replay "
+    "buffer as a pickle. lagnet no longer loads either from a run directory: a planted file of that kind runs "
+    "code when it is loaded (docs/security.md). Start the run again with --overwrite (or another --out)"
+)
+
+
+def _check_files(path: Path, files: Any) -> None:
+    """``files`` names the iteration's files, each a relative path of its kind inside the run directory."""
+    if not isinstance(files, dict) or not isinstance(files.get("data"), list):
+        raise _state_error(path, f"has no valid 'files' entry: {files!r}")
+    names = [(k, v) for k, v in files.items() if k != "data"] + [("data", v) for v in files["data"]]
+    for kind in ("model", "agent"):
+        if kind not in files:
+            raise _state_error(path, f"names no {kind} file")
+    for kind, name in names:
+        if kind not in _FILE_KINDS or not isinstance(name, str):
+            raise _state_error(path, f"has an unknown file entry {kind}: {name!r}")
+        if name.endswith((".zip", ".pkl")):
+            raise RunDirectoryError(f"{path} names {name}, an SB3 zip or pickle; " + _OLD_FORMAT.partition(", ")[2],
+                                    path=path)
+        folder, suffix = _FILE_KINDS[kind]
+        parts = PurePosixPath(name).parts
+        if len(parts) != 2 or parts[0] != folder or not name.endswith(suffix) or ".." in parts:
+            raise _state_error(path, f"names {kind} file {name!r}, not a {folder}/*{suffix} file of the run")
+
+
+def _check_state(path: Path, state: Any) -> None:
+    if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
+        raise RunDirectoryError(f"{path} is not the state of a lagnet mbrl run", path=path)
+    version = state.get("version")
+    if version == 1:
+        raise RunDirectoryError(f"{path} {_OLD_FORMAT}", path=path)
+    if isinstance(version, int) and not isinstance(version, bool) and version > STATE_VERSION:
+        raise RunDirectoryError(f"{path} has state version {version}; this lagnet reads version {STATE_VERSION}: "
+                                "upgrade lagnet to continue this run", path=path)
+    if version != STATE_VERSION:
+        raise _state_error(path, f"has an unknown state version {version!r} (this lagnet writes {STATE_VERSION})")
+    iteration = state.get("iteration")
+    if not isinstance(iteration, int) or isinstance(iteration, bool) or iteration < 1:
+        raise _state_error(path, f"has no valid iteration count: {iteration!r}")
+    for key in ("history", "timings"):
+        rows = state.get(key)
+        if not isinstance(rows, list) or len(rows) != iteration or not all(isinstance(r, dict) and r for r in rows):
+            raise _state_error(path, f"has no valid {key!r}: {iteration} rows expected")
+    if not isinstance(state.get("config"), dict):
+        raise _state_error(path, "has no valid 'config' object")
+    _check_files(path, state.get("files"))
+
+
+def read_state(out: str | os.PathLike) -> dict[str, Any]:
+    """The committed ``state.json`` of a run directory (its config, iteration, history and files), validated.
+
+    Raises:
+        FileNotFoundError: no ``state.json`` in ``out``.
+        RunDirectoryError: unreadable, truncated, of another format or version, or naming files
+            that are not the run's (an old run's SB3 zip or pickle, a path outside ``out``).
+    """
+    path = Path(out) / "state.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"no mbrl run in {out} (no state.json)")
+    try:
+        state = json.loads(path.read_text())
+    except (OSError, ValueError) as e:  # a truncated file is a JSONDecodeError, a ValueError
+        raise _state_error(path, f"cannot be read (truncated or corrupt?): {e}") from e
+    _check_state(path, state)
+    return state
+
+
+def check_resumable(out: str | os.PathLike, config: MBRLConfig) -> dict[str, Any]:
+    """The run in ``out`` can continue with ``config`` (only ``iterations`` may change); its state.
+
+    Raises:
+        FileNotFoundError: no committed iteration in ``out``.
+        RunDirectoryError: an unusable state, another config, or already ``config.iterations`` iterations done.
+    """
+    path = Path(out) / "state.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"no mbrl run to resume in {out} (no state.json); drop --resume to start one")
+    state = read_state(out)
+    try:
+        saved = MBRLConfig(**state["config"])
+    except (TypeError, ValueError) as e:
+        raise _state_error(path, f"has an invalid config: {e}") from e
+    if dataclasses.replace(saved, iterations=config.iterations) != config:
+        diff = [f"{k} {v!r} vs {getattr(config, k)!r}" for k, v in state["config"].items()
+                if k != "iterations" and getattr(config, k) != v]
+        raise RunDirectoryError(f"the run in {out} was started with other options ({'; '.join(diff)}); "
+                                "only iterations may change on resume", path=path)
+    if state["iteration"] >= config.iterations:
+        raise RunDirectoryError(f"the run in {out} already has {state['iteration']} iterations; "
+                                f"pass more than {state['iteration']} iterations to continue it", path=path)
+    return state
+
+
+@contextlib.contextmanager
+def _reading(path: Path) -> Iterator[None]:
+    """Any failure to read the run file ``path`` as a :class:`RunDirectoryError` naming it."""
+    try:
+        yield
+    except RunDirectoryError:
+        raise
+    except (CheckpointError, OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as e:
+        text = str(e) if str(path) in str(e) else f"{path}: {e}"
+        raise RunDirectoryError(f"cannot continue the run: {text}; restore the file, or start the run again with "
+                                "--overwrite (or another --out)", path=path) from e
+
+
+def _derived_outputs(out: Path, config: MBRLConfig, state: dict[str, Any]) -> None:
+    """Write what follows from the committed ``state``: the CSVs, the curve, the top-level model and agent;
+    and drop the checkpoints and episodes that no committed iteration names (an interrupted one's)."""
+    files = state["files"]
+    for src, dst in ((files["model"], MODEL_OUT), (files["agent"], AGENT_OUT)):
+        with _reading(out / src):
+            _copy(out / src, out / dst)
+    changed = _write_text(out / "mbrl.csv", _csv_text(state["history"]))
+    _write_text(out / "timings.csv", _csv_text(state["timings"]))
+    if changed or not (out / "mbrl.png").is_file():
+        plot_curve(out / "mbrl.png", state["history"],
+                   title=f"lagnet mbrl {config.system} ({config.algo}, seed {config.seed})")
+    named = {*files["data"], *(v for k, v in files.items() if k != "data")}
+    for pattern in ("ckpt/model-*.safetensors", "ckpt/agent-*.safetensors", "ckpt/replay-*.npz", "data/real-*.npz"):
+        for path in out.glob(pattern):
+            if path.relative_to(out).as_posix() not in named:
+                path.unlink(missing_ok=True)
+
+
+def sync_outputs(out: str | os.PathLike) -> None:
+    """Make the outputs of the run in ``out`` those of its last committed iteration (a process
+    killed after committing an iteration, before copying its outputs, left older ones).
+
+    Raises:
+        FileNotFoundError: no ``state.json``.
+        RunInUseError: a process is running in ``out``.
+        RunDirectoryError: an unusable state, or a committed file that is missing or unreadable.
+    """
+    out = Path(out)
+    read_state(out)  # before the lock creates anything
+    with lock_run(out):
+        state = read_state(out)
+        config = _saved_config(out, state)
+        _check_committed_files(out, state["files"])
+        _derived_outputs(out, config, state)
+
+
+def _saved_config(out: Path, state: dict[str, Any]) -> MBRLConfig:
+    with _reading(out / "state.json"):
+        return MBRLConfig(**state["config"])
+
+
+def _check_committed_files(out: Path, files: dict[str, Any]) -> None:
+    """The committed model and agent exist and their headers read (before they are copied to the top level)."""
+    with _reading(out / files["model"]):
+        checkpoint.read_metadata(out / files["model"])
+    with _reading(out / files["agent"]):
+        agent_checkpoint.agent_header(out / files["agent"])
 
 
 # --------------------------------------------------------------------------- state on disk
@@ -602,84 +867,73 @@ class _State:
     fresh: bool  # the model has not been trained yet
 
 
+def _load_model(path: Path, config: MBRLConfig) -> tuple[LagNetViP, torch.optim.Optimizer]:
+    with _reading(path):
+        run_config, training = checkpoint.read_metadata(path)
+        if run_config.model.system != config.system:
+            raise CheckpointError(f"{path} is a model of the {run_config.model.system}, not of the {config.system}")
+        model = LagNetViP(run_config.model, run_config=run_config, training_meta=training)
+        optimizer = _optimizer(model)
+        checkpoint.load(path, optimizer=optimizer, model=model)
+    return model, optimizer
+
+
+def _load_agent(out: Path, files: dict[str, Any], config: MBRLConfig):
+    """The agent (and its replay buffer), rebuilt with the loop's constructor; never SB3's ``load``."""
+    path = out / files["agent"]
+    with _reading(path):
+        agent = agent_checkpoint.load_agent(path, algo=config.algo)
+        wrong = {k: getattr(agent, k, None) for k, v in _agent_kwargs(config).items() if getattr(agent, k, None) != v}
+        if wrong:
+            raise CheckpointError(f"{path} holds an agent built with other arguments than this run's: {wrong}")
+    if _has_buffer(agent) != bool(files.get("replay_buffer")):
+        raise _state_error(out / "state.json", f"names {'no' if _has_buffer(agent) else 'a'} replay buffer for "
+                                               f"its {config.algo} agent")
+    if _has_buffer(agent):
+        path = out / files["replay_buffer"]
+        with _reading(path):
+            agent_checkpoint.load_replay_buffer(path, agent.replay_buffer)
+    return agent
+
+
+def _load_episode(path: Path, config: MBRLConfig) -> datasets.Dataset:
+    with _reading(path):
+        episode = datasets.load(path)
+        if episode.system != config.system:
+            raise ValueError(f"{path} holds {episode.system} episodes, not {config.system} ones")
+    return episode
+
+
 def _load_state(out: Path, config: MBRLConfig) -> _State:
-    state_path = out / "state.json"
-    if not state_path.exists():
+    if not (out / "state.json").exists():
         model = _fresh_model(config)
         return _State(0, model, _optimizer(model), None, [], [], [], {"data": []}, fresh=not config.checkpoint)
-    saved = json.loads(state_path.read_text())
+    saved = read_state(out)
     files = saved["files"]
-    run_config, training = checkpoint.read_metadata(out / files["model"])
-    model = LagNetViP(run_config.model, run_config=run_config, training_meta=training)
-    optimizer = _optimizer(model)
-    checkpoint.load(out / files["model"], optimizer=optimizer, model=model)
-    agent = _agent_class(config.algo).load(out / files["agent"], device="cpu")
-    if files.get("replay_buffer"):
-        agent.load_replay_buffer(out / files["replay_buffer"])
-    episodes = [datasets.load(out / name) for name in files["data"]]
+    model, optimizer = _load_model(out / files["model"], config)
+    agent = _load_agent(out, files, config)
+    episodes = [_load_episode(out / name, config) for name in files["data"]]
     return _State(saved["iteration"], model, optimizer, agent, episodes, saved["history"], saved["timings"], files,
                   fresh=False)
 
 
-def read_state(out: str | os.PathLike) -> dict[str, Any]:
-    """The committed ``state.json`` of a run directory (its config, iteration, history and files)."""
-    path = Path(out) / "state.json"
-    state = json.loads(path.read_text())
-    if state.get("format") != STATE_FORMAT:
-        raise ValueError(f"{path} is not the state of a lagnet mbrl run")
-    return state
-
-
-def check_resumable(out: str | os.PathLike, config: MBRLConfig) -> dict[str, Any]:
-    """The run in ``out`` can continue with ``config`` (only ``iterations`` may change); its state.
-
-    Raises:
-        FileNotFoundError: no committed iteration in ``out``.
-        ValueError: another config, or already ``config.iterations`` iterations done.
-    """
-    path = Path(out) / "state.json"
-    if not path.is_file():
-        raise FileNotFoundError(f"no mbrl run to resume in {out} (no state.json); drop --resume to start one")
-    state = read_state(out)
-    saved = MBRLConfig(**state["config"])
-    if dataclasses.replace(saved, iterations=config.iterations) != config:
-        diff = [f"{k} {v!r} vs {getattr(config, k)!r}" for k, v in state["config"].items()
-                if k != "iterations" and getattr(config, k) != v]
-        raise ValueError(f"the run in {out} was started with other options ({'; '.join(diff)}); "
-                         "only iterations may change on resume")
-    if state["iteration"] >= config.iterations:
-        raise ValueError(f"the run in {out} already has {state['iteration']} iterations; "
-                         f"pass more than {state['iteration']} iterations to continue it")
-    return state
-
-
-def _save_agent(agent, out: Path, k: int) -> dict[str, str]:
-    files = {"agent": f"ckpt/agent-{k:03d}.zip"}
-    with checkpoint.atomic_paths(out / files["agent"]) as (tmp,):
-        agent.save(tmp)
+def _save_agent(agent, out: Path, config: MBRLConfig, k: int) -> dict[str, str]:
+    files = {"agent": f"ckpt/agent-{k:03d}.safetensors"}
+    agent_checkpoint.save_agent(out / files["agent"], agent, policy=POLICY, kwargs=_agent_kwargs(config))
     if _has_buffer(agent):
-        files["replay_buffer"] = f"ckpt/replay-{k:03d}.pkl"
-        with checkpoint.atomic_paths(out / files["replay_buffer"]) as (tmp,):
-            agent.save_replay_buffer(tmp)
+        files["replay_buffer"] = f"ckpt/replay-{k:03d}.npz"
+        agent_checkpoint.save_replay_buffer(out / files["replay_buffer"], agent.replay_buffer)
     return files
 
 
 def _commit(out: Path, config: MBRLConfig, st: _State, k: int, new_files: dict[str, Any]) -> None:
-    """Write the outputs of iteration ``k``, then ``state.json`` (the commit), then drop stale files."""
-    _write_csv(out / "mbrl.csv", st.history)
-    _write_csv(out / "timings.csv", st.timings)
-    plot_curve(out / "mbrl.png", st.history, title=f"lagnet mbrl {config.system} ({config.algo}, seed {config.seed})")
+    """Commit iteration ``k``: write ``state.json``, then the outputs that follow from it."""
     state = {"format": STATE_FORMAT, "version": STATE_VERSION, "config": config.to_dict(), "iteration": k + 1,
              "real_steps": st.history[-1]["real_steps"], "seeds": {s: stage_seed(config.seed, k, s) for s in STAGES},
              "files": new_files, "history": st.history, "timings": st.timings}
     _write_json(out / "state.json", state)
-    for key in ("model", "agent", "replay_buffer"):
-        old = st.files.get(key)
-        if old and old != new_files.get(key):
-            (out / old).unlink(missing_ok=True)
-    _copy(out / new_files["model"], out / "model.safetensors")
-    _copy(out / new_files["agent"], out / "agent.zip")
     st.files = new_files
+    _derived_outputs(out, config, state)
 
 
 # --------------------------------------------------------------------------- the loop
@@ -714,7 +968,7 @@ def _iteration(out: Path, config: MBRLConfig, st: _State, note) -> tuple[dict[st
     t_model = lap()
     note("training the agent in the dream")
     st.agent = train_agent(st.agent, st.model, config, k)
-    files = {"data": data_files, "model": model_file, **_save_agent(st.agent, out, k)}
+    files = {"data": data_files, "model": model_file, **_save_agent(st.agent, out, config, k)}
     t_dream = lap()
     note("evaluating")
     evals = evaluate_agent(st.model, st.agent, config) if config.eval_episodes else []
@@ -738,11 +992,27 @@ def _iteration(out: Path, config: MBRLConfig, st: _State, note) -> tuple[dict[st
     return row, timing
 
 
+#: What ``overwrite`` deletes: the outputs of a run (an older lagnet's ``agent.zip`` too).
+_RUN_OUTPUTS = ("state.json", "data", "ckpt", "mbrl.csv", "timings.csv", "mbrl.png", MODEL_OUT, AGENT_OUT,
+                "agent.zip")
+
+
+def _check_start(out: Path, config: MBRLConfig, *, resume: bool, overwrite: bool) -> None:
+    if resume:
+        check_resumable(out, config)
+    elif (out / "state.json").exists() and not overwrite:
+        raise RunDirectoryError(f"{out} already holds an mbrl run; pass resume=True to continue it or "
+                                "overwrite=True", path=out / "state.json")
+
+
 def run(
     config: MBRLConfig, out_dir: str | os.PathLike, *, resume: bool = False, overwrite: bool = False,
     progress: bool = True, stop_after: int | None = None,
 ) -> MBRLResult:
     """Run the model-based loop of ``config`` in ``out_dir`` (see the module docstring).
+
+    Nothing that ``out_dir`` holds executes code when it is loaded: the model, the agent and
+    the replay buffer are read as tensors, arrays and JSON, never unpickled.
 
     Args:
         config: the options.
@@ -754,28 +1024,33 @@ def run(
         stop_after: return after this many iterations of this call (for tests).
 
     Raises:
-        ValueError: a run exists and neither ``resume`` nor ``overwrite``; or it cannot be resumed.
+        FileNotFoundError: ``resume`` without a run in ``out_dir``.
+        RunInUseError: another process is running in ``out_dir`` (nothing is touched).
+        RunDirectoryError: a run exists and neither ``resume`` nor ``overwrite``; it cannot be
+            resumed with ``config``; or one of its files is missing, truncated, tampered with or
+            of an older lagnet (named in the message).
         TrainingDiverged: the world model's loss became NaN/inf (the last committed iteration is kept).
     """
     out = Path(out_dir)
-    if resume:
-        check_resumable(out, config)
-    elif (out / "state.json").exists():
-        if not overwrite:
-            raise ValueError(f"{out} already holds an mbrl run; pass resume=True to continue it or overwrite=True")
-        for name in ("state.json", "data", "ckpt", "mbrl.csv", "timings.csv", "mbrl.png", "model.safetensors",
-                     "agent.zip"):
-            path = out / name
-            shutil.rmtree(path) if path.is_dir() else path.unlink(missing_ok=True)
-    out.mkdir(parents=True, exist_ok=True)
-    st = _load_state(out, config)
-    end = config.iterations if stop_after is None else min(config.iterations, st.iteration + stop_after)
-    bar = tqdm(range(st.iteration, end), desc=f"mbrl {config.system}", disable=not progress, unit="iter")
-    for _ in bar:
-        row, timing = _iteration(out, config, st, lambda stage: bar.set_postfix_str(stage))
-        st.iteration += 1
-        bar.set_postfix(real_steps=row["real_steps"], ret=f"{row['collect_return']:.0f}",
-                        eval=f"{row['eval_return']:.0f}", s=f"{timing['total_s']:.0f}")
-        if st.iteration < end:  # the next iteration starts from what is on disk, as a resumed one does
-            st = _load_state(out, config)
-    return MBRLResult(st.history, out / "model.safetensors", out / "agent.zip", out)
+    _check_start(out, config, resume=resume, overwrite=overwrite)  # before anything is created
+    with lock_run(out):
+        _check_start(out, config, resume=resume, overwrite=overwrite)  # no other process can change it now
+        if resume:
+            state = read_state(out)
+            _check_committed_files(out, state["files"])
+            _derived_outputs(out, config, state)  # as committed, whatever an interruption left
+        elif overwrite:
+            for name in _RUN_OUTPUTS:
+                path = out / name
+                shutil.rmtree(path) if path.is_dir() else path.unlink(missing_ok=True)
+        st = _load_state(out, config)
+        end = config.iterations if stop_after is None else min(config.iterations, st.iteration + stop_after)
+        bar = tqdm(range(st.iteration, end), desc=f"mbrl {config.system}", disable=not progress, unit="iter")
+        for _ in bar:
+            row, timing = _iteration(out, config, st, lambda stage: bar.set_postfix_str(stage))
+            st.iteration += 1
+            bar.set_postfix(real_steps=row["real_steps"], ret=f"{row['collect_return']:.0f}",
+                            eval=f"{row['eval_return']:.0f}", s=f"{timing['total_s']:.0f}")
+            if st.iteration < end:  # the next iteration starts from what is on disk, as a resumed one does
+                st = _load_state(out, config)
+    return MBRLResult(st.history, out / MODEL_OUT, out / AGENT_OUT, out)

@@ -6,10 +6,8 @@ from __future__ import annotations
 import csv
 import io
 import json
-import pickle
 import subprocess
 import sys
-import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -22,9 +20,6 @@ from lagnet_envs import datasets
 from world_model import cli, mbrl
 
 PNG = b"\x89PNG\r\n\x1a\n"
-#: The agent's learned state in SB3's zip (``data`` also holds a wall-clock start time).
-AGENT_PARTS = ("policy.pth", "pytorch_variables.pth", "actor.optimizer.pth", "critic.optimizer.pth",
-               "ent_coef_optimizer.pth")
 
 
 def run_cli(out: Path, *extra: str) -> None:
@@ -40,20 +35,28 @@ def tensors(path: Path) -> dict[str, np.ndarray]:
         return {k: f.get_tensor(k) for k in f.keys()}
 
 
+def header(path: Path) -> dict[str, str]:
+    with safe_open(str(path), "np") as f:
+        return f.metadata()
+
+
 def assert_same_run(a: Path, b: Path) -> None:
-    """Same mbrl.csv bytes, same model and optimizer tensors, same agent and replay buffer."""
+    """Same mbrl.csv bytes, same model and optimizer tensors, same agent (policy, optimizers,
+    log_ent_coef, counters) and replay buffer."""
     assert (a / "mbrl.csv").read_text() == (b / "mbrl.csv").read_text()
-    ta, tb = tensors(a / "model.safetensors"), tensors(b / "model.safetensors")
-    assert ta.keys() == tb.keys() and all(np.array_equal(ta[k], tb[k]) for k in ta)
-    za, zb = zipfile.ZipFile(a / "agent.zip"), zipfile.ZipFile(b / "agent.zip")
-    for part in AGENT_PARTS:
-        assert za.read(part) == zb.read(part), part
+    for name in ("model.safetensors", "agent.safetensors"):
+        ta, tb = tensors(a / name), tensors(b / name)
+        assert ta.keys() == tb.keys() and all(np.array_equal(ta[k], tb[k]) for k in ta), name
+        assert header(a / name) == header(b / name), name
+    agent = json.loads(header(a / "agent.safetensors")["agent"])
+    assert agent["counters"]["num_timesteps"] == 2 * 128 and agent["counters"]["_n_updates"] > 0
     sa, sb = json.loads((a / "state.json").read_text()), json.loads((b / "state.json").read_text())
     assert sa["history"] == sb["history"] and sa["files"] == sb["files"]
-    buf_a = pickle.loads((a / sa["files"]["replay_buffer"]).read_bytes())
-    buf_b = pickle.loads((b / sb["files"]["replay_buffer"]).read_bytes())
-    for name in ("observations", "actions", "rewards", "next_observations", "dones"):
-        assert np.array_equal(getattr(buf_a, name), getattr(buf_b, name)), name
+    with np.load(a / sa["files"]["replay_buffer"]) as buf_a, np.load(b / sb["files"]["replay_buffer"]) as buf_b:
+        assert sorted(buf_a.files) == sorted(buf_b.files)
+        for name in buf_a.files:
+            assert np.array_equal(buf_a[name], buf_b[name]), name
+        assert int(buf_a["pos"]) == 2 * 128  # every dream transition of both iterations
 
 
 @pytest.fixture(scope="module")
@@ -80,7 +83,7 @@ def test_two_iterations_write_every_output(full_run: Path) -> None:
     assert state["iteration"] == 2 and state["real_steps"] == 400
     # Only the last iteration's checkpoints are kept; every real episode is.
     assert sorted(p.name for p in (full_run / "ckpt").iterdir()) == [
-        "agent-001.zip", "model-001.safetensors", "replay-001.pkl"]
+        "agent-001.safetensors", "model-001.safetensors", "replay-001.npz"]
     assert len(state["files"]["data"]) == 2
     episode = datasets.load(full_run / state["files"]["data"][0])
     assert episode.frames.shape == (1, 203, 32, 32) and episode.horizon == 201
