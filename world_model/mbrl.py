@@ -655,10 +655,13 @@ def lock_run(out: str | os.PathLike) -> Iterator[None]:
     Raises:
         RunInUseError: another process holds it (the lock is not waited for).
     """
-    import fcntl
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    try:
+        import fcntl
+    except ImportError:  # no flock on this platform (Windows): runs are not locked there
+        yield
+        return
     fd = os.open(out / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
     try:
         try:
@@ -710,7 +713,9 @@ def _check_files(path: Path, files: Any) -> None:
         if kind not in _FILE_KINDS or not isinstance(name, str):
             raise _state_error(path, f"has an unknown file entry {kind}: {name!r}")
         if name.endswith((".zip", ".pkl")):
-            raise RunDirectoryError(f"{path} names {name}, an SB3 zip or pickle; " + _OLD_FORMAT.partition(", ")[2],
+            raise RunDirectoryError(f"{path} names {name}, an SB3 zip or a pickle; lagnet never loads those from a "
+                                    "run directory, because a planted one runs code when it is loaded "
+                                    "(docs/security.md). Start the run again with --overwrite (or another --out)",
                                     path=path)
         folder, suffix = _FILE_KINDS[kind]
         parts = PurePosixPath(name).parts

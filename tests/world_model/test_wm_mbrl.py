@@ -137,6 +137,7 @@ def no_work(monkeypatch: pytest.MonkeyPatch) -> None:
         (["--sequence-length", "500"], ["--sequence-length", "201"]),
         (["--latent-noise", "nan"], ["--latent-noise", "finite"]),
         (["--latent-noise", "-1"], ["--latent-noise", ">= 0"]),
+        (["--buffer-size", "100000000000"], ["--buffer-size", "in [1, 10000000]"]),
         (["--preset", "huge"], ["--preset", "invalid choice"]),
         (["--checkpoint", "/nonexistent/model.safetensors"], ["--checkpoint", "neither a shipped model"]),
         (["--resume", "--overwrite"], ["--overwrite", "not allowed with"]),
