@@ -224,13 +224,18 @@ class TrainConfig:
             isinstance(t, str) and t in TERMS for t in terms
         ):
             raise ConfigError("train.terms", f"train.terms must be a non-empty subset of {TERMS}, got {terms!r}")
-        for name, low in (("epochs", 1), ("batch_size", 1), ("rollout_starts", 1), ("warmup_epochs", 0),
-                          ("dynamics_warmup_epochs", 0), ("seed", 0), ("threads", 0)):
+        for name, low in (("epochs", 1), ("batch_size", 1), ("warmup_epochs", 0), ("dynamics_warmup_epochs", 0),
+                          ("seed", 0), ("threads", 0)):
             _check_int(f"train.{name}", getattr(self, name), low)
         _check_real("train.lr", self.lr, low=0.0)
         for name in ("weight_decay", "gamma", "reward_weight", "grad_clip"):
             _check_real(f"train.{name}", getattr(self, name), low=0.0, low_open=False)
-        _check_real("train.lr_decay", self.lr_decay, low=0.0, high=1.0)
+        try:
+            _check_int("train.rollout_starts", self.rollout_starts, 1)
+            _check_real("train.lr_decay", self.lr_decay, low=0.0, high=1.0)
+        except ConfigError as e:
+            raise ConfigError(e.field, f"need rollout_starts >= 1 and 0 < lr_decay <= 1 ({e.field}); got "
+                                       f"{self.rollout_starts!r}, {self.lr_decay!r}") from None
         if self.joint_lr is not None:
             _check_real("train.joint_lr", self.joint_lr, low=0.0)
 
