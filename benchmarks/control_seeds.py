@@ -172,7 +172,8 @@ def dream_agent_method(system: str, seed: int, episodes: int) -> dict[str, Any]:
     steps = AGENT_STEPS[system] if system == "pendulum" else 50_000
     agent.learn(total_timesteps=steps)
     real = EncodeObservation(gym.make(REAL_PIXEL_IDS[system]), model)
-    returns = rollout_returns(real, lambda obs: agent.predict(obs, deterministic=True)[0], episode_seeds(seed, episodes))
+    policy = lambda obs: agent.predict(obs, deterministic=True)[0]  # noqa: E731
+    returns = rollout_returns(real, policy, episode_seeds(seed, episodes))
     return {"returns": returns, "curve": [[0, float(np.mean(returns))]], "algo": algo, "dream_steps": steps,
             "model_steps": model_steps(model)}
 

@@ -362,6 +362,19 @@ PRESETS: dict[str, Config] = {
         DataConfig(40, 3, "random"),
         TrainConfig(epochs=2, batch_size=8, lr=1e-4),
     ),
+    # Tiny angle models (the shipped recipes' architecture and phases, test-sized).
+    "tiny-pendulum-angles": Config(
+        "tiny-pendulum-angles",
+        _system_model("pendulum", coordinates="angles", latent_dim=2, integrator="rk4", hidden=16, head_hidden=8),
+        DataConfig(40, 4, "random"),
+        TrainConfig(epochs=2, batch_size=8, warmup_epochs=1, dynamics_warmup_epochs=1),
+    ),
+    "tiny-acrobot-angles": Config(
+        "tiny-acrobot-angles",
+        _system_model("acrobot", coordinates="angles", latent_dim=4, integrator="rk4", hidden=16, head_hidden=8),
+        DataConfig(40, 3, "random"),
+        TrainConfig(epochs=2, batch_size=8, warmup_epochs=1, dynamics_warmup_epochs=1),
+    ),
 }
 
 

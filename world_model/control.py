@@ -49,6 +49,7 @@ __all__ = [
     "EnergyController",
     "CONTROLLERS",
     "DEFAULT_CONTROLLER",
+    "ENERGY_CONTROLLERS",
     "make_controller",
 ]
 
@@ -569,6 +570,8 @@ CONTROLLERS: dict[str, Callable[..., ModelController]] = {
                                                  horizon=10, energy_weight=10.0, **kw),
     "energy": lambda model, **kw: EnergyController(model, **kw),
 }
+#: Controllers that read the learned energy, hence need a Lagrangian angle model.
+ENERGY_CONTROLLERS = ("mppi-energy", "cem-energy", "energy")
 #: The default controller of each system (the best measured on its shipped model).
 DEFAULT_CONTROLLER = {"pendulum": "mppi", "acrobot": "cem-energy"}
 

@@ -87,6 +87,8 @@ REAL_ENV_IDS = {"pendulum": "LagPendulumPixel-v0", "acrobot": "LagAcrobotPixel-v
 # ALGOS: the SB3 algorithms the loop can train; SAC, TD3, DDPG need a Box action space, DQN a Discrete one.
 _CONTINUOUS_ONLY = ("SAC", "TD3", "DDPG")
 _DISCRETE_ONLY = ("DQN",)
+#: Who acts in the real env (:class:`MBRLConfig` ``actor``).
+ACTORS = ("agent", "planner")
 #: Named sizes of :func:`default_config`.
 SIZES = ("default", "tiny")
 #: The random streams of one iteration (see :func:`stage_seed`).
@@ -109,6 +111,9 @@ _FILE_KINDS = {"model": ("ckpt", ".safetensors"), "agent": ("ckpt", ".safetensor
 OPTION_HELP = {
     "model_preset": "world-model preset of SYSTEM (architecture, optimiser, phases)",
     "checkpoint": "start from this model (a path, or a shipped name) instead of a fresh one",
+    "actor": "who acts in the real env: agent (an SB3 agent trained in the dream) or planner (a controller "
+             "on the current model, no policy: PETS-style)",
+    "controller": "the planner of --actor planner (default: the system's default controller of lagnet plan)",
     "algo": f"SB3 agent, one of {', '.join(ALGOS)}",
     "iterations": "loop iterations (may grow on --resume)",
     "initial_episodes": "random-policy real episodes of the first iteration",
@@ -172,6 +177,11 @@ class MBRLConfig:
         model_preset: world-model preset of ``system`` (architecture and optimiser); ignored
             with ``checkpoint``.
         checkpoint: start from this model (a path or a shipped name) instead of a fresh one.
+        actor: ``"agent"``: an SB3 agent, trained in the dream, acts (and ``algo``, ``dream_steps``
+            and the replay options apply); ``"planner"``: a controller of :mod:`world_model.control`
+            on the current model acts, with no policy and no dream stage (as PETS).
+        controller: the planner of ``actor="planner"`` (a key of ``control.CONTROLLERS``; default
+            the system's ``control.DEFAULT_CONTROLLER``).
         algo: the SB3 agent (``ALGOS``), with SB3's default hyperparameters.
         iterations: loop iterations (may grow on resume).
         initial_episodes: random-policy real episodes of iteration 0.
@@ -193,6 +203,8 @@ class MBRLConfig:
     system: str = "pendulum"
     model_preset: str = "pendulum-angles"
     checkpoint: str = ""
+    actor: str = "agent"
+    controller: str = ""
     algo: str = "SAC"
     iterations: int = 12
     initial_episodes: int = 2
@@ -216,6 +228,12 @@ class MBRLConfig:
             raise MBRLConfigError("system", f"unknown {self.system!r}; expected one of {sorted(REAL_ENV_IDS)}")
         if self.algo not in ALGOS:
             raise MBRLConfigError("algo", f"unknown {self.algo!r}; expected one of {ALGOS}")
+        if self.actor not in ACTORS:
+            raise MBRLConfigError("actor", f"unknown {self.actor!r}; expected one of {ACTORS}")
+        from world_model.control import CONTROLLERS
+
+        if not isinstance(self.controller, str) or (self.controller and self.controller not in CONTROLLERS):
+            raise MBRLConfigError("controller", f"unknown {self.controller!r}; expected one of {sorted(CONTROLLERS)}")
         for name, low in _INT_MINIMUM.items():
             value, high = getattr(self, name), _INT_MAXIMUM.get(name)
             if not isinstance(value, (int, np.integer)) or isinstance(value, (bool, np.bool_)) or value < low or (
@@ -252,12 +270,22 @@ class MBRLConfig:
         if self.checkpoint:
             return
         try:
-            system = preset(self.model_preset).model.system
+            model = preset(self.model_preset).model
         except ValueError as e:
             raise MBRLConfigError("model_preset", str(e)) from None
+        system = model.system
+        self._check_controller(model)
         if system != self.system:
             raise MBRLConfigError("model_preset", f"{self.model_preset!r} is a preset of the {system}, not of the "
                                   f"{self.system}")
+
+    def _check_controller(self, model) -> None:
+        from world_model.control import DEFAULT_CONTROLLER, ENERGY_CONTROLLERS
+
+        name = self.controller or DEFAULT_CONTROLLER.get(self.system, "")
+        if self.actor == "planner" and name in ENERGY_CONTROLLERS and model.coordinates != "angles":
+            raise MBRLConfigError("model_preset", f"the {name!r} controller reads the learned energy of an angle "
+                                  f"model; {self.model_preset!r} has {model.coordinates} coordinates")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -272,8 +300,9 @@ def default_config(system: str = "pendulum", size: str = "default", **overrides:
     if system == "acrobot":  # episodes last up to 500 steps; discrete torques
         base.update(model_preset="acrobot-angles", algo="DQN", initial_episodes=1, episodes=1, sequence_length=6)
     if size == "tiny":
-        base.update(model_preset=f"tiny-{system}", iterations=2, initial_episodes=1, episodes=1, sequence_length=4,
-                    stride=4, initial_model_steps=8, model_steps=4, batch_size=8, dream_steps=128,
+        angles = "-angles" if overrides.get("actor") == "planner" else ""  # planners need an angle model
+        base.update(model_preset=f"tiny-{system}{angles}", iterations=2, initial_episodes=1, episodes=1,
+                    sequence_length=4, stride=4, initial_model_steps=8, model_steps=4, batch_size=8, dream_steps=128,
                     learning_starts=32, buffer_size=1_000, eval_episodes=1)
     return MBRLConfig(**{**base, **overrides})
 
@@ -422,19 +451,39 @@ class Collected(NamedTuple):
     returns: list[float]  # of the episodes that ended
 
 
+def planner(model: LagNetViP, config: MBRLConfig, seed: int):
+    """The controller of ``actor="planner"`` on ``model`` (it acts on pixel observations)."""
+    from world_model.control import DEFAULT_CONTROLLER, make_controller
+
+    return make_controller(config.controller or DEFAULT_CONTROLLER[config.system], model, seed=seed)
+
+
+def _actor(model: LagNetViP, agent, config: MBRLConfig, seed: int, *, trained: bool, deterministic: bool):
+    """The real env and ``policy(obs)`` of the actor, with its ``start(seed)`` to call at each episode
+    and its name: the planner on pixels (once the model is ``trained``), the agent (stochastic unless
+    ``deterministic``) on encoded latents, or uniform random actions before there is either."""
+    if config.actor == "planner" and trained:
+        env = EpisodeRecorder(gym.make(REAL_ENV_IDS[config.system]))
+        ctrl = planner(model, config, seed)
+        return env, env, (lambda obs: ctrl.predict(obs)[0]), ctrl.reset, "planner"
+    env, recorder = _real_env(model, config.system)
+    env.action_space.seed(seed)
+    if agent is None:
+        return env, recorder, (lambda obs: env.action_space.sample()), (lambda s: None), "random"
+    return env, recorder, (lambda obs: agent.predict(obs, deterministic=deterministic)[0]), (lambda s: None), \
+        config.algo
+
+
 def collect(model: LagNetViP, agent, config: MBRLConfig, iteration: int) -> Collected:
-    """Real episodes with ``agent`` (stochastic actions; uniform random if ``None``): ``initial_episodes``
-    in iteration 0, ``episodes`` later, or ``real_steps`` steps in every iteration if that is set."""
+    """Real episodes with the actor (the agent's stochastic actions, or the planner; uniform random
+    before there is either): ``initial_episodes`` in iteration 0, ``episodes`` later, or
+    ``real_steps`` steps in every iteration if that is set."""
     from stable_baselines3.common.utils import set_random_seed
 
     seed = stage_seed(config.seed, iteration, "collect")
     set_random_seed(seed)  # SB3 samples its stochastic actions from torch's global generator
-    env, recorder = _real_env(model, config.system)
-    env.action_space.seed(seed)
-    if agent is None:
-        policy, source = (lambda obs: env.action_space.sample()), "random"
-    else:
-        policy, source = (lambda obs: agent.predict(obs, deterministic=False)[0]), config.algo
+    trained = iteration > 0 or bool(config.checkpoint)
+    env, recorder, policy, start, source = _actor(model, agent, config, seed, trained=trained, deterministic=False)
     episodes = config.initial_episodes if iteration == 0 else config.episodes
     rng = np.random.default_rng(seed)
     out: list[datasets.Dataset] = []
@@ -442,6 +491,7 @@ def collect(model: LagNetViP, agent, config: MBRLConfig, iteration: int) -> Coll
     used = 0
     while (used < config.real_steps) if config.real_steps else (len(out) < episodes):
         s = int(rng.integers(2**31))
+        start(s)
         total, ended = _play(env, policy, s, (config.real_steps - used) if config.real_steps else None)
         out.append(recorder.episode({"policy": source, "iteration": iteration, "episode": len(out), "seed": s,
                                      "ended": ended}))
@@ -453,10 +503,14 @@ def collect(model: LagNetViP, agent, config: MBRLConfig, iteration: int) -> Coll
 
 
 def evaluate_agent(model: LagNetViP, agent, config: MBRLConfig) -> list[float]:
-    """Returns of ``eval_episodes`` held-out real episodes (seeds ``EVAL_SEED + seed + i``), deterministic actions."""
-    env, _ = _real_env(model, config.system)
-    returns = [_play(env, lambda obs: agent.predict(obs, deterministic=True)[0], EVAL_SEED + config.seed + i)[0]
-               for i in range(config.eval_episodes)]
+    """Returns of ``eval_episodes`` held-out real episodes (seeds ``EVAL_SEED + seed + i``) of the actor
+    (the agent's deterministic actions, or the planner)."""
+    seed = stage_seed(config.seed, 0, "agent")
+    env, _, policy, start, _ = _actor(model, agent, config, seed, trained=True, deterministic=True)
+    returns = []
+    for i in range(config.eval_episodes):
+        start(EVAL_SEED + config.seed + i)
+        returns.append(_play(env, policy, EVAL_SEED + config.seed + i)[0])
     env.close()
     return returns
 
@@ -701,12 +755,13 @@ _OLD_FORMAT = (
 )
 
 
-def _check_files(path: Path, files: Any) -> None:
-    """``files`` names the iteration's files, each a relative path of its kind inside the run directory."""
+def _check_files(path: Path, files: Any, *, actor: str) -> None:
+    """``files`` names the iteration's files, each a relative path of its kind inside the run directory
+    (an agent's only if the ``actor`` is one)."""
     if not isinstance(files, dict) or not isinstance(files.get("data"), list):
         raise _state_error(path, f"has no valid 'files' entry: {files!r}")
     names = [(k, v) for k, v in files.items() if k != "data"] + [("data", v) for v in files["data"]]
-    for kind in ("model", "agent"):
+    for kind in ("model", "agent") if actor == "agent" else ("model",):
         if kind not in files:
             raise _state_error(path, f"names no {kind} file")
     for kind, name in names:
@@ -743,7 +798,7 @@ def _check_state(path: Path, state: Any) -> None:
             raise _state_error(path, f"has no valid {key!r}: {iteration} rows expected")
     if not isinstance(state.get("config"), dict):
         raise _state_error(path, "has no valid 'config' object")
-    _check_files(path, state.get("files"))
+    _check_files(path, state.get("files"), actor=state["config"].get("actor", "agent"))
 
 
 def read_state(out: str | os.PathLike) -> dict[str, Any]:
@@ -808,7 +863,9 @@ def _derived_outputs(out: Path, config: MBRLConfig, state: dict[str, Any]) -> No
     """Write what follows from the committed ``state``: the CSVs, the curve, the top-level model and agent;
     and drop the checkpoints and episodes that no committed iteration names (an interrupted one's)."""
     files = state["files"]
-    for src, dst in ((files["model"], MODEL_OUT), (files["agent"], AGENT_OUT)):
+    for src, dst in ((files["model"], MODEL_OUT), (files.get("agent"), AGENT_OUT)):
+        if src is None:  # a planner run has no agent
+            continue
         with _reading(out / src):
             _copy(out / src, out / dst)
     changed = _write_text(out / "mbrl.csv", _csv_text(state["history"]))
@@ -850,8 +907,9 @@ def _check_committed_files(out: Path, files: dict[str, Any]) -> None:
     """The committed model and agent exist and their headers read (before they are copied to the top level)."""
     with _reading(out / files["model"]):
         checkpoint.read_metadata(out / files["model"])
-    with _reading(out / files["agent"]):
-        agent_checkpoint.agent_header(out / files["agent"])
+    if "agent" in files:
+        with _reading(out / files["agent"]):
+            agent_checkpoint.agent_header(out / files["agent"])
 
 
 # --------------------------------------------------------------------------- state on disk
@@ -916,7 +974,7 @@ def _load_state(out: Path, config: MBRLConfig) -> _State:
     saved = read_state(out)
     files = saved["files"]
     model, optimizer = _load_model(out / files["model"], config)
-    agent = _load_agent(out, files, config)
+    agent = _load_agent(out, files, config) if config.actor == "agent" else None
     episodes = [_load_episode(out / name, config) for name in files["data"]]
     return _State(saved["iteration"], model, optimizer, agent, episodes, saved["history"], saved["timings"], files,
                   fresh=False)
@@ -971,9 +1029,11 @@ def _iteration(out: Path, config: MBRLConfig, st: _State, note) -> tuple[dict[st
     training = {"epoch": 0, "history": [], "mbrl_iteration": k + 1, "sequences": len(data)}
     checkpoint.save(out / model_file, st.model, st.model.run_config, optimizer=st.optimizer, training=training)
     t_model = lap()
-    note("training the agent in the dream")
-    st.agent = train_agent(st.agent, st.model, config, k)
-    files = {"data": data_files, "model": model_file, **_save_agent(st.agent, out, config, k)}
+    files = {"data": data_files, "model": model_file}
+    if config.actor == "agent":
+        note("training the agent in the dream")
+        st.agent = train_agent(st.agent, st.model, config, k)
+        files.update(_save_agent(st.agent, out, config, k))
     t_dream = lap()
     note("evaluating")
     evals = evaluate_agent(st.model, st.agent, config) if config.eval_episodes else []
@@ -981,7 +1041,7 @@ def _iteration(out: Path, config: MBRLConfig, st: _State, note) -> tuple[dict[st
     real_steps = sum(ep.horizon - 1 for ep in st.episodes)
     row: dict[str, Any] = {
         "iteration": k + 1, "real_steps": real_steps, "episodes": len(st.episodes),
-        "collect_policy": "random" if k == 0 else config.algo,
+        "collect_policy": "random" if k == 0 else (config.algo if config.actor == "agent" else "planner"),
         "collect_return": float(np.mean(got.returns)) if got.returns else float("nan"),
         "collect_return_std": float(np.std(got.returns)) if got.returns else float("nan"),
         "eval_return": float(np.mean(evals)) if evals else float("nan"),
