@@ -1,4 +1,4 @@
-"""Pixel pendulum and acrobot environments for physics-aware world models.
+"""Pixel pendulum, acrobot and cartpole environments for physics-aware world models.
 
 Importing the package registers the environment ids with gymnasium::
 
@@ -14,7 +14,17 @@ from __future__ import annotations
 from gymnasium.envs.registration import register, registry
 
 from lagnet_envs import datasets, physics, render, tasks
-from lagnet_envs.envs import FRAMES, LagAcrobotEnv, LagAcrobotPixelEnv, LagPendulumEnv, LagPendulumPixelEnv
+from lagnet_envs.envs import (
+    FRAMES,
+    LagAcrobotEnv,
+    LagAcrobotPixelEnv,
+    LagCartPoleEnv,
+    LagCartPolePixelEnv,
+    LagCartPoleSwingupEnv,
+    LagCartPoleSwingupPixelEnv,
+    LagPendulumEnv,
+    LagPendulumPixelEnv,
+)
 from lagnet_envs.tasks import EPISODE_STEPS
 from lagnet_envs.vector import LagVectorEnv
 
@@ -27,6 +37,10 @@ __all__ = [
     "LagPendulumPixelEnv",
     "LagAcrobotEnv",
     "LagAcrobotPixelEnv",
+    "LagCartPoleEnv",
+    "LagCartPolePixelEnv",
+    "LagCartPoleSwingupEnv",
+    "LagCartPoleSwingupPixelEnv",
     "LagVectorEnv",
     "ENV_IDS",
     "EPISODE_STEPS",
@@ -36,13 +50,26 @@ __all__ = [
 __version__ = "0.1.0"
 
 #: The ids of the real environments (the dream, ``LagDream-v0``, is registered too).
-ENV_IDS = ("LagPendulumPixel-v0", "LagAcrobotPixel-v0", "LagPendulum-v0", "LagAcrobot-v0")
+ENV_IDS = (
+    "LagPendulumPixel-v0",
+    "LagAcrobotPixel-v0",
+    "LagPendulum-v0",
+    "LagAcrobot-v0",
+    "LagCartPolePixel-v0",
+    "LagCartPole-v0",
+    "LagCartPoleSwingupPixel-v0",
+    "LagCartPoleSwingup-v0",
+)
 
 _SPECS = {  # id: (entry point class, vector entry point, system)
     "LagPendulumPixel-v0": ("LagPendulumPixelEnv", "pendulum_pixel", "pendulum"),
     "LagAcrobotPixel-v0": ("LagAcrobotPixelEnv", "acrobot_pixel", "acrobot"),
     "LagPendulum-v0": ("LagPendulumEnv", "pendulum_state", "pendulum"),
     "LagAcrobot-v0": ("LagAcrobotEnv", "acrobot_state", "acrobot"),
+    "LagCartPolePixel-v0": ("LagCartPolePixelEnv", "cartpole_pixel", "cartpole"),
+    "LagCartPole-v0": ("LagCartPoleEnv", "cartpole_state", "cartpole"),
+    "LagCartPoleSwingupPixel-v0": ("LagCartPoleSwingupPixelEnv", "cartpole_swingup_pixel", "cartpole"),
+    "LagCartPoleSwingup-v0": ("LagCartPoleSwingupEnv", "cartpole_swingup_state", "cartpole"),
 }
 
 for _id, (_cls, _vec, _system) in _SPECS.items():

@@ -27,10 +27,20 @@ __all__ = ["Dataset", "generate", "load", "POLICIES", "INITS", "DEFAULT_SIZES"]
 
 POLICIES = ("zero", "random")
 INITS = ("wide", "env")
-#: The paper's dataset sizes: (num_trajectories, horizon).
-DEFAULT_SIZES = {"pendulum": (10_000, 10), "acrobot": (10_000, 2)}
+#: The paper's dataset sizes: (num_trajectories, horizon); the cartpole's as the pendulum's.
+DEFAULT_SIZES = {"pendulum": (10_000, 10), "acrobot": (10_000, 2), "cartpole": (10_000, 10)}
 #: Velocity range (rad/s) of ``init="wide"`` start states, angles being uniform on the circle.
 WIDE_VELOCITY = {"pendulum": 8.0, "acrobot": 4.0}
+#: The cartpole's ``init="wide"`` start states, per state variable ``(x, theta, x_dot, theta_dot)``:
+#: uniform in ``+-`` these (m, rad, m/s, rad/s). The pole anywhere on the circle and fast enough
+#: to go over the top (8 rad/s at the bottom, beyond the 7.7 rad/s of the separatrix); the cart
+#: within 1 m of the rail's centre at up to 1 m/s, so over the default 10 observations (0.2 s) of
+#: random forces it stays well inside the view (``|x| <= 2.5`` m shows the whole cart).
+WIDE_CARTPOLE = (1.0, np.pi, 1.0, 8.0)
+#: Random Box actions in ``[-1, 1]`` (the cartpole's) are drawn on this grid: the force, the
+#: action times ``max_force``, is then exact in float32 for a ``max_force`` of few significant
+#: bits (10 N), so the stored float32 force replays as an exact env action.
+NORMALIZED_ACTION_GRID = 2.0**-20
 _ARRAYS = ("frames", "actions", "rewards", "terminated", "states")
 _DTYPES = {
     "frames": np.uint8,
@@ -47,11 +57,13 @@ class Dataset:
 
     Attributes:
         frames: ``(N, T + 2, H, W)`` uint8; frame ``k`` is the state at step ``k - 2``.
-        actions: ``(N, T - 1, 1)`` float32, the torque ``u`` held between obs ``t`` and ``t + 1``.
+        actions: ``(N, T - 1, 1)`` float32, the input ``u`` (a torque, N m, or the cartpole's
+            force, N) held between obs ``t`` and ``t + 1``; ``physics.input_matrix`` maps it to
+            generalized forces.
         rewards: ``(N, T - 1)`` float32, the task reward of each transition.
         terminated: ``(N, T - 1)`` bool, the task's termination after each transition.
         states: ``(N, T, state_dim)`` float64, the true state at obs ``t``.
-        meta: how it was made (system, policy, seed, params, size, arm width, ...).
+        meta: how it was made (system, task, policy, seed, params, size, arm width, ...).
     """
 
     frames: np.ndarray
@@ -97,7 +109,7 @@ class Dataset:
         if not isinstance(self.meta, dict):
             raise ValueError(f"dataset meta must be a dict, got {type(self.meta).__name__}")
         if "system" not in self.meta:
-            raise ValueError("dataset meta has no 'system' (expected 'pendulum' or 'acrobot')")
+            raise ValueError(f"dataset meta has no 'system' (expected one of {sorted(physics.SYSTEMS)})")
         if self.meta["system"] not in physics.SYSTEMS:
             raise ValueError(
                 f"dataset meta['system'] must be one of {sorted(physics.SYSTEMS)}, got {self.meta['system']!r}"
@@ -187,6 +199,9 @@ def load(path: str | os.PathLike) -> Dataset:
 def _initial_states(task, init: str, n: int, rng: np.random.Generator) -> np.ndarray:
     if init == "env":
         return np.stack([task.initial_state(rng) for _ in range(n)])
+    if task.system == "cartpole":
+        high = np.array(WIDE_CARTPOLE)
+        return rng.uniform(-high, high, size=(n, 4))
     q_dim = task.params.q_dim
     v = WIDE_VELOCITY[task.system]
     q = rng.uniform(-np.pi, np.pi, size=(n, q_dim))
@@ -197,10 +212,14 @@ def _initial_states(task, init: str, n: int, rng: np.random.Generator) -> np.nda
 def _policy_torques(task, policy: str, shape: tuple[int, ...], rng: np.random.Generator) -> np.ndarray:
     if policy == "zero":
         return np.zeros(shape)
-    t = task.params.max_torque
+    t = task.params.max_input
+    if task.continuous and task.normalized:
+        k = round(1.0 / NORMALIZED_ACTION_GRID)
+        return rng.integers(-k, k, size=shape, endpoint=True) * NORMALIZED_ACTION_GRID * t
     if task.continuous:
         return rng.uniform(-t, t, size=shape)
-    return (rng.integers(0, 3, size=shape) - 1).astype(np.float64) * t
+    n = task.num_discrete  # indices spread evenly over [-t, t], as the envs map them
+    return (2.0 * rng.integers(0, n, size=shape) / (n - 1) - 1.0) * t
 
 
 def generate(
@@ -210,6 +229,7 @@ def generate(
     *,
     policy: str = "zero",
     init: str = "wide",
+    task: str | None = None,
     seed: int = 0,
     size: int = SIZE,
     arm_width: float = ARM_WIDTH,
@@ -221,12 +241,16 @@ def generate(
     """Generate ``num_trajectories`` trajectories of ``horizon`` observations.
 
     Args:
-        system: ``"pendulum"`` or ``"acrobot"``.
+        system: ``"pendulum"``, ``"acrobot"`` or ``"cartpole"``.
         num_trajectories, horizon: default to the paper's sizes (``DEFAULT_SIZES``).
-        policy: ``"zero"`` (no torque, the paper's) or ``"random"`` (uniform torques, so a
-            forces network and a reward head can be learned).
+        policy: ``"zero"`` (no torque, the paper's) or ``"random"`` (uniform torques or forces, or
+            uniform discrete actions, so a forces network and a reward head can be learned).
         init: ``"wide"``: angles uniform on the circle and velocities uniform in
-            ``+-WIDE_VELOCITY``; ``"env"``: the environment's own start distribution.
+            ``+-WIDE_VELOCITY`` (the cartpole: uniform in ``+-WIDE_CARTPOLE``); ``"env"``: the
+            environment's own start distribution.
+        task: the system's task (:data:`lagnet_envs.tasks.TASKS`), which sets the rewards, the
+            terminations, the ``"env"`` starts and the actions; None for the system's first
+            (the cartpole's ``"balance"``; ``"swingup"`` is the other).
         seed: the only source of randomness; the same seed gives the same dataset.
         size, arm_width, continuous, **params: as the environments.
         chunk: trajectories rendered at once (bounds the memory of rendering).
@@ -237,7 +261,7 @@ def generate(
     if init not in INITS:
         raise ValueError(f"unknown init {init!r}; expected one of {INITS}")
     check_render_args(size=size, arm_width=arm_width)  # the environments' own check
-    task = task_for(system, continuous=continuous, **params)
+    task = task_for(system, task=task, continuous=continuous, **params)
     default_n, default_t = DEFAULT_SIZES[system]
     n = default_n if num_trajectories is None else num_trajectories
     t = default_t if horizon is None else horizon
@@ -272,6 +296,7 @@ def generate(
         frames[lo:hi] = draw(seq, p, size=size, arm_width=arm_width)
     meta = {
         "system": system,
+        "task": task.name,
         "policy": policy,
         "init": init,
         "seed": int(seed),

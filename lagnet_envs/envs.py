@@ -1,4 +1,4 @@
-"""Single gymnasium environments: the pendulum and the acrobot, from pixels or from state."""
+"""Single gymnasium environments: the pendulum, the acrobot and the cartpole, from pixels or from state."""
 
 from __future__ import annotations
 
@@ -28,6 +28,10 @@ __all__ = [
     "LagAcrobotEnv",
     "LagPendulumPixelEnv",
     "LagAcrobotPixelEnv",
+    "LagCartPoleEnv",
+    "LagCartPolePixelEnv",
+    "LagCartPoleSwingupEnv",
+    "LagCartPoleSwingupPixelEnv",
     "FRAMES",
     "history_states",
 ]
@@ -82,13 +86,14 @@ class LagShell:
         continuous: bool | None,
         params: dict[str, float],
         render_modes: tuple[str, ...],
+        task: str | None = None,
     ) -> tuple[spaces.Space, spaces.Space]:
         """Validate and store the arguments; returns one environment's ``(action_space, observation_space)``."""
         if not isinstance(pixels, (bool, np.bool_)):
             raise TypeError(f"pixels must be a bool, got {pixels!r}")
         check_render_args(size=size, arm_width=arm_width, render_size=render_size, render_mode=render_mode,
                           render_modes=render_modes)  # fmt: skip
-        self.task: Task = task_for(system, continuous=continuous, **params)
+        self.task: Task = task_for(system, task=task, continuous=continuous, **params)
         self.params = self.task.params
         self.pixels = bool(pixels)
         self.size, self.arm_width, self.render_size = int(size), float(arm_width), int(render_size)
@@ -106,13 +111,16 @@ class LagEnv(LagShell, gym.Env):
     """One environment: RNG and the current state around a :class:`LagShell`.
 
     Args:
-        system: ``"pendulum"`` or ``"acrobot"``.
+        system: ``"pendulum"``, ``"acrobot"`` or ``"cartpole"``.
         pixels: observe stacked frames instead of the state.
+        task: the system's task (:data:`lagnet_envs.tasks.TASKS`); None for its first
+            (the cartpole's ``"balance"``; ``"swingup"`` is the other).
         render_mode: ``None``, ``"rgb_array"`` or ``"human"``.
         size: side of the observed frames (pixels).
         arm_width: arm width as a fraction of the reach.
         render_size: side of the ``rgb_array`` / ``human`` frames (pixels).
-        continuous: acrobot only, Box torque actions instead of ``Discrete(3)``.
+        continuous: Box actions instead of the task's discrete ones, or (``False``) the reverse;
+            None for the task's default (the pendulum has Box actions only).
         **params: overrides of the physical parameters (``g``, ``dt``, ``m``, ...).
     """
 
@@ -123,6 +131,7 @@ class LagEnv(LagShell, gym.Env):
         system: str,
         *,
         pixels: bool,
+        task: str | None = None,
         render_mode: str | None = None,
         size: int = SIZE,
         arm_width: float = ARM_WIDTH,
@@ -132,7 +141,7 @@ class LagEnv(LagShell, gym.Env):
     ) -> None:
         self.action_space, self.observation_space = self._setup(
             system, pixels=pixels, render_mode=render_mode, size=size, arm_width=arm_width, render_size=render_size,
-            continuous=continuous, params=params, render_modes=RENDER_MODES,
+            continuous=continuous, params=params, render_modes=RENDER_MODES, task=task,
         )  # fmt: skip
         self.state = np.zeros(self.params.state_dim)
         self._frames = np.zeros((FRAMES, self.size, self.size), np.uint8)
@@ -309,3 +318,119 @@ class LagAcrobotPixelEnv(LagEnv):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__("acrobot", pixels=True, **kwargs)
+
+
+_DOC_CARTPOLE_COMMON = """
+    ## Description
+    Gymnasium's CartPole-v1: a cart on a frictionless rail and a pole (a uniform rod of
+    length ``2 l``) hinged on it, pushed by a horizontal force; CartPole-v1's equations
+    and constants (cart 1 kg, pole 0.1 kg, ``l = 0.5`` m, ``g = 9.8``, 10 N, ``dt = 0.02`` s),
+    integrated with RK4 over ``dt`` with the force held constant instead of Euler.
+    ``theta = 0`` is upright, positive clockwise (the pole tilting towards ``+x``), as
+    CartPole-v1. The rail has no walls (the physics stays a Lagrangian system); the camera
+    shows ``x`` in ``+-3`` m, the drawn rail ``+-2.4`` m.
+"""
+
+_DOC_CARTPOLE = _DOC_CARTPOLE_COMMON + """
+    ## Action Space
+    ``Discrete(2)``: push the cart left (0, -10 N) or right (1, +10 N), as CartPole-v1; with
+    ``continuous=True``, ``Box(-1, 1, (1,), float32)`` times 10 N (clipped).
+
+    ## Observation Space
+    {{obs}}
+
+    ## Rewards
+    +1 for every step, the last one included.
+
+    ## Starting State
+    All four state variables ``~ U(-0.05, 0.05)``, drawn as CartPole-v1 draws them (the same
+    seed gives the same start).
+
+    ## Episode End
+    Terminated when ``|theta| > 12`` degrees or ``|x| > 2.4`` m; truncated after {steps} steps.
+
+    ## Arguments
+    ``gym.make("{{id}}", render_mode=None, size=32, arm_width=0.25, render_size=256,
+    continuous=False, g=9.8, m_cart=1.0, m_pole=0.1, l=0.5, dt=0.02, max_force=10.0,
+    rail=2.4, substeps=1)``; ``rail`` is also the bound on ``|x|``. ``info["state"]`` is the
+    true ``(x, theta, x_dot, theta_dot)``.
+
+    ## Version History
+    * v0: initial version.
+""".format(steps=EPISODE_STEPS["cartpole"])
+
+_DOC_CARTPOLE_SWINGUP = _DOC_CARTPOLE_COMMON + """
+    ## Action Space
+    ``Box(-1, 1, (1,), float32)``: the force over 10 N (clipped), as dm_control's cartpole
+    (control in ``[-1, 1]``, actuator gear 10); with ``continuous=False``, ``Discrete(2)``.
+
+    ## Observation Space
+    {{obs}}
+
+    ## Rewards
+    dm_control's smooth swing-up reward of the state reached and the action, in ``[0, 1]``:
+    ``upright * centered * small_control * small_velocity``, with ``upright = (cos theta + 1) / 2``,
+    ``centered = (1 + tolerance(x, margin=2)) / 2``, ``small_control = (4 + tolerance(u,
+    margin=1, value_at_margin=0, sigmoid="quadratic")) / 5`` and ``small_velocity = (1 +
+    tolerance(theta_dot, margin=5)) / 2`` (:func:`lagnet_envs.tasks.cartpole_swingup_reward`).
+
+    ## Starting State
+    Hanging down, as dm_control's: ``x, theta - pi, x_dot, theta_dot ~ N(0, 0.01^2)``.
+
+    ## Episode End
+    Never terminates (nor does dm_control's); truncated after {steps} steps: dm_control's
+    10 s (1,000 steps of 0.01 s there, 500 of CartPole-v1's 0.02 s here).
+
+    ## Arguments
+    ``gym.make("{{id}}", render_mode=None, size=32, arm_width=0.25, render_size=256,
+    continuous=True, g=9.8, m_cart=1.0, m_pole=0.1, l=0.5, dt=0.02, max_force=10.0,
+    rail=2.4, substeps=1)``. ``info["state"]`` is the true ``(x, theta, x_dot, theta_dot)``.
+
+    ## Version History
+    * v0: initial version.
+""".format(steps=EPISODE_STEPS["cartpole"])
+
+_OBS_CARTPOLE_STATE = """``Box([-inf, -1, -1, -inf, -inf], [inf, 1, 1, inf, inf], float32)``:
+    ``(x, cos theta, sin theta, x_dot, theta_dot)``: the prismatic coordinate as it is, the
+    revolute one on the circle (the layout of ``LagPendulum-v0``'s ``(cos, sin, theta_dot)``)."""
+
+_OBS_CARTPOLE_PIXELS = """``Box(0, 255, (3, 32, 32), uint8)``: the frames at ``t-2, t-1, t`` on the
+    channel axis: the pole white, the cart gray and the rail dim, on black
+    (:class:`lagnet_envs.render.CartPoleScene`). At reset the two history frames show the
+    free (zero-force) motion that leads to the start state."""
+
+
+class LagCartPoleEnv(LagEnv):
+    __doc__ = "The cartpole balance task, observed as ``(x, cos theta, sin theta, x_dot, theta_dot)``.\n" + (
+        _DOC_CARTPOLE.format(obs=_OBS_CARTPOLE_STATE, id="LagCartPole-v0")
+    )
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__("cartpole", pixels=False, task="balance", **kwargs)
+
+
+class LagCartPolePixelEnv(LagEnv):
+    __doc__ = "The cartpole balance task, observed as 3 stacked grayscale frames.\n" + _DOC_CARTPOLE.format(
+        obs=_OBS_CARTPOLE_PIXELS, id="LagCartPolePixel-v0"
+    )
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__("cartpole", pixels=True, task="balance", **kwargs)
+
+
+class LagCartPoleSwingupEnv(LagEnv):
+    __doc__ = "The cartpole swing-up task, observed as ``(x, cos theta, sin theta, x_dot, theta_dot)``.\n" + (
+        _DOC_CARTPOLE_SWINGUP.format(obs=_OBS_CARTPOLE_STATE, id="LagCartPoleSwingup-v0")
+    )
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__("cartpole", pixels=False, task="swingup", **kwargs)
+
+
+class LagCartPoleSwingupPixelEnv(LagEnv):
+    __doc__ = "The cartpole swing-up task, observed as 3 stacked grayscale frames.\n" + (
+        _DOC_CARTPOLE_SWINGUP.format(obs=_OBS_CARTPOLE_PIXELS, id="LagCartPoleSwingupPixel-v0")
+    )
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__("cartpole", pixels=True, task="swingup", **kwargs)

@@ -1,4 +1,4 @@
-"""Pure, batched physics of the pendulum and the acrobot.
+"""Pure, batched physics of the pendulum, the acrobot and the cartpole.
 
 Every function here is a pure function of ``(state, action, params)`` on numpy arrays
 with any number of leading batch dimensions: no ``self``, no RNG, no clipping of the
@@ -11,6 +11,12 @@ Conventions (as gymnasium):
 * acrobot: ``state = (theta1, theta2, theta1_dot, theta2_dot)``, ``theta1 = 0`` hanging
   down, ``theta2`` relative to the first link, the torque acts on the second joint;
   gymnasium's "book" dynamics.
+* cartpole: ``state = (x, theta, x_dot, theta_dot)``, ``q = (x, theta)``: the cart's position
+  on the rail (m, positive to the right) and the pole's angle from upright (rad, positive
+  clockwise, i.e. the pole tilting towards ``+x``), as gymnasium's CartPole-v1 (whose own
+  state vector is ordered ``(x, x_dot, theta, theta_dot)``); the input is a horizontal force
+  on the cart (N). CartPole-v1's equations, which are the Euler-Lagrange equations of a
+  uniform rod of length ``2 l`` hinged at its end on the cart (see :func:`cartpole_rates`).
 
 Each system is written as a Lagrangian ``L = 1/2 q_dot^T D(q) q_dot - V(q)`` with public
 :func:`mass_matrix`, :func:`potential` and :func:`energy` functions, so that a learned
@@ -40,9 +46,13 @@ import numpy as np
 __all__ = [
     "PendulumParams",
     "AcrobotParams",
+    "CartPoleParams",
     "Params",
     "PendulumCoefficients",
     "AcrobotCoefficients",
+    "CartPoleCoefficients",
+    "REVOLUTE",
+    "PRISMATIC",
     "SYSTEMS",
     "params_for",
     "check_state",
@@ -58,6 +68,7 @@ __all__ = [
     "positions",
     "pendulum_derivative",
     "acrobot_derivative",
+    "cartpole_derivative",
 ]
 
 
@@ -65,8 +76,11 @@ __all__ = [
 #: pendulum or acrobot, and narrow enough to keep the float64 arithmetic of a step far from
 #: overflow (an integration that still diverges is caught by the envs' step check).
 PARAM_RANGE = (1e-6, 1e6)
-#: The largest magnitude of a state variable (rad, rad/s) an episode may start from.
+#: The largest magnitude of a state variable (rad, rad/s, m, m/s) an episode may start from.
 MAX_STATE = 1e6
+#: Joint types of ``Params.joints``: a revolute coordinate is an angle (on the circle, wrapped
+#: and observed as cos/sin), a prismatic one a length (on the line, never wrapped).
+REVOLUTE, PRISMATIC = "revolute", "prismatic"
 
 
 def _is_real(value: object) -> bool:
@@ -131,6 +145,19 @@ class AcrobotCoefficients(NamedTuple):
     gravity2: float  # m2 lc2 g (J)
 
 
+class CartPoleCoefficients(NamedTuple):
+    """The cartpole's Lagrangian: ``D = [[total_mass, polemass_length cos(theta)], [polemass_length
+    cos(theta), pole_inertia]]``, ``V = polemass_length g cos(theta)``; the other fields are the
+    constants of CartPole-v1's closed-form accelerations."""
+
+    total_mass: float  # m_cart + m_pole (kg)
+    polemass_length: float  # m_pole l (kg m)
+    pole_inertia: float  # 4/3 m_pole l^2 = m_pole l^2 + m_pole (2 l)^2 / 12, the rod about its hinge (kg m^2)
+    m_pole: float  # (kg)
+    l: float  # half the pole's length (m)
+    g: float  # (m/s^2)
+
+
 @dataclass(frozen=True)
 class PendulumParams:
     """Physical constants of the pendulum (gymnasium's Pendulum-v1 defaults).
@@ -157,11 +184,17 @@ class PendulumParams:
     state_dim = 2
     q_dim = 1
     name = "pendulum"
+    joints = (REVOLUTE,)
 
     @property
     def reach(self) -> float:
         """Distance from the pivot to the farthest point of the arm (m)."""
         return self.l
+
+    @property
+    def max_input(self) -> float:
+        """The bound of the input ``u`` (N m), whatever the action space."""
+        return self.max_torque
 
     @functools.cached_property
     def coefficients(self) -> PendulumCoefficients:
@@ -203,10 +236,16 @@ class AcrobotParams:
     state_dim = 4
     q_dim = 2
     name = "acrobot"
+    joints = (REVOLUTE, REVOLUTE)
 
     @property
     def reach(self) -> float:
         return self.l1 + self.l2
+
+    @property
+    def max_input(self) -> float:
+        """The bound of the input ``u`` (N m), whatever the action space."""
+        return self.max_torque
 
     @functools.cached_property
     def coefficients(self) -> AcrobotCoefficients:
@@ -220,13 +259,78 @@ class AcrobotParams:
         )
 
 
-Params = PendulumParams | AcrobotParams
+@dataclass(frozen=True)
+class CartPoleParams:
+    """Physical constants of the cartpole (gymnasium's CartPole-v1 defaults).
+
+    A cart on a frictionless horizontal rail, and a pole, a uniform rod of length ``2 l``,
+    hinged at its end on the cart; a horizontal force ``u`` pushes the cart. The rail itself
+    is unbounded (no walls: a learned Lagrangian cannot represent an impact); ``rail`` is the
+    half-length the camera draws and the balance task's bound on ``|x|``.
+
+    Attributes:
+        g: gravity (m/s^2).
+        m_cart: mass of the cart (kg); gymnasium's ``masscart``.
+        m_pole: mass of the pole (kg); gymnasium's ``masspole``.
+        l: half the pole's length (m); gymnasium's ``length``.
+        dt: control period (s); gymnasium's ``tau``.
+        max_force: the force of a discrete action, and of a Box action of +-1 (N);
+            gymnasium's ``force_mag`` (and dm_control's cartpole actuator gear).
+        rail: half the length of the drawn rail (m); gymnasium's ``x_threshold``.
+        substeps: RK4 substeps per control period (zero-order-hold action).
+    """
+
+    g: float = 9.8
+    m_cart: float = 1.0
+    m_pole: float = 0.1
+    l: float = 0.5  # noqa: E741 - gymnasium's name
+    dt: float = 0.02
+    max_force: float = 10.0
+    rail: float = 2.4
+    substeps: int = 1
+
+    def __post_init__(self) -> None:
+        _check_params(self)
+
+    state_dim = 4
+    q_dim = 2
+    name = "cartpole"
+    joints = (PRISMATIC, REVOLUTE)
+
+    @property
+    def reach(self) -> float:
+        """The pole's length ``2 l`` (m)."""
+        return 2.0 * self.l
+
+    @property
+    def max_input(self) -> float:
+        """The bound of the input ``u``, a force (N), whatever the action space."""
+        return self.max_force
+
+    @functools.cached_property
+    def coefficients(self) -> CartPoleCoefficients:
+        """The constants of the Lagrangian (computed once; the dynamics read them every step)."""
+        return CartPoleCoefficients(
+            total_mass=self.m_pole + self.m_cart,  # gymnasium's order of the sum
+            polemass_length=self.m_pole * self.l,
+            pole_inertia=4.0 / 3.0 * self.m_pole * self.l**2,
+            m_pole=self.m_pole,
+            l=self.l,
+            g=self.g,
+        )
+
+
+Params = PendulumParams | AcrobotParams | CartPoleParams
 #: The parameter class of each system, by name.
-SYSTEMS: dict[str, type[PendulumParams] | type[AcrobotParams]] = {"pendulum": PendulumParams, "acrobot": AcrobotParams}
+SYSTEMS: dict[str, type[PendulumParams] | type[AcrobotParams] | type[CartPoleParams]] = {
+    "pendulum": PendulumParams,
+    "acrobot": AcrobotParams,
+    "cartpole": CartPoleParams,
+}
 
 
 def params_for(system: str, **overrides: float) -> Params:
-    """The parameters of ``system`` ("pendulum" or "acrobot") with keyword overrides.
+    """The parameters of ``system`` (a name in :data:`SYSTEMS`) with keyword overrides.
 
     Raises:
         ValueError: unknown system.
@@ -261,6 +365,12 @@ class ScalarMath:
     cos = staticmethod(math.cos)
     minimum = staticmethod(min)
     maximum = staticmethod(max)
+
+    @staticmethod
+    def exp(x: float) -> float:
+        """numpy's exp of one float: ``math.exp`` can differ from it by an ulp, numpy's scalar
+        call gives the bits of its array loop (checked by the tests of the tasks)."""
+        return float(np.exp(x))
 
 
 def _math_matches_numpy() -> bool:
@@ -311,15 +421,47 @@ def acrobot_rates(s: list[_Component], u: _Component, k: AcrobotCoefficients, xp
     return [w1, w2, (d22 * r1 - d12 * r2) / det, (d11 * r2 - d12 * r1) / det]
 
 
+def cartpole_rates(s: list[_Component], u: _Component, k: CartPoleCoefficients, xp=np) -> list[_Component]:
+    """``d/dt (x, theta, x_dot, theta_dot)`` of CartPole-v1, force ``u`` (N) on the cart.
+
+    Gymnasium's closed form, in its order of operations::
+
+        temp = (u + m l theta_dot^2 sin) / (M + m)
+        theta_ddot = (g sin - cos temp) / (l (4/3 - m cos^2 / (M + m)))
+        x_ddot = temp - m l theta_ddot cos / (M + m)
+
+    These are exactly the Euler-Lagrange equations of ``L = 1/2 q_dot^T D q_dot - V`` with
+    ``D = [[M + m, m l cos], [m l cos, 4/3 m l^2]]``, ``V = m g l cos(theta)`` and ``B = (1, 0)``
+    (:func:`mass_matrix`, :func:`potential`, :func:`input_matrix`): the pole is a uniform rod of
+    length ``2 l`` with its centre of mass at ``l`` from the hinge, so its inertia about the hinge
+    is ``m l^2 + m (2 l)^2 / 12 = 4/3 m l^2``. Solving the second equation,
+    ``m l cos x_ddot + 4/3 m l^2 theta_ddot = m g l sin``, with the first,
+    ``(M + m) x_ddot + m l cos theta_ddot - m l sin theta_dot^2 = u``, gives the form above.
+    """
+    _, th, xd, thd = s
+    total, pml, _, m_pole, half, g = k
+    sin, cos = xp.sin(th), xp.cos(th)
+    temp = (u + pml * (thd * thd) * sin) / total
+    thacc = (g * sin - cos * temp) / (half * (4.0 / 3.0 - m_pole * (cos * cos) / total))
+    xacc = temp - pml * thacc * cos / total
+    return [xd, thd, xacc, thacc]
+
+
 def joint_positions(s: list[_Component], p: Params, xp=np) -> list[tuple[_Component, _Component]]:
     """``(x, y)`` of the pivot and of each link's end (m), y up.
 
     Pendulum: ``theta = 0`` points up and positive angles turn counter-clockwise (as
     gymnasium draws it). Acrobot: ``theta1 = 0`` hangs down, as gymnasium draws it.
+    Cartpole: the rail's centre, the cart's hinge ``(x, 0)`` and the pole's tip, ``theta = 0``
+    up and positive angles clockwise (the tip towards ``+x``), as gymnasium draws it.
     """
     if isinstance(p, PendulumParams):
         th = s[0]
         return [(0.0, 0.0), (-p.l * xp.sin(th), p.l * xp.cos(th))]
+    if isinstance(p, CartPoleParams):
+        x, th = s[0], s[1]
+        reach = 2.0 * p.l
+        return [(0.0, 0.0), (x, 0.0), (x + reach * xp.sin(th), reach * xp.cos(th))]
     t1, t2 = s[0], s[1]
     x1, y1 = p.l1 * xp.sin(t1), -p.l1 * xp.cos(t1)
     return [(0.0, 0.0), (x1, y1), (x1 + p.l2 * xp.sin(t1 + t2), y1 + -p.l2 * xp.cos(t1 + t2))]
@@ -346,28 +488,38 @@ def mass_matrix(q: np.ndarray, params: Params) -> np.ndarray:
     q = np.asarray(q, dtype=np.float64)
     if isinstance(params, PendulumParams):
         return np.full(q.shape[:-1] + (1, 1), params.coefficients.inertia)
+    if isinstance(params, CartPoleParams):
+        k = params.coefficients
+        d12 = k.polemass_length * np.cos(q[..., 1])
+        d11, d22 = np.full_like(d12, k.total_mass), np.full_like(d12, k.pole_inertia)
+        return np.stack([np.stack([d11, d12], -1), np.stack([d12, d22], -1)], -2)
     d11, d12, d22 = acrobot_inertia(np.cos(q[..., 1]), params.coefficients)
     d22 = np.full_like(d11, d22)
     return np.stack([np.stack([d11, d12], -1), np.stack([d12, d22], -1)], -2)
 
 
 def potential(q: np.ndarray, params: Params) -> np.ndarray:
-    """The potential energy ``V(q)`` (J), shape ``(...)``; zero with the arms horizontal."""
+    """The potential energy ``V(q)`` (J), shape ``(...)``; zero with the arms (the pole) horizontal."""
     q = np.asarray(q, dtype=np.float64)
     k = params.coefficients
     if isinstance(params, PendulumParams):
         return k.gravity * np.cos(q[..., 0])
+    if isinstance(params, CartPoleParams):
+        return k.polemass_length * k.g * np.cos(q[..., 1])
     t1, t2 = q[..., 0], q[..., 1]
     return -(k.gravity1 * np.cos(t1) + k.gravity2 * np.cos(t1 + t2))
 
 
 def input_matrix(q: np.ndarray, params: Params) -> np.ndarray:
-    """``B(q)`` mapping the action to generalized forces, ``tau = B u``: ``(..., q_dim, 1)``."""
+    """``B(q)`` mapping the input ``u`` to generalized forces, ``tau = B u``: ``(..., q_dim, 1)``."""
     q = np.asarray(q, dtype=np.float64)
     if isinstance(params, PendulumParams):
         return np.ones(q.shape[:-1] + (1, 1))
     b = np.zeros(q.shape[:-1] + (2, 1))
-    b[..., 1, 0] = 1.0  # the acrobot is actuated at the elbow only
+    if isinstance(params, CartPoleParams):
+        b[..., 0, 0] = 1.0  # the force pushes the cart; the hinge is free
+    else:
+        b[..., 1, 0] = 1.0  # the acrobot is actuated at the elbow only
     return b
 
 
@@ -393,11 +545,22 @@ def acrobot_derivative(state: np.ndarray, torque: np.ndarray, params: AcrobotPar
     return np.stack(acrobot_rates(_columns(state), torque, params.coefficients), axis=-1)
 
 
+def cartpole_derivative(state: np.ndarray, force: np.ndarray, params: CartPoleParams) -> np.ndarray:
+    """``d state / dt`` of the cartpole (CartPole-v1's equations); ``state (..., 4)``, ``force (...)`` in N."""
+    return np.stack(cartpole_rates(_columns(state), force, params.coefficients), axis=-1)
+
+
+#: The rates of each system's parameter class (component lists in, component lists out).
+_RATES: dict[type, Callable[..., list]] = {
+    PendulumParams: pendulum_rates,
+    AcrobotParams: acrobot_rates,
+    CartPoleParams: cartpole_rates,
+}
+
+
 def derivative(state: np.ndarray, torque: np.ndarray, params: Params) -> np.ndarray:
-    """``d state / dt`` of either system; ``torque`` is the scalar input ``u``, shape ``(...)``."""
-    if isinstance(params, PendulumParams):
-        return pendulum_derivative(state, torque, params)
-    return acrobot_derivative(state, torque, params)
+    """``d state / dt`` of any system; ``torque`` is the scalar input ``u`` (a torque or a force), shape ``(...)``."""
+    return np.stack(_RATES[type(params)](_columns(state), torque, params.coefficients), axis=-1)
 
 
 def _rk4(f: Callable[..., list], s: list, args: tuple, h: float, substeps: int) -> list:
@@ -449,7 +612,7 @@ def rk4_step(
     h = (params.dt if dt is None else dt) / params.substeps
     fast = fn is derivative and type(state) is np.ndarray and state.dtype == np.float64 and state.ndim > 0
     if fast and state.shape[-1] == params.state_dim:
-        rates = pendulum_rates if isinstance(params, PendulumParams) else acrobot_rates
+        rates = _RATES[type(params)]
         k = params.coefficients
         if state.ndim == 1 and SCALAR_EXACT and (u := _as_float(torque)) is not None:
             try:
@@ -480,7 +643,7 @@ def rollout(state: np.ndarray, torques: np.ndarray, params: Params) -> np.ndarra
 
 
 def positions(state: np.ndarray, params: Params) -> np.ndarray:
-    """Joint positions (m) of :func:`joint_positions`, pivot at the origin: ``(..., n_links + 1, 2)``."""
+    """Joint positions (m) of :func:`joint_positions`, base at the origin: ``(..., q_dim + 1, 2)``."""
     state = np.asarray(state, dtype=np.float64)
     if state.ndim == 1 and SCALAR_EXACT:
         try:

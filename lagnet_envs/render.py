@@ -19,14 +19,24 @@ quantizing gives the same bytes: the images are identical to the dense pass's.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
 from numpy.lib.stride_tricks import as_strided, sliding_window_view
 
-from lagnet_envs.physics import positions
+from lagnet_envs.physics import SCALAR_ERRORS, SCALAR_EXACT, CartPoleParams, ScalarMath, joint_positions, positions
 
-__all__ = ["rasterize", "draw", "to_rgb", "PygameWindow"]
+__all__ = [
+    "rasterize",
+    "draw",
+    "draw_cartpole",
+    "to_rgb",
+    "PygameWindow",
+    "CartPoleScene",
+    "CARTPOLE_SCENE",
+    "cartpole_extent",
+]
 
 #: The render modes of the single environments (the vector envs render ``"rgb_array"`` only).
 RENDER_MODES = ("rgb_array", "human")
@@ -76,15 +86,28 @@ def _clip01(x: np.ndarray) -> np.ndarray:
     return np.minimum(x, 1.0, out=x)
 
 
-def rasterize(points: np.ndarray, *, size: int, width: float, extent: float) -> np.ndarray:
-    """Draw chains of capsules, white on black.
+def _per_arm(value: float | np.ndarray, n: int, name: str) -> float | np.ndarray:
+    """A scalar (or the value of a single arm) as a float, else a float64 ``(n,)`` array, one value per arm."""
+    if np.ndim(value) == 0:
+        return float(value)
+    out = np.asarray(value, dtype=np.float64)
+    if out.shape != (n,):
+        raise ValueError(f"{name} must be a number or one per arm, shape ({n},), got shape {out.shape}")
+    return float(out[0]) if n == 1 else out
+
+
+def rasterize(
+    points: np.ndarray, *, size: int, width: float | np.ndarray, extent: float, level: float | np.ndarray = 1.0
+) -> np.ndarray:
+    """Draw chains of capsules, white (or gray) on black.
 
     Args:
         points: joint positions, ``(..., P, 2)`` in world units, x right and y up, the
             image centre at the origin; consecutive points are joined by an arm.
         size: the image is ``size x size`` pixels.
-        width: arm width in world units (the capsule's diameter).
+        width: arm width in world units (the capsule's diameter), or one per arm ``(P - 1,)``.
         extent: half the side of the viewed square in world units.
+        level: the brightness of a fully covered pixel, a fraction of 255 in ``(0, 1]``, or one per arm.
 
     Returns:
         ``(..., size, size)`` uint8 images. Coverage is anti-aliased with a one-pixel
@@ -93,28 +116,39 @@ def rasterize(points: np.ndarray, *, size: int, width: float, extent: float) -> 
     points = np.asarray(points)
     if points.ndim < 2 or points.shape[-1] != 2 or points.shape[-2] < 2:
         raise ValueError(f"points must have shape (..., P >= 2, 2), got {points.shape}")
-    if size < 1 or not math.isfinite(width) or width <= 0 or not math.isfinite(extent) or extent <= 0:
+    n_arms = points.shape[-2] - 1
+    width, level = _per_arm(width, n_arms, "width"), _per_arm(level, n_arms, "level")
+    if size < 1 or not np.all(np.isfinite(width)) or np.any(width <= 0) or not math.isfinite(extent) or extent <= 0:
         raise ValueError(f"need size >= 1 and finite width, extent > 0; got {size}, {width}, {extent}")
+    if not np.all((level > 0) & (level <= 1)):  # also rejects nan
+        raise ValueError(f"level must be in (0, 1], got {level!r}")
     batch = points.shape[:-2]
     scale = size / (2.0 * extent)  # pixels per world unit
-    radius = np.float32(0.5 * width * scale + 0.5)  # half the width plus the half-pixel ramp
+    # half the width plus the half-pixel ramp; the brightness of full coverage, exactly 255 at level 1
+    radius = np.asarray(0.5 * width * scale + 0.5, dtype=np.float32)[()]  # a float32 scalar or an (S,) array
+    levels = np.asarray(255.0 * level, dtype=np.float32)[()]
     if points.ndim == 2:  # one chain: the environments' step
         pts = (points * scale).astype(np.float32)  # (P, 2)
         coords = pts.tolist()
         xs, ys = [p[0] for p in coords], [p[1] for p in coords]
         if math.isfinite(sum(xs) + sum(ys)):
-            return _rasterize_one(pts, xs, ys, size, radius)
+            return _rasterize_one(pts, xs, ys, size, radius, levels)
         pts = pts[None]
     else:
         pts = (points.reshape(-1, points.shape[-2], 2) * scale).astype(np.float32)  # (B, P, 2)
     if pts.shape[0] and np.isfinite(pts.sum()):
-        return _rasterize_windows(pts, size, radius).reshape(batch + (size, size))
+        return _rasterize_windows(pts, size, radius, levels).reshape(batch + (size, size))
     # Empty batches and non-finite points (whose window cannot be placed) take the dense pass.
-    return _rasterize_dense(pts, size, radius).reshape(batch + (size, size))
+    return _rasterize_dense(pts, size, radius, levels).reshape(batch + (size, size))
+
+
+def _arm(value: np.float32 | np.ndarray, s: int) -> np.float32:
+    """Arm ``s``'s radius or level, from a scalar or a per-arm array."""
+    return value if value.ndim == 0 else value[s]
 
 
 # float32 constants: numpy converts a Python float operand on every call
-_ZERO, _HALF, _ONE, _LEVELS = np.float32(0.0), np.float32(0.5), np.float32(1.0), np.float32(255.0)
+_ZERO, _HALF, _ONE = np.float32(0.0), np.float32(0.5), np.float32(1.0)
 # Slack (pixels) on window bounds, far above their float64 rounding and far below a pixel.
 _SLACK = 1e-3
 
@@ -150,15 +184,17 @@ def _offset_tables(size: int, w: int) -> tuple[np.ndarray, np.ndarray]:
     return x, y
 
 
-def _rasterize_one(pts: np.ndarray, xs: list[float], ys: list[float], size: int, radius: np.float32) -> np.ndarray:
+def _rasterize_one(
+    pts: np.ndarray, xs: list[float], ys: list[float], size: int, radius: np.ndarray, levels: np.ndarray
+) -> np.ndarray:
     """One chain, ``pts (P, 2)`` float32 in pixels, all finite (``xs``, ``ys``: its columns as Python floats).
 
     At this size numpy's per-call cost is what counts, and contiguous operations are the
     cheapest: all segments are evaluated on one ``(w, w)`` window around the whole chain,
     from cached contiguous pixel coordinates; one segment with float32 scalars, several
-    stacked as ``(S, w, w)``.
+    stacked as ``(S, w, w)``. ``radius`` and ``levels`` are float32 scalars, or ``(S,)`` (one per arm).
     """
-    r = float(radius)
+    r = float(radius.max())
     half = (size - 1) / 2.0
     w = _window_side(max(max(xs) - min(xs), max(ys) - min(ys)), r, size)
     x0 = _window_start(min(xs) - r + half, w, size)  # pixel centre x of column j: j - half
@@ -199,20 +235,25 @@ def _rasterize_one(pts: np.ndarray, xs: list[float], ys: list[float], size: int,
     t *= t
     ex += t
     np.sqrt(ex, out=ex)
-    np.subtract(radius, ex, out=ex)  # coverage before clipping
+    np.subtract(radius if radius.ndim == 0 else radius.reshape(s_n, 1, 1), ex, out=ex)  # coverage before clipping
+    if levels.ndim:  # brightness per arm: clip and scale each arm, then take the maximum
+        np.maximum(ex, _ZERO, out=ex)
+        np.minimum(ex, _ONE, out=ex)
+        ex *= levels.reshape(s_n, 1, 1)
     cov = ex if s_n == 1 else ex[0]
     for s in range(1, s_n):
         np.maximum(cov, ex[s], out=cov)  # overlapping arms take the maximum
-    np.maximum(cov, _ZERO, out=cov)
-    np.minimum(cov, _ONE, out=cov)
-    cov *= _LEVELS
+    if not levels.ndim:  # one brightness: the same bits as scaling each arm (all monotonic), fewer calls
+        np.maximum(cov, _ZERO, out=cov)
+        np.minimum(cov, _ONE, out=cov)
+        cov *= levels
     cov += _HALF
     out = np.zeros((size, size), np.uint8)
     np.copyto(out[r0 : r0 + w, x0 : x0 + w], cov, casting="unsafe")  # the cast of astype(uint8)
     return out
 
 
-def _quantize(ex: np.ndarray, ey: np.ndarray, radius: np.float32) -> np.ndarray:
+def _quantize(ex: np.ndarray, ey: np.ndarray, radius: np.float32, levels: np.float32) -> np.ndarray:
     """Coverage from the offsets to the nearest point of the segment, as uint8 (consumes both)."""
     ex *= ex
     ey *= ey
@@ -220,13 +261,14 @@ def _quantize(ex: np.ndarray, ey: np.ndarray, radius: np.float32) -> np.ndarray:
     np.sqrt(ex, out=ex)
     np.subtract(radius, ex, out=ex)  # coverage before clipping
     _clip01(ex)
-    ex *= 255.0
+    ex *= levels
     ex += 0.5
     return ex.astype(np.uint8)
 
 
-def _rasterize_windows(pts: np.ndarray, size: int, radius: np.float32) -> np.ndarray:
-    """A batch of chains, ``pts (B, P, 2)`` float32 in pixels, all finite."""
+def _rasterize_windows(pts: np.ndarray, size: int, radius: np.ndarray, levels: np.ndarray) -> np.ndarray:
+    """A batch of chains, ``pts (B, P, 2)`` float32 in pixels, all finite; ``radius`` and ``levels``
+    float32 scalars or one per arm. Windows are placed for the largest radius."""
     n, s_n = pts.shape[0], pts.shape[1] - 1
     num = n * s_n
     # Window k is segment k // B of image k % B; its scalars are contiguous (K,) arrays.
@@ -234,7 +276,7 @@ def _rasterize_windows(pts: np.ndarray, size: int, radius: np.float32) -> np.nda
     ax, ay = pt[:-1, 0].reshape(num), pt[:-1, 1].reshape(num)
     vx, vy = (pt[1:, 0] - pt[:-1, 0]).reshape(num), (pt[1:, 1] - pt[:-1, 1]).reshape(num)
     inv = 1.0 / np.maximum(vx * vx + vy * vy, np.float32(1e-12))
-    r = float(radius)
+    r = float(radius.max())
     half = (size - 1) / 2.0
     w = _window_side(max(float(np.abs(vx).max()), float(np.abs(vy).max())), r, size)
     p64 = pt.astype(np.float64)
@@ -269,7 +311,7 @@ def _rasterize_windows(pts: np.ndarray, size: int, radius: np.float32) -> np.nda
             np.subtract(dx[None, :, ks], ex, out=ex)
             t *= vy[ks]
             np.subtract(dy[:, None, ks], t, out=t)
-            val = _quantize(ex, t, radius).transpose(2, 0, 1)  # (images, w, w)
+            val = _quantize(ex, t, _arm(radius, s), _arm(levels, s)).transpose(2, 0, 1)  # (images, w, w)
             at = (np.arange(lo, hi), r0[ks], x0[ks])
             if s == 0:  # the image is still black there: max(0, val) = val
                 view[at] = val
@@ -280,8 +322,11 @@ def _rasterize_windows(pts: np.ndarray, size: int, radius: np.float32) -> np.nda
     return out
 
 
-def _rasterize_dense(pts: np.ndarray, size: int, radius: np.float32) -> np.ndarray:
-    """Every capsule over every pixel: ``pts (B, P, 2)`` float32 in pixels, any values."""
+def _rasterize_dense(pts: np.ndarray, size: int, radius: np.ndarray, levels: np.ndarray) -> np.ndarray:
+    """Every capsule over every pixel: ``pts (B, P, 2)`` float32 in pixels, any values.
+
+    Each arm's coverage is clipped and scaled by its level before the maximum over the arms
+    (with one level, the same bits as scaling the maximum: every step is monotonic)."""
     gx, gy = _pixel_grid(size)
     out = np.zeros((pts.shape[0], size * size), dtype=np.float32)
     for s in range(pts.shape[1] - 1):
@@ -300,10 +345,10 @@ def _rasterize_dense(pts: np.ndarray, size: int, radius: np.float32) -> np.ndarr
         dy *= dy
         dx += dy
         np.sqrt(dx, out=dx)
-        np.subtract(radius, dx, out=dx)  # coverage before clipping
+        np.subtract(_arm(radius, s), dx, out=dx)  # coverage before clipping
+        np.clip(dx, 0.0, 1.0, out=dx)
+        dx *= _arm(levels, s)
         np.maximum(out, dx, out=out)
-    np.clip(out, 0.0, 1.0, out=out)
-    out *= 255.0
     out += 0.5
     return out.astype(np.uint8).reshape(-1, size, size)
 
@@ -398,15 +443,107 @@ def to_rgb(gray: np.ndarray) -> np.ndarray:
     return np.repeat(gray[..., None], 3, axis=-1)
 
 
+@dataclass(frozen=True)
+class CartPoleScene:
+    """What the cartpole's fixed camera shows, lengths in units of the pole's length ``2 l``.
+
+    The view is centred on the rail's middle and spans ``+-(rail + margin)`` metres on both
+    axes: with the default ``rail = 2.4`` m (CartPole-v1's bound) and ``2 l = 1`` m, 6 m, so
+    the whole cart stays in view up to ``|x| = 2.5`` m and the swinging pole's tip up to
+    ``|x| = 1.9`` m (dm_control's rail ends at 1.8 m). The three bodies are told apart by
+    their brightness as well as their shape: the pole white, the cart gray, the rail dim.
+
+    Attributes:
+        cart_length, cart_height: the cart, a capsule (a rounded box) centred on the hinge.
+        rail_width: the rail, a static line through the hinge's height from ``-rail`` to ``rail``.
+        margin: the view's half-side beyond the rail's ends.
+        pole_level, cart_level, rail_level: the brightness of each body, a fraction of 255.
+    """
+
+    cart_length: float = 1.0
+    cart_height: float = 0.4
+    rail_width: float = 0.2
+    margin: float = 0.6
+    pole_level: float = 1.0
+    cart_level: float = 0.5
+    rail_level: float = 0.25
+
+
+#: The scene every cartpole frame is drawn with.
+CARTPOLE_SCENE = CartPoleScene()
+
+
+def cartpole_extent(params: CartPoleParams, scene: CartPoleScene = CARTPOLE_SCENE) -> float:
+    """Half the side of the cartpole's view (m): the rail's half-length plus the scene's margin."""
+    return params.rail + scene.margin * params.reach
+
+
+@lru_cache(maxsize=16)
+def _rail_image(size: int, rail: float, width: float, extent: float, level: float) -> np.ndarray:
+    """The static rail, ``(size, size)`` uint8 (read-only, drawn once per geometry)."""
+    img = rasterize(np.array([[-rail, 0.0], [rail, 0.0]]), size=size, width=width, extent=extent, level=level)
+    img.setflags(write=False)
+    return img
+
+
+def _cartpole_chain(states: np.ndarray, params: CartPoleParams, half_cart: float) -> np.ndarray:
+    """The chain ``(..., 4, 2)`` (m) the cartpole is drawn as: the pole's tip, the hinge, then the
+    cart's left and right ends (so the arms are the pole, half the cart, and the whole cart)."""
+    if states.ndim == 1 and SCALAR_EXACT:  # one frame: Python floats, as positions() does
+        try:
+            _, (x, y), tip = joint_positions(states.tolist(), params, ScalarMath)
+            return np.array([tip, (x, y), (x - half_cart, y), (x + half_cart, y)])
+        except SCALAR_ERRORS:
+            pass
+    pts = positions(states, params)  # (..., 3, 2): rail centre, hinge, tip
+    chain = np.concatenate([pts[..., ::-1, :], pts[..., 1:2, :]], axis=-2)  # tip, hinge, (0, 0), hinge
+    chain[..., 2, :] = chain[..., 1, :]
+    chain[..., 2, 0] -= half_cart
+    chain[..., 3, 0] += half_cart
+    return chain
+
+
+def draw_cartpole(
+    states: np.ndarray, params: CartPoleParams, *, size: int, arm_width: float, scene: CartPoleScene = CARTPOLE_SCENE
+) -> np.ndarray:
+    """Draw cartpole states with the fixed camera of ``scene``: ``(..., 4)`` -> ``(..., size, size)`` uint8.
+
+    The pole is ``arm_width * 2 l`` wide. The pole, the cart and the rail are combined by their
+    maximum, so the pole shows in front of the cart, which shows in front of the rail.
+    """
+    reach = params.reach
+    extent = cartpole_extent(params, scene)
+    half_cart = 0.5 * (scene.cart_length - scene.cart_height) * reach  # the capsule's segment: caps excluded
+    cart_width = scene.cart_height * reach
+    img = rasterize(
+        _cartpole_chain(states, params, half_cart),
+        size=size,
+        width=_arm_values(arm_width * reach, cart_width),
+        extent=extent,
+        level=_arm_values(scene.pole_level, scene.cart_level),
+    )
+    rail = _rail_image(size, params.rail, scene.rail_width * reach, extent, scene.rail_level)
+    return np.maximum(img, rail, out=img)
+
+
+@lru_cache(maxsize=16)
+def _arm_values(pole: float, cart: float) -> np.ndarray:
+    """Per-arm values of the cartpole's chain (pole, half cart, cart), cached: one array per geometry."""
+    out = np.array([pole, cart, cart])
+    out.setflags(write=False)
+    return out
+
+
 def draw(states: np.ndarray, params, *, size: int, arm_width: float) -> np.ndarray:
-    """Draw states of a system from :mod:`lagnet_envs.physics` with the pivot at the centre.
+    """Draw states of a system from :mod:`lagnet_envs.physics`, with the pivot (the cartpole's rail) at the centre.
 
     Args:
         states: ``(..., state_dim)``.
         params: the system's parameters (their ``reach`` sets the scale, so every
-            configuration of the arms fits in the frame).
+            configuration of the arms fits in the frame; the cartpole's view is
+            :func:`cartpole_extent`, see :class:`CartPoleScene`).
         size: image side in pixels.
-        arm_width: arm width as a fraction of the reach.
+        arm_width: arm (pole) width as a fraction of the reach.
 
     Returns:
         ``(..., size, size)`` uint8.
@@ -414,6 +551,8 @@ def draw(states: np.ndarray, params, *, size: int, arm_width: float) -> np.ndarr
     states = np.asarray(states)
     if states.ndim < 1 or states.shape[-1] != params.state_dim:
         raise ValueError(f"states must have shape (..., {params.state_dim}) for the {params.name}, got {states.shape}")
+    if isinstance(params, CartPoleParams):
+        return draw_cartpole(states, params, size=size, arm_width=arm_width)
     width = arm_width * params.reach
     extent = params.reach + 0.5 * width + 0.05 * params.reach
     return rasterize(positions(states, params), size=size, width=width, extent=extent)

@@ -201,13 +201,13 @@ class LagVectorEnv(LagShell, VectorEnv):
     ``gymnasium.error.ResetNeeded``. ``step`` before any ``reset`` raises it too.
 
     Args:
-        system: ``"pendulum"`` or ``"acrobot"``.
+        system: ``"pendulum"``, ``"acrobot"`` or ``"cartpole"``.
         num_envs: batch size.
         pixels: stacked-frame observations ``(num_envs, 3, size, size)`` uint8.
         max_episode_steps: truncation horizon (the registered one through ``make_vec``).
         autoreset_mode: an ``AutoresetMode`` or its value (``"NextStep"``, ``"SameStep"``, ``"Disabled"``).
         render_mode: ``None`` or ``"rgb_array"`` (a tuple of frames, one per sub-env).
-        size, arm_width, render_size, continuous, **params: as the single environments.
+        task, size, arm_width, render_size, continuous, **params: as the single environments.
     """
 
     metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "autoreset_mode": AutoresetMode.NEXT_STEP}
@@ -218,6 +218,7 @@ class LagVectorEnv(LagShell, VectorEnv):
         *,
         num_envs: int = 1,
         pixels: bool = True,
+        task: str | None = None,
         max_episode_steps: int | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
         render_mode: str | None = None,
@@ -241,7 +242,7 @@ class LagVectorEnv(LagShell, VectorEnv):
         self.autoreset_mode = autoreset_mode_of(autoreset_mode)
         self.single_action_space, self.single_observation_space = self._setup(
             system, pixels=pixels, render_mode=render_mode, size=size, arm_width=arm_width, render_size=render_size,
-            continuous=continuous, params=params, render_modes=("rgb_array",),
+            continuous=continuous, params=params, render_modes=("rgb_array",), task=task,
         )  # fmt: skip
         self.metadata["autoreset_mode"] = self.autoreset_mode
         self.num_envs = int(num_envs)
@@ -363,11 +364,11 @@ class LagVectorEnv(LagShell, VectorEnv):
         return LagSubEnv(self, index)
 
 
-def make_vector(system: str, pixels: bool):
+def make_vector(system: str, pixels: bool, task: str | None = None):
     """A ``vector_entry_point`` for ``gym.make_vec(..., vectorization_mode="vector_entry_point")``."""
 
     def entry_point(**kwargs: Any) -> LagVectorEnv:
-        return LagVectorEnv(system, pixels=pixels, **kwargs)
+        return LagVectorEnv(system, pixels=pixels, task=task, **kwargs)
 
     return entry_point
 
@@ -376,3 +377,7 @@ pendulum_pixel = make_vector("pendulum", pixels=True)
 acrobot_pixel = make_vector("acrobot", pixels=True)
 pendulum_state = make_vector("pendulum", pixels=False)
 acrobot_state = make_vector("acrobot", pixels=False)
+cartpole_pixel = make_vector("cartpole", pixels=True, task="balance")
+cartpole_state = make_vector("cartpole", pixels=False, task="balance")
+cartpole_swingup_pixel = make_vector("cartpole", pixels=True, task="swingup")
+cartpole_swingup_state = make_vector("cartpole", pixels=False, task="swingup")
