@@ -447,11 +447,12 @@ def to_rgb(gray: np.ndarray) -> np.ndarray:
 class CartPoleScene:
     """What the cartpole's fixed camera shows, lengths in units of the pole's length ``2 l``.
 
-    The view is centred on the rail's middle and spans ``+-(rail + margin)`` metres on both
-    axes: with the default ``rail = 2.4`` m (CartPole-v1's bound) and ``2 l = 1`` m, 6 m, so
-    the whole cart stays in view up to ``|x| = 2.5`` m and the swinging pole's tip up to
-    ``|x| = 1.9`` m (dm_control's rail ends at 1.8 m). The three bodies are told apart by
-    their brightness as well as their shape: the pole white, the cart gray, the rail dim.
+    The view is centred on the rail's middle and spans ``+-(rail + margin)`` on both axes:
+    with the default ``rail = 2.4`` m (CartPole-v1's bound) and ``2 l = 1`` m, ``+-3`` m, so the
+    cart is whole in view up to ``|x| = 2.5`` m (at the bound, its end is 0.1 m inside) and the
+    pole, even lying flat outwards, up to ``|x| = 1.875`` m (dm_control's rail ends at 1.8 m).
+    The bodies are told apart by their brightness as well as their shape: the pole white, the
+    cart gray, the rail dim.
 
     Attributes:
         cart_length, cart_height: the cart, a capsule (a rounded box) centred on the hinge.

@@ -12,7 +12,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
-from envs_testutil import PIXEL_IDS, system_of
+from envs_testutil import BALANCE_IDS, PIXEL_IDS, rest_state, system_of, zero_input_kwargs
 from gymnasium import spaces
 from gymnasium.envs.classic_control.acrobot import AcrobotEnv
 from gymnasium.envs.classic_control.pendulum import PendulumEnv
@@ -24,7 +24,7 @@ from lagnet_envs import physics, render, tasks
 from lagnet_envs.envs import history_states
 
 REPO = Path(__file__).resolve().parents[2]
-STEPS = {"pendulum": 200, "acrobot": 500}
+STEPS = {"pendulum": 200, "acrobot": 500, "cartpole": 500}
 
 # Both checkers advise normalised actions / finite bounds / >= 36 px images for SB3's default
 # CnnPolicy; the spaces are gymnasium's on purpose, so only those advisories are silenced.
@@ -144,13 +144,14 @@ def test_pickle_human_mode() -> None:
 
 def test_time_limit_truncates(env_id: str) -> None:
     """The registered TimeLimit truncates at 200 / 500; the env's own step never truncates."""
-    env = gym.make(env_id)
-    env.reset(seed=0)
+    env = gym.make(env_id, **zero_input_kwargs(env_id))
+    rest = rest_state(env_id)
+    env.reset(seed=0, options=None if rest is None else {"state": rest})
     zero = np.zeros(1, np.float32) if isinstance(env.action_space, spaces.Box) else 1  # no torque
     limit = STEPS[system_of(env_id)]
     for t in range(1, limit + 1):
         _, _, term, trunc, _ = env.step(zero)
-        assert not term  # a free acrobot near rest never raises its tip
+        assert not term  # a free acrobot near rest never raises its tip; a balanced pole at rest stays up
         assert trunc == (t == limit)
     assert gym.make(env_id, max_episode_steps=3).spec.max_episode_steps == 3
 
@@ -191,13 +192,14 @@ def test_reset_from_state_is_physically_consistent(env_id: str) -> None:
     """``reset(options={"state": s})``: the two older frames are the free motion leading to ``s``."""
     env = gym.make(env_id)
     params = env.unwrapped.params
-    s = np.array([2.0, -1.0]) if system_of(env_id) == "pendulum" else np.array([0.5, -1.0, 0.3, 0.8])
+    s = {"pendulum": np.array([2.0, -1.0]), "acrobot": np.array([0.5, -1.0, 0.3, 0.8]),
+         "cartpole": np.array([0.5, 2.0, -1.0, 0.8])}[system_of(env_id)]  # fmt: skip
     obs, info = env.reset(seed=0, options={"state": s})
     np.testing.assert_array_equal(info["state"], s)
     hist = history_states(s, params)  # (3, state_dim), oldest first, hist[-1] = s
     np.testing.assert_array_equal(hist[-1], s)
     # forwards with zero torque, the history reaches s again (RK4 round trip, O(dt^5))
-    tol = {"pendulum": 1e-5, "acrobot": 1e-3}[system_of(env_id)]
+    tol = {"pendulum": 1e-5, "acrobot": 1e-3, "cartpole": 1e-6}[system_of(env_id)]
     np.testing.assert_allclose(physics.rk4_step(hist[0], 0.0, params), hist[1], atol=tol)
     np.testing.assert_allclose(physics.rk4_step(hist[1], 0.0, params), s, atol=tol)
     if env_id in PIXEL_IDS:
@@ -252,6 +254,15 @@ def test_spaces() -> None:
     for env_id in PIXEL_IDS:
         assert gym.make(env_id).observation_space == spaces.Box(0, 255, (3, 32, 32), np.uint8)
     assert gym.make("LagPendulumPixel-v0", size=16).observation_space.shape == (3, 16, 16)
+    assert gym.make("LagCartPolePixel-v0", size=64).observation_space.shape == (3, 64, 64)
+    high = np.array([np.inf, 1, 1, np.inf, np.inf], np.float32)
+    box = spaces.Box(-1.0, 1.0, (1,), np.float32)  # the force over max_force, as dm_control's control
+    for env_id, action_space in (("LagCartPole-v0", spaces.Discrete(2)), ("LagCartPoleSwingup-v0", box)):
+        env = gym.make(env_id)
+        assert env.action_space == action_space
+        assert env.observation_space == spaces.Box(-high, high, dtype=np.float32)
+    assert gym.make("LagCartPole-v0", continuous=True).action_space == box
+    assert gym.make("LagCartPoleSwingupPixel-v0", continuous=False).action_space == spaces.Discrete(2)
 
 
 def test_render_rgb_array(env_id: str) -> None:
@@ -308,6 +319,39 @@ def test_bad_actions() -> None:
         acro.step(1.5)
     with pytest.raises(ValueError, match="action must be an integer"):
         acro.step(np.array([1]))
+
+
+@pytest.mark.parametrize("env_id", BALANCE_IDS)
+def test_bad_cartpole_balance_actions(env_id: str) -> None:
+    env = gym.make(env_id).unwrapped  # the bare env: gymnasium's checker wrapper asserts first otherwise
+    _, info = env.reset(seed=0)
+    for bad in (2, -1, np.int64(5)):
+        with pytest.raises(ValueError, match=r"action out of the action space Discrete\(2\)"):
+            env.step(bad)
+    for bad in (0.5, np.array([1]), "1", np.array([np.nan])):
+        with pytest.raises(ValueError, match=r"action must be an integer of shape \(\) in Discrete\(2\)"):
+            env.step(bad)
+    np.testing.assert_array_equal(env.state, info["state"])  # nothing moved
+    for good in (0, 1, np.int64(1), np.uint8(0)):
+        env.step(good)
+
+
+@pytest.mark.parametrize("env_id", ["LagCartPoleSwingupPixel-v0", "LagCartPoleSwingup-v0"])
+def test_bad_cartpole_swingup_actions(env_id: str) -> None:
+    env = gym.make(env_id).unwrapped
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"action must have shape \(1,\), got shape \(2,\)"):
+        env.step(np.zeros(2, np.float32))
+    with pytest.raises(ValueError, match=r"action must have shape \(1,\), got shape \(1, 1\)"):
+        env.step(np.zeros((1, 1), np.float32))
+    for bad in (np.nan, np.inf, -np.inf):
+        with pytest.raises(ValueError, match="action must be finite"):
+            env.step(np.array([bad], np.float32))
+    with pytest.raises(ValueError, match="action must be numeric"):
+        env.step(np.array(["a"]))
+    # out of the box: clipped to +-1, i.e. +-max_force (as Pendulum-v1 clips its torque)
+    assert env.task.torque(np.array([3.0], np.float32)) == 10.0
+    assert env.task.torque(np.array([-0.25], np.float32)) == -2.5
 
 
 @pytest.mark.parametrize(
@@ -375,7 +419,7 @@ def test_raw_step_before_reset_raises(env_id: str) -> None:
         ({"g": None}, TypeError, r"\.g must be a real number, got None"),
         ({"dt": [0.1]}, TypeError, r"\.dt must be a real number"),
         ({"g": 1e308}, ValueError, r"\.g must be a finite positive number in \[1e-06, 1e\+06\], got 1e\+308"),
-        ({"max_torque": 1e-300}, ValueError, r"\.max_torque must be a finite positive number in \[1e-06, 1e\+06\]"),
+        ({"dt": 1e-300}, ValueError, r"\.dt must be a finite positive number in \[1e-06, 1e\+06\]"),
         ({"substeps": True}, TypeError, r"\.substeps must be an int >= 1, got True"),
         ({"substeps": "2"}, TypeError, r"\.substeps must be an int >= 1, got '2'"),
         ({"size": "32"}, TypeError, r"size must be an int >= 8 \(pixels\), got '32'"),
@@ -394,7 +438,7 @@ def test_numpy_scalar_params_are_plain_floats() -> None:
     assert type(params.substeps) is int and params.substeps == 2
 
 
-@pytest.mark.parametrize("env_id", ["LagAcrobot-v0", "LagAcrobotPixel-v0"])
+@pytest.mark.parametrize("env_id", ["LagAcrobot-v0", "LagAcrobotPixel-v0", "LagCartPole-v0", "LagCartPoleSwingup-v0"])
 @pytest.mark.parametrize("continuous", ["no", 1, 0.0])
 def test_continuous_must_be_a_bool(env_id: str, continuous: object) -> None:
     with pytest.raises(TypeError, match=rf"continuous must be a bool, got {continuous!r}"):

@@ -12,7 +12,7 @@ from envs_testutil import torque_to_action
 
 from lagnet_envs import datasets, physics
 
-PIXEL_ID = {"pendulum": "LagPendulumPixel-v0", "acrobot": "LagAcrobotPixel-v0"}
+PIXEL_ID = {"pendulum": "LagPendulumPixel-v0", "acrobot": "LagAcrobotPixel-v0", "cartpole": "LagCartPolePixel-v0"}
 N, T = 12, 6
 
 
@@ -23,7 +23,7 @@ def random_sets() -> dict[str, datasets.Dataset]:
 
 def test_shapes_and_dtypes(system: str, random_sets) -> None:
     d = random_sets[system]
-    dim = {"pendulum": 2, "acrobot": 4}[system]
+    dim = {"pendulum": 2, "acrobot": 4, "cartpole": 4}[system]
     assert len(d) == N and d.horizon == T and d.system == system
     expected = {
         "obs": ((N, T, 3, 32, 32), np.uint8),
@@ -42,7 +42,7 @@ def test_shapes_and_dtypes(system: str, random_sets) -> None:
 
 
 def test_paper_default_sizes() -> None:
-    assert datasets.DEFAULT_SIZES == {"pendulum": (10_000, 10), "acrobot": (10_000, 2)}
+    assert datasets.DEFAULT_SIZES == {"pendulum": (10_000, 10), "acrobot": (10_000, 2), "cartpole": (10_000, 10)}
 
 
 def test_same_seed_same_data_other_seed_other_data(system: str, random_sets) -> None:
@@ -72,6 +72,42 @@ def test_replay_in_env_is_pixel_exact(system: str, init: str) -> None:
             np.testing.assert_array_equal(info["state"], d.states[i, t + 1])
             assert np.float32(reward) == d.rewards[i, t]
             assert terminated == d.terminated[i, t]
+
+
+@pytest.mark.parametrize("init", datasets.INITS)
+def test_cartpole_swingup_replay_is_pixel_exact(init: str) -> None:
+    """The swing-up's Box actions are the force over 10 N: the stored forces replay exactly too."""
+    d = datasets.generate("cartpole", 6, 8, policy="random", init=init, task="swingup", seed=1)
+    assert d.meta["task"] == "swingup" and d.meta["continuous"] is True
+    env = gym.make("LagCartPoleSwingupPixel-v0", max_episode_steps=-1).unwrapped
+    for i in range(len(d)):
+        obs, _ = env.reset(options={"state": d.states[i, 0]})
+        np.testing.assert_array_equal(obs, d.obs[i, 0])
+        for t in range(d.horizon - 1):
+            action = torque_to_action(float(d.actions[i, t, 0]), env)
+            assert np.float64(action[0]) * 10.0 == d.actions[i, t, 0]  # the action and the force both exact
+            obs, reward, terminated, _, info = env.step(action)
+            np.testing.assert_array_equal(obs, d.obs[i, t + 1])
+            np.testing.assert_array_equal(info["state"], d.states[i, t + 1])
+            assert np.float32(reward) == d.rewards[i, t] and not terminated
+
+
+def test_cartpole_wide_starts_and_actions() -> None:
+    """Wide starts: uniform in +-WIDE_CARTPOLE per state variable; random actions: +-10 N for balance,
+    uniform forces in [-10, 10] N for the swing-up; balance's terminations and rewards recorded."""
+    d = datasets.generate("cartpole", 3000, 3, policy="random", seed=0)
+    assert d.meta["task"] == "balance" and d.meta["continuous"] is False
+    s0 = d.states[:, 0]
+    high = np.array(datasets.WIDE_CARTPOLE)
+    assert np.all(np.abs(s0) <= high) and np.all(np.abs(s0).max(0) > 0.99 * high)
+    assert set(np.unique(d.actions)) == {-10.0, 10.0}
+    np.testing.assert_array_equal(d.rewards, 1.0)
+    assert d.terminated.mean() > 0.9  # from anywhere on the circle, the pole is almost never within 12 degrees
+    swing = datasets.generate("cartpole", 3000, 3, policy="random", task="swingup", seed=0)
+    assert np.abs(swing.actions).max() <= 10.0 and len(np.unique(swing.actions)) > 100
+    assert np.all((swing.rewards >= 0) & (swing.rewards <= 1)) and not swing.terminated.any()
+    env_starts = datasets.generate("cartpole", 500, 2, init="env", task="swingup", seed=0).states[:, 0]
+    assert np.abs(env_starts[:, 1] - np.pi).max() < 0.06  # hanging down, N(0, 0.01^2) noise
 
 
 def test_continuous_acrobot_and_terminations() -> None:
@@ -183,8 +219,12 @@ def test_generate_rejects_bad_arguments() -> None:
         datasets.generate("pendulum", 2, 2, policy="greedy")
     with pytest.raises(ValueError, match="unknown init 'tight'"):
         datasets.generate("pendulum", 2, 2, init="tight")
-    with pytest.raises(ValueError, match="unknown system 'cartpole'"):
-        datasets.generate("cartpole", 2, 2)
+    with pytest.raises(ValueError, match="unknown system 'segway'"):
+        datasets.generate("segway", 2, 2)
+    with pytest.raises(ValueError, match=r"unknown cartpole task 'juggle'; expected one of \['balance', 'swingup'\]"):
+        datasets.generate("cartpole", 2, 2, task="juggle")
+    with pytest.raises(ValueError, match=r"unknown pendulum task 'balance'; expected one of \['swingup'\]"):
+        datasets.generate("pendulum", 2, 2, task="balance")
     with pytest.raises(ValueError, match="need num_trajectories >= 1 and horizon >= 2, got 2, 1"):
         datasets.generate("pendulum", 2, 1)
     with pytest.raises(TypeError, match=r"\['bogus'\]"):
@@ -221,7 +261,7 @@ def _nan_at(a: np.ndarray, index: tuple) -> np.ndarray:
         ("acrobot-states", lambda d: {"states": np.zeros((3, 3, 4))}, r"'states' must have shape \(N, T, 2\) for"),
         ("flat-frames", lambda d: {"frames": d.frames[:, :, 0]}, r"'frames' must have shape \(N, T \+ 2, H, W\)"),
         ("no-system", lambda d: {"meta": {k: v for k, v in d.meta.items() if k != "system"}}, r"meta has no 'system'"),
-        ("bad-system", lambda d: {"meta": {**d.meta, "system": "cartpole"}}, r"meta\['system'\] must be one of"),
+        ("bad-system", lambda d: {"meta": {**d.meta, "system": "segway"}}, r"meta\['system'\] must be one of"),
     ],
 )
 def test_load_rejects_inconsistent_fields(tmp_path, name: str, edit, match: str) -> None:

@@ -17,18 +17,25 @@ from scipy.integrate import solve_ivp
 
 from lagnet_envs import physics
 
-PARAMS = {"pendulum": physics.PendulumParams(), "acrobot": physics.AcrobotParams()}
+PARAMS = {
+    "pendulum": physics.PendulumParams(),
+    "acrobot": physics.AcrobotParams(),
+    "cartpole": physics.CartPoleParams(),
+}
 
 # Swings of moderate energy (no passage close to an unstable equilibrium), where the global
 # RK4 error is in its asymptotic O(h^4) regime; chaotic or near-separatrix starts are not.
 MODERATE_STARTS = {
     "pendulum": [(np.pi - 1.0, 0.0), (np.pi + 0.5, 1.0), (2.0, -0.5)],
     "acrobot": [(0.3, -0.2, 0.1, 0.0), (-0.5, 1.0, 0.5, -0.5)],
+    "cartpole": [(0.0, np.pi - 1.0, 0.0, 0.0), (0.5, np.pi + 0.5, 0.2, 1.0)],  # (x, theta, x_dot, theta_dot)
 }
 HORIZON_S = 5.0  # seconds integrated in the reference comparisons
 # Max-over-trajectory error against DOP853 at the default dt (observed: pendulum 4e-4, acrobot 1.5e-2
-# at its coarse dt = 0.2 s) and with 4 substeps (both about 16^2 = 256 times smaller).
-RK4_TOL = {("pendulum", 1): 1e-3, ("pendulum", 4): 1e-5, ("acrobot", 1): 3e-2, ("acrobot", 4): 3e-4}
+# at its coarse dt = 0.2 s, cartpole 1.1e-5 at dt = 0.02 s) and with 4 substeps (all about
+# 16^2 = 256 times smaller).
+RK4_TOL = {("pendulum", 1): 1e-3, ("pendulum", 4): 1e-5, ("acrobot", 1): 3e-2, ("acrobot", 4): 3e-4,
+           ("cartpole", 1): 3e-5, ("cartpole", 4): 2e-7}  # fmt: skip
 
 finite = {"allow_nan": False, "allow_infinity": False}
 angles = st.floats(-np.pi, np.pi, **finite)
@@ -98,7 +105,7 @@ def test_rk4_backwards_undoes_forwards(system: str) -> None:
     params = PARAMS[system]
     s = random_states(params, 50, np.random.default_rng(1), q_max=np.pi, qd_max=1.0)
     back = physics.rk4_step(physics.rk4_step(s, 0.0, params), 0.0, params, dt=-params.dt)
-    np.testing.assert_allclose(back, s, rtol=0, atol={"pendulum": 1e-5, "acrobot": 1e-3}[system])
+    np.testing.assert_allclose(back, s, rtol=0, atol={"pendulum": 1e-5, "acrobot": 1e-3, "cartpole": 1e-7}[system])
 
 
 # --------------------------------------------------------------------------- energy
@@ -114,6 +121,10 @@ def test_rk4_backwards_undoes_forwards(system: str) -> None:
         ("acrobot", 0.2, 0.1, 0.1, 100.0, 0.03),
         # any configuration, |q_dot| <= 2 rad/s, at dt = 0.05 s: drift observed <= 0.017 J
         ("acrobot", 0.05, np.pi, 2.0, 10.0, 0.05),
+        # CartPole-v1's dt = 0.02 s, |x| <= pi m, any angle, velocities up to 3 (8): drift observed
+        # 4.5e-6 J (7.3e-5 J, of |E| up to 37 J) over 500 steps
+        ("cartpole", 0.02, np.pi, 3.0, 10.0, 2e-5),
+        ("cartpole", 0.02, np.pi, 8.0, 10.0, 3e-4),
     ],
 )
 def test_energy_conserved_without_torque(system, dt, q_max, qd_max, seconds, bound) -> None:
@@ -292,25 +303,34 @@ def test_positions_link_lengths(data) -> None:
     params = PARAMS[system]
     s = np.array(data.draw(st.tuples(*[st.floats(-10, 10)] * params.state_dim)))
     pts = physics.positions(s, params)
-    np.testing.assert_array_equal(pts[0], [0.0, 0.0])  # the pivot
-    lengths = (params.l,) if system == "pendulum" else (params.l1, params.l2)
+    np.testing.assert_array_equal(pts[0], [0.0, 0.0])  # the pivot (the cartpole's rail centre)
+    if system == "cartpole":  # a prismatic joint: the hinge slides along the rail
+        np.testing.assert_array_equal(pts[1], [s[0], 0.0])
+        pts = pts[1:]
+    lengths = (params.l1, params.l2) if system == "acrobot" else (params.reach,)  # the cartpole's: 2 l
     np.testing.assert_allclose(np.linalg.norm(np.diff(pts, axis=0), axis=-1), lengths, rtol=1e-12)
 
 
 def test_positions_conventions() -> None:
-    """Pendulum: theta = 0 up, positive counter-clockwise; acrobot: zeros hang straight down."""
-    p, a = PARAMS["pendulum"], PARAMS["acrobot"]
+    """Pendulum: theta = 0 up, positive counter-clockwise; acrobot: zeros hang straight down;
+    cartpole: theta = 0 up, positive clockwise (CartPole-v1's: the tip towards +x)."""
+    p, a, c = PARAMS["pendulum"], PARAMS["acrobot"], PARAMS["cartpole"]
     np.testing.assert_allclose(physics.positions(np.array([0.0, 0.0]), p)[1], [0.0, 1.0], atol=1e-15)
     np.testing.assert_allclose(physics.positions(np.array([np.pi / 2, 0.0]), p)[1], [-1.0, 0.0], atol=1e-15)
     np.testing.assert_allclose(physics.positions(np.zeros(4), a), [[0, 0], [0, -1], [0, -2]], atol=1e-15)
+    np.testing.assert_allclose(physics.positions(np.array([0.5, 0.0, 0, 0]), c), [[0, 0], [0.5, 0], [0.5, 1]])
+    np.testing.assert_allclose(physics.positions(np.array([0.5, np.pi / 2, 0, 0]), c)[2], [1.5, 0.0], atol=1e-15)
+    np.testing.assert_allclose(physics.positions(np.array([0.0, np.pi, 0, 0]), c)[2], [0.0, -1.0], atol=1e-15)
 
 
 # --------------------------------------------------------------------------- parameters
 
 
 def test_params_validation() -> None:
-    with pytest.raises(ValueError, match="unknown system 'cartpole'"):
-        physics.params_for("cartpole")
+    with pytest.raises(ValueError, match=r"unknown system 'segway'; expected one of \['acrobot', 'cartpole', 'pen"):
+        physics.params_for("segway")
+    with pytest.raises(TypeError, match=r"unknown cartpole parameter.*'max_torque'"):
+        physics.params_for("cartpole", max_torque=2.0)
     with pytest.raises(TypeError, match="unknown pendulum parameter.*'mass'"):
         physics.params_for("pendulum", mass=2.0)
     with pytest.raises(ValueError, match=r"PendulumParams\.g must be a finite positive"):
@@ -324,3 +344,4 @@ def test_params_validation() -> None:
     with pytest.raises(dataclasses.FrozenInstanceError):
         physics.PendulumParams().g = 9.81  # type: ignore[misc]
     assert physics.params_for("acrobot", g=1.6).g == 1.6
+    assert physics.params_for("cartpole", rail=1.8).rail == 1.8

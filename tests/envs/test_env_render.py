@@ -1,4 +1,5 @@
-"""lagnet_envs.render: the arms in the image are where physics.positions puts them."""
+"""lagnet_envs.render: the arms in the image are where physics.positions puts them, and the
+cartpole's position and angle can be read back from one frame."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from hypothesis.extra.numpy import arrays
 
 from lagnet_envs import physics, render
 
-PEND, ACRO = physics.PendulumParams(), physics.AcrobotParams()
+PEND, ACRO, CART = physics.PendulumParams(), physics.AcrobotParams(), physics.CartPoleParams()
 SIZE, ARM = 32, 0.25  # the observation's image side (pixels) and arm width (fraction of the reach)
 
 
@@ -78,7 +79,7 @@ def test_wider_arm_covers_more_pixels() -> None:
 @settings(max_examples=30, deadline=None)
 @given(data=st.data())
 def test_draw_shapes_deterministic_and_batch_independent(data) -> None:
-    params = data.draw(st.sampled_from([PEND, ACRO]))
+    params = data.draw(st.sampled_from([PEND, ACRO, CART]))
     batch = data.draw(st.lists(st.integers(1, 3), max_size=2).map(tuple))
     size = data.draw(st.sampled_from([8, 16, 32, 64]))
     states = data.draw(arrays(np.float64, batch + (params.state_dim,), elements=st.floats(-10, 10)))
@@ -88,7 +89,7 @@ def test_draw_shapes_deterministic_and_batch_independent(data) -> None:
     flat_states, flat_img = states.reshape(-1, params.state_dim), img.reshape(-1, size, size)
     for s, im in zip(flat_states, flat_img, strict=True):  # each image as if drawn alone
         np.testing.assert_array_equal(im, render.draw(s, params, size=size, arm_width=ARM))
-    assert np.all(flat_img.reshape(len(flat_img), -1).max(-1) > 0)  # the arm is always in the frame
+    assert np.all(flat_img.reshape(len(flat_img), -1).max(-1) > 0)  # the arm (the rail) is always in the frame
 
 
 def test_rasterize_shapes_and_rgb() -> None:
@@ -123,6 +124,12 @@ def test_rasterize_a_horizontal_bar() -> None:
         (np.zeros((2, 2)), {"width": 0.0}, r"finite width"),
         (np.zeros((2, 2)), {"width": np.nan}, r"finite width"),
         (np.zeros((2, 2)), {"extent": -1.0}, r"extent > 0"),
+        (np.zeros((2, 2)), {"level": 0.0}, r"level must be in \(0, 1\], got 0\.0"),
+        (np.zeros((2, 2)), {"level": 1.5}, r"level must be in \(0, 1\]"),
+        (np.zeros((2, 2)), {"level": np.nan}, r"level must be in \(0, 1\]"),
+        (np.zeros((3, 2)), {"level": [1.0, 0.0]}, r"level must be in \(0, 1\]"),
+        (np.zeros((3, 2)), {"width": [0.1, 0.1, 0.1]}, r"width must be a number or one per arm, shape \(2,\)"),
+        (np.zeros((3, 2)), {"width": [0.1, -0.1]}, r"finite width"),
     ],
 )
 def test_rasterize_rejects_bad_input(points, kwargs, match) -> None:
@@ -138,3 +145,157 @@ def test_draw_rejects_wrong_state_dim() -> None:
         render.draw(np.zeros(4), PEND, size=SIZE, arm_width=ARM)
     with pytest.raises(ValueError, match="finite width"):
         render.draw(np.zeros(2), PEND, size=SIZE, arm_width=np.nan)
+
+
+# --------------------------------------------------------------------------- per-arm widths and levels
+
+
+@settings(max_examples=30, deadline=None)
+@given(data=st.data())
+def test_per_arm_widths_and_levels(data) -> None:
+    """A width / level per arm: the same bits as one value when they are equal, the maximum of the
+    arms drawn alone (to one level of rounding) when not; single, batched and dense paths agree."""
+    batch = data.draw(st.integers(1, 4))
+    pts = data.draw(arrays(np.float64, (batch, 4, 2), elements=st.floats(-1.2, 1.2)))
+    size = data.draw(st.sampled_from([16, 32, 64]))
+    plain = render.rasterize(pts, size=size, width=0.2, extent=1.0)
+    np.testing.assert_array_equal(render.rasterize(pts, size=size, width=[0.2] * 3, extent=1.0, level=[1.0] * 3), plain)
+    widths, levels = np.array([0.1, 0.3, 0.2]), np.array([1.0, 0.5, 0.25])
+    img = render.rasterize(pts, size=size, width=widths, extent=1.0, level=levels)
+    for b in range(batch):
+        np.testing.assert_array_equal(render.rasterize(pts[b], size=size, width=widths, extent=1.0, level=levels),
+                                      img[b])  # fmt: skip
+    alone = [render.rasterize(pts[:, k : k + 2], size=size, width=widths[k], extent=1.0, level=levels[k])
+             for k in range(3)]  # fmt: skip
+    assert np.abs(np.max(alone, axis=0).astype(int) - img).max() <= 1
+    dense = render._rasterize_dense((pts * size / 2.0).astype(np.float32), size,
+                                    (0.5 * widths * size / 2.0 + 0.5).astype(np.float32),
+                                    (255.0 * levels).astype(np.float32))  # fmt: skip
+    np.testing.assert_array_equal(dense, img)
+
+
+def test_level_scales_the_brightness() -> None:
+    """A fully covered pixel is round(255 level); the ramp scales with it."""
+    pts = np.array([[-0.5, 0.0], [0.5, 0.0]])
+    full = render.rasterize(pts, size=16, width=0.25, extent=1.0)
+    for level in (0.25, 0.5, 0.8):
+        img = render.rasterize(pts, size=16, width=0.25, extent=1.0, level=level)
+        assert img.max() == round(255 * level)
+        assert np.abs(img.astype(float) - level * full).max() <= 1.0
+
+
+# --------------------------------------------------------------------------- the cartpole's camera
+
+
+def cartpole_pixels_per_metre(size: int = SIZE) -> float:
+    return size / (2 * render.cartpole_extent(CART))
+
+
+def test_cartpole_camera_shows_the_rail_and_the_bodies_by_brightness() -> None:
+    """32 px span 6 m: 5.33 px/m, so the pole (1 m) is 5.3 px long and 1.3 px wide, the cart 5.3 x
+    2.1 px; 1 cm of x moves the image 0.053 px, 1 degree of theta the pole's tip 0.093 px."""
+    assert render.cartpole_extent(CART) == pytest.approx(3.0)
+    assert cartpole_pixels_per_metre() == pytest.approx(32 / 6)
+    scene = render.CARTPOLE_SCENE
+    pole, cart, rail = round(255 * scene.pole_level), round(255 * scene.cart_level), round(255 * scene.rail_level)
+    assert pole > cart > rail > 0
+    img = render.draw(np.array([0.0, np.pi / 2, 0.0, 0.0]), CART, size=256, arm_width=ARM)
+    assert img.max() == pole  # the pole in front of the cart
+    assert cart in img and rail in img
+    far = render.draw(np.array([40.0, 0.0, 0.0, 0.0]), CART, size=SIZE, arm_width=ARM)  # the cart out of view
+    assert far.max() <= rail and far[SIZE // 2].max() > 0  # the rail alone, across the middle rows
+
+
+@pytest.mark.parametrize("size", [SIZE, 64])
+@pytest.mark.parametrize("sign", [-1.0, 1.0])
+def test_bodies_in_view_at_the_rail_ends(size: int, sign: float) -> None:
+    """The cart at CartPole-v1's bound |x| = 2.4 m (its edge 0.1 m inside the view's 3 m), and the
+    pole lying flat outwards from |x| = 1.8 m (dm_control's rail end): the frame's border column is
+    reached by the anti-aliasing ramp at most (observed 46 of the cart's 128, 105 of the pole's 255
+    at 32 px), never by a fully covered pixel; 20 cm further out, the cart is cut."""
+    edge = 0 if sign < 0 else size - 1
+    scene = render.CARTPOLE_SCENE
+    cart_level, pole_level = round(255 * scene.cart_level), round(255 * scene.pole_level)
+    at_bound = render.draw(np.array([sign * 2.4, 0.0, 0.0, 0.0]), CART, size=size, arm_width=ARM)
+    assert at_bound[:, edge].max() < cart_level
+    flat = render.draw(np.array([sign * 1.8, sign * np.pi / 2, 0.0, 0.0]), CART, size=size, arm_width=ARM)
+    assert flat[:, edge].max() < pole_level
+    beyond = render.draw(np.array([sign * 2.6, 0.0, 0.0, 0.0]), CART, size=size, arm_width=ARM)
+    assert beyond[:, edge].max() == cart_level
+
+
+def recover_centroid(img: np.ndarray, params: physics.CartPoleParams = CART) -> tuple[float, float]:
+    """``(x, theta)`` from one frame by moments: the pole alone is what is brighter than the cart;
+    its centroid is the pole's middle, its principal axis the pole's direction up to a half-turn,
+    which the cart (the mass of the cart band) and the sign of the centroid's height settle."""
+    size = img.shape[-1]
+    scale = size / (2 * render.cartpole_extent(params))
+    c = (np.arange(size) - (size - 1) / 2.0) / scale  # pixel centres (m)
+    gx, gy = np.meshgrid(c, -c)
+    scene = render.CARTPOLE_SCENE
+    cart_level = round(255 * scene.cart_level)
+    img = img.astype(np.float64)
+    w = np.maximum(img - cart_level, 0.0)  # the pole's core: brighter than the cart and the rail
+    cx, cy = (w * gx).sum() / w.sum(), (w * gy).sum() / w.sum()
+    sxx, syy = (w * (gx - cx) ** 2).sum(), (w * (gy - cy) ** 2).sum()
+    sxy = (w * (gx - cx) * (gy - cy)).sum()
+    direction = 0.5 * np.arctan2(2 * sxy, sxx - syy)  # of the axis from +x, counter-clockwise, mod pi
+    rail = render.draw(np.array([1e3, 0.0, 0.0, 0.0]), params, size=size, arm_width=ARM).astype(np.float64)
+    band = np.maximum(np.minimum(img, cart_level) - rail, 0.0) * (np.abs(gy) <= 0.5 * scene.cart_height * params.reach)
+    cart_x = (band * gx).sum() / band.sum()
+    candidates = []
+    for theta in (np.pi / 2 - direction, 3 * np.pi / 2 - direction):  # clockwise from up
+        x = cx - params.l * np.sin(theta)
+        candidates.append(((cy - params.l * np.cos(theta)) ** 2 + (cart_x - x) ** 2, x, theta))
+    _, x, theta = min(candidates)
+    return float(x), float(np.angle(np.exp(1j * theta)))
+
+
+def recover_fit(imgs: np.ndarray, x: np.ndarray, theta: np.ndarray, *, iters: int = 8) -> tuple[np.ndarray, ...]:
+    """Refine ``(x, theta)`` of ``imgs (B, H, W)`` by Gauss-Newton on the renderer's pixels (central
+    differences of 3 cm / 0.03 rad, a step at most 5 cm / 0.05 rad)."""
+    size = imgs.shape[-1]
+    target = imgs.reshape(len(imgs), -1).astype(np.float64)
+    z = np.stack([x, theta], -1)
+
+    def frames(z: np.ndarray) -> np.ndarray:
+        states = np.concatenate([z, np.zeros_like(z)], -1)
+        return render.draw(states, CART, size=size, arm_width=ARM).reshape(len(z), -1).astype(np.float64)
+
+    for _ in range(iters):
+        jac = np.stack([(frames(z + e) - frames(z - e)) / 0.06 for e in np.diag([0.03, 0.03])], -1)  # (B, HW, 2)
+        jtj = np.einsum("bpi,bpj->bij", jac, jac) + 1e-6 * np.eye(2)
+        step = np.linalg.solve(jtj, np.einsum("bpi,bp->bi", jac, target - frames(z))[..., None])[..., 0]
+        z = z + np.clip(step, -0.05, 0.05)
+    return z[:, 0], z[:, 1]
+
+
+@pytest.mark.parametrize(
+    ("starts", "x_max", "theta_max", "centroid_tol", "fit_tol"),
+    [
+        # any angle, the pole's tip in view: centroid observed median 1.7 cm / 0.9 deg, p95 5.6 cm / 4.7 deg,
+        # max 11 cm / 7.8 deg; the fit of the renderer max 0.08 cm / 0.06 deg
+        ("swing-up", 1.8, np.pi, (3.0, 2.0, 15.0, 10.0), (0.2, 0.15)),
+        # the balance task's states: centroid median 3.1 cm / 2.8 deg, max 7.4 cm / 8.1 deg; fit max 0.07 cm / 0.07 deg
+        ("balance", 2.4, 12 * np.pi / 180, (5.0, 4.0, 12.0, 12.0), (0.2, 0.15)),
+    ],
+)
+def test_cartpole_state_from_one_frame(starts, x_max, theta_max, centroid_tol, fit_tol) -> None:
+    """The cart's position and the pole's angle can be read back from one 32 x 32 frame: roughly by
+    moments of the pixels, and to a millimetre and a tenth of a degree by fitting the renderer.
+
+    Tolerances (cm, degrees) are the observed errors over 400 random states, with headroom:
+    centroid ``(median x, median theta, max x, max theta)``, fit ``(max x, max theta)``.
+    """
+    rng = np.random.default_rng(0)
+    n = 400
+    x, theta = rng.uniform(-x_max, x_max, n), rng.uniform(-theta_max, theta_max, n)
+    imgs = render.draw(np.stack([x, theta, 0 * x, 0 * x], -1), CART, size=SIZE, arm_width=ARM)
+    est = np.array([recover_centroid(img) for img in imgs])
+    err_x, err_th = 100 * np.abs(est[:, 0] - x), np.degrees(np.abs(np.angle(np.exp(1j * (est[:, 1] - theta)))))
+    med_x, med_th, max_x, max_th = centroid_tol
+    assert np.median(err_x) < med_x and np.median(err_th) < med_th, (np.median(err_x), np.median(err_th))
+    assert err_x.max() < max_x and err_th.max() < max_th, (err_x.max(), err_th.max())
+    fx, fth = recover_fit(imgs, est[:, 0], est[:, 1])
+    err_x, err_th = 100 * np.abs(fx - x), np.degrees(np.abs(np.angle(np.exp(1j * (fth - theta)))))
+    assert err_x.max() < fit_tol[0] and err_th.max() < fit_tol[1], (err_x.max(), err_th.max())

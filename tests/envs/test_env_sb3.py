@@ -26,7 +26,7 @@ def test_needs_same_step() -> None:
         SB3VecEnv(venv)
 
 
-@pytest.mark.parametrize("env_id", ["LagPendulumPixel-v0", "LagAcrobot-v0"])
+@pytest.mark.parametrize("env_id", ["LagPendulumPixel-v0", "LagAcrobot-v0", "LagCartPoleSwingupPixel-v0"])
 def test_vecenv_api(env_id: str) -> None:
     venv = make(env_id, max_episode_steps=4)
     assert isinstance(venv, VecEnv) and venv.num_envs == N
@@ -73,7 +73,7 @@ def test_vec_monitor_records_episodes() -> None:
     assert all(info["episode"]["l"] == 5 for info in infos)
 
 
-@pytest.mark.parametrize("env_id", ["LagPendulumPixel-v0", "LagAcrobot-v0"])
+@pytest.mark.parametrize("env_id", ["LagPendulumPixel-v0", "LagAcrobot-v0", "LagCartPolePixel-v0"])
 def test_ppo_smoke(env_id: str) -> None:
     """A tiny PPO run end to end (MlpPolicy: SB3's default NatureCNN needs images >= 36 px)."""
     venv = make(env_id, max_episode_steps=10)
@@ -128,7 +128,7 @@ ATTRS = ("render_mode", "params", "pixels", "size", "arm_width", "render_size", 
 INDICES = (None, 1, [0, 2], [2, 0, 2], range(1, 3))
 
 
-@pytest.mark.parametrize("env_id", ["LagPendulumPixel-v0", "LagAcrobot-v0"])
+@pytest.mark.parametrize("env_id", ["LagPendulumPixel-v0", "LagAcrobot-v0", "LagCartPolePixel-v0"])
 def test_call_by_call_like_dummy_vec_env(env_id: str) -> None:
     """reset, step (with autoresets), get_attr, set_attr, env_method and env_is_wrapped, call by call."""
     ours, dummy = make_pair(env_id, max_episode_steps=4)
@@ -219,7 +219,7 @@ def wrapper_stacks(ours: VecEnv, dummy: VecEnv):
     yield VecNormalize(VecFrameStack(VecMonitor(ours), 3)), VecNormalize(VecFrameStack(VecMonitor(dummy), 3))
 
 
-@pytest.mark.parametrize("env_id", ["LagPendulumPixel-v0", "LagAcrobot-v0"])
+@pytest.mark.parametrize("env_id", ["LagPendulumPixel-v0", "LagAcrobot-v0", "LagCartPole-v0"])
 def test_sb3_wrappers_on_top_match_dummy_vec_env(env_id: str) -> None:
     """VecMonitor, VecFrameStack and VecNormalize see the same observations, rewards and
     infos (episode statistics included, but their wall-clock times) as over DummyVecEnv."""
@@ -230,8 +230,8 @@ def test_sb3_wrappers_on_top_match_dummy_vec_env(env_id: str) -> None:
         rng = np.random.default_rng(0)
         episodes = 0
         for _ in range(12):
-            if env_id == "LagAcrobot-v0":
-                actions = rng.integers(0, 3, size=N3)
+            if env_id in ("LagAcrobot-v0", "LagCartPole-v0"):
+                actions = rng.integers(0, ours.action_space.n, size=N3)
             else:
                 actions = rng.uniform(-2, 2, size=(N3, 1)).astype(np.float32)
             (o1, r1, d1, i1), (o2, r2, d2, i2) = ours.step(actions), dummy.step(actions)

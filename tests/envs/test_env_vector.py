@@ -6,16 +6,17 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
-from envs_testutil import system_of
+from envs_testutil import BALANCE_IDS, system_of
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 from lagnet_envs import LagVectorEnv
 
 N = 3
 # A short time limit and, for the acrobot, a strong motor, so that a short run sees both
-# truncations and terminations, hence autoresets of either kind.
-EPISODE = {"pendulum": 9, "acrobot": 25}
-KWARGS = {"pendulum": {}, "acrobot": {"max_torque": 10.0}}
+# truncations and terminations, hence autoresets of either kind (random pushes topple the
+# balanced pole in 10-40 steps).
+EPISODE = {"pendulum": 9, "acrobot": 25, "cartpole": 25}
+KWARGS = {"pendulum": {}, "acrobot": {"max_torque": 10.0}, "cartpole": {}}
 STEPS = 90
 
 
@@ -72,7 +73,7 @@ def test_next_step_matches_single_envs(env_id: str) -> None:
             counts["terminated"] += te
             counts["truncated"] += tr
     assert counts["truncated"] > 0 and counts["autoreset"] > 0
-    if system_of(env_id) == "acrobot":
+    if system_of(env_id) == "acrobot" or env_id in BALANCE_IDS:
         assert counts["terminated"] > 0, counts
 
 
@@ -159,14 +160,30 @@ def test_vector_bad_input() -> None:
         gym.make_vec("LagPendulum-v0", num_envs=2, vectorization_mode="vector_entry_point", bogus=1)
     with pytest.raises(ValueError, match=r"\.g must be a finite positive number"):
         gym.make_vec("LagAcrobot-v0", num_envs=2, vectorization_mode="vector_entry_point", g=-1.0)
+    cart = gym.make_vec("LagCartPolePixel-v0", num_envs=N, vectorization_mode="vector_entry_point")
+    cart.reset(seed=0)
+    with pytest.raises(ValueError, match=r"out of the action space Discrete\(2\)"):
+        cart.step(np.array([0, 1, 2]))
+    with pytest.raises(ValueError, match=r"action must be an integer of shape \(3,\) in Discrete\(2\)"):
+        cart.step(np.array([0.0, 1.0, 1.0]))
+    swing = gym.make_vec("LagCartPoleSwingup-v0", num_envs=N, vectorization_mode="vector_entry_point")
+    swing.reset(seed=0)
+    with pytest.raises(ValueError, match="action must be finite"):
+        swing.step(np.array([[0.0], [np.nan], [0.0]], np.float32))
+    with pytest.raises(ValueError, match=r"unknown cartpole task 'juggle'; expected one of \['balance', 'swingup'\]"):
+        LagVectorEnv("cartpole", task="juggle")
 
 
-def test_task_batch_equals_single(system: str) -> None:
+@pytest.mark.parametrize(
+    "env_id", ["LagPendulum-v0", "LagAcrobot-v0", "LagCartPole-v0", "LagCartPoleSwingup-v0"]
+)
+def test_task_batch_equals_single(env_id: str) -> None:
     """Rewards, terminations and observations of a batch are bit-identical to one-at-a-time.
 
-    (Regression: ``x**2`` on a numpy scalar and on an array can differ by one ulp.)
+    (Regression: ``x**2`` on a numpy scalar and on an array can differ by one ulp; the swing-up's
+    reward calls exp, whose scalar and array results must agree too.)
     """
-    env = gym.make({"pendulum": "LagPendulum-v0", "acrobot": "LagAcrobot-v0"}[system], continuous=True)
+    env = gym.make(env_id, continuous=True)
     task = env.unwrapped.task
     rng = np.random.default_rng(0)
     n = 2000
