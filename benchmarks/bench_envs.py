@@ -2,13 +2,15 @@
 
 One run measures, on this machine and in this order:
 
-1. the reference: gymnasium's ``Pendulum-v1`` / ``Acrobot-v1`` rendered with
+1. the reference: gymnasium's ``Pendulum-v1`` / ``Acrobot-v1`` / ``CartPole-v1`` rendered with
    ``render_mode="rgb_array"`` and wrapped by ``AddRenderObservation(render_only=True)``,
    ``GrayscaleObservation``, ``ResizeObservation((32, 32))`` and ``FrameStackObservation(3)``
    into the same ``(3, 32, 32)`` uint8 observation as lagnet's (needs ``opencv-python-headless``);
-2. one lagnet pixel env, ``gym.make("LagPendulumPixel-v0")`` / ``gym.make("LagAcrobotPixel-v0")``
-   with gym.make's default wrappers, against the reference, and against the state envs
-   ``LagPendulum-v0`` / ``LagAcrobot-v0`` (how much pixels cost over state);
+2. one lagnet pixel env, ``gym.make("LagPendulumPixel-v0")`` / ``gym.make("LagAcrobotPixel-v0")`` /
+   ``gym.make("LagCartPolePixel-v0")`` and ``gym.make("LagCartPoleSwingupPixel-v0")`` (both
+   against CartPole-v1) with gym.make's default wrappers, against the reference, and against the
+   state envs ``LagPendulum-v0`` / ``LagAcrobot-v0`` / ``LagCartPole-v0`` / ``LagCartPoleSwingup-v0``
+   (how much pixels cost over state);
 3. the native vector env, ``gym.make_vec(id, num_envs=256, vectorization_mode="vector_entry_point")``,
    counting ``num_envs`` env steps per call;
 4. the paper's pendulum dataset, ``datasets.generate("pendulum", 10_000, 10, policy="zero", seed=0)``:
@@ -22,8 +24,9 @@ busy machine slows them alike and the ratios stay meaningful.
 
 Usage::
 
-    python benchmarks/bench_envs.py                      # ~40 s, prints a table
+    python benchmarks/bench_envs.py                      # ~60 s, prints a table
     python benchmarks/bench_envs.py --seconds 5 --json-out bench.json --check
+    python benchmarks/bench_envs.py --systems cartpole --no-dataset   # the cartpole's rows only
 """
 
 from __future__ import annotations
@@ -61,9 +64,13 @@ from gymnasium.wrappers import (  # noqa: E402
 import lagnet_envs  # noqa: E402, F401  (registers the ids)
 
 OBS_SHAPE = (3, 32, 32)
-SYSTEMS = {  # system -> (gymnasium reference id, lagnet pixel id, lagnet state id)
-    "pendulum": ("Pendulum-v1", "LagPendulumPixel-v0", "LagPendulum-v0"),
-    "acrobot": ("Acrobot-v1", "LagAcrobotPixel-v0", "LagAcrobot-v0"),
+SYSTEMS = {  # system -> (gymnasium reference id, [(lagnet pixel id, lagnet state id), ...])
+    "pendulum": ("Pendulum-v1", [("LagPendulumPixel-v0", "LagPendulum-v0")]),
+    "acrobot": ("Acrobot-v1", [("LagAcrobotPixel-v0", "LagAcrobot-v0")]),
+    "cartpole": (
+        "CartPole-v1",
+        [("LagCartPolePixel-v0", "LagCartPole-v0"), ("LagCartPoleSwingupPixel-v0", "LagCartPoleSwingup-v0")],
+    ),
 }
 GOAL_SINGLE = 100.0  # one pixel env vs the reference, x
 GOAL_VECTOR = 1000.0  # the vector env (all its sub-env steps) vs the reference, x
@@ -79,6 +86,7 @@ class Args:
     warmup: float = field(default=0.5, metadata={"help": "untimed seconds of steps before each measurement"})
     repeats: int = field(default=5, metadata={"help": "interleaved timing windows per measurement; the median counts"})
     num_envs: int = field(default=256, metadata={"help": "sub-environments of the vector env"})
+    systems: str = field(default=",".join(SYSTEMS), metadata={"help": "comma-separated systems to measure"})
     seed: int = field(default=0, metadata={"help": "seed of env resets and action spaces"})
     dataset: bool = field(default=True, metadata={"help": "run the dataset measurement"})
     dataset_trajectories: int = field(default=10_000, metadata={"help": "N of the dataset (goals apply at 10,000)"})
@@ -102,6 +110,9 @@ def parse_args(argv: list[str] | None = None) -> Args:
     args = Args(**vars(parser.parse_args(argv)))
     if args.seconds <= 0 or args.warmup < 0 or args.repeats < 1 or args.num_envs < 1:
         parser.error("need --seconds > 0, --warmup >= 0, --repeats >= 1, --num-envs >= 1")
+    unknown = set(args.systems.split(",")) - set(SYSTEMS)
+    if unknown:
+        parser.error(f"unknown --systems {sorted(unknown)}; known: {', '.join(SYSTEMS)}")
     return args
 
 
@@ -265,28 +276,31 @@ def main(argv: list[str] | None = None) -> int:
     print("-" * 114)
     rows: list[dict] = []
 
-    for ref_id, pixel_id, state_id in SYSTEMS.values():
-        envs = {
-            "ref": make_reference(ref_id),
-            "state": gym.make(state_id),
-            "pixel": gym.make(pixel_id),
-            "vec": gym.make_vec(pixel_id, num_envs=args.num_envs, vectorization_mode="vector_entry_point"),
-        }
-        cases = {name: (single_env_stepper(env, args.seed), 1) for name, env in envs.items() if name != "vec"}
-        cases["vec"] = (vector_env_stepper(envs["vec"], args.seed), args.num_envs)
+    for system in args.systems.split(","):
+        ref_id, pairs = SYSTEMS[system]
+        envs = {"ref": make_reference(ref_id)}
+        for pixel_id, state_id in pairs:
+            envs[pixel_id], envs[state_id] = gym.make(pixel_id), gym.make(state_id)
+            envs[pixel_id + " vec"] = gym.make_vec(pixel_id, num_envs=args.num_envs,
+                                                   vectorization_mode="vector_entry_point")  # fmt: skip
+        cases = {}
+        for name, env in envs.items():
+            vec = name.endswith(" vec")
+            cases[name] = (vector_env_stepper(env, args.seed), args.num_envs) if vec else (
+                single_env_stepper(env, args.seed), 1)  # fmt: skip
         rate = measure(cases, args)
         for env in envs.values():
             env.close()
         ref = rate["ref"]
         row(rows, f"{ref_id} reference pixels (3,32,32)", ref, "steps/s")
-        ok = rate["pixel"] / ref >= GOAL_SINGLE
-        row(rows, f"{pixel_id} single env", rate["pixel"], "steps/s", rate["pixel"] / ref, "reference",
-            f">= {GOAL_SINGLE:,.0f}x", ok)  # fmt: skip
-        row(rows, f"{state_id} single env (state)", rate["state"], "steps/s", rate["pixel"] / rate["state"],
-            "pixel/state")  # fmt: skip
-        ok = rate["vec"] / ref >= GOAL_VECTOR if args.num_envs == 256 else None  # the goal is for 256 envs
-        row(rows, f"{pixel_id} vector x{args.num_envs}", rate["vec"], "steps/s", rate["vec"] / ref, "reference",
-            f">= {GOAL_VECTOR:,.0f}x", ok)  # fmt: skip
+        for pixel_id, state_id in pairs:
+            pixel, state, vec = rate[pixel_id], rate[state_id], rate[pixel_id + " vec"]
+            row(rows, f"{pixel_id} single env", pixel, "steps/s", pixel / ref, "reference",
+                f">= {GOAL_SINGLE:,.0f}x", pixel / ref >= GOAL_SINGLE)  # fmt: skip
+            row(rows, f"{state_id} single env (state)", state, "steps/s", pixel / state, "pixel/state")
+            ok = vec / ref >= GOAL_VECTOR if args.num_envs == 256 else None  # the goal is for 256 envs
+            row(rows, f"{pixel_id} vector x{args.num_envs}", vec, "steps/s", vec / ref, "reference",
+                f">= {GOAL_VECTOR:,.0f}x", ok)  # fmt: skip
 
     if args.dataset:
         n, t = args.dataset_trajectories, args.dataset_horizon

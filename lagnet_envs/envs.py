@@ -165,7 +165,8 @@ class LagEnv(LagShell, gym.Env):
         self.state = state
         self._has_reset = True
         if self.pixels:
-            self._frames = self._draw(history_states(state, self.params), self.size)
+            # three single frames: cheaper than a batch of three, and the same bytes (render's contract)
+            self._frames = np.stack([self._draw(s, self.size) for s in history_states(state, self.params)])
         if self.render_mode == "human":
             self.render()
         return self._observation(), {"state": self.state.copy()}

@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import NamedTuple
 
 import numpy as np
 from numpy.lib.stride_tricks import as_strided, sliding_window_view
@@ -86,14 +87,46 @@ def _clip01(x: np.ndarray) -> np.ndarray:
     return np.minimum(x, 1.0, out=x)
 
 
-def _per_arm(value: float | np.ndarray, n: int, name: str) -> float | np.ndarray:
-    """A scalar (or the value of a single arm) as a float, else a float64 ``(n,)`` array, one value per arm."""
+def _per_arm(value: object, n: int, name: str) -> float | tuple[float, ...]:
+    """A scalar (or the value of a single arm) as a float, else a tuple of ``n`` floats, one per arm."""
+    if type(value) is float:  # the common cases first: a frame is drawn in tens of microseconds
+        return value
+    if type(value) is tuple and len(value) == n > 1 and all(type(v) is float for v in value):
+        return value
     if np.ndim(value) == 0:
         return float(value)
-    out = np.asarray(value, dtype=np.float64)
-    if out.shape != (n,):
-        raise ValueError(f"{name} must be a number or one per arm, shape ({n},), got shape {out.shape}")
-    return float(out[0]) if n == 1 else out
+    values = tuple(np.asarray(value, dtype=np.float64).tolist())
+    if np.shape(value) != (n,):
+        raise ValueError(f"{name} must be a number or one per arm, shape ({n},), got shape {np.shape(value)}")
+    return values[0] if n == 1 else values
+
+
+class _Arms(NamedTuple):
+    """Float32 drawing constants of a chain's arms: a scalar for all, or one per arm."""
+
+    radius: np.ndarray  # pixels: half the width plus the half-pixel ramp; () or (S,)
+    levels: np.ndarray  # the brightness of full coverage, exactly 255 at level 1; () or (S,)
+    radius_col: np.ndarray  # () or (S, 1, 1), to broadcast over stacked (S, w, w) windows
+    levels_col: np.ndarray
+    r_max: float  # the largest radius, as a Python float (window placement)
+
+
+@lru_cache(maxsize=64)
+def _arm_constants(width: float | tuple[float, ...], level: float | tuple[float, ...], scale: float) -> _Arms:
+    """Validated :class:`_Arms` of ``width`` and ``level`` (world units, fractions of 255) at ``scale``
+    pixels per unit; cached, as a scene draws every frame with the same few."""
+    widths, levels = np.atleast_1d(width), np.atleast_1d(level)
+    if not np.all(np.isfinite(widths) & (widths > 0)):
+        raise ValueError(f"need size >= 1 and finite width, extent > 0; got width {width}")
+    if not np.all((levels > 0) & (levels <= 1)):  # also rejects nan
+        raise ValueError(f"level must be in (0, 1], got {level!r}")
+    radius = np.asarray(0.5 * np.asarray(width) * scale + 0.5, dtype=np.float32)
+    full = np.asarray(255.0 * np.asarray(level), dtype=np.float32)
+    cols = [a.reshape(-1, 1, 1) if a.ndim else a for a in (radius, full)]
+    for a in (radius, full, *cols):
+        a.setflags(write=False)
+    # 0-d arrays become float32 scalars
+    return _Arms(radius[()], full[()], cols[0][()], cols[1][()], float(radius.max()))
 
 
 def rasterize(
@@ -118,31 +151,27 @@ def rasterize(
         raise ValueError(f"points must have shape (..., P >= 2, 2), got {points.shape}")
     n_arms = points.shape[-2] - 1
     width, level = _per_arm(width, n_arms, "width"), _per_arm(level, n_arms, "level")
-    if size < 1 or not np.all(np.isfinite(width)) or np.any(width <= 0) or not math.isfinite(extent) or extent <= 0:
+    if size < 1 or not math.isfinite(extent) or extent <= 0:
         raise ValueError(f"need size >= 1 and finite width, extent > 0; got {size}, {width}, {extent}")
-    if not np.all((level > 0) & (level <= 1)):  # also rejects nan
-        raise ValueError(f"level must be in (0, 1], got {level!r}")
     batch = points.shape[:-2]
     scale = size / (2.0 * extent)  # pixels per world unit
-    # half the width plus the half-pixel ramp; the brightness of full coverage, exactly 255 at level 1
-    radius = np.asarray(0.5 * width * scale + 0.5, dtype=np.float32)[()]  # a float32 scalar or an (S,) array
-    levels = np.asarray(255.0 * level, dtype=np.float32)[()]
+    arms = _arm_constants(width, level, scale)
     if points.ndim == 2:  # one chain: the environments' step
         pts = (points * scale).astype(np.float32)  # (P, 2)
         coords = pts.tolist()
         xs, ys = [p[0] for p in coords], [p[1] for p in coords]
         if math.isfinite(sum(xs) + sum(ys)):
-            return _rasterize_one(pts, xs, ys, size, radius, levels)
+            return _rasterize_one(pts, xs, ys, size, arms)
         pts = pts[None]
     else:
         pts = (points.reshape(-1, points.shape[-2], 2) * scale).astype(np.float32)  # (B, P, 2)
     if pts.shape[0] and np.isfinite(pts.sum()):
-        return _rasterize_windows(pts, size, radius, levels).reshape(batch + (size, size))
+        return _rasterize_windows(pts, size, arms).reshape(batch + (size, size))
     # Empty batches and non-finite points (whose window cannot be placed) take the dense pass.
-    return _rasterize_dense(pts, size, radius, levels).reshape(batch + (size, size))
+    return _rasterize_dense(pts, size, arms).reshape(batch + (size, size))
 
 
-def _arm(value: np.float32 | np.ndarray, s: int) -> np.float32:
+def _arm(value: np.ndarray, s: int) -> np.float32:
     """Arm ``s``'s radius or level, from a scalar or a per-arm array."""
     return value if value.ndim == 0 else value[s]
 
@@ -185,16 +214,16 @@ def _offset_tables(size: int, w: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _rasterize_one(
-    pts: np.ndarray, xs: list[float], ys: list[float], size: int, radius: np.ndarray, levels: np.ndarray
+    pts: np.ndarray, xs: list[float], ys: list[float], size: int, arms: _Arms
 ) -> np.ndarray:
     """One chain, ``pts (P, 2)`` float32 in pixels, all finite (``xs``, ``ys``: its columns as Python floats).
 
     At this size numpy's per-call cost is what counts, and contiguous operations are the
     cheapest: all segments are evaluated on one ``(w, w)`` window around the whole chain,
     from cached contiguous pixel coordinates; one segment with float32 scalars, several
-    stacked as ``(S, w, w)``. ``radius`` and ``levels`` are float32 scalars, or ``(S,)`` (one per arm).
+    stacked as ``(S, w, w)``.
     """
-    r = float(radius.max())
+    r = arms.r_max
     half = (size - 1) / 2.0
     w = _window_side(max(max(xs) - min(xs), max(ys) - min(ys)), r, size)
     x0 = _window_start(min(xs) - r + half, w, size)  # pixel centre x of column j: j - half
@@ -235,11 +264,12 @@ def _rasterize_one(
     t *= t
     ex += t
     np.sqrt(ex, out=ex)
-    np.subtract(radius if radius.ndim == 0 else radius.reshape(s_n, 1, 1), ex, out=ex)  # coverage before clipping
+    np.subtract(arms.radius_col, ex, out=ex)  # coverage before clipping
+    levels = arms.levels_col
     if levels.ndim:  # brightness per arm: clip and scale each arm, then take the maximum
         np.maximum(ex, _ZERO, out=ex)
         np.minimum(ex, _ONE, out=ex)
-        ex *= levels.reshape(s_n, 1, 1)
+        ex *= levels
     cov = ex if s_n == 1 else ex[0]
     for s in range(1, s_n):
         np.maximum(cov, ex[s], out=cov)  # overlapping arms take the maximum
@@ -266,9 +296,9 @@ def _quantize(ex: np.ndarray, ey: np.ndarray, radius: np.float32, levels: np.flo
     return ex.astype(np.uint8)
 
 
-def _rasterize_windows(pts: np.ndarray, size: int, radius: np.ndarray, levels: np.ndarray) -> np.ndarray:
-    """A batch of chains, ``pts (B, P, 2)`` float32 in pixels, all finite; ``radius`` and ``levels``
-    float32 scalars or one per arm. Windows are placed for the largest radius."""
+def _rasterize_windows(pts: np.ndarray, size: int, arms: _Arms) -> np.ndarray:
+    """A batch of chains, ``pts (B, P, 2)`` float32 in pixels, all finite; windows are placed for
+    the largest radius."""
     n, s_n = pts.shape[0], pts.shape[1] - 1
     num = n * s_n
     # Window k is segment k // B of image k % B; its scalars are contiguous (K,) arrays.
@@ -276,7 +306,7 @@ def _rasterize_windows(pts: np.ndarray, size: int, radius: np.ndarray, levels: n
     ax, ay = pt[:-1, 0].reshape(num), pt[:-1, 1].reshape(num)
     vx, vy = (pt[1:, 0] - pt[:-1, 0]).reshape(num), (pt[1:, 1] - pt[:-1, 1]).reshape(num)
     inv = 1.0 / np.maximum(vx * vx + vy * vy, np.float32(1e-12))
-    r = float(radius.max())
+    r = arms.r_max
     half = (size - 1) / 2.0
     w = _window_side(max(float(np.abs(vx).max()), float(np.abs(vy).max())), r, size)
     p64 = pt.astype(np.float64)
@@ -311,7 +341,7 @@ def _rasterize_windows(pts: np.ndarray, size: int, radius: np.ndarray, levels: n
             np.subtract(dx[None, :, ks], ex, out=ex)
             t *= vy[ks]
             np.subtract(dy[:, None, ks], t, out=t)
-            val = _quantize(ex, t, _arm(radius, s), _arm(levels, s)).transpose(2, 0, 1)  # (images, w, w)
+            val = _quantize(ex, t, _arm(arms.radius, s), _arm(arms.levels, s)).transpose(2, 0, 1)  # (images, w, w)
             at = (np.arange(lo, hi), r0[ks], x0[ks])
             if s == 0:  # the image is still black there: max(0, val) = val
                 view[at] = val
@@ -322,7 +352,7 @@ def _rasterize_windows(pts: np.ndarray, size: int, radius: np.ndarray, levels: n
     return out
 
 
-def _rasterize_dense(pts: np.ndarray, size: int, radius: np.ndarray, levels: np.ndarray) -> np.ndarray:
+def _rasterize_dense(pts: np.ndarray, size: int, arms: _Arms) -> np.ndarray:
     """Every capsule over every pixel: ``pts (B, P, 2)`` float32 in pixels, any values.
 
     Each arm's coverage is clipped and scaled by its level before the maximum over the arms
@@ -345,9 +375,9 @@ def _rasterize_dense(pts: np.ndarray, size: int, radius: np.ndarray, levels: np.
         dy *= dy
         dx += dy
         np.sqrt(dx, out=dx)
-        np.subtract(_arm(radius, s), dx, out=dx)  # coverage before clipping
+        np.subtract(_arm(arms.radius, s), dx, out=dx)  # coverage before clipping
         np.clip(dx, 0.0, 1.0, out=dx)
-        dx *= _arm(levels, s)
+        dx *= _arm(arms.levels, s)
         np.maximum(out, dx, out=out)
     out += 0.5
     return out.astype(np.uint8).reshape(-1, size, size)
@@ -516,23 +546,16 @@ def draw_cartpole(
     extent = cartpole_extent(params, scene)
     half_cart = 0.5 * (scene.cart_length - scene.cart_height) * reach  # the capsule's segment: caps excluded
     cart_width = scene.cart_height * reach
+    pole_width = arm_width * reach
     img = rasterize(
         _cartpole_chain(states, params, half_cart),
         size=size,
-        width=_arm_values(arm_width * reach, cart_width),
+        width=(pole_width, cart_width, cart_width),  # the pole, half the cart, the cart
         extent=extent,
-        level=_arm_values(scene.pole_level, scene.cart_level),
+        level=(scene.pole_level, scene.cart_level, scene.cart_level),
     )
     rail = _rail_image(size, params.rail, scene.rail_width * reach, extent, scene.rail_level)
     return np.maximum(img, rail, out=img)
-
-
-@lru_cache(maxsize=16)
-def _arm_values(pole: float, cart: float) -> np.ndarray:
-    """Per-arm values of the cartpole's chain (pole, half cart, cart), cached: one array per geometry."""
-    out = np.array([pole, cart, cart])
-    out.setflags(write=False)
-    return out
 
 
 def draw(states: np.ndarray, params, *, size: int, arm_width: float) -> np.ndarray:

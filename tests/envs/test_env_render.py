@@ -168,9 +168,8 @@ def test_per_arm_widths_and_levels(data) -> None:
     alone = [render.rasterize(pts[:, k : k + 2], size=size, width=widths[k], extent=1.0, level=levels[k])
              for k in range(3)]  # fmt: skip
     assert np.abs(np.max(alone, axis=0).astype(int) - img).max() <= 1
-    dense = render._rasterize_dense((pts * size / 2.0).astype(np.float32), size,
-                                    (0.5 * widths * size / 2.0 + 0.5).astype(np.float32),
-                                    (255.0 * levels).astype(np.float32))  # fmt: skip
+    arms = render._arm_constants(tuple(widths.tolist()), tuple(levels.tolist()), size / 2.0)
+    dense = render._rasterize_dense((pts * size / 2.0).astype(np.float32), size, arms)  # the fallback pass
     np.testing.assert_array_equal(dense, img)
 
 
