@@ -269,3 +269,50 @@ def test_a_number_of_real_steps_cuts_the_last_episode(tmp_path: Path) -> None:
     full, cut = (datasets.load(out / name) for name in files)
     assert (full.horizon, cut.horizon) == (201, 51) and (full.meta["ended"], cut.meta["ended"]) == (True, False)
     assert -16.3 * 200 <= float(row["collect_return"]) <= 0  # the return of the episode that ended
+
+
+# --------------------------------------------------------------------------- the planner as the actor
+
+
+@pytest.fixture(scope="module")
+def planner_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Two iterations of ``lagnet mbrl pendulum --preset tiny --actor planner --controller energy``."""
+    out = tmp_path_factory.mktemp("mbrl-planner") / "run"
+    run_cli(out, "--actor", "planner", "--controller", "energy")
+    return out
+
+
+def test_planner_loop_collects_with_the_planner_and_keeps_no_agent(planner_run: Path) -> None:
+    got = rows(planner_run)
+    assert [r["collect_policy"] for r in got] == ["random", "planner"]
+    assert int(got[-1]["real_steps"]) == 400 and np.isfinite(float(got[-1]["eval_return"]))
+    assert (planner_run / "model.safetensors").is_file()
+    assert not (planner_run / "agent.safetensors").exists() and not list(planner_run.glob("ckpt/agent-*"))
+    state = json.loads((planner_run / "state.json").read_text())
+    assert "agent" not in state["files"] and state["config"]["actor"] == "planner"
+
+
+def test_planner_loop_resumes_exactly(planner_run: Path, tmp_path: Path) -> None:
+    out = tmp_path / "resumed"
+    config = mbrl.default_config("pendulum", "tiny", actor="planner", controller="energy")
+    mbrl.run(config, out, progress=False, stop_after=1)
+    mbrl.run(config, out, resume=True, progress=False)
+    assert (out / "mbrl.csv").read_text() == (planner_run / "mbrl.csv").read_text()
+    ta, tb = tensors(out / "model.safetensors"), tensors(planner_run / "model.safetensors")
+    assert all(np.array_equal(ta[k], tb[k]) for k in ta)
+
+
+@pytest.mark.parametrize(
+    ("extra", "names"),
+    [
+        (["--actor", "robot"], ["--actor", "unknown 'robot'", "planner"]),
+        (["--actor", "planner", "--controller", "nope"], ["--controller", "unknown 'nope'", "mppi"]),
+        (["--actor", "planner", "--controller", "energy", "--model-preset", "tiny-pendulum"],
+         ["--model-preset", "learned energy of an angle model", "euclidean"]),
+    ],
+)
+def test_planner_options_are_usage_errors(extra, names, tmp_path: Path, capsys, no_work) -> None:
+    err = usage_error(["mbrl", "pendulum", "--preset", "tiny", "--out", str(tmp_path / "run"), *extra], capsys)
+    for name in names:
+        assert name in err
+    assert not (tmp_path / "run").exists()
