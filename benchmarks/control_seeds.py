@@ -131,35 +131,30 @@ def _agent(algo: str, env, seed: int, **kwargs: Any):
                               **{**defaults, **kwargs})
 
 
-def state_agent_method(system: str, seed: int, episodes: int) -> dict[str, Any]:
+def _real_agent(system: str, seed: int, episodes: int, env_id: str, **kwargs: Any) -> dict[str, Any]:
+    """SAC (pendulum) or DQN (acrobot) trained and evaluated on the real env ``env_id``."""
     algo = "SAC" if system == "pendulum" else "DQN"
-    env = gym.make(STATE_IDS[system])
-    agent = _agent(algo, env, seed)
-    held_out = gym.make(STATE_IDS[system])
+    agent = _agent(algo, gym.make(env_id), seed, **kwargs)
+    held_out = gym.make(env_id)
     policy = lambda obs: agent.predict(obs, deterministic=True)[0]  # noqa: E731
     steps = AGENT_STEPS[system]
     curve = _Curve(lambda: rollout_returns(held_out, policy, episode_seeds(seed, episodes)), steps // CURVE_POINTS)
     agent.learn(total_timesteps=steps, callback=curve.callback)
     returns = rollout_returns(held_out, policy, episode_seeds(seed, episodes))
-    return {"returns": returns, "curve": curve.points, "algo": algo, "env": STATE_IDS[system]}
+    return {"returns": returns, "curve": curve.points, "algo": algo, "env": env_id}
+
+
+def state_agent_method(system: str, seed: int, episodes: int) -> dict[str, Any]:
+    return _real_agent(system, seed, episodes, STATE_IDS[system])
 
 
 def pixel_agent_method(system: str, seed: int, episodes: int) -> dict[str, Any]:
     from world_model.policies import SmallCNN
 
-    algo = "SAC" if system == "pendulum" else "DQN"
-    env = gym.make(REAL_PIXEL_IDS[system])
-    kwargs = {"policy": "CnnPolicy", "policy_kwargs": {"features_extractor_class": SmallCNN}}
-    if algo == "SAC":
+    kwargs: dict[str, Any] = {"policy": "CnnPolicy", "policy_kwargs": {"features_extractor_class": SmallCNN}}
+    if system == "pendulum":
         kwargs["buffer_size"] = 50_000
-    agent = _agent(algo, env, seed, **kwargs)
-    held_out = gym.make(REAL_PIXEL_IDS[system])
-    policy = lambda obs: agent.predict(obs, deterministic=True)[0]  # noqa: E731
-    steps = AGENT_STEPS[system]
-    curve = _Curve(lambda: rollout_returns(held_out, policy, episode_seeds(seed, episodes)), steps // CURVE_POINTS)
-    agent.learn(total_timesteps=steps, callback=curve.callback)
-    returns = rollout_returns(held_out, policy, episode_seeds(seed, episodes))
-    return {"returns": returns, "curve": curve.points, "algo": algo, "env": REAL_PIXEL_IDS[system]}
+    return _real_agent(system, seed, episodes, REAL_PIXEL_IDS[system], **kwargs)
 
 
 def dream_agent_method(system: str, seed: int, episodes: int) -> dict[str, Any]:
