@@ -23,7 +23,7 @@ encoder on the pixel env), ``sac-state`` (SB3 SAC on ``LagPendulum-v0``, evaluat
 ``sac-pixel`` (SAC with ``SmallCNN`` on ``LagPendulumPixel-v0``), ``sac-dream`` (SAC only in
 the shipped model's dream, evaluated on the pixel env through ``EncodeObservation``),
 ``mbrl-sac`` and ``mbrl-planner`` (``lagnet mbrl`` from no data). Acrobot: ``cem-energy``,
-``shooting``, ``dqn-state``, ``dqn-dream``, ``mbrl-dqn``, ``mbrl-planner``.
+``shooting-energy``, ``dqn-state``, ``dqn-dream``, ``mbrl-dqn``, ``mbrl-planner``.
 """
 
 from __future__ import annotations
@@ -183,7 +183,7 @@ METHODS: dict[str, dict[str, Callable[..., dict[str, Any]]]] = {
     },
     "acrobot": {
         "cem-energy": controller_method("cem-energy"),
-        "shooting": controller_method("shooting"),
+        "shooting-energy": controller_method("shooting-energy"),
         "dqn-state": state_agent_method,
         "dqn-dream": dream_agent_method,
     },

@@ -561,17 +561,19 @@ class EnergyController(ModelController):
 #: Controllers by name, each a factory ``(model, seed, action_space) -> controller``, with the
 #: settings measured best for the shipped models (README, "Control").
 CONTROLLERS: dict[str, Callable[..., ModelController]] = {
-    "mppi": lambda model, **kw: MPCPlanner(model, optimizer=MPPI(samples=256, noise=1.0, temperature=1.0),
-                                           horizon=20, **kw),
-    "mppi-energy": lambda model, **kw: MPCPlanner(model, optimizer=MPPI(samples=256, noise=1.0, temperature=1.0),
-                                                  horizon=20, energy_weight=10.0, **kw),
+    "mppi": lambda model, **kw: MPCPlanner(model, optimizer=MPPI(samples=128, noise=1.0, temperature=1.0),
+                                           horizon=15, **kw),
+    "mppi-energy": lambda model, **kw: MPCPlanner(model, optimizer=MPPI(samples=128, noise=1.0, temperature=1.0),
+                                                  horizon=15, energy_weight=10.0, **kw),
     "shooting": lambda model, **kw: MPCPlanner(model, optimizer=CEM(samples=512, iterations=1), horizon=10, **kw),
+    "shooting-energy": lambda model, **kw: MPCPlanner(model, optimizer=CEM(samples=512, iterations=1), horizon=10,
+                                                      energy_weight=10.0, **kw),
     "cem-energy": lambda model, **kw: MPCPlanner(model, optimizer=CEM(samples=256, elites=16, iterations=2),
                                                  horizon=10, energy_weight=10.0, **kw),
     "energy": lambda model, **kw: EnergyController(model, **kw),
 }
 #: Controllers that read the learned energy, hence need a Lagrangian angle model.
-ENERGY_CONTROLLERS = ("mppi-energy", "cem-energy", "energy")
+ENERGY_CONTROLLERS = ("mppi-energy", "shooting-energy", "cem-energy", "energy")
 #: The default controller of each system (the best measured on its shipped model).
 DEFAULT_CONTROLLER = {"pendulum": "mppi", "acrobot": "cem-energy"}
 
