@@ -173,6 +173,32 @@ def dream_agent_method(system: str, seed: int, episodes: int) -> dict[str, Any]:
             "model_steps": model_steps(model)}
 
 
+def mbrl_method(actor: str, *, iterations: int, controller: str = "") -> Callable[..., dict[str, Any]]:
+    """``lagnet mbrl`` from no data with ``actor``; its run directory is kept beside the result
+    (``mbrl-runs/``, resumable); the curve is its own held-out evaluation after each iteration
+    (``eval_episodes`` 20, seeds ``10,000 + S + i``), the final returns the benchmark's episodes."""
+
+    def run(system: str, seed: int, episodes: int) -> dict[str, Any]:
+        from world_model import mbrl
+
+        overrides: dict[str, Any] = {"actor": actor, "iterations": iterations, "eval_episodes": episodes, "seed": seed}
+        if actor == "planner":
+            overrides.update(controller=controller, initial_episodes=2, episodes=1)
+        config = mbrl.default_config(system, **overrides)
+        out = ROOT.parent / "mbrl-runs" / system / f"{actor}-{controller or 'agent'}-seed-{seed}"
+        resume = (out / "state.json").exists()
+        if not resume or mbrl.read_state(out)["iteration"] < iterations:
+            mbrl.run(config, out, resume=resume, progress=False)
+        model, agent, config = mbrl.load_run(out)
+        state = mbrl.read_state(out)
+        returns = mbrl.evaluate_agent(model, agent, config, episode_seeds(seed, episodes))
+        curve = [[row["real_steps"], row["eval_return"]] for row in state["history"]]
+        return {"returns": returns, "curve": curve, "actor": actor, "controller": controller,
+                "config": config.to_dict(), "mbrl_minutes": sum(t["total_s"] for t in state["timings"]) / 60}
+
+    return run
+
+
 METHODS: dict[str, dict[str, Callable[..., dict[str, Any]]]] = {
     "pendulum": {
         "energy": controller_method("energy"),
@@ -180,12 +206,15 @@ METHODS: dict[str, dict[str, Callable[..., dict[str, Any]]]] = {
         "sac-state": state_agent_method,
         "sac-dream": dream_agent_method,
         "sac-pixel": pixel_agent_method,
+        "mbrl-planner": mbrl_method("planner", iterations=4, controller="energy"),
+        "mbrl-sac": mbrl_method("agent", iterations=5),
     },
     "acrobot": {
         "cem-energy": controller_method("cem-energy"),
         "shooting-energy": controller_method("shooting-energy"),
         "dqn-state": state_agent_method,
         "dqn-dream": dream_agent_method,
+        "mbrl-dqn": mbrl_method("agent", iterations=20),
     },
 }
 

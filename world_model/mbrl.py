@@ -78,8 +78,8 @@ from world_model.train import LOSS_NAMES, TensorData, TrainingDiverged, flush_de
 from world_model.wrappers import EncodeObservation
 
 __all__ = [
-    "MBRLConfig", "MBRLConfigError", "MBRLResult", "run", "default_config", "read_state", "EpisodeRecorder",
-    "to_sequences", "ALGOS", "RunDirectoryError", "RunInUseError", "sync_outputs",
+    "MBRLConfig", "MBRLConfigError", "MBRLResult", "run", "default_config", "read_state", "load_run", "evaluate_agent",
+    "EpisodeRecorder", "to_sequences", "ALGOS", "RunDirectoryError", "RunInUseError", "sync_outputs",
 ]
 
 #: The real pixel env of each system.
@@ -502,15 +502,16 @@ def collect(model: LagNetViP, agent, config: MBRLConfig, iteration: int) -> Coll
     return Collected(out, returns)
 
 
-def evaluate_agent(model: LagNetViP, agent, config: MBRLConfig) -> list[float]:
-    """Returns of ``eval_episodes`` held-out real episodes (seeds ``EVAL_SEED + seed + i``) of the actor
-    (the agent's deterministic actions, or the planner)."""
-    seed = stage_seed(config.seed, 0, "agent")
-    env, _, policy, start, _ = _actor(model, agent, config, seed, trained=True, deterministic=True)
+def evaluate_agent(model: LagNetViP, agent, config: MBRLConfig, seeds: list[int] | None = None) -> list[float]:
+    """Returns of held-out real episodes of the actor (the agent's deterministic actions, or the
+    planner): ``seeds``, by default ``eval_episodes`` seeds ``EVAL_SEED + seed + i``."""
+    seeds = [EVAL_SEED + config.seed + i for i in range(config.eval_episodes)] if seeds is None else seeds
+    env, _, policy, start, _ = _actor(model, agent, config, stage_seed(config.seed, 0, "agent"), trained=True,
+                                      deterministic=True)
     returns = []
-    for i in range(config.eval_episodes):
-        start(EVAL_SEED + config.seed + i)
-        returns.append(_play(env, policy, EVAL_SEED + config.seed + i)[0])
+    for s in seeds:
+        start(s)
+        returns.append(_play(env, policy, s)[0])
     env.close()
     return returns
 
@@ -978,6 +979,19 @@ def _load_state(out: Path, config: MBRLConfig) -> _State:
     episodes = [_load_episode(out / name, config) for name in files["data"]]
     return _State(saved["iteration"], model, optimizer, agent, episodes, saved["history"], saved["timings"], files,
                   fresh=False)
+
+
+def load_run(out: str | os.PathLike) -> tuple[LagNetViP, Any, MBRLConfig]:
+    """The last committed iteration's model and agent (``None`` for a planner run) and the run's options.
+
+    Raises:
+        FileNotFoundError, RunDirectoryError: as :func:`read_state`, or a committed file unusable.
+    """
+    out = Path(out)
+    state = read_state(out)
+    config = _saved_config(out, state)
+    st = _load_state(out, config)
+    return st.model, st.agent, config
 
 
 def _save_agent(agent, out: Path, config: MBRLConfig, k: int) -> dict[str, str]:
