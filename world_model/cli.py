@@ -574,6 +574,15 @@ def _system_model(parser: argparse.ArgumentParser, system: str, checkpoint: str 
     return model
 
 
+def _check_device(parser: argparse.ArgumentParser, name: str) -> None:
+    from world_model.device import resolve_device
+
+    try:
+        resolve_device(name)
+    except ValueError as e:
+        parser.error(f"--device: {e}")
+
+
 def check_plan(args) -> None:
     from world_model.control import CONTROLLERS, DEFAULT_CONTROLLER
 
@@ -590,6 +599,7 @@ def check_plan(args) -> None:
         p.error(f"--controller {name}: {e}")
     args.out_dir = Path(args.out or f"plan/{args.system}-{name}")
     _check_writable(p, "--out", args.out_dir, is_dir=True)
+    _check_device(p, args.device)
     args.model, args.controller_name = model, name
 
 
@@ -600,7 +610,7 @@ def cmd_plan(args) -> None:
 
     torch.set_num_threads(args.threads)
     options = PlanOptions(system=args.system, checkpoint=args.checkpoint or "", controller=args.controller_name,
-                          episodes=args.episodes, seed=args.seed, gif=not args.no_gif)
+                          episodes=args.episodes, seed=args.seed, gif=not args.no_gif, device=args.device)
     result = run(options, args.out_dir, model=args.model)
     print(json.dumps({k: result[k] for k in ("controller", "mean", "std", "ci95", "ms_per_action")}, indent=2))
     print(f"wrote {args.out_dir}/plan.json" + ("" if args.no_gif else ", plan.gif"))
@@ -639,6 +649,8 @@ def _add_control(sub) -> None:
     r.add_argument("--seed", type=seed, default=10_000, help="episode i is seeded SEED + i")
     r.add_argument("--threads", type=count, default=1, help="torch intra-op threads (default 1)")
     r.add_argument("--no-gif", action="store_true", help="skip the GIF of the first episode")
+    r.add_argument("--device", choices=["cpu", "cuda", "auto"], default="cpu",
+                   help="where the model runs (auto: CUDA when present)")
     r.add_argument("--out", help="output directory (default plan/SYSTEM-CONTROLLER)")
 
     i = _command(sub, "inspect", cmd_inspect, check_inspect,

@@ -84,13 +84,18 @@ def _require_lagrangian(model: LagNetViP) -> LagrangianDynamics:
     return model.dynamics
 
 
+def _device(model: torch.nn.Module) -> torch.device:
+    return next(model.parameters()).device
+
+
 def _potential(dynamics: LagrangianDynamics, q: Tensor, chunk: int = 16_384) -> Tensor:
     return torch.cat([dynamics.potential(q[i : i + chunk])[0] for i in range(0, len(q), chunk)])
 
 
 def _grid(n: int, points: int, centre: Tensor | None = None, half_width: float = math.pi) -> Tensor:
     """A regular grid over ``n`` angles: ``(points ** n, n)``, around ``centre`` (default: the whole circle)."""
-    axis = torch.linspace(-half_width, half_width, points + (centre is not None))
+    axis = torch.linspace(-half_width, half_width, points + (centre is not None),
+                          device=None if centre is None else centre.device)
     axis = axis if centre is not None else axis[:-1] + 0.0  # the circle: -pi included, pi not
     mesh = torch.stack(torch.meshgrid(*([axis] * n), indexing="ij"), dim=-1).reshape(-1, n)
     return mesh if centre is None else wrap_angle(mesh + centre)
@@ -106,7 +111,7 @@ def potential_maximum(model: LagNetViP, *, points: int | None = None) -> Goal:
     dynamics = _require_lagrangian(model)
     n = model.config.q_dim
     points = points or (720 if n == 1 else 180)
-    q = _grid(n, points)
+    q = _grid(n, points).to(_device(model))
     v = _potential(dynamics, q)
     best, low, high = q[v.argmax()], float(v.min()), float(v.max())
     step = 2 * math.pi / points
@@ -126,9 +131,9 @@ def goal_from_observation(model: LagNetViP, obs: np.ndarray | Tensor) -> Goal:
     x = to_tensor(obs)
     if x.ndim != 3:
         raise ValueError(f"a goal observation has shape (3, 32, 32), got {tuple(x.shape)}")
-    z = model.encode(x[None])
+    z = model.encode(x[None].to(_device(model)))
     n = model.config.q_dim
-    v = _potential(dynamics, _grid(n, 720 if n == 1 else 180))
+    v = _potential(dynamics, _grid(n, 720 if n == 1 else 180).to(_device(model)))
     return Goal(z[0, :n].clone(), float(dynamics.energy(z)[0]), float(v.max() - v.min()))
 
 
@@ -170,7 +175,7 @@ class MPPI:
 
     def initial(self, batch: int, horizon: int, low: Tensor, high: Tensor) -> Tensor:
         """The first plan: zero actions (clipped into the bounds), ``(N, H, m)``."""
-        return torch.zeros(batch, horizon, low.shape[0]).clamp(low, high)
+        return torch.zeros(batch, horizon, low.shape[0], device=low.device).clamp(low, high)
 
     def optimize(self, objective: Callable[[Tensor], Tensor], plan: Tensor, low: Tensor, high: Tensor,
                  generator: torch.Generator, proposals: Tensor | None = None) -> Tensor:
@@ -178,7 +183,7 @@ class MPPI:
         returns (N, S)``. ``proposals (N, P, H, m)``: sequences always among the samples."""
         n, h, m = plan.shape
         for _ in range(self.iterations):
-            eps = torch.randn(n, self.samples, h, m, generator=generator) * self.noise
+            eps = torch.randn(n, self.samples, h, m, generator=generator, device=plan.device) * self.noise
             eps[:, 0] = 0.0
             actions = (plan[:, None] + eps).clamp(low, high)
             if proposals is not None:
@@ -217,18 +222,18 @@ class CEM:
         self.samples, self.elites, self.iterations = int(samples), int(elites), int(iterations)
         self.smoothing = float(smoothing)
 
-    def initial(self, batch: int, horizon: int, choices: int) -> Tensor:
+    def initial(self, batch: int, horizon: int, choices: int, device: torch.device | None = None) -> Tensor:
         """The first plan: index sequences ``(N, H)`` of the middle choice (zero torque for Discrete(3))."""
-        return torch.full((batch, horizon), choices // 2, dtype=torch.long)
+        return torch.full((batch, horizon), choices // 2, dtype=torch.long, device=device)
 
     def optimize(self, objective: Callable[[Tensor], Tensor], plan: Tensor, choices: int,
                  generator: torch.Generator, proposals: Tensor | None = None) -> Tensor:
         """``plan (N, H)`` indices -> the best sequence found ``(N, H)``; ``objective(indices (N, S, H))
         -> returns (N, S)``. ``proposals (N, P, H)``: index sequences always among the samples."""
         n, h = plan.shape
-        probs = torch.full((n, h, choices), 1.0 / choices)
-        best, best_return = plan, torch.full((n,), -torch.inf)
-        rows = torch.arange(n)
+        probs = torch.full((n, h, choices), 1.0 / choices, device=plan.device)
+        best, best_return = plan, torch.full((n,), -torch.inf, device=plan.device)
+        rows = torch.arange(n, device=plan.device)
         for _ in range(self.iterations):
             idx = torch.multinomial(probs.reshape(n * h, choices), self.samples, replacement=True,
                                     generator=generator).view(n, h, self.samples).permute(0, 2, 1)
@@ -249,16 +254,17 @@ class CEM:
 # ---------------------------------------------------------------------------- the controllers
 
 
-def _action_torques(space: gym.Space, system: str) -> tuple[Tensor | None, Tensor, Tensor]:
+def _action_torques(space: gym.Space, system: str, device: torch.device) -> tuple[Tensor | None, Tensor, Tensor]:
     """The torques an action space can apply: the discrete choices' ``(k,)`` (None for a Box) and bounds."""
     from lagnet_envs.tasks import task_for
 
     if isinstance(space, gym.spaces.Discrete):
         task = task_for(system, continuous=False)
-        values = torch.tensor([float(task.torque(i)) for i in range(int(space.n))])
+        values = torch.tensor([float(task.torque(i)) for i in range(int(space.n))], device=device)
         return values, values.min().view(1), values.max().view(1)
     if isinstance(space, gym.spaces.Box) and space.shape == (1,):
-        return None, torch.as_tensor(space.low, dtype=torch.float32), torch.as_tensor(space.high, dtype=torch.float32)
+        low, high = (torch.as_tensor(b, dtype=torch.float32, device=device) for b in (space.low, space.high))
+        return None, low, high
     raise ValueError(f"the controllers act in Box((1,)) or Discrete action spaces, got {space}")
 
 
@@ -282,9 +288,10 @@ class ModelController:
 
             action_space = LagEnv(c.system, pixels=True).action_space
         self.action_space = action_space
-        self.choices, self.low, self.high = _action_torques(action_space, c.system)
+        self.device = _device(model)
+        self.choices, self.low, self.high = _action_torques(action_space, c.system, self.device)
         self.encoder = encoder or self._encode_pixels
-        self.generator = torch.Generator().manual_seed(int(seed))
+        self.generator = torch.Generator(device=self.device).manual_seed(int(seed))
         self._torques: Tensor | None = None  # (N, 2, m): held from frame t-2 to t-1, and t-1 to t
         self.last_z: Tensor | None = None  # the latent the last action was chosen for, (N, L)
 
@@ -302,9 +309,9 @@ class ModelController:
     def _encode_pixels(self, obs: np.ndarray, torques: Tensor) -> Tensor:
         m = self.model
         if not m.angles:
-            return m.encode(obs)
-        x = torch.from_numpy(np.ascontiguousarray(obs)).float().div_(255.0) if obs.dtype == np.uint8 else \
-            torch.as_tensor(obs, dtype=torch.float32)
+            return m.encode(torch.from_numpy(np.ascontiguousarray(obs)).to(self.device))
+        x = torch.from_numpy(np.ascontiguousarray(obs)).to(self.device)
+        x = x.float().div_(255.0) if x.dtype == torch.uint8 else x.float()
         q, extra = m.encode_frames(x)
         return m.window_latents(q, extra, torques)[:, 0]
 
@@ -322,7 +329,7 @@ class ModelController:
         batch = obs[None] if single else obs
         n = batch.shape[0]
         if self._torques is None or self._torques.shape[0] != n:
-            self._torques = torch.zeros(n, 2, self.model.config.action_dim)
+            self._torques = torch.zeros(n, 2, self.model.config.action_dim, device=self.device)
             self._forget(None)
         elif episode_start is not None and np.any(episode_start):
             rows = np.flatnonzero(np.asarray(episode_start, dtype=bool).reshape(n))
@@ -338,8 +345,8 @@ class ModelController:
 
     def _to_actions(self, torque: Tensor) -> np.ndarray:
         if self.choices is None:
-            return torque.clamp(self.low, self.high).numpy().astype(np.float32)
-        return (torque - self.choices).abs().argmin(-1).numpy().astype(np.int64)
+            return torque.clamp(self.low, self.high).cpu().numpy().astype(np.float32)
+        return (torque - self.choices).abs().argmin(-1).cpu().numpy().astype(np.int64)
 
     def act(self, z: Tensor) -> Tensor:
         """Latents ``(N, L)`` -> torques ``(N, m)`` (for a discrete space, one of its choices)."""
@@ -403,11 +410,11 @@ class MPCPlanner(ModelController):
             self._plan = None
         else:
             fresh = self._initial(len(rows))
-            self._plan[torch.from_numpy(rows)] = fresh
+            self._plan[torch.from_numpy(rows).to(self.device)] = fresh
 
     def _initial(self, n: int) -> Tensor:
         if self.choices is not None:
-            return self.optimizer.initial(n, self.horizon, len(self.choices))
+            return self.optimizer.initial(n, self.horizon, len(self.choices), self.device)
         return self.optimizer.initial(n, self.horizon, self.low, self.high)
 
     def _torques_of(self, actions: Tensor) -> Tensor:
@@ -492,10 +499,10 @@ def lqr_gain(model: LagNetViP, goal: Goal, *, q_weights: tuple[float, float] = (
     gauge-free: a Lagrangian scaled by ``a`` has forces scaled by ``a`` and the same motion.
     """
     n, m = model.config.q_dim, model.config.action_dim
-    z0 = torch.cat([goal.q, torch.zeros(n)])[None]
-    u0 = torch.zeros(1, m)
+    z0 = torch.cat([goal.q, goal.q.new_zeros(n)])[None]
+    u0 = goal.q.new_zeros(1, m)
     jz, ju = torch.func.jacrev(lambda z, u: model.step(z, u)[0], argnums=(0, 1))(z0, u0)
-    a, b = jz[:, 0].detach().double().numpy(), ju[:, 0].detach().double().numpy()
+    a, b = jz[:, 0].detach().double().cpu().numpy(), ju[:, 0].detach().double().cpu().numpy()
     cost = np.diag([q_weights[0]] * n + [q_weights[1]] * n)
     p = _dare(a, b, cost, np.eye(m) * r_weight)
     return np.linalg.solve(np.eye(m) * r_weight + b.T @ p @ b, b.T @ p @ a)
@@ -529,16 +536,16 @@ class EnergyController(ModelController):
             raise ValueError("the model has no forces network (action_dim=0): nothing to control")
         self.goal = goal if goal is not None else potential_maximum(model)
         self.gain, self.switch_angle, self.switch_energy = float(gain), float(switch_angle), float(switch_energy)
-        self.k = torch.from_numpy(lqr_gain(model, self.goal)).float()  # (m, L)
+        self.k = torch.from_numpy(lqr_gain(model, self.goal)).float().to(self.device)  # (m, L)
         n = model.config.q_dim
         with torch.no_grad():
             self._b_goal = float(self._input_matrix(self.goal.q[None]).norm())
-        self.z_goal = torch.cat([self.goal.q, torch.zeros(n)])
+        self.z_goal = torch.cat([self.goal.q, self.goal.q.new_zeros(n)])
 
     def _input_matrix(self, q: Tensor) -> Tensor:
         """The learned ``B(q) (B, n, m)``, read off the forces network as its response to unit torques."""
         m = self.model.config.action_dim
-        eye = torch.eye(m)
+        eye = torch.eye(m, device=q.device)
         cols = [self.model.dynamics.forces(q, eye[j].expand(len(q), m)) for j in range(m)]
         return torch.stack(cols, dim=-1)
 

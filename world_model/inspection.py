@@ -63,13 +63,13 @@ def learned_quantities(model: LagNetViP, q: np.ndarray) -> dict[str, np.ndarray]
     dyn = model.dynamics
     if not isinstance(dyn, LagrangianDynamics) or not model.angles:
         raise ValueError("inspect needs a Lagrangian angle model (coordinates='angles', transition='lagrangian')")
-    qt = torch.as_tensor(q, dtype=torch.float32)
+    qt = torch.as_tensor(q, dtype=torch.float32, device=next(model.parameters()).device)
     d, _ = dyn.inertia(qt)
     v, _ = dyn.potential(qt)
     m = model.config.action_dim
-    eye = torch.eye(m)
+    eye = torch.eye(m, device=qt.device)
     b = torch.stack([dyn.forces(qt, eye[j].expand(len(qt), m)) for j in range(m)], dim=-1)
-    return {"D": d.double().numpy(), "V": v.double().numpy(), "B": b.double().numpy()}
+    return {"D": d.double().cpu().numpy(), "V": v.double().cpu().numpy(), "B": b.double().cpu().numpy()}
 
 
 def _lstsq_scale(learned: np.ndarray, true: np.ndarray) -> float:
@@ -123,14 +123,15 @@ def physics_report(model: LagNetViP, *, configurations: int = 2000, seed: int = 
     n = model.config.q_dim
     data = datasets.generate(system, configurations, 2, policy="zero", init="wide", seed=seed)
     theta = data.states[:, 0, :n]
-    q_enc = model.encode(torch.from_numpy(np.ascontiguousarray(data.obs[:, 0])))[:, :n].double().numpy()
+    obs = torch.from_numpy(np.ascontiguousarray(data.obs[:, 0])).to(next(model.parameters()).device)
+    q_enc = model.encode(obs)[:, :n].double().cpu().numpy()
     gauge = [joint_gauge(q_enc[:, i], theta[:, i]) for i in range(n)]
     sign = np.array([g[0] for g in gauge])
     offset = np.array([g[1] for g in gauge])
     lq = _in_true_frame(learned_quantities(model, _to_model(theta, sign, offset)), sign)
     report = _errors(lq, true_quantities(theta, params))
     goal = potential_maximum(model)
-    goal_theta = np.angle(np.exp(1j * sign * (goal.q.double().numpy() - offset)))
+    goal_theta = np.angle(np.exp(1j * sign * (goal.q.double().cpu().numpy() - offset)))
     v_true = physics.potential(goal_theta, params)
     grid = np.linspace(-np.pi, np.pi, 721)
     v_max = physics.potential(np.stack(np.meshgrid(*([grid] * n), indexing="ij"), -1).reshape(-1, n), params).max()

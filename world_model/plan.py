@@ -43,6 +43,7 @@ class PlanOptions:
     episodes: int = 20
     seed: int = 10_000
     gif: bool = True
+    device: str = "cpu"  # cpu, cuda or auto (world_model.device)
 
 
 def bootstrap_ci(values: np.ndarray | list[float], *, level: float = 0.95, resamples: int = 10_000,
@@ -65,7 +66,7 @@ def _imagined_frame(controller: ModelController) -> np.ndarray:
             z = controller.last_plan[:1, 1]
         else:
             z = controller.last_z[:1]
-        return m.decode(z)[0, -1].numpy()
+        return m.decode(z)[0, -1].cpu().numpy()
 
 
 def play_episode(env: gym.Env, controller: ModelController, seed: int, *,
@@ -103,7 +104,10 @@ def run(options: PlanOptions, out: str | os.PathLike, *, model: LagNetViP | None
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    from world_model.device import resolve_device
+
     model = model if model is not None else resolve_model(options.checkpoint or options.system)
+    model = model.to(resolve_device(options.device))
     if model.config.system != options.system:
         raise ValueError(f"the checkpoint is a {model.config.system} model, not a {options.system} one")
     name = options.controller or DEFAULT_CONTROLLER[options.system]

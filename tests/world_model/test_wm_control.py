@@ -297,3 +297,25 @@ def test_inspect_shipped_models_recover_the_true_physics(system, tmp_path) -> No
     assert abs(report["own_scale_over_common"]["V"] - 1) < 0.02
     assert report["potential_maximum"]["true_potential_there_over_true_maximum"] > 0.999
     assert (out / "inspect.png").stat().st_size > 0
+
+
+def test_device_names_are_checked() -> None:
+    from world_model.device import resolve_device
+
+    assert resolve_device("cpu").type == "cpu"
+    assert resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
+    with pytest.raises(ValueError, match="unknown device 'tpu'"):
+        resolve_device("tpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="no CUDA device"):
+            resolve_device("cuda")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_planners_run_on_cuda(shipped) -> None:
+    model = wm.load_pretrained("pendulum").to("cuda")
+    for ctrl in (control.make_controller("energy", model), control.make_controller("mppi", model)):
+        env = gym.make("LagPendulumPixel-v0")
+        obs, _ = env.reset(seed=0)
+        action, _ = ctrl.predict(obs, episode_start=np.array([True]))
+        assert action.shape == (1,) and np.isfinite(action).all()
