@@ -294,6 +294,7 @@ def summarize(root: Path) -> list[dict[str, Any]]:
             "iqm": iqm(np.concatenate(per_seed)),
             "seed_means": " ".join(f"{x.mean():.1f}" for x in per_seed),
             "real_steps": int(np.median(final_steps)),
+            "model_data_steps": int(results[0].get("model_steps", 0)),
             "ms_per_action": float(np.median([r["ms_per_action"] for r in results])) if "ms_per_action" in results[0]
             else None,
         })
@@ -301,17 +302,24 @@ def summarize(root: Path) -> list[dict[str, Any]]:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
-    lines = ["| system | method | seeds x episodes | mean [95 % CI] | IQM | real steps | ms/action | seed means |",
+    lines = ["| system | method | seeds x episodes | mean [95 % CI] | IQM | real steps used | ms/action | seed means |",
              "|---|---|---|---|---:|---:|---:|---|"]
     for r in rows:
         ms = f"{r['ms_per_action']:.0f}" if r["ms_per_action"] is not None else ""
         lines.append(f"| {r['system']} | {r['method']} | {r['seeds']} x {r['episodes_per_seed']} | "
                      f"{r['mean']:.1f} [{r['ci95_low']:.1f}, {r['ci95_high']:.1f}] | {r['iqm']:.1f} | "
-                     f"{r['real_steps']:,} | {ms} | {r['seed_means']} |")
+                     f"{_steps(r)} | {ms} | {r['seed_means']} |")
     (root / "summary.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     plot_curves(root)
     return rows
+
+
+def _steps(row: dict[str, Any]) -> str:
+    """Real steps used; for the shipped model's methods, the transitions its training data held."""
+    if row["model_data_steps"]:
+        return f"0 (+ {row['model_data_steps']:,} in the shipped model's data)"
+    return f"{row['real_steps']:,}"
 
 
 def plot_curves(root: Path) -> None:

@@ -576,10 +576,16 @@ def fit_model(
     model: LagNetViP, optimizer: torch.optim.Optimizer, data: TensorData, *, phase: str, steps: int,
     batch_size: int, seed: int,
 ) -> dict[str, float]:
-    """``steps`` Adam steps of ``phase`` on batches drawn with replacement; the mean losses.
+    """``steps`` Adam steps of ``phase`` on batches drawn with replacement; the mean losses, and
+    ``skipped``: the steps whose loss was not finite, which change nothing.
+
+    A fresh model's first dynamics steps see an encoder trained on a few hundred frames: its
+    chart can still jump, and a sequence whose encoded velocity is far beyond the real ones
+    makes the untrained dynamics overflow. Such a batch is skipped (as a mixed-precision loss
+    scaler skips an overflowing step); the phase fails only if most of its batches do.
 
     Raises:
-        TrainingDiverged: a loss or a weight became NaN/inf.
+        TrainingDiverged: more than half of the phase's losses, or a weight, became NaN/inf.
     """
     config = model.run_config
     tc = config.train
@@ -590,6 +596,7 @@ def fit_model(
         data.cache_encodings(model)
     gen = torch.Generator().manual_seed(seed)
     sums = dict.fromkeys(LOSS_NAMES, 0.0)
+    skipped = 0
     model.train()
     for _ in range(steps):
         if phase == "ae":
@@ -599,8 +606,11 @@ def fit_model(
         losses = model.losses(batch, terms=terms, gamma=tc.gamma, reward_weight=tc.reward_weight,
                               freeze_encoder=phase == "dynamics", rollout_starts=tc.rollout_starts)
         if not torch.isfinite(losses.total):
-            raise TrainingDiverged(f"the world model's {phase} loss became {float(losses.total)}; "
-                                   "the last committed iteration is kept. Lower the preset's lr or grad_clip")
+            skipped += 1
+            if skipped > steps // 2:
+                raise TrainingDiverged(f"the world model's {phase} loss was not finite in {skipped} of its steps; "
+                                       "the last committed iteration is kept. Lower the preset's lr or grad_clip")
+            continue
         optimizer.zero_grad(set_to_none=True)
         losses.total.backward()
         if tc.grad_clip:
@@ -613,7 +623,7 @@ def fit_model(
     if not all(bool(torch.isfinite(p).all()) for p in model.parameters()):
         raise TrainingDiverged(f"the world model's weights became NaN/inf in its {phase} phase (a non-finite "
                                "gradient); the last committed iteration is kept. Lower the preset's lr or grad_clip")
-    return {k: v / max(1, steps) for k, v in sums.items()}
+    return {**{k: v / max(1, steps - skipped) for k, v in sums.items()}, "skipped": skipped}
 
 
 def _fresh_model(config: MBRLConfig) -> LagNetViP:
@@ -638,7 +648,8 @@ def train_model(
     model: LagNetViP, optimizer: torch.optim.Optimizer, data: TensorData, config: MBRLConfig, iteration: int,
     *, fresh: bool,
 ) -> dict[str, float]:
-    """The model stage: the phases from scratch (a fresh model), then ``model_steps`` of fine-tuning."""
+    """The model stage: the phases from scratch (a fresh model), then ``model_steps`` of fine-tuning;
+    the last phase's mean losses and the steps skipped in all (see :func:`fit_model`)."""
     seed = stage_seed(config.seed, iteration, "model")
     batch = config.batch_size or model.run_config.train.batch_size
     plan = phase_plan(model.run_config, config.initial_model_steps) if fresh else []
@@ -647,11 +658,13 @@ def train_model(
         model.reward_std.fill_(float(data.rewards.std().clamp_min(1e-6)))
     plan.append(("joint", config.model_steps))
     losses: dict[str, float] = {}
+    skipped = 0
     with flush_denormal():
         for i, (phase, steps) in enumerate(plan):
             if steps:
                 losses = fit_model(model, optimizer, data, phase=phase, steps=steps, batch_size=batch, seed=seed + i)
-    return losses
+                skipped += int(losses["skipped"])
+    return {**losses, "skipped": skipped}  # the last phase's losses, every phase's skipped steps
 
 
 # --------------------------------------------------------------------------- the agent

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from safetensors import safe_open
 from wm_testutil import REPO, subprocess_env, usage_error
 
@@ -316,3 +317,33 @@ def test_planner_options_are_usage_errors(extra, names, tmp_path: Path, capsys, 
     for name in names:
         assert name in err
     assert not (tmp_path / "run").exists()
+
+
+def test_a_non_finite_batch_is_skipped_and_most_of_them_fail_the_phase(monkeypatch, pendulum_ckpt: Path) -> None:
+    """fit_model skips a step whose loss is not finite (weights unchanged by it) and raises only
+    when more than half of the phase's steps are."""
+    from world_model.train import TensorData, TrainingDiverged
+
+    config = mbrl.default_config("pendulum", "tiny")
+    model = mbrl._fresh_model(config)
+    optimizer = mbrl._optimizer(model)
+    episodes = mbrl.collect(model, None, config, 0).episodes
+    data = TensorData(mbrl.to_sequences(episodes, 4, 4))
+    real_losses = model.losses
+    calls = {"n": 0}
+
+    def sometimes_nan(*args, **kwargs):
+        calls["n"] += 1
+        out = real_losses(*args, **kwargs)
+        bad = calls["n"] % every == 0
+        return out._replace(total=out.total * float("nan")) if bad else out
+
+    every = 3  # a third of the steps: skipped
+    monkeypatch.setattr(model, "losses", sometimes_nan)
+    got = mbrl.fit_model(model, optimizer, data, phase="joint", steps=6, batch_size=4, seed=0)
+    assert got["skipped"] == 2 and np.isfinite(got["total"])
+    assert all(bool(torch.isfinite(p).all()) for p in model.parameters())
+    every = 1  # every step
+    calls["n"] = 0
+    with pytest.raises(TrainingDiverged, match="not finite in 4 of its steps"):
+        mbrl.fit_model(model, optimizer, data, phase="joint", steps=6, batch_size=4, seed=0)
