@@ -46,6 +46,7 @@ import lagnet_envs  # noqa: F401 - registers the ids
 import world_model as wm
 from world_model import control
 from world_model.plan import REAL_PIXEL_IDS, bootstrap_ci, play_episode
+from world_model.train import TrainingDiverged
 
 ROOT = Path(__file__).resolve().parents[1] / "results" / "control"
 STATE_IDS = {"pendulum": "LagPendulum-v0", "acrobot": "LagAcrobot-v0"}
@@ -236,7 +237,10 @@ def run(system: str, methods: list[str], seeds: list[int], *, episodes: int, roo
                 continue
             torch.manual_seed(seed)
             t0 = time.perf_counter()
-            result = METHODS[system][method](system, seed, episodes)
+            try:
+                result = METHODS[system][method](system, seed, episodes)
+            except TrainingDiverged as e:  # a failed seed is a result too: summarize counts it
+                result = {"returns": [], "curve": [], "failed": str(e)}
             result.update({"system": system, "method": method, "seed": seed, "episodes": episodes,
                            "episode_seeds": episode_seeds(seed, episodes),
                            "wall_seconds": time.perf_counter() - t0, "threads": torch.get_num_threads()})
@@ -244,6 +248,9 @@ def run(system: str, methods: list[str], seeds: list[int], *, episodes: int, roo
             tmp = path.with_suffix(".tmp")
             tmp.write_text(json.dumps(result, indent=1) + "\n")
             os.replace(tmp, path)  # a result file is complete or absent
+            if result.get("failed"):
+                print(f"{system} {method} seed {seed}: failed ({result['failed']})", flush=True)
+                continue
             r = np.asarray(result["returns"])
             print(f"{system} {method} seed {seed}: {r.mean():.1f} +- {r.std():.1f} "
                   f"({result['wall_seconds']:.0f} s)", flush=True)
@@ -278,17 +285,24 @@ def load_results(root: Path) -> dict[tuple[str, str], list[dict[str, Any]]]:
     for path in sorted(root.glob("*/*/seed-*.json")):
         r = json.loads(path.read_text())
         out.setdefault((r["system"], r["method"]), []).append(r)
+    for rs in out.values():
+        for r in rs:
+            r.setdefault("failed", "")
     return out
 
 
 def summarize(root: Path) -> list[dict[str, Any]]:
     rows = []
-    for (system, method), results in sorted(load_results(root).items()):
+    for (system, method), everything in sorted(load_results(root).items()):
+        results = [r for r in everything if not r.get("failed")]
+        failed = len(everything) - len(results)
+        if not results:
+            continue
         per_seed = [np.asarray(r["returns"], dtype=np.float64) for r in results]
         lo, hi = hierarchical_ci(per_seed, resamples=2000)
         final_steps = [r["curve"][-1][0] if r.get("curve") else 0 for r in results]
         rows.append({
-            "system": system, "method": method, "seeds": len(results),
+            "system": system, "method": method, "seeds": len(results), "failed_seeds": failed,
             "episodes_per_seed": int(np.median([len(x) for x in per_seed])),
             "mean": float(np.mean([x.mean() for x in per_seed])), "ci95_low": lo, "ci95_high": hi,
             "iqm": iqm(np.concatenate(per_seed)),
@@ -306,7 +320,9 @@ def summarize(root: Path) -> list[dict[str, Any]]:
              "|---|---|---|---|---:|---:|---:|---|"]
     for r in rows:
         ms = f"{r['ms_per_action']:.0f}" if r["ms_per_action"] is not None else ""
-        lines.append(f"| {r['system']} | {r['method']} | {r['seeds']} x {r['episodes_per_seed']} | "
+        failed = f" ({r['failed_seeds']} failed)" if r["failed_seeds"] else ""
+        seeds = f"{r['seeds']} x {r['episodes_per_seed']}{failed}"
+        lines.append(f"| {r['system']} | {r['method']} | {seeds} | "
                      f"{r['mean']:.1f} [{r['ci95_low']:.1f}, {r['ci95_high']:.1f}] | {r['iqm']:.1f} | "
                      f"{_steps(r)} | {ms} | {r['seed_means']} |")
     (root / "summary.md").write_text("\n".join(lines) + "\n")
@@ -332,7 +348,8 @@ def plot_curves(root: Path) -> None:
     for system in sorted({s for s, _ in results}):
         fig, ax = plt.subplots(figsize=(7, 4.5))
         for (s, method), rs in sorted(results.items()):
-            if s != system:
+            rs = [r for r in rs if not r["failed"]]
+            if s != system or not rs:
                 continue
             xs = sorted({p[0] for r in rs for p in r.get("curve", [])})
             mean, lo, hi = [], [], []
