@@ -1,7 +1,7 @@
 """Control results that hold across seeds: every method, >= 5 seeds, >= 20 held-out real episodes each.
 
     python benchmarks/control_seeds.py run pendulum --methods energy,mppi --seeds 0-4
-    python benchmarks/control_seeds.py summarize            # table, CSV and curves of all results so far
+    python benchmarks/control_seeds.py summarize --readme README.md   # table, CSV, curves; README's table
 
 Each (system, method, seed) writes one result file, ``results/control/SYSTEM/METHOD/seed-S.json``,
 as soon as it is done, so an interrupted run continues where it stopped (existing files are
@@ -291,7 +291,11 @@ def load_results(root: Path) -> dict[tuple[str, str], list[dict[str, Any]]]:
     return out
 
 
-def summarize(root: Path) -> list[dict[str, Any]]:
+#: The README's table of results sits between these lines (``summarize --readme README.md``).
+README_START, README_END = "<!-- control-summary -->", "<!-- /control-summary -->"
+
+
+def summarize(root: Path, readme: Path | None = None) -> list[dict[str, Any]]:
     rows = []
     for (system, method), everything in sorted(load_results(root).items()):
         results = [r for r in everything if not r.get("failed")]
@@ -327,6 +331,11 @@ def summarize(root: Path) -> list[dict[str, Any]]:
                      f"{_steps(r)} | {ms} | {r['seed_means']} |")
     (root / "summary.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
+    if readme is not None:
+        text = readme.read_text()
+        head, _, rest = text.partition(README_START)
+        _, _, tail = rest.partition(README_END)
+        readme.write_text(f"{head}{README_START}\n" + "\n".join(lines) + f"\n{README_END}{tail}")
     plot_curves(root)
     return rows
 
@@ -389,9 +398,10 @@ def main(argv: list[str] | None = None) -> None:
     r.add_argument("--root", type=Path, default=ROOT)
     s = sub.add_parser("summarize")
     s.add_argument("--root", type=Path, default=ROOT)
+    s.add_argument("--readme", type=Path, help="also write the table into this README, between its markers")
     args = p.parse_args(argv)
     if args.command == "summarize":
-        summarize(args.root)
+        summarize(args.root, args.readme)
         return
     methods = args.methods.split(",")
     unknown = sorted(set(methods) - set(METHODS[args.system]))
