@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import math
+from typing import Any
+
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -126,13 +130,16 @@ def _rotation_grid(angle: Tensor, centre: Tensor, size: int) -> Tensor:
 
     Coordinates are ``affine_grid``'s normalised ones (x right, y down, in [-1, 1]); the
     template's own origin is the image centre. Output pixel ``p`` samples the template at
-    ``R(-angle) (p - centre)``.
+    ``R(-angle) (p - centre)``. Each coordinate is a sum of a function of the column and one
+    of the row, so the grid is built by two broadcast sums (``affine_grid``'s batched
+    product with a 3-wide inner dimension costs several times more; the two agree to 3e-7).
     """
-    c, s = torch.cos(angle), torch.sin(angle)
-    rot = torch.stack([torch.stack([c, s], -1), torch.stack([-s, c], -1)], -2)  # R(-angle): (B, 2, 2)
-    shift = -torch.matmul(rot, centre.unsqueeze(-1))  # (B, 2, 1)
-    theta = torch.cat([rot, shift], dim=-1)  # (B, 2, 3)
-    return F.affine_grid(theta, [angle.shape[0], 1, size, size], align_corners=False)
+    c, s = torch.cos(angle)[:, None], torch.sin(angle)[:, None]  # (B, 1)
+    pixels = (torch.arange(size, dtype=angle.dtype, device=angle.device) * 2 + 1) / size - 1
+    px, py = pixels - centre[:, :1], pixels - centre[:, 1:]  # (B, W) x - cx, (B, H) y - cy
+    gx = (c * px)[:, None, :] + (s * py)[:, :, None]  # R(-angle) = [[c, s], [-s, c]]
+    gy = (-s * px)[:, None, :] + (c * py)[:, :, None]
+    return torch.stack([gx, gy], dim=-1)  # (B, H, W, 2)
 
 
 class CoordinateDecoder(nn.Module):
@@ -146,7 +153,15 @@ class CoordinateDecoder(nn.Module):
     down (a rotated 32 x 32 image would blur by half a pixel). The chart is continuous by
     construction: a small change of ``q`` moves the drawn arms a little, so the angle the
     encoder learns is the joint angle up to an offset and a sign.
+
+    ``fast=True`` (inference only; see :meth:`render_fast`) draws the first link from images
+    pre-rendered at :attr:`TABLE_ANGLES` angles instead of resampling its template.
     """
+
+    #: Angles per turn at which the fast path pre-renders the first link (0.125 degree apart).
+    TABLE_ANGLES = 2880
+    #: Frames drawn at a time without gradient (per-sample results do not depend on it).
+    CHUNK = 128
 
     def __init__(self, joints: int, *, size: int = 32, supersample: int = 2) -> None:
         super().__init__()
@@ -161,27 +176,104 @@ class CoordinateDecoder(nn.Module):
         self.bias = nn.Parameter(torch.zeros(1, 1, size, size))
         # Offset of each further pivot from the previous one, in the previous link's frame.
         self.links = nn.Parameter(torch.tensor([[0.0, -reach]] * max(joints - 1, 0)).view(-1, 2))
+        self._tables: dict[str, Any] = {}  # the fast path's pre-rendered first link, and its templates' key
 
-    def forward(self, q: Tensor) -> Tensor:
-        """``q (B, n)`` (rad) -> ``(B, 1, H, W)`` unclamped intensities."""
+    def forward(self, q: Tensor, *, fast: bool = False) -> Tensor:
+        """``q (B, n)`` (rad) -> ``(B, 1, H, W)`` unclamped intensities.
+
+        ``fast=True`` uses :meth:`render_fast` when no gradient is being recorded for the
+        templates (in training the exact path runs whatever ``fast`` says).
+        """
+        if fast and not (torch.is_grad_enabled() and self.templates.requires_grad):
+            return self.render_fast(q)[:, None]
+        if not torch.is_grad_enabled() and q.shape[0] > self.CHUNK:  # in cache: 2x faster on 8,192 frames
+            return torch.cat([self._exact(part) for part in q.split(self.CHUNK)])
+        return self._exact(q)
+
+    def _exact(self, q: Tensor) -> Tensor:
         b = q.shape[0]
-        fine = self.size * self.supersample
         centre = q.new_zeros(b, 2)
         absolute = torch.cumsum(q, dim=-1)
         out = None
         for k in range(self.joints):
             if k > 0:  # the pivot moves to the end of the previous link
-                a = absolute[:, k - 1]
-                c, s = torch.cos(a), torch.sin(a)
-                lx, ly = self.links[k - 1]
-                centre = centre + torch.stack([c * lx - s * ly, s * lx + c * ly], dim=-1)
-            grid = _rotation_grid(absolute[:, k], centre, fine)
-            template = self.templates[k].expand(b, 1, -1, -1)
-            drawn = F.grid_sample(template, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+                centre = centre + self._pivot_step(absolute[:, k - 1], k - 1)
+            drawn = self._draw(self.templates[k], absolute[:, k], centre)
             out = drawn if out is None else out + drawn
         if self.supersample > 1:  # anti-aliasing, as the renderer's coverage-based edges
             out = F.avg_pool2d(out, self.supersample)
         return out + self.bias
+
+    def _pivot_step(self, angle: Tensor, k: int) -> Tensor:
+        """The offset ``(B, 2)`` of the next pivot: link ``k``'s learned vector rotated by ``angle (B,)``."""
+        lx, ly = self.links[k]
+        c, s = torch.cos(angle), torch.sin(angle)
+        return torch.stack([c * lx - s * ly, s * lx + c * ly], dim=-1)
+
+    def _draw(self, template: Tensor, angle: Tensor, centre: Tensor) -> Tensor:
+        """One link's template rotated by ``angle (B,)`` about ``centre (B, 2)``, at the fine resolution."""
+        grid = _rotation_grid(angle, centre, self.size * self.supersample)
+        expanded = template.expand(angle.shape[0], 1, -1, -1)
+        return F.grid_sample(expanded, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+
+    # ------------------------------------------------------------------ fast path
+    def render_fast(self, q):
+        """``q (B, n)`` (rad; a tensor or a numpy array) -> frames ``(B, H, W)`` of the same kind,
+        without gradient.
+
+        Link 1, which turns about the fixed image centre, is drawn from images of it rendered
+        by the exact path at :attr:`TABLE_ANGLES` angles (built lazily from the current
+        templates and rebuilt whenever they change), box-filtered, and linearly interpolated
+        between the two nearest angles. Further links, whose pivot moves, are drawn exactly.
+        Against the exact path (``tests/world_model/test_wm_speed_decoder.py``): at most
+        ``4e-3`` absolute per pixel (one uint8 level), ``1e-5`` on average.
+        """
+        link, bias = self._link_table()
+        if isinstance(q, np.ndarray):
+            if self.joints > 1:  # the further links are drawn by torch's grid_sample
+                return self.render_fast(torch.from_numpy(q)).numpy()
+            return _lerp_table(np, link.numpy(), q[:, 0].astype(np.float32), self.TABLE_ANGLES) + bias.numpy()
+        q = q.float()
+        absolute = torch.cumsum(q, dim=-1)
+        out = _lerp_table(torch, link, absolute[:, 0], self.TABLE_ANGLES) + bias
+        if self.joints > 1:
+            centre = q.new_zeros(q.shape[0], 2)
+            fine = None
+            for k in range(1, self.joints):
+                centre = centre + self._pivot_step(absolute[:, k - 1], k - 1)
+                drawn = self._draw(self.templates[k], absolute[:, k], centre)
+                fine = drawn if fine is None else fine + drawn
+            out = out + (F.avg_pool2d(fine, self.supersample) if self.supersample > 1 else fine)[:, 0]
+        return out
+
+    def _link_table(self) -> tuple[Tensor, Tensor]:
+        """Link 1 drawn by the exact path at ``TABLE_ANGLES`` angles ``-pi + 2 pi i / TABLE_ANGLES``,
+        box-filtered, ``(TABLE_ANGLES, H, W)``, and the bias ``(1, H, W)`` (remembered until either
+        changes)."""
+        key = tuple((p._version, p.data_ptr(), p.dtype) for p in (self.templates, self.bias))
+        if self._tables.get("key") == key:
+            return self._tables["link"], self._tables["bias"]
+        n = self.TABLE_ANGLES
+        angles = (-math.pi + 2 * math.pi * torch.arange(n, dtype=torch.float64) / n).to(self.templates.dtype)
+        with torch.inference_mode(False), torch.no_grad():
+            template = self.templates[0].detach()
+            drawn = torch.cat([self._draw(template, a, a.new_zeros(len(a), 2)) for a in angles.split(256)])
+            if self.supersample > 1:
+                drawn = F.avg_pool2d(drawn, self.supersample)
+            bias = self.bias.detach()[0].clone()
+        self._tables = {"key": key, "link": drawn[:, 0].contiguous(), "bias": bias}
+        return self._tables["link"], bias
+
+
+def _lerp_table(xp, table, angle, count: int):
+    """Images at ``angle (B,)`` (rad), linearly interpolated in ``table (count, H, W)`` drawn at
+    ``-pi + 2 pi i / count`` (``xp``: numpy or torch, as the arguments)."""
+    pos = ((angle + math.pi) % (2 * math.pi)) * (count / (2 * math.pi))  # in [0, count]
+    low = xp.floor(pos)
+    w = (pos - low)[:, None, None]
+    i0 = low.astype(np.int64) % count if xp is np else low.long() % count
+    a, b = table[i0], table[(i0 + 1) % count]
+    return a + (b - a) * w
 
 
 class GenericFrameDecoder(nn.Module):

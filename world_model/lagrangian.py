@@ -7,16 +7,26 @@ The accelerations are the paper's
 
 The derivatives ``dD/dq`` and ``dV/dq`` are needed inside the training graph. Instead of
 nested autograd (a double backward per step), the MLPs here carry their input Jacobian
-forward alongside their value (:class:`JacobianMLP`): for a tanh network that is a few
+forward alongside their value (:func:`forward_mode`): for a tanh network that is a few
 extra matmuls, and the training backward pass is a single ordinary one.
+
+The same expressions run on torch tensors (any batch, differentiable) and on numpy arrays
+(inference on small batches, where numpy's per-call cost is a fraction of torch's and
+per-call cost, not arithmetic, is what a step pays for). On numpy the learned ``J``, ``V``
+and ``B`` networks run as one block-diagonal network, one call per layer for all three;
+on torch they run one by one, which on a big batch is half the arithmetic.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from functools import partial
+from typing import Any, NamedTuple
 
+import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 __all__ = [
@@ -29,6 +39,157 @@ __all__ = [
     "INTEGRATORS",
     "integrate",
 ]
+
+Array = Any  # a torch Tensor or a numpy ndarray: the functions below run the same expressions on both
+
+
+def array_module(x: Array):
+    """``numpy`` for a numpy array, else ``torch``: the namespace whose functions apply to ``x``."""
+    return np if isinstance(x, np.ndarray) else torch
+
+
+def _affine(xp, x: Array, w: Array, b: Array | None = None) -> Array:
+    """``x W^T + b`` with ``w`` in the namespace's layout: torch ``(out, in)`` (``F.linear``), numpy
+    ``(in, out)`` (``x @ w``, pre-transposed)."""
+    if xp is torch:
+        return F.linear(x, w, b)
+    return x @ w if b is None else x @ w + b
+
+
+def _sech2(xp, t: Array) -> Array:
+    """``1 - t^2``, the derivative of tanh at ``t = tanh(a)`` (torch: one fused op)."""
+    return torch.addcmul(torch.ones((), dtype=t.dtype, device=t.device), t, t, value=-1) if xp is torch else 1 - t * t
+
+
+def forward_mode(xp, layers: Sequence[tuple[Array, Array]], x: Array, dx: Array) -> tuple[Array, Array]:
+    """A tanh MLP and its derivatives along ``n`` input directions, carried forward together.
+
+    Args:
+        xp: ``numpy`` or ``torch``.
+        layers: ``(weight, bias)`` per linear layer, in :func:`_affine`'s layout for ``xp``.
+        x: the input ``(B, in)``.
+        dx: its derivatives ``(n B, in)``: row ``k B + i`` is ``dx_i / ds_k`` for parameters ``s``.
+
+    Returns:
+        ``y (B, out)`` and ``dy (n B, out)``, laid out as ``dx``.
+    """
+    b = x.shape[0]
+    n = dx.shape[0] // max(b, 1)
+    w, bias = layers[0]
+    v, d = _affine(xp, x, w, bias), _affine(xp, dx, w)
+    for w, bias in layers[1:]:
+        t = xp.tanh(v)
+        d = (d.reshape(n, b, -1) * _sech2(xp, t)).reshape(n * b, -1)
+        v, d = _affine(xp, t, w, bias), _affine(xp, d, w)
+    return v, d
+
+
+def forward_values(xp, layers: Sequence[tuple[Array, Array]], x: Array) -> Array:
+    """The value of :func:`forward_mode` alone: ``x (B, in)`` -> ``(B, out)``."""
+    v = _affine(xp, x, *layers[0])
+    for w, bias in layers[1:]:
+        v = _affine(xp, xp.tanh(v), w, bias)
+    return v
+
+
+def _features(xp, q: Array, periodic: bool) -> tuple[Array, Array]:
+    """The networks' input ``x (B, in)`` of ``q (B, n)`` and its derivatives ``dx/dq_k (n B, in)``
+    (rows as :func:`forward_mode`'s): ``(cos q, sin q)`` with ``(-sin q_k e_k, cos q_k e_k)`` if
+    ``periodic``, else ``q`` with ``e_k``."""
+    b, n = q.shape
+    e = xp.eye(n, dtype=q.dtype)[:, None, :] if xp is np else torch.eye(n, dtype=q.dtype, device=q.device)[:, None, :]
+    if not periodic:
+        return q, xp.broadcast_to(e, (n, b, n)).reshape(n * b, n)
+    c, s = xp.cos(q), xp.sin(q)
+    return xp.concatenate([c, s], axis=-1), xp.concatenate([-s * e, c * e], axis=-1).reshape(n * b, 2 * n)
+
+
+def _mass_matrix(xp, j: Array, eps: float) -> Array:
+    """``D = J^T J + eps I``: ``J (B, n, n)`` -> ``(B, n, n)``."""
+    n = j.shape[-1]
+    eye = np.eye(n, dtype=j.dtype) if xp is np else torch.eye(n, dtype=j.dtype, device=j.device)
+    return xp.swapaxes(j, -1, -2) @ j + eps * eye
+
+
+def _inertia(xp, j: Array, dj: Array, eps: float) -> tuple[Array, Array]:
+    """``D (B, n, n)`` and ``dD/dq (n, B, n, n)`` ``[k, b, i, j] = dD_ij/dq_k`` from ``J (B, n, n)`` and
+    ``dJ/dq (n, B, n, n)``."""
+    jtdj = xp.swapaxes(j, -1, -2) @ dj
+    return _mass_matrix(xp, j, eps), jtdj + xp.swapaxes(jtdj, -1, -2)
+
+
+def _accelerations(xp, d: Array, dd: Array, dv: Array, tau: Array | None, qd: Array) -> Array:
+    """``q_ddot = -D^-1 (C + dV/dq - tau)``: ``D (B, n, n)``, ``dD/dq (n, B, n, n)`` ``[k, b, i, j] =
+    dD_ij/dq_k``, ``dV/dq (B, n)``, ``tau (B, n)`` or None, ``q_dot (B, n)`` -> ``(B, n)``.
+
+    ``C_k = sum_ij dD_kj/dq_i qd_i qd_j - 1/2 sum_ij dD_ij/dq_k qd_i qd_j``: with ``G_k = dD/dq_k qd``
+    the first sum is ``sum_i qd_i G_i`` and the second ``qd . G_k``.
+    """
+    g = (dd @ qd[:, :, None])[..., 0]  # (n, B, n): [k, b, i] = sum_j dD_ij/dq_k qd_j
+    first = (qd.T[:, :, None] * g).sum(0)  # (B, n)
+    second = 0.5 * (g * qd[None]).sum(-1).T  # (B, n)
+    rhs = dv + first - second
+    if tau is not None:
+        rhs = rhs - tau
+    return -_solve(xp, d, rhs)
+
+
+class _Nets(NamedTuple):
+    """The learned networks of a :class:`LagrangianDynamics` in one namespace's layout.
+
+    ``fused``: one block-diagonal network whose outputs are ``(J, V, B)`` side by side (numpy, a
+    small batch: one call per layer); else ``inertia``, ``potential`` and ``forces`` one by one (torch:
+    per-network matrix products, half the arithmetic of a block-diagonal one on a big batch).
+    """
+
+    n: int
+    m: int  # 0: no forces network
+    eps: float
+    periodic: bool
+    fused: tuple | None = None
+    inertia: tuple = ()
+    potential: tuple = ()
+    forces: tuple = ()
+
+
+def _learned_field(nets: _Nets, xp, z: Array, u: Array | None) -> Array:
+    """``dz/dt`` of the learned networks: ``z (B, 2n)``, ``u (B, m)`` -> ``(B, 2n)``."""
+    n, m, b = nets.n, nets.m, z.shape[0]
+    q, qd = z[:, :n], z[:, n:]
+    x, dx = _features(xp, q, nets.periodic)
+    if nets.fused is not None:
+        y, dy = forward_mode(xp, nets.fused, x, dx)  # columns: J (n n), V, B (n m)
+        j, dj, dv, bq = y[:, : n * n], dy[:, : n * n], dy[:, n * n], y[:, n * n + 1 :]
+    else:
+        j, dj = forward_mode(xp, nets.inertia, x, dx)
+        dv = forward_mode(xp, nets.potential, x, dx)[1][:, 0]
+        bq = forward_values(xp, nets.forces, x) if m else None
+    d, dd = _inertia(xp, j.reshape(b, n, n), dj.reshape(n, b, n, n), nets.eps)
+    tau = (bq.reshape(b, n, m) @ u[:, :, None])[..., 0] if u is not None and m else None
+    qdd = _accelerations(xp, d, dd, dv.reshape(n, b).T, tau, qd)
+    return xp.concatenate([qd, qdd], axis=-1)
+
+
+def _torch_layers(net: JacobianMLP) -> tuple[tuple[Tensor, Tensor], ...]:
+    return tuple((lin.weight, lin.bias) for lin in net._layers)
+
+
+def _block_diagonal(nets: list[JacobianMLP]) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
+    """Networks of one depth reading one input as a single numpy network (``(in, out)`` weights):
+    the first layers side by side, the others block-diagonal, the outputs concatenated."""
+    layers = []
+    for i in range(len(nets[0]._layers)):
+        ws = [net._layers[i].weight.detach().double().numpy().T for net in nets]
+        bs = [net._layers[i].bias.detach().double().numpy() for net in nets]
+        rows = ws[0].shape[0] if i == 0 else sum(w.shape[0] for w in ws)
+        w = np.zeros((rows, sum(x.shape[1] for x in ws)))
+        r = c = 0
+        for x in ws:
+            w[r if i else 0 : (r if i else 0) + x.shape[0], c : c + x.shape[1]] = x
+            r, c = r + x.shape[0], c + x.shape[1]
+        dtype = nets[0]._layers[i].weight.detach().numpy().dtype
+        layers.append((w.astype(dtype), np.concatenate(bs).astype(dtype)))
+    return tuple(layers)
 
 
 class JacobianMLP(nn.Module):
@@ -54,38 +215,26 @@ class JacobianMLP(nn.Module):
         return self._layers[-1](x)
 
     def with_jacobian(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        """``x (B, in)`` -> ``y (B, out)``, ``dy/dx (B, out, in)``.
-
-        The Jacobian is carried transposed, ``(B, in, width)``, so that each layer is one
-        ``(B * in, width) @ (width, width')`` matmul (forward-mode differentiation by hand).
-        """
-        h = x
-        jac_t: Tensor | None = None  # (B, in, width) = (dh/dx)^T
-        for lin in self._layers[:-1]:
-            h = torch.tanh(lin(h))
-            w_t = lin.weight.t() if jac_t is None else torch.matmul(jac_t, lin.weight.t())
-            jac_t = w_t * (1 - h * h).unsqueeze(-2)
-        last = self._layers[-1]
-        y = last(h)
-        if jac_t is None:
-            return y, last.weight.expand(x.shape[0], -1, -1)
-        return y, torch.matmul(jac_t, last.weight.t()).transpose(1, 2)
+        """``x (B, in)`` -> ``y (B, out)``, ``dy/dx (B, out, in)`` (forward mode, :func:`forward_mode`)."""
+        b, n = x.shape
+        dx = torch.eye(n, dtype=x.dtype, device=x.device)[:, None, :].expand(n, b, n).reshape(n * b, n)
+        y, dy = forward_mode(torch, _torch_layers(self), x, dx)
+        return y, dy.view(n, b, -1).permute(1, 2, 0)
 
 
-def wrap_angle(x: Tensor) -> Tensor:
-    """Angles (rad) mapped to ``[-pi, pi)``; differentiable (slope 1) away from the cut."""
-    return torch.remainder(x + math.pi, 2 * math.pi) - math.pi
+def wrap_angle(x: Array) -> Array:
+    """Angles (rad) mapped to ``[-pi, pi)``; differentiable (slope 1) away from the cut.
+
+    Python's ``%`` is ``torch.remainder`` on tensors and ``numpy.remainder`` on arrays.
+    """
+    return (x + math.pi) % (2 * math.pi) - math.pi
 
 
 def _net_of_q(net: JacobianMLP, q: Tensor, periodic: bool) -> tuple[Tensor, Tensor]:
     """``net(q)`` (or ``net(cos q, sin q)``) and its Jacobian w.r.t. ``q``: ``(B, out)``, ``(B, out, n)``."""
-    if not periodic:
-        return net.with_jacobian(q)
-    c, s = torch.cos(q), torch.sin(q)
-    y, jac = net.with_jacobian(torch.cat([c, s], dim=-1))  # jac (B, out, 2n)
-    n = q.shape[-1]
-    # chain rule: d/dq_i = -sin q_i d/dcos_i + cos q_i d/dsin_i
-    return y, jac[..., :n] * (-s).unsqueeze(1) + jac[..., n:] * c.unsqueeze(1)
+    b, n = q.shape
+    y, dy = forward_mode(torch, _torch_layers(net), *_features(torch, q, periodic))
+    return y, dy.view(n, b, -1).permute(1, 2, 0)
 
 
 class LearnedInertia(nn.Module):
@@ -103,13 +252,10 @@ class LearnedInertia(nn.Module):
 
     def forward(self, q: Tensor) -> tuple[Tensor, Tensor]:
         """``q (B, n)`` -> ``D (B, n, n)``, ``dD/dq (B, n, n, n)`` indexed ``[b, i, j, k] = dD_ij/dq_k``."""
-        n = self.q_dim
-        flat, dflat = _net_of_q(self.net, q, self.periodic)
-        j = flat.view(-1, n, n)
-        dj = dflat.view(-1, n, n, n)  # [b, a, j, k] = dJ_aj / dq_k
-        d = torch.matmul(j.transpose(1, 2), j) + self.eps * torch.eye(n, dtype=q.dtype, device=q.device)
-        jtdj = torch.einsum("bai,bajk->bijk", j, dj)
-        return d, jtdj + jtdj.transpose(1, 2)
+        n, b = self.q_dim, q.shape[0]
+        flat, dflat = _net_of_q(self.net, q, self.periodic)  # (B, n n), (B, n n, n)
+        d, dd = _inertia(torch, flat.view(b, n, n), dflat.permute(2, 0, 1).reshape(n, b, n, n), self.eps)
+        return d, dd.permute(1, 2, 3, 0)
 
 
 class LearnedPotential(nn.Module):
@@ -144,6 +290,7 @@ class ControlAffineForces(nn.Module):
 InertiaFn = Callable[[Tensor], tuple[Tensor, Tensor]]
 PotentialFn = Callable[[Tensor], tuple[Tensor, Tensor]]
 ForcesFn = Callable[[Tensor, Tensor], Tensor]
+VectorField = Callable[[Array, Array | None], Array]
 
 
 def _autograd_inertia(fn: Callable[[Tensor], Tensor]) -> InertiaFn:
@@ -162,6 +309,21 @@ def _autograd_potential(fn: Callable[[Tensor], Tensor]) -> PotentialFn:
         return fn(q), grad
 
     return wrapped
+
+
+def _find_learned(inertia, potential, forces, given_forces) -> list[JacobianMLP] | None:
+    """``[J, V(, B)]`` networks if the modules are the learned classes, periodic alike, of one shape."""
+    if type(inertia) is not LearnedInertia or type(potential) is not LearnedPotential or given_forces is not None:
+        return None
+    nets, periodic = [inertia.net, potential.net], {inertia.periodic, potential.periodic}
+    if forces is not None:
+        if type(forces) is not ControlAffineForces:
+            return None
+        nets.append(forces.net)
+        periodic.add(forces.periodic)
+    if len(periodic) > 1 or len({tuple(lin.in_features for lin in net._layers) for net in nets}) > 1:
+        return None
+    return nets
 
 
 class LagrangianDynamics(nn.Module):
@@ -205,49 +367,99 @@ class LagrangianDynamics(nn.Module):
             self.forces = ControlAffineForces(q_dim, action_dim, hidden=hidden, periodic=periodic)
         else:
             self.forces = None
+        self._found: tuple[tuple, Any] = ((None,) * 4, None)  # (modules, _learned's answer)
+        self._numpy: tuple[tuple, _Nets] | None = None  # (weights' versions, numpy copy)
 
     def forward(self, z: Tensor, u: Tensor | None = None) -> Tensor:
         """``dz/dt`` for ``z = (q, q_dot)``: ``z (B, 2n)``, ``u (B, m)`` -> ``(B, 2n)``."""
+        return self.vector_field(array_module(z))(z, u)
+
+    def vector_field(self, xp=torch) -> VectorField:
+        """``dz/dt`` as a function ``f(z, u)`` of ``xp`` arrays, the weights gathered once (an integrator
+        calls it several times per step).
+
+        Learned ``D``, ``V`` and ``B`` run as described in :class:`_Nets`; ``xp=numpy`` (inference
+        on small batches) uses numpy copies of the weights, rebuilt whenever the weights change.
+        """
+        nets = self._nets(xp)
+        if nets is not None:
+            return partial(_learned_field, nets, xp)
+        if xp is np:
+            raise TypeError("a LagrangianDynamics with given D, V or forces functions runs on torch tensors only")
+        return self._given_field
+
+    def _given_field(self, z: Tensor, u: Tensor | None) -> Tensor:
         n = self.q_dim
         q, qd = z[:, :n], z[:, n:]
         d, dd = self.inertia(q)  # (B, n, n), (B, n, n, n) [b, i, j, k] = dD_ij/dq_k
         _, dv = self.potential(q)
-        # C_k = sum_ij dD_kj/dq_i qd_i qd_j - 1/2 sum_ij dD_ij/dq_k qd_i qd_j
-        d_dot = torch.einsum("bkji,bi->bkj", dd, qd)  # dD/dt
-        first = torch.matmul(d_dot, qd.unsqueeze(-1)).squeeze(-1)
-        second = 0.5 * torch.einsum("bijk,bi,bj->bk", dd, qd, qd)
-        rhs = dv + first - second
-        if u is not None and self.forces is not None:
-            rhs = rhs - self.forces(q, u)
-        qdd = -_solve(d, rhs)
+        tau = self.forces(q, u) if u is not None and self.forces is not None else None
+        qdd = _accelerations(torch, d, dd.permute(3, 0, 1, 2), dv, tau, qd)
         return torch.cat([qd, qdd], dim=-1)
 
-    def energy(self, z: Tensor) -> Tensor:
+    def _learned(self) -> tuple[list[JacobianMLP], tuple[Tensor, ...]] | None:
+        """The J, V (and B) networks and their parameters, if all are learned ones of one shape and
+        input; else None. Remembered until a module is replaced."""
+        mods = self._modules
+        key = (mods.get("inertia"), mods.get("potential"), mods.get("forces"), self.__dict__.get("forces"))
+        if not all(a is b for a, b in zip(self._found[0], key, strict=True)):
+            found = _find_learned(*key)
+            self._found = (key, found and (found, tuple(p for net in found for p in net.parameters())))
+            self._numpy = None
+        return self._found[1]
+
+    def _nets(self, xp) -> _Nets | None:
+        learned = self._learned()
+        if learned is None:
+            return None
+        nets, params = learned
+        n, m = self.q_dim, (self.forces.action_dim if self.forces is not None else 0)
+        eps, periodic = self.inertia.eps, self.inertia.periodic
+        if xp is torch:
+            return _Nets(n, m, eps, periodic, None, *(_torch_layers(net) for net in nets))
+        key = tuple((p._version, p.data_ptr()) for p in params)
+        if self._numpy is None or self._numpy[0] != key:
+            with torch.no_grad():
+                self._numpy = (key, _Nets(n, m, eps, periodic, _block_diagonal(nets)))
+        return self._numpy[1]
+
+    def energy(self, z: Array) -> Array:
         """Total energy ``1/2 q_dot^T D q_dot + V``: ``(B, 2n)`` -> ``(B,)``."""
-        n = self.q_dim
+        n, b = self.q_dim, z.shape[0]
         q, qd = z[:, :n], z[:, n:]
-        d, _ = self.inertia(q)
-        v, _ = self.potential(q)
-        return 0.5 * torch.einsum("bi,bij,bj->b", qd, d, qd) + v
+        xp = array_module(z)
+        nets = self._nets(xp)
+        if nets is None:
+            d, _ = self.inertia(q)
+            v, _ = self.potential(q)
+        else:
+            x = _features(xp, q, nets.periodic)[0]
+            if nets.fused is not None:
+                y = forward_values(xp, nets.fused, x)
+                j, v = y[:, : n * n], y[:, n * n]
+            else:
+                j, v = forward_values(xp, nets.inertia, x), forward_values(xp, nets.potential, x)[:, 0]
+            d = _mass_matrix(xp, j.reshape(b, n, n), nets.eps)
+        return 0.5 * (qd[:, None, :] @ d @ qd[:, :, None])[:, 0, 0] + v
 
     def step(self, z: Tensor, u: Tensor | None, dt: float, *, method: str = "euler") -> Tensor:
         """Advance ``z`` by ``dt`` with ``u`` held; see :func:`integrate`."""
         return integrate(self, z, u, dt, method=method)
 
 
-def _solve(d: Tensor, rhs: Tensor) -> Tensor:
+def _solve(xp, d: Array, rhs: Array) -> Array:
     """``D^-1 rhs`` for a batch of SPD ``D (B, n, n)``: closed form for n <= 2 (one and two joints),
     where a batched LAPACK call costs far more than the arithmetic."""
     n = d.shape[-1]
     if n == 1:
         return rhs / d[:, 0]
     if n == 2:
-        a, b, c = d[:, 0, 0], d[:, 0, 1], d[:, 1, 1]
-        det = a * c - b * d[:, 1, 0]
+        a, b, b2, c = d[:, 0, 0], d[:, 0, 1], d[:, 1, 0], d[:, 1, 1]
+        det = a * c - b * b2
         x0 = (c * rhs[:, 0] - b * rhs[:, 1]) / det
-        x1 = (a * rhs[:, 1] - d[:, 1, 0] * rhs[:, 0]) / det
-        return torch.stack([x0, x1], dim=-1)
-    return torch.linalg.solve(d, rhs)
+        x1 = (a * rhs[:, 1] - b2 * rhs[:, 0]) / det
+        return xp.stack([x0, x1], axis=-1)
+    return xp.linalg.solve(d, rhs[..., None])[..., 0]
 
 
 def _euler(f, z, u, dt):
@@ -258,7 +470,7 @@ def _semi_implicit(f, z, u, dt):
     n = z.shape[-1] // 2
     qdd = f(z, u)[:, n:]
     qd = z[:, n:] + dt * qdd
-    return torch.cat([z[:, :n] + dt * qd, qd], dim=-1)
+    return array_module(z).concatenate([z[:, :n] + dt * qd, qd], axis=-1)
 
 
 def _rk4(f, z, u, dt):
@@ -274,12 +486,16 @@ def _rk4(f, z, u, dt):
 INTEGRATORS = {"euler": _euler, "semi_implicit": _semi_implicit, "rk4": _rk4}
 
 
-def integrate(
-    f: Callable[[Tensor, Tensor | None], Tensor], z: Tensor, u: Tensor | None, dt: float, *, method: str
-) -> Tensor:
-    """One step of ``dz/dt = f(z, u)`` with the integrator ``method`` (a key of ``INTEGRATORS``)."""
+def integrate(f: Callable[[Array, Array | None], Array], z: Array, u: Array | None, dt: float, *, method: str) -> Array:
+    """One step of ``dz/dt = f(z, u)`` with the integrator ``method`` (a key of ``INTEGRATORS``).
+
+    The integrators are plain arithmetic: ``z`` may be a tensor or (with a numpy ``f``) an array.
+    A :class:`LagrangianDynamics` ``f`` gathers its weights once per step.
+    """
     try:
         stepper = INTEGRATORS[method]
     except KeyError:
         raise ValueError(f"unknown integrator {method!r}; expected one of {sorted(INTEGRATORS)}") from None
+    if isinstance(f, LagrangianDynamics):
+        f = f.vector_field(array_module(z))
     return stepper(f, z, u, dt)

@@ -18,9 +18,17 @@ from world_model.autoencoder import (
     as_float_images,
 )
 from world_model.config import Config, ModelConfig
-from world_model.lagrangian import LagrangianDynamics, integrate, wrap_angle
+from world_model.lagrangian import LagrangianDynamics, array_module, integrate, wrap_angle
 
 __all__ = ["LagNetViP", "LatentMLP", "Batch", "Losses", "to_tensor", "angle_features", "build"]
+
+#: Batches up to this size step on numpy copies of the weights when no gradient is needed (a
+#: single dream, one encoded observation): there numpy's per-call cost, a fraction of torch's,
+#: is what a step pays for.
+SMALL_BATCH = 8
+#: Frames encoded at a time without gradient (keeps the activations in cache; results per frame
+#: do not depend on it).
+ENCODE_CHUNK = 1024
 
 
 class Batch(NamedTuple):
@@ -61,10 +69,27 @@ def angle_features(z: Tensor) -> Tensor:
     """``z = (q, q_dot) (..., 2n)`` of an angle model -> ``(cos q_1, sin q_1, ..., cos q_n, sin q_n, q_dot)``.
 
     The layout of the state environments' observations (``LagPendulum-v0``: ``(cos, sin, theta_dot)``).
+    A numpy ``z`` gives a numpy array.
     """
+    xp = array_module(z)
     n = z.shape[-1] // 2
     q, qd = z[..., :n], z[..., n:]
-    return torch.cat([torch.stack([torch.cos(q), torch.sin(q)], dim=-1).flatten(-2), qd], dim=-1)
+    trig = xp.stack([xp.cos(q), xp.sin(q)], axis=-1).reshape(*q.shape[:-1], 2 * n)
+    return xp.concatenate([trig, qd], axis=-1)
+
+
+def _numpy_layers(mlp: nn.Sequential) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
+    """The linear layers of a tanh MLP from :func:`_mlp` as numpy ``(in, out)`` weights and biases."""
+    return tuple((m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy())
+                 for m in mlp if isinstance(m, nn.Linear))
+
+
+def _apply_numpy(layers: tuple[tuple[np.ndarray, np.ndarray], ...], x: np.ndarray) -> np.ndarray:
+    """:func:`_mlp`'s network on numpy: tanh between the linear layers."""
+    for w, b in layers[:-1]:
+        x = np.tanh(x @ w + b)
+    w, b = layers[-1]
+    return x @ w + b
 
 
 class LatentMLP(nn.Module):
@@ -81,7 +106,26 @@ class LatentMLP(nn.Module):
 
     def forward(self, z: Tensor, u: Tensor | None = None) -> Tensor:
         x = angle_features(z) if self.periodic else z
-        return self.net(x if u is None else torch.cat([x, u], dim=-1))
+        x = x if u is None else array_module(z).concatenate([x, u], axis=-1)
+        return self.net(x) if isinstance(x, Tensor) else _apply_numpy(self.numpy_layers(), x)
+
+    def numpy_layers(self) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
+        """numpy copies of the network's layers, rebuilt whenever the weights change."""
+        return _numpy_copy(self, self.net, _numpy_layers)
+
+
+def _numpy_copy(owner: nn.Module, module: nn.Module, build, *extra: Tensor):
+    """``build(module)``, remembered on ``owner`` until ``module`` or ``extra``'s values change."""
+    cache = owner.__dict__.setdefault("_numpy_copies", {})
+    name = id(module)
+    entry = cache.get(name)
+    if entry is None or entry[0] is not module:
+        entry = cache[name] = [module, tuple(module.parameters()) + extra, None, None]
+    key = tuple((p._version, p.data_ptr()) for p in entry[1])
+    if entry[2] != key:
+        with torch.no_grad():
+            entry[2], entry[3] = key, build(module)
+    return entry[3]
 
 
 class LagNetViP(nn.Module):
@@ -155,17 +199,23 @@ class LagNetViP(nn.Module):
         q, extra = self.encode_frames(x)
         return self.window_latents(q, extra)[:, 0], q[:, :-1]
 
-    def decode_window(self, z: Tensor, history: Tensor) -> Tensor:
+    def decode_window(self, z: Tensor, history: Tensor, *, fast: bool = False) -> Tensor:
         """``z (B, L)`` and ``history (B, 2, q_dim)`` (see :meth:`encode_window`) -> the observation
-        ``(B, 3, 32, 32)``, unclamped: an angle model draws the history's and ``z``'s configurations."""
+        ``(B, 3, 32, 32)``, unclamped: an angle model draws the history's and ``z``'s configurations.
+        ``fast``: see :meth:`decode_configurations`."""
         if not self.angles:
             return self.decoder(z)
-        return self.decode_configurations(torch.cat([history, z[:, None, : self.config.q_dim]], dim=1))
+        return self.decode_configurations(torch.cat([history, z[:, None, : self.config.q_dim]], dim=1), fast=fast)
 
     def encode_frames(self, frames: Tensor) -> tuple[Tensor, Tensor]:
         """Angle models: frames ``(B, F, H, W)`` float in [0, 1] -> angles ``(B, F, n)``, features ``(B, F, e)``."""
         b, f, h, w = frames.shape
-        q, extra = self.encoder(frames.reshape(b * f, 1, h, w))
+        flat = frames.reshape(b * f, 1, h, w)
+        if torch.is_grad_enabled() or len(flat) <= ENCODE_CHUNK:
+            q, extra = self.encoder(flat)
+        else:  # a big evaluation batch: gigabytes of activations at once are slower than chunks in cache
+            parts = [self.encoder(part) for part in flat.split(ENCODE_CHUNK)]
+            q, extra = torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
         return q.view(b, f, -1), extra.view(b, f, -1)
 
     #: Gauss-Newton iterations of the ``fitted`` velocity.
@@ -214,10 +264,20 @@ class LagNetViP(nn.Module):
             v = v + (r1 + 2 * r2) / (5 * dt)
         return v.view(b, t, n)
 
-    def decode_configurations(self, q: Tensor) -> Tensor:
-        """Angle models: configurations ``(B, F, n)`` -> frames ``(B, F, H, W)``, unclamped."""
+    def decode_configurations(self, q: Tensor, *, fast: bool = False) -> Tensor:
+        """Angle models: configurations ``(B, F, n)`` -> frames ``(B, F, H, W)``, unclamped.
+
+        ``fast=True`` (inference): the coordinate-aware decoder draws its first link from
+        pre-rendered images (:meth:`CoordinateDecoder.render_fast`, within one uint8 level of
+        the exact path); a numpy ``q`` then gives numpy frames. The generic decoder has no fast
+        path. Evaluation uses the exact path.
+        """
         b, f, n = q.shape
         size = self.config.image_size
+        if fast and isinstance(self.decoder, CoordinateDecoder):
+            return self.decoder.render_fast(q.reshape(b * f, n)).reshape(b, f, size, size)
+        if isinstance(q, np.ndarray):
+            return self.decode_configurations(torch.from_numpy(q)).numpy()
         return self.decoder(q.reshape(b * f, n)).view(b, f, size, size)
 
     def decode(self, z: Tensor) -> Tensor:
@@ -236,7 +296,8 @@ class LagNetViP(nn.Module):
 
     def latent_observation(self, z: Tensor) -> Tensor:
         """What an agent sees of ``z (B, L)``: ``z`` itself, or for an angle model
-        ``(cos q, sin q, q_dot)`` per joint (the layout of ``LagPendulum-v0`` / ``LagAcrobot-v0``)."""
+        ``(cos q, sin q, q_dot)`` per joint (the layout of ``LagPendulum-v0`` / ``LagAcrobot-v0``).
+        A numpy ``z`` gives a numpy array."""
         return angle_features(z) if self.angles else z
 
     @property
@@ -245,10 +306,18 @@ class LagNetViP(nn.Module):
         return self.config.latent_dim + (self.config.q_dim if self.angles else 0)
 
     def step(self, z: Tensor, u: Tensor | None) -> Tensor:
-        """One control period: ``z (B, L)``, ``u (B, m)`` -> ``(B, L)`` (angles wrapped to ``[-pi, pi)``)."""
+        """One control period: ``z (B, L)``, ``u (B, m)`` -> ``(B, L)`` (angles wrapped to ``[-pi, pi)``).
+
+        float32 numpy arrays in give a numpy array out (the same expressions on numpy copies of
+        the weights). Tensors of up to :data:`SMALL_BATCH` rows that need no gradient take that
+        path too; results agree with the torch path to float32 rounding (``test_wm_speed_step``).
+        """
         return self._step_by(z, u, self.config.dt)
 
     def _step_by(self, z: Tensor, u: Tensor | None, dt: float) -> Tensor:
+        if self._small_no_grad(z, u):
+            return torch.from_numpy(self._step_by(z.numpy(), None if u is None else u.float().numpy(), dt))
+        xp = array_module(z)
         if self.config.transition == "mlp":
             nz = z + dt * self.dynamics(z, u)
         else:
@@ -256,7 +325,16 @@ class LagNetViP(nn.Module):
         if not self.angles:
             return nz
         n = self.config.q_dim
-        return torch.cat([wrap_angle(nz[:, :n]), nz[:, n:]], dim=-1)
+        return xp.concatenate([wrap_angle(nz[:, :n]), nz[:, n:]], axis=-1)
+
+    def _small_no_grad(self, z: Tensor, u: Tensor | None) -> bool:
+        """A small CPU float32 batch whose step records no gradient (see :data:`SMALL_BATCH`)."""
+        if not isinstance(z, Tensor) or z.shape[0] > SMALL_BATCH or z.dtype != torch.float32 or z.device.type != "cpu":
+            return False
+        if not torch.is_grad_enabled():
+            return True
+        return not (z.requires_grad or (u is not None and u.requires_grad)
+                    or any(p.requires_grad for p in self.dynamics.parameters()))
 
     def rollout(self, z: Tensor, actions: Tensor | np.ndarray) -> Tensor:
         """``z (B, L)``, ``actions (B, K, m)`` -> ``(B, K + 1, L)``, ``z`` first."""
@@ -284,18 +362,30 @@ class LagNetViP(nn.Module):
         return frames.unfold(1, self.config.frames, 1).permute(0, 1, 4, 2, 3)
 
     def reward(self, z: Tensor, u: Tensor) -> Tensor:
-        """Predicted reward of taking ``u (B, m)`` in ``z (B, L)``: ``(B,)``."""
+        """Predicted reward of taking ``u (B, m)`` in ``z (B, L)``: ``(B,)`` (numpy in, numpy out)."""
+        if isinstance(z, np.ndarray):
+            buffers = (self.reward_mean, self.reward_std)
+            layers, mean, std = _numpy_copy(self, self.reward_head, self._numpy_reward, *buffers)
+            return _apply_numpy(layers, np.concatenate([self.latent_observation(z), u], axis=-1))[..., 0] * std + mean
         r = self.reward_head(torch.cat([self.latent_observation(z), u], dim=-1))[..., 0]
         return r * self.reward_std + self.reward_mean
 
+    def _numpy_reward(self, head: nn.Sequential) -> tuple:
+        return _numpy_layers(head), self.reward_mean.numpy().copy(), self.reward_std.numpy().copy()
+
     def termination_logit(self, z: Tensor) -> Tensor:
-        """Logit of ``P(terminated)`` on arriving in ``z (B, L)``: ``(B,)`` (zeros' logit -inf if no head)."""
+        """Logit of ``P(terminated)`` on arriving in ``z (B, L)``: ``(B,)`` (zeros' logit -inf if no head;
+        numpy in, numpy out)."""
+        if isinstance(z, np.ndarray):
+            if self.done_head is None:
+                return np.full(z.shape[:1], -np.inf, dtype=z.dtype)
+            return _apply_numpy(_numpy_copy(self, self.done_head, _numpy_layers), self.latent_observation(z))[..., 0]
         if self.done_head is None:
             return torch.full(z.shape[:1], -torch.inf, device=z.device)
         return self.done_head(self.latent_observation(z))[..., 0]
 
     def energy(self, z: Tensor) -> Tensor:
-        """Energy of the learned Lagrangian at ``z (B, L)``: ``(B,)``."""
+        """Energy of the learned Lagrangian at ``z (B, L)``: ``(B,)`` (numpy in, numpy out)."""
         if not isinstance(self.dynamics, LagrangianDynamics):
             raise TypeError("the latent-MLP baseline has no Lagrangian, hence no energy")
         return self.dynamics.energy(z)
