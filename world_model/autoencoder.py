@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from world_model.weights import derived
 
 __all__ = ["Encoder", "Decoder", "FrameEncoder", "CoordinateDecoder", "GenericFrameDecoder", "as_float_images"]
 
@@ -176,7 +177,6 @@ class CoordinateDecoder(nn.Module):
         self.bias = nn.Parameter(torch.zeros(1, 1, size, size))
         # Offset of each further pivot from the previous one, in the previous link's frame.
         self.links = nn.Parameter(torch.tensor([[0.0, -reach]] * max(joints - 1, 0)).view(-1, 2))
-        self._tables: dict[str, Any] = {}  # the fast path's pre-rendered first link, and its templates' key
 
     def forward(self, q: Tensor, *, fast: bool = False) -> Tensor:
         """``q (B, n)`` (rad) -> ``(B, 1, H, W)`` unclamped intensities.
@@ -233,7 +233,10 @@ class CoordinateDecoder(nn.Module):
             if self.joints > 1:  # the further links are drawn by torch's grid_sample
                 return self.render_fast(torch.from_numpy(q)).numpy()
             return _lerp_table(np, link.numpy(), q[:, 0].astype(np.float32), self.TABLE_ANGLES) + bias.numpy()
-        q = q.float()
+        with torch.no_grad():
+            return self._render_fast(q.float(), link, bias)
+
+    def _render_fast(self, q: Tensor, link: Tensor, bias: Tensor) -> Tensor:
         absolute = torch.cumsum(q, dim=-1)
         out = _lerp_table(torch, link, absolute[:, 0], self.TABLE_ANGLES) + bias
         if self.joints > 1:
@@ -249,20 +252,17 @@ class CoordinateDecoder(nn.Module):
     def _link_table(self) -> tuple[Tensor, Tensor]:
         """Link 1 drawn by the exact path at ``TABLE_ANGLES`` angles ``-pi + 2 pi i / TABLE_ANGLES``,
         box-filtered, ``(TABLE_ANGLES, H, W)``, and the bias ``(1, H, W)`` (remembered until either
-        changes)."""
-        key = tuple((p._version, p.data_ptr(), p.dtype) for p in (self.templates, self.bias))
-        if self._tables.get("key") == key:
-            return self._tables["link"], self._tables["bias"]
+        changes, :func:`world_model.weights.derived`)."""
+        return derived(self, "link_table", (self.templates, self.bias), self._build_table)
+
+    def _build_table(self) -> tuple[Tensor, Tensor]:
         n = self.TABLE_ANGLES
         angles = (-math.pi + 2 * math.pi * torch.arange(n, dtype=torch.float64) / n).to(self.templates.dtype)
-        with torch.inference_mode(False), torch.no_grad():
-            template = self.templates[0].detach()
-            drawn = torch.cat([self._draw(template, a, a.new_zeros(len(a), 2)) for a in angles.split(256)])
-            if self.supersample > 1:
-                drawn = F.avg_pool2d(drawn, self.supersample)
-            bias = self.bias.detach()[0].clone()
-        self._tables = {"key": key, "link": drawn[:, 0].contiguous(), "bias": bias}
-        return self._tables["link"], bias
+        template = self.templates[0].detach()
+        drawn = torch.cat([self._draw(template, a, a.new_zeros(len(a), 2)) for a in angles.split(256)])
+        if self.supersample > 1:
+            drawn = F.avg_pool2d(drawn, self.supersample)
+        return drawn[:, 0].contiguous(), self.bias.detach()[0].clone()
 
 
 def _lerp_table(xp, table, angle, count: int):

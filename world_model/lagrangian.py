@@ -13,12 +13,13 @@ extra matmuls, and the training backward pass is a single ordinary one.
 The same expressions run on torch tensors (any batch, differentiable) and on numpy arrays
 (inference on small batches, where numpy's per-call cost is a fraction of torch's and
 per-call cost, not arithmetic, is what a step pays for). On numpy the learned ``J``, ``V``
-and ``B`` networks run as one block-diagonal network, one call per layer for all three;
-on torch they run one by one, which on a big batch is half the arithmetic.
+and ``B`` networks run as one stack, one call per layer for all three; on torch they run
+one by one (see :class:`_Nets`).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Sequence
 from functools import partial
@@ -28,6 +29,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from world_model.weights import derived
 
 __all__ = [
     "JacobianMLP",
@@ -66,12 +69,13 @@ def forward_mode(xp, layers: Sequence[tuple[Array, Array]], x: Array, dx: Array)
 
     Args:
         xp: ``numpy`` or ``torch``.
-        layers: ``(weight, bias)`` per linear layer, in :func:`_affine`'s layout for ``xp``.
+        layers: ``(weight, bias)`` per linear layer, in :func:`_affine`'s layout for ``xp``; numpy
+            weights may be a stack ``(K, in, out)`` of ``K`` networks reading the same input.
         x: the input ``(B, in)``.
         dx: its derivatives ``(n B, in)``: row ``k B + i`` is ``dx_i / ds_k`` for parameters ``s``.
 
     Returns:
-        ``y (B, out)`` and ``dy (n B, out)``, laid out as ``dx``.
+        ``y ([K,] B, out)`` and ``dy ([K,] n B, out)``, laid out as ``dx``.
     """
     b = x.shape[0]
     n = dx.shape[0] // max(b, 1)
@@ -79,7 +83,11 @@ def forward_mode(xp, layers: Sequence[tuple[Array, Array]], x: Array, dx: Array)
     v, d = _affine(xp, x, w, bias), _affine(xp, dx, w)
     for w, bias in layers[1:]:
         t = xp.tanh(v)
-        d = (d.reshape(n, b, -1) * _sech2(xp, t)).reshape(n * b, -1)
+        if n == 1:  # one direction: the rows line up already
+            d = d * _sech2(xp, t)
+        else:
+            rows = d.shape
+            d = (d.reshape(*rows[:-2], n, b, rows[-1]) * _sech2(xp, t)[..., None, :, :]).reshape(rows)
         v, d = _affine(xp, t, w, bias), _affine(xp, d, w)
     return v, d
 
@@ -92,30 +100,48 @@ def forward_values(xp, layers: Sequence[tuple[Array, Array]], x: Array) -> Array
     return v
 
 
+@functools.lru_cache(maxsize=16)
+def _numpy_eye(n: int, dtype: np.dtype) -> np.ndarray:
+    eye = np.eye(n, dtype=dtype)
+    eye.flags.writeable = False
+    return eye
+
+
+def _eye(xp, n: int, like: Array) -> Array:
+    """The ``n x n`` identity in ``like``'s namespace, dtype and device."""
+    return _numpy_eye(n, like.dtype) if xp is np else torch.eye(n, dtype=like.dtype, device=like.device)
+
+
 def _features(xp, q: Array, periodic: bool) -> tuple[Array, Array]:
     """The networks' input ``x (B, in)`` of ``q (B, n)`` and its derivatives ``dx/dq_k (n B, in)``
     (rows as :func:`forward_mode`'s): ``(cos q, sin q)`` with ``(-sin q_k e_k, cos q_k e_k)`` if
     ``periodic``, else ``q`` with ``e_k``."""
     b, n = q.shape
-    e = xp.eye(n, dtype=q.dtype)[:, None, :] if xp is np else torch.eye(n, dtype=q.dtype, device=q.device)[:, None, :]
     if not periodic:
-        return q, xp.broadcast_to(e, (n, b, n)).reshape(n * b, n)
+        return q, xp.broadcast_to(_eye(xp, n, q)[:, None, :], (n, b, n)).reshape(n * b, n)
     c, s = xp.cos(q), xp.sin(q)
+    if n == 1:  # e_1 = 1 (one call less on the single dream's path)
+        return xp.concatenate([c, s], axis=-1), xp.concatenate([-s, c], axis=-1)
+    e = _eye(xp, n, q)[:, None, :]
     return xp.concatenate([c, s], axis=-1), xp.concatenate([-s * e, c * e], axis=-1).reshape(n * b, 2 * n)
+
+
+def _mm(a: Array, b: Array) -> Array:
+    """``a @ b`` (batched); over a contracted dimension of 1 (one joint, one action) the broadcast
+    product, the same value, costs a fraction of a batched matrix product of 1 x 1 matrices."""
+    return a * b if a.shape[-1] == 1 else a @ b
 
 
 def _mass_matrix(xp, j: Array, eps: float) -> Array:
     """``D = J^T J + eps I``: ``J (B, n, n)`` -> ``(B, n, n)``."""
-    n = j.shape[-1]
-    eye = np.eye(n, dtype=j.dtype) if xp is np else torch.eye(n, dtype=j.dtype, device=j.device)
-    return xp.swapaxes(j, -1, -2) @ j + eps * eye
+    return _mm(j.swapaxes(-1, -2), j) + eps * _eye(xp, j.shape[-1], j)
 
 
 def _inertia(xp, j: Array, dj: Array, eps: float) -> tuple[Array, Array]:
     """``D (B, n, n)`` and ``dD/dq (n, B, n, n)`` ``[k, b, i, j] = dD_ij/dq_k`` from ``J (B, n, n)`` and
     ``dJ/dq (n, B, n, n)``."""
-    jtdj = xp.swapaxes(j, -1, -2) @ dj
-    return _mass_matrix(xp, j, eps), jtdj + xp.swapaxes(jtdj, -1, -2)
+    jtdj = _mm(j.swapaxes(-1, -2), dj)
+    return _mass_matrix(xp, j, eps), jtdj + jtdj.swapaxes(-1, -2)
 
 
 def _accelerations(xp, d: Array, dd: Array, dv: Array, tau: Array | None, qd: Array) -> Array:
@@ -125,9 +151,9 @@ def _accelerations(xp, d: Array, dd: Array, dv: Array, tau: Array | None, qd: Ar
     ``C_k = sum_ij dD_kj/dq_i qd_i qd_j - 1/2 sum_ij dD_ij/dq_k qd_i qd_j``: with ``G_k = dD/dq_k qd``
     the first sum is ``sum_i qd_i G_i`` and the second ``qd . G_k``.
     """
-    g = (dd @ qd[:, :, None])[..., 0]  # (n, B, n): [k, b, i] = sum_j dD_ij/dq_k qd_j
-    first = (qd.T[:, :, None] * g).sum(0)  # (B, n)
-    second = 0.5 * (g * qd[None]).sum(-1).T  # (B, n)
+    g = _mm(dd, qd[:, :, None]).swapaxes(0, 1)[..., 0]  # (B, n, n): [b, k, i] = sum_j dD_ij/dq_k qd_j
+    first = _mm(qd[:, None, :], g)[:, 0]  # (B, n): sum_k qd_k G_k
+    second = 0.5 * _mm(g, qd[:, :, None])[..., 0]  # (B, n): qd . G_k
     rhs = dv + first - second
     if tau is not None:
         rhs = rhs - tau
@@ -137,16 +163,17 @@ def _accelerations(xp, d: Array, dd: Array, dv: Array, tau: Array | None, qd: Ar
 class _Nets(NamedTuple):
     """The learned networks of a :class:`LagrangianDynamics` in one namespace's layout.
 
-    ``fused``: one block-diagonal network whose outputs are ``(J, V, B)`` side by side (numpy, a
-    small batch: one call per layer); else ``inertia``, ``potential`` and ``forces`` one by one (torch:
-    per-network matrix products, half the arithmetic of a block-diagonal one on a big batch).
+    ``stacked``: the ``J``, ``V`` and ``B`` networks as one stack (numpy, a small batch: one call
+    per layer for all three, outputs zero-padded to one width); else ``inertia``, ``potential``
+    and ``forces`` one by one (torch: plain matrix products, which on a big batch MKL runs 1.6x
+    faster than its batched product).
     """
 
     n: int
     m: int  # 0: no forces network
     eps: float
     periodic: bool
-    fused: tuple | None = None
+    stacked: tuple | None = None
     inertia: tuple = ()
     potential: tuple = ()
     forces: tuple = ()
@@ -157,15 +184,15 @@ def _learned_field(nets: _Nets, xp, z: Array, u: Array | None) -> Array:
     n, m, b = nets.n, nets.m, z.shape[0]
     q, qd = z[:, :n], z[:, n:]
     x, dx = _features(xp, q, nets.periodic)
-    if nets.fused is not None:
-        y, dy = forward_mode(xp, nets.fused, x, dx)  # columns: J (n n), V, B (n m)
-        j, dj, dv, bq = y[:, : n * n], dy[:, : n * n], dy[:, n * n], y[:, n * n + 1 :]
+    if nets.stacked is not None:
+        y, dy = forward_mode(xp, nets.stacked, x, dx)  # (3, B, out), (3, n B, out): J, V, B
+        j, dj, dv, bq = y[0, :, : n * n], dy[0, :, : n * n], dy[1, :, 0], y[2, :, : n * m]
     else:
         j, dj = forward_mode(xp, nets.inertia, x, dx)
         dv = forward_mode(xp, nets.potential, x, dx)[1][:, 0]
         bq = forward_values(xp, nets.forces, x) if m else None
     d, dd = _inertia(xp, j.reshape(b, n, n), dj.reshape(n, b, n, n), nets.eps)
-    tau = (bq.reshape(b, n, m) @ u[:, :, None])[..., 0] if u is not None and m else None
+    tau = _mm(bq.reshape(b, n, m), u[:, :, None])[..., 0] if u is not None and m else None
     qdd = _accelerations(xp, d, dd, dv.reshape(n, b).T, tau, qd)
     return xp.concatenate([qd, qdd], axis=-1)
 
@@ -174,21 +201,19 @@ def _torch_layers(net: JacobianMLP) -> tuple[tuple[Tensor, Tensor], ...]:
     return tuple((lin.weight, lin.bias) for lin in net._layers)
 
 
-def _block_diagonal(nets: list[JacobianMLP]) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
-    """Networks of one depth reading one input as a single numpy network (``(in, out)`` weights):
-    the first layers side by side, the others block-diagonal, the outputs concatenated."""
+def _stack_numpy(nets: list[JacobianMLP]) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
+    """Networks of one shape as one numpy stack: per layer ``(K, in, out)`` weights and ``(K, 1, out)``
+    biases, the last layers' outputs zero-padded to the widest."""
+    last = len(nets[0]._layers) - 1
+    width = max(net._layers[-1].out_features for net in nets)
     layers = []
-    for i in range(len(nets[0]._layers)):
-        ws = [net._layers[i].weight.detach().double().numpy().T for net in nets]
-        bs = [net._layers[i].bias.detach().double().numpy() for net in nets]
-        rows = ws[0].shape[0] if i == 0 else sum(w.shape[0] for w in ws)
-        w = np.zeros((rows, sum(x.shape[1] for x in ws)))
-        r = c = 0
-        for x in ws:
-            w[r if i else 0 : (r if i else 0) + x.shape[0], c : c + x.shape[1]] = x
-            r, c = r + x.shape[0], c + x.shape[1]
-        dtype = nets[0]._layers[i].weight.detach().numpy().dtype
-        layers.append((w.astype(dtype), np.concatenate(bs).astype(dtype)))
+    for i in range(last + 1):
+        ws = [net._layers[i].weight.detach().numpy().T for net in nets]
+        bs = [net._layers[i].bias.detach().numpy() for net in nets]
+        if i == last:
+            ws = [np.pad(w, ((0, 0), (0, width - w.shape[1]))) for w in ws]
+            bs = [np.pad(b, (0, width - b.shape[0])) for b in bs]
+        layers.append((np.stack(ws), np.stack(bs)[:, None, :]))
     return tuple(layers)
 
 
@@ -368,7 +393,6 @@ class LagrangianDynamics(nn.Module):
         else:
             self.forces = None
         self._found: tuple[tuple, Any] = ((None,) * 4, None)  # (modules, _learned's answer)
-        self._numpy: tuple[tuple, _Nets] | None = None  # (weights' versions, numpy copy)
 
     def forward(self, z: Tensor, u: Tensor | None = None) -> Tensor:
         """``dz/dt`` for ``z = (q, q_dot)``: ``z (B, 2n)``, ``u (B, m)`` -> ``(B, 2n)``."""
@@ -405,7 +429,6 @@ class LagrangianDynamics(nn.Module):
         if not all(a is b for a, b in zip(self._found[0], key, strict=True)):
             found = _find_learned(*key)
             self._found = (key, found and (found, tuple(p for net in found for p in net.parameters())))
-            self._numpy = None
         return self._found[1]
 
     def _nets(self, xp) -> _Nets | None:
@@ -417,11 +440,7 @@ class LagrangianDynamics(nn.Module):
         eps, periodic = self.inertia.eps, self.inertia.periodic
         if xp is torch:
             return _Nets(n, m, eps, periodic, None, *(_torch_layers(net) for net in nets))
-        key = tuple((p._version, p.data_ptr()) for p in params)
-        if self._numpy is None or self._numpy[0] != key:
-            with torch.no_grad():
-                self._numpy = (key, _Nets(n, m, eps, periodic, _block_diagonal(nets)))
-        return self._numpy[1]
+        return derived(self, "numpy", params, lambda: _Nets(n, m, eps, periodic, _stack_numpy(nets)))
 
     def energy(self, z: Array) -> Array:
         """Total energy ``1/2 q_dot^T D q_dot + V``: ``(B, 2n)`` -> ``(B,)``."""
@@ -434,9 +453,9 @@ class LagrangianDynamics(nn.Module):
             v, _ = self.potential(q)
         else:
             x = _features(xp, q, nets.periodic)[0]
-            if nets.fused is not None:
-                y = forward_values(xp, nets.fused, x)
-                j, v = y[:, : n * n], y[:, n * n]
+            if nets.stacked is not None:
+                y = forward_values(xp, nets.stacked, x)
+                j, v = y[0, :, : n * n], y[1, :, 0]
             else:
                 j, v = forward_values(xp, nets.inertia, x), forward_values(xp, nets.potential, x)[:, 0]
             d = _mass_matrix(xp, j.reshape(b, n, n), nets.eps)

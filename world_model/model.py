@@ -19,6 +19,7 @@ from world_model.autoencoder import (
 )
 from world_model.config import Config, ModelConfig
 from world_model.lagrangian import LagrangianDynamics, array_module, integrate, wrap_angle
+from world_model.weights import derived
 
 __all__ = ["LagNetViP", "LatentMLP", "Batch", "Losses", "to_tensor", "angle_features", "build"]
 
@@ -74,6 +75,8 @@ def angle_features(z: Tensor) -> Tensor:
     xp = array_module(z)
     n = z.shape[-1] // 2
     q, qd = z[..., :n], z[..., n:]
+    if n == 1:
+        return xp.concatenate([xp.cos(q), xp.sin(q), qd], axis=-1)
     trig = xp.stack([xp.cos(q), xp.sin(q)], axis=-1).reshape(*q.shape[:-1], 2 * n)
     return xp.concatenate([trig, qd], axis=-1)
 
@@ -111,21 +114,7 @@ class LatentMLP(nn.Module):
 
     def numpy_layers(self) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
         """numpy copies of the network's layers, rebuilt whenever the weights change."""
-        return _numpy_copy(self, self.net, _numpy_layers)
-
-
-def _numpy_copy(owner: nn.Module, module: nn.Module, build, *extra: Tensor):
-    """``build(module)``, remembered on ``owner`` until ``module`` or ``extra``'s values change."""
-    cache = owner.__dict__.setdefault("_numpy_copies", {})
-    name = id(module)
-    entry = cache.get(name)
-    if entry is None or entry[0] is not module:
-        entry = cache[name] = [module, tuple(module.parameters()) + extra, None, None]
-    key = tuple((p._version, p.data_ptr()) for p in entry[1])
-    if entry[2] != key:
-        with torch.no_grad():
-            entry[2], entry[3] = key, build(module)
-    return entry[3]
+        return derived(self, "numpy", self.net, lambda: _numpy_layers(self.net))
 
 
 class LagNetViP(nn.Module):
@@ -364,14 +353,13 @@ class LagNetViP(nn.Module):
     def reward(self, z: Tensor, u: Tensor) -> Tensor:
         """Predicted reward of taking ``u (B, m)`` in ``z (B, L)``: ``(B,)`` (numpy in, numpy out)."""
         if isinstance(z, np.ndarray):
+            head = self.reward_head
+            layers = derived(self, "numpy_reward", head, lambda: _numpy_layers(head))
             buffers = (self.reward_mean, self.reward_std)
-            layers, mean, std = _numpy_copy(self, self.reward_head, self._numpy_reward, *buffers)
+            mean, std = derived(self, "numpy_reward_scale", buffers, lambda: [b.numpy().copy() for b in buffers])
             return _apply_numpy(layers, np.concatenate([self.latent_observation(z), u], axis=-1))[..., 0] * std + mean
         r = self.reward_head(torch.cat([self.latent_observation(z), u], dim=-1))[..., 0]
         return r * self.reward_std + self.reward_mean
-
-    def _numpy_reward(self, head: nn.Sequential) -> tuple:
-        return _numpy_layers(head), self.reward_mean.numpy().copy(), self.reward_std.numpy().copy()
 
     def termination_logit(self, z: Tensor) -> Tensor:
         """Logit of ``P(terminated)`` on arriving in ``z (B, L)``: ``(B,)`` (zeros' logit -inf if no head;
@@ -379,7 +367,9 @@ class LagNetViP(nn.Module):
         if isinstance(z, np.ndarray):
             if self.done_head is None:
                 return np.full(z.shape[:1], -np.inf, dtype=z.dtype)
-            return _apply_numpy(_numpy_copy(self, self.done_head, _numpy_layers), self.latent_observation(z))[..., 0]
+            head = self.done_head
+            return _apply_numpy(derived(self, "numpy_done", head, lambda: _numpy_layers(head)),
+                                self.latent_observation(z))[..., 0]
         if self.done_head is None:
             return torch.full(z.shape[:1], -torch.inf, device=z.device)
         return self.done_head(self.latent_observation(z))[..., 0]
