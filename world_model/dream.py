@@ -21,17 +21,41 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices
 
 from lagnet_envs import EPISODE_STEPS
 from lagnet_envs.envs import LagEnv
+from lagnet_envs.physics import PendulumParams
 from lagnet_envs.render import to_rgb
 from lagnet_envs.sb3 import SB3VecEnv
+from lagnet_envs.tasks import pendulum_reward
 from lagnet_envs.vector import LagVectorEnv, final_obs_array
 from world_model.checkpoint import resolve_model
+from world_model.divergence import divergence_bound
+from world_model.lagrangian import array_module
 from world_model.model import LagNetViP
+from world_model.threads import small_batch
 
 __all__ = ["LagDreamEnv", "DreamVectorEnv", "DreamVecEnv", "make_dream_vec", "resolve_model", "OBS_TYPES"]
 
 OBS_TYPES = ("pixels", "latent")
-#: The real tasks' reward ranges: Pendulum-v1's ``-(pi^2 + 0.1 * 8^2 + 0.001 * 2^2)`` to 0, Acrobot-v1's -1 or 0.
-REWARD_RANGES = {"pendulum": (-16.2736044, 0.0), "acrobot": (-1.0, 0.0)}
+#: Gymnasium's Pendulum-v1 clips the angular velocity to this (lagnet's pendulum integrates
+#: without clipping, so its reward can go lower; the dream's range is Pendulum-v1's).
+PENDULUM_V1_MAX_SPEED = 8.0
+
+
+def _inward_float32(x: float) -> float:
+    """The float32 nearest to ``x`` on the side of 0: a bound that float32 clipping keeps."""
+    f = np.float32(x)
+    if abs(float(f)) > abs(x):
+        f = np.nextafter(f, np.float32(0))
+    return float(f)
+
+
+#: The rewards a dream hands out, the real tasks' ranges, as float32 values (the reward head's
+#: dtype, so that a clipped reward lies inside in float32 and float64 alike): pendulum from
+#: Pendulum-v1's worst reward ``pendulum_reward(-pi, 8, 2)`` (theta wraps to ``[-pi, pi)``, speed
+#: clipped to 8, torque to 2) to 0; acrobot -1 or 0.
+REWARD_RANGES = {
+    "pendulum": (_inward_float32(pendulum_reward(-np.pi, PENDULUM_V1_MAX_SPEED, PendulumParams().max_torque)), 0.0),
+    "acrobot": (-1.0, 0.0),
+}
 
 
 def _check_obs_type(obs_type: str) -> None:
@@ -39,32 +63,34 @@ def _check_obs_type(obs_type: str) -> None:
         raise ValueError(f"obs_type must be one of {OBS_TYPES}, got {obs_type!r}")
 
 
-def _check_dream_options(clip_reward: object, latent_noise: object) -> None:
+def _is_number(x: object) -> bool:
+    return not isinstance(x, (bool, np.bool_)) and isinstance(x, (int, float, np.floating, np.integer))
+
+
+def _check_dream_options(clip_reward: object, latent_noise: object, divergence_threshold: object) -> None:
     if not isinstance(clip_reward, (bool, np.bool_)):
         raise TypeError(f"clip_reward must be True or False, got {clip_reward!r}")
-    if isinstance(latent_noise, bool) or not isinstance(latent_noise, (int, float, np.floating, np.integer)):
+    if not _is_number(latent_noise):
         raise TypeError(f"latent_noise must be a number (rad/s per step), got {latent_noise!r}")
     if not np.isfinite(latent_noise) or latent_noise < 0:
         raise ValueError(f"latent_noise must be finite and >= 0 (rad/s per step), got {latent_noise!r}")
+    if divergence_threshold is None:
+        return
+    if not _is_number(divergence_threshold):
+        raise TypeError(
+            f"divergence_threshold must be None (the model's default bound) or a number, got {divergence_threshold!r}"
+        )
+    if not (np.isfinite(divergence_threshold) and divergence_threshold > 0):
+        raise ValueError(
+            "divergence_threshold must be None (the model's default bound) or a finite number > 0 "
+            f"(the largest |latent| a dream may reach), got {divergence_threshold!r}"
+        )
 
 
-@torch.inference_mode()
-def _latent_bound(model: LagNetViP, *, factor: float = 3.0) -> float:
-    """``factor`` times the largest latent magnitude of real observations (a fixed, seeded sample).
-
-    A dream that leaves this range is extrapolating far beyond anything the model was fitted
-    on: its rewards mean nothing there, and an agent would learn to exploit them.
-    """
-    from lagnet_envs import datasets
-
-    d = model.run_config.data
-    data = datasets.generate(model.config.system, 256, 2, policy=d.policy, init=d.init, seed=12_345)
-    z = model.encode(torch.from_numpy(np.ascontiguousarray(data.obs.reshape(-1, *data.obs.shape[2:]))))
-    return factor * float(z.abs().max())
-
-
-def _to_uint8(x: torch.Tensor) -> np.ndarray:
-    """Decoded intensities (1 = white, unclamped) -> uint8 images, rounded."""
+def _to_uint8(x):
+    """Decoded intensities (1 = white, unclamped; a tensor or an array) -> uint8 images, rounded."""
+    if isinstance(x, np.ndarray):
+        return np.clip(x * np.float32(255.0) + np.float32(0.5), 0, 255).astype(np.uint8)
     return x.mul(255.0).add_(0.5).clamp_(0, 255).to(torch.uint8).numpy()
 
 
@@ -74,16 +100,22 @@ class _DreamCore:
     The dream's state is the latent ``z (B, L)`` and, for angle models, the two previous
     configurations ``history (B, 2, n)``, so that a pixel observation shows the last three
     configurations of the imagined motion (euclidean models decode ``z`` alone and ignore it).
+    The state is a torch batch (the vector env) or numpy arrays (a single dream, which steps
+    on numpy copies of the weights, :meth:`LagNetViP.step`); the same code runs on both.
+
+    An angle model's pixel observation after a step reuses the two newer frames of the
+    previous one and decodes only the new configuration, with the decoder's fast path (see
+    :meth:`LagNetViP.decode_configurations`), so each frame is drawn once.
     """
 
     def __init__(
         self, model: LagNetViP, *, obs_type: str, divergence_threshold: float | None,
         clip_reward: bool = True, latent_noise: float = 0.0,
     ) -> None:
-        _check_dream_options(clip_reward, latent_noise)
+        _check_dream_options(clip_reward, latent_noise, divergence_threshold)
         self.model = model
         self.obs_type = obs_type
-        self.threshold = float(divergence_threshold or _latent_bound(model))
+        self.threshold = float(divergence_threshold) if divergence_threshold is not None else divergence_bound(model)
         self.reward_range = REWARD_RANGES[model.config.system] if clip_reward else (-np.inf, np.inf)
         self.latent_noise = float(latent_noise)
         self.generator = torch.Generator().manual_seed(0)
@@ -98,45 +130,79 @@ class _DreamCore:
         """Real observations ``(B, 3, 32, 32)`` uint8 -> ``z (B, L)``, ``history (B, 2, n)``."""
         return self.model.encode_window(torch.from_numpy(obs))
 
-    @torch.inference_mode()
-    def observe(self, z: torch.Tensor, history: torch.Tensor) -> np.ndarray:
+    def observe(self, z, history, previous: np.ndarray | None = None) -> np.ndarray:
+        """The observations of ``z``, ``history``; ``previous``: the observations before the step
+        that led there (an angle model's pixels then decode the newest frame only)."""
+        if isinstance(z, np.ndarray) and (self.obs_type == "latent" or (self.model.angles and previous is not None)):
+            return self._observe(z, history, previous)  # numpy throughout (the single dream's step)
+        with torch.inference_mode():
+            return self._observe(z, history, previous)
+
+    def _observe(self, z, history, previous: np.ndarray | None) -> np.ndarray:
         if self.obs_type == "latent":
-            return self.model.latent_observation(z).numpy().astype(np.float32)
-        return _to_uint8(self.model.decode_window(z, history))  # (B, 3, 32, 32)
+            features = self.model.latent_observation(z)
+            return features.astype(np.float32) if isinstance(features, np.ndarray) else features.numpy()
+        if previous is None or not self.model.angles:
+            return _to_uint8(self.model.decode_window(_tensor(z), _tensor(history), fast=True))  # (B, 3, 32, 32)
+        newest = _to_uint8(self.newest_frames(z))  # (B, 1, 32, 32)
+        return np.concatenate([previous[:, 1:], newest], axis=1)
+
+    def newest_frames(self, z):
+        """The frame of ``z``'s own configuration, ``(B, 1, 32, 32)`` unclamped (a euclidean model:
+        the newest frame of its decoded observation)."""
+        if not self.model.angles:
+            return self.model.decode_window(_tensor(z), None)[:, -1:]
+        return self.model.decode_configurations(z[:, None, : self.model.config.q_dim], fast=True)
 
     def seed(self, seed: int) -> None:
         self.generator.manual_seed(int(seed))
 
-    @torch.inference_mode()
-    def step(self, z: torch.Tensor, history: torch.Tensor, torque: np.ndarray):
+    def step(self, z, history, torque: np.ndarray):
         """``z (B, L)``, ``history``, ``torque (B,)`` -> next ``z``, next history, reward, terminated,
-        diverged (numpy bools).
+        diverged (numpy float64 rewards and bools; states as ``z``: tensors or numpy arrays).
 
         The reward is clipped to the real task's range (``clip_reward``); ``latent_noise`` adds
         Gaussian noise of that standard deviation (rad/s per step) to the velocities, so that
         an agent cannot rely on the model's exact trajectories.
         """
-        u = torch.from_numpy(torque.astype(np.float32)).unsqueeze(-1)  # (B, 1)
-        reward = self.model.reward(z, u).clamp(*self.reward_range)
-        nz = self.model.step(z, u)
-        if self.latent_noise > 0:
-            n = self.model.config.q_dim
-            noise = torch.randn(nz.shape[0], n, generator=self.generator) * self.latent_noise
-            nz = torch.cat([nz[:, :n], nz[:, n:] + noise], dim=-1)
-        diverged = ~torch.isfinite(nz).all(-1) | (nz.abs().amax(-1) > self.threshold) | ~torch.isfinite(reward)
-        terminated = (self.model.termination_logit(nz) > 0) & ~diverged
-        nz = torch.where(diverged.unsqueeze(-1), z, nz)  # never hand out a non-finite state
-        q = z[:, None, : self.model.config.q_dim]
-        nhist = torch.where(diverged.view(-1, 1, 1), history, torch.cat([history[:, 1:], q], dim=1))
-        reward = torch.where(diverged, torch.zeros_like(reward), reward)
-        return nz, nhist, reward.double().numpy(), terminated.numpy(), diverged.numpy()
+        if not isinstance(z, np.ndarray):
+            with torch.inference_mode():
+                return self._step(z, history, torque)
+        return self._step(z, history, torque)
 
-    def render(self, z: torch.Tensor, history: torch.Tensor, size: int) -> np.ndarray:
+    def _step(self, z, history, torque: np.ndarray):
+        xp = array_module(z)
+        u = torque.astype(np.float32)[:, None]  # (B, 1)
+        u = u if xp is np else torch.from_numpy(u)
+        lo, hi = self.reward_range
+        reward = xp.minimum(xp.maximum(self.model.reward(z, u), lo), hi) if xp is np else \
+            self.model.reward(z, u).clamp(lo, hi)  # in float32, as REWARD_RANGES
+        nz = self.model.step(z, u)
+        n = self.model.config.q_dim
+        if self.latent_noise > 0:
+            noise = torch.randn(nz.shape[0], n, generator=self.generator) * self.latent_noise
+            nz = xp.concatenate([nz[:, :n], nz[:, n:] + (noise.numpy() if xp is np else noise)], axis=-1)
+        finite = xp.isfinite(nz).all(-1) & xp.isfinite(reward)
+        diverged = ~finite | (xp.amax(xp.abs(nz), axis=-1) > self.threshold)
+        nhist = xp.concatenate([history[:, 1:], z[:, None, :n]], axis=1)
+        if diverged.any():  # keep the last finite state: never hand out a non-finite one
+            nz = xp.where(diverged[:, None], z, nz)
+            nhist = xp.where(diverged[:, None, None], history, nhist)
+            reward = xp.where(diverged, xp.zeros_like(reward), reward)
+        terminated = (self.model.termination_logit(nz) > 0) & ~diverged
+        reward, terminated, diverged = (x if xp is np else x.numpy() for x in (reward, terminated, diverged))
+        return nz, nhist, reward.astype(np.float64), terminated, diverged
+
+    def render(self, z, history, size: int) -> np.ndarray:
         """The newest decoded frame, enlarged: ``(B, size, size, 3)`` uint8."""
         with torch.inference_mode():
-            x = self.model.decode_window(z, history)[:, -1:]  # (B, 1, 32, 32)
+            x = _tensor(self.newest_frames(z))  # (B, 1, 32, 32)
             big = torch.nn.functional.interpolate(x, size=(size, size), mode="bilinear", align_corners=False)
         return to_rgb(_to_uint8(big[:, 0]))
+
+
+def _tensor(x) -> torch.Tensor:
+    return torch.from_numpy(x) if isinstance(x, np.ndarray) else x
 
 
 class LagDreamEnv(gym.Env):
@@ -198,48 +264,68 @@ class LagDreamEnv(gym.Env):
         self.core = _DreamCore(self.model, obs_type=obs_type, divergence_threshold=divergence_threshold,
                                clip_reward=clip_reward, latent_noise=latent_noise)
         self.real = LagEnv(self.system, pixels=True, render_mode=render_mode, render_size=render_size)
+        #: The real task the dream imitates (its ``system``, action rules and time limit), as the real envs'.
+        self.task = self.real.task
         self.render_mode = render_mode
         self.render_size = render_size
         self.metadata = {**self.metadata, "render_fps": self.real.metadata["render_fps"]}
         self.action_space = self.real.action_space
         self.observation_space = self.real.observation_space if obs_type == "pixels" else self.core.latent_space
         self.max_episode_steps = max_episode_steps or EPISODE_STEPS[self.system]
-        self.z, self.history = self.core.empty(1)
+        # The state as numpy arrays: a single dream steps on numpy (see _DreamCore).
+        self._z, self._history = (x.numpy() for x in self.core.empty(1))
         self._elapsed = 0
         self._last_obs: np.ndarray | None = None
 
+    @property
+    def z(self) -> torch.Tensor:
+        """The latent state ``(1, L)`` (a tensor sharing the env's memory)."""
+        return torch.from_numpy(self._z)
+
+    @z.setter
+    def z(self, value) -> None:
+        self._z = np.array(value, dtype=np.float32).reshape(self._z.shape)
+
+    @property
+    def history(self) -> torch.Tensor:
+        """The two previous configurations ``(1, 2, q_dim)``."""
+        return torch.from_numpy(self._history)
+
+    @small_batch
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         # The real env draws the start from its own generator, seeded from ours.
         real_seed = int(self.np_random.integers(2**31)) if seed is None else seed
         obs, info = self.real.reset(seed=real_seed, options=options)
         self.core.seed(int(self.np_random.integers(2**31)))
-        self.z, self.history = self.core.encode(obs[None])
+        self._z, self._history = (x.numpy() for x in self.core.encode(obs[None]))
         self._elapsed = 0
-        self._last_obs = self.core.observe(self.z, self.history)[0]
+        self._last_obs = self.core.observe(self._z, self._history)[0]
         if self.render_mode == "human":
             self.render()
         return self._last_obs.copy(), {"real_state": info["state"], "diverged": False}
 
+    @small_batch
     def step(self, action):
         if self._last_obs is None:
             raise gym.error.ResetNeeded("call reset() before step()")
         torque = self.real.task.torque(action)  # validates shape, NaN and range
-        z, history, reward, terminated, diverged = self.core.step(self.z, self.history, np.asarray(torque).reshape(1))
-        self.z, self.history = z, history
+        z, history, reward, terminated, diverged = self.core.step(self._z, self._history, np.asarray(torque).reshape(1))
+        self._z, self._history = z, history
         self._elapsed += 1
         if not diverged[0]:
-            self._last_obs = self.core.observe(z, history)[0]
+            self._last_obs = self.core.observe(z, history, self._last_obs[None])[0]
         truncated = bool(diverged[0]) or self._elapsed >= self.max_episode_steps
         if self.render_mode == "human":
             self.render()
         return self._last_obs.copy(), float(reward[0]), bool(terminated[0]), truncated, {"diverged": bool(diverged[0])}
 
+    @small_batch
     def render(self):
         if self.render_mode is None:
             gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array'")
             return None
-        frame = self.core.render(self.z, self.history, self.render_size)[0]
+        frame = self.core.render(self._z, self._history, self.render_size)[0]
         if self.render_mode == "rgb_array":
             return frame
         self.real.show(frame)
@@ -285,6 +371,8 @@ class DreamVectorEnv(VectorEnv):
         self.core = _DreamCore(self.model, obs_type=obs_type, divergence_threshold=divergence_threshold,
                                clip_reward=clip_reward, latent_noise=latent_noise)
         self.real = LagVectorEnv(self.system, num_envs=num_envs, pixels=True)
+        #: The real task the dreams imitate, as the real vector env's.
+        self.task = self.real.task
         self.num_envs = self.real.num_envs
         self.render_mode, self.render_size = render_mode, render_size
         self.autoreset_mode = AutoresetMode(autoreset_mode)
@@ -301,6 +389,8 @@ class DreamVectorEnv(VectorEnv):
         self._obs = np.zeros(self.observation_space.shape, self.observation_space.dtype)
         self._elapsed = np.zeros(self.num_envs, dtype=np.int64)
         self._needs_reset = np.zeros(self.num_envs, dtype=bool)
+        # Rows whose z was set from outside: their next observation decodes all three frames.
+        self._stale = np.zeros(self.num_envs, dtype=bool)
 
     def _restart(self, mask: np.ndarray, seed=None) -> None:
         if not mask.any():
@@ -312,6 +402,7 @@ class DreamVectorEnv(VectorEnv):
         self._obs[mask] = self.core.observe(z, history)
         self._elapsed[mask] = 0
         self._needs_reset[mask] = False
+        self._stale[mask] = False
 
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None):
         mask = np.ones(self.num_envs, dtype=bool)
@@ -338,8 +429,7 @@ class DreamVectorEnv(VectorEnv):
         truncated = live & (diverged | (self._elapsed >= self.max_episode_steps))
         ok = live & ~diverged
         if ok.any():
-            ok_t = torch.from_numpy(ok)
-            self._obs[ok] = self.core.observe(self.z[ok_t], self.history[ok_t])
+            self._observe(ok)
         self._restart(~live)
         done = terminated | truncated
         info: dict[str, Any] = {"diverged": diverged, "_diverged": np.ones(self.num_envs, dtype=bool)}
@@ -352,6 +442,25 @@ class DreamVectorEnv(VectorEnv):
         else:
             self._needs_reset = done
         return self._obs.copy(), reward, terminated, truncated, info
+
+    def _observe(self, rows: np.ndarray) -> None:
+        """New observations of ``rows`` after a step: the newest frame decoded, the older two kept
+        (all three for rows whose ``z`` was set from outside)."""
+        if rows.all() and not self._stale.any():  # the usual case: no masked copies
+            self._obs[:] = self.core.observe(self.z, self.history, self._obs)
+            return
+        for mask, previous in ((rows & ~self._stale, True), (rows & self._stale, False)):
+            if mask.any():
+                idx = torch.from_numpy(mask)
+                before = self._obs[mask] if previous else None
+                self._obs[mask] = self.core.observe(self.z[idx], self.history[idx], before)
+        self._stale &= ~rows
+
+    def set_latent(self, rows, z) -> None:
+        """Set the latent state of ``rows`` (indices) to ``z`` (broadcast to ``(len(rows), L)``)."""
+        idx = torch.as_tensor(rows, dtype=torch.long)
+        self.z[idx] = torch.as_tensor(z, dtype=self.z.dtype).reshape(1, -1).expand(len(idx), -1)
+        self._stale[np.asarray(rows, dtype=np.int64)] = True
 
     def render(self) -> tuple[np.ndarray, ...] | None:
         if self.render_mode is None:
@@ -426,9 +535,7 @@ class DreamVecEnv(SB3VecEnv):
     def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
         rows = self._indices(indices)
         if attr_name == "z":
-            z = torch.as_tensor(value, dtype=self.venv.z.dtype).reshape(1, -1)
-            for i in rows:
-                self.venv.z[i] = z[0]
+            self.venv.set_latent(rows, value)
         elif attr_name in self.ROW_ATTRS:
             raise ValueError(f"{attr_name} is fixed by the model or follows from z; it cannot be set per env")
         elif hasattr(self.venv, attr_name):

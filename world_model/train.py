@@ -23,7 +23,7 @@ from torch import Tensor, nn
 from tqdm.auto import tqdm
 
 from lagnet_envs import datasets
-from world_model import checkpoint
+from world_model import checkpoint, divergence
 from world_model.config import Config, TrainConfig
 from world_model.model import Batch, LagNetViP, Losses
 
@@ -327,7 +327,8 @@ def _train(
         writer.close()
     if started_dist:
         dist.destroy_process_group()
-    run.model.training_meta = {"epoch": run.history[-1]["epoch"] if run.history else 0, "history": run.history}
+    run.model.training_meta = {"epoch": run.history[-1]["epoch"] if run.history else 0, "history": run.history,
+                               divergence.META_KEY: divergence.bound_record(run.model)}
     return TrainResult(run.model.eval(), run.ckpt_path, run.history)
 
 
@@ -406,7 +407,9 @@ def _optimizer_step(
 def _record(run: _Run, row: dict[str, Any], writer, *, progress: bool) -> None:
     """Rank 0 after an epoch: test losses into ``row``, checkpoint, ``metrics.csv``, TensorBoard."""
     row.update({f"test_{k}": v for k, v in evaluate_losses(run.model, run.test_data, run.config).items()})
-    training = {"epoch": row["epoch"], "history": run.history, "world_size": run.world}
+    # The dream's default divergence bound, so that LagDream-v0 need not generate data to find it.
+    training = {"epoch": row["epoch"], "history": run.history, "world_size": run.world,
+                divergence.META_KEY: divergence.bound_record(run.model)}
     checkpoint.save(run.ckpt_path, run.model, run.config, optimizer=run.optimizer, training=training)
     _write_csv(run.out / "metrics.csv", run.history)
     if writer is not None:
@@ -465,7 +468,7 @@ def _check_replicas(model: LagNetViP, path: Path, config: Config, optimizer, his
     dist.all_reduce(diff, op=dist.ReduceOp.MAX)
     if rank == 0:
         training = {"epoch": history[-1]["epoch"], "history": history, "world_size": dist.get_world_size(),
-                    "replica_max_abs_diff": float(diff)}
+                    "replica_max_abs_diff": float(diff), divergence.META_KEY: divergence.bound_record(model)}
         checkpoint.save(path, model, config, optimizer=optimizer, training=training)
     if not math.isclose(float(diff), 0.0, abs_tol=0.0):
         raise RuntimeError(f"DDP replicas diverged: max parameter difference {float(diff)}")

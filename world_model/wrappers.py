@@ -10,6 +10,7 @@ import torch
 from gymnasium import spaces
 
 from world_model.model import LagNetViP
+from world_model.threads import small_batch
 
 __all__ = ["EncodeObservation"]
 
@@ -27,7 +28,7 @@ class EncodeObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs)
     """
 
     def __init__(self, env: gym.Env, checkpoint: str | os.PathLike | LagNetViP = "pendulum") -> None:
-        from world_model.dream import resolve_model
+        from world_model.checkpoint import resolve_model
 
         # Recorded so that env.spec can re-make the wrapped env (gymnasium's check_env does).
         gym.utils.RecordConstructorArgs.__init__(self, checkpoint=checkpoint)
@@ -45,6 +46,7 @@ class EncodeObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs)
             raise ValueError(f"EncodeObservation got a model of the {c.system} for an environment of the {env_system}")
         self.observation_space = spaces.Box(-np.inf, np.inf, (self.model.observation_dim,), np.float32)
 
+    @small_batch
     @torch.inference_mode()
     def observation(self, observation: np.ndarray) -> np.ndarray:
         z = self.model.encode(torch.from_numpy(np.asarray(observation)[None]))

@@ -410,11 +410,11 @@ def test_soak_does_not_grow_memory(pendulum_ckpt: Path) -> None:
 
 def test_default_divergence_bound_comes_from_real_latents(pendulum_ckpt: Path) -> None:
     """The default bound is 3x the largest |z| of a seeded sample of real observations."""
-    from world_model.dream import _latent_bound
+    from world_model.divergence import latent_bound
 
     env = gym.make("LagDream-v0", checkpoint=str(pendulum_ckpt), obs_type="latent").unwrapped
-    bound = _latent_bound(env.model)
+    bound = latent_bound(env.model)
     assert np.isfinite(bound) and bound > 0
-    assert env.core.threshold == bound == _latent_bound(env.model)  # deterministic
+    assert env.core.threshold == bound == latent_bound(env.model)  # deterministic
     obs, _ = env.reset(seed=0)
     assert np.abs(obs).max() <= bound / 3 * 1.5  # a real start lies well inside it
