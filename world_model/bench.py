@@ -111,55 +111,83 @@ def bench_eval(seconds: float) -> dict[str, float]:
     return {"predict 20 steps": throughput(lambda: model.predict(obs, actions).shape[0], seconds=seconds)}
 
 
+#: The dream rows of ``lagnet bench dream``: (dream, its real reference, the issue's target ratio).
+DREAM_ROWS = (
+    ("batched 1024 pixel dream", "real vector env of 1024", 0.1),
+    ("batched 1024 latent dream", "real vector env of 1024", 0.5),
+    ("one pixel dream", "one real env", 0.1),
+    ("one latent dream", "one real env", 0.2),
+)
+
+
+def paired_throughput(fns: dict[str, Callable[[], int]], *, seconds: float, rounds: int = 5) -> dict[str, float]:
+    """Items per second of each of ``fns``: the median over ``rounds`` rounds, each round one window
+    of ``seconds / rounds`` per function in turn, so that a change of the machine's load during
+    the measurement affects every function alike (and their ratios as little as possible)."""
+    if not seconds > 0 or seconds == float("inf"):
+        raise ValueError(f"seconds must be a finite number > 0, got {seconds}")
+    for fn in fns.values():
+        fn()
+        fn()
+    rates: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(rounds):
+        for name, fn in fns.items():
+            n, t0 = 0, time.perf_counter()
+            while True:
+                n += fn()
+                elapsed = time.perf_counter() - t0
+                if elapsed >= seconds / rounds:
+                    break
+            rates[name].append(n / elapsed)
+    return {name: float(np.median(r)) for name, r in rates.items()}
+
+
+def _stepper(env, actions: np.ndarray, items: int) -> Callable[[], int]:
+    """One ``env.step`` per call, cycling through ``actions``; a single env resets when its episode ends."""
+    state = {"i": 0}
+
+    def step() -> int:
+        i = state["i"] = (state["i"] + 1) % len(actions)
+        _, _, term, trunc, _ = env.step(actions[i])
+        if items == 1 and (term or trunc):
+            env.reset()
+        return items
+
+    return step
+
+
 def bench_dream(seconds: float) -> dict[str, float]:
-    """Steps/s of one dream, 1,024 batched dreams (decoding included) and the real pixel env."""
+    """Steps/s of ``LagDream-v0`` (the shipped pendulum; pixels and latent, one env and a vector env of
+    1,024) and of the real ``LagPendulumPixel-v0`` of the same batch, under the same random actions,
+    measured in interleaved windows (:func:`paired_throughput`)."""
     import gymnasium as gym
 
     import lagnet_envs  # noqa: F401 - registers the ids
-    from world_model.dream import DreamVectorEnv, LagDreamEnv
-    from world_model.model import LagNetViP as _M
+    from world_model.checkpoint import load_pretrained
 
     try:
-        from world_model.checkpoint import load_pretrained
-
         model = load_pretrained("pendulum")
     except FileNotFoundError:  # before the shipped model exists: same architecture, random weights
-        model = _M(preset("pendulum").model).eval()
+        model = LagNetViP(preset("pendulum").model).eval()
         model.run_config = preset("pendulum")
-    out = {}
-    real = gym.make("LagPendulumPixel-v0")
-    real.reset(seed=0)
-    real.action_space.seed(0)
-
-    def real_step() -> int:
-        _, _, term, trunc, _ = real.step(real.action_space.sample())
-        if term or trunc:
-            real.reset()
-        return 1
-
-    out["real LagPendulumPixel-v0"] = throughput(real_step, seconds=seconds)
-    dream = LagDreamEnv(model)
-    dream.reset(seed=0)
-    action = np.zeros(1, np.float32)
-
-    def dream_step() -> int:
-        _, _, term, trunc, _ = dream.step(action)
-        if term or trunc:
-            dream.reset()
-        return 1
-
-    out["1 dream (pixels)"] = throughput(dream_step, seconds=seconds)
-    for n in (1024,):
-        venv = DreamVectorEnv(n, model)
-        venv.reset(seed=0)
-        actions = np.zeros((n, 1), np.float32)
-        out[f"{n} batched dreams (pixels), total"] = throughput(lambda v=venv, a=actions, n=n: (v.step(a), n)[1],
-                                                                 seconds=seconds)
-        venv = DreamVectorEnv(n, model, obs_type="latent")
-        venv.reset(seed=0)
-        out[f"{n} batched dreams (latent), total"] = throughput(lambda v=venv, a=actions, n=n: (v.step(a), n)[1],
-                                                                seconds=seconds)
-    return out
+    rng = np.random.default_rng(0)
+    n = 1024
+    one, batch = rng.uniform(-2, 2, (64, 1)).astype(np.float32), rng.uniform(-2, 2, (64, n, 1)).astype(np.float32)
+    vec = {"num_envs": n, "vectorization_mode": "vector_entry_point"}
+    envs = {
+        "real vector env of 1024": gym.make_vec("LagPendulumPixel-v0", **vec),
+        "batched 1024 pixel dream": gym.make_vec("LagDream-v0", checkpoint=model, **vec),
+        "batched 1024 latent dream": gym.make_vec("LagDream-v0", checkpoint=model, obs_type="latent", **vec),
+        "one real env": gym.make("LagPendulumPixel-v0"),
+        "one pixel dream": gym.make("LagDream-v0", checkpoint=model),
+        "one latent dream": gym.make("LagDream-v0", checkpoint=model, obs_type="latent"),
+    }
+    fns = {}
+    for name, env in envs.items():
+        env.reset(seed=0)
+        batched = "1024" in name
+        fns[name] = _stepper(env, batch if batched else one, n if batched else 1)
+    return paired_throughput(fns, seconds=seconds * len(fns) / 2)
 
 
 def run(what: list[str], *, seconds: float = 5.0) -> dict[str, dict[str, float]]:
@@ -185,7 +213,9 @@ def _run(what: list[str], *, seconds: float) -> dict[str, dict[str, float]]:
         print(f"eval   20-step decoded rollouts: {r['predict 20 steps']:.0f} traj/s")
     if "dream" in what:
         r = results["dream"] = bench_dream(seconds)
-        real = r["real LagPendulumPixel-v0"]
-        for k, v in r.items():
-            print(f"dream  {k}: {v:,.0f} steps/s ({v / real:.2f}x the real pixel env)")
+        for dream, real, target in DREAM_ROWS:
+            ratio = r[dream] / r[real]
+            print(f"dream  {dream} / {real}: {r[dream]:,.0f} / {r[real]:,.0f} steps/s = {ratio:.3f} "
+                  f"(target >= {target}{'' if ratio >= target else ': not met'})")
+            r[f"{dream} / {real}"] = ratio
     return results

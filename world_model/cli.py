@@ -573,8 +573,19 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     args.check(args)  # every usage error before any work
+    _threads(args.parser)
     args.fn(args)
     return 0
+
+
+def _threads(parser: argparse.ArgumentParser) -> None:
+    """torch's intra-op threads: LAGNET_THREADS, else 1 (see world_model.threads)."""
+    from world_model import threads
+
+    try:
+        threads.apply()
+    except ValueError as e:
+        parser.error(str(e))
 
 
 if __name__ == "__main__":

@@ -141,7 +141,7 @@ class _DreamCore:
     def _observe(self, z, history, previous: np.ndarray | None) -> np.ndarray:
         if self.obs_type == "latent":
             features = self.model.latent_observation(z)
-            return features.astype(np.float32) if isinstance(features, np.ndarray) else features.numpy()
+            return np.asarray(features, dtype=np.float32) if isinstance(features, np.ndarray) else features.numpy()
         if previous is None or not self.model.angles:
             return _to_uint8(self.model.decode_window(_tensor(z), _tensor(history), fast=True))  # (B, 3, 32, 32)
         newest = _to_uint8(self.newest_frames(z))  # (B, 1, 32, 32)
@@ -182,8 +182,8 @@ class _DreamCore:
         if self.latent_noise > 0:
             noise = torch.randn(nz.shape[0], n, generator=self.generator) * self.latent_noise
             nz = xp.concatenate([nz[:, :n], nz[:, n:] + (noise.numpy() if xp is np else noise)], axis=-1)
-        finite = xp.isfinite(nz).all(-1) & xp.isfinite(reward)
-        diverged = ~finite | (xp.amax(xp.abs(nz), axis=-1) > self.threshold)
+        # not (|z| <= bound) is also true of NaN
+        diverged = ~(xp.amax(xp.abs(nz), axis=-1) <= self.threshold) | ~xp.isfinite(reward)
         nhist = xp.concatenate([history[:, 1:], z[:, None, :n]], axis=1)
         if diverged.any():  # keep the last finite state: never hand out a non-finite one
             nz = xp.where(diverged[:, None], z, nz)

@@ -436,11 +436,14 @@ class LagrangianDynamics(nn.Module):
         if learned is None:
             return None
         nets, params = learned
-        n, m = self.q_dim, (self.forces.action_dim if self.forces is not None else 0)
-        eps, periodic = self.inertia.eps, self.inertia.periodic
         if xp is torch:
-            return _Nets(n, m, eps, periodic, None, *(_torch_layers(net) for net in nets))
-        return derived(self, "numpy", params, lambda: _Nets(n, m, eps, periodic, _stack_numpy(nets)))
+            return self._shape()._replace(inertia=_torch_layers(nets[0]), potential=_torch_layers(nets[1]),
+                                          forces=_torch_layers(nets[2]) if len(nets) > 2 else ())
+        return derived(self, "numpy", params, lambda: self._shape()._replace(stacked=_stack_numpy(nets)))
+
+    def _shape(self) -> _Nets:
+        m = self.forces.action_dim if self.forces is not None else 0
+        return _Nets(self.q_dim, m, self.inertia.eps, self.inertia.periodic)
 
     def energy(self, z: Array) -> Array:
         """Total energy ``1/2 q_dot^T D q_dot + V``: ``(B, 2n)`` -> ``(B,)``."""
