@@ -189,8 +189,12 @@ class _DreamCore:
             nz = xp.where(diverged[:, None], z, nz)
             nhist = xp.where(diverged[:, None, None], history, nhist)
             reward = xp.where(diverged, xp.zeros_like(reward), reward)
-        terminated = (self.model.termination_logit(nz) > 0) & ~diverged
-        reward, terminated, diverged = (x if xp is np else x.numpy() for x in (reward, terminated, diverged))
+        if self.model.done_head is None:  # no termination (the pendulum)
+            terminated = np.zeros(len(diverged), dtype=bool)
+        else:
+            terminated = (self.model.termination_logit(nz) > 0) & ~diverged
+        if xp is torch:
+            reward, terminated, diverged = reward.numpy(), np.asarray(terminated), diverged.numpy()
         return nz, nhist, reward.astype(np.float64), terminated, diverged
 
     def render(self, z, history, size: int) -> np.ndarray:

@@ -59,9 +59,10 @@ def _affine(xp, x: Array, w: Array, b: Array | None = None) -> Array:
     return x @ w if b is None else x @ w + b
 
 
-def _sech2(xp, t: Array) -> Array:
-    """``1 - t^2``, the derivative of tanh at ``t = tanh(a)`` (torch: one fused op)."""
-    return torch.addcmul(torch.ones((), dtype=t.dtype, device=t.device), t, t, value=-1) if xp is torch else 1 - t * t
+def _times_sech2(xp, d: Array, t: Array) -> Array:
+    """``d (1 - t^2)``: a derivative carried through tanh, at ``t = tanh(a)`` (torch: its one fused,
+    differentiable kernel for this, tanh's backward)."""
+    return torch.ops.aten.tanh_backward(d, t) if xp is torch else d * (1 - t * t)
 
 
 def forward_mode(xp, layers: Sequence[tuple[Array, Array]], x: Array, dx: Array) -> tuple[Array, Array]:
@@ -84,10 +85,10 @@ def forward_mode(xp, layers: Sequence[tuple[Array, Array]], x: Array, dx: Array)
     for w, bias in layers[1:]:
         t = xp.tanh(v)
         if n == 1:  # one direction: the rows line up already
-            d = d * _sech2(xp, t)
+            d = _times_sech2(xp, d, t)
         else:
             rows = d.shape
-            d = (d.reshape(*rows[:-2], n, b, rows[-1]) * _sech2(xp, t)[..., None, :, :]).reshape(rows)
+            d = _times_sech2(xp, d.reshape(*rows[:-2], n, b, rows[-1]), t[..., None, :, :]).reshape(rows)
         v, d = _affine(xp, t, w, bias), _affine(xp, d, w)
     return v, d
 
