@@ -169,8 +169,12 @@ def _read_header(path: Path) -> tuple[dict[str, str], Layout]:
         hint = f"; shipped models: {sorted(PRETRAINED)}" if path.suffix != ".safetensors" else ""
         raise FileNotFoundError(f"no checkpoint at {path}{hint}")
     with open(path, "rb") as f:
-        head = f.read(2)
-    if head[:1] == b"\x80" or head == b"PK":
+        head = f.read(9)
+    # A safetensors file starts with its header's length (8 bytes, little-endian), then the JSON
+    # header; a length can begin with 0x80 too, so only a file that is not that is a pickle.
+    size = int.from_bytes(head[:8], "little") if len(head) == 9 else 0
+    is_safetensors = head[8:9] == b"{" and 0 < size < path.stat().st_size
+    if not is_safetensors and (head[:1] == b"\x80" or head[:2] == b"PK"):
         raise CheckpointError(
             f"{path} looks like a pickle / torch.save file; lagnet only loads safetensors checkpoints"
         )

@@ -432,6 +432,12 @@ class LagrangianDynamics(nn.Module):
             self._found = (key, found and (found, tuple(p for net in found for p in net.parameters())))
         return self._found[1]
 
+    @property
+    def supports_numpy(self) -> bool:
+        """Whether the numpy path can run: ``D``, ``V`` and ``B`` are all learned networks (given
+        functions, such as the analytic ones of the tests, are torch-only)."""
+        return self._learned() is not None
+
     def _nets(self, xp) -> _Nets | None:
         learned = self._learned()
         if learned is None:

@@ -320,6 +320,8 @@ class LagNetViP(nn.Module):
         """A small CPU float32 batch whose step records no gradient (see :data:`SMALL_BATCH`)."""
         if not isinstance(z, Tensor) or z.shape[0] > SMALL_BATCH or z.dtype != torch.float32 or z.device.type != "cpu":
             return False
+        if isinstance(self.dynamics, LagrangianDynamics) and not self.dynamics.supports_numpy:
+            return False  # given D, V or B functions run on torch only
         if not torch.is_grad_enabled():
             return True
         return not (z.requires_grad or (u is not None and u.requires_grad)

@@ -110,6 +110,24 @@ def test_pickle_is_refused(pendulum_ckpt: Path, tmp_path: Path, zipped: bool) ->
         wm.load(path)
 
 
+@pytest.mark.parametrize("low_byte", [0x80, ord("P")])
+def test_a_header_length_that_starts_like_a_pickle_still_loads(pendulum_ckpt: Path, tmp_path: Path,
+                                                                low_byte: int) -> None:
+    """A safetensors file begins with its header's length: one whose first byte is 0x80 (a pickle's
+    first byte) or 'P' (a zip's) is still a checkpoint."""
+    with safe_open(str(pendulum_ckpt), "pt") as f:
+        meta = f.metadata()
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    path = tmp_path / "aligned.safetensors"
+    for pad in range(0, 4096, 1):
+        save_file(tensors, str(path), metadata={**meta, "padding": " " * pad})
+        if path.read_bytes()[0] == low_byte:
+            break
+    else:
+        pytest.fail("no padding gave the wanted first byte")
+    assert state_dicts_equal(wm.load(path).state_dict(), wm.load(pendulum_ckpt).state_dict())
+
+
 def test_other_system(pendulum_ckpt: Path, acrobot_ckpt: Path) -> None:
     with pytest.raises(CheckpointError, match="is a checkpoint of the pendulum, but the acrobot was asked for"):
         wm.load(pendulum_ckpt, system="acrobot")
