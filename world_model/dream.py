@@ -183,7 +183,8 @@ class _DreamCore:
             noise = torch.randn(nz.shape[0], n, generator=self.generator) * self.latent_noise
             nz = xp.concatenate([nz[:, :n], nz[:, n:] + (noise.numpy() if xp is np else noise)], axis=-1)
         # not (|z| <= bound) is also true of NaN
-        diverged = ~(xp.amax(xp.abs(nz), axis=-1) <= self.threshold) | ~xp.isfinite(reward)
+        largest = abs(nz).max(-1) if xp is np else nz.abs().amax(-1)
+        diverged = ~(largest <= self.threshold) | ~xp.isfinite(reward)
         nhist = xp.concatenate([history[:, 1:], z[:, None, :n]], axis=1)
         if diverged.any():  # keep the last finite state: never hand out a non-finite one
             nz = xp.where(diverged[:, None], z, nz)

@@ -161,6 +161,17 @@ def _accelerations(xp, d: Array, dd: Array, dv: Array, tau: Array | None, qd: Ar
     return -_solve(xp, d, rhs)
 
 
+def _one_joint(j, dj, dv, tau, qd, eps: float):
+    """:func:`_accelerations` for one joint, in plain arithmetic on floats or ``(B,)`` arrays alike
+    (as :func:`_solve`'s closed forms): ``D = j^2 + eps``, ``dD/dq = 2 j j'``, and the one
+    Christoffel term ``c_111 = dD/dq - 1/2 dD/dq``, so ``q_ddot = -(1/2 dD/dq qd^2 + V' - tau) / D``.
+    On a single dream's Python floats it costs a third of the matrix form's numpy calls."""
+    rhs = j * dj * (qd * qd) + dv  # 1/2 (2 j j') qd^2 + V'
+    if tau is not None:
+        rhs = rhs - tau
+    return -rhs / (j * j + eps)
+
+
 class _Nets(NamedTuple):
     """The learned networks of a :class:`LagrangianDynamics` in one namespace's layout.
 
@@ -192,10 +203,27 @@ def _learned_field(nets: _Nets, xp, z: Array, u: Array | None) -> Array:
         j, dj = forward_mode(xp, nets.inertia, x, dx)
         dv = forward_mode(xp, nets.potential, x, dx)[1][:, 0]
         bq = forward_values(xp, nets.forces, x) if m else None
+    if n == 1:
+        return _one_joint_field(xp, nets, z, u, j, dj, dv, bq)
     d, dd = _inertia(xp, j.reshape(b, n, n), dj.reshape(n, b, n, n), nets.eps)
     tau = _mm(bq.reshape(b, n, m), u[:, :, None])[..., 0] if u is not None and m else None
     qdd = _accelerations(xp, d, dd, dv.reshape(n, b).T, tau, qd)
     return xp.concatenate([qd, qdd], axis=-1)
+
+
+def _one_joint_field(xp, nets: _Nets, z: Array, u: Array | None, j, dj, dv, bq) -> Array:
+    """:func:`_learned_field`'s last part for one joint: Python floats for a numpy batch of one, else
+    the columns ``(B,)``."""
+    m = nets.m
+    if isinstance(z, np.ndarray) and z.shape[0] == 1:
+        (j,), (dj,), (dv,), qd = j[0].tolist(), dj[0].tolist(), dv.tolist(), float(z[0, 1])
+        b, uu = bq[0].tolist() if m and u is not None else None, u[0].tolist() if m and u is not None else None
+        tau = sum(b[i] * uu[i] for i in range(m)) if b is not None else None
+        return np.array([[qd, _one_joint(j, dj, dv, tau, qd, nets.eps)]], dtype=z.dtype)
+    qd = z[:, 1]
+    tau = (bq * u).sum(-1) if m and u is not None else None
+    qdd = _one_joint(j[:, 0], dj[:, 0], dv, tau, qd, nets.eps)
+    return xp.stack([qd, qdd], axis=-1)
 
 
 def _torch_layers(net: JacobianMLP) -> tuple[tuple[Tensor, Tensor], ...]:

@@ -27,9 +27,10 @@ __all__ = ["LagNetViP", "LatentMLP", "Batch", "Losses", "to_tensor", "angle_feat
 #: single dream, one encoded observation): there numpy's per-call cost, a fraction of torch's,
 #: is what a step pays for.
 SMALL_BATCH = 8
-#: Frames encoded at a time without gradient (keeps the activations in cache; results per frame
-#: do not depend on it).
-ENCODE_CHUNK = 1024
+#: Frames encoded at a time without gradient: the first layer's activations of 256 frames (4 MB)
+#: stay in cache (26 us per frame here, against 47 us in chunks of 1,024 and 115 us in 4,096);
+#: results per frame do not depend on it.
+ENCODE_CHUNK = 256
 
 
 class Batch(NamedTuple):
