@@ -582,7 +582,7 @@ CONTROLLERS: dict[str, Callable[..., ModelController]] = {
 #: Controllers that read the learned energy, hence need a Lagrangian angle model.
 ENERGY_CONTROLLERS = ("mppi-energy", "shooting-energy", "cem-energy", "energy")
 #: The default controller of each system (the best measured on its shipped model).
-DEFAULT_CONTROLLER = {"pendulum": "mppi", "acrobot": "cem-energy"}
+DEFAULT_CONTROLLER = {"pendulum": "energy", "acrobot": "cem-energy"}
 
 
 def make_controller(name: str, model: LagNetViP, *, seed: int = 0, action_space: gym.Space | None = None,
