@@ -45,7 +45,7 @@ import torch
 import lagnet_envs  # noqa: F401 - registers the ids
 import world_model as wm
 from world_model import control
-from world_model.plan import REAL_PIXEL_IDS, bootstrap_ci, play_episode
+from world_model.plan import REAL_PIXEL_IDS, bootstrap_ci, episode_returns, play_episode
 from world_model.train import TrainingDiverged
 
 ROOT = Path(__file__).resolve().parents[1] / "results" / "control"
@@ -65,19 +65,6 @@ def model_steps(model: wm.LagNetViP) -> int:
     """Real transitions the shipped model was trained on (its data: N trajectories of T observations)."""
     d = model.run_config.data
     return int(d.num_trajectories * (d.horizon - 1))
-
-
-def rollout_returns(env: gym.Env, policy: Callable[[np.ndarray], Any], seeds: list[int]) -> list[float]:
-    out = []
-    for s in seeds:
-        obs, _ = env.reset(seed=s)
-        done, total = False, 0.0
-        while not done:
-            obs, reward, terminated, truncated, _ = env.step(policy(obs))
-            total += float(reward)
-            done = terminated or truncated
-        out.append(total)
-    return out
 
 
 # --------------------------------------------------------------------------- methods
@@ -139,9 +126,9 @@ def _real_agent(system: str, seed: int, episodes: int, env_id: str, **kwargs: An
     held_out = gym.make(env_id)
     policy = lambda obs: agent.predict(obs, deterministic=True)[0]  # noqa: E731
     steps = AGENT_STEPS[system]
-    curve = _Curve(lambda: rollout_returns(held_out, policy, episode_seeds(seed, episodes)), steps // CURVE_POINTS)
+    curve = _Curve(lambda: episode_returns(held_out, policy, episode_seeds(seed, episodes)), steps // CURVE_POINTS)
     agent.learn(total_timesteps=steps, callback=curve.callback)
-    returns = rollout_returns(held_out, policy, episode_seeds(seed, episodes))
+    returns = episode_returns(held_out, policy, episode_seeds(seed, episodes))
     return {"returns": returns, "curve": curve.points, "algo": algo, "env": env_id}
 
 
@@ -169,7 +156,7 @@ def dream_agent_method(system: str, seed: int, episodes: int) -> dict[str, Any]:
     agent.learn(total_timesteps=steps)
     real = EncodeObservation(gym.make(REAL_PIXEL_IDS[system]), model)
     policy = lambda obs: agent.predict(obs, deterministic=True)[0]  # noqa: E731
-    returns = rollout_returns(real, policy, episode_seeds(seed, episodes))
+    returns = episode_returns(real, policy, episode_seeds(seed, episodes))
     return {"returns": returns, "curve": [[0, float(np.mean(returns))]], "algo": algo, "dream_steps": steps,
             "model_steps": model_steps(model)}
 

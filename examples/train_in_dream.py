@@ -24,6 +24,7 @@ import torch
 
 import lagnet_envs  # noqa: F401 - registers the ids
 from world_model.dream import resolve_model
+from world_model.plan import episode_returns
 from world_model.wrappers import EncodeObservation
 
 
@@ -58,17 +59,8 @@ def make_agent(algo: str, env: gym.Env, seed: int):
 
 
 def evaluate(policy, env: gym.Env, episodes: int, seed: int) -> list[float]:
-    """Undiscounted returns of ``policy(obs) -> action`` over ``episodes`` seeded episodes."""
-    returns = []
-    for ep in range(episodes):
-        obs, _ = env.reset(seed=seed + ep)
-        done, total = False, 0.0
-        while not done:
-            obs, reward, terminated, truncated, _ = env.step(policy(obs))
-            total += float(reward)
-            done = terminated or truncated
-        returns.append(total)
-    return returns
+    """Undiscounted returns of ``policy(obs) -> action`` over ``episodes`` episodes seeded from ``seed``."""
+    return episode_returns(env, policy, [seed + ep for ep in range(episodes)])
 
 
 def main(args: Args) -> dict:

@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -27,7 +28,7 @@ from world_model.checkpoint import atomic_paths, resolve_model
 from world_model.control import DEFAULT_CONTROLLER, ModelController, MPCPlanner, make_controller
 from world_model.model import LagNetViP
 
-__all__ = ["PlanOptions", "run", "play_episode", "bootstrap_ci", "REAL_PIXEL_IDS"]
+__all__ = ["PlanOptions", "run", "play_episode", "episode_returns", "bootstrap_ci", "REAL_PIXEL_IDS"]
 
 #: The real pixel env of each system.
 REAL_PIXEL_IDS = {"pendulum": "LagPendulumPixel-v0", "acrobot": "LagAcrobotPixel-v0"}
@@ -56,6 +57,21 @@ def bootstrap_ci(values: np.ndarray | list[float], *, level: float = 0.95, resam
     means = x[rng.integers(0, len(x), size=(resamples, len(x)))].mean(1)
     lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
     return float(lo), float(hi)
+
+
+def episode_returns(env: gym.Env, policy: Callable[[Any], Any], seeds: list[int]) -> list[float]:
+    """Undiscounted returns of ``policy(obs) -> action`` on one episode per seed (the examples'
+    and the benchmarks' held-out evaluation)."""
+    returns = []
+    for seed in seeds:
+        obs, _ = env.reset(seed=seed)
+        done, total = False, 0.0
+        while not done:
+            obs, reward, terminated, truncated, _ = env.step(policy(obs))
+            total += float(reward)
+            done = terminated or truncated
+        returns.append(total)
+    return returns
 
 
 def _imagined_frame(controller: ModelController) -> np.ndarray:
