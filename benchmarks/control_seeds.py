@@ -358,7 +358,8 @@ def plot_curves(root: Path) -> None:
             style = "o-" if len(xs) > 1 else "s"
             (line,) = ax.plot(xs, mean, style, label=f"{method} ({len(rs)} seeds)")
             ax.fill_between(xs, lo, hi, alpha=0.2, color=line.get_color())
-        ax.set_xlabel("real environment steps used")
+        ax.set_xscale("symlog", linthresh=100)  # the planners' 0 and the loops' hundreds beside SAC's 20k
+        ax.set_xlabel("real environment steps used (symlog)")
         ax.set_ylabel("held-out real return (mean of 20 episodes)")
         ax.set_title(f"{system}: return vs real steps, 95 % bootstrap band over seeds")
         ax.legend(fontsize=8)
