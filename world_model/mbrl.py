@@ -1,6 +1,8 @@
 """The model-based loop: act in the real env, fit the world model to everything seen, train the agent in the dream.
 
-``lagnet mbrl pendulum --out runs/mbrl-pendulum`` runs :func:`run`. Iteration ``k``:
+``lagnet mbrl pendulum --out runs/mbrl-pendulum`` runs :func:`run`. With ``--actor planner``
+a controller of :mod:`world_model.control` on the current model acts on the pixels instead of
+an agent, and there is no dream stage (as PETS). Iteration ``k``:
 
 1. **collect**: ``episodes`` real episodes (``initial_episodes`` in iteration 0; or
    ``real_steps`` steps, the last episode cut short) in the real pixel env, through
