@@ -25,7 +25,8 @@ SYSTEMS = ("pendulum", "acrobot")
 #: What ``lagnet --help`` tells a user (the module docstring is for developers).
 DESCRIPTION = (
     "LagNetViP world models of pixel pendulum and acrobot environments: generate datasets, train and "
-    "evaluate models, compare ablations, watch and benchmark the learned dream, and run model-based RL. "
+    "evaluate models, compare ablations, watch and benchmark the learned dream, run model-based RL, control "
+    "the real envs with the learned physics (plan), and compare it with the true physics (inspect). "
     "'lagnet COMMAND --help' lists a command's options. A bad option exits with status 2 before any work starts."
 )
 
