@@ -41,6 +41,7 @@ from world_model.model import LagNetViP, to_tensor
 
 __all__ = [
     "Goal",
+    "input_matrix",
     "potential_maximum",
     "goal_from_observation",
     "MPPI",
@@ -59,6 +60,14 @@ EncoderFn = Callable[[np.ndarray, Tensor], Tensor]
 
 
 # ---------------------------------------------------------------------------- goals
+
+
+def input_matrix(model: LagNetViP, q: Tensor) -> Tensor:
+    """The learned ``B(q) (B, n, m)`` at configurations ``q (B, n)``, read off the forces network as its
+    response to unit torques (exact for the control-affine ``tau = B(q) u``)."""
+    m = model.config.action_dim
+    eye = torch.eye(m, device=q.device)
+    return torch.stack([model.dynamics.forces(q, eye[j].expand(len(q), m)) for j in range(m)], dim=-1)
 
 
 class Goal(NamedTuple):
@@ -133,8 +142,7 @@ def goal_from_observation(model: LagNetViP, obs: np.ndarray | Tensor) -> Goal:
         raise ValueError(f"a goal observation has shape (3, 32, 32), got {tuple(x.shape)}")
     z = model.encode(x[None].to(_device(model)))
     n = model.config.q_dim
-    v = _potential(dynamics, _grid(n, 720 if n == 1 else 180).to(_device(model)))
-    return Goal(z[0, :n].clone(), float(dynamics.energy(z)[0]), float(v.max() - v.min()))
+    return Goal(z[0, :n].clone(), float(dynamics.energy(z)[0]), potential_maximum(model).energy_scale)
 
 
 # ---------------------------------------------------------------------------- optimizers
@@ -403,7 +411,7 @@ class MPCPlanner(ModelController):
         self.reward_fn = reward_fn or model.reward
         self.prior = prior
         self._plan: Tensor | None = None
-        self.last_plan: Tensor | None = None  # the latents of the chosen sequence, (N, H + 1, L)
+        self.last_torques: Tensor | None = None  # the chosen sequence's torques, (N, H, m)
 
     def _forget(self, rows: np.ndarray | None) -> None:
         if rows is None or self._plan is None:
@@ -471,8 +479,17 @@ class MPCPlanner(ModelController):
             chosen = self.optimizer.optimize(objective, self._plan, self.low, self.high, self.generator, proposals)
         self._plan = torch.cat([chosen[:, 1:], chosen[:, -1:]], dim=1)  # warm start: the rest of the plan
         torques = self._torques_of(chosen[:, None])[:, 0]  # (N, H, m)
-        self.last_plan = self.model.rollout(z, torques)
+        self.last_torques = torques
         return torques[:, 0]
+
+    @property
+    def last_plan(self) -> Tensor | None:
+        """The latents the last chosen sequence leads to, ``(N, H + 1, L)``: rolled out on demand
+        (for pictures), not on every step."""
+        if self.last_torques is None or self.last_z is None:
+            return None
+        with torch.no_grad():
+            return self.model.rollout(self.last_z, self.last_torques)
 
 
 # ---------------------------------------------------------------------------- energy control
@@ -539,22 +556,15 @@ class EnergyController(ModelController):
         self.k = torch.from_numpy(lqr_gain(model, self.goal)).float().to(self.device)  # (m, L)
         n = model.config.q_dim
         with torch.no_grad():
-            self._b_goal = float(self._input_matrix(self.goal.q[None]).norm())
+            self._b_goal = float(input_matrix(self.model, self.goal.q[None]).norm())
         self.z_goal = torch.cat([self.goal.q, self.goal.q.new_zeros(n)])
-
-    def _input_matrix(self, q: Tensor) -> Tensor:
-        """The learned ``B(q) (B, n, m)``, read off the forces network as its response to unit torques."""
-        m = self.model.config.action_dim
-        eye = torch.eye(m, device=q.device)
-        cols = [self.model.dynamics.forces(q, eye[j].expand(len(q), m)) for j in range(m)]
-        return torch.stack(cols, dim=-1)
 
     def act(self, z: Tensor) -> Tensor:
         n = self.model.config.q_dim
         q, qd = z[:, :n], z[:, n:]
         g = self.goal
         gap = (g.energy - self.model.energy(z)) / g.energy_scale  # (N,)
-        power = torch.matmul(self._input_matrix(q).transpose(1, 2), qd[..., None])[..., 0]  # B^T q_dot (N, m)
+        power = torch.matmul(input_matrix(self.model, q).transpose(1, 2), qd[..., None])[..., 0]  # B^T q_dot (N, m)
         swing = self.gain * gap[:, None] * power / self._b_goal
         dz = z - self.z_goal
         dz = torch.cat([wrap_angle(dz[:, :n]), dz[:, n:]], dim=-1)

@@ -34,7 +34,7 @@ import torch
 
 from lagnet_envs import datasets, physics
 from world_model.checkpoint import atomic_paths
-from world_model.control import potential_maximum
+from world_model.control import input_matrix, potential_maximum
 from world_model.lagrangian import LagrangianDynamics
 from world_model.model import LagNetViP
 
@@ -66,9 +66,7 @@ def learned_quantities(model: LagNetViP, q: np.ndarray) -> dict[str, np.ndarray]
     qt = torch.as_tensor(q, dtype=torch.float32, device=next(model.parameters()).device)
     d, _ = dyn.inertia(qt)
     v, _ = dyn.potential(qt)
-    m = model.config.action_dim
-    eye = torch.eye(m, device=qt.device)
-    b = torch.stack([dyn.forces(qt, eye[j].expand(len(qt), m)) for j in range(m)], dim=-1)
+    b = input_matrix(model, qt)
     return {"D": d.double().cpu().numpy(), "V": v.double().cpu().numpy(), "B": b.double().cpu().numpy()}
 
 
