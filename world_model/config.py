@@ -30,10 +30,11 @@ VELOCITIES = ("kinematic", "fitted", "encoder")
 #: angles) or ``generic`` (a network of (cos q, sin q)).
 DECODERS = ("coordinate", "generic")
 #: Number of joints (angles) of each system.
-JOINTS = {"pendulum": 1, "acrobot": 2}
+JOINTS = {"pendulum": 1, "acrobot": 2, "cartpole": 2}
 _SYSTEM_DEFAULTS = {
     "pendulum": {"latent_dim": 4, "dt": 0.05, "action_dim": 1, "termination_head": False},
     "acrobot": {"latent_dim": 6, "dt": 0.2, "action_dim": 1, "termination_head": True},
+    "cartpole": {"latent_dim": 4, "dt": 0.02, "action_dim": 1, "termination_head": True},
 }
 #: Frames per observation: the environments stack the 3 most recent (the only supported value).
 FRAMES = 3
