@@ -3,10 +3,11 @@
 :class:`AnalyticModel` is a LagNetViP whose latent is the true state ``(q, q_dot)`` (``q`` as
 :mod:`lagnet_envs.physics` has it: revolute joints in rad, prismatic ones in m) and whose
 ``D``, ``V`` and ``B`` are :func:`lagnet_envs.physics.mass_matrix`, :func:`~lagnet_envs.physics.potential`
-and :func:`~lagnet_envs.physics.input_matrix` of the system's parameters, integrated by RK4 over
-the control period: the real environment's own equations and integrator (with one substep, the
-default), so a controller of :mod:`world_model.control` reads exactly what it reads on a learned
-model (``D``, ``V``, ``B``, the one-period step) and nothing a learned model could not give it.
+and :func:`~lagnet_envs.physics.input_matrix` of the system's parameters, and whose one-period step
+is the real environment's own (:func:`lagnet_envs.physics.rk4_step`, the closed-form Euler-Lagrange
+equations of those ``D``, ``V``, ``B``). A controller of :mod:`world_model.control` reads exactly
+what it reads on a learned model (``D``, ``V``, ``B``, the one-period step) and nothing a learned
+model could not give it.
 
 With :func:`true_score` (the task's own reward and termination) and :func:`state_encoder` (a
 state environment's observation to the true latent), a controller runs on ``LagCartPole-v0``
@@ -24,7 +25,7 @@ from lagnet_envs.physics import PRISMATIC, REVOLUTE
 from lagnet_envs.tasks import Task
 from world_model.config import ModelConfig
 from world_model.control import EncoderFn, TaskScore
-from world_model.lagrangian import LagrangianDynamics, integrate, wrap_angle
+from world_model.lagrangian import LagrangianDynamics, wrap_angle
 from world_model.model import LagNetViP
 
 __all__ = ["AnalyticModel", "true_score", "state_encoder"]
@@ -84,9 +85,27 @@ class AnalyticModel(LagNetViP):
         return (b @ u[..., None])[..., 0]
 
     def _step_by(self, z: Tensor, u: Tensor | None, dt: float) -> Tensor:
-        nz = integrate(self.dynamics, z, u, dt, method="rk4")
+        """The environment's own step, :func:`lagnet_envs.physics.rk4_step` (the Euler-Lagrange equations
+        of ``D``, ``V``, ``B``, in closed form), in float64; revolute coordinates wrapped."""
+        torque = np.zeros(len(z)) if u is None else _numpy(u)[:, 0]
+        nz = torch.from_numpy(physics.rk4_step(_numpy(z), torque, self.params, dt=dt)).to(z.dtype).to(z.device)
         n = self.config.q_dim
         return torch.cat([torch.where(self.revolute, wrap_angle(nz[:, :n]), nz[:, :n]), nz[:, n:]], dim=-1)
+
+    @torch.no_grad()
+    def step_jacobian(self, z: Tensor, u: Tensor) -> tuple[np.ndarray, np.ndarray]:
+        """``d step / dz (L, L)`` and ``d step / du (L, m)`` at ``z (L,)``, ``u (m,)``, by central
+        differences in float64 (the physics is numpy, which autograd cannot follow)."""
+        x = torch.cat([z, u]).double()
+        k, n_z = len(x), len(z)
+        h = DIFF_STEP * torch.eye(k, dtype=torch.float64)
+        points = torch.cat([x + h, x - h])  # (2k, L + m)
+        out = self._step_by(points[:, :n_z], points[:, n_z:], self.config.dt)
+        diff = out[:k] - out[k:]
+        q_dim = self.config.q_dim
+        diff[:, :q_dim] = torch.where(self.revolute, wrap_angle(diff[:, :q_dim]), diff[:, :q_dim])  # across the cut
+        jac = (diff / (2 * DIFF_STEP)).T.numpy()  # (L, L + m)
+        return jac[:, :n_z], jac[:, n_z:]
 
 
 def true_score(task: Task) -> TaskScore:

@@ -58,7 +58,10 @@ __all__ = [
     "pumped_energy",
     "potential_maximum",
     "goal_from_observation",
+    "lqr",
     "lqr_gain",
+    "linearise",
+    "deviation",
     "MPPI",
     "CEM",
     "ModelController",
@@ -487,7 +490,14 @@ class MPCPlanner(ModelController):
         optimizer: :class:`MPPI` (Box actions) or :class:`CEM` (Discrete); default by the space.
         horizon: latent steps planned ahead.
         energy_weight: weight of the energy term (0: none).
-        goal: the energy term's goal; default :func:`potential_maximum`.
+        value_weight: weight of the terminal LQR cost ``(z_H - z_goal)^T P (z_H - z_goal)`` subtracted
+            from the return (0: none; ``P`` of :func:`lqr` with ``q_weights``, ``r_weight``): where the
+            reward is flat (CartPole-v1's +1 per step), it tells a short horizon which of the surviving
+            sequences ends nearer balance with the cart centred. Unlike the energy term it is not
+            weighted by ``alive_H``: a sequence that ends the episode on its last step must not escape
+            it (the model runs on past a termination, and a fall ends far from the goal).
+        q_weights, r_weight: the LQR costs of the terminal term.
+        goal: the energy and terminal terms' goal; default :func:`potential_maximum`.
         score: the reward and termination to plan for (e.g. :func:`world_model.analytic.true_score`).
         reward_fn: ``r(z (B, L), u (B, m)) -> (B,)`` instead of the score's reward.
         prior: a controller whose closed-loop rollout in the model is proposed to the optimizer
@@ -496,14 +506,16 @@ class MPCPlanner(ModelController):
     """
 
     def __init__(self, model: LagNetViP, *, optimizer: MPPI | CEM | None = None, horizon: int = 30,
-                 energy_weight: float = 0.0, goal: Goal | None = None, score: TaskScore | None = None,
+                 energy_weight: float = 0.0, value_weight: float = 0.0, q_weights: Sequence[float] = (1.0, 0.1),
+                 r_weight: float = 0.001, goal: Goal | None = None, score: TaskScore | None = None,
                  reward_fn: RewardFn | None = None, prior: ModelController | None = None,
                  task: Task | str | None = None, action_space: gym.Space | None = None,
                  encoder: EncoderFn | None = None, seed: int = 0) -> None:
         super().__init__(model, task=task, action_space=action_space, encoder=encoder, seed=seed)
         _check_positive("horizon", horizon, int)
-        if not (isinstance(energy_weight, (int, float)) and math.isfinite(energy_weight) and energy_weight >= 0):
-            raise ValueError(f"energy_weight must be a finite number >= 0, got {energy_weight!r}")
+        for name, value in (("energy_weight", energy_weight), ("value_weight", value_weight)):
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
         discrete = self.choices is not None
         self.optimizer = optimizer or (CEM() if discrete else MPPI())
         if self.optimizer.discrete != discrete:
@@ -512,8 +524,17 @@ class MPCPlanner(ModelController):
                              f"{self.action_space}")
         self.horizon = int(horizon)
         self.energy = None
+        if (energy_weight > 0 or value_weight > 0) and goal is None:
+            goal = potential_maximum(model)
         if energy_weight > 0:
-            self.energy = EnergyTerm(goal if goal is not None else potential_maximum(model), float(energy_weight))
+            self.energy = EnergyTerm(goal, float(energy_weight))
+        self.value: tuple[float, Tensor, Tensor, Tensor] | None = None  # weight, P, z_goal, revolute
+        if value_weight > 0:
+            _check_positive("r_weight", r_weight)
+            p = torch.from_numpy(lqr(model, goal, q_weights=q_weights, r_weight=r_weight)[1]).float()
+            z_goal = torch.cat([goal.q, goal.q.new_zeros(model.config.q_dim)])
+            self.value = (float(value_weight), p.to(self.device), z_goal, torch.tensor(revolute_joints(model),
+                                                                                      device=self.device))
         score = score or model_score(model)
         if reward_fn is not None:
             score = score._replace(reward=lambda z, u, z_next: reward_fn(z, u))
@@ -557,6 +578,10 @@ class MPCPlanner(ModelController):
             g = self.energy.goal
             gap = (pumped_energy(model, zt) - g.energy).abs() / g.energy_scale
             total = total - alive * self.energy.weight * gap
+        if self.value is not None:
+            weight, p, z_goal, revolute = self.value
+            dz = deviation(zt, z_goal, revolute)
+            total = total - weight * ((dz @ p) * dz).sum(-1)  # also if terminated: falling ends far off
         total = torch.where(torch.isfinite(total) & torch.isfinite(zt).all(-1), total, -torch.inf)
         return total.view(n, s)
 
@@ -628,17 +653,24 @@ def _state_weights(q_weights: Sequence[float], n: int) -> np.ndarray:
 
 
 def linearise(model: LagNetViP, goal: Goal) -> tuple[np.ndarray, np.ndarray]:
-    """The learned one-period dynamics linearised at ``(goal.q, 0)``, ``u = 0``: ``A (L, L)``, ``B (L, m)``."""
+    """The learned one-period dynamics linearised at ``(goal.q, 0)``, ``u = 0``: ``A (L, L)``, ``B (L, m)``.
+
+    By autograd through ``model.step``; a model whose step autograd cannot follow (the analytic one
+    of :mod:`world_model.analytic` evaluates numpy physics) gives its own ``step_jacobian(z, u)``.
+    """
     n, m = model.config.q_dim, model.config.action_dim
     z0 = torch.cat([goal.q, goal.q.new_zeros(n)])[None]
     u0 = goal.q.new_zeros(1, m)
+    if hasattr(model, "step_jacobian"):
+        return model.step_jacobian(z0[0], u0[0])
     jz, ju = torch.func.jacrev(lambda z, u: model.step(z, u)[0], argnums=(0, 1))(z0, u0)
     return jz[:, 0].detach().double().cpu().numpy(), ju[:, 0].detach().double().cpu().numpy()
 
 
-def lqr_gain(model: LagNetViP, goal: Goal, *, q_weights: Sequence[float] = (1.0, 0.1),
-             r_weight: float = 0.001) -> np.ndarray:
-    """The LQR gain ``K (m, L)`` of the learned one-period dynamics linearised at ``(goal.q, 0)``, ``u = 0``.
+def lqr(model: LagNetViP, goal: Goal, *, q_weights: Sequence[float] = (1.0, 0.1),
+        r_weight: float = 0.001) -> tuple[np.ndarray, np.ndarray]:
+    """The LQR of the learned one-period dynamics linearised at ``(goal.q, 0)``, ``u = 0``: the gain
+    ``K (m, L)`` and the cost-to-go ``P (L, L)`` (``dz^T P dz`` from a deviation ``dz``).
 
     The state cost per period is ``q_weights``: ``(configuration, velocity)`` weights for every
     joint (Pendulum-v1's reward weights by default) or one weight per latent coordinate ``(2 n,)``;
@@ -649,7 +681,20 @@ def lqr_gain(model: LagNetViP, goal: Goal, *, q_weights: Sequence[float] = (1.0,
     a, b = linearise(model, goal)
     cost = np.diag(_state_weights(q_weights, n))
     p = _dare(a, b, cost, np.eye(m) * r_weight)
-    return np.linalg.solve(np.eye(m) * r_weight + b.T @ p @ b, b.T @ p @ a)
+    return np.linalg.solve(np.eye(m) * r_weight + b.T @ p @ b, b.T @ p @ a), p
+
+
+def lqr_gain(model: LagNetViP, goal: Goal, *, q_weights: Sequence[float] = (1.0, 0.1),
+             r_weight: float = 0.001) -> np.ndarray:
+    """The LQR gain ``K (m, L)`` of :func:`lqr`."""
+    return lqr(model, goal, q_weights=q_weights, r_weight=r_weight)[0]
+
+
+def deviation(z: Tensor, z_goal: Tensor, revolute: Tensor) -> Tensor:
+    """``z - z_goal`` ``(N, L)``, the differences of the revolute coordinates (``revolute (n,)``) wrapped."""
+    n = revolute.shape[0]
+    dz = z - z_goal
+    return torch.cat([_wrap_joints(dz[..., :n], revolute), dz[..., n:]], dim=-1)
 
 
 class LQRController(ModelController):
@@ -680,9 +725,7 @@ class LQRController(ModelController):
 
     def deviation(self, z: Tensor) -> Tensor:
         """``z - z_goal`` ``(N, L)``, the revolute coordinates' differences wrapped."""
-        n = self.model.config.q_dim
-        dz = z - self.z_goal
-        return torch.cat([_wrap_joints(dz[:, :n], self.revolute), dz[:, n:]], dim=-1)
+        return deviation(z, self.z_goal, self.revolute)
 
     def act(self, z: Tensor) -> Tensor:
         return (-(self.deviation(z) @ self.k.T)).clamp(self.low, self.high)
@@ -794,8 +837,10 @@ TASK_SETTINGS: dict[tuple[str, str], dict[str, Any]] = {
         "lqr": {"q_weights": (1.0, 10.0, 1.0, 1.0), "r_weight": 0.1},
         "energy": {"q_weights": (1.0, 10.0, 1.0, 1.0), "r_weight": 0.1, "gain": 50.0, "switch_angle": 0.35,
                    "switch_energy": 0.25},
-        "cem": {"optimizer": CEM(samples=64, elites=8, iterations=2), "horizon": 25},
-        "shooting": {"optimizer": CEM(samples=128, iterations=1), "horizon": 25},
+        "cem": {"optimizer": CEM(samples=64, elites=8, iterations=2), "horizon": 25, "value_weight": 0.1,
+                "q_weights": (1.0, 10.0, 1.0, 1.0), "r_weight": 0.1},
+        "shooting": {"optimizer": CEM(samples=128, iterations=1), "horizon": 25, "value_weight": 0.1,
+                     "q_weights": (1.0, 10.0, 1.0, 1.0), "r_weight": 0.1},
     },
     ("cartpole", "swingup"): {
         "default": "energy",
