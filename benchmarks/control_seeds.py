@@ -18,6 +18,13 @@ interval (seeds resampled, then episodes within each), the interquartile mean (I
 episodes, and per-seed means; ``summary.csv``, ``summary.md`` and ``curves-SYSTEM.png``
 (one line per method, its interval band across seeds).
 
+``summarize`` counts a file only if it sits at ``SYSTEM/METHOD/seed-S.json`` of its own
+``system``, ``method`` and ``seed``, its ``episode_seeds`` are seed ``S``'s, and it holds finite
+returns, a curve and timings (or says in ``failed`` why the seed failed). Every other file gets
+one line on stderr naming it and the problem, counts nowhere, and makes the exit status 1.
+``--readme`` rewrites only what lies between the two marker lines, each found exactly once
+(otherwise nothing is written: exit status 2), and every file is written atomically.
+
 Pendulum methods: ``energy``, ``mppi`` (the planners on the shipped model, through its
 encoder on the pixel env), ``sac-state`` (SB3 SAC on ``LagPendulum-v0``, evaluated there),
 ``sac-pixel`` (SAC with ``SmallCNN`` on ``LagPendulumPixel-v0``), ``sac-dream`` (SAC only in
@@ -30,8 +37,10 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import json
 import os
+import re
 import sys
 import time
 from collections.abc import Callable
@@ -45,6 +54,7 @@ import torch
 import lagnet_envs  # noqa: F401 - registers the ids
 import world_model as wm
 from world_model import control
+from world_model.checkpoint import atomic_paths
 from world_model.plan import REAL_PIXEL_IDS, bootstrap_ci, episode_returns, play_episode
 from world_model.train import TrainingDiverged
 
@@ -267,64 +277,201 @@ def hierarchical_ci(per_seed: list[np.ndarray], *, resamples: int = 10_000, seed
     return float(lo), float(hi)
 
 
-def load_results(root: Path) -> dict[tuple[str, str], list[dict[str, Any]]]:
-    out: dict[tuple[str, str], list[dict[str, Any]]] = {}
-    for path in sorted(root.glob("*/*/seed-*.json")):
+class BadResult(ValueError):
+    """A result file that ``summarize`` does not count; the message names the problem."""
+
+
+def _is_number(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _check_returns(r: dict[str, Any], seed: int) -> None:
+    returns = r.get("returns")
+    if not isinstance(returns, list) or not returns:
+        raise BadResult(f"'returns' is {_describe(returns)}, not a non-empty list of numbers "
+                        "(a seed that failed says so in 'failed')")
+    bad = [x for x in returns if not (_is_number(x) and np.isfinite(x))]
+    if bad:
+        raise BadResult(f"'returns' holds {bad[0]!r}; every return must be a finite number")
+    if "episodes" in r and r["episodes"] != len(returns):
+        raise BadResult(f"'episodes' is {r['episodes']!r} but 'returns' holds {len(returns)}")
+    if "episode_seeds" in r and r["episode_seeds"] != episode_seeds(seed, len(returns)):
+        raise BadResult(f"'episode_seeds' are not seed {seed}'s held-out episodes "
+                        f"({EVAL_SEED} + 100 x {seed} + i): the file belongs to another seed")
+
+
+def _check_curve(r: dict[str, Any]) -> None:
+    curve = r.get("curve")
+    if not isinstance(curve, list) or not curve:
+        raise BadResult(f"'curve' is {_describe(curve)}, not a non-empty list of [real steps, mean return] points")
+    for point in curve:
+        ok = (isinstance(point, list) and len(point) == 2 and isinstance(point[0], int)
+              and not isinstance(point[0], bool) and point[0] >= 0 and _is_number(point[1]) and np.isfinite(point[1]))
+        if not ok:
+            raise BadResult(f"'curve' holds {point!r}; each point must be [real steps (an integer >= 0), "
+                            "a finite mean return]")
+
+
+def _check_extras(r: dict[str, Any]) -> None:
+    ms = r.get("ms_per_action", 0.0)
+    if not (_is_number(ms) and np.isfinite(ms) and ms >= 0):
+        raise BadResult(f"'ms_per_action' is {ms!r}, not a finite number >= 0")
+    steps = r.get("model_steps", 0)
+    if not (isinstance(steps, int) and not isinstance(steps, bool) and steps >= 0):
+        raise BadResult(f"'model_steps' is {steps!r}, not an integer >= 0")
+
+
+def _describe(x: Any) -> str:
+    return "missing" if x is None else f"{x!r}" if len(repr(x)) <= 40 else f"a {type(x).__name__}"
+
+
+def read_result(path: Path) -> dict[str, Any]:
+    """One result file, checked: it must sit at ``SYSTEM/METHOD/seed-S.json`` of its own ``system``,
+    ``method`` and ``seed``, and hold finite returns (or say in ``failed`` why the seed failed).
+
+    Raises:
+        BadResult: the first problem found, in words.
+    """
+    system, method, name = path.parent.parent.name, path.parent.name, path.name
+    try:
         r = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError) as e:
+        raise BadResult(f"cannot be read ({e.strerror or e})") from None
+    except ValueError as e:  # a truncated file too
+        raise BadResult(f"is not JSON (truncated?): {e}") from None
+    if not isinstance(r, dict):
+        raise BadResult(f"holds a JSON {type(r).__name__}, not an object")
+    for key, folder in (("system", system), ("method", method)):
+        if r.get(key) != folder:
+            raise BadResult(f"its {key} is {_describe(r.get(key))}, but it sits in the folder of {key} {folder!r}")
+    seed = r.get("seed")
+    if not (isinstance(seed, int) and not isinstance(seed, bool) and seed >= 0):
+        raise BadResult(f"its seed is {_describe(seed)}, not an integer >= 0")
+    if name != f"seed-{seed}.json":
+        raise BadResult(f"its seed is {seed}, but the file is named {name} (expected seed-{seed}.json)")
+    failed = r.setdefault("failed", "")
+    if not isinstance(failed, str):
+        raise BadResult(f"'failed' is {_describe(failed)}, not the reason a seed failed (a string)")
+    if failed:
+        return r
+    _check_returns(r, seed)
+    _check_curve(r)
+    _check_extras(r)
+    return r
+
+
+def load_results(root: Path) -> tuple[dict[tuple[str, str], list[dict[str, Any]]], list[tuple[Path, str]]]:
+    """The checked results under ``root`` by ``(system, method)``, and the rejected files with their problem."""
+    out: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    rejected: list[tuple[Path, str]] = []
+    for path in sorted(root.glob("*/*/seed-*.json")):
+        try:
+            r = read_result(path)
+        except BadResult as e:
+            rejected.append((path, str(e)))
+            continue
         out.setdefault((r["system"], r["method"]), []).append(r)
-    for rs in out.values():
-        for r in rs:
-            r.setdefault("failed", "")
-    return out
+    for rs in out.values():  # one file per seed by construction (seed-S.json of seed S); kept as a guard
+        seeds = [r["seed"] for r in rs]
+        assert len(set(seeds)) == len(seeds), seeds
+    return out, rejected
 
 
 #: The README's table of results sits between these lines (``summarize --readme README.md``).
 README_START, README_END = "<!-- control-summary -->", "<!-- /control-summary -->"
+#: Anything that looks like one of the markers (a misspelled one must not pass unnoticed).
+_MARKER_LIKE = re.compile(r"<!--\s*/?\s*control[-_ ]?summary\s*-->", re.IGNORECASE)
 
 
-def summarize(root: Path, readme: Path | None = None) -> list[dict[str, Any]]:
-    rows = []
-    for (system, method), everything in sorted(load_results(root).items()):
-        results = [r for r in everything if not r.get("failed")]
-        failed = len(everything) - len(results)
-        if not results:
-            continue
-        per_seed = [np.asarray(r["returns"], dtype=np.float64) for r in results]
-        lo, hi = hierarchical_ci(per_seed, resamples=2000)
-        final_steps = [r["curve"][-1][0] if r.get("curve") else 0 for r in results]
-        rows.append({
-            "system": system, "method": method, "seeds": len(results), "failed_seeds": failed,
-            "episodes_per_seed": int(np.median([len(x) for x in per_seed])),
-            "mean": float(np.mean([x.mean() for x in per_seed])), "ci95_low": lo, "ci95_high": hi,
-            "iqm": iqm(np.concatenate(per_seed)),
-            "seed_means": " ".join(f"{x.mean():.1f}" for x in per_seed),
-            "real_steps": int(np.median(final_steps)),
-            "model_data_steps": int(results[0].get("model_steps", 0)),
-            "ms_per_action": float(np.median([r["ms_per_action"] for r in results])) if "ms_per_action" in results[0]
-            else None,
-        })
-    with (root / "summary.csv").open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+def readme_parts(text: str) -> tuple[str, str]:
+    """The README's text before its table (through the start marker) and after it (from the end marker).
+
+    Raises:
+        ValueError: the markers are not each found exactly once, in order, or a line looks like
+            a misspelled marker (so that rewriting the table could never drop the rest of the file).
+    """
+    counts = {m: text.count(m) for m in (README_START, README_END)}
+    wrong = [f"{m} {n} times" for m, n in counts.items() if n != 1]
+    if wrong:
+        raise ValueError(f"the markers must each appear exactly once; found {', '.join(wrong)}")
+    lookalikes = [m for m in _MARKER_LIKE.findall(text) if m not in (README_START, README_END)]
+    if lookalikes:
+        raise ValueError(f"{lookalikes[0]!r} looks like a misspelled marker; write {README_START} or {README_END}")
+    head, _, rest = text.partition(README_START)
+    if README_END not in rest:
+        raise ValueError(f"{README_END} comes before {README_START}")
+    _, _, tail = rest.partition(README_END)
+    return head + README_START, README_END + tail
+
+
+def _write_text(path: Path, text: str) -> None:
+    with atomic_paths(path) as (tmp,):
+        tmp.write_text(text)
+
+
+def summarize(root: Path, readme: Path | None = None) -> tuple[list[dict[str, Any]], list[tuple[Path, str]]]:
+    """Write ``summary.csv``, ``summary.md``, ``curves-SYSTEM.png`` (and the README's table) from the
+    checked results; the rows and the rejected files ``(path, problem)``, which count nowhere.
+
+    Writes nothing when no file can be used (no rows then).
+
+    Raises:
+        ValueError: ``readme``'s markers are not each found once (nothing is written then).
+    """
+    results, rejected = load_results(root)
+    parts = readme_parts(readme.read_text()) if readme is not None else None
+    if not results:
+        return [], rejected
+    rows = [_row(system, method, everything) for (system, method), everything in sorted(results.items())]
+    table = io.StringIO(newline="")
+    writer = csv.DictWriter(table, fieldnames=list(rows[0]))
+    writer.writeheader()
+    writer.writerows(rows)
+    _write_text(root / "summary.csv", table.getvalue())
     lines = ["| system | method | seeds x episodes | mean [95 % CI] | IQM | real steps used | ms/action | seed means |",
              "|---|---|---|---|---:|---:|---:|---|"]
-    for r in rows:
-        ms = f"{r['ms_per_action']:.0f}" if r["ms_per_action"] is not None else ""
-        failed = f" ({r['failed_seeds']} failed)" if r["failed_seeds"] else ""
-        seeds = f"{r['seeds']} x {r['episodes_per_seed']}{failed}"
-        lines.append(f"| {r['system']} | {r['method']} | {seeds} | "
-                     f"{r['mean']:.1f} [{r['ci95_low']:.1f}, {r['ci95_high']:.1f}] | {r['iqm']:.1f} | "
-                     f"{_steps(r)} | {ms} | {r['seed_means']} |")
-    (root / "summary.md").write_text("\n".join(lines) + "\n")
+    lines += [_table_line(r) for r in rows]
+    _write_text(root / "summary.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
-    if readme is not None:
-        text = readme.read_text()
-        head, _, rest = text.partition(README_START)
-        _, _, tail = rest.partition(README_END)
-        readme.write_text(f"{head}{README_START}\n" + "\n".join(lines) + f"\n{README_END}{tail}")
-    plot_curves(root)
-    return rows
+    if parts is not None:
+        head, tail = parts
+        _write_text(readme, f"{head}\n" + "\n".join(lines) + f"\n{tail}")
+    plot_curves(root, results)
+    return rows, rejected
+
+
+def _row(system: str, method: str, everything: list[dict[str, Any]]) -> dict[str, Any]:
+    """One line of the summary: the seeds that did not fail, pooled (numbers None if every seed failed)."""
+    results = [r for r in everything if not r["failed"]]
+    row: dict[str, Any] = {"system": system, "method": method, "seeds": len(results),
+                           "failed_seeds": len(everything) - len(results)}
+    if not results:
+        return {**row, **dict.fromkeys(("episodes_per_seed", "mean", "ci95_low", "ci95_high", "iqm", "seed_means",
+                                        "real_steps", "model_data_steps", "ms_per_action"))}
+    per_seed = [np.asarray(r["returns"], dtype=np.float64) for r in results]
+    lo, hi = hierarchical_ci(per_seed, resamples=2000)
+    timed = [r["ms_per_action"] for r in results if "ms_per_action" in r]
+    return {
+        **row,
+        "episodes_per_seed": int(np.median([len(x) for x in per_seed])),
+        "mean": float(np.mean([x.mean() for x in per_seed])), "ci95_low": lo, "ci95_high": hi,
+        "iqm": iqm(np.concatenate(per_seed)),
+        "seed_means": " ".join(f"{x.mean():.1f}" for x in per_seed),
+        "real_steps": int(np.median([r["curve"][-1][0] for r in results])),
+        "model_data_steps": int(results[0].get("model_steps", 0)),
+        "ms_per_action": float(np.median(timed)) if timed else None,
+    }
+
+
+def _table_line(r: dict[str, Any]) -> str:
+    failed = f" ({r['failed_seeds']} failed)" if r["failed_seeds"] else ""
+    if not r["seeds"]:
+        return f"| {r['system']} | {r['method']} | 0{failed} | every seed failed |  |  |  |  |"
+    ms = f"{r['ms_per_action']:.0f}" if r["ms_per_action"] is not None else ""
+    seeds = f"{r['seeds']} x {r['episodes_per_seed']}{failed}"
+    return (f"| {r['system']} | {r['method']} | {seeds} | "
+            f"{r['mean']:.1f} [{r['ci95_low']:.1f}, {r['ci95_high']:.1f}] | {r['iqm']:.1f} | "
+            f"{_steps(r)} | {ms} | {r['seed_means']} |")
 
 
 def _steps(row: dict[str, Any]) -> str:
@@ -334,13 +481,13 @@ def _steps(row: dict[str, Any]) -> str:
     return f"{row['real_steps']:,}"
 
 
-def plot_curves(root: Path) -> None:
+def plot_curves(root: Path, results: dict[tuple[str, str], list[dict[str, Any]]]) -> None:
+    """``curves-SYSTEM.png`` from checked results (:func:`load_results`)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    results = load_results(root)
     for system in sorted({s for s, _ in results}):
         fig, ax = plt.subplots(figsize=(7, 4.5))
         for (s, method), rs in sorted(results.items()):
@@ -358,13 +505,17 @@ def plot_curves(root: Path) -> None:
             style = "o-" if len(xs) > 1 else "s"
             (line,) = ax.plot(xs, mean, style, label=f"{method} ({len(rs)} seeds)")
             ax.fill_between(xs, lo, hi, alpha=0.2, color=line.get_color())
+        if not ax.lines:  # every seed of every method of the system failed
+            plt.close(fig)
+            continue
         ax.set_xscale("symlog", linthresh=100)  # the planners' 0 and the loops' hundreds beside SAC's 20k
         ax.set_xlabel("real environment steps used (symlog)")
         ax.set_ylabel("held-out real return (mean of 20 episodes)")
         ax.set_title(f"{system}: return vs real steps, 95 % bootstrap band over seeds")
         ax.legend(fontsize=8)
         fig.tight_layout()
-        fig.savefig(root / f"curves-{system}.png", dpi=110)
+        with atomic_paths(root / f"curves-{system}.png") as (tmp,):
+            fig.savefig(tmp, dpi=110)
         plt.close(fig)
 
 
@@ -375,7 +526,30 @@ def _seeds(text: str) -> list[int]:
     return [int(x) for x in text.split(",")]
 
 
-def main(argv: list[str] | None = None) -> None:
+def _summarize_command(p: argparse.ArgumentParser, root: Path, readme: Path | None) -> int:
+    """``summarize``: usage errors (exit 2) before any work; exit 1 if a result file was rejected."""
+    if not root.is_dir():
+        p.error(f"--root {root}: no such directory (the results are ROOT/SYSTEM/METHOD/seed-S.json)")
+    if readme is not None:
+        try:
+            readme_parts(readme.read_text())
+        except (OSError, UnicodeDecodeError) as e:
+            p.error(f"--readme {readme}: cannot be read ({getattr(e, 'strerror', None) or e})")
+        except ValueError as e:
+            p.error(f"--readme {readme}: {e}; the README was left unchanged")
+    rows, rejected = summarize(root, readme)
+    for path, problem in rejected:
+        print(f"rejected {path}: {problem}", file=sys.stderr)
+    if not rows:
+        print(f"summarize: no usable result files under {root} (SYSTEM/METHOD/seed-S.json); nothing written",
+              file=sys.stderr)
+        return 1
+    if rejected:
+        print(f"summarize: {len(rejected)} result file(s) rejected and not counted", file=sys.stderr)
+    return 1 if rejected else 0
+
+
+def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run")
@@ -389,13 +563,13 @@ def main(argv: list[str] | None = None) -> None:
     s.add_argument("--readme", type=Path, help="also write the table into this README, between its markers")
     args = p.parse_args(argv)
     if args.command == "summarize":
-        summarize(args.root, args.readme)
-        return
+        return _summarize_command(p, args.root, args.readme)
     methods = args.methods.split(",")
     unknown = sorted(set(methods) - set(METHODS[args.system]))
     if unknown:
         p.error(f"unknown methods {unknown} for {args.system}; choose from {sorted(METHODS[args.system])}")
     run(args.system, methods, _seeds(args.seeds), episodes=args.episodes, root=args.root)
+    return 0
 
 
 if __name__ == "__main__":

@@ -1,0 +1,190 @@
+"""benchmarks/control_seeds.py summarize: a table only from files whose folder, system, method and
+seed agree, one line per rejected file, and a README rewritten only between both of its markers."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+_spec = importlib.util.spec_from_file_location("control_seeds", REPO / "benchmarks" / "control_seeds.py")
+cs = importlib.util.module_from_spec(_spec)
+sys.modules["control_seeds"] = cs
+_spec.loader.exec_module(cs)
+
+README = f"""# project
+
+intro
+
+{cs.README_START}
+| old table |
+{cs.README_END}
+
+## after the table
+
+more text
+"""
+
+
+def result(system: str, method: str, seed: int, returns: list[float], **extra) -> dict:
+    """A result file's content as ``run`` writes it."""
+    return {"returns": returns, "curve": [[0, sum(returns) / len(returns)]] if returns else [],
+            "system": system, "method": method, "seed": seed, "episodes": len(returns),
+            "episode_seeds": cs.episode_seeds(seed, len(returns)), "wall_seconds": 1.0, "threads": 1, **extra}
+
+
+def write(root: Path, rel: str, content) -> Path:
+    path = root / rel
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(content if isinstance(content, str) else json.dumps(content))
+    return path
+
+
+@pytest.fixture
+def root(tmp_path: Path) -> Path:
+    """Two good energy seeds and one good mppi seed of the pendulum."""
+    root = tmp_path / "results"
+    for seed in (0, 1):
+        write(root, f"pendulum/energy/seed-{seed}.json", result("pendulum", "energy", seed, [-100.0 - seed, -110.0]))
+    write(root, "pendulum/mppi/seed-0.json", result("pendulum", "mppi", 0, [-150.0, -160.0]))
+    return root
+
+
+def summarize(argv: list[str], capsys) -> tuple[int, str, str]:
+    try:
+        code = cs.main(["summarize", *argv])
+    except SystemExit as e:
+        code = e.code
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def rows(root: Path) -> dict[str, dict]:
+    import csv
+
+    with (root / "summary.csv").open() as f:
+        return {r["method"]: r for r in csv.DictReader(f)}
+
+
+# --------------------------------------------------------------------------- the README's markers
+
+
+@pytest.mark.parametrize("end", ["<!-- /control-summary  -->", "<!-- /control-sumary -->", ""],
+                         ids=["extra-space", "misspelled", "missing"])
+def test_a_readme_without_its_end_marker_is_left_unchanged(root: Path, tmp_path: Path, capsys, end: str) -> None:
+    readme = write(tmp_path, "README.md", README.replace(cs.README_END, end))
+    before = readme.read_bytes()
+    code, _, err = summarize(["--root", str(root), "--readme", str(readme)], capsys)
+    assert code == 2 and "--readme" in err and "unchanged" in err
+    assert readme.read_bytes() == before
+    assert not (root / "summary.md").exists()  # refused before any work
+
+
+def test_a_readme_without_markers_or_with_two_is_refused(root: Path, tmp_path: Path, capsys) -> None:
+    for text in ("# no markers\n", README + README):
+        readme = write(tmp_path, "README.md", text)
+        code, _, err = summarize(["--root", str(root), "--readme", str(readme)], capsys)
+        assert code == 2 and "exactly once" in err
+        assert readme.read_text() == text
+
+
+def test_the_table_replaces_only_what_lies_between_the_markers(root: Path, tmp_path: Path, capsys) -> None:
+    readme = write(tmp_path, "README.md", README)
+    inode = readme.stat().st_ino
+    code, _, err = summarize(["--root", str(root), "--readme", str(readme)], capsys)
+    assert code == 0, err
+    text = readme.read_text()
+    head, _, rest = text.partition(cs.README_START)
+    table, _, tail = rest.partition(cs.README_END)
+    assert head == README.partition(cs.README_START)[0]
+    assert tail == README.partition(cs.README_END)[2] and text.endswith("more text\n")
+    assert "| old table |" not in table and "| pendulum | energy | 2 x 2 |" in table
+    assert readme.stat().st_ino != inode  # written to a temporary file, then renamed over the README
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".README")]
+
+
+# --------------------------------------------------------------------------- which files count
+
+
+def test_only_files_whose_folder_system_method_and_seed_agree_count(root: Path, capsys) -> None:
+    mppi = json.loads((root / "pendulum/mppi/seed-0.json").read_text())
+    write(root, "pendulum/energy/seed-2.json", {**mppi, "seed": 2})  # an mppi result copied into energy/
+    write(root, "acrobot/energy/seed-3.json", result("pendulum", "energy", 3, [-1.0]))  # wrong system folder
+    energy0 = (root / "pendulum/energy/seed-0.json").read_text()
+    write(root, "pendulum/energy/seed-9.json", energy0)  # seed 0 renamed seed 9
+    write(root, "pendulum/energy/seed-01.json", energy0)  # seed 0 again, under another name for it
+    relabelled = {**json.loads(energy0), "seed": 5}  # relabelled, but its episodes are seed 0's
+    write(root, "pendulum/energy/seed-5.json", relabelled)
+    code, out, err = summarize(["--root", str(root)], capsys)
+    assert code == 1
+    assert rows(root)["energy"]["seeds"] == "2" and "| pendulum | energy | 2 x 2 |" in out
+    lines = err.strip().splitlines()
+    rejected = {line.split(":")[0].removeprefix("rejected ") for line in lines if line.startswith("rejected ")}
+    assert rejected == {str(root / p) for p in ("pendulum/energy/seed-2.json", "acrobot/energy/seed-3.json",
+                                                "pendulum/energy/seed-9.json", "pendulum/energy/seed-01.json",
+                                                "pendulum/energy/seed-5.json")}
+    assert "method is 'mppi', but it sits in the folder of method 'energy'" in err
+    assert "seed is 0, but the file is named seed-9.json" in err
+    assert "belongs to another seed" in err
+
+
+#: Bad result files by what is wrong: (the seed in the file name, the content).
+BAD_FILES = {
+    "nan": (2, result("pendulum", "energy", 2, [-100.0, math.nan])),
+    "minus-inf": (3, result("pendulum", "energy", 3, [-math.inf, -100.0])),
+    "empty": (4, result("pendulum", "energy", 4, [])),
+    "strings": (5, {**result("pendulum", "energy", 5, [-1.0]), "returns": ["-100", "-90"]}),
+    "missing-key": (6, {k: v for k, v in result("pendulum", "energy", 6, [-1.0]).items() if k != "returns"}),
+    "a-list": (7, [1, 2, 3]),
+    "short-curve": (8, {**result("pendulum", "energy", 8, [-1.0]), "curve": [[0]]}),
+    "truncated": (9, json.dumps(result("pendulum", "energy", 9, [-1.0]))[:40]),
+    "bool-seed": (10, {**result("pendulum", "energy", 1, [-1.0]), "seed": True}),
+    "nan-timing": (11, result("pendulum", "energy", 11, [-1.0], ms_per_action=math.nan)),
+}
+
+
+def test_every_bad_file_gets_one_line_and_no_traceback(root: Path, capsys) -> None:
+    paths = {name: write(root, f"pendulum/energy/seed-{seed}.json", content)
+             for name, (seed, content) in BAD_FILES.items()}
+    code, out, err = summarize(["--root", str(root)], capsys)
+    assert code == 1 and "Traceback" not in err
+    lines = [line for line in err.splitlines() if line.startswith("rejected ")]
+    assert len(lines) == len(BAD_FILES)
+    for name, path in paths.items():
+        assert sum(line.startswith(f"rejected {path}: ") for line in lines) == 1, name
+    assert rows(root)["energy"]["seeds"] == "2"  # the good ones, and nothing else
+    table = (root / "summary.md").read_text()
+    assert "nan" not in table.lower() and "inf" not in table.lower()
+
+
+def test_every_seed_failed(tmp_path: Path, capsys) -> None:
+    root = tmp_path / "results"
+    for seed in (0, 1):
+        write(root, f"pendulum/mbrl-sac/seed-{seed}.json", result("pendulum", "mbrl-sac", seed, [], failed="diverged"))
+    code, out, err = summarize(["--root", str(root)], capsys)
+    assert code == 0 and "Traceback" not in err
+    assert "| pendulum | mbrl-sac | 0 (2 failed) | every seed failed |" in out
+    assert rows(root)["mbrl-sac"]["failed_seeds"] == "2"
+
+
+def test_a_missing_root_is_a_usage_error(tmp_path: Path, capsys) -> None:
+    code, _, err = summarize(["--root", str(tmp_path / "nope")], capsys)
+    assert code == 2 and "--root" in err and "no such directory" in err
+
+
+def test_no_usable_file_writes_nothing(tmp_path: Path, capsys) -> None:
+    root = tmp_path / "results"
+    write(root, "pendulum/energy/seed-0.json", "{")
+    code, _, err = summarize(["--root", str(root)], capsys)
+    assert code == 1 and "no usable result files" in err and "rejected" in err
+    assert not (root / "summary.csv").exists()
+
+
+def test_the_shipped_results_are_all_accepted() -> None:
+    results, rejected = cs.load_results(REPO / "results" / "control")
+    assert not rejected and results
