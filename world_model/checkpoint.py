@@ -3,15 +3,24 @@
 Never pickle: a checkpoint is tensors plus strings, so loading one cannot run code. Writes
 go to a temporary file in the same directory that is then renamed over the target, so a
 crash mid-write leaves the previous checkpoint intact.
+
+safetensors has no checksum of its own, so the header (format version 2) holds
+``tensors_sha256``: the SHA-256 of every tensor, in the order of their names, each as its name,
+dtype and shape (``NAME\0DTYPE\0D1,D2,...\0``) then its bytes (little-endian, row-major), as
+:func:`tensors_digest` computes it. :func:`load` verifies it, so a file whose tensors were
+damaged after they were written is refused instead of run. A version 1 header (written before
+the digest existed, such as the shipped models') carries none and is loaded unverified.
 """
 
 from __future__ import annotations
 
 import contextlib
 import glob
+import hashlib
 import json
 import os
 import tempfile
+import zipfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -25,11 +34,13 @@ from world_model.model import LagNetViP
 
 __all__ = [
     "CheckpointError", "save", "load", "load_pretrained", "resolve_model", "read_metadata", "PRETRAINED",
-    "FORMAT_VERSION",
+    "FORMAT_VERSION", "tensors_digest",
 ]
 
 FORMAT = "lagnet-checkpoint"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: The first format version whose header holds ``tensors_sha256``.
+DIGEST_VERSION = 2
 PRETRAINED_DIR = Path(__file__).parent / "pretrained"
 #: Shipped checkpoints by name.
 PRETRAINED = {"pendulum": "pendulum.safetensors", "acrobot": "acrobot.safetensors"}
@@ -82,6 +93,21 @@ def check_finite(path: str | os.PathLike, tensors: dict[str, torch.Tensor]) -> N
         if value.is_floating_point() and not bool(torch.isfinite(value).all()):
             raise CheckpointError(f"{path}: tensor {name!r} holds non-finite values (NaN or inf); the file is "
                                   "corrupt or was saved from a diverged run")
+
+
+def _digest_bytes(name: str, tensor: torch.Tensor) -> bytes:
+    t = tensor.detach().contiguous().cpu()
+    dtype = _DTYPE_NAMES.get(t.dtype, str(t.dtype))
+    head = f"{name}\0{dtype}\0{','.join(map(str, t.shape))}\0".encode()
+    return head + t.reshape(-1).view(torch.uint8).numpy().tobytes()
+
+
+def tensors_digest(tensors: dict[str, torch.Tensor]) -> str:
+    """The hex SHA-256 of ``tensors`` as the checkpoint header stores it (see the module docstring)."""
+    h = hashlib.sha256()
+    for name in sorted(tensors):
+        h.update(_digest_bytes(name, tensors[name]))
+    return h.hexdigest()
 
 
 @contextlib.contextmanager
@@ -147,6 +173,7 @@ def save(
         opt_tensors, opt_meta = flatten_optimizer_state(optimizer.state_dict())
         tensors.update(opt_tensors)
         meta["optimizer"] = json.dumps(opt_meta)
+    meta["tensors_sha256"] = tensors_digest(tensors)
     with atomic_paths(path) as (tmp,):
         save_file(tensors, str(tmp), metadata=meta)
     return path
@@ -174,6 +201,12 @@ def _read_header(path: Path) -> tuple[dict[str, str], Layout]:
     # header; a length can begin with 0x80 too, so only a file that is not that is a pickle.
     size = int.from_bytes(head[:8], "little") if len(head) == 9 else 0
     is_safetensors = head[8:9] == b"{" and 0 < size < path.stat().st_size
+    if not is_safetensors and head[:2] == b"PK" and _is_npz(path):
+        raise CheckpointError(
+            f"{path} is a numpy .npz archive (a dataset or a replay buffer?), not a model checkpoint; "
+            "give a .safetensors file written by lagnet train, or a shipped name "
+            f"{sorted(PRETRAINED)}"
+        )
     if not is_safetensors and (head[:1] == b"\x80" or head[:2] == b"PK"):
         raise CheckpointError(
             f"{path} looks like a pickle / torch.save file; lagnet only loads safetensors checkpoints"
@@ -199,15 +232,50 @@ def _read_header(path: Path) -> tuple[dict[str, str], Layout]:
         raise CheckpointError(
             f"{path} has checkpoint format version {version}; this lagnet reads up to {FORMAT_VERSION}: upgrade lagnet"
         )
+    digest = meta.get("tensors_sha256")
+    if version >= DIGEST_VERSION and not (isinstance(digest, str) and len(digest) == 64
+                                          and all(c in "0123456789abcdef" for c in digest)):
+        raise CheckpointError(f"{path} has format version {version} but no valid tensors_sha256 in its header "
+                              f"(got {digest!r}); the header was damaged or edited")
     return meta, layout
 
 
-def _read_tensors(path: Path, names: list[str]) -> dict[str, torch.Tensor]:
+def _is_npz(path: Path) -> bool:
+    """A zip archive of ``.npy`` members (numpy's ``savez``), not torch.save's ``archive/data.pkl``."""
+    try:
+        with zipfile.ZipFile(path) as z:
+            names = z.namelist()
+    except (zipfile.BadZipFile, OSError, ValueError):
+        return False
+    return bool(names) and all(n.endswith(".npy") for n in names)
+
+
+def _read_tensors(path: Path, names: list[str], *, digest: str | None = None) -> dict[str, torch.Tensor]:
+    """The tensors ``names`` of ``path``; with ``digest``, every tensor of the file is read once, in
+    order, to check it against :func:`tensors_digest` (only ``names`` are kept).
+
+    Raises:
+        CheckpointError: unreadable; a kept floating tensor is not finite (named: checked first);
+            or the tensors' SHA-256 is not ``digest``.
+    """
+    keep = set(names)
+    out: dict[str, torch.Tensor] = {}
+    h = hashlib.sha256()
     try:
         with safe_open(str(path), framework="pt") as f:
-            return {name: f.get_tensor(name) for name in names}
+            for name in sorted(f.keys()) if digest is not None else names:
+                t = f.get_tensor(name)
+                if digest is not None:
+                    h.update(_digest_bytes(name, t))  # a tensor at a time: no more than one held unkept
+                if name in keep:
+                    out[name] = t
     except (SafetensorError, OSError, ValueError, RuntimeError) as e:
         raise CheckpointError(f"{path} is not a readable safetensors file (corrupt or truncated?): {e}") from e
+    check_finite(path, out)
+    if digest is not None and h.hexdigest() != digest:
+        raise CheckpointError(f"{path}: its tensors do not match the SHA-256 in its header; the file was damaged "
+                              "after it was written (a bad copy or disk): use another copy, or retrain")
+    return out
 
 
 def _json_object(path: Path, meta: dict[str, str], key: str, *, what: str) -> dict[str, Any]:
@@ -338,8 +406,8 @@ def load(
         _check_layout(path, found, _layout(model.state_dict()))
     if optimizer is not None:
         _check_optimizer_layout(path, opt_layout, optimizer)
-    tensors = _read_tensors(path, [f"model.{k}" for k in found] + (list(opt_layout) if optimizer else []))
-    check_finite(path, tensors)
+    names = [f"model.{k}" for k in found] + (list(opt_layout) if optimizer else [])
+    tensors = _read_tensors(path, names, digest=meta.get("tensors_sha256"))  # version 1: no digest to check
     model.load_state_dict({k[len("model.") :]: v for k, v in tensors.items() if k.startswith("model.")})
     if optimizer is not None:
         opt_tensors = {k: v for k, v in tensors.items() if k.startswith("optim.")}
@@ -368,7 +436,16 @@ def resolve_model(checkpoint: str | os.PathLike | LagNetViP) -> LagNetViP:
         return checkpoint.eval()  # a model declares its run config (a fresh one: the defaults)
     if isinstance(checkpoint, str) and checkpoint in PRETRAINED:
         return load_pretrained(checkpoint)
+    if not isinstance(checkpoint, (str, os.PathLike)):
+        raise TypeError(f"checkpoint must be a path, a shipped name {sorted(PRETRAINED)} or a LagNetViP, "
+                        f"got {type(checkpoint).__name__}")
+    if not str(checkpoint).strip():
+        raise CheckpointError(f"checkpoint is empty ({checkpoint!r}); give a .safetensors path or a shipped name "
+                              f"{sorted(PRETRAINED)}")
     path = Path(checkpoint)
+    if path.is_dir():
+        raise FileNotFoundError(f"checkpoint {str(checkpoint)!r} is a directory; give the .safetensors file in it "
+                                f"(such as {path / 'checkpoint.safetensors'}) or a shipped name {sorted(PRETRAINED)}")
     if not path.exists():
         raise FileNotFoundError(
             f"checkpoint {str(checkpoint)!r} is neither a shipped model {sorted(PRETRAINED)} nor an existing file"

@@ -68,6 +68,17 @@ def _int_at_least(low: int):
     return parse
 
 
+def _thread_count(text: str) -> int:
+    from world_model.threads import available_cores
+
+    value = _int_at_least(1)(text)
+    cores = available_cores()
+    if value > cores:
+        raise argparse.ArgumentTypeError(f"{value} threads on the {cores} cores this process may use would "
+                                         f"only wait for each other; give at most {cores}")
+    return value
+
+
 def _positive_float(text: str) -> float:
     try:
         value = float(text)
@@ -586,11 +597,22 @@ def _check_device(parser: argparse.ArgumentParser, name: str) -> None:
 
 def check_plan(args) -> None:
     from world_model.control import CONTROLLERS, DEFAULT_CONTROLLER
+    from world_model.plan import MAX_SEED, PlanOutputError, check_outputs
 
     p = args.parser
     name = args.controller or DEFAULT_CONTROLLER[args.system]
     if name not in CONTROLLERS:
         p.error(f"--controller: unknown {name!r}; choose from {', '.join(sorted(CONTROLLERS))}")
+    if args.seed + args.episodes - 1 > MAX_SEED:
+        p.error(f"--seed {args.seed} --episodes {args.episodes}: episode i is seeded SEED + i, and the last seed "
+                f"{args.seed + args.episodes - 1} is beyond the largest, 2**63 - 1; lower them")
+    args.out_dir = Path(args.out or f"plan/{args.system}-{name}")
+    try:
+        check_outputs(args.out_dir, overwrite=args.overwrite)
+    except PlanOutputError as e:
+        p.error(f"--out: {e}")
+    _check_writable(p, "--out", args.out_dir, is_dir=True)
+    _check_device(p, args.device)
     model = _system_model(p, args.system, args.checkpoint)
     try:
         from world_model.control import make_controller
@@ -598,9 +620,6 @@ def check_plan(args) -> None:
         make_controller(name, model)  # the controller refuses a model it cannot use (e.g. no Lagrangian)
     except (TypeError, ValueError) as e:
         p.error(f"--controller {name}: {e}")
-    args.out_dir = Path(args.out or f"plan/{args.system}-{name}")
-    _check_writable(p, "--out", args.out_dir, is_dir=True)
-    _check_device(p, args.device)
     args.model, args.controller_name = model, name
 
 
@@ -612,13 +631,32 @@ def cmd_plan(args) -> None:
     torch.set_num_threads(args.threads)
     options = PlanOptions(system=args.system, checkpoint=args.checkpoint or "", controller=args.controller_name,
                           episodes=args.episodes, seed=args.seed, gif=not args.no_gif, device=args.device)
-    result = run(options, args.out_dir, model=args.model)
+    try:
+        result = run(options, args.out_dir, model=args.model, overwrite=args.overwrite)
+    except KeyboardInterrupt:
+        _interrupted("plan", f"{args.out_dir} holds no output of this run (an earlier run's are as they were)")
     print(json.dumps({k: result[k] for k in ("controller", "mean", "std", "ci95", "ms_per_action")}, indent=2))
     print(f"wrote {args.out_dir}/plan.json" + ("" if args.no_gif else ", plan.gif"))
 
 
+def _interrupted(command: str, what: str) -> typing.NoReturn:
+    """A SIGINT (Ctrl-C): one line on stderr, exit status 130 (128 + SIGINT), as a shell reports it."""
+    print(f"lagnet {command}: interrupted; {what}", file=sys.stderr)
+    raise SystemExit(130)
+
+
 def check_inspect(args) -> None:
+    from world_model.inspection import MIN_CONFIGURATIONS, memory_bytes
+
     p = args.parser
+    n = args.configurations
+    if n < MIN_CONFIGURATIONS:
+        p.error(f"--configurations: must be >= {MIN_CONFIGURATIONS} (the gauge and the error percentiles are "
+                f"fitted over them), got {n}")
+    need, limit = memory_bytes(args.system, n), _memory_limit()
+    if need > limit:
+        p.error(f"--configurations {n:,}: the report needs about {_gib(need)} in memory, more than the "
+                f"{_gib(limit)} (half of this machine's RAM) it may take; lower it")
     model = _system_model(p, args.system, args.checkpoint)
     if model.config.coordinates != "angles" or model.config.transition != "lagrangian":
         p.error(f"--checkpoint {args.checkpoint}: inspect needs a Lagrangian angle model "
@@ -635,6 +673,8 @@ def cmd_inspect(args) -> None:
     err = report["median_relative_error"]
     print(json.dumps({"scale": report["scale"], "median_relative_error": err,
                       "own_scale_over_common": report["own_scale_over_common"], "gauge": report["gauge"]}, indent=2))
+    for warning in report["warnings"]:
+        print(f"lagnet inspect: warning: {warning}", file=sys.stderr)
     print(f"wrote {args.out_dir}/inspect.json, inspect.png")
 
 
@@ -648,17 +688,22 @@ def _add_control(sub) -> None:
                                         "(default: the best measured for SYSTEM)")
     r.add_argument("--episodes", type=count, default=20)
     r.add_argument("--seed", type=seed, default=10_000, help="episode i is seeded SEED + i")
-    r.add_argument("--threads", type=count, default=1, help="torch intra-op threads (default 1)")
-    r.add_argument("--no-gif", action="store_true", help="skip the GIF of the first episode")
+    r.add_argument("--threads", type=_thread_count, default=1,
+                   help="torch intra-op threads, at most the cores this process may use (default 1)")
+    r.add_argument("--no-gif", action="store_true", help="skip the GIF of the first episode (an earlier run's "
+                                                         "plan.gif is removed with --overwrite)")
     r.add_argument("--device", choices=["cpu", "cuda", "auto"], default="cpu",
                    help="where the model runs (auto: CUDA when present)")
     r.add_argument("--out", help="output directory (default plan/SYSTEM-CONTROLLER)")
+    r.add_argument("--overwrite", action="store_true",
+                   help="replace the plan.json and plan.gif of an earlier run in --out (once this run is complete)")
 
     i = _command(sub, "inspect", cmd_inspect, check_inspect,
                  help="the learned mass matrix, potential and input matrix against the true ones")
     i.add_argument("system", choices=SYSTEMS)
     i.add_argument("--checkpoint", help="a model path (default: the shipped model of SYSTEM)")
-    i.add_argument("--configurations", type=count, default=2000)
+    i.add_argument("--configurations", type=count, default=2000,
+                   help="true configurations the learned physics is compared at (at least 100)")
     i.add_argument("--seed", type=seed, default=0)
     i.add_argument("--out", required=True, help="output directory")
 

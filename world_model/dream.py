@@ -117,6 +117,9 @@ class _DreamCore:
         self.obs_type = obs_type
         self.threshold = float(divergence_threshold) if divergence_threshold is not None else divergence_bound(model)
         self.reward_range = REWARD_RANGES[model.config.system] if clip_reward else (-np.inf, np.inf)
+        #: What a diverged step pays: the real task's worst reward, whether or not rewards are clipped,
+        #: so that leaving the model's domain never pays more than staying in it.
+        self.diverged_reward = REWARD_RANGES[model.config.system][0]
         self.latent_noise = float(latent_noise)
         self.generator = torch.Generator().manual_seed(0)
         self.latent_space = spaces.Box(-np.inf, np.inf, (model.observation_dim,), np.float32)
@@ -189,7 +192,7 @@ class _DreamCore:
         if diverged.any():  # keep the last finite state: never hand out a non-finite one
             nz = xp.where(diverged[:, None], z, nz)
             nhist = xp.where(diverged[:, None, None], history, nhist)
-            reward = xp.where(diverged, xp.zeros_like(reward), reward)
+            reward = xp.where(diverged, xp.full_like(reward, self.diverged_reward), reward)
         if self.model.done_head is None:  # no termination (the pendulum)
             terminated = np.zeros(len(diverged), dtype=bool)
         else:
@@ -224,7 +227,8 @@ class LagDreamEnv(gym.Env):
 
     ## Rewards
     The model's reward head ``r(z, u)``, trained on the real task's rewards, clipped to the real
-    task's range (``REWARD_RANGES``) unless ``clip_reward=False``.
+    task's range (``REWARD_RANGES``) unless ``clip_reward=False``. A diverged step (see Episode
+    End) pays that range's lower bound, the task's worst reward.
 
     ## Starting State
     A real first observation drawn from the matching pixel environment with the given seed,
@@ -236,7 +240,9 @@ class LagDreamEnv(gym.Env):
     non-finite or exceeds ``divergence_threshold`` in magnitude (default: 3 times the largest
     latent magnitude of real observations, beyond which the model only extrapolates and an
     agent would exploit its errors): then ``info["diverged"]``
-    is ``True`` and the observation is the last finite one.
+    is ``True``, the observation is the last finite one, and the step pays the real task's
+    worst reward (the lower bound of ``REWARD_RANGES``, with ``clip_reward`` or without), so an
+    agent never gains by driving the model out of its domain.
 
     ## Arguments
     ``checkpoint``: a path or ``"pendulum"`` / ``"acrobot"`` (shipped; default pendulum) or a

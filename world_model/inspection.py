@@ -38,7 +38,27 @@ from world_model.control import input_matrix, potential_maximum
 from world_model.lagrangian import LagrangianDynamics
 from world_model.model import LagNetViP
 
-__all__ = ["joint_gauge", "learned_quantities", "physics_report", "plot_report", "inspect"]
+__all__ = ["joint_gauge", "learned_quantities", "physics_report", "plot_report", "inspect", "MIN_CONFIGURATIONS",
+           "memory_bytes"]
+
+#: The fewest configurations a report is made from: the gauge is fitted and the errors' medians
+#: and 90th percentiles taken over them (one point fits any gauge and has no potential range).
+MIN_CONFIGURATIONS = 100
+#: Configurations encoded and evaluated at once (the activations of one chunk are what they cost).
+CHUNK = 4096
+
+
+def memory_bytes(system: str, configurations: int) -> int:
+    """About the most memory :func:`physics_report` holds at once for ``configurations`` (bytes): the
+    generated frames and states, one float copy of the first observations' frames, and the per
+    configuration arrays; the chunks' activations and the potential's grid are fixed costs."""
+    from lagnet_envs import physics as phys
+
+    n = phys.params_for(system).q_dim
+    frames = 4 * 32 * 32  # uint8 frames of two observations (T + 2 = 4)
+    first = 3 * 32 * 32  # the first observations, copied
+    arrays = 8 * (2 * n + 4 * n + 6 * n * n + 8)  # states, angles, D / B / V learned and true, errors (float64)
+    return configurations * (frames + first + arrays) + 512 * 2**20
 
 
 def joint_gauge(q: np.ndarray, theta: np.ndarray) -> tuple[float, float, float]:
@@ -63,11 +83,16 @@ def learned_quantities(model: LagNetViP, q: np.ndarray) -> dict[str, np.ndarray]
     dyn = model.dynamics
     if not isinstance(dyn, LagrangianDynamics) or not model.angles:
         raise ValueError("inspect needs a Lagrangian angle model (coordinates='angles', transition='lagrangian')")
-    qt = torch.as_tensor(q, dtype=torch.float32, device=next(model.parameters()).device)
-    d, _ = dyn.inertia(qt)
-    v, _ = dyn.potential(qt)
-    b = input_matrix(model, qt)
-    return {"D": d.double().cpu().numpy(), "V": v.double().cpu().numpy(), "B": b.double().cpu().numpy()}
+    device = next(model.parameters()).device
+    parts: dict[str, list[np.ndarray]] = {"D": [], "V": [], "B": []}
+    for chunk in np.array_split(q, max(1, -(-len(q) // CHUNK))):
+        qt = torch.as_tensor(chunk, dtype=torch.float32, device=device)
+        d, _ = dyn.inertia(qt)
+        v, _ = dyn.potential(qt)
+        b = input_matrix(model, qt)
+        for name, value in (("D", d), ("V", v), ("B", b)):
+            parts[name].append(value.double().cpu().numpy())
+    return {name: np.concatenate(values) for name, values in parts.items()}
 
 
 def _lstsq_scale(learned: np.ndarray, true: np.ndarray) -> float:
@@ -115,14 +140,26 @@ def physics_report(model: LagNetViP, *, configurations: int = 2000, seed: int = 
 
     The configurations are the first observations of ``configurations`` trajectories from the
     wide start distribution (all angles uniform), rendered and encoded to find the gauge.
+    A figure that is not finite (a degenerate model: a zero mass matrix has no scale) is
+    ``None`` in the report, and ``report["warnings"]`` names it.
+
+    Raises:
+        ValueError: fewer than :data:`MIN_CONFIGURATIONS` configurations.
     """
+    if not isinstance(configurations, int) or isinstance(configurations, bool) \
+            or configurations < MIN_CONFIGURATIONS:
+        raise ValueError(f"configurations must be an integer >= {MIN_CONFIGURATIONS} (the gauge and the error "
+                         f"percentiles are fitted over them), got {configurations!r}")
     system = model.config.system
     params = physics.params_for(system)
     n = model.config.q_dim
     data = datasets.generate(system, configurations, 2, policy="zero", init="wide", seed=seed)
     theta = data.states[:, 0, :n]
-    obs = torch.from_numpy(np.ascontiguousarray(data.obs[:, 0])).to(next(model.parameters()).device)
-    q_enc = model.encode(obs)[:, :n].double().cpu().numpy()
+    device = next(model.parameters()).device
+    first = np.ascontiguousarray(data.obs[:, 0])
+    del data  # the frames of the second observations are not needed
+    q_enc = np.concatenate([model.encode(torch.from_numpy(part).to(device))[:, :n].double().cpu().numpy()
+                            for part in np.array_split(first, -(-len(first) // CHUNK))])
     gauge = [joint_gauge(q_enc[:, i], theta[:, i]) for i in range(n)]
     sign = np.array([g[0] for g in gauge])
     offset = np.array([g[1] for g in gauge])
@@ -142,8 +179,23 @@ def physics_report(model: LagNetViP, *, configurations: int = 2000, seed: int = 
         "potential_maximum": {"theta_rad": goal_theta.tolist(),
                               "true_potential_there_over_true_maximum": float(v_true / v_max)},
     })
+    report["warnings"] = _finite_or_none(report)
     report["_gauge_arrays"] = (sign, offset)  # for plot_report; dropped from the JSON
     return report
+
+
+def _finite_or_none(report: dict[str, Any], prefix: str = "") -> list[str]:
+    """Replace every non-finite float in ``report`` (nested dicts and lists) by None, in place; their names."""
+    bad = []
+    items = report.items() if isinstance(report, dict) else enumerate(report)
+    for key, value in list(items):
+        name = f"{prefix}{key}"
+        if isinstance(value, (dict, list)):
+            bad += _finite_or_none(value, f"{name}.")
+        elif isinstance(value, float) and not np.isfinite(value):
+            report[key] = None
+            bad.append(f"{name} is not finite ({value}): the model is degenerate there")
+    return bad
 
 
 def _slices(system: str) -> list[tuple[str, np.ndarray]]:
@@ -166,7 +218,7 @@ def plot_report(path: str | os.PathLike, model: LagNetViP, report: dict[str, Any
     system = report["system"]
     params = physics.params_for(system)
     sign, offset = report["_gauge_arrays"]
-    a = report["scale"]
+    a = report["scale"] or 1.0  # a degenerate model's (None or 0): plotted unscaled
     slices = _slices(system)
     fig, axes = plt.subplots(len(slices), 3, figsize=(12, 3.2 * len(slices)), squeeze=False)
     for row, (label, theta) in zip(axes, slices, strict=True):
@@ -186,8 +238,9 @@ def plot_report(path: str | os.PathLike, model: LagNetViP, report: dict[str, Any
             ax.set_title(name)
         row[0].legend(loc="best", fontsize=8)
     err = report["median_relative_error"]
+    pct = {k: "n/a" if v is None else f"{100 * v:.2f} %" for k, v in err.items()}
     fig.suptitle(f"{system}: learned vs true after the gauge (a = {a:.3g}); median errors "
-                 f"D {100 * err['D']:.2f} %, V {100 * err['V']:.2f} %, B {100 * err['B']:.2f} %")
+                 f"D {pct['D']}, V {pct['V']}, B {pct['B']}")
     fig.tight_layout()
     with atomic_paths(path) as (tmp,):
         fig.savefig(tmp, dpi=110)
@@ -202,5 +255,5 @@ def inspect(model: LagNetViP, out: str | os.PathLike, *, configurations: int = 2
     plot_report(out / "inspect.png", model, report)
     report.pop("_gauge_arrays")
     with atomic_paths(out / "inspect.json") as (tmp,):
-        tmp.write_text(json.dumps(report, indent=2) + "\n")
+        tmp.write_text(json.dumps(report, indent=2, allow_nan=False) + "\n")  # valid JSON: no NaN
     return report

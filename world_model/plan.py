@@ -7,14 +7,25 @@ bootstrap confidence interval of the mean, ``ms_per_action`` (the median wall ti
 ``predict``, encoding included) and the options; and ``plan.gif``: the first episode's real
 frames beside the frames the plan imagined (for a planner: the newest frame of the next
 observation it predicted; for the energy controller: the encoded state, decoded).
+
+The outputs are one run's, never a mix of two: :func:`check_outputs` refuses a directory that
+holds a plan run's ``plan.json`` or ``plan.gif`` unless ``overwrite`` (as ``lagnet train``
+refuses a used ``--out``), and refuses an output name that is taken by a directory, before any
+episode runs. The previous run's files stay as they were until the new run is complete; then
+the new ``plan.gif`` (or, with ``gif=False``, the removal of the old one) and ``plan.json`` are
+written together, each through a temporary file and a rename, with SIGINT held off meanwhile. An
+interrupted run (``KeyboardInterrupt``) writes nothing.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import signal
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -28,15 +39,31 @@ from world_model.checkpoint import atomic_paths, resolve_model
 from world_model.control import DEFAULT_CONTROLLER, ModelController, MPCPlanner, make_controller
 from world_model.model import LagNetViP
 
-__all__ = ["PlanOptions", "run", "play_episode", "episode_returns", "bootstrap_ci", "REAL_PIXEL_IDS"]
+__all__ = ["PlanOptions", "PlanOutputError", "check_outputs", "run", "play_episode", "episode_returns",
+           "bootstrap_ci", "REAL_PIXEL_IDS", "OUTPUTS", "MAX_SEED"]
 
 #: The real pixel env of each system.
 REAL_PIXEL_IDS = {"pendulum": "LagPendulumPixel-v0", "acrobot": "LagAcrobotPixel-v0"}
 
 
+#: The files a plan run writes in its output directory.
+OUTPUTS = ("plan.json", "plan.gif")
+#: The largest episode seed: seeds are int64 (numpy's and torch's generators are seeded with them).
+MAX_SEED = 2**63 - 1
+
+
+class PlanOutputError(ValueError):
+    """An output directory that a plan run may not write: another run's outputs, or a name taken."""
+
+
 @dataclass(frozen=True)
 class PlanOptions:
-    """What ``lagnet plan`` runs (stored in ``plan.json``)."""
+    """What ``lagnet plan`` runs (stored in ``plan.json``).
+
+    Raises:
+        ValueError: ``episodes`` < 1, ``seed`` < 0, or a last episode seed ``seed + episodes - 1``
+            beyond :data:`MAX_SEED`; TypeError: they are not integers.
+    """
 
     system: str = "pendulum"
     checkpoint: str = ""  # "" = the shipped model of the system
@@ -45,6 +72,58 @@ class PlanOptions:
     seed: int = 10_000
     gif: bool = True
     device: str = "cpu"  # cpu, cuda or auto (world_model.device)
+
+    def __post_init__(self) -> None:
+        for name in ("episodes", "seed"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, np.integer)) or isinstance(value, (bool, np.bool_)):
+                raise TypeError(f"{name} must be an integer, got {value!r}")
+            object.__setattr__(self, name, int(value))  # plain ints, for plan.json
+        if self.episodes < 1:
+            raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be >= 0, got {self.seed}")
+        if self.seed + self.episodes - 1 > MAX_SEED:
+            raise ValueError(f"episode seeds run from seed {self.seed} to seed + episodes - 1 = "
+                             f"{self.seed + self.episodes - 1}, beyond the largest seed 2**63 - 1; "
+                             "lower the seed or the episodes")
+
+
+def check_outputs(out: str | os.PathLike, *, overwrite: bool = False) -> None:
+    """Refuse an ``out`` that a plan run may not write, before any work.
+
+    Raises:
+        PlanOutputError: ``out`` is not a directory, an output name in it is a directory, or it
+            holds a plan run's outputs and ``overwrite`` is False.
+    """
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise PlanOutputError(f"{out} exists and is not a directory")
+    found = []
+    for name in OUTPUTS:
+        path = out / name
+        if path.is_dir() and not path.is_symlink():
+            raise PlanOutputError(f"{path} is a directory, where the run writes its {name}; remove it or "
+                                  "choose another output directory")
+        if path.is_symlink() or path.exists():
+            found.append(name)
+    if found and not overwrite:
+        raise PlanOutputError(f"{out} already holds a plan run ({', '.join(found)}); pass --overwrite to "
+                              "replace it, or another output directory")
+
+
+@contextmanager
+def _sigint_held() -> Iterator[None]:
+    """SIGINT is held off during the block (POSIX, main thread), so one cannot split a set of renames."""
+    mask = getattr(signal, "pthread_sigmask", None)
+    if mask is None or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    before = mask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        mask(signal.SIG_SETMASK, before)  # a SIGINT that came meanwhile is delivered now
 
 
 def bootstrap_ci(values: np.ndarray | list[float], *, level: float = 0.95, resamples: int = 10_000,
@@ -108,20 +187,32 @@ def play_episode(env: gym.Env, controller: ModelController, seed: int, *,
     return total, times, frames
 
 
-def _write_json(path: Path, value: Any) -> None:
-    with atomic_paths(path) as (tmp,):
-        tmp.write_text(json.dumps(value, indent=2) + "\n")
+def _write_outputs(out: Path, result: dict[str, Any], frames: dict[str, list[np.ndarray]] | None) -> None:
+    """``plan.json`` and ``plan.gif`` (or no GIF: the old one removed) as one step."""
+    from world_model.evaluate import write_gif
+
+    gif, js = out / "plan.gif", out / "plan.json"
+    targets = [gif, js] if frames is not None else [js]
+    with _sigint_held(), atomic_paths(*targets) as tmps:
+        if frames is not None:
+            write_gif(tmps[0], [np.stack(frames["real"]), np.stack(frames["imagined"])], fps=10)
+        else:
+            gif.unlink(missing_ok=True)  # another run's picture: never left beside this run's JSON
+        tmps[-1].write_text(json.dumps(result, indent=2, allow_nan=False) + "\n")
 
 
 def run(options: PlanOptions, out: str | os.PathLike, *, model: LagNetViP | None = None,
-        progress: bool = True) -> dict[str, Any]:
-    """Play the episodes, write ``out/plan.json`` (and ``out/plan.gif``); the JSON's content."""
-    from world_model.evaluate import write_gif
+        progress: bool = True, overwrite: bool = False) -> dict[str, Any]:
+    """Play the episodes, write ``out/plan.json`` (and ``out/plan.gif``); the JSON's content.
 
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    Raises:
+        PlanOutputError: ``out`` holds another plan run (and not ``overwrite``), or an output name
+            is taken (:func:`check_outputs`); checked before any episode.
+    """
     from world_model.device import resolve_device
 
+    out = Path(out)
+    check_outputs(out, overwrite=overwrite)
     model = model if model is not None else resolve_model(options.checkpoint or options.system)
     model = model.to(resolve_device(options.device))
     if model.config.system != options.system:
@@ -129,7 +220,9 @@ def run(options: PlanOptions, out: str | os.PathLike, *, model: LagNetViP | None
     name = options.controller or DEFAULT_CONTROLLER[options.system]
     env = gym.make(REAL_PIXEL_IDS[options.system])
     controller = make_controller(name, model, seed=options.seed, action_space=env.action_space)
+    out.mkdir(parents=True, exist_ok=True)
     returns, times = [], []
+    first: dict[str, list[np.ndarray]] | None = None
     bar = tqdm(range(options.episodes), desc=f"plan {options.system} ({name})", disable=not progress)
     for i in bar:
         record = options.gif and i == 0
@@ -138,8 +231,7 @@ def run(options: PlanOptions, out: str | os.PathLike, *, model: LagNetViP | None
         times += ms
         bar.set_postfix(mean=f"{np.mean(returns):.1f}", ms=f"{np.median(times):.0f}")
         if record:
-            with atomic_paths(out / "plan.gif") as (tmp,):
-                write_gif(tmp, [np.stack(frames["real"]), np.stack(frames["imagined"])], fps=10)
+            first = frames
     env.close()
     lo, hi = bootstrap_ci(returns)
     result = {
@@ -152,5 +244,5 @@ def run(options: PlanOptions, out: str | os.PathLike, *, model: LagNetViP | None
         "threads": torch.get_num_threads(),
         "options": asdict(options),
     }
-    _write_json(out / "plan.json", result)
+    _write_outputs(out, result, first)
     return result

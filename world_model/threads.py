@@ -6,8 +6,10 @@ evaluation batches) gains little from more, and when another process keeps a cor
 every parallel operation waits for the thread that lost its core: on the 2-core machine
 ``lagnet demo`` took 104 s beside one busy core with torch's 2 threads and 43 s with one.
 
-- ``LAGNET_THREADS=N`` (an integer >= 1) is the number of intra-op threads for the ``lagnet``
-  command and for lagnet's small-batch paths; unset, 1.
+- ``LAGNET_THREADS=N`` (an integer from 1 to the cores this process may use,
+  :func:`available_cores`) is the number of intra-op threads for the ``lagnet`` command and
+  for lagnet's small-batch paths; unset, 1. More threads than cores only wait for each other
+  (a 5 s run took 69 s on 2000 threads), so a larger value is refused.
 - The ``lagnet`` command sets torch's threads to it when it starts (:func:`apply`).
 - As a library, lagnet never changes torch's setting at import. Its small-batch paths
   (:class:`~world_model.dream.LagDreamEnv`, :class:`~world_model.wrappers.EncodeObservation`,
@@ -26,7 +28,7 @@ from typing import TypeVar
 
 import torch
 
-__all__ = ["ENV_VAR", "count", "apply", "limited", "small_batch"]
+__all__ = ["ENV_VAR", "available_cores", "count", "apply", "limited", "small_batch"]
 
 #: The one option.
 ENV_VAR = "LAGNET_THREADS"
@@ -34,11 +36,20 @@ ENV_VAR = "LAGNET_THREADS"
 F = TypeVar("F", bound=Callable)
 
 
+def available_cores() -> int:
+    """The cores this process may run on: its CPU affinity where the platform tells it, else ``os.cpu_count()``."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # no sched_getaffinity on this platform
+        return os.cpu_count() or 1
+
+
 def count() -> int:
     """The intra-op thread count for lagnet's command and small-batch work: ``LAGNET_THREADS``, or 1.
 
     Raises:
-        ValueError: ``LAGNET_THREADS`` is set to something other than an integer >= 1.
+        ValueError: ``LAGNET_THREADS`` is set to something other than an integer >= 1, or to more
+            than :func:`available_cores`.
     """
     text = os.environ.get(ENV_VAR, "").strip()
     if not text:
@@ -49,6 +60,9 @@ def count() -> int:
         n = 0
     if n < 1:
         raise ValueError(f"{ENV_VAR} must be an integer >= 1 (torch intra-op threads), got {text!r}")
+    if n > 1 and n > (cores := available_cores()):
+        raise ValueError(f"{ENV_VAR}={n} is more threads than the {cores} cores this process may use "
+                         f"(they would only wait for each other); set it to at most {cores}")
     return n
 
 

@@ -26,6 +26,7 @@ def two_threads():
 
 
 def test_count_reads_the_one_option(monkeypatch) -> None:
+    monkeypatch.setattr(threads, "available_cores", lambda: 4)
     monkeypatch.delenv(threads.ENV_VAR, raising=False)
     assert threads.count() == 1
     monkeypatch.setenv(threads.ENV_VAR, " 3 ")
