@@ -23,7 +23,7 @@ from lagnet_envs.envs import FRAMES, history_states
 from lagnet_envs.render import ARM_WIDTH, SIZE, check_render_args, draw
 from lagnet_envs.tasks import STEP_STATE_MAX, task_for
 
-__all__ = ["Dataset", "generate", "load", "POLICIES", "INITS", "DEFAULT_SIZES"]
+__all__ = ["Dataset", "generate", "load", "load_problem", "POLICIES", "INITS", "DEFAULT_SIZES"]
 
 POLICIES = ("zero", "random")
 INITS = ("wide", "env")
@@ -165,6 +165,15 @@ class Dataset:
         return path
 
 
+def load_problem(error: BaseException) -> str:
+    """What ``np.load(..., allow_pickle=False)``'s ``error`` means, in words that never suggest loading
+    the file unsafely (numpy's own message for pickled content does)."""
+    text = str(error)
+    if "pickle" in text.lower():
+        return "it holds pickled (object) data, which lagnet never loads (unpickling can run code)"
+    return text
+
+
 def load(path: str | os.PathLike) -> Dataset:
     """Read a dataset written by :meth:`Dataset.save`.
 
@@ -179,7 +188,7 @@ def load(path: str | os.PathLike) -> Dataset:
     try:
         f = np.load(path, allow_pickle=False)
     except unreadable as e:
-        raise ValueError(f"cannot read dataset {path}: {e}") from e
+        raise ValueError(f"cannot read dataset {path}: {load_problem(e)}") from e
     if not isinstance(f, np.lib.npyio.NpzFile):
         raise ValueError(f"{path} is not a lagnet dataset: expected an .npz archive, got a single array")
     with f:
@@ -190,7 +199,7 @@ def load(path: str | os.PathLike) -> Dataset:
             arrays = {k: f[k] for k in _ARRAYS}
             meta = json.loads(str(f["meta"]))
         except unreadable as e:  # json.JSONDecodeError is a ValueError
-            raise ValueError(f"cannot read dataset {path}: {e}") from e
+            raise ValueError(f"cannot read dataset {path}: {load_problem(e)}") from e
     if not isinstance(meta, dict):
         raise ValueError(f"{path} is not a lagnet dataset: its meta is not a JSON object")
     return Dataset(**arrays, meta=meta)

@@ -32,6 +32,7 @@ from gymnasium import spaces
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 
+from lagnet_envs.datasets import load_problem
 from world_model.checkpoint import (
     CheckpointError,
     atomic_paths,
@@ -348,7 +349,8 @@ def load_replay_buffer(path: str | os.PathLike, buffer) -> None:
                 raise ValueError(f"not a lagnet replay buffer (no '{REPLAY_FORMAT}' format entry)")
             arrays = {k: f[k] for k in f.files}
     except unreadable as e:
-        raise CheckpointError(f"{path} is not a readable replay buffer (corrupt, truncated or pickled?): {e}") from e
+        raise CheckpointError(f"{path} is not a readable replay buffer (corrupt, truncated or pickled?): "
+                              f"{load_problem(e)}") from e
     expected = {k: getattr(buffer, k) for k in REPLAY_ARRAYS if getattr(buffer, k, None) is not None}
     for name, mine in expected.items():
         value = arrays.get(name)

@@ -403,7 +403,9 @@ class MPCPlanner(ModelController):
         self.optimizer = optimizer or (CEM() if discrete else MPPI())
         if self.optimizer.discrete != discrete:
             kind = "Discrete" if discrete else "Box"
-            raise ValueError(f"{type(self.optimizer).__name__} does not fit the {kind} action space {action_space}")
+            fits = "Discrete" if self.optimizer.discrete else "Box"
+            raise ValueError(f"{type(self.optimizer).__name__} does not fit the {kind} action space "
+                             f"{self.action_space} of the {model.config.system} (it plans {fits} actions)")
         self.horizon = int(horizon)
         self.energy = None
         if energy_weight > 0:

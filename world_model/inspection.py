@@ -95,8 +95,8 @@ def learned_quantities(model: LagNetViP, q: np.ndarray) -> dict[str, np.ndarray]
     return {name: np.concatenate(values) for name, values in parts.items()}
 
 
-def _lstsq_scale(learned: np.ndarray, true: np.ndarray) -> float:
-    return float((learned * true).sum() / (true * true).sum())
+def _lstsq_scale(learned: np.ndarray, true: np.ndarray) -> np.float64:
+    return np.float64((learned * true).sum()) / np.float64((true * true).sum())
 
 
 def _to_model(theta: np.ndarray, sign: np.ndarray, offset: np.ndarray) -> np.ndarray:
@@ -109,8 +109,9 @@ def _in_true_frame(learned: dict[str, np.ndarray], sign: np.ndarray) -> dict[str
     return {"D": s @ learned["D"] @ s, "V": learned["V"], "B": s @ learned["B"]}
 
 
+@np.errstate(divide="ignore", invalid="ignore")  # a degenerate model's 0 / 0: NaN, then None in the report
 def _errors(lq: dict[str, np.ndarray], tq: dict[str, np.ndarray]) -> dict[str, Any]:
-    a = _lstsq_scale(lq["D"], tq["D"])
+    a = np.float64(_lstsq_scale(lq["D"], tq["D"]))
     v, vt = lq["V"] - lq["V"].mean(), tq["V"] - tq["V"].mean()
     norm = lambda x: np.sqrt((x * x).sum(axis=(-2, -1)))  # noqa: E731
     err = {
@@ -119,11 +120,11 @@ def _errors(lq: dict[str, np.ndarray], tq: dict[str, np.ndarray]) -> dict[str, A
         "B": norm(lq["B"] - a * tq["B"]) / norm(a * tq["B"]),
     }
     return {
-        "scale": a,
+        "scale": float(a),
         "median_relative_error": {k: float(np.median(e)) for k, e in err.items()},
         "p90_relative_error": {k: float(np.quantile(e, 0.9)) for k, e in err.items()},
         "own_scale_over_common": {
-            "D": 1.0, "V": _lstsq_scale(v, vt) / a, "B": _lstsq_scale(lq["B"], tq["B"]) / a,
+            "D": 1.0, "V": float(_lstsq_scale(v, vt) / a), "B": float(_lstsq_scale(lq["B"], tq["B"]) / a),
         },
     }
 

@@ -169,7 +169,8 @@ def test_not_a_lagnet_checkpoint(pendulum_ckpt: Path, tmp_path: Path) -> None:
     with pytest.raises(CheckpointError, match="safetensors file but not a lagnet checkpoint"):
         wm.load(path)
     save_file(tensors, str(path), metadata={**meta, "format_version": "99"})
-    with pytest.raises(CheckpointError, match=f"format version 99; this lagnet reads up to {checkpoint.FORMAT_VERSION}: upgrade lagnet"):
+    newest = checkpoint.FORMAT_VERSION
+    with pytest.raises(CheckpointError, match=f"format version 99; this lagnet reads up to {newest}: upgrade lagnet"):
         wm.load(path)
     for bad_config in ("{not json", json.dumps({"model": {"system": "cartpole"}})):
         save_file(tensors, str(path), metadata={**meta, "config": bad_config})
