@@ -44,9 +44,9 @@ import torch
 
 import lagnet_envs  # noqa: F401 - registers the ids
 import world_model as wm
-from world_model import control
-from world_model.plan import REAL_PIXEL_IDS, bootstrap_ci, episode_returns, play_episode
-from world_model.train import TrainingDiverged
+from world_model.control import controllers as control
+from world_model.control.plan import REAL_PIXEL_IDS, bootstrap_ci, episode_returns, play_episode
+from world_model.training.trainer import TrainingDiverged
 
 ROOT = Path(__file__).resolve().parents[1] / "results" / "control"
 STATE_IDS = {"pendulum": "LagPendulum-v0", "acrobot": "LagAcrobot-v0"}
@@ -137,7 +137,7 @@ def state_agent_method(system: str, seed: int, episodes: int) -> dict[str, Any]:
 
 
 def pixel_agent_method(system: str, seed: int, episodes: int) -> dict[str, Any]:
-    from world_model.policies import SmallCNN
+    from world_model.dream.policies import SmallCNN
 
     kwargs: dict[str, Any] = {"policy": "CnnPolicy", "policy_kwargs": {"features_extractor_class": SmallCNN}}
     if system == "pendulum":
@@ -146,7 +146,7 @@ def pixel_agent_method(system: str, seed: int, episodes: int) -> dict[str, Any]:
 
 
 def dream_agent_method(system: str, seed: int, episodes: int) -> dict[str, Any]:
-    from world_model.wrappers import EncodeObservation
+    from world_model.dream.wrappers import EncodeObservation
 
     algo = "SAC" if system == "pendulum" else "DQN"
     model = wm.load_pretrained(system)

@@ -18,8 +18,8 @@ import argparse
 import torch
 
 import world_model as wm
-from world_model.model import LagNetViP
-from world_model.train import train_after_autoencoder
+from world_model.model.lagnetvip import LagNetViP
+from world_model.training.trainer import train_after_autoencoder
 
 
 def main() -> None:

@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from world_model import evaluate as ev
-from world_model.config import PRESETS, Config
-from world_model.train import train
+from world_model.model.config import PRESETS, Config
+from world_model.training import evaluate as ev
+from world_model.training.trainer import train
 
 #: Overrides per recipe: {"model": {...}, "train": {...}, "data": {...}}.
 RECIPES: dict[str, dict] = {

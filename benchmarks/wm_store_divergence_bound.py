@@ -1,6 +1,6 @@
 """Add the dream's divergence bound to checkpoints trained before training stored it.
 
-Loads each checkpoint, computes :func:`world_model.divergence.bound_record` and saves it again
+Loads each checkpoint, computes :func:`world_model.dream.divergence.bound_record` and saves it again
 with that record added to its training metadata. Everything else is kept and checked: the same
 tensors (bit for bit), the same config, the same other metadata; a checkpoint with optimizer
 state is refused (saving a loaded model would drop it). Used once for the shipped models:
@@ -18,7 +18,8 @@ import torch
 from safetensors import safe_open
 
 import world_model as wm
-from world_model import checkpoint, divergence
+from world_model.dream import divergence
+from world_model.model import checkpoint
 
 
 def _header(path: Path) -> tuple[dict[str, str], dict[str, torch.Tensor]]:

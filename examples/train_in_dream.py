@@ -23,9 +23,9 @@ import numpy as np
 import torch
 
 import lagnet_envs  # noqa: F401 - registers the ids
-from world_model.dream import resolve_model
-from world_model.plan import episode_returns
-from world_model.wrappers import EncodeObservation
+from world_model.control.plan import episode_returns
+from world_model.dream.env import resolve_model
+from world_model.dream.wrappers import EncodeObservation
 
 
 @dataclass

@@ -1,9 +1,9 @@
 """LagNetViP: a Lagrangian world model for video prediction, and dreams to train agents in."""
 
-from world_model.checkpoint import CheckpointError, load, load_pretrained, save
-from world_model.config import PRESETS, Config, DataConfig, ModelConfig, TrainConfig, preset
-from world_model.lagrangian import LagrangianDynamics
-from world_model.model import LagNetViP
+from world_model.model.checkpoint import CheckpointError, load, load_pretrained, save
+from world_model.model.config import PRESETS, Config, DataConfig, ModelConfig, TrainConfig, preset
+from world_model.model.lagnetvip import LagNetViP
+from world_model.model.lagrangian import LagrangianDynamics
 
 __all__ = [
     "LagNetViP",

@@ -13,7 +13,7 @@ tensors in. A replay buffer is an ``.npz`` of its arrays, read with ``allow_pick
 Only names from fixed lists are looked up (``ALGOS``, the algorithm's ``policy_aliases``,
 ``CONSTRUCTOR_KEYS``, ``COUNTERS``), and every tensor is checked against the rebuilt
 agent's names and shapes and for non-finite values, so a tampered file is refused with a
-:class:`~world_model.checkpoint.CheckpointError` naming the file and what is wrong.
+:class:`~world_model.model.checkpoint.CheckpointError` naming the file and what is wrong.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from gymnasium import spaces
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 
-from world_model.checkpoint import (
+from world_model.model.checkpoint import (
     CheckpointError,
     atomic_paths,
     check_finite,

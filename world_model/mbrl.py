@@ -1,12 +1,12 @@
 """The model-based loop: act in the real env, fit the world model to everything seen, train the agent in the dream.
 
 ``lagnet mbrl pendulum --out runs/mbrl-pendulum`` runs :func:`run`. With ``--actor planner``
-a controller of :mod:`world_model.control` on the current model acts on the pixels instead of
+a controller of :mod:`world_model.control.controllers` on the current model acts on the pixels instead of
 an agent, and there is no dream stage (as PETS). Iteration ``k``:
 
 1. **collect**: ``episodes`` real episodes (``initial_episodes`` in iteration 0; or
    ``real_steps`` steps, the last episode cut short) in the real pixel env, through
-   :class:`~world_model.wrappers.EncodeObservation` with the current model; the actions
+   :class:`~world_model.dream.wrappers.EncodeObservation` with the current model; the actions
    come from the current agent (stochastic), or are uniform random while there is no agent
    yet. Each episode is stored whole, as a one-trajectory
    :class:`lagnet_envs.datasets.Dataset` (``data/real-KKK-EE.npz``).
@@ -71,13 +71,14 @@ import torch
 from tqdm.auto import tqdm
 
 from lagnet_envs import datasets
-from world_model import agent_checkpoint, checkpoint
+from world_model import agent_checkpoint
 from world_model.agent_checkpoint import ALGOS
-from world_model.checkpoint import CheckpointError
-from world_model.config import Config, preset
-from world_model.model import LagNetViP, build
-from world_model.train import LOSS_NAMES, TensorData, TrainingDiverged, flush_denormal
-from world_model.wrappers import EncodeObservation
+from world_model.dream.wrappers import EncodeObservation
+from world_model.model import checkpoint
+from world_model.model.checkpoint import CheckpointError
+from world_model.model.config import Config, preset
+from world_model.model.lagnetvip import LagNetViP, build
+from world_model.training.trainer import LOSS_NAMES, TensorData, TrainingDiverged, flush_denormal
 
 __all__ = [
     "MBRLConfig", "MBRLConfigError", "MBRLResult", "run", "default_config", "read_state", "load_run", "evaluate_agent",
@@ -180,7 +181,7 @@ class MBRLConfig:
             with ``checkpoint``.
         checkpoint: start from this model (a path or a shipped name) instead of a fresh one.
         actor: ``"agent"``: an SB3 agent, trained in the dream, acts (and ``algo``, ``dream_steps``
-            and the replay options apply); ``"planner"``: a controller of :mod:`world_model.control`
+            and the replay options apply); ``"planner"``: a controller of :mod:`world_model.control.controllers`
             on the current model acts, with no policy and no dream stage (as PETS).
         controller: the planner of ``actor="planner"`` (a key of ``control.CONTROLLERS``; default
             the system's ``control.DEFAULT_CONTROLLER``).
@@ -232,7 +233,7 @@ class MBRLConfig:
             raise MBRLConfigError("algo", f"unknown {self.algo!r}; expected one of {ALGOS}")
         if self.actor not in ACTORS:
             raise MBRLConfigError("actor", f"unknown {self.actor!r}; expected one of {ACTORS}")
-        from world_model.control import CONTROLLERS
+        from world_model.control.controllers import CONTROLLERS
 
         if not isinstance(self.controller, str) or (self.controller and self.controller not in CONTROLLERS):
             raise MBRLConfigError("controller", f"unknown {self.controller!r}; expected one of {sorted(CONTROLLERS)}")
@@ -282,7 +283,7 @@ class MBRLConfig:
                                   f"{self.system}")
 
     def _check_controller(self, model) -> None:
-        from world_model.control import DEFAULT_CONTROLLER, ENERGY_CONTROLLERS
+        from world_model.control.controllers import DEFAULT_CONTROLLER, ENERGY_CONTROLLERS
 
         name = self.controller or DEFAULT_CONTROLLER.get(self.system, "")
         if self.actor == "planner" and name in ENERGY_CONTROLLERS and model.coordinates != "angles":
@@ -455,7 +456,7 @@ class Collected(NamedTuple):
 
 def planner(model: LagNetViP, config: MBRLConfig, seed: int):
     """The controller of ``actor="planner"`` on ``model`` (it acts on pixel observations)."""
-    from world_model.control import DEFAULT_CONTROLLER, make_controller
+    from world_model.control.controllers import DEFAULT_CONTROLLER, make_controller
 
     return make_controller(config.controller or DEFAULT_CONTROLLER[config.system], model, seed=seed)
 

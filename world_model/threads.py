@@ -10,7 +10,7 @@ every parallel operation waits for the thread that lost its core: on the 2-core 
   command and for lagnet's small-batch paths; unset, 1.
 - The ``lagnet`` command sets torch's threads to it when it starts (:func:`apply`).
 - As a library, lagnet never changes torch's setting at import. Its small-batch paths
-  (:class:`~world_model.dream.LagDreamEnv`, :class:`~world_model.wrappers.EncodeObservation`,
+  (:class:`~world_model.dream.env.LagDreamEnv`, :class:`~world_model.dream.wrappers.EncodeObservation`,
   the dream's resets) run inside :func:`limited`, which sets the count for the call and
   restores the caller's; everything else (training, big batches, your own code) uses
   whatever ``torch.set_num_threads`` says.

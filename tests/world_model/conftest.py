@@ -14,7 +14,7 @@ import torch
 from wm_testutil import break_checkpoint, overflow_checkpoint
 
 import world_model as wm
-from world_model.train import train
+from world_model.training.trainer import train
 
 # The suite is timed on one thread (and runs next to other jobs): tiny models gain nothing
 # from more threads, and one thread makes the timings steady.

@@ -14,12 +14,12 @@ from wm_testutil import analytic_dynamics
 import lagnet_envs  # noqa: F401  (registers the ids)
 import world_model as wm
 from lagnet_envs import datasets, physics, render
-from world_model import checkpoint
-from world_model.config import DECODERS, JOINTS, VELOCITIES, ModelConfig
-from world_model.lagrangian import wrap_angle
-from world_model.model import LagNetViP
-from world_model.train import TensorData, train
-from world_model.wrappers import EncodeObservation
+from world_model.dream.wrappers import EncodeObservation
+from world_model.model import checkpoint
+from world_model.model.config import DECODERS, JOINTS, VELOCITIES, ModelConfig
+from world_model.model.lagnetvip import LagNetViP
+from world_model.model.lagrangian import wrap_angle
+from world_model.training.trainer import TensorData, train
 
 
 def angle_config(system: str, **kw) -> ModelConfig:
@@ -229,8 +229,8 @@ def test_fitted_velocity_with_true_dynamics_removes_the_truncation_error() -> No
 def test_ablate_covers_the_angle_switches(tmp_path) -> None:
     """An angle base adds one variant per switched prior, each differing from the base in that
     field only; all train and are evaluated on the same held-out data."""
-    from world_model.ablate import ablate, variant_config, variants_for
-    from world_model.evaluate import EvalConfig
+    from world_model.training.ablate import ablate, variant_config, variants_for
+    from world_model.training.evaluate import EvalConfig
 
     base = wm.preset("tiny-pendulum").replace(
         model=dict(coordinates="angles", latent_dim=2, integrator="rk4", velocity="fitted"),
@@ -269,7 +269,7 @@ def test_new_train_options_are_checked(bad: dict) -> None:
 def test_train_after_autoencoder_keeps_the_source_auto_encoder(angle_ckpt, tmp_path) -> None:
     """The latent-MLP baseline on the same auto-encoder: only the phases after it train (the
     dynamics phase freezes the encoder, so its weights stay the source's exactly)."""
-    from world_model.train import train_after_autoencoder
+    from world_model.training.trainer import train_after_autoencoder
 
     source = wm.load(angle_ckpt)
     config = source.run_config.replace(model={"transition": "mlp"}, train={"epochs": 2})  # AE + dynamics

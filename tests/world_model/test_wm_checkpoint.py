@@ -1,4 +1,4 @@
-"""world_model.checkpoint: exact round trips, atomic writes, and a clear CheckpointError (a
+"""world_model.model.checkpoint: exact round trips, atomic writes, and a clear CheckpointError (a
 ValueError) for every kind of unusable file."""
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ from safetensors.torch import load_file, save_file
 from wm_testutil import state_dicts_equal
 
 import world_model as wm
-from world_model import checkpoint
-from world_model.checkpoint import CheckpointError
+from world_model.model import checkpoint
+from world_model.model.checkpoint import CheckpointError
 
 
 def read_raw(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
@@ -292,7 +292,7 @@ def test_shapes_are_checked_before_allocating(pendulum_ckpt: Path, tmp_path: Pat
     """A header claiming the widest ``hidden`` the config allows is refused from the header alone
     (a wider one is refused by the config itself: test_wm_probe_config.py)."""
     config = json.loads(read_raw(pendulum_ckpt)[1]["config"])
-    config["model"]["hidden"] = wm.config.MAX_HIDDEN
+    config["model"]["hidden"] = wm.model.config.MAX_HIDDEN
     path = rewrite(pendulum_ckpt, tmp_path / "huge.safetensors", config=json.dumps(config))
     real_init = checkpoint.LagNetViP.__init__
 

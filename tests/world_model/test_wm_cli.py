@@ -1,4 +1,4 @@
-"""The ``lagnet`` command line (world_model.cli): usage errors before any work, runs that are
+"""The ``lagnet`` command line (world_model.cli.commands): usage errors before any work, runs that are
 never silently replaced or mislabelled, and outputs written whole or not at all."""
 
 from __future__ import annotations
@@ -14,11 +14,11 @@ from wm_testutil import REPO, subprocess_env, usage_error
 
 import world_model as wm
 from lagnet_envs import datasets
-from world_model import ablate as ablate_mod
-from world_model import cli
-from world_model import evaluate as evaluate_mod
-from world_model import train as train_mod
-from world_model.evaluate import EvalConfig, evaluate
+from world_model.cli import commands as cli
+from world_model.training import ablate as ablate_mod
+from world_model.training import evaluate as evaluate_mod
+from world_model.training import trainer as train_mod
+from world_model.training.evaluate import EvalConfig, evaluate
 
 PNG, GIF = b"\x89PNG\r\n\x1a\n", (b"GIF87a", b"GIF89a")
 
@@ -121,7 +121,7 @@ def test_usage_error_exit_status_in_a_process(tmp_path: Path) -> None:
 
 
 def test_bench_throughput_refuses_zero_seconds() -> None:
-    from world_model.bench import run, throughput
+    from world_model.cli.bench import run, throughput
 
     with pytest.raises(ValueError, match="seconds must be a finite number > 0, got 0"):
         run(["train"], seconds=0)
@@ -219,7 +219,7 @@ def test_train_rerun_refuses_to_replace_a_run(tmp_path: Path, capsys, monkeypatc
                           capsys)
         assert "--epochs 1: the run in" in err and "already has 2 epochs" in err
     assert cli.main(["train", "--preset", "tiny-pendulum", "--out", str(run), "--epochs", "1", "--overwrite"]) == 0
-    assert wm.checkpoint.read_metadata(ckpt)[1]["epoch"] == 1  # replaced, as asked
+    assert wm.model.checkpoint.read_metadata(ckpt)[1]["epoch"] == 1  # replaced, as asked
 
 
 # --------------------------------------------------------------------------- 2, 4. ablate
@@ -249,7 +249,7 @@ def test_ablate_reuses_only_checkpoints_of_the_requested_config(tmp_path: Path, 
 
     assert cli.main([*ABLATE, *changed, "--overwrite", "--out", str(out)]) == 0
     for v in ablate_mod.VARIANTS:
-        saved, _ = wm.checkpoint.read_metadata(ablate_mod._run_dir(out, v) / "checkpoint.safetensors")
+        saved, _ = wm.model.checkpoint.read_metadata(ablate_mod._run_dir(out, v) / "checkpoint.safetensors")
         assert (saved.model.hidden, saved.data.seed) == (8, 7)
     recorded = json.loads((out / "ablation.json").read_text())["base"]
     assert recorded["model"]["hidden"] == 8 and recorded["data"]["seed"] == 7
@@ -336,7 +336,7 @@ def test_evaluate_writes_all_outputs_or_none(pendulum_ckpt: Path, tmp_path: Path
 
 
 def test_dream_gif_is_atomic(pendulum_ckpt: Path, tmp_path: Path, monkeypatch) -> None:
-    from world_model import dream_gif as dg
+    from world_model.cli import dream_gif as dg
 
     gif = tmp_path / "d.gif"
     assert cli.main(["dream", "--checkpoint", str(pendulum_ckpt), "--steps", "2", "--out", str(gif)]) == 0
@@ -350,7 +350,7 @@ def test_dream_gif_is_atomic(pendulum_ckpt: Path, tmp_path: Path, monkeypatch) -
 
 
 def test_demo_with_one_trajectory(tmp_path: Path, capsys) -> None:
-    if not (wm.checkpoint.PRETRAINED_DIR / "pendulum.safetensors").is_file():
+    if not (wm.model.checkpoint.PRETRAINED_DIR / "pendulum.safetensors").is_file():
         pytest.skip("the shipped pendulum model is not installed")
     out = tmp_path / "demo"
     assert cli.main(["demo", "--out", str(out), "--num-trajectories", "1"]) == 0

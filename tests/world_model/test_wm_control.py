@@ -1,4 +1,4 @@
-"""Planners and the energy controller (world_model.control), lagnet plan and lagnet inspect."""
+"""Planners and the energy controller (world_model.control.controllers), lagnet plan and lagnet inspect."""
 
 from __future__ import annotations
 
@@ -16,8 +16,9 @@ import lagnet_envs  # noqa: F401  (registers the ids)
 import world_model as wm
 from lagnet_envs import physics
 from lagnet_envs.tasks import angle_normalize
-from world_model import cli, control
-from world_model.plan import bootstrap_ci, play_episode
+from world_model.cli import commands as cli
+from world_model.control import controllers as control
+from world_model.control.plan import bootstrap_ci, play_episode
 
 # --------------------------------------------------------------------------- the true pendulum as a latent model
 

@@ -22,9 +22,9 @@ from wm_testutil import CHECKER_WARNINGS
 
 import lagnet_envs  # noqa: F401 - registers the ids
 import world_model as wm
-from world_model.checkpoint import CheckpointError
-from world_model.dream import DreamVecEnv, DreamVectorEnv, LagDreamEnv
-from world_model.dream_gif import dream_gif, paired_rollout
+from world_model.cli.dream_gif import dream_gif, paired_rollout
+from world_model.dream.env import DreamVecEnv, DreamVectorEnv, LagDreamEnv
+from world_model.model.checkpoint import CheckpointError
 
 OBS_TYPES = ("pixels", "latent")
 REAL_IDS = {"pendulum": "LagPendulumPixel-v0", "acrobot": "LagAcrobotPixel-v0"}
@@ -410,7 +410,7 @@ def test_soak_does_not_grow_memory(pendulum_ckpt: Path) -> None:
 
 def test_default_divergence_bound_comes_from_real_latents(pendulum_ckpt: Path) -> None:
     """The default bound is 3x the largest |z| of a seeded sample of real observations."""
-    from world_model.divergence import latent_bound
+    from world_model.dream.divergence import latent_bound
 
     env = gym.make("LagDream-v0", checkpoint=str(pendulum_ckpt), obs_type="latent").unwrapped
     bound = latent_bound(env.model)

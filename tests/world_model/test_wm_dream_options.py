@@ -11,7 +11,7 @@ from gymnasium.utils.env_checker import check_env
 from wm_testutil import CHECKER_WARNINGS
 
 import lagnet_envs  # noqa: F401
-from world_model.dream import REWARD_RANGES, DreamVectorEnv, LagDreamEnv
+from world_model.dream.env import REWARD_RANGES, DreamVectorEnv, LagDreamEnv
 
 
 def run(env: gym.Env, steps: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:

@@ -16,7 +16,7 @@ from wm_testutil import CHECKER_WARNINGS
 
 import lagnet_envs  # noqa: F401 - registers LagDream-v0
 from lagnet_envs.sb3 import SB3VecEnv
-from world_model.dream import DreamVecEnv
+from world_model.dream.env import DreamVecEnv
 
 N = 3
 KW = {"obs_type": "latent", "render_mode": "rgb_array", "render_size": 48}

@@ -1,5 +1,5 @@
-"""world_model.evaluate (metrics, plot, GIF; the error measures on known answers) and the
-``lagnet`` command line (world_model.cli)."""
+"""world_model.training.evaluate (metrics, plot, GIF; the error measures on known answers) and the
+``lagnet`` command line (world_model.cli.commands)."""
 
 from __future__ import annotations
 
@@ -16,8 +16,16 @@ from wm_testutil import REPO, subprocess_env
 
 import world_model as wm
 from lagnet_envs import datasets
-from world_model import cli
-from world_model.evaluate import HORIZONS, EvalConfig, angle_r2, energy_drift, eval_data, evaluate, rollout_errors
+from world_model.cli import commands as cli
+from world_model.training.evaluate import (
+    HORIZONS,
+    EvalConfig,
+    angle_r2,
+    energy_drift,
+    eval_data,
+    evaluate,
+    rollout_errors,
+)
 
 SMALL = EvalConfig(num_trajectories=8, energy_steps=5, batch_size=3, gif_trajectories=2)
 PNG, GIF = b"\x89PNG\r\n\x1a\n", (b"GIF87a", b"GIF89a")
@@ -155,10 +163,10 @@ def test_cli_train_evaluate_dream(tmp_path: Path, capsys) -> None:
     out = capsys.readouterr().out  # per-epoch lines, then a JSON summary
     summary = json.loads(out[out.index('{\n  "checkpoint"') :])
     assert summary["checkpoint"] == str(ckpt) and summary["test_dyn"] >= 0
-    config, meta = wm.checkpoint.read_metadata(ckpt)
+    config, meta = wm.model.checkpoint.read_metadata(ckpt)
     assert config.name == "tiny-pendulum" and config.train.epochs == 1 and meta["epoch"] == 1
     assert cli.main(["train", "--preset", "tiny-pendulum", "--out", str(run), "--epochs", "2", "--resume"]) == 0
-    assert wm.checkpoint.read_metadata(ckpt)[1]["epoch"] == 2
+    assert wm.model.checkpoint.read_metadata(ckpt)[1]["epoch"] == 2
 
     ev = tmp_path / "eval"
     assert cli.main(["evaluate", str(ckpt), "--num-trajectories", "6", "--out", str(ev)]) == 0

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from lagnet_envs import datasets
-from world_model.lagnet_state import StateSpaceConfig, state_mae, train_state_space
+from world_model.model.lagnet_state import StateSpaceConfig, state_mae, train_state_space
 
 
 @pytest.mark.parametrize("system", ["pendulum", "acrobot"])

@@ -1,4 +1,4 @@
-"""world_model.lagrangian: the Euler-Lagrange module against the true equations of motion, its
+"""world_model.model.lagrangian: the Euler-Lagrange module against the true equations of motion, its
 forward-mode Jacobians against autograd, and the integrators against exact solutions.
 
 All comparisons are in float64 unless said otherwise; every tolerance is stated where it is used.
@@ -18,8 +18,8 @@ from torch import Tensor, nn
 from wm_testutil import SYSTEMS, analytic_dynamics, random_states, torch_mass_matrix, torch_potential
 
 from lagnet_envs import physics
-from world_model.bench import AutogradCoriolis
-from world_model.lagrangian import (
+from world_model.cli.bench import AutogradCoriolis
+from world_model.model.lagrangian import (
     INTEGRATORS,
     JacobianMLP,
     LagrangianDynamics,

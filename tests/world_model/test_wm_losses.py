@@ -1,5 +1,5 @@
 """The LagNetViP loss and its ablations: each switch (-dyn, -lat, -ae) really removes its term,
-and world_model.ablate trains and compares every variant."""
+and world_model.training.ablate trains and compares every variant."""
 
 from __future__ import annotations
 
@@ -11,12 +11,12 @@ import torch
 
 import world_model as wm
 from lagnet_envs import datasets
-from world_model import ablate as ablate_module
-from world_model.ablate import VARIANTS, ablate, variant_config
-from world_model.config import TERMS
-from world_model.evaluate import HORIZONS, EvalConfig
-from world_model.model import Batch, LagNetViP, Losses
-from world_model.train import TensorData
+from world_model.model.config import TERMS
+from world_model.model.lagnetvip import Batch, LagNetViP, Losses
+from world_model.training import ablate as ablate_module
+from world_model.training.ablate import VARIANTS, ablate, variant_config
+from world_model.training.evaluate import HORIZONS, EvalConfig
+from world_model.training.trainer import TensorData
 
 GAMMA, REWARD_WEIGHT = 0.1, 0.1
 WEIGHT = {"ae": 1.0, "dyn": 1.0, "lat": GAMMA}  # L = L_ae + L_dyn + gamma L_lat (+ heads)
@@ -127,7 +127,7 @@ def test_without_lat_an_invisible_latent_change_leaves_the_loss_unchanged(setup,
     assert torch.equal(after_full.dyn, before_full.dyn)
 
 
-# --------------------------------------------------------------------------- world_model.ablate
+# --------------------------------------------------------------------------- world_model.training.ablate
 
 
 def test_variants() -> None:

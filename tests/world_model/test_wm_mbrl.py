@@ -18,7 +18,8 @@ from wm_testutil import REPO, subprocess_env, usage_error
 
 import world_model as wm
 from lagnet_envs import datasets
-from world_model import cli, mbrl
+from world_model import mbrl
+from world_model.cli import commands as cli
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -322,7 +323,7 @@ def test_planner_options_are_usage_errors(extra, names, tmp_path: Path, capsys, 
 def test_a_non_finite_batch_is_skipped_and_most_of_them_fail_the_phase(monkeypatch, pendulum_ckpt: Path) -> None:
     """fit_model skips a step whose loss is not finite (weights unchanged by it) and raises only
     when more than half of the phase's steps are."""
-    from world_model.train import TensorData, TrainingDiverged
+    from world_model.training.trainer import TensorData, TrainingDiverged
 
     config = mbrl.default_config("pendulum", "tiny")
     model = mbrl._fresh_model(config)

@@ -1,4 +1,4 @@
-"""world_model.model / autoencoder / config: the paper's architecture, the public API's shapes
+"""world_model.model.lagnetvip / autoencoder / config: the paper's architecture, the public API's shapes
 (DESIGN.md, "Public API at a glance") and its input validation."""
 
 from __future__ import annotations
@@ -10,9 +10,9 @@ import pytest
 import torch
 
 import world_model as wm
-from world_model.autoencoder import Decoder, Encoder
-from world_model.config import TERMS
-from world_model.model import LagNetViP, LatentMLP
+from world_model.model.autoencoder import Decoder, Encoder
+from world_model.model.config import TERMS
+from world_model.model.lagnetvip import LagNetViP, LatentMLP
 
 LATENT = {"pendulum": 4, "acrobot": 6}
 B, K = 5, 7

@@ -15,7 +15,7 @@ from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
 from world_model.agent_checkpoint import ALGOS, load_agent, load_replay_buffer, save_agent, save_replay_buffer
-from world_model.checkpoint import CheckpointError
+from world_model.model.checkpoint import CheckpointError
 
 #: Small budgets: a few gradient steps of each algorithm, so that optimizers have state.
 KWARGS = {

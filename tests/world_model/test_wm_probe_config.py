@@ -16,10 +16,11 @@ from wm_testutil import usage_error
 
 import world_model as wm
 from lagnet_envs import datasets
-from world_model import checkpoint, cli
-from world_model import train as train_mod
-from world_model.checkpoint import CheckpointError
-from world_model.config import MAX_HIDDEN, ConfigError, DataConfig, ModelConfig, TrainConfig
+from world_model.cli import commands as cli
+from world_model.model import checkpoint
+from world_model.model.checkpoint import CheckpointError
+from world_model.model.config import MAX_HIDDEN, ConfigError, DataConfig, ModelConfig, TrainConfig
+from world_model.training import trainer as train_mod
 
 
 def rewrite_config(src: Path, dst: Path, section: str, field: str, value) -> Path:

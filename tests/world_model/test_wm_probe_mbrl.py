@@ -22,7 +22,8 @@ import numpy as np
 import pytest
 from wm_testutil import REPO, subprocess_env, usage_error
 
-from world_model import cli, mbrl
+from world_model import mbrl
+from world_model.cli import commands as cli
 
 #: The tiny loop with short budgets; every run directory of this file is made with these options.
 OPTIONS = ["--preset", "tiny", "--eval-episodes", "0", "--dream-steps", "64"]
@@ -134,7 +135,7 @@ def test_planted_files_in_a_run_directory_run_nothing(run_dir: Path, tmp_path: P
 
 def test_planted_top_level_agent_is_refused(run_dir: Path, tmp_path: Path) -> None:
     from world_model.agent_checkpoint import load_agent
-    from world_model.checkpoint import CheckpointError
+    from world_model.model.checkpoint import CheckpointError
 
     marker = tmp_path / "code-ran"
     for content in (malicious_sb3_zip(marker), malicious_pickle(marker)):

@@ -15,7 +15,7 @@ import torch.nn.functional as F
 
 import world_model as wm
 from lagnet_envs import datasets
-from world_model.autoencoder import CoordinateDecoder, _rotation_grid
+from world_model.model.autoencoder import CoordinateDecoder, _rotation_grid
 
 MAX_ABS = 4e-3
 MEAN_ABS = 1e-5

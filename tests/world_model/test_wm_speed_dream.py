@@ -14,9 +14,10 @@ import torch
 import lagnet_envs  # noqa: F401 - registers the ids
 import world_model as wm
 from lagnet_envs.tasks import pendulum_reward
-from world_model import checkpoint, divergence
-from world_model.dream import REWARD_RANGES, DreamVecEnv, DreamVectorEnv, LagDreamEnv, _to_uint8
-from world_model.wrappers import EncodeObservation
+from world_model.dream import divergence
+from world_model.dream.env import REWARD_RANGES, DreamVecEnv, DreamVectorEnv, LagDreamEnv, _to_uint8
+from world_model.dream.wrappers import EncodeObservation
+from world_model.model import checkpoint
 
 SYSTEMS = ("pendulum", "acrobot")
 

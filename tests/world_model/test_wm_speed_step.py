@@ -1,5 +1,5 @@
 """The latent step's fast paths: numpy copies of the weights for small batches, the same expressions
-as the torch path (``world_model.lagrangian``), against ``model.step`` on the shipped models.
+as the torch path (``world_model.model.lagrangian``), against ``model.step`` on the shipped models.
 
 Tolerances: float32 evaluation of the same formula in another order of operations (numpy's stack
 versus torch's per-network products) agrees to about 1e-6 relative; stated per assertion.
@@ -12,8 +12,8 @@ import pytest
 import torch
 
 import world_model as wm
-from world_model import model as model_mod
-from world_model.lagrangian import LagrangianDynamics, integrate
+from world_model.model import lagnetvip as model_mod
+from world_model.model.lagrangian import LagrangianDynamics, integrate
 
 SYSTEMS = ("pendulum", "acrobot")
 

@@ -13,8 +13,9 @@ import torch
 from wm_testutil import subprocess_env
 
 import lagnet_envs  # noqa: F401 - registers the ids
-from world_model import cli, threads
-from world_model.wrappers import EncodeObservation
+from world_model import threads
+from world_model.cli import commands as cli
+from world_model.dream.wrappers import EncodeObservation
 
 
 @pytest.fixture
@@ -67,7 +68,7 @@ def test_small_batch_paths_run_on_the_option_and_restore(two_threads, monkeypatc
 
 
 def test_importing_lagnet_changes_no_thread_setting() -> None:
-    code = ("import torch; torch.set_num_threads(2); import world_model, world_model.dream, world_model.wrappers, "
+    code = ("import torch; torch.set_num_threads(2); import world_model, world_model.dream, "
             "lagnet_envs; print(torch.get_num_threads())")
     env = {k: v for k, v in subprocess_env().items() if k != "OMP_NUM_THREADS"}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)

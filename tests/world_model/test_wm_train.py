@@ -1,4 +1,4 @@
-"""world_model.train: exact resumption, seeded reproducibility, divergence handling, run files,
+"""world_model.training.trainer: exact resumption, seeded reproducibility, divergence handling, run files,
 and DistributedDataParallel under torchrun (2 processes, gloo on CPU)."""
 
 from __future__ import annotations
@@ -15,9 +15,9 @@ from wm_testutil import REPO, max_abs_diff, state_dicts_equal, subprocess_env
 
 import world_model as wm
 from lagnet_envs import datasets
-from world_model import checkpoint
-from world_model import train as train_module
-from world_model.train import TrainingDiverged, make_data, train
+from world_model.model import checkpoint
+from world_model.training import trainer as train_module
+from world_model.training.trainer import TrainingDiverged, make_data, train
 
 CONFIG = wm.preset("tiny-pendulum")  # 2 epochs of 4 steps (32 training trajectories, batch 8)
 
@@ -195,7 +195,7 @@ DDP_SCRIPT = """\
 import sys
 
 import world_model as wm
-from world_model.train import train
+from world_model.training.trainer import train
 
 train(wm.preset("tiny-pendulum").replace(train={"epochs": 2, "warmup_epochs": 1}), sys.argv[1], progress=False)
 """

@@ -1,4 +1,4 @@
-"""world_model.wrappers.EncodeObservation (real pixels -> latent) and policies.SmallCNN (SB3 on 32x32)."""
+"""world_model.dream.wrappers.EncodeObservation (real pixels -> latent) and policies.SmallCNN (SB3 on 32x32)."""
 
 from __future__ import annotations
 
@@ -17,9 +17,9 @@ from wm_testutil import CHECKER_WARNINGS
 import lagnet_envs  # noqa: F401 - registers the ids
 import world_model as wm
 from lagnet_envs.sb3 import SB3VecEnv
-from world_model.dream import DreamVecEnv
-from world_model.policies import SmallCNN
-from world_model.wrappers import EncodeObservation
+from world_model.dream.env import DreamVecEnv
+from world_model.dream.policies import SmallCNN
+from world_model.dream.wrappers import EncodeObservation
 
 REAL_IDS = {"pendulum": "LagPendulumPixel-v0", "acrobot": "LagAcrobotPixel-v0"}
 LATENT = {"pendulum": 4, "acrobot": 6}

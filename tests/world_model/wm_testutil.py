@@ -12,7 +12,8 @@ from torch import Tensor
 
 import world_model as wm
 from lagnet_envs import physics
-from world_model import checkpoint, cli
+from world_model.cli import commands as cli
+from world_model.model import checkpoint
 
 SYSTEMS = ("pendulum", "acrobot")
 REPO = Path(__file__).resolve().parents[2]

@@ -36,8 +36,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from world_model.lagrangian import LagrangianDynamics, wrap_angle
-from world_model.model import LagNetViP, to_tensor
+from world_model.model.lagnetvip import LagNetViP, to_tensor
+from world_model.model.lagrangian import LagrangianDynamics, wrap_angle
 
 __all__ = [
     "Goal",

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from world_model.model import LagNetViP
+from world_model.model.lagnetvip import LagNetViP
 
 __all__ = ["FACTOR", "SAMPLE", "latent_bound", "bound_record", "divergence_bound", "weights_digest"]
 

@@ -16,8 +16,8 @@ import numpy as np
 import torch
 
 from lagnet_envs import datasets
-from world_model.checkpoint import atomic_paths
-from world_model.model import LagNetViP
+from world_model.model.checkpoint import atomic_paths
+from world_model.model.lagnetvip import LagNetViP
 
 __all__ = [
     "EvalConfig", "evaluate", "rollout_errors", "energy_drift", "angle_r2", "angle_recovery", "valid_horizon",
@@ -126,7 +126,7 @@ def energy_drift(model: LagNetViP, data: datasets.Dataset, *, steps: int = 100, 
     ``mean_i |E_i(steps) - E_i(0)| / std_i E_i(0)``: the drift after ``steps`` periods in
     units of the spread of energies over the start states (0 is perfect conservation).
     """
-    from world_model.lagrangian import integrate
+    from world_model.model.lagrangian import integrate
 
     z = model.encode(torch.from_numpy(np.ascontiguousarray(data.obs[:, 0])))
     e0 = model.energy(z)

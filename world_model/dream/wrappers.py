@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from world_model.model import LagNetViP
+from world_model.model.lagnetvip import LagNetViP
 from world_model.threads import small_batch
 
 __all__ = ["EncodeObservation"]
@@ -28,7 +28,7 @@ class EncodeObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs)
     """
 
     def __init__(self, env: gym.Env, checkpoint: str | os.PathLike | LagNetViP = "pendulum") -> None:
-        from world_model.checkpoint import resolve_model
+        from world_model.model.checkpoint import resolve_model
 
         # Recorded so that env.spec can re-make the wrapped env (gymnasium's check_env does).
         gym.utils.RecordConstructorArgs.__init__(self, checkpoint=checkpoint)

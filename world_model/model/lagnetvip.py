@@ -9,7 +9,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from world_model.autoencoder import (
+from world_model.model.autoencoder import (
     CoordinateDecoder,
     Decoder,
     Encoder,
@@ -17,9 +17,9 @@ from world_model.autoencoder import (
     GenericFrameDecoder,
     as_float_images,
 )
-from world_model.config import Config, ModelConfig
-from world_model.lagrangian import LagrangianDynamics, array_module, integrate, wrap_angle
-from world_model.weights import derived
+from world_model.model.config import Config, ModelConfig
+from world_model.model.lagrangian import LagrangianDynamics, array_module, integrate, wrap_angle
+from world_model.model.weights import derived
 
 __all__ = ["LagNetViP", "LatentMLP", "Batch", "Losses", "to_tensor", "angle_features", "build"]
 

@@ -8,7 +8,7 @@ input matrix ``B`` can equal the true ones only after that gauge: with ``q = s t
 ``S B(q) = a B_true(theta)``.
 
 :func:`physics_report` finds ``s`` and ``c`` from encoded frames of known configurations
-(circular means, as :func:`world_model.evaluate.angle_recovery`), fits the one scale ``a`` on
+(circular means, as :func:`world_model.training.evaluate.angle_recovery`), fits the one scale ``a`` on
 ``D`` (least squares), and reports, over the configurations, the median relative error of each
 quantity under that common scale:
 
@@ -19,7 +19,7 @@ quantity under that common scale:
 
 Each quantity's own least-squares scale is reported beside ``a`` (they agree when the
 learned Lagrangian is the true one up to its gauge), and so is the learned potential's
-maximum (the goal of :mod:`world_model.control`) in true coordinates.
+maximum (the goal of :mod:`world_model.control.controllers`) in true coordinates.
 """
 
 from __future__ import annotations
@@ -33,10 +33,10 @@ import numpy as np
 import torch
 
 from lagnet_envs import datasets, physics
-from world_model.checkpoint import atomic_paths
-from world_model.control import input_matrix, potential_maximum
-from world_model.lagrangian import LagrangianDynamics
-from world_model.model import LagNetViP
+from world_model.control.controllers import input_matrix, potential_maximum
+from world_model.model.checkpoint import atomic_paths
+from world_model.model.lagnetvip import LagNetViP
+from world_model.model.lagrangian import LagrangianDynamics
 
 __all__ = ["joint_gauge", "learned_quantities", "physics_report", "plot_report", "inspect"]
 

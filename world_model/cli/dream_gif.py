@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-from world_model.checkpoint import atomic_paths, resolve_model
-from world_model.dream import LagDreamEnv
-from world_model.evaluate import write_gif
+from world_model.dream.env import LagDreamEnv
+from world_model.model.checkpoint import atomic_paths, resolve_model
+from world_model.training.evaluate import write_gif
 
 __all__ = ["dream_gif", "paired_rollout"]
 

@@ -11,10 +11,10 @@ import os
 from pathlib import Path
 from typing import Any
 
-from world_model.checkpoint import CheckpointError, atomic_paths, load, read_metadata
-from world_model.config import DECODERS, PRESETS, TERMS, VELOCITIES, Config
-from world_model.evaluate import HORIZONS, EvalConfig, eval_data, plot_error_curves, rollout_errors
-from world_model.train import make_data, train
+from world_model.model.checkpoint import CheckpointError, atomic_paths, load, read_metadata
+from world_model.model.config import DECODERS, PRESETS, TERMS, VELOCITIES, Config
+from world_model.training.evaluate import HORIZONS, EvalConfig, eval_data, plot_error_curves, rollout_errors
+from world_model.training.trainer import make_data, train
 
 __all__ = ["VARIANTS", "variants_for", "variant_config", "ablation_plan", "ablate"]
 

@@ -13,9 +13,9 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from world_model.config import preset
-from world_model.lagrangian import LagrangianDynamics
-from world_model.model import Batch, LagNetViP
+from world_model.model.config import preset
+from world_model.model.lagnetvip import Batch, LagNetViP
+from world_model.model.lagrangian import LagrangianDynamics
 
 __all__ = ["run", "AutogradCoriolis", "throughput"]
 
@@ -72,7 +72,7 @@ class AutogradCoriolis(nn.Module):
 
 def _paper_batch(batch: int = 64, horizon: int = 10, seed: int = 0) -> Batch:
     from lagnet_envs import datasets
-    from world_model.train import TensorData
+    from world_model.training.trainer import TensorData
 
     data = TensorData(datasets.generate("pendulum", batch, horizon, policy="random", seed=seed))
     return data.batch(torch.arange(batch))
@@ -163,7 +163,7 @@ def bench_dream(seconds: float) -> dict[str, float]:
     import gymnasium as gym
 
     import lagnet_envs  # noqa: F401 - registers the ids
-    from world_model.checkpoint import load_pretrained
+    from world_model.model.checkpoint import load_pretrained
 
     try:
         model = load_pretrained("pendulum")
@@ -191,7 +191,7 @@ def bench_dream(seconds: float) -> dict[str, float]:
 
 
 def run(what: list[str], *, seconds: float = 5.0) -> dict[str, dict[str, float]]:
-    from world_model.train import flush_denormal
+    from world_model.training.trainer import flush_denormal
 
     if not seconds > 0 or seconds == float("inf"):
         raise ValueError(f"seconds must be a finite number > 0, got {seconds}")

@@ -1,4 +1,4 @@
-"""``lagnet plan``: a controller of :mod:`world_model.control` on real pixel episodes.
+"""``lagnet plan``: a controller of :mod:`world_model.control.controllers` on real pixel episodes.
 
 :func:`run` plays ``episodes`` real episodes with seeds ``seed, seed + 1, ...`` (the
 controller reseeded with the same seed at each start, so every episode is reproducible on its
@@ -24,9 +24,9 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from world_model.checkpoint import atomic_paths, resolve_model
-from world_model.control import DEFAULT_CONTROLLER, ModelController, MPCPlanner, make_controller
-from world_model.model import LagNetViP
+from world_model.control.controllers import DEFAULT_CONTROLLER, ModelController, MPCPlanner, make_controller
+from world_model.model.checkpoint import atomic_paths, resolve_model
+from world_model.model.lagnetvip import LagNetViP
 
 __all__ = ["PlanOptions", "run", "play_episode", "episode_returns", "bootstrap_ci", "REAL_PIXEL_IDS"]
 
@@ -116,7 +116,7 @@ def _write_json(path: Path, value: Any) -> None:
 def run(options: PlanOptions, out: str | os.PathLike, *, model: LagNetViP | None = None,
         progress: bool = True) -> dict[str, Any]:
     """Play the episodes, write ``out/plan.json`` (and ``out/plan.gif``); the JSON's content."""
-    from world_model.evaluate import write_gif
+    from world_model.training.evaluate import write_gif
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -26,10 +26,10 @@ from lagnet_envs.render import to_rgb
 from lagnet_envs.sb3 import SB3VecEnv
 from lagnet_envs.tasks import pendulum_reward
 from lagnet_envs.vector import LagVectorEnv, final_obs_array
-from world_model.checkpoint import resolve_model
-from world_model.divergence import divergence_bound
-from world_model.lagrangian import array_module
-from world_model.model import LagNetViP
+from world_model.dream.divergence import divergence_bound
+from world_model.model.checkpoint import resolve_model
+from world_model.model.lagnetvip import LagNetViP
+from world_model.model.lagrangian import array_module
 from world_model.threads import small_batch
 
 __all__ = ["LagDreamEnv", "DreamVectorEnv", "DreamVecEnv", "make_dream_vec", "resolve_model", "OBS_TYPES"]

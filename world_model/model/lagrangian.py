@@ -30,7 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from world_model.weights import derived
+from world_model.model.weights import derived
 
 __all__ = [
     "JacobianMLP",

@@ -20,8 +20,8 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 
-from world_model.config import Config
-from world_model.model import LagNetViP
+from world_model.model.config import Config
+from world_model.model.lagnetvip import LagNetViP
 
 __all__ = [
     "CheckpointError", "save", "load", "load_pretrained", "resolve_model", "read_metadata", "PRETRAINED",
@@ -30,7 +30,7 @@ __all__ = [
 
 FORMAT = "lagnet-checkpoint"
 FORMAT_VERSION = 1
-PRETRAINED_DIR = Path(__file__).parent / "pretrained"
+PRETRAINED_DIR = Path(__file__).parents[1] / "pretrained"
 #: Shipped checkpoints by name.
 PRETRAINED = {"pendulum": "pendulum.safetensors", "acrobot": "acrobot.safetensors"}
 

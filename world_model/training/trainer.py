@@ -23,9 +23,10 @@ from torch import Tensor, nn
 from tqdm.auto import tqdm
 
 from lagnet_envs import datasets
-from world_model import checkpoint, divergence
-from world_model.config import Config, TrainConfig
-from world_model.model import Batch, LagNetViP, Losses
+from world_model.dream import divergence
+from world_model.model import checkpoint
+from world_model.model.config import Config, TrainConfig
+from world_model.model.lagnetvip import Batch, LagNetViP, Losses
 
 __all__ = ["train", "train_after_autoencoder", "TrainingDiverged", "TrainResult", "make_data", "TensorData",
            "evaluate_losses"]
@@ -171,7 +172,7 @@ def train(
     """Train ``config`` into ``out_dir/checkpoint.safetensors``, one checkpoint per epoch.
 
     Args:
-        config: what to train (see :mod:`world_model.config`).
+        config: what to train (see :mod:`world_model.model.config`).
         out_dir: run directory: ``checkpoint.safetensors``, ``metrics.csv`` (and ``tb/``).
         resume: continue from the checkpoint in ``out_dir``; the result is the same as an
             uninterrupted run (per-epoch shuffles are derived from the seed, and the

@@ -14,7 +14,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from lagnet_envs.datasets import Dataset
-from world_model.lagrangian import LagrangianDynamics, integrate
+from world_model.model.lagrangian import LagrangianDynamics, integrate
 
 __all__ = ["StateSpaceConfig", "train_state_space", "state_rollout", "state_mae"]
 

@@ -7,9 +7,9 @@ import os
 import time
 from pathlib import Path
 
-from world_model.checkpoint import atomic_paths, load_pretrained
-from world_model.dream_gif import paired_rollout
-from world_model.evaluate import EvalConfig, evaluate, summary_lines, write_gif
+from world_model.cli.dream_gif import paired_rollout
+from world_model.model.checkpoint import atomic_paths, load_pretrained
+from world_model.training.evaluate import EvalConfig, evaluate, summary_lines, write_gif
 
 __all__ = ["demo"]
 

@@ -9,7 +9,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from world_model.weights import derived
+from world_model.model.weights import derived
 
 __all__ = ["Encoder", "Decoder", "FrameEncoder", "CoordinateDecoder", "GenericFrameDecoder", "as_float_images"]
 
@@ -252,7 +252,7 @@ class CoordinateDecoder(nn.Module):
     def _link_table(self) -> tuple[Tensor, Tensor]:
         """Link 1 drawn by the exact path at ``TABLE_ANGLES`` angles ``-pi + 2 pi i / TABLE_ANGLES``,
         box-filtered, ``(TABLE_ANGLES, H, W)``, and the bias ``(1, H, W)`` (remembered until either
-        changes, :func:`world_model.weights.derived`)."""
+        changes, :func:`world_model.model.weights.derived`)."""
         return derived(self, "link_table", (self.templates, self.bias), self._build_table)
 
     def _build_table(self) -> tuple[Tensor, Tensor]:

@@ -140,9 +140,9 @@ def _apply_overrides(parser: argparse.ArgumentParser, config, overrides: list[st
     """``section.field=value`` overrides, e.g. ``train.epochs=5`` or ``model.integrator=rk4``.
 
     Values are JSON (a bare word is a string) and must have the field's declared type; the
-    config types check the ranges (:class:`world_model.config.ConfigError` names the field).
+    config types check the ranges (:class:`world_model.model.config.ConfigError` names the field).
     """
-    from world_model.config import ConfigError
+    from world_model.model.config import ConfigError
 
     for item in overrides:
         key, sep, text = item.partition("=")
@@ -198,7 +198,7 @@ def _check_dataset_size(parser: argparse.ArgumentParser, system: str, n: int, t:
 def _check_config(parser: argparse.ArgumentParser, config) -> None:
     """What the trainer would refuse only after starting: a split without one batch or one test
     trajectory (the config types check each value), or data that do not fit in memory."""
-    from world_model.config import ConfigError
+    from world_model.model.config import ConfigError
 
     try:
         config.check_trainable()
@@ -210,7 +210,7 @@ def _check_config(parser: argparse.ArgumentParser, config) -> None:
 
 
 def _preset(parser: argparse.ArgumentParser, name: str):
-    from world_model.config import preset
+    from world_model.model.config import preset
 
     try:
         return preset(name)
@@ -242,7 +242,7 @@ def _check_writable(parser: argparse.ArgumentParser, flag: str, path: Path, *, i
 
 
 def _model(parser: argparse.ArgumentParser, flag: str, name_or_path: str):
-    from world_model.checkpoint import CheckpointError, resolve_model
+    from world_model.model.checkpoint import CheckpointError, resolve_model
 
     try:
         return resolve_model(name_or_path)
@@ -268,7 +268,7 @@ def check_generate(args) -> None:
 
 def cmd_generate(args) -> None:
     from lagnet_envs import datasets
-    from world_model.evaluate import save_frames_png
+    from world_model.training.evaluate import save_frames_png
 
     t0 = time.perf_counter()
     data = datasets.generate(args.system, args.num_trajectories, args.horizon, policy=args.policy,
@@ -284,7 +284,7 @@ def cmd_generate(args) -> None:
 
 
 def _check_resume(parser: argparse.ArgumentParser, ckpt: Path, config) -> None:
-    from world_model.checkpoint import CheckpointError, read_metadata
+    from world_model.model.checkpoint import CheckpointError, read_metadata
 
     if not ckpt.is_file():
         parser.error(f"--resume: no checkpoint at {ckpt} to resume; drop --resume to start a new run")
@@ -314,7 +314,7 @@ def _config_diff(saved, wanted) -> str:
 
 
 def check_train(args) -> None:
-    from world_model.config import PRESETS
+    from world_model.model.config import PRESETS
 
     p = args.parser
     base = _preset(p, args.preset)
@@ -339,7 +339,7 @@ def check_train(args) -> None:
 
 
 def cmd_train(args) -> None:
-    from world_model.train import TrainingDiverged, train
+    from world_model.training.trainer import TrainingDiverged, train
 
     t0 = time.perf_counter()
     try:
@@ -374,7 +374,7 @@ def check_evaluate(args) -> None:
 
 
 def cmd_evaluate(args) -> None:
-    from world_model.evaluate import EvalConfig, evaluate, summary_lines
+    from world_model.training.evaluate import EvalConfig, evaluate, summary_lines
 
     out = args.out_dir
     metrics = evaluate(args.model, out, config=EvalConfig(num_trajectories=args.num_trajectories),
@@ -387,7 +387,7 @@ def cmd_evaluate(args) -> None:
 
 
 def check_ablate(args) -> None:
-    from world_model.ablate import ablation_plan
+    from world_model.training.ablate import ablation_plan
 
     p = args.parser
     base = _preset(p, args.preset or f"{args.system}-angles")
@@ -410,8 +410,8 @@ def check_ablate(args) -> None:
 
 
 def cmd_ablate(args) -> None:
-    from world_model.ablate import ablate
-    from world_model.evaluate import EvalConfig
+    from world_model.training.ablate import ablate
+    from world_model.training.evaluate import EvalConfig
 
     out = args.out_dir
     ablate(args.base, out, eval_config=EvalConfig(num_trajectories=args.eval_trajectories),
@@ -432,7 +432,7 @@ def check_dream(args) -> None:
 
 
 def cmd_dream(args) -> None:
-    from world_model.dream_gif import dream_gif
+    from world_model.cli.dream_gif import dream_gif
 
     path = dream_gif(args.model, args.out, steps=args.steps, seed=args.seed)
     print(f"wrote {path}")
@@ -443,7 +443,7 @@ def check_demo(args) -> None:
 
 
 def cmd_demo(args) -> None:
-    from world_model.demo import demo
+    from world_model.cli.demo import demo
 
     demo(args.out, num_trajectories=args.num_trajectories)
 
@@ -458,7 +458,7 @@ def check_bench(args) -> None:
 
 
 def cmd_bench(args) -> None:
-    from world_model.bench import run
+    from world_model.cli.bench import run
 
     run(args.what or list(BENCHES), seconds=args.seconds)
 
@@ -524,7 +524,7 @@ def check_mbrl(args) -> None:
 
 def cmd_mbrl(args) -> None:
     from world_model.mbrl import RunDirectoryError, run
-    from world_model.train import TrainingDiverged
+    from world_model.training.trainer import TrainingDiverged
 
     t0 = time.perf_counter()
     try:
@@ -585,7 +585,7 @@ def _check_device(parser: argparse.ArgumentParser, name: str) -> None:
 
 
 def check_plan(args) -> None:
-    from world_model.control import CONTROLLERS, DEFAULT_CONTROLLER
+    from world_model.control.controllers import CONTROLLERS, DEFAULT_CONTROLLER
 
     p = args.parser
     name = args.controller or DEFAULT_CONTROLLER[args.system]
@@ -593,7 +593,7 @@ def check_plan(args) -> None:
         p.error(f"--controller: unknown {name!r}; choose from {', '.join(sorted(CONTROLLERS))}")
     model = _system_model(p, args.system, args.checkpoint)
     try:
-        from world_model.control import make_controller
+        from world_model.control.controllers import make_controller
 
         make_controller(name, model)  # the controller refuses a model it cannot use (e.g. no Lagrangian)
     except (TypeError, ValueError) as e:
@@ -607,7 +607,7 @@ def check_plan(args) -> None:
 def cmd_plan(args) -> None:
     import torch
 
-    from world_model.plan import PlanOptions, run
+    from world_model.control.plan import PlanOptions, run
 
     torch.set_num_threads(args.threads)
     options = PlanOptions(system=args.system, checkpoint=args.checkpoint or "", controller=args.controller_name,
@@ -629,7 +629,7 @@ def check_inspect(args) -> None:
 
 
 def cmd_inspect(args) -> None:
-    from world_model.inspection import inspect
+    from world_model.control.inspection import inspect
 
     report = inspect(args.model, args.out_dir, configurations=args.configurations, seed=args.seed)
     err = report["median_relative_error"]

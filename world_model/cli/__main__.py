@@ -1,0 +1,7 @@
+"""``python -m world_model.cli``: the ``lagnet`` command."""
+
+import sys
+
+from world_model.cli.commands import main
+
+sys.exit(main())
