@@ -21,9 +21,13 @@ from wm_testutil import REPO, state_dicts_equal, subprocess_env, usage_error
 import lagnet_envs  # noqa: F401 - registers the ids
 import world_model as wm
 from lagnet_envs import datasets
-from world_model import checkpoint, cli, control, inspection, plan, threads
-from world_model.checkpoint import CheckpointError
-from world_model.dream import REWARD_RANGES, DreamVectorEnv
+from world_model import threads
+from world_model.cli import commands as cli
+from world_model.control import controllers as control
+from world_model.control import inspection, plan
+from world_model.dream.env import REWARD_RANGES, DreamVectorEnv
+from world_model.model import checkpoint
+from world_model.model.checkpoint import CheckpointError
 
 OLD_JSON, OLD_GIF = b'{"returns": [-1.0], "from": "an earlier run"}\n', b"GIF89a an earlier run"
 

@@ -1,4 +1,4 @@
-"""``lagnet plan``: a controller of :mod:`world_model.control` on real pixel episodes.
+"""``lagnet plan``: a controller of :mod:`world_model.control.controllers` on real pixel episodes.
 
 :func:`run` plays ``episodes`` real episodes with seeds ``seed, seed + 1, ...`` (the
 controller reseeded with the same seed at each start, so every episode is reproducible on its
@@ -35,9 +35,9 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from world_model.checkpoint import atomic_paths, resolve_model
-from world_model.control import DEFAULT_CONTROLLER, ModelController, MPCPlanner, make_controller
-from world_model.model import LagNetViP
+from world_model.control.controllers import DEFAULT_CONTROLLER, ModelController, MPCPlanner, make_controller
+from world_model.model.checkpoint import atomic_paths, resolve_model
+from world_model.model.lagnetvip import LagNetViP
 
 __all__ = ["PlanOptions", "PlanOutputError", "check_outputs", "run", "play_episode", "episode_returns",
            "bootstrap_ci", "REAL_PIXEL_IDS", "OUTPUTS", "MAX_SEED"]
@@ -189,7 +189,7 @@ def play_episode(env: gym.Env, controller: ModelController, seed: int, *,
 
 def _write_outputs(out: Path, result: dict[str, Any], frames: dict[str, list[np.ndarray]] | None) -> None:
     """``plan.json`` and ``plan.gif`` (or no GIF: the old one removed) as one step."""
-    from world_model.evaluate import write_gif
+    from world_model.training.evaluate import write_gif
 
     gif, js = out / "plan.gif", out / "plan.json"
     targets = [gif, js] if frames is not None else [js]
