@@ -20,7 +20,7 @@ Lagrangian whose mass matrix, potential and input matrix equal the true ones up 
 Nothing here names a system: the controllers read the joint types (revolute, on the circle;
 prismatic, on the line) of the model's system and the task's action rules (:mod:`lagnet_envs.tasks`).
 All act on real observations through the model's encoder (pixels by default; any ``encoder``,
-such as :func:`world_model.analytic.state_encoder` on a state environment). The encoded velocity
+such as :func:`world_model.control.analytic.state_encoder` on a state environment). The encoded velocity
 uses the torques that were actually applied between the history frames (the controller applied
 them; zero before the episode's first action, as the environments' reset frames are free
 motion). They have SB3's ``predict(obs, state=None, episode_start=None, deterministic=True)``,
@@ -46,8 +46,8 @@ from torch import Tensor
 
 from lagnet_envs import physics
 from lagnet_envs.tasks import Task, task_for
-from world_model.lagrangian import LagrangianDynamics, wrap_angle
-from world_model.model import LagNetViP, to_tensor
+from world_model.model.lagnetvip import LagNetViP, to_tensor
+from world_model.model.lagrangian import LagrangianDynamics, wrap_angle
 
 __all__ = [
     "Goal",
@@ -384,7 +384,7 @@ class ModelController:
     """What every controller shares: observations to latents, the applied inputs, SB3's ``predict``.
 
     Args:
-        model: a trained LagNetViP (or :class:`world_model.analytic.AnalyticModel`).
+        model: a trained LagNetViP (or :class:`world_model.control.analytic.AnalyticModel`).
         task: the task acted in (:func:`resolve_task`; default: the system's first).
         action_space: the real env's (default: the task's).
         encoder: observations -> latents (default: the model's encoder on ``(3, 32, 32)`` frames,
@@ -498,7 +498,7 @@ class MPCPlanner(ModelController):
             it (the model runs on past a termination, and a fall ends far from the goal).
         q_weights, r_weight: the LQR costs of the terminal term.
         goal: the energy and terminal terms' goal; default :func:`potential_maximum`.
-        score: the reward and termination to plan for (e.g. :func:`world_model.analytic.true_score`).
+        score: the reward and termination to plan for (e.g. :func:`world_model.control.analytic.true_score`).
         reward_fn: ``r(z (B, L), u (B, m)) -> (B,)`` instead of the score's reward.
         prior: a controller whose closed-loop rollout in the model is proposed to the optimizer
             at every step (e.g. :class:`EnergyController`): sampling then refines a good plan
@@ -520,8 +520,9 @@ class MPCPlanner(ModelController):
         self.optimizer = optimizer or (CEM() if discrete else MPPI())
         if self.optimizer.discrete != discrete:
             kind = "Discrete" if discrete else "Box"
+            fits = "Discrete" if self.optimizer.discrete else "Box"
             raise ValueError(f"{type(self.optimizer).__name__} does not fit the {kind} action space "
-                             f"{self.action_space}")
+                             f"{self.action_space} of the {model.config.system} (it plans {fits} actions)")
         self.horizon = int(horizon)
         self.energy = None
         if (energy_weight > 0 or value_weight > 0) and goal is None:
@@ -656,7 +657,7 @@ def linearise(model: LagNetViP, goal: Goal) -> tuple[np.ndarray, np.ndarray]:
     """The learned one-period dynamics linearised at ``(goal.q, 0)``, ``u = 0``: ``A (L, L)``, ``B (L, m)``.
 
     By autograd through ``model.step``; a model whose step autograd cannot follow (the analytic one
-    of :mod:`world_model.analytic` evaluates numpy physics) gives its own ``step_jacobian(z, u)``.
+    of :mod:`world_model.control.analytic` evaluates numpy physics) gives its own ``step_jacobian(z, u)``.
     """
     n, m = model.config.q_dim, model.config.action_dim
     z0 = torch.cat([goal.q, goal.q.new_zeros(n)])[None]
