@@ -164,9 +164,14 @@ class CoordinateDecoder(nn.Module):
     #: Frames drawn at a time without gradient (per-sample results do not depend on it).
     CHUNK = 128
 
-    def __init__(self, joints: int, *, size: int = 32, supersample: int = 2) -> None:
+    #: How overlapping links combine: ``sum`` (the first models) or ``max`` (as the renderer draws them).
+    OVERLAPS = ("sum", "max")
+
+    def __init__(self, joints: int, *, size: int = 32, supersample: int = 2, overlap: str = "sum") -> None:
         super().__init__()
-        self.joints, self.size, self.supersample = joints, size, supersample
+        if overlap not in self.OVERLAPS:
+            raise ValueError(f"unknown overlap {overlap!r}; expected one of {self.OVERLAPS}")
+        self.joints, self.size, self.supersample, self.overlap = joints, size, supersample, overlap
         fine = size * supersample  # templates and drawing at this resolution, then box-filtered down
         # Initial templates: a soft bar from the centre upwards, so that the angle gets a
         # gradient from the first step (a blank template would give none).
@@ -199,10 +204,16 @@ class CoordinateDecoder(nn.Module):
             if k > 0:  # the pivot moves to the end of the previous link
                 centre = centre + self._pivot_step(absolute[:, k - 1], k - 1)
             drawn = self._draw(self.templates[k], absolute[:, k], centre)
-            out = drawn if out is None else out + drawn
+            out = drawn if out is None else self._combine(out, drawn)
         if self.supersample > 1:  # anti-aliasing, as the renderer's coverage-based edges
             out = F.avg_pool2d(out, self.supersample)
         return out + self.bias
+
+    def _combine(self, a: Tensor, b: Tensor) -> Tensor:
+        """Two links' images where they overlap: the renderer takes the brighter (``max``); a sum
+        double-counts the elbow's disc and its anti-aliased rim, which templates cannot undo for
+        every relative angle."""
+        return torch.maximum(a, b) if self.overlap == "max" else a + b
 
     def _pivot_step(self, angle: Tensor, k: int) -> Tensor:
         """The offset ``(B, 2)`` of the next pivot: link ``k``'s learned vector rotated by ``angle (B,)``."""
@@ -228,6 +239,13 @@ class CoordinateDecoder(nn.Module):
         Against the exact path (``tests/world_model/test_wm_speed_decoder.py``): at most
         ``4e-3`` absolute per pixel (one uint8 level), ``1e-5`` on average.
         """
+        if self.overlap == "max" and self.joints > 1:
+            # the brighter of two links must be taken before the box filter (after it, the elbow's
+            # rim is off by up to 0.36): a pre-filtered first link cannot serve, so draw exactly
+            if isinstance(q, np.ndarray):
+                return self.render_fast(torch.from_numpy(q)).numpy()
+            with torch.no_grad():
+                return torch.cat([self._exact(part) for part in q.float().split(self.CHUNK)])[:, 0]
         link, bias = self._link_table()
         if isinstance(q, np.ndarray):
             if self.joints > 1:  # the further links are drawn by torch's grid_sample

@@ -11,7 +11,7 @@ from typing import Any
 
 __all__ = [
     "ModelConfig", "DataConfig", "TrainConfig", "Config", "ConfigError", "PRESETS", "preset",
-    "TERMS", "TRANSITIONS", "COORDINATES", "VELOCITIES", "DECODERS", "JOINTS", "FRAMES", "MAX_HIDDEN",
+    "TERMS", "TRANSITIONS", "COORDINATES", "VELOCITIES", "DECODERS", "OVERLAPS", "JOINTS", "FRAMES", "MAX_HIDDEN",
     "MAX_LATENT_DIM", "MAX_ACTION_DIM",
 ]
 
@@ -29,6 +29,9 @@ VELOCITIES = ("kinematic", "fitted", "encoder")
 #: The per-frame decoder of an angle model: ``coordinate`` (learned link images placed by the
 #: angles) or ``generic`` (a network of (cos q, sin q)).
 DECODERS = ("coordinate", "generic")
+#: How the coordinate decoder combines overlapping links: ``sum`` (the first models) or ``max``
+#: (as the renderer draws overlapping arms).
+OVERLAPS = ("sum", "max")
 #: Number of joints (angles) of each system.
 JOINTS = {"pendulum": 1, "acrobot": 2}
 _SYSTEM_DEFAULTS = {
@@ -96,6 +99,7 @@ class ModelConfig:
         coordinates: ``euclidean`` (the paper's) or ``angles`` (``latent_dim = 2 * joints``).
         velocity: angle models only: ``kinematic`` or ``encoder`` (see ``VELOCITIES``).
         decoder: angle models only: ``coordinate`` or ``generic`` (see ``DECODERS``).
+        overlap: the coordinate decoder's overlapping links: ``sum`` or ``max`` (see ``OVERLAPS``).
     """
 
     system: str = "pendulum"
@@ -112,6 +116,7 @@ class ModelConfig:
     coordinates: str = "euclidean"
     velocity: str = "kinematic"
     decoder: str = "coordinate"
+    overlap: str = "sum"
 
     def __post_init__(self) -> None:
         """Types and ranges, before anything is built from the config (a checkpoint's header
@@ -139,7 +144,8 @@ class ModelConfig:
         if self.frames != FRAMES or isinstance(self.frames, bool) or not isinstance(self.frames, numbers.Integral):
             raise ConfigError("model.frames", f"model.frames must be {FRAMES} (an observation stacks the "
                                               f"{FRAMES} most recent frames), got {self.frames!r}")
-        for name, allowed in (("coordinates", COORDINATES), ("velocity", VELOCITIES), ("decoder", DECODERS)):
+        for name, allowed in (("coordinates", COORDINATES), ("velocity", VELOCITIES), ("decoder", DECODERS),
+                              ("overlap", OVERLAPS)):
             _check_choice(f"model.{name}", getattr(self, name), allowed, what=name)
         if self.coordinates == "angles" and self.latent_dim != 2 * JOINTS[self.system]:
             raise ConfigError("model.latent_dim",
@@ -344,7 +350,7 @@ PRESETS: dict[str, Config] = {
     "acrobot-angles": Config(
         "acrobot-angles",
         _system_model("acrobot", coordinates="angles", latent_dim=4, integrator="rk4", hidden=64,
-                      velocity="fitted"),
+                      velocity="fitted", overlap="max"),
         DataConfig(10_000, 6, "random"),
         TrainConfig(epochs=72, batch_size=256, lr=3e-3, warmup_epochs=12, dynamics_warmup_epochs=60,
                     joint_lr=3e-4, rollout_starts=1, gamma=1.0, lr_decay=0.05),
@@ -371,7 +377,8 @@ PRESETS: dict[str, Config] = {
     ),
     "tiny-acrobot-angles": Config(
         "tiny-acrobot-angles",
-        _system_model("acrobot", coordinates="angles", latent_dim=4, integrator="rk4", hidden=16, head_hidden=8),
+        _system_model("acrobot", coordinates="angles", latent_dim=4, integrator="rk4", hidden=16, head_hidden=8,
+                      overlap="max"),
         DataConfig(40, 3, "random"),
         TrainConfig(epochs=2, batch_size=8, warmup_epochs=1, dynamics_warmup_epochs=1),
     ),

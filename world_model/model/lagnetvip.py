@@ -152,8 +152,9 @@ class LagNetViP(nn.Module):
         if self.angles:
             extra = self.VELOCITY_FEATURES if c.velocity == "encoder" else 0
             self.encoder: nn.Module = FrameEncoder(n, size=c.image_size, extra=extra)
-            self.decoder: nn.Module = (CoordinateDecoder if c.decoder == "coordinate" else GenericFrameDecoder)(
-                n, size=c.image_size
+            self.decoder: nn.Module = (
+                CoordinateDecoder(n, size=c.image_size, overlap=c.overlap) if c.decoder == "coordinate"
+                else GenericFrameDecoder(n, size=c.image_size)
             )
             self.velocity_head = (
                 _mlp([c.frames * (2 * n + extra), 64, 64, n]) if c.velocity == "encoder" else None

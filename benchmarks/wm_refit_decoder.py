@@ -1,0 +1,99 @@
+"""Refit an angle model's coordinate decoder with another overlap rule, keeping everything else.
+
+The encoder (so the chart), the dynamics and the heads stay bit for bit; only the decoder's
+link images, pivot offsets and background are trained, on single frames of the model's own
+training data and of the real environment's reset distribution (a seed the evaluation never
+uses), against the frozen encoder's angles. Used for the shipped acrobot, whose decoder
+summed its two links where the renderer takes the brighter (``overlap="max"``; see
+docs/experiments.md).
+
+    python benchmarks/wm_refit_decoder.py --from world_model/pretrained/acrobot.safetensors \\
+        --overlap max --steps 8000 --out runs/acrobot-max.safetensors
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+import world_model as wm
+from lagnet_envs import datasets
+from world_model.model.lagnetvip import LagNetViP
+
+RESET_SEED_OFFSET = 30_000  # env-reset frames: neither the training (+0) nor the evaluation (+10,000) seed
+
+
+@dataclass
+class Args:
+    source: str
+    out: str
+    overlap: str = "max"
+    steps: int = 8000
+    batch_size: int = 256
+    lr: float = 3e-4
+    trajectories: int = 3000
+    seed: int = 0
+
+
+def last_frames(data: datasets.Dataset) -> torch.Tensor:
+    """Every observation's newest frame, ``(N * T, 1, H, W)`` float in [0, 1]."""
+    return torch.from_numpy(np.ascontiguousarray(data.obs[:, :, -1])).reshape(-1, 1, *data.obs.shape[-2:]).float() / 255
+
+
+def refit(a: Args) -> LagNetViP:
+    torch.manual_seed(a.seed)
+    source = wm.load(a.source)
+    if not source.angles:
+        raise ValueError(f"{a.source} is not an angle model: its decoder has no links to refit")
+    config = source.run_config.replace(model={"overlap": a.overlap})
+    model = LagNetViP(config.model, run_config=config, training_meta=source.training_meta)
+    model.load_state_dict(source.state_dict())
+    model.eval()
+    d, system = config.data, config.model.system
+    frames = torch.cat([
+        last_frames(datasets.generate(system, a.trajectories, d.horizon, policy=d.policy, init=d.init, seed=d.seed)),
+        last_frames(datasets.generate(system, a.trajectories, d.horizon, policy=d.policy, init="env",
+                                      seed=d.seed + RESET_SEED_OFFSET)),
+    ])
+    with torch.no_grad():
+        q, _ = model.encode_frames(frames.view(len(frames), 1, *frames.shape[-2:]))  # (N, 1, n)
+    params = list(model.decoder.parameters())
+    opt = torch.optim.Adam(params, lr=a.lr)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.5 * (1 + math.cos(math.pi * s / a.steps)))
+    g = torch.Generator().manual_seed(a.seed)
+    t0, loss = time.time(), torch.tensor(float("nan"))
+    for _ in tqdm(range(a.steps), desc="decoder", unit="step"):
+        idx = torch.randint(len(frames), (a.batch_size,), generator=g)
+        x = model.decode_configurations(q[idx]).view(a.batch_size, 1, *frames.shape[-2:])
+        loss = ((x - frames[idx]) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+    meta = dict(model.training_meta or {})
+    meta["decoder_refit"] = {"overlap": a.overlap, "steps": a.steps, "lr": a.lr, "frames": len(frames),
+                             "final_loss": float(loss), "seconds": round(time.time() - t0, 1)}
+    wm.save(a.out, model, config, training=meta)
+    return model
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--from", dest="source", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--overlap", default=Args.overlap, choices=("sum", "max"))
+    p.add_argument("--steps", type=int, default=Args.steps)
+    p.add_argument("--lr", type=float, default=Args.lr)
+    p.add_argument("--trajectories", type=int, default=Args.trajectories)
+    torch.set_num_threads(1)
+    refit(Args(**vars(p.parse_args())))
+
+
+if __name__ == "__main__":
+    main()
