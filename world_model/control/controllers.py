@@ -849,7 +849,8 @@ TASK_SETTINGS: dict[tuple[str, str], dict[str, Any]] = {
         "energy": {"q_weights": (1.0, 10.0, 1.0, 1.0), "r_weight": 0.1, "gain": 50.0, "switch_angle": 0.35,
                    "switch_energy": 0.25},
         "mppi": {"optimizer": MPPI(samples=512, noise=5.0, temperature=0.1), "horizon": 60},
-        "mppi-prior": {"optimizer": MPPI(samples=64, noise=3.0, temperature=0.1), "horizon": 30},
+        "mppi-prior": {"optimizer": MPPI(samples=64, noise=3.0, temperature=0.1), "horizon": 30,
+                       "value_weight": 0.03, "q_weights": (1.0, 10.0, 1.0, 1.0), "r_weight": 0.1},
     },
 }
 

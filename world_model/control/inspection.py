@@ -1,14 +1,16 @@
 """``lagnet inspect``: the physics a LagNetViP recovered, against the true system's.
 
 A Lagrangian is defined up to a factor (``a L`` has the same motion as ``L``, with forces
-``a tau``), and an angle model's coordinates are the true joint angles up to a sign and an
-offset per joint (its encoder's chart). So the learned mass matrix ``D``, potential ``V`` and
+``a tau``), and an angle model's coordinates are the true joint coordinates up to a sign and an
+offset per joint (its encoder's chart; on the circle for a revolute joint, on the line for a
+prismatic one such as a cart's position). So the learned mass matrix ``D``, potential ``V`` and
 input matrix ``B`` can equal the true ones only after that gauge: with ``q = s theta + c``
 (``S = diag(s)``), ``S D(q) S = a D_true(theta)``, ``V(q) = a V_true(theta) + const`` and
 ``S B(q) = a B_true(theta)``.
 
 :func:`physics_report` finds ``s`` and ``c`` from encoded frames of known configurations
-(circular means, as :func:`world_model.training.evaluate.angle_recovery`), fits the one scale ``a`` on
+(circular means for revolute joints, as :func:`world_model.training.evaluate.angle_recovery`;
+plain means for prismatic ones), fits the one scale ``a`` on
 ``D`` (least squares), and reports, over the configurations, the median relative error of each
 quantity under that common scale:
 
@@ -61,16 +63,21 @@ def memory_bytes(system: str, configurations: int) -> int:
     return configurations * (frames + first + arrays) + 512 * 2**20
 
 
-def joint_gauge(q: np.ndarray, theta: np.ndarray) -> tuple[float, float, float]:
-    """Sign ``s`` and offset ``c`` with ``q ~ s theta + c`` on the circle, and the median error (rad).
+def joint_gauge(q: np.ndarray, theta: np.ndarray, *, revolute: bool = True) -> tuple[float, float, float]:
+    """Sign ``s`` and offset ``c`` with ``q ~ s theta + c``, and the median error (rad, or the joint's
+    units if prismatic): on the circle for a revolute joint, on the line for a prismatic one.
 
-    ``q``, ``theta``: one joint's model and true angles ``(N,)``.
+    ``q``, ``theta``: one joint's model and true coordinates ``(N,)``.
     """
     best: tuple[float, float, float] | None = None
     for sign in (1.0, -1.0):
         diff = q - sign * theta
-        offset = float(np.arctan2(np.sin(diff).mean(), np.cos(diff).mean()))  # circular mean
-        err = float(np.median(np.abs(np.angle(np.exp(1j * (diff - offset))))))
+        if revolute:
+            offset = float(np.arctan2(np.sin(diff).mean(), np.cos(diff).mean()))  # circular mean
+            err = float(np.median(np.abs(np.angle(np.exp(1j * (diff - offset))))))
+        else:
+            offset = float(diff.mean())
+            err = float(np.median(np.abs(diff - offset)))
         if best is None or err < best[2]:
             best = (sign, offset, err)
     assert best is not None
@@ -99,8 +106,20 @@ def _lstsq_scale(learned: np.ndarray, true: np.ndarray) -> np.float64:
     return np.float64((learned * true).sum()) / np.float64((true * true).sum())
 
 
-def _to_model(theta: np.ndarray, sign: np.ndarray, offset: np.ndarray) -> np.ndarray:
-    return np.angle(np.exp(1j * (sign * theta + offset)))
+def _revolute(params: physics.Params) -> np.ndarray:
+    return np.array([j == physics.REVOLUTE for j in params.joints])
+
+
+def _to_model(theta: np.ndarray, sign: np.ndarray, offset: np.ndarray, revolute: np.ndarray) -> np.ndarray:
+    """True configurations ``(N, n)`` -> the model's, ``s theta + c`` (revolute coordinates wrapped)."""
+    q = sign * theta + offset
+    return np.where(revolute, np.angle(np.exp(1j * q)), q)
+
+
+def _to_true(q: np.ndarray, sign: np.ndarray, offset: np.ndarray, revolute: np.ndarray) -> np.ndarray:
+    """The model's configurations ``(..., n)`` -> the true ones (the inverse of :func:`_to_model`)."""
+    theta = sign * (q - offset)
+    return np.where(revolute, np.angle(np.exp(1j * theta)), theta)
 
 
 def _in_true_frame(learned: dict[str, np.ndarray], sign: np.ndarray) -> dict[str, np.ndarray]:
@@ -140,7 +159,9 @@ def physics_report(model: LagNetViP, *, configurations: int = 2000, seed: int = 
     """The learned ``D``, ``V``, ``B`` against the true ones after the gauge (see the module docstring).
 
     The configurations are the first observations of ``configurations`` trajectories from the
-    wide start distribution (all angles uniform), rendered and encoded to find the gauge.
+    wide start distribution (all angles uniform; a cart within its dataset range), rendered and
+    encoded to find the gauge. ``gauge`` holds per joint its type, sign, offset (rad or m) and the
+    encoder's median error (``error_units``: deg or m).
     A figure that is not finite (a degenerate model: a zero mass matrix has no scale) is
     ``None`` in the report, and ``report["warnings"]`` names it.
 
@@ -161,27 +182,34 @@ def physics_report(model: LagNetViP, *, configurations: int = 2000, seed: int = 
     del data  # the frames of the second observations are not needed
     q_enc = np.concatenate([model.encode(torch.from_numpy(part).to(device))[:, :n].double().cpu().numpy()
                             for part in np.array_split(first, -(-len(first) // CHUNK))])
-    gauge = [joint_gauge(q_enc[:, i], theta[:, i]) for i in range(n)]
+    revolute = _revolute(params)
+    gauge = [joint_gauge(q_enc[:, i], theta[:, i], revolute=bool(revolute[i])) for i in range(n)]
     sign = np.array([g[0] for g in gauge])
     offset = np.array([g[1] for g in gauge])
-    lq = _in_true_frame(learned_quantities(model, _to_model(theta, sign, offset)), sign)
+    lq = _in_true_frame(learned_quantities(model, _to_model(theta, sign, offset, revolute)), sign)
     report = _errors(lq, true_quantities(theta, params))
     goal = potential_maximum(model)
-    goal_theta = np.angle(np.exp(1j * sign * (goal.q.double().cpu().numpy() - offset)))
+    goal_theta = _to_true(goal.q.double().cpu().numpy(), sign, offset, revolute)
     v_true = physics.potential(goal_theta, params)
-    grid = np.linspace(-np.pi, np.pi, 721)
-    v_max = physics.potential(np.stack(np.meshgrid(*([grid] * n), indexing="ij"), -1).reshape(-1, n), params).max()
+    r = int(revolute.sum())  # gravity's potential depends on the revolute joints only
+    grid = np.stack(np.meshgrid(*([np.linspace(-np.pi, np.pi, 721 if r == 1 else 181)] * r), indexing="ij"), -1)
+    top = np.zeros((grid[..., 0].size, n))
+    top[:, revolute] = grid.reshape(-1, r)
+    v_max = physics.potential(top, params).max()
     report.update({
         "system": system,
         "configurations": configurations,
         "seed": seed,
-        "gauge": {"sign": sign.tolist(), "offset_rad": offset.tolist(),
-                  "median_encoder_error_deg": [float(np.degrees(g[2])) for g in gauge]},
-        "potential_maximum": {"theta_rad": goal_theta.tolist(),
+        "gauge": {"sign": sign.tolist(), "offset": offset.tolist(), "joints": list(params.joints),
+                  "median_encoder_error": [float(np.degrees(g[2])) if rev else float(g[2])
+                                           for g, rev in zip(gauge, revolute, strict=True)],
+                  "error_units": ["deg" if rev else "m" for rev in revolute]},
+        "potential_maximum": {"q": goal_theta.tolist(),
                               "true_potential_there_over_true_maximum": float(v_true / v_max)},
     })
     report["warnings"] = _finite_or_none(report)
-    report["_gauge_arrays"] = (sign, offset)  # for plot_report; dropped from the JSON
+    # for plot_report; dropped from the JSON
+    report["_gauge_arrays"] = (sign, offset, revolute, theta.min(0), theta.max(0))
     return report
 
 
@@ -199,14 +227,18 @@ def _finite_or_none(report: dict[str, Any], prefix: str = "") -> list[str]:
     return bad
 
 
-def _slices(system: str) -> list[tuple[str, np.ndarray]]:
-    """Configurations to plot along, ``(label, theta (K, n))``: the pendulum's angle; the acrobot's
-    ``theta1`` at ``theta2 = 0`` and ``theta2`` at ``theta1 = 0``."""
-    grid = np.linspace(-np.pi, np.pi, 181)
-    if system == "pendulum":
-        return [("theta", grid[:, None])]
-    zero = np.zeros_like(grid)
-    return [("theta1 (theta2 = 0)", np.stack([grid, zero], -1)), ("theta2 (theta1 = 0)", np.stack([zero, grid], -1))]
+def _slices(revolute: np.ndarray, low: np.ndarray, high: np.ndarray) -> list[tuple[str, int, np.ndarray]]:
+    """Configurations to plot along, ``(label, joint, theta (K, n))``: each joint over its range (a
+    revolute one around the circle, a prismatic one over the data's ``low`` to ``high``), the others at 0."""
+    n = len(revolute)
+    out = []
+    for i in range(n):
+        theta = np.zeros((181, n))
+        theta[:, i] = np.linspace(-np.pi, np.pi, 181) if revolute[i] else np.linspace(low[i], high[i], 181)
+        unit = "rad" if revolute[i] else "m"
+        label = f"q ({unit})" if n == 1 else f"q{i + 1} ({unit}; the others 0)"
+        out.append((label, i, theta))
+    return out
 
 
 def plot_report(path: str | os.PathLike, model: LagNetViP, report: dict[str, Any]) -> None:
@@ -218,14 +250,14 @@ def plot_report(path: str | os.PathLike, model: LagNetViP, report: dict[str, Any
 
     system = report["system"]
     params = physics.params_for(system)
-    sign, offset = report["_gauge_arrays"]
+    sign, offset, revolute, low, high = report["_gauge_arrays"]
     a = report["scale"] or 1.0  # a degenerate model's (None or 0): plotted unscaled
-    slices = _slices(system)
+    slices = _slices(revolute, low, high)
     fig, axes = plt.subplots(len(slices), 3, figsize=(12, 3.2 * len(slices)), squeeze=False)
-    for row, (label, theta) in zip(axes, slices, strict=True):
-        lq = _in_true_frame(learned_quantities(model, _to_model(theta, sign, offset)), sign)
+    for row, (label, joint, theta) in zip(axes, slices, strict=True):
+        lq = _in_true_frame(learned_quantities(model, _to_model(theta, sign, offset, revolute)), sign)
         tq = true_quantities(theta, params)
-        x = theta[:, 0] if label.startswith("theta1") or system == "pendulum" else theta[:, 1]
+        x = theta[:, joint]
         v_shift = (lq["V"] / a - tq["V"]).mean()
         curves = {
             "V (J)": (lq["V"] / a - v_shift, tq["V"]),
@@ -235,7 +267,7 @@ def plot_report(path: str | os.PathLike, model: LagNetViP, report: dict[str, Any
         for ax, (name, (learned, true)) in zip(row, curves.items(), strict=True):
             ax.plot(x, true, color="k", lw=1.5, label="true")
             ax.plot(x, learned, "--", color="tab:orange", lw=1.5, label="learned / a")
-            ax.set_xlabel(f"{label} (rad)")
+            ax.set_xlabel(label)
             ax.set_title(name)
         row[0].legend(loc="best", fontsize=8)
     err = report["median_relative_error"]
