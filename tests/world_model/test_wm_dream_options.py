@@ -30,7 +30,7 @@ def run(env: gym.Env, steps: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray
 def test_rewards_clipped_to_the_real_range(broken_ckpt: Path, tiny_ckpt: Path, system: str) -> None:
     """Even a model whose dynamics explode hands out rewards inside the real task's range only."""
     ckpt = broken_ckpt if system == "pendulum" else tiny_ckpt
-    lo, hi = REWARD_RANGES[system]
+    lo, hi = REWARD_RANGES[(system, "swingup")]
     _, rewards = run(LagDreamEnv(ckpt, obs_type="latent"), 50)
     assert rewards.min() >= lo and rewards.max() <= hi
 
@@ -40,7 +40,7 @@ def test_clip_reward_off_gives_the_raw_head(pendulum_ckpt: Path) -> None:
     b = LagDreamEnv(pendulum_ckpt, obs_type="latent")
     _, ra = run(a, 20)
     _, rb = run(b, 20)
-    np.testing.assert_array_equal(np.clip(ra, *REWARD_RANGES["pendulum"]), rb)
+    np.testing.assert_array_equal(np.clip(ra, *REWARD_RANGES[("pendulum", "swingup")]), rb)
 
 
 def test_latent_noise_is_seeded_and_changes_the_dream(pendulum_ckpt: Path) -> None:

@@ -198,7 +198,7 @@ def test_inspect_writes_valid_json_for_a_degenerate_model(tmp_path: Path, monkey
 
 @pytest.mark.parametrize("clip_reward", [True, False])
 def test_a_diverged_step_pays_the_worst_reward(broken_ckpt: Path, nan_ckpt: Path, clip_reward: bool) -> None:
-    worst = REWARD_RANGES["pendulum"][0]
+    worst = REWARD_RANGES[("pendulum", "swingup")][0]
     for ckpt in (broken_ckpt, nan_ckpt):
         env = gym.make("LagDream-v0", checkpoint=str(ckpt), obs_type="latent", clip_reward=clip_reward)
         env.reset(seed=0)

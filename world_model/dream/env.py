@@ -3,7 +3,9 @@
 An agent acts in the model's imagination: ``reset`` encodes a real first observation,
 ``step`` maps the action to generalized forces, integrates the latent state with the
 learned Euler-Lagrange equations and decodes the next observation; the reward (and the
-acrobot's termination) come from heads trained with the model.
+termination of the acrobot and of the cartpole's balance) come from heads trained with the
+model, for the task the dream imitates (``task=``: the cartpole's ``"balance"``, the default, or
+``"swingup"``).
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from lagnet_envs.tasks import pendulum_reward
 from lagnet_envs.vector import LagVectorEnv, final_obs_array
 from world_model.dream.divergence import divergence_bound
 from world_model.model.checkpoint import resolve_model
+from world_model.model.heads import task_heads, task_name
 from world_model.model.lagnetvip import LagNetViP
 from world_model.model.lagrangian import array_module
 from world_model.threads import small_batch
@@ -51,10 +54,13 @@ def _inward_float32(x: float) -> float:
 #: The rewards a dream hands out, the real tasks' ranges, as float32 values (the reward head's
 #: dtype, so that a clipped reward lies inside in float32 and float64 alike): pendulum from
 #: Pendulum-v1's worst reward ``pendulum_reward(-pi, 8, 2)`` (theta wraps to ``[-pi, pi)``, speed
-#: clipped to 8, torque to 2) to 0; acrobot -1 or 0.
+#: clipped to 8, torque to 2) to 0; acrobot -1 or 0; cartpole balance 1, swing-up 0 to 1. By (system, task).
 REWARD_RANGES = {
-    "pendulum": (_inward_float32(pendulum_reward(-np.pi, PENDULUM_V1_MAX_SPEED, PendulumParams().max_torque)), 0.0),
-    "acrobot": (-1.0, 0.0),
+    ("pendulum", "swingup"): (
+        _inward_float32(pendulum_reward(-np.pi, PENDULUM_V1_MAX_SPEED, PendulumParams().max_torque)), 0.0),
+    ("acrobot", "swingup"): (-1.0, 0.0),
+    ("cartpole", "balance"): (1.0, 1.0),  # CartPole-v1: +1 for every step; the episode's end is the head's
+    ("cartpole", "swingup"): (0.0, 1.0),  # dm_control's smooth reward
 }
 
 
@@ -109,17 +115,19 @@ class _DreamCore:
     """
 
     def __init__(
-        self, model: LagNetViP, *, obs_type: str, divergence_threshold: float | None,
+        self, model: LagNetViP, *, task: str, obs_type: str, divergence_threshold: float | None,
         clip_reward: bool = True, latent_noise: float = 0.0,
     ) -> None:
         _check_dream_options(clip_reward, latent_noise, divergence_threshold)
         self.model = model
         self.obs_type = obs_type
+        self.heads = task_heads(model, task)
         self.threshold = float(divergence_threshold) if divergence_threshold is not None else divergence_bound(model)
-        self.reward_range = REWARD_RANGES[model.config.system] if clip_reward else (-np.inf, np.inf)
+        task_range = REWARD_RANGES[(model.config.system, task)]
+        self.reward_range = task_range if clip_reward else (-np.inf, np.inf)
         #: What a diverged step pays: the real task's worst reward, whether or not rewards are clipped,
         #: so that leaving the model's domain never pays more than staying in it.
-        self.diverged_reward = REWARD_RANGES[model.config.system][0]
+        self.diverged_reward = task_range[0]
         self.latent_noise = float(latent_noise)
         self.generator = torch.Generator().manual_seed(0)
         self.latent_space = spaces.Box(-np.inf, np.inf, (model.observation_dim,), np.float32)
@@ -178,8 +186,8 @@ class _DreamCore:
         u = torque.astype(np.float32)[:, None]  # (B, 1)
         u = u if xp is np else torch.from_numpy(u)
         lo, hi = self.reward_range
-        reward = xp.minimum(xp.maximum(self.model.reward(z, u), lo), hi) if xp is np else \
-            self.model.reward(z, u).clamp(lo, hi)  # in float32, as REWARD_RANGES
+        reward = xp.minimum(xp.maximum(self.heads.reward(z, u), lo), hi) if xp is np else \
+            self.heads.reward(z, u).clamp(lo, hi)  # in float32, as REWARD_RANGES
         nz = self.model.step(z, u)
         n = self.model.config.q_dim
         if self.latent_noise > 0:
@@ -193,10 +201,10 @@ class _DreamCore:
             nz = xp.where(diverged[:, None], z, nz)
             nhist = xp.where(diverged[:, None, None], history, nhist)
             reward = xp.where(diverged, xp.full_like(reward, self.diverged_reward), reward)
-        if self.model.done_head is None:  # no termination (the pendulum)
+        if self.heads.termination_logit is None:  # no termination (the pendulum)
             terminated = np.zeros(len(diverged), dtype=bool)
         else:
-            terminated = (self.model.termination_logit(nz) > 0) & ~diverged
+            terminated = (self.heads.termination_logit(nz) > 0) & ~diverged
         if xp is torch:
             reward, terminated, diverged = reward.numpy(), np.asarray(terminated), diverged.numpy()
         return nz, nhist, reward.astype(np.float64), terminated, diverged
@@ -217,7 +225,8 @@ class LagDreamEnv(gym.Env):
     """A dream of a real Lag environment, stepped by a trained LagNetViP.
 
     ## Action Space
-    The real environment's (pendulum ``Box(-2, 2, (1,))``, acrobot ``Discrete(3)``).
+    The real environment's (pendulum ``Box(-2, 2, (1,))``, acrobot ``Discrete(3)``, cartpole balance
+    ``Discrete(2)``, swing-up ``Box(-1, 1, (1,))``).
 
     ## Observation Space
     ``obs_type="pixels"``: the real env's ``Box(0, 255, (3, 32, 32), uint8)``, decoded frames;
@@ -226,17 +235,17 @@ class LagDreamEnv(gym.Env):
     ``LagPendulum-v0`` / ``LagAcrobot-v0`` (so a policy can be compared with one trained there).
 
     ## Rewards
-    The model's reward head ``r(z, u)``, trained on the real task's rewards, clipped to the real
-    task's range (``REWARD_RANGES``) unless ``clip_reward=False``. A diverged step (see Episode
+    The model's reward head ``r(z, u)`` of the task, trained on the real task's rewards, clipped to
+    the real task's range (``REWARD_RANGES``) unless ``clip_reward=False``. A diverged step (see Episode
     End) pays that range's lower bound, the task's worst reward.
 
     ## Starting State
-    A real first observation drawn from the matching pixel environment with the given seed,
-    encoded; ``info["real_state"]`` is that environment's true state.
+    A real first observation drawn from the matching pixel environment of the task with the given
+    seed, encoded; ``info["real_state"]`` is that environment's true state.
 
     ## Episode End
-    Terminated when the termination head says so (acrobot); truncated after
-    ``max_episode_steps`` (200 pendulum, 500 acrobot), or as soon as the latent state is
+    Terminated when the task's termination head says so (acrobot, cartpole balance); truncated
+    after ``max_episode_steps`` (200 pendulum, 500 acrobot and cartpole), or as soon as the latent state is
     non-finite or exceeds ``divergence_threshold`` in magnitude (default: 3 times the largest
     latent magnitude of real observations, beyond which the model only extrapolates and an
     agent would exploit its errors): then ``info["diverged"]``
@@ -246,8 +255,10 @@ class LagDreamEnv(gym.Env):
 
     ## Arguments
     ``checkpoint``: a path or ``"pendulum"`` / ``"acrobot"`` (shipped; default pendulum) or a
-    loaded model; ``obs_type``; ``render_mode`` (``rgb_array``: the decoded frame enlarged to
-    ``render_size``; ``human``: a pygame window); ``max_episode_steps``; ``divergence_threshold``;
+    loaded model; ``task``: the system's task to imitate (None: its first; the cartpole's
+    ``"balance"`` or ``"swingup"``; another name is a ``ValueError`` that lists them); ``obs_type``;
+    ``render_mode`` (``rgb_array``: the decoded frame enlarged to ``render_size``; ``human``: a pygame
+    window); ``max_episode_steps``; ``divergence_threshold``;
     ``clip_reward``; ``latent_noise`` (std of Gaussian noise added to the latent velocities each
     step, rad/s; 0 by default; seeded by ``reset(seed=...)``).
 
@@ -261,6 +272,7 @@ class LagDreamEnv(gym.Env):
         self,
         checkpoint: str | os.PathLike | LagNetViP = "pendulum",
         *,
+        task: str | None = None,
         obs_type: str = "pixels",
         render_mode: str | None = None,
         max_episode_steps: int | None = None,
@@ -272,9 +284,10 @@ class LagDreamEnv(gym.Env):
         _check_obs_type(obs_type)
         self.model = resolve_model(checkpoint)
         self.system = self.model.config.system
-        self.core = _DreamCore(self.model, obs_type=obs_type, divergence_threshold=divergence_threshold,
+        task = task_name(self.system, task)
+        self.core = _DreamCore(self.model, task=task, obs_type=obs_type, divergence_threshold=divergence_threshold,
                                clip_reward=clip_reward, latent_noise=latent_noise)
-        self.real = LagEnv(self.system, pixels=True, render_mode=render_mode, render_size=render_size)
+        self.real = LagEnv(self.system, pixels=True, task=task, render_mode=render_mode, render_size=render_size)
         #: The real task the dream imitates (its ``system``, action rules and time limit), as the real envs'.
         self.task = self.real.task
         self.render_mode = render_mode
@@ -354,7 +367,7 @@ class DreamVectorEnv(VectorEnv):
 
     Args:
         num_envs: batch size.
-        checkpoint, obs_type, max_episode_steps, divergence_threshold: as :class:`LagDreamEnv`.
+        checkpoint, task, obs_type, max_episode_steps, divergence_threshold: as :class:`LagDreamEnv`.
         autoreset_mode: gymnasium's ``NEXT_STEP`` (default) or ``SAME_STEP`` (for SB3).
     """
 
@@ -365,6 +378,7 @@ class DreamVectorEnv(VectorEnv):
         num_envs: int = 1,
         checkpoint: str | os.PathLike | LagNetViP = "pendulum",
         *,
+        task: str | None = None,
         obs_type: str = "pixels",
         max_episode_steps: int | None = None,
         divergence_threshold: float | None = None,
@@ -379,9 +393,10 @@ class DreamVectorEnv(VectorEnv):
             raise ValueError(f"the dream vector env renders 'rgb_array' only, got {render_mode!r}")
         self.model = resolve_model(checkpoint)
         self.system = self.model.config.system
-        self.core = _DreamCore(self.model, obs_type=obs_type, divergence_threshold=divergence_threshold,
+        task = task_name(self.system, task)
+        self.core = _DreamCore(self.model, task=task, obs_type=obs_type, divergence_threshold=divergence_threshold,
                                clip_reward=clip_reward, latent_noise=latent_noise)
-        self.real = LagVectorEnv(self.system, num_envs=num_envs, pixels=True)
+        self.real = LagVectorEnv(self.system, num_envs=num_envs, pixels=True, task=task)
         #: The real task the dreams imitate, as the real vector env's.
         self.task = self.real.task
         self.num_envs = self.real.num_envs
