@@ -22,6 +22,8 @@ from typing import Any
 __all__ = ["main", "build_parser", "UsageError"]
 
 SYSTEMS = ("pendulum", "acrobot")
+#: The systems ``plan`` and ``inspect`` take: every system of the environments.
+CONTROL_SYSTEMS = ("pendulum", "acrobot", "cartpole")
 #: What ``lagnet --help`` tells a user (the module docstring is for developers).
 DESCRIPTION = (
     "LagNetViP world models of pixel pendulum and acrobot environments: generate datasets, train and "
@@ -596,17 +598,22 @@ def _check_device(parser: argparse.ArgumentParser, name: str) -> None:
 
 
 def check_plan(args) -> None:
-    from world_model.control.controllers import CONTROLLERS, DEFAULT_CONTROLLER
+    from world_model.control.controllers import CONTROLLERS, default_controller
     from world_model.control.plan import MAX_SEED, PlanOutputError, check_outputs
+    from world_model.model.heads import task_name
 
     p = args.parser
-    name = args.controller or DEFAULT_CONTROLLER[args.system]
+    try:
+        args.task = task_name(args.system, args.task)
+    except ValueError as e:
+        p.error(f"--task: {e}")
+    name = args.controller or default_controller(args.system, args.task)
     if name not in CONTROLLERS:
         p.error(f"--controller: unknown {name!r}; choose from {', '.join(sorted(CONTROLLERS))}")
     if args.seed + args.episodes - 1 > MAX_SEED:
         p.error(f"--seed {args.seed} --episodes {args.episodes}: episode i is seeded SEED + i, and the last seed "
                 f"{args.seed + args.episodes - 1} is beyond the largest, 2**63 - 1; lower them")
-    args.out_dir = Path(args.out or f"plan/{args.system}-{name}")
+    args.out_dir = Path(args.out or f"plan/{args.system}-{args.task}-{name}")
     try:
         check_outputs(args.out_dir, overwrite=args.overwrite)
     except PlanOutputError as e:
@@ -617,7 +624,7 @@ def check_plan(args) -> None:
     try:
         from world_model.control.controllers import make_controller
 
-        make_controller(name, model)  # the controller refuses a model it cannot use (e.g. no Lagrangian)
+        make_controller(name, model, task=args.task)  # it refuses a model it cannot use (e.g. no Lagrangian)
     except (TypeError, ValueError) as e:
         p.error(f"--controller {name}: {e}")
     args.model, args.controller_name = model, name
@@ -629,7 +636,8 @@ def cmd_plan(args) -> None:
     from world_model.control.plan import PlanOptions, run
 
     torch.set_num_threads(args.threads)
-    options = PlanOptions(system=args.system, checkpoint=args.checkpoint or "", controller=args.controller_name,
+    options = PlanOptions(system=args.system, task=args.task, checkpoint=args.checkpoint or "",
+                          controller=args.controller_name,
                           episodes=args.episodes, seed=args.seed, gif=not args.no_gif, device=args.device)
     try:
         result = run(options, args.out_dir, model=args.model, overwrite=args.overwrite)
@@ -682,10 +690,11 @@ def _add_control(sub) -> None:
     count, seed = _int_at_least(1), _int_at_least(0)
     r = _command(sub, "plan", cmd_plan, check_plan,
                  help="control the real pixel env with the model's physics (planners, energy control); no training")
-    r.add_argument("system", choices=SYSTEMS)
+    r.add_argument("system", choices=CONTROL_SYSTEMS)
+    r.add_argument("--task", help="the task of SYSTEM (the cartpole: balance or swingup; default: its first)")
     r.add_argument("--checkpoint", help="a model path (default: the shipped model of SYSTEM)")
-    r.add_argument("--controller", help="mppi, mppi-energy, shooting, shooting-energy, cem-energy or energy "
-                                        "(default: the best measured for SYSTEM)")
+    r.add_argument("--controller", help="mppi, mppi-energy, mppi-prior, shooting, shooting-energy, cem, cem-energy, "
+                                        "lqr or energy (default: the best measured for SYSTEM's task)")
     r.add_argument("--episodes", type=count, default=20)
     r.add_argument("--seed", type=seed, default=10_000, help="episode i is seeded SEED + i")
     r.add_argument("--threads", type=_thread_count, default=1,
@@ -694,13 +703,13 @@ def _add_control(sub) -> None:
                                                          "plan.gif is removed with --overwrite)")
     r.add_argument("--device", choices=["cpu", "cuda", "auto"], default="cpu",
                    help="where the model runs (auto: CUDA when present)")
-    r.add_argument("--out", help="output directory (default plan/SYSTEM-CONTROLLER)")
+    r.add_argument("--out", help="output directory (default plan/SYSTEM-TASK-CONTROLLER)")
     r.add_argument("--overwrite", action="store_true",
                    help="replace the plan.json and plan.gif of an earlier run in --out (once this run is complete)")
 
     i = _command(sub, "inspect", cmd_inspect, check_inspect,
                  help="the learned mass matrix, potential and input matrix against the true ones")
-    i.add_argument("system", choices=SYSTEMS)
+    i.add_argument("system", choices=CONTROL_SYSTEMS)
     i.add_argument("--checkpoint", help="a model path (default: the shipped model of SYSTEM)")
     i.add_argument("--configurations", type=count, default=2000,
                    help="true configurations the learned physics is compared at (at least 100)")

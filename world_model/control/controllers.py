@@ -46,6 +46,7 @@ from torch import Tensor
 
 from lagnet_envs import physics
 from lagnet_envs.tasks import Task, task_for
+from world_model.model.heads import task_heads
 from world_model.model.lagnetvip import LagNetViP, to_tensor
 from world_model.model.lagrangian import LagrangianDynamics, wrap_angle
 
@@ -96,10 +97,13 @@ class TaskScore(NamedTuple):
     alive: Callable[[Tensor], Tensor] | None = None
 
 
-def model_score(model: LagNetViP) -> TaskScore:
-    """The model's learned reward head and, if it has one, its termination head (``sigmoid(-logit)``)."""
-    alive = (lambda z: torch.sigmoid(-model.termination_logit(z))) if model.done_head is not None else None
-    return TaskScore(lambda z, u, z_next: model.reward(z, u), alive)
+def model_score(model: LagNetViP, task: str | None = None) -> TaskScore:
+    """The model's learned reward head of ``task`` (None: its system's first) and, if it has one, its
+    termination head (``alive = sigmoid(-logit)``); see :func:`world_model.model.heads.task_heads`."""
+    heads = task_heads(model, task)
+    logit = heads.termination_logit
+    alive = (lambda z: torch.sigmoid(-logit(z))) if logit is not None else None
+    return TaskScore(lambda z, u, z_next: heads.reward(z, u), alive)
 
 
 # ---------------------------------------------------------------------------- joints and goals
@@ -536,7 +540,7 @@ class MPCPlanner(ModelController):
             z_goal = torch.cat([goal.q, goal.q.new_zeros(model.config.q_dim)])
             self.value = (float(value_weight), p.to(self.device), z_goal, torch.tensor(revolute_joints(model),
                                                                                       device=self.device))
-        score = score or model_score(model)
+        score = score or model_score(model, self.task.name)
         if reward_fn is not None:
             score = score._replace(reward=lambda z, u, z_next: reward_fn(z, u))
         self.score = score

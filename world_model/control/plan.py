@@ -1,6 +1,7 @@
 """``lagnet plan``: a controller of :mod:`world_model.control.controllers` on real pixel episodes.
 
-:func:`run` plays ``episodes`` real episodes with seeds ``seed, seed + 1, ...`` (the
+:func:`run` plays ``episodes`` real episodes of the system's ``task`` (the cartpole's ``balance``
+or ``swingup``; default the first) with seeds ``seed, seed + 1, ...`` (the
 controller reseeded with the same seed at each start, so every episode is reproducible on its
 own) and writes ``plan.json``: ``returns`` (one per episode), ``mean``, ``std``, a 95 %
 bootstrap confidence interval of the mean, ``ms_per_action`` (the median wall time of one
@@ -35,15 +36,28 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from world_model.control.controllers import DEFAULT_CONTROLLER, ModelController, MPCPlanner, make_controller
+from world_model.control.controllers import ModelController, MPCPlanner, default_controller, make_controller
 from world_model.model.checkpoint import atomic_paths, resolve_model
+from world_model.model.heads import task_name
 from world_model.model.lagnetvip import LagNetViP
 
 __all__ = ["PlanOptions", "PlanOutputError", "check_outputs", "run", "play_episode", "episode_returns",
-           "bootstrap_ci", "REAL_PIXEL_IDS", "OUTPUTS", "MAX_SEED"]
+           "bootstrap_ci", "REAL_PIXEL_IDS", "TASK_ENV_IDS", "real_env_id", "OUTPUTS", "MAX_SEED"]
 
-#: The real pixel env of each system.
-REAL_PIXEL_IDS = {"pendulum": "LagPendulumPixel-v0", "acrobot": "LagAcrobotPixel-v0"}
+#: The real envs of each system's tasks: ``(pixel id, state id)``.
+TASK_ENV_IDS = {
+    ("pendulum", "swingup"): ("LagPendulumPixel-v0", "LagPendulum-v0"),
+    ("acrobot", "swingup"): ("LagAcrobotPixel-v0", "LagAcrobot-v0"),
+    ("cartpole", "balance"): ("LagCartPolePixel-v0", "LagCartPole-v0"),
+    ("cartpole", "swingup"): ("LagCartPoleSwingupPixel-v0", "LagCartPoleSwingup-v0"),
+}
+#: The real pixel env of each system's first (default) task.
+REAL_PIXEL_IDS = {system: TASK_ENV_IDS[(system, task_name(system))][0] for system, _ in TASK_ENV_IDS}
+
+
+def real_env_id(system: str, task: str | None = None, *, pixels: bool = True) -> str:
+    """The registered id of ``system``'s real env for ``task`` (None: its first), pixel or state."""
+    return TASK_ENV_IDS[(system, task_name(system, task))][0 if pixels else 1]
 
 
 #: The files a plan run writes in its output directory.
@@ -66,8 +80,9 @@ class PlanOptions:
     """
 
     system: str = "pendulum"
+    task: str = ""  # "" = the system's first task
     checkpoint: str = ""  # "" = the shipped model of the system
-    controller: str = ""  # "" = DEFAULT_CONTROLLER[system]
+    controller: str = ""  # "" = default_controller(system, task)
     episodes: int = 20
     seed: int = 10_000
     gif: bool = True
@@ -217,13 +232,14 @@ def run(options: PlanOptions, out: str | os.PathLike, *, model: LagNetViP | None
     model = model.to(resolve_device(options.device))
     if model.config.system != options.system:
         raise ValueError(f"the checkpoint is a {model.config.system} model, not a {options.system} one")
-    name = options.controller or DEFAULT_CONTROLLER[options.system]
-    env = gym.make(REAL_PIXEL_IDS[options.system])
-    controller = make_controller(name, model, seed=options.seed, action_space=env.action_space)
+    task = task_name(options.system, options.task or None)
+    name = options.controller or default_controller(options.system, task)
+    env = gym.make(real_env_id(options.system, task))
+    controller = make_controller(name, model, task=task, seed=options.seed, action_space=env.action_space)
     out.mkdir(parents=True, exist_ok=True)
     returns, times = [], []
     first: dict[str, list[np.ndarray]] | None = None
-    bar = tqdm(range(options.episodes), desc=f"plan {options.system} ({name})", disable=not progress)
+    bar = tqdm(range(options.episodes), desc=f"plan {options.system} {task} ({name})", disable=not progress)
     for i in bar:
         record = options.gif and i == 0
         ret, ms, frames = play_episode(env, controller, options.seed + i, record=record)
@@ -241,6 +257,7 @@ def run(options: PlanOptions, out: str | os.PathLike, *, model: LagNetViP | None
         "ci95": [lo, hi],
         "ms_per_action": float(np.median(times)),
         "controller": name,
+        "task": task,
         "threads": torch.get_num_threads(),
         "options": asdict(options),
     }
