@@ -30,7 +30,11 @@ encoder on the pixel env), ``sac-state`` (SB3 SAC on ``LagPendulum-v0``, evaluat
 ``sac-pixel`` (SAC with ``SmallCNN`` on ``LagPendulumPixel-v0``), ``sac-dream`` (SAC only in
 the shipped model's dream, evaluated on the pixel env through ``EncodeObservation``),
 ``mbrl-sac`` and ``mbrl-planner`` (``lagnet mbrl`` from no data). Acrobot: ``cem-energy``,
-``shooting-energy``, ``dqn-state``, ``dqn-dream``, ``mbrl-dqn``, ``mbrl-planner``.
+``shooting-energy``, ``dqn-state``, ``dqn-dream``, ``mbrl-dqn``, ``mbrl-planner``. The cartpole's
+tasks are benchmarks of their own, ``cartpole-balance`` (``lqr``, ``cem``) and ``cartpole-swingup``
+(``energy``, ``mppi-prior``): on the shipped model through its encoder on the pixel env, and as
+``METHOD-analytic`` on the true physics (``world_model.control.analytic``) and the true reward on
+the state env, the reference (``mppi-analytic`` is MPPI with 512 samples x 60 steps).
 """
 
 from __future__ import annotations
@@ -54,7 +58,7 @@ import torch
 import lagnet_envs  # noqa: F401 - registers the ids
 import world_model as wm
 from world_model.control import controllers as control
-from world_model.control.plan import REAL_PIXEL_IDS, bootstrap_ci, episode_returns, play_episode
+from world_model.control.plan import REAL_PIXEL_IDS, bootstrap_ci, episode_returns, play_episode, real_env_id
 from world_model.model.checkpoint import atomic_paths
 from world_model.training.trainer import TrainingDiverged
 
@@ -80,18 +84,43 @@ def model_steps(model: wm.LagNetViP) -> int:
 # --------------------------------------------------------------------------- methods
 
 
-def controller_method(name: str) -> Callable[..., dict[str, Any]]:
-    def run(system: str, seed: int, episodes: int) -> dict[str, Any]:
-        model = wm.load_pretrained(system)
-        env = gym.make(REAL_PIXEL_IDS[system])
-        ctrl = control.make_controller(name, model, seed=seed, action_space=env.action_space)
-        returns, times = [], []
-        for s in episode_seeds(seed, episodes):
-            ret, ms, _ = play_episode(env, ctrl, s)
-            returns.append(ret)
-            times += ms
-        return {"returns": returns, "ms_per_action": float(np.median(times)),
-                "curve": [[0, float(np.mean(returns))]], "model_steps": model_steps(model)}
+def _play(env: gym.Env, ctrl: control.ModelController, seed: int, episodes: int) -> dict[str, Any]:
+    returns, times = [], []
+    for s in episode_seeds(seed, episodes):
+        ret, ms, _ = play_episode(env, ctrl, s)
+        returns.append(ret)
+        times += ms
+    return {"returns": returns, "ms_per_action": float(np.median(times)), "curve": [[0, float(np.mean(returns))]]}
+
+
+def controller_method(name: str, *, system: str | None = None,
+                      task: str | None = None) -> Callable[..., dict[str, Any]]:
+    """The controller ``name`` on the shipped model of ``system`` (default: the benchmark's) for
+    ``task``, through its encoder on the real pixel env."""
+
+    def run(benchmark: str, seed: int, episodes: int) -> dict[str, Any]:
+        model = wm.load_pretrained(system or benchmark)
+        env = gym.make(real_env_id(model.config.system, task))
+        ctrl = control.make_controller(name, model, task=task, seed=seed, action_space=env.action_space)
+        return {**_play(env, ctrl, seed, episodes), "model_steps": model_steps(model), "task": task or ""}
+
+    return run
+
+
+def analytic_method(name: str, *, system: str, task: str | None = None) -> Callable[..., dict[str, Any]]:
+    """The controller ``name`` on the true physics (:class:`world_model.control.analytic.AnalyticModel`,
+    scored by the task's true reward and termination) on the real state env: the reference a
+    learned model's controller is measured against."""
+    from world_model.control.analytic import AnalyticModel, state_encoder, true_score
+
+    def run(benchmark: str, seed: int, episodes: int) -> dict[str, Any]:
+        model = AnalyticModel(system)
+        env = gym.make(real_env_id(system, task, pixels=False))
+        t = control.resolve_task(system, task, env.action_space)
+        options = {} if name in ("lqr", "energy") else {"score": true_score(t)}
+        ctrl = control.make_controller(name, model, task=t, seed=seed, action_space=env.action_space,
+                                       encoder=state_encoder(t), **options)
+        return {**_play(env, ctrl, seed, episodes), "model": "analytic", "task": t.name}
 
     return run
 
@@ -206,6 +235,20 @@ METHODS: dict[str, dict[str, Callable[..., dict[str, Any]]]] = {
         "sac-pixel": pixel_agent_method,
         "mbrl-planner": mbrl_method("planner", iterations=4, controller="energy"),
         "mbrl-sac": mbrl_method("agent", iterations=5),
+    },
+    # The cartpole's tasks: controllers on the true physics (state env), and on the shipped model (pixels).
+    "cartpole-balance": {
+        "lqr-analytic": analytic_method("lqr", system="cartpole", task="balance"),
+        "cem-analytic": analytic_method("cem", system="cartpole", task="balance"),
+        "lqr": controller_method("lqr", system="cartpole", task="balance"),
+        "cem": controller_method("cem", system="cartpole", task="balance"),
+    },
+    "cartpole-swingup": {
+        "energy-analytic": analytic_method("energy", system="cartpole", task="swingup"),
+        "mppi-analytic": analytic_method("mppi", system="cartpole", task="swingup"),
+        "mppi-prior-analytic": analytic_method("mppi-prior", system="cartpole", task="swingup"),
+        "energy": controller_method("energy", system="cartpole", task="swingup"),
+        "mppi-prior": controller_method("mppi-prior", system="cartpole", task="swingup"),
     },
     "acrobot": {
         "cem-energy": controller_method("cem-energy"),
