@@ -71,13 +71,14 @@ def test_the_analytic_model_is_the_environment(analytic) -> None:
         enc = state_encoder(t)
         z = enc(obs[None], torch.zeros(1, 2, 1))
         np.testing.assert_allclose(z[0].numpy(), info["state"], atol=1e-6)
+        env.action_space.seed(0)
         action = env.action_space.sample()
         torque = torch.tensor([[float(t.torque(action))]])
         obs2, reward, terminated, _, info2 = env.step(action)
         z2 = analytic.step(z, torque)
         np.testing.assert_allclose(z2[0].numpy(), info2["state"], rtol=1e-5, atol=1e-6)
         score = true_score(t)
-        assert float(score.reward(z, torque, z2)[0]) == pytest.approx(reward, rel=1e-5)
+        assert float(score.reward(z, torque, z2)[0]) == pytest.approx(reward, rel=1e-5, abs=1e-6)  # float32 z
         assert float(score.alive(z2)[0]) == float(not terminated)
     far = torch.tensor([[3.5, 3.5, 0.0, 0.0]])  # the cart beyond pi is not wrapped, the pole's angle is
     nz = analytic.step(far, torch.zeros(1, 1))

@@ -23,7 +23,7 @@ from torch import Tensor
 from lagnet_envs import physics
 from lagnet_envs.physics import PRISMATIC, REVOLUTE
 from lagnet_envs.tasks import Task
-from world_model.control.controllers import EncoderFn, TaskScore
+from world_model.control.base import EncoderFn, TaskScore
 from world_model.model.config import ModelConfig
 from world_model.model.lagnetvip import LagNetViP
 from world_model.model.lagrangian import LagrangianDynamics, wrap_angle
