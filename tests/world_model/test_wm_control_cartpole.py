@@ -175,8 +175,9 @@ def test_box_actions_are_normalised_forces(analytic) -> None:
     """The swing-up's Box(-1, 1) action is the force over 10 N: the controllers' forces map back to it."""
     ctrl, env = analytic_controller("energy", analytic, "swingup")
     assert float(ctrl.high) == pytest.approx(P.max_force) and ctrl.action_space == env.action_space
-    action = ctrl._to_actions(torch.tensor([[25.0], [-5.0]]))
+    action, applied = ctrl._to_actions(torch.tensor([[25.0], [-5.0]]))
     np.testing.assert_allclose(action, [[1.0], [-0.5]])
+    np.testing.assert_allclose(applied.numpy(), [[10.0], [-5.0]])
 
 
 # --------------------------------------------------------------------------- a tiny learned model

@@ -137,11 +137,14 @@ class ModelController:
         action_space: the real env's (default: the task's).
         encoder: observations -> latents (default: the model's encoder on ``(3, 32, 32)`` frames,
             with the applied torques for the velocity).
+        observer: settings of a :class:`world_model.control.observer.Observer` (``position_noise``,
+            ``acceleration_noise``) that filters the encoded latents with the model's prediction;
+            None: the encodings as they are.
         seed: seeds the ``torch.Generator`` of the sampling planners.
     """
 
     def __init__(self, model: LagNetViP, *, task: Task | str | None = None, action_space: gym.Space | None = None,
-                 encoder: EncoderFn | None = None, seed: int = 0) -> None:
+                 encoder: EncoderFn | None = None, observer: dict[str, float] | None = None, seed: int = 0) -> None:
         self.model = model.eval()
         self.task = resolve_task(model.config.system, task, action_space)
         self.action_space = action_space if action_space is not None else self.task.action_space()
@@ -149,6 +152,11 @@ class ModelController:
         self.choices, self.low, self.high, self._scale = _action_inputs(self.action_space, self.task, self.device)
         self.encoder = encoder or self._encode_pixels
         self.generator = torch.Generator(device=self.device).manual_seed(int(seed))
+        self.observer = None
+        if observer is not None:
+            from world_model.control.observer import Observer
+
+            self.observer = Observer(model, **observer)
         self._torques: Tensor | None = None  # (N, 2, m): held from frame t-2 to t-1, and t-1 to t
         self.last_z: Tensor | None = None  # the latent the last action was chosen for, (N, L)
 
@@ -158,6 +166,8 @@ class ModelController:
             self.generator.manual_seed(int(seed))
         self._torques = None
         self._forget(None)
+        if self.observer is not None:
+            self.observer.reset()
 
     def _forget(self, rows: np.ndarray | None) -> None:
         """Drop per-episode state of the rows ``rows`` (all if None): the subclass's warm start."""
@@ -188,24 +198,32 @@ class ModelController:
         if self._torques is None or self._torques.shape[0] != n:
             self._torques = torch.zeros(n, 2, self.model.config.action_dim, device=self.device)
             self._forget(None)
+            if self.observer is not None:
+                self.observer.reset()
         elif episode_start is not None and np.any(episode_start):
             rows = np.flatnonzero(np.asarray(episode_start, dtype=bool).reshape(n))
             self._torques[rows] = 0.0
             self._forget(rows)
+            if self.observer is not None:
+                self.observer.reset(rows)
         with torch.no_grad():
             z = self.encoder(batch, self._torques)
+            if self.observer is not None:
+                z = self.observer.filter(z, self._torques[:, -1])
             self.last_z = z
             torque = self.act(z)  # (N, m)
-        self._torques = torch.cat([self._torques[:, 1:], torque[:, None]], dim=1)
-        action = self._to_actions(torque)
+        action, applied = self._to_actions(torque)
+        self._torques = torch.cat([self._torques[:, 1:], applied[:, None]], dim=1)
         return (action[0] if single else action), None
 
-    def _to_actions(self, torque: Tensor) -> np.ndarray:
+    def _to_actions(self, torque: Tensor) -> tuple[np.ndarray, Tensor]:
+        """Torques ``(N, m)`` -> the actions, and the inputs they apply (clipped; the nearest discrete one)."""
         if self.choices is None:
-            action = torque.clamp(self.low, self.high)
-            action = action if self._scale == 1.0 else action / self._scale
-            return action.cpu().numpy().astype(np.float32)
-        return (torque - self.choices).abs().argmin(-1).cpu().numpy().astype(np.int64)
+            applied = torque.clamp(self.low, self.high)
+            action = applied if self._scale == 1.0 else applied / self._scale
+            return action.cpu().numpy().astype(np.float32), applied
+        index = (torque - self.choices).abs().argmin(-1)
+        return index.cpu().numpy().astype(np.int64), self.choices[index].view(-1, 1).to(torque.dtype)
 
     def act(self, z: Tensor) -> Tensor:
         """Latents ``(N, L)`` -> torques ``(N, m)`` (for a discrete space, one of its choices)."""

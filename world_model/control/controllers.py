@@ -155,7 +155,7 @@ def _with_prior(model: LagNetViP, kw: dict[str, Any]) -> dict[str, Any]:
     """``kw`` with ``prior``: the task's energy controller (same task, action space and encoder)."""
     if "prior" in kw:
         return kw
-    shared = {k: kw[k] for k in ("task", "action_space", "encoder", "seed") if k in kw}
+    shared = {k: kw[k] for k in ("task", "action_space", "encoder", "observer", "seed") if k in kw}
     return {**kw, "prior": make_controller("energy", model, **shared)}
 
 

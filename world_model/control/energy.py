@@ -15,16 +15,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
-import gymnasium as gym
 import numpy as np
 import torch
 from torch import Tensor
 
-from lagnet_envs.tasks import Task
 from world_model.control.base import (
-    EncoderFn,
     ModelController,
     check_positive,
     deviation,
@@ -34,7 +31,7 @@ from world_model.control.base import (
 from world_model.model.lagnetvip import LagNetViP, to_tensor
 from world_model.model.lagrangian import LagrangianDynamics, wrap_angle
 
-__all__ = ["Goal", "input_matrix", "pumped_energy", "potential_maximum", "goal_from_observation", "linearise",
+__all__ = ["Goal", "dare", "input_matrix", "pumped_energy", "potential_maximum", "goal_from_observation", "linearise",
            "lqr", "lqr_gain", "LQRController", "EnergyController"]
 
 
@@ -142,7 +139,7 @@ def goal_from_observation(model: LagNetViP, obs: np.ndarray | Tensor) -> Goal:
     return Goal(q, float(pumped_energy(model, rest)[0]), potential_maximum(model).energy_scale)
 
 
-def _dare(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, *, iterations: int = 20_000) -> np.ndarray:
+def dare(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, *, iterations: int = 20_000) -> np.ndarray:
     """The discrete algebraic Riccati equation's solution ``P`` by fixed-point iteration."""
     p = q.copy()
     for _ in range(iterations):
@@ -192,7 +189,7 @@ def lqr(model: LagNetViP, goal: Goal, *, q_weights: Sequence[float] = (1.0, 0.1)
     n, m = model.config.q_dim, model.config.action_dim
     a, b = linearise(model, goal)
     cost = np.diag(_state_weights(q_weights, n))
-    p = _dare(a, b, cost, np.eye(m) * r_weight)
+    p = dare(a, b, cost, np.eye(m) * r_weight)
     return np.linalg.solve(np.eye(m) * r_weight + b.T @ p @ b, b.T @ p @ a), p
 
 
@@ -208,15 +205,15 @@ class LQRController(ModelController):
     space the nearest input, i.e. bang-bang with two actions).
 
     Args:
-        model, task, action_space, encoder, seed: see :class:`ModelController`.
+        model: see :class:`ModelController`; ``**common``: its other arguments (``task``,
+            ``action_space``, ``encoder``, ``observer``, ``seed``).
         goal: default :func:`potential_maximum`.
         q_weights, r_weight: the LQR costs (:func:`lqr_gain`).
     """
 
     def __init__(self, model: LagNetViP, *, goal: Goal | None = None, q_weights: Sequence[float] = (1.0, 0.1),
-                 r_weight: float = 0.001, task: Task | str | None = None, action_space: gym.Space | None = None,
-                 encoder: EncoderFn | None = None, seed: int = 0) -> None:
-        super().__init__(model, task=task, action_space=action_space, encoder=encoder, seed=seed)
+                 r_weight: float = 0.001, **common: Any) -> None:
+        super().__init__(model, **common)
         _require_lagrangian(model)
         if model.dynamics.forces is None:
             raise ValueError("the model has no forces network (action_dim=0): nothing to control")
@@ -252,7 +249,7 @@ class EnergyController(LQRController):
     its energy, the LQR of :class:`LQRController` holds the goal.
 
     Args:
-        model, task, action_space, encoder, seed, goal, q_weights, r_weight: see :class:`LQRController`.
+        model, goal, q_weights, r_weight, **common: see :class:`LQRController`.
         gain: ``k`` (input units).
         switch_angle, switch_energy: where LQR takes over.
         position_gain, velocity_gain: the prismatic joints' spring-damper (1/s^2, 1/s).
@@ -261,13 +258,11 @@ class EnergyController(LQRController):
     def __init__(self, model: LagNetViP, *, goal: Goal | None = None, gain: float = 10.0,
                  switch_angle: float = 0.6, switch_energy: float = 0.3, position_gain: float = 10.0,
                  velocity_gain: float = 10.0, q_weights: Sequence[float] = (1.0, 0.1), r_weight: float = 0.001,
-                 task: Task | str | None = None, action_space: gym.Space | None = None,
-                 encoder: EncoderFn | None = None, seed: int = 0) -> None:
+                 **common: Any) -> None:
         for name, value in (("gain", gain), ("switch_angle", switch_angle), ("switch_energy", switch_energy),
                             ("position_gain", position_gain), ("velocity_gain", velocity_gain)):
             check_positive(name, value)
-        super().__init__(model, goal=goal, q_weights=q_weights, r_weight=r_weight, task=task,
-                         action_space=action_space, encoder=encoder, seed=seed)
+        super().__init__(model, goal=goal, q_weights=q_weights, r_weight=r_weight, **common)
         self.gain, self.switch_angle, self.switch_energy = float(gain), float(switch_angle), float(switch_energy)
         self.position_gain, self.velocity_gain = float(position_gain), float(velocity_gain)
         self._all_revolute = bool(self.revolute.all())

@@ -12,15 +12,13 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
-import gymnasium as gym
 import numpy as np
 import torch
 from torch import Tensor
 
-from lagnet_envs.tasks import Task
 from world_model.control.base import (
-    EncoderFn,
     ModelController,
     RewardFn,
     TaskScore,
@@ -157,7 +155,8 @@ class MPCPlanner(ModelController):
     nothing until it arrives). A diverging rollout scores ``-inf``.
 
     Args:
-        model, task, action_space, encoder, seed: see :class:`ModelController`.
+        model: see :class:`ModelController`; ``**common``: its other arguments (``task``,
+            ``action_space``, ``encoder``, ``observer``, ``seed``).
         optimizer: :class:`MPPI` (Box actions) or :class:`CEM` (Discrete); default by the space.
         horizon: latent steps planned ahead.
         energy_weight: weight of the energy term (0: none).
@@ -179,10 +178,8 @@ class MPCPlanner(ModelController):
     def __init__(self, model: LagNetViP, *, optimizer: MPPI | CEM | None = None, horizon: int = 30,
                  energy_weight: float = 0.0, value_weight: float = 0.0, q_weights: Sequence[float] = (1.0, 0.1),
                  r_weight: float = 0.001, goal: Goal | None = None, score: TaskScore | None = None,
-                 reward_fn: RewardFn | None = None, prior: ModelController | None = None,
-                 task: Task | str | None = None, action_space: gym.Space | None = None,
-                 encoder: EncoderFn | None = None, seed: int = 0) -> None:
-        super().__init__(model, task=task, action_space=action_space, encoder=encoder, seed=seed)
+                 reward_fn: RewardFn | None = None, prior: ModelController | None = None, **common: Any) -> None:
+        super().__init__(model, **common)
         check_positive("horizon", horizon, int)
         for name, value in (("energy_weight", energy_weight), ("value_weight", value_weight)):
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
