@@ -117,7 +117,9 @@ def analytic_method(name: str, *, system: str, task: str | None = None) -> Calla
         model = AnalyticModel(system)
         env = gym.make(real_env_id(system, task, pixels=False))
         t = control.resolve_task(system, task, env.action_space)
-        options = {} if name in ("lqr", "energy") else {"score": true_score(t)}
+        options = {"observer": None}  # the true state: nothing to filter
+        if name not in ("lqr", "energy"):
+            options["score"] = true_score(t)
         ctrl = control.make_controller(name, model, task=t, seed=seed, action_space=env.action_space,
                                        encoder=state_encoder(t), **options)
         return {**_play(env, ctrl, seed, episodes), "model": "analytic", "task": t.name}

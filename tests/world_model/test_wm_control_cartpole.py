@@ -36,6 +36,7 @@ def analytic() -> AnalyticModel:
 def analytic_controller(name: str, model: AnalyticModel, task: str, seed: int = 0, **options):
     t = control.resolve_task("cartpole", task)
     env = gym.make(real_env_id("cartpole", task, pixels=False))
+    options.setdefault("observer", None)  # the true state: nothing to filter
     if name not in ("lqr", "energy"):
         options.setdefault("score", true_score(t))
     ctrl = control.make_controller(name, model, task=t, seed=seed, action_space=env.action_space,
@@ -151,6 +152,35 @@ def test_a_planner_with_the_terminal_lqr_cost_balances_and_without_it_drifts(ana
     bare, env = analytic_controller("cem", analytic, "balance", value_weight=0.0)
     states, total, ended = run_states(env, bare, 0, steps)
     assert ended and abs(states[-1, 0]) > 2.3  # ran off the rail (observed: at step 173)
+
+
+def noisy_encoder(task, position_noise: tuple[float, float], seed: int = 0):
+    """The true configuration plus Gaussian noise (as an encoder's error), and the velocity differenced
+    over three such frames as the pixel encoder's is (``(3 q_t - 4 q_t-1 + q_t-2) / (2 dt)``)."""
+    exact, rng, history = state_encoder(task), np.random.default_rng(seed), []
+    scale = torch.tensor([position_noise])
+
+    def encode(obs, torques):
+        z = exact(obs, torques)
+        q = z[:, :2] + scale * torch.from_numpy(rng.standard_normal((1, 2))).float()
+        history.append(q)
+        if len(history) < 3:
+            return torch.cat([q, z[:, 2:]], -1)
+        return torch.cat([q, (1.5 * (history[-1] - history[-2]) - 0.5 * (history[-2] - history[-3])) / P.dt], -1)
+
+    return encode
+
+
+def test_the_observer_balances_on_noisy_configurations(analytic) -> None:
+    """1 cm and 1 degree of encoder noise, differenced at 0.02 s, topple the bare LQR (observed: after 113
+    steps); filtered by the observer on the model's prediction, it balances the 500 steps."""
+    t = control.resolve_task("cartpole", "balance")
+    env = gym.make("LagCartPole-v0")
+    for observer, balanced in ((None, False), ({"position_noise": 0.01, "acceleration_noise": 5.0}, True)):
+        ctrl = control.make_controller("lqr", analytic, task=t, action_space=env.action_space,
+                                       encoder=noisy_encoder(t, (0.01, math.radians(1.0))), observer=observer)
+        _, total, ended = run_states(env, ctrl, 0)
+        assert (total == 500.0 and not ended) == balanced, (observer, total)
 
 
 def test_planners_are_deterministic_under_a_seed(analytic) -> None:

@@ -128,25 +128,28 @@ ENERGY_CONTROLLERS = ("mppi-energy", "mppi-prior", "shooting-energy", "cem-energ
 DEFAULT_CONTROLLER = {"pendulum": "energy", "acrobot": "cem-energy", "cartpole": "lqr"}
 #: Per (system, task): the default controller and the controllers' settings there, where they differ
 #: from the factories' (physical units: a cartpole's force is 10 N, its period 0.02 s).
+_CARTPOLE_LQR = {"q_weights": (1.0, 10.0, 1.0, 1.0), "r_weight": 0.1}
+#: The encoder's error of a configuration (m, rad) and the model's unmodelled acceleration: at the
+#: cartpole's 0.02 s period, velocities differenced from frames are too noisy to balance on.
+_CARTPOLE_OBSERVER = {"observer": {"position_noise": 0.01, "acceleration_noise": 5.0}}
+_CARTPOLE_ENERGY = {**_CARTPOLE_LQR, **_CARTPOLE_OBSERVER, "gain": 50.0, "switch_angle": 0.35, "switch_energy": 0.25}
 TASK_SETTINGS: dict[tuple[str, str], dict[str, Any]] = {
     ("cartpole", "balance"): {
         "default": "lqr",
-        "lqr": {"q_weights": (1.0, 10.0, 1.0, 1.0), "r_weight": 0.1},
-        "energy": {"q_weights": (1.0, 10.0, 1.0, 1.0), "r_weight": 0.1, "gain": 50.0, "switch_angle": 0.35,
-                   "switch_energy": 0.25},
+        "lqr": {**_CARTPOLE_LQR, **_CARTPOLE_OBSERVER},
+        "energy": _CARTPOLE_ENERGY,
         "cem": {"optimizer": CEM(samples=64, elites=8, iterations=2), "horizon": 25, "value_weight": 0.1,
-                "q_weights": (1.0, 10.0, 1.0, 1.0), "r_weight": 0.1},
+                **_CARTPOLE_LQR, **_CARTPOLE_OBSERVER},
         "shooting": {"optimizer": CEM(samples=128, iterations=1), "horizon": 25, "value_weight": 0.1,
-                     "q_weights": (1.0, 10.0, 1.0, 1.0), "r_weight": 0.1},
+                     **_CARTPOLE_LQR, **_CARTPOLE_OBSERVER},
     },
     ("cartpole", "swingup"): {
         "default": "energy",
-        "lqr": {"q_weights": (1.0, 10.0, 1.0, 1.0), "r_weight": 0.1},
-        "energy": {"q_weights": (1.0, 10.0, 1.0, 1.0), "r_weight": 0.1, "gain": 50.0, "switch_angle": 0.35,
-                   "switch_energy": 0.25},
-        "mppi": {"optimizer": MPPI(samples=512, noise=5.0, temperature=0.1), "horizon": 60},
+        "lqr": {**_CARTPOLE_LQR, **_CARTPOLE_OBSERVER},
+        "energy": _CARTPOLE_ENERGY,
+        "mppi": {"optimizer": MPPI(samples=512, noise=5.0, temperature=0.1), "horizon": 60, **_CARTPOLE_OBSERVER},
         "mppi-prior": {"optimizer": MPPI(samples=64, noise=3.0, temperature=0.1), "horizon": 30,
-                       "value_weight": 0.03, "q_weights": (1.0, 10.0, 1.0, 1.0), "r_weight": 0.1},
+                       "value_weight": 0.03, **_CARTPOLE_LQR, **_CARTPOLE_OBSERVER},
     },
 }
 
@@ -155,8 +158,8 @@ def _with_prior(model: LagNetViP, kw: dict[str, Any]) -> dict[str, Any]:
     """``kw`` with ``prior``: the task's energy controller (same task, action space and encoder)."""
     if "prior" in kw:
         return kw
-    shared = {k: kw[k] for k in ("task", "action_space", "encoder", "observer", "seed") if k in kw}
-    return {**kw, "prior": make_controller("energy", model, **shared)}
+    shared = {k: kw[k] for k in ("task", "action_space", "encoder", "seed") if k in kw}
+    return {**kw, "prior": make_controller("energy", model, observer=None, **shared)}  # acts on model latents
 
 
 def _task_name(system: str, task: Task | str | None) -> str:
