@@ -98,12 +98,14 @@ def controller_method(name: str, *, system: str | None = None,
     """The controller ``name`` on the shipped model of ``system`` (default: the benchmark's) for
     ``task``, through its encoder on the real pixel env."""
 
-    def run(benchmark: str, seed: int, episodes: int) -> dict[str, Any]:
-        model = wm.load_pretrained(system or benchmark)
+    def run(benchmark: str, seed: int, episodes: int, *, checkpoint: str | None = None) -> dict[str, Any]:
+        model = wm.load(checkpoint) if checkpoint else wm.load_pretrained(system or benchmark)
         env = gym.make(real_env_id(model.config.system, task))
         ctrl = control.make_controller(name, model, task=task, seed=seed, action_space=env.action_space)
-        return {**_play(env, ctrl, seed, episodes), "model_steps": model_steps(model), "task": task or ""}
+        return {**_play(env, ctrl, seed, episodes), "model_steps": model_steps(model), "task": task or "",
+                "checkpoint": checkpoint or "shipped"}
 
+    run.takes_checkpoint = True  # type: ignore[attr-defined]
     return run
 
 
@@ -269,8 +271,10 @@ def result_path(root: Path, system: str, method: str, seed: int) -> Path:
     return root / system / method / f"seed-{seed}.json"
 
 
-def run(system: str, methods: list[str], seeds: list[int], *, episodes: int, root: Path) -> None:
+def run(system: str, methods: list[str], seeds: list[int], *, episodes: int, root: Path,
+        checkpoint: str | None = None) -> None:
     torch.set_num_threads(1)
+    options = {"checkpoint": checkpoint} if checkpoint else {}
     for method in methods:
         for seed in seeds:
             path = result_path(root, system, method, seed)
@@ -280,7 +284,7 @@ def run(system: str, methods: list[str], seeds: list[int], *, episodes: int, roo
             torch.manual_seed(seed)
             t0 = time.perf_counter()
             try:
-                result = METHODS[system][method](system, seed, episodes)
+                result = METHODS[system][method](system, seed, episodes, **options)
             except TrainingDiverged as e:  # a failed seed is a result too: summarize counts it
                 result = {"returns": [], "curve": [], "failed": str(e)}
             result.update({"system": system, "method": method, "seed": seed, "episodes": episodes,
@@ -603,6 +607,7 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--seeds", default="0-4", help="e.g. 0-4 or 0,2")
     r.add_argument("--episodes", type=int, default=20)
     r.add_argument("--root", type=Path, default=ROOT)
+    r.add_argument("--checkpoint", help="a model file for the controllers instead of the shipped model")
     s = sub.add_parser("summarize")
     s.add_argument("--root", type=Path, default=ROOT)
     s.add_argument("--readme", type=Path, help="also write the table into this README, between its markers")
@@ -613,7 +618,11 @@ def main(argv: list[str] | None = None) -> int:
     unknown = sorted(set(methods) - set(METHODS[args.system]))
     if unknown:
         p.error(f"unknown methods {unknown} for {args.system}; choose from {sorted(METHODS[args.system])}")
-    run(args.system, methods, _seeds(args.seeds), episodes=args.episodes, root=args.root)
+    if args.checkpoint:
+        fixed = sorted(m for m in methods if not getattr(METHODS[args.system][m], "takes_checkpoint", False))
+        if fixed:
+            p.error(f"--checkpoint: methods {fixed} do not run a given model; only the controllers on a model do")
+    run(args.system, methods, _seeds(args.seeds), episodes=args.episodes, root=args.root, checkpoint=args.checkpoint)
     return 0
 
 

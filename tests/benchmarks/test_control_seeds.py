@@ -188,3 +188,29 @@ def test_no_usable_file_writes_nothing(tmp_path: Path, capsys) -> None:
 def test_the_shipped_results_are_all_accepted() -> None:
     results, rejected = cs.load_results(REPO / "results" / "control")
     assert not rejected and results
+
+
+def test_the_cartpole_runs_on_the_true_physics_and_on_a_given_model(tmp_path: Path, capsys) -> None:
+    """A cartpole benchmark writes a result ``summarize`` counts; ``--checkpoint`` runs the controllers
+    on that model, and is refused for the methods that run no given model."""
+    import torch
+
+    import world_model as wm
+    from world_model.model import checkpoint
+
+    cs.main(["run", "cartpole-balance", "--methods", "lqr-analytic", "--seeds", "0", "--episodes", "2",
+             "--root", str(tmp_path)])
+    r = cs.read_result(cs.result_path(tmp_path, "cartpole-balance", "lqr-analytic", 0))
+    assert r["returns"] == [500.0, 500.0] and r["model"] == "analytic" and r["task"] == "balance"
+    torch.manual_seed(0)
+    model = wm.LagNetViP(wm.ModelConfig(system="cartpole", latent_dim=4, dt=0.02, coordinates="angles",
+                                        integrator="rk4", hidden=8, head_hidden=8, termination_head=True))
+    path = checkpoint.save(tmp_path / "tiny.safetensors", model, model.run_config, training=model.training_meta)
+    cs.main(["run", "cartpole-balance", "--methods", "lqr", "--seeds", "1", "--episodes", "1", "--root",
+             str(tmp_path), "--checkpoint", str(path)])
+    r = cs.read_result(cs.result_path(tmp_path, "cartpole-balance", "lqr", 1))
+    assert r["checkpoint"] == str(path) and len(r["returns"]) == 1
+    with pytest.raises(SystemExit):
+        cs.main(["run", "cartpole-balance", "--methods", "cem-analytic", "--root", str(tmp_path), "--checkpoint",
+                 str(path)])
+    assert "do not run a given model" in capsys.readouterr().err
