@@ -78,7 +78,7 @@ def refit(a: Args) -> LagNetViP:
         sched.step()
     meta = dict(model.training_meta or {})
     meta["decoder_refit"] = {"overlap": a.overlap, "steps": a.steps, "lr": a.lr, "frames": len(frames),
-                             "final_loss": float(loss), "seconds": round(time.time() - t0, 1)}
+                             "final_loss": float(loss.detach()), "seconds": round(time.time() - t0, 1)}
     wm.save(a.out, model, config, training=meta)
     return model
 
