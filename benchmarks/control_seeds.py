@@ -22,7 +22,11 @@ Pendulum methods: ``energy``, ``mppi`` (the planners on the shipped model, throu
 encoder on the pixel env), ``sac-state`` (SB3 SAC on ``LagPendulum-v0``, evaluated there),
 ``sac-pixel`` (SAC with ``SmallCNN`` on ``LagPendulumPixel-v0``), ``sac-dream`` (SAC only in
 the shipped model's dream, evaluated on the pixel env through ``EncodeObservation``),
-``mbrl-sac`` and ``mbrl-planner`` (``lagnet mbrl`` from no data). Acrobot: ``cem-energy``,
+``mbrl-sac`` and ``mbrl-planner`` (``lagnet mbrl`` from no data), ``dp`` (value iteration in the
+shipped model's coordinates, the pendulum's default controller), and the reference ``dp-true``: finite-horizon
+dynamic programming on the true physics and reward, acting on the true state (the physical limit; not
+a controller of pixels). Every pendulum method reports its regret to ``dp-true`` on the same episodes:
+``100 (R_ref - R) / |R_ref|`` of the mean returns over the episodes both played. Acrobot: ``cem-energy``,
 ``shooting-energy``, ``dqn-state``, ``dqn-dream``, ``mbrl-dqn``, ``mbrl-planner``.
 """
 
@@ -75,6 +79,7 @@ def controller_method(name: str) -> Callable[..., dict[str, Any]]:
         model = wm.load_pretrained(system)
         env = gym.make(REAL_PIXEL_IDS[system])
         ctrl = control.make_controller(name, model, seed=seed, action_space=env.action_space)
+        ctrl.prepare()  # per-model work (dp's value tables, cached) is not an action's time
         returns, times = [], []
         for s in episode_seeds(seed, episodes):
             ret, ms, _ = play_episode(env, ctrl, s)
@@ -161,6 +166,18 @@ def dream_agent_method(system: str, seed: int, episodes: int) -> dict[str, Any]:
             "model_steps": model_steps(model)}
 
 
+def dp_reference_method(system: str, seed: int, episodes: int) -> dict[str, Any]:
+    """Finite-horizon dynamic programming on the true physics and reward; the greedy policy on the true state."""
+    from world_model.control import dp_reference
+
+    tables = dp_reference.reference_tables(system)
+    returns = dp_reference.reference_returns(tables, episode_seeds(seed, episodes), system)
+    return {"returns": returns, "curve": [[0, float(np.mean(returns))]],
+            "expected_optimum": dp_reference.expected_optimum(tables, system),
+            "grid": [tables.grid.angles, tables.grid.velocities], "velocity_bound": tables.grid.velocity_bound,
+            "torques": len(tables.torques), "horizon": tables.horizon}
+
+
 def mbrl_method(actor: str, *, iterations: int, controller: str = "") -> Callable[..., dict[str, Any]]:
     """``lagnet mbrl`` from no data with ``actor``; its run directory is kept beside the result
     (``mbrl-runs/``, resumable); the curve is its own held-out evaluation after each iteration
@@ -189,6 +206,8 @@ def mbrl_method(actor: str, *, iterations: int, controller: str = "") -> Callabl
 
 METHODS: dict[str, dict[str, Callable[..., dict[str, Any]]]] = {
     "pendulum": {
+        "dp": controller_method("dp"),
+        "dp-true": dp_reference_method,
         "energy": controller_method("energy"),
         "mppi": controller_method("mppi"),
         "sac-state": state_agent_method,
@@ -206,6 +225,9 @@ METHODS: dict[str, dict[str, Callable[..., dict[str, Any]]]] = {
     },
 }
 
+
+#: The reference method of each system: every method of the system reports its regret to it.
+REFERENCE = {"pendulum": "dp-true"}
 
 # --------------------------------------------------------------------------- running
 
@@ -278,6 +300,27 @@ def load_results(root: Path) -> dict[tuple[str, str], list[dict[str, Any]]]:
     return out
 
 
+def regret_pct(results: list[dict[str, Any]], reference: list[dict[str, Any]]) -> float | None:
+    """``100 (R_ref - R) / |R_ref|``: the mean returns of ``results`` and of the ``reference`` over the
+    episodes (by episode seed) both played; None if they share none."""
+    best = {s: r for res in reference if not res.get("failed") for s, r in zip(res["episode_seeds"], res["returns"],
+                                                                                 strict=True)}
+    pairs = [(r, best[s]) for res in results if not res.get("failed")
+             for s, r in zip(res["episode_seeds"], res["returns"], strict=True) if s in best]
+    if not pairs:
+        return None
+    mean, ref = np.mean(np.asarray(pairs, dtype=np.float64), axis=0)
+    return float(100 * (ref - mean) / abs(ref))
+
+
+def add_regret(rows: list[dict[str, Any]], results: dict[tuple[str, str], list[dict[str, Any]]]) -> None:
+    """Each row's ``regret_pct`` to its system's :data:`REFERENCE` (None without one)."""
+    for row in rows:
+        ref = results.get((row["system"], REFERENCE.get(row["system"], "")))
+        mine = results.get((row["system"], row["method"]), [])
+        row["regret_pct"] = regret_pct(mine, ref) if ref else None
+
+
 #: The README's table of results sits between these lines (``summarize --readme README.md``).
 README_START, README_END = "<!-- control-summary -->", "<!-- /control-summary -->"
 
@@ -303,19 +346,21 @@ def summarize(root: Path, readme: Path | None = None) -> list[dict[str, Any]]:
             "ms_per_action": float(np.median([r["ms_per_action"] for r in results])) if "ms_per_action" in results[0]
             else None,
         })
+    add_regret(rows, load_results(root))
     with (root / "summary.csv").open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
-    lines = ["| system | method | seeds x episodes | mean [95 % CI] | IQM | real steps used | ms/action | seed means |",
-             "|---|---|---|---|---:|---:|---:|---|"]
+    lines = ["| system | method | seeds x episodes | mean [95 % CI] | IQM | regret to the DP optimum "
+             "| real steps used | ms/action | seed means |",
+             "|---|---|---|---|---:|---:|---:|---:|---|"]
     for r in rows:
         ms = f"{r['ms_per_action']:.0f}" if r["ms_per_action"] is not None else ""
         failed = f" ({r['failed_seeds']} failed)" if r["failed_seeds"] else ""
         seeds = f"{r['seeds']} x {r['episodes_per_seed']}{failed}"
         lines.append(f"| {r['system']} | {r['method']} | {seeds} | "
                      f"{r['mean']:.1f} [{r['ci95_low']:.1f}, {r['ci95_high']:.1f}] | {r['iqm']:.1f} | "
-                     f"{_steps(r)} | {ms} | {r['seed_means']} |")
+                     f"{_regret(r)} | {_steps(r)} | {ms} | {r['seed_means']} |")
     (root / "summary.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     if readme is not None:
@@ -325,6 +370,12 @@ def summarize(root: Path, readme: Path | None = None) -> list[dict[str, Any]]:
         readme.write_text(f"{head}{README_START}\n" + "\n".join(lines) + f"\n{README_END}{tail}")
     plot_curves(root)
     return rows
+
+
+def _regret(row: dict[str, Any]) -> str:
+    if row["regret_pct"] is None:
+        return ""
+    return "reference" if row["method"] == REFERENCE.get(row["system"]) else f"{row['regret_pct']:.1f} %"
 
 
 def _steps(row: dict[str, Any]) -> str:

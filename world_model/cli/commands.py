@@ -644,8 +644,9 @@ def _add_control(sub) -> None:
                  help="control the real pixel env with the model's physics (planners, energy control); no training")
     r.add_argument("system", choices=SYSTEMS)
     r.add_argument("--checkpoint", help="a model path (default: the shipped model of SYSTEM)")
-    r.add_argument("--controller", help="mppi, mppi-energy, shooting, shooting-energy, cem-energy or energy "
-                                        "(default: the best measured for SYSTEM)")
+    r.add_argument("--controller", help="dp, mppi, mppi-energy, shooting, shooting-energy, cem-energy or energy "
+                                        "(default: the best measured for SYSTEM; dp computes its value table "
+                                        "once per model and caches it beside the checkpoint)")
     r.add_argument("--episodes", type=count, default=20)
     r.add_argument("--seed", type=seed, default=10_000, help="episode i is seeded SEED + i")
     r.add_argument("--threads", type=count, default=1, help="torch intra-op threads (default 1)")

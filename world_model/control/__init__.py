@@ -1,6 +1,8 @@
-"""Control with the learned physics: planners on latent rollouts, energy control, `lagnet plan`, `lagnet inspect`."""
+"""Control with the learned physics: planners on latent rollouts, energy control, dynamic programming
+(the learned optimum, and the true physics' reference), `lagnet plan`, `lagnet inspect`."""
 
 from world_model.control.controllers import (
+    CACHING_CONTROLLERS,
     CEM,
     CONTROLLERS,
     DEFAULT_CONTROLLER,
@@ -14,8 +16,12 @@ from world_model.control.controllers import (
     make_controller,
     potential_maximum,
 )
+from world_model.control.dp import DPController, Grid, ValueTables, value_iteration
+from world_model.control.dp_reference import expected_optimum, reference_returns, reference_tables
 
 __all__ = [
     "Goal", "input_matrix", "potential_maximum", "goal_from_observation", "MPPI", "CEM", "MPCPlanner",
-    "EnergyController", "CONTROLLERS", "DEFAULT_CONTROLLER", "ENERGY_CONTROLLERS", "make_controller",
+    "EnergyController", "CONTROLLERS", "DEFAULT_CONTROLLER", "ENERGY_CONTROLLERS", "CACHING_CONTROLLERS",
+    "make_controller", "DPController", "Grid", "ValueTables", "value_iteration", "reference_tables",
+    "reference_returns", "expected_optimum",
 ]

@@ -12,6 +12,9 @@ Lagrangian whose mass matrix, potential and input matrix equal the true ones up 
   :class:`CEM` over the discrete torques (one iteration is random shooting) for Discrete ones.
 - :class:`EnergyController`: swing-up by energy shaping with the learned ``D``, ``V`` and ``B``,
   then LQR on the learned dynamics linearised at the goal.
+- ``"dp"`` (:class:`world_model.control.dp.DPController`, the pendulum's default): the optimal
+  finite-horizon policy of a learned model of one degree of freedom, by value iteration on a
+  grid of its latent ``(q, q_dot)``.
 
 Both act on real pixel observations through the model's encoder. The encoded velocity uses the
 torques that were actually applied between the history frames (the controller applied them;
@@ -51,6 +54,7 @@ __all__ = [
     "CONTROLLERS",
     "DEFAULT_CONTROLLER",
     "ENERGY_CONTROLLERS",
+    "CACHING_CONTROLLERS",
     "make_controller",
 ]
 
@@ -309,6 +313,10 @@ class ModelController:
             self.generator.manual_seed(int(seed))
         self._torques = None
         self._forget(None)
+
+    def prepare(self) -> None:
+        """Do the per-model work the controller needs before its first action (none by default;
+        the dp controller's value tables): called before the episodes, so that it is not timed as one."""
 
     def _forget(self, rows: np.ndarray | None) -> None:
         """Drop per-episode state of the rows ``rows`` (all if None): the subclass's warm start."""
@@ -588,16 +596,29 @@ CONTROLLERS: dict[str, Callable[..., ModelController]] = {
     "cem-energy": lambda model, **kw: MPCPlanner(model, optimizer=CEM(samples=256, elites=16, iterations=2),
                                                  horizon=10, energy_weight=10.0, **kw),
     "energy": lambda model, **kw: EnergyController(model, **kw),
+    "dp": lambda model, **kw: _dp_controller(model, **kw),
 }
 #: Controllers that read the learned energy, hence need a Lagrangian angle model.
 ENERGY_CONTROLLERS = ("mppi-energy", "shooting-energy", "cem-energy", "energy")
+#: Controllers that precompute per model and cache it beside the model's checkpoint file.
+CACHING_CONTROLLERS = ("dp",)
 #: The default controller of each system (the best measured on its shipped model).
-DEFAULT_CONTROLLER = {"pendulum": "energy", "acrobot": "cem-energy"}
+DEFAULT_CONTROLLER = {"pendulum": "dp", "acrobot": "cem-energy"}
+
+
+def _dp_controller(model: LagNetViP, **kw: Any) -> ModelController:
+    from world_model.control.dp import DPController  # it builds on ModelController: imported on use
+
+    return DPController(model, **kw)
 
 
 def make_controller(name: str, model: LagNetViP, *, seed: int = 0, action_space: gym.Space | None = None,
-                    encoder: EncoderFn | None = None) -> ModelController:
-    """The controller ``name`` (a key of :data:`CONTROLLERS`) on ``model``."""
+                    encoder: EncoderFn | None = None, checkpoint: str | None = None) -> ModelController:
+    """The controller ``name`` (a key of :data:`CONTROLLERS`) on ``model``; ``checkpoint``: the file the
+    model was loaded from, if any (:data:`CACHING_CONTROLLERS` keep their per-model work beside it)."""
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}; expected one of {sorted(CONTROLLERS)}")
-    return CONTROLLERS[name](model, seed=seed, action_space=action_space, encoder=encoder)
+    kw: dict[str, Any] = {"seed": seed, "action_space": action_space, "encoder": encoder}
+    if name in CACHING_CONTROLLERS and checkpoint:
+        kw["checkpoint"] = checkpoint
+    return CONTROLLERS[name](model, **kw)

@@ -128,7 +128,9 @@ def run(options: PlanOptions, out: str | os.PathLike, *, model: LagNetViP | None
         raise ValueError(f"the checkpoint is a {model.config.system} model, not a {options.system} one")
     name = options.controller or DEFAULT_CONTROLLER[options.system]
     env = gym.make(REAL_PIXEL_IDS[options.system])
-    controller = make_controller(name, model, seed=options.seed, action_space=env.action_space)
+    checkpoint = options.checkpoint if options.checkpoint and Path(options.checkpoint).is_file() else None
+    controller = make_controller(name, model, seed=options.seed, action_space=env.action_space, checkpoint=checkpoint)
+    controller.prepare()
     returns, times = [], []
     bar = tqdm(range(options.episodes), desc=f"plan {options.system} ({name})", disable=not progress)
     for i in bar:
