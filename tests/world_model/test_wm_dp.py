@@ -298,3 +298,18 @@ def test_plan_with_dp_on_a_tiny_checkpoint(tmp_path, monkeypatch) -> None:
     result = json.loads((out / "plan.json").read_text())
     assert result["controller"] == "dp" and len(result["returns"]) == 1 and math.isfinite(result["returns"][0])
     assert (tmp_path / "tiny.dp.safetensors").is_file()
+
+
+def test_an_actions_lookahead_on_numpy_agrees_with_torch() -> None:
+    """An action's few transitions step on the model's numpy path, the grid's on torch: the same
+    model to float32 rounding (stated 1e-5)."""
+    ctrl = dp.DPController(tiny_angle_model(0), cache=None, **SMALL)
+    rng = np.random.default_rng(0)
+    states = np.stack([rng.uniform(-np.pi, np.pi, 41), rng.uniform(-8, 8, 41)], axis=-1)
+    torques = rng.uniform(-2, 2, 41)
+    assert ctrl._on_numpy(41) and not ctrl._on_numpy(dp.NUMPY_ROWS + 1)
+    wide = np.concatenate([states] * 30)  # more rows than NUMPY_ROWS: the torch path
+    wide_u = np.concatenate([torques] * 30)
+    np.testing.assert_allclose(ctrl._step(states, torques), ctrl._step(wide, wide_u)[:41], atol=1e-5)
+    np.testing.assert_allclose(ctrl._reward(states, torques, states), ctrl._reward(wide, wide_u, wide)[:41],
+                               atol=1e-5)

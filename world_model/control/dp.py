@@ -84,6 +84,8 @@ VELOCITY_MARGIN = 1.5
 DIVERGED_REWARD = -1e9
 #: Transitions stepped at a time while the tables are computed.
 BATCH = 16_384
+#: Up to this many transitions (an action's lookahead) a model steps on its numpy path.
+NUMPY_ROWS = 1024
 
 
 # --------------------------------------------------------------------------- the grid
@@ -481,13 +483,26 @@ class DPController(ModelController):
             return p.with_name(p.stem + ".dp.safetensors")
         return cache_dir() / f"{key[:24]}.safetensors"
 
+    def _on_numpy(self, rows: int) -> bool:
+        """Whether ``rows`` transitions go through the model's numpy path: one action's few, on the
+        CPU, when the dynamics are networks (a third of torch's time for 41 rows; torch is faster
+        for the grid's large batches)."""
+        dyn = self.model.dynamics
+        return (rows <= NUMPY_ROWS and self.device.type == "cpu" and self.reward_fn == self.model.reward
+                and not (isinstance(dyn, LagrangianDynamics) and not dyn.supports_numpy))
+
     def _step(self, states: np.ndarray, torques: np.ndarray) -> np.ndarray:
+        if self._on_numpy(len(states)):
+            z, u = states.astype(np.float32), torques.astype(np.float32)[:, None]
+            return self.model.step(z, u).astype(np.float64)
         z = torch.as_tensor(states, dtype=torch.float32, device=self.device)
         u = torch.as_tensor(torques, dtype=torch.float32, device=self.device)[:, None]
         with torch.no_grad():
             return self.model.step(z, u).double().cpu().numpy()
 
     def _reward(self, states: np.ndarray, torques: np.ndarray, next_states: np.ndarray) -> np.ndarray:
+        if self._on_numpy(len(states)):
+            return self.model.reward(states.astype(np.float32), torques.astype(np.float32)[:, None]).astype(np.float64)
         z = torch.as_tensor(states, dtype=torch.float32, device=self.device)
         u = torch.as_tensor(torques, dtype=torch.float32, device=self.device)[:, None]
         with torch.no_grad():
