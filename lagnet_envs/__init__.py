@@ -1,85 +1,59 @@
-"""Pixel pendulum, acrobot and cartpole environments for physics-aware world models.
+"""Pixel environments of mechanical systems for physics-aware world models.
 
-Importing the package registers the environment ids with gymnasium::
+Each system (the pendulum, the acrobot, the cartpole, and any other) is one declaration in
+:mod:`lagnet_envs.systems`; importing the package registers every declared id with gymnasium::
 
     import gymnasium as gym
     import lagnet_envs
 
     env = gym.make("LagPendulumPixel-v0")   # obs (3, 32, 32) uint8
     venv = gym.make_vec("LagPendulumPixel-v0", num_envs=256, vectorization_mode="vector_entry_point")
+    lagnet_envs.systems.names()             # ('pendulum', 'acrobot', 'cartpole')
 """
 
 from __future__ import annotations
 
+from typing import Any
+
 from gymnasium.envs.registration import register, registry
 
-from lagnet_envs import datasets, physics, render, tasks
-from lagnet_envs.envs import (
-    FRAMES,
-    LagAcrobotEnv,
-    LagAcrobotPixelEnv,
-    LagCartPoleEnv,
-    LagCartPolePixelEnv,
-    LagCartPoleSwingupEnv,
-    LagCartPoleSwingupPixelEnv,
-    LagPendulumEnv,
-    LagPendulumPixelEnv,
+from lagnet_envs import (  # noqa: I001
+    datasets,
+    envs,
+    physics,
+    render,
+    systems,  # first: the declarations register themselves
+    tasks,
 )
+from lagnet_envs.envs import FRAMES
 from lagnet_envs.tasks import EPISODE_STEPS
 from lagnet_envs.vector import LagVectorEnv
 
+__version__ = "0.1.0"
+
+#: The ids of the real environments, every registered system's (a live view; the dream,
+#: ``LagDream-v0``, is registered too).
+ENV_IDS = systems.LiveTuple(systems.env_ids)
+
 __all__ = [
+    "systems",
     "physics",
     "render",
     "tasks",
     "datasets",
-    "LagPendulumEnv",
-    "LagPendulumPixelEnv",
-    "LagAcrobotEnv",
-    "LagAcrobotPixelEnv",
-    "LagCartPoleEnv",
-    "LagCartPolePixelEnv",
-    "LagCartPoleSwingupEnv",
-    "LagCartPoleSwingupPixelEnv",
     "LagVectorEnv",
     "ENV_IDS",
     "EPISODE_STEPS",
     "FRAMES",
+    # and one env class per registered id (LagPendulumPixelEnv, ...), see lagnet_envs.envs
+    *(systems.env_spec(i).class_name for i in systems.env_ids()),
 ]
 
-__version__ = "0.1.0"
 
-#: The ids of the real environments (the dream, ``LagDream-v0``, is registered too).
-ENV_IDS = (
-    "LagPendulumPixel-v0",
-    "LagAcrobotPixel-v0",
-    "LagPendulum-v0",
-    "LagAcrobot-v0",
-    "LagCartPolePixel-v0",
-    "LagCartPole-v0",
-    "LagCartPoleSwingupPixel-v0",
-    "LagCartPoleSwingup-v0",
-)
+def __getattr__(name: str) -> Any:
+    """The env classes of the registered ids (``lagnet_envs.LagPendulumPixelEnv``, ...)."""
+    return getattr(envs, name)
 
-_SPECS = {  # id: (entry point class, vector entry point, system)
-    "LagPendulumPixel-v0": ("LagPendulumPixelEnv", "pendulum_pixel", "pendulum"),
-    "LagAcrobotPixel-v0": ("LagAcrobotPixelEnv", "acrobot_pixel", "acrobot"),
-    "LagPendulum-v0": ("LagPendulumEnv", "pendulum_state", "pendulum"),
-    "LagAcrobot-v0": ("LagAcrobotEnv", "acrobot_state", "acrobot"),
-    "LagCartPolePixel-v0": ("LagCartPolePixelEnv", "cartpole_pixel", "cartpole"),
-    "LagCartPole-v0": ("LagCartPoleEnv", "cartpole_state", "cartpole"),
-    "LagCartPoleSwingupPixel-v0": ("LagCartPoleSwingupPixelEnv", "cartpole_swingup_pixel", "cartpole"),
-    "LagCartPoleSwingup-v0": ("LagCartPoleSwingupEnv", "cartpole_swingup_state", "cartpole"),
-}
-
-for _id, (_cls, _vec, _system) in _SPECS.items():
-    if _id not in registry:
-        register(
-            id=_id,
-            entry_point=f"lagnet_envs.envs:{_cls}",
-            vector_entry_point=f"lagnet_envs.vector:{_vec}",
-            max_episode_steps=EPISODE_STEPS[_system],
-        )
 
 if "LagDream-v0" not in registry:
     # No max_episode_steps here: the episode length is the checkpoint's system's

@@ -18,29 +18,28 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
-from lagnet_envs import physics
+from lagnet_envs import physics, systems
 from lagnet_envs.envs import FRAMES, history_states
+from lagnet_envs.limits import check_memory
 from lagnet_envs.render import ARM_WIDTH, SIZE, check_render_args, draw
-from lagnet_envs.tasks import STEP_STATE_MAX, task_for
+from lagnet_envs.tasks import NORMALIZED_ACTION_GRID, STEP_STATE_MAX, Task, task_for
 
-__all__ = ["Dataset", "generate", "load", "POLICIES", "INITS", "DEFAULT_SIZES"]
+__all__ = ["Dataset", "generate", "load", "POLICIES", "INITS", "DEFAULT_SIZES", "dataset_bytes"]
 
-POLICIES = ("zero", "random")
+
+def _policy_names() -> tuple[str, ...]:
+    extra = [p.name for name in systems.names() for p in systems.get(name).policies]
+    return ("zero", "random", *dict.fromkeys(extra))
+
+
+#: The data-collection policies: ``"zero"`` (no input, the paper's), ``"random"`` (uniform inputs
+#: of the task's action convention) and those the systems declare (``Policy``), e.g. the
+#: cartpole's ``"centred"``. Each system names the one to collect training data with
+#: (``System.collection_policy``).
+POLICIES = systems.LiveTuple(_policy_names)
 INITS = ("wide", "env")
-#: The paper's dataset sizes: (num_trajectories, horizon); the cartpole's as the pendulum's.
-DEFAULT_SIZES = {"pendulum": (10_000, 10), "acrobot": (10_000, 2), "cartpole": (10_000, 10)}
-#: Velocity range (rad/s) of ``init="wide"`` start states, angles being uniform on the circle.
-WIDE_VELOCITY = {"pendulum": 8.0, "acrobot": 4.0}
-#: The cartpole's ``init="wide"`` start states, per state variable ``(x, theta, x_dot, theta_dot)``:
-#: uniform in ``+-`` these (m, rad, m/s, rad/s). The pole anywhere on the circle and fast enough
-#: to go over the top (8 rad/s at the bottom, beyond the 7.7 rad/s of the separatrix); the cart
-#: within 1 m of the rail's centre at up to 1 m/s, so over the default 10 observations (0.2 s) of
-#: random forces it stays well inside the view (``|x| <= 2.5`` m shows the whole cart).
-WIDE_CARTPOLE = (1.0, np.pi, 1.0, 8.0)
-#: Random Box actions in ``[-1, 1]`` (the cartpole's) are drawn on this grid: the force, the
-#: action times ``max_force``, is then exact in float32 for a ``max_force`` of few significant
-#: bits (10 N), so the stored float32 force replays as an exact env action.
-NORMALIZED_ACTION_GRID = 2.0**-20
+#: The default ``(num_trajectories, horizon)`` of each system (a live view of the declarations).
+DEFAULT_SIZES = systems.view(lambda s: s.default_size)
 _ARRAYS = ("frames", "actions", "rewards", "terminated", "states")
 _DTYPES = {
     "frames": np.uint8,
@@ -88,7 +87,7 @@ class Dataset:
                 got = arr.dtype if isinstance(arr, np.ndarray) else type(arr).__name__
                 raise ValueError(f"dataset array {name!r} must be {np.dtype(dtype).name}, got {got}")
         system = self.meta.get("system") if isinstance(self.meta, dict) else None
-        dim = physics.SYSTEMS[system].state_dim if system in physics.SYSTEMS else None
+        dim = systems.get(system).state_dim if isinstance(system, str) and system in systems.names() else None
         if self.states.ndim != 3 or (dim is not None and self.states.shape[-1] != dim):
             which = f"{dim}) for the {system}" if dim is not None else "state_dim)"
             raise ValueError(f"dataset array 'states' must have shape (N, T, {which}, got {self.states.shape}")
@@ -108,12 +107,11 @@ class Dataset:
     def _check_meta(self) -> None:
         if not isinstance(self.meta, dict):
             raise ValueError(f"dataset meta must be a dict, got {type(self.meta).__name__}")
+        known = sorted(systems.names())
         if "system" not in self.meta:
-            raise ValueError(f"dataset meta has no 'system' (expected one of {sorted(physics.SYSTEMS)})")
-        if self.meta["system"] not in physics.SYSTEMS:
-            raise ValueError(
-                f"dataset meta['system'] must be one of {sorted(physics.SYSTEMS)}, got {self.meta['system']!r}"
-            )
+            raise ValueError(f"dataset meta has no 'system' (expected one of {known})")
+        if not isinstance(self.meta["system"], str) or self.meta["system"] not in known:
+            raise ValueError(f"dataset meta['system'] must be one of {known}, got {self.meta['system']!r}")
 
     @property
     def system(self) -> str:
@@ -196,22 +194,15 @@ def load(path: str | os.PathLike) -> Dataset:
     return Dataset(**arrays, meta=meta)
 
 
-def _initial_states(task, init: str, n: int, rng: np.random.Generator) -> np.ndarray:
+def _initial_states(task: Task, init: str, n: int, rng: np.random.Generator) -> np.ndarray:
     if init == "env":
         return np.stack([task.initial_state(rng) for _ in range(n)])
-    if task.system == "cartpole":
-        high = np.array(WIDE_CARTPOLE)
-        return rng.uniform(-high, high, size=(n, 4))
-    q_dim = task.params.q_dim
-    v = WIDE_VELOCITY[task.system]
-    q = rng.uniform(-np.pi, np.pi, size=(n, q_dim))
-    qd = rng.uniform(-v, v, size=(n, q_dim))
-    return np.concatenate([q, qd], axis=1)
+    return task.declaration.wide.sample(rng, n)
 
 
-def _policy_torques(task, policy: str, shape: tuple[int, ...], rng: np.random.Generator) -> np.ndarray:
-    if policy == "zero":
-        return np.zeros(shape)
+def _random_inputs(task: Task, shape: tuple[int, ...], rng: np.random.Generator) -> np.ndarray:
+    """Uniform inputs of the task's action convention: a Box in the input's units, a normalized Box
+    on :data:`NORMALIZED_ACTION_GRID`, or uniform discrete actions."""
     t = task.params.max_input
     if task.continuous and task.normalized:
         k = round(1.0 / NORMALIZED_ACTION_GRID)
@@ -220,6 +211,48 @@ def _policy_torques(task, policy: str, shape: tuple[int, ...], rng: np.random.Ge
         return rng.uniform(-t, t, size=shape)
     n = task.num_discrete  # indices spread evenly over [-t, t], as the envs map them
     return (2.0 * rng.integers(0, n, size=shape) / (n - 1) - 1.0) * t
+
+
+def _policy(task: Task, name: str) -> systems.Policy:
+    if name == "zero":
+        return systems.Policy("zero", noise=lambda task, shape, rng: np.zeros(shape))
+    if name == "random":
+        return systems.Policy("random", noise=_random_inputs)
+    policy = task.declaration.policy(name)
+    if policy is None:
+        own = ["zero", "random", *(p.name for p in task.declaration.policies)]
+        raise ValueError(f"policy {name!r} is not one of the {task.system}'s: expected one of {own}")
+    return policy
+
+
+def dataset_bytes(system: str, num_trajectories: int, horizon: int, *, size: int = SIZE) -> int:
+    """Bytes that generating ``num_trajectories`` x ``horizon`` observations of ``system`` holds at once:
+    the uint8 frames (``T + 2`` per trajectory), the float64 states, and the inputs, rewards and
+    terminations with their float64 intermediates."""
+    state_dim = systems.get(system).state_dim
+    per_trajectory = (horizon + 2) * size * size + 8 * state_dim * horizon + 29 * (horizon - 1)
+    return num_trajectories * per_trajectory
+
+
+def _integrate(task: Task, policy: systems.Policy, state: np.ndarray, t: int, rng: np.random.Generator):
+    """States ``(n, t, state_dim)`` from ``state (n, state_dim)`` and the float32-rounded inputs ``(n, t - 1)``.
+
+    The inputs are stored as float32 and the float32-rounded ones integrated, so that replaying
+    the stored actions in the environment reproduces the stored states exactly.
+    """
+    n, p = len(state), task.params
+    noise = policy.noise(task, (n, t - 1), rng)
+    if policy.inputs is None:  # open loop: the noise is the input
+        torques = noise.astype(np.float32).astype(np.float64)
+    else:
+        torques = np.empty((n, t - 1))
+    states = np.empty((n, t, p.state_dim))
+    states[:, 0] = state
+    for k in range(t - 1):
+        if policy.inputs is not None:  # closed loop: the input depends on the state reached
+            torques[:, k] = policy.inputs(task, states[:, k], noise[:, k]).astype(np.float32)
+        states[:, k + 1] = physics.rk4_step(states[:, k], torques[:, k], p)
+    return states, torques
 
 
 def generate(
@@ -241,28 +274,30 @@ def generate(
     """Generate ``num_trajectories`` trajectories of ``horizon`` observations.
 
     Args:
-        system: ``"pendulum"``, ``"acrobot"`` or ``"cartpole"``.
-        num_trajectories, horizon: default to the paper's sizes (``DEFAULT_SIZES``).
-        policy: ``"zero"`` (no torque, the paper's) or ``"random"`` (uniform torques or forces, or
-            uniform discrete actions, so a forces network and a reward head can be learned).
-        init: ``"wide"``: angles uniform on the circle and velocities uniform in
-            ``+-WIDE_VELOCITY`` (the cartpole: uniform in ``+-WIDE_CARTPOLE``); ``"env"``: the
-            environment's own start distribution.
-        task: the system's task (:data:`lagnet_envs.tasks.TASKS`), which sets the rewards, the
-            terminations, the ``"env"`` starts and the actions; None for the system's first
-            (the cartpole's ``"balance"``; ``"swingup"`` is the other).
+        system: a registered system's name (:func:`lagnet_envs.systems.names`).
+        num_trajectories, horizon: default to the system's ``default_size`` (``DEFAULT_SIZES``).
+        policy: ``"zero"`` (no input, the paper's), ``"random"`` (uniform torques or forces, or
+            uniform discrete actions, so a forces network and a reward head can be learned), or a
+            policy the system declares (:data:`POLICIES`; its ``collection_policy`` is the one
+            that keeps it in view, e.g. the cartpole's ``"centred"``).
+        init: ``"wide"``: the declaration's wide start states (``System.wide``: angles uniform on
+            the circle, velocities and positions uniform in ranges); ``"env"``: the task's own
+            start distribution.
+        task: the system's task (its declaration's ``tasks``), which sets the rewards, the
+            terminations, the ``"env"`` starts and the actions; None for the system's first.
         seed: the only source of randomness; the same seed gives the same dataset.
         size, arm_width, continuous, **params: as the environments.
         chunk: trajectories rendered at once (bounds the memory of rendering).
         progress: show a progress bar.
     """
     if policy not in POLICIES:
-        raise ValueError(f"unknown policy {policy!r}; expected one of {POLICIES}")
+        raise ValueError(f"unknown policy {policy!r}; expected one of {tuple(POLICIES)}")
     if init not in INITS:
         raise ValueError(f"unknown init {init!r}; expected one of {INITS}")
     check_render_args(size=size, arm_width=arm_width)  # the environments' own check
     task = task_for(system, task=task, continuous=continuous, **params)
-    default_n, default_t = DEFAULT_SIZES[system]
+    chosen = _policy(task, policy)
+    default_n, default_t = task.declaration.default_size
     n = default_n if num_trajectories is None else num_trajectories
     t = default_t if horizon is None else horizon
     for name, value, low in (("num_trajectories", n, 1), ("horizon", t, 2), ("seed", seed, 0), ("chunk", chunk, 1)):
@@ -274,16 +309,11 @@ def generate(
         name, value, low = ("seed", seed, 0) if seed < 0 else ("chunk", chunk, 1)
         raise ValueError(f"{name} must be an int >= {low}, got {value!r}")
     n, t = int(n), int(t)
+    check_memory(dataset_bytes(system, n, t, size=size), f"{n:,} {system} trajectories of {t:,} observations",
+                 "lower num_trajectories, horizon or size")  # fmt: skip
     rng = np.random.default_rng(seed)
     p = task.params
-    state = _initial_states(task, init, n, rng)
-    # Stored as float32: integrate the float32-rounded torques, so that replaying the stored
-    # actions in the environment reproduces the stored states exactly.
-    torques = _policy_torques(task, policy, (n, t - 1), rng).astype(np.float32).astype(np.float64)
-    states = np.empty((n, t, p.state_dim))
-    states[:, 0] = state
-    for k in range(t - 1):
-        states[:, k + 1] = physics.rk4_step(states[:, k], torques[:, k], p)
+    states, torques = _integrate(task, chosen, _initial_states(task, init, n, rng), t, rng)
     if not np.all(np.abs(states) <= STEP_STATE_MAX):
         raise ValueError(f"the {system} integration diverged: use a smaller dt or more substeps, or a shorter horizon")
     rewards = task.reward(states[:, :-1], torques, states[:, 1:]).astype(np.float32)

@@ -1,14 +1,20 @@
-"""Single gymnasium environments: the pendulum, the acrobot and the cartpole, from pixels or from state."""
+"""Single gymnasium environments of every registered system, from pixels or from state.
+
+Every id a system's declaration registers (:mod:`lagnet_envs.systems`) has an env class here,
+a thin :class:`LagEnv` named after the id (``LagPendulumPixel-v0`` -> ``LagPendulumPixelEnv``),
+made from the declaration when first asked for, with the task's gymnasium-style documentation.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from lagnet_envs import physics
+from lagnet_envs import physics, systems
 from lagnet_envs.render import (
     ARM_WIDTH,
     RENDER_MODES,
@@ -19,22 +25,9 @@ from lagnet_envs.render import (
     draw,
     to_rgb,
 )
-from lagnet_envs.tasks import EPISODE_STEPS, STEP_STATE_MAX, Task, check_step, task_for
+from lagnet_envs.tasks import STEP_STATE_MAX, Task, check_step, task_for
 
-__all__ = [
-    "LagShell",
-    "LagEnv",
-    "LagPendulumEnv",
-    "LagAcrobotEnv",
-    "LagPendulumPixelEnv",
-    "LagAcrobotPixelEnv",
-    "LagCartPoleEnv",
-    "LagCartPolePixelEnv",
-    "LagCartPoleSwingupEnv",
-    "LagCartPoleSwingupPixelEnv",
-    "FRAMES",
-    "history_states",
-]
+__all__ = ["LagShell", "LagEnv", "FRAMES", "history_states", "env_class", "check_reset_options"]
 
 #: Frames per observation: the frames at t-2, t-1 and t, stacked on the channel axis.
 FRAMES = 3
@@ -65,6 +58,26 @@ def history_states(state: np.ndarray, params: physics.Params) -> np.ndarray:
             f"{FRAMES - 1} steps; start closer to rest, or use a smaller dt or more substeps"
         )
     return history
+
+
+#: The options ``LagEnv.reset`` understands.
+RESET_OPTIONS = ("state",)
+
+
+def check_reset_options(options: object, known: tuple[str, ...]) -> None:
+    """Refuse reset options that are not a dict of ``known`` keys (a typo would be ignored otherwise).
+
+    Raises:
+        TypeError: ``options`` is not a dict (or None).
+        ValueError: an unknown key.
+    """
+    if options is None:
+        return
+    if not isinstance(options, dict):
+        raise TypeError(f"reset options must be a dict or None, got {type(options).__name__}")
+    unknown = sorted(map(str, set(options) - set(known)))
+    if unknown:
+        raise ValueError(f"unknown reset option(s) {unknown}; known: {list(known)}")
 
 
 class LagShell:
@@ -111,16 +124,15 @@ class LagEnv(LagShell, gym.Env):
     """One environment: RNG and the current state around a :class:`LagShell`.
 
     Args:
-        system: ``"pendulum"``, ``"acrobot"`` or ``"cartpole"``.
+        system: a registered system's name (:func:`lagnet_envs.systems.names`).
         pixels: observe stacked frames instead of the state.
-        task: the system's task (:data:`lagnet_envs.tasks.TASKS`); None for its first
-            (the cartpole's ``"balance"``; ``"swingup"`` is the other).
+        task: the system's task (its declaration's ``tasks``); None for its first.
         render_mode: ``None``, ``"rgb_array"`` or ``"human"``.
         size: side of the observed frames (pixels).
         arm_width: arm width as a fraction of the reach.
         render_size: side of the ``rgb_array`` / ``human`` frames (pixels).
         continuous: Box actions instead of the task's discrete ones, or (``False``) the reverse;
-            None for the task's default (the pendulum has Box actions only).
+            None for the task's default (some tasks have Box actions only).
         **params: overrides of the physical parameters (``g``, ``dt``, ``m``, ...).
     """
 
@@ -156,7 +168,12 @@ class LagEnv(LagShell, gym.Env):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
-        """Draw the start state; ``options={"state": s}`` starts from ``s`` instead."""
+        """Draw the start state; ``options={"state": s}`` starts from ``s`` instead.
+
+        Raises:
+            ValueError: an option other than ``"state"``, or a state of the wrong shape or out of range.
+        """
+        check_reset_options(options, RESET_OPTIONS)
         super().reset(seed=seed)
         if options and "state" in options:
             state = physics.check_state(options["state"], self.params, name="options['state']")
@@ -215,223 +232,77 @@ class LagEnv(LagShell, gym.Env):
         return {**self.__dict__, "_window": None}  # a pygame window does not pickle
 
 
-_DOC_PENDULUM = """
-    ## Description
-    Gymnasium's Pendulum-v1 (a uniform rod of mass ``m`` and length ``l`` hinged at one
-    end, ``theta = 0`` upright), integrated with RK4 over ``dt`` with the torque held
-    constant, and without Pendulum-v1's velocity clipping.
 
-    ## Action Space
-    ``Box(-2, 2, (1,), float32)``: the torque at the hinge (N m); values outside are clipped.
+# --------------------------------------------------------------------------- one class per id
 
-    ## Observation Space
-    {{obs}}
-
-    ## Rewards
-    ``-(theta^2 + 0.1 theta_dot^2 + 0.001 u^2)`` with ``theta`` wrapped to ``[-pi, pi)``,
-    computed on the state before the step; between about -16.3 and 0.
-
-    ## Starting State
-    ``theta ~ U(-pi, pi)``, ``theta_dot ~ U(-1, 1)``.
-
-    ## Episode End
-    Never terminates; truncated after {steps} steps by ``TimeLimit``.
-
-    ## Arguments
-    ``gym.make("{{id}}", render_mode=None, size=32, arm_width=0.25, render_size=256,
-    g=10.0, m=1.0, l=1.0, dt=0.05, max_torque=2.0, substeps=1)``.
-    ``info["state"]`` is the true ``(theta, theta_dot)``.
-
-    ## Version History
-    * v0: initial version.
-""".format(steps=EPISODE_STEPS["pendulum"])
-
-_DOC_ACROBOT = """
-    ## Description
-    Gymnasium's Acrobot-v1 with its "book" dynamics: two links, the first hinged at the
-    pivot (``theta1 = 0`` hanging down), the torque on the second joint; RK4 over
-    ``dt = 0.2`` with the torque held constant and no velocity clipping.
-
-    ## Action Space
-    ``Discrete(3)``: torque ``-1, 0, +1`` N m; with ``continuous=True``,
-    ``Box(-1, 1, (1,), float32)`` (clipped).
-
-    ## Observation Space
-    {{obs}}
-
-    ## Rewards
-    -1 per step until the tip is one link length above the pivot, 0 on that step.
-
-    ## Starting State
-    All four state variables ``~ U(-0.1, 0.1)``.
-
-    ## Episode End
-    Terminated when ``-cos(theta1) - cos(theta1 + theta2) > 1``; truncated after {steps} steps.
-
-    ## Arguments
-    ``gym.make("{{id}}", render_mode=None, size=32, arm_width=0.25, render_size=256,
-    continuous=False, m1=1, m2=1, l1=1, l2=1, lc1=0.5, lc2=0.5, i1=1, i2=1, g=9.8, dt=0.2,
-    max_torque=1, substeps=1)``. ``info["state"]`` is the true
-    ``(theta1, theta2, theta1_dot, theta2_dot)``.
-
-    ## Version History
-    * v0: initial version.
-""".format(steps=EPISODE_STEPS["acrobot"])
-
-_OBS_PIXELS = """``Box(0, 255, (3, 32, 32), uint8)``: the frames at ``t-2, t-1, t`` on the
-    channel axis, white arms on black. At reset the two history frames show the free
-    (zero-torque) motion that leads to the start state."""
+_OBS_PIXELS = """``Box(0, 255, (3, 32, 32), uint8)`` (``size=32``): the frames at ``t-2, t-1, t`` on the
+    channel axis. At reset the two history frames show the free (zero-input) motion that leads to
+    the start state."""
 
 
-class LagPendulumEnv(LagEnv):
-    __doc__ = "The pendulum, observed as ``(cos theta, sin theta, theta_dot)``.\n" + _DOC_PENDULUM.format(
-        obs="``Box([-1, -1, -inf], [1, 1, inf], float32)``: ``(cos theta, sin theta, theta_dot)``.",
-        id="LagPendulum-v0",
-    )
-
-    def __init__(self, **kwargs: Any) -> None:
-        super().__init__("pendulum", pixels=False, **kwargs)
-
-
-class LagPendulumPixelEnv(LagEnv):
-    __doc__ = "The pendulum, observed as 3 stacked grayscale frames.\n" + _DOC_PENDULUM.format(
-        obs=_OBS_PIXELS, id="LagPendulumPixel-v0"
-    )
-
-    def __init__(self, **kwargs: Any) -> None:
-        super().__init__("pendulum", pixels=True, **kwargs)
+def _doc_sections(doc: str) -> tuple[str, dict[str, str]]:
+    """A docstring's first paragraph and its ``## Heading`` sections."""
+    head, *parts = doc.split("\n    ## ")
+    sections = {}
+    for part in parts:
+        title, _, body = part.partition("\n")
+        sections[title.strip()] = body.rstrip()
+    return head.strip(), sections
 
 
-class LagAcrobotEnv(LagEnv):
-    __doc__ = "The acrobot, observed as cos/sin of the angles and the velocities.\n" + _DOC_ACROBOT.format(
-        obs="``Box(6,)`` float32: ``(cos t1, sin t1, cos t2, sin t2, t1_dot, t2_dot)``.",
-        id="LagAcrobot-v0",
-    )
-
-    def __init__(self, **kwargs: Any) -> None:
-        super().__init__("acrobot", pixels=False, **kwargs)
+def _state_layout(system: systems.System) -> str:
+    names = []
+    for j in system.joints:
+        names += [j.name] if j.kind == physics.PRISMATIC else [f"cos {j.name}", f"sin {j.name}"]
+    return "(" + ", ".join(names + [f"{j.name}_dot" for j in system.joints]) + ")"
 
 
-class LagAcrobotPixelEnv(LagEnv):
-    __doc__ = "The acrobot, observed as 3 stacked grayscale frames.\n" + _DOC_ACROBOT.format(
-        obs=_OBS_PIXELS, id="LagAcrobotPixel-v0"
-    )
-
-    def __init__(self, **kwargs: Any) -> None:
-        super().__init__("acrobot", pixels=True, **kwargs)
-
-
-_DOC_CARTPOLE_COMMON = """
-    ## Description
-    Gymnasium's CartPole-v1: a cart on a frictionless rail and a pole (a uniform rod of
-    length ``2 l``) hinged on it, pushed by a horizontal force; CartPole-v1's equations
-    and constants (cart 1 kg, pole 0.1 kg, ``l = 0.5`` m, ``g = 9.8``, 10 N, ``dt = 0.02`` s),
-    integrated with RK4 over ``dt`` with the force held constant instead of Euler.
-    ``theta = 0`` is upright, positive clockwise (the pole tilting towards ``+x``), as
-    CartPole-v1. The rail has no walls (the physics stays a Lagrangian system); the camera
-    shows ``x`` in ``+-3`` m, the drawn rail ``+-2.4`` m.
-"""
-
-_DOC_CARTPOLE = _DOC_CARTPOLE_COMMON + """
-    ## Action Space
-    ``Discrete(2)``: push the cart left (0, -10 N) or right (1, +10 N), as CartPole-v1; with
-    ``continuous=True``, ``Box(-1, 1, (1,), float32)`` times 10 N (clipped).
-
-    ## Observation Space
-    {{obs}}
-
-    ## Rewards
-    +1 for every step, the last one included.
-
-    ## Starting State
-    All four state variables ``~ U(-0.05, 0.05)``, drawn as CartPole-v1 draws them (the same
-    seed gives the same start).
-
-    ## Episode End
-    Terminated when ``|theta| > 12`` degrees or ``|x| > 2.4`` m; truncated after {steps} steps.
-
-    ## Arguments
-    ``gym.make("{{id}}", render_mode=None, size=32, arm_width=0.25, render_size=256,
-    continuous=False, g=9.8, m_cart=1.0, m_pole=0.1, l=0.5, dt=0.02, max_force=10.0,
-    rail=2.4, substeps=1)``; ``rail`` is also the bound on ``|x|``. ``info["state"]`` is the
-    true ``(x, theta, x_dot, theta_dot)``.
-
-    ## Version History
-    * v0: initial version.
-""".format(steps=EPISODE_STEPS["cartpole"])
-
-_DOC_CARTPOLE_SWINGUP = _DOC_CARTPOLE_COMMON + """
-    ## Action Space
-    ``Box(-1, 1, (1,), float32)``: the force over 10 N (clipped), as dm_control's cartpole
-    (control in ``[-1, 1]``, actuator gear 10); with ``continuous=False``, ``Discrete(2)``.
-
-    ## Observation Space
-    {{obs}}
-
-    ## Rewards
-    dm_control's smooth swing-up reward of the state reached and the action, in ``[0, 1]``:
-    ``upright * centered * small_control * small_velocity``, with ``upright = (cos theta + 1) / 2``,
-    ``centered = (1 + tolerance(x, margin=2)) / 2``, ``small_control = (4 + tolerance(u,
-    margin=1, value_at_margin=0, sigmoid="quadratic")) / 5`` and ``small_velocity = (1 +
-    tolerance(theta_dot, margin=5)) / 2`` (:func:`lagnet_envs.tasks.cartpole_swingup_reward`).
-
-    ## Starting State
-    Hanging down, as dm_control's: ``x, theta - pi, x_dot, theta_dot ~ N(0, 0.01^2)``.
-
-    ## Episode End
-    Never terminates (nor does dm_control's); truncated after {steps} steps: dm_control's
-    10 s (1,000 steps of 0.01 s there, 500 of CartPole-v1's 0.02 s here).
-
-    ## Arguments
-    ``gym.make("{{id}}", render_mode=None, size=32, arm_width=0.25, render_size=256,
-    continuous=True, g=9.8, m_cart=1.0, m_pole=0.1, l=0.5, dt=0.02, max_force=10.0,
-    rail=2.4, substeps=1)``. ``info["state"]`` is the true ``(x, theta, x_dot, theta_dot)``.
-
-    ## Version History
-    * v0: initial version.
-""".format(steps=EPISODE_STEPS["cartpole"])
-
-_OBS_CARTPOLE_STATE = """``Box([-inf, -1, -1, -inf, -inf], [inf, 1, 1, inf, inf], float32)``:
-    ``(x, cos theta, sin theta, x_dot, theta_dot)``: the prismatic coordinate as it is, the
-    revolute one on the circle (the layout of ``LagPendulum-v0``'s ``(cos, sin, theta_dot)``)."""
-
-_OBS_CARTPOLE_PIXELS = """``Box(0, 255, (3, 32, 32), uint8)``: the frames at ``t-2, t-1, t`` on the
-    channel axis: the pole white, the cart gray and the rail dim, on black
-    (:class:`lagnet_envs.render.CartPoleScene`). At reset the two history frames show the
-    free (zero-force) motion that leads to the start state."""
+def _env_doc(spec: systems.EnvSpec) -> str:
+    """Gymnasium's sections: the task's own, with the observation space and the arguments from the declaration."""
+    system = systems.get(spec.system)
+    task = system.task(spec.task)
+    head, sections = _doc_sections(task.__doc__ or "")
+    layout = _state_layout(system)
+    if spec.pixels:
+        title, obs = f"{head.rstrip('.')}; observed as 3 stacked grayscale frames.", _OBS_PIXELS
+    else:
+        title = f"{head.rstrip('.')}; observed as ``{layout}``."
+        obs = (f"``Box({2 * system.q_dim + sum(k != physics.PRISMATIC for k in system.joint_kinds)},)`` float32: "
+               f"``{layout}``: a prismatic coordinate as it is, a revolute one on the circle, then the velocities.")
+    fields = ", ".join(f"{f.name}={f.default!r}" for f in dataclasses.fields(system.params))
+    args = (f"``gym.make(\"{spec.id}\", render_mode=None, size=32, arm_width=0.25, render_size=256, "
+            f"continuous={task.continuous!r}, {fields})``. ``info[\"state\"]`` is the true ``"
+            f"({', '.join(j.name for j in system.joints)}, "
+            f"{', '.join(j.name + '_dot' for j in system.joints)})``.")  # fmt: skip
+    order = ["Description", "Action Space", "Observation Space", "Rewards", "Starting State", "Episode End",
+             "Arguments", "Version History"]  # fmt: skip
+    sections = {**sections, "Observation Space": "    " + obs, "Arguments": "    " + args}
+    body = "".join(f"\n    ## {k}\n{sections[k]}\n" for k in order if k in sections)
+    return f"{title}\n{body}"
 
 
-class LagCartPoleEnv(LagEnv):
-    __doc__ = "The cartpole balance task, observed as ``(x, cos theta, sin theta, x_dot, theta_dot)``.\n" + (
-        _DOC_CARTPOLE.format(obs=_OBS_CARTPOLE_STATE, id="LagCartPole-v0")
-    )
-
-    def __init__(self, **kwargs: Any) -> None:
-        super().__init__("cartpole", pixels=False, task="balance", **kwargs)
+_CLASSES: dict[str, type[LagEnv]] = {}
 
 
-class LagCartPolePixelEnv(LagEnv):
-    __doc__ = "The cartpole balance task, observed as 3 stacked grayscale frames.\n" + _DOC_CARTPOLE.format(
-        obs=_OBS_CARTPOLE_PIXELS, id="LagCartPolePixel-v0"
-    )
+def env_class(env_id: str) -> type[LagEnv]:
+    """The env class of a registered id (its ``gym.make`` entry point), made once from the declaration."""
+    spec = systems.env_spec(env_id)
+    cls = _CLASSES.get(spec.class_name)
+    if cls is None:
+        system, task, pixels = spec.system, spec.task, spec.pixels
 
-    def __init__(self, **kwargs: Any) -> None:
-        super().__init__("cartpole", pixels=True, task="balance", **kwargs)
+        def __init__(self, **kwargs: Any) -> None:
+            LagEnv.__init__(self, system, pixels=pixels, task=task, **kwargs)
 
-
-class LagCartPoleSwingupEnv(LagEnv):
-    __doc__ = "The cartpole swing-up task, observed as ``(x, cos theta, sin theta, x_dot, theta_dot)``.\n" + (
-        _DOC_CARTPOLE_SWINGUP.format(obs=_OBS_CARTPOLE_STATE, id="LagCartPoleSwingup-v0")
-    )
-
-    def __init__(self, **kwargs: Any) -> None:
-        super().__init__("cartpole", pixels=False, task="swingup", **kwargs)
+        cls = type(spec.class_name, (LagEnv,), {"__init__": __init__, "__doc__": _env_doc(spec),
+                                                "__module__": __name__})  # fmt: skip
+        _CLASSES[spec.class_name] = cls
+    return cls
 
 
-class LagCartPoleSwingupPixelEnv(LagEnv):
-    __doc__ = "The cartpole swing-up task, observed as 3 stacked grayscale frames.\n" + (
-        _DOC_CARTPOLE_SWINGUP.format(obs=_OBS_CARTPOLE_PIXELS, id="LagCartPoleSwingupPixel-v0")
-    )
-
-    def __init__(self, **kwargs: Any) -> None:
-        super().__init__("cartpole", pixels=True, task="swingup", **kwargs)
+def __getattr__(name: str) -> Any:
+    """``LagPendulumPixelEnv`` and the other env classes, one per registered id."""
+    for spec in map(systems.env_spec, systems.env_ids()):
+        if spec.class_name == name:
+            return env_class(spec.id)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

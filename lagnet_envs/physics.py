@@ -1,26 +1,16 @@
-"""Pure, batched physics of the pendulum, the acrobot and the cartpole.
+"""Pure, batched physics of any registered system, read from its declaration.
 
 Every function here is a pure function of ``(state, action, params)`` on numpy arrays
 with any number of leading batch dimensions: no ``self``, no RNG, no clipping of the
-velocities inside the integration (a learned Lagrangian could not represent it).
+velocities inside the integration (a learned Lagrangian could not represent it). What
+differs between systems (the rates, the Lagrangian ``L = 1/2 q_dot^T D(q) q_dot - V(q)``, the
+input matrix ``B``, the kinematics) is declared once in the system's module under
+:mod:`lagnet_envs.systems`; the functions here find it from the parameters' class
+(:func:`lagnet_envs.systems.of`). The state is ``(q, q_dot)``, one coordinate per joint of
+the declaration (revolute: an angle in rad, prismatic: a length in m).
 
-Conventions (as gymnasium):
-
-* pendulum: ``state = (theta, theta_dot)``, ``theta = 0`` upright, a uniform rod of mass
-  ``m`` and length ``l`` about its end: ``theta_ddot = 3 g / (2 l) sin(theta) + 3 u / (m l^2)``.
-* acrobot: ``state = (theta1, theta2, theta1_dot, theta2_dot)``, ``theta1 = 0`` hanging
-  down, ``theta2`` relative to the first link, the torque acts on the second joint;
-  gymnasium's "book" dynamics.
-* cartpole: ``state = (x, theta, x_dot, theta_dot)``, ``q = (x, theta)``: the cart's position
-  on the rail (m, positive to the right) and the pole's angle from upright (rad, positive
-  clockwise, i.e. the pole tilting towards ``+x``), as gymnasium's CartPole-v1 (whose own
-  state vector is ordered ``(x, x_dot, theta, theta_dot)``); the input is a horizontal force
-  on the cart (N). CartPole-v1's equations, which are the Euler-Lagrange equations of a
-  uniform rod of length ``2 l`` hinged at its end on the cart (see :func:`cartpole_rates`).
-
-Each system is written as a Lagrangian ``L = 1/2 q_dot^T D(q) q_dot - V(q)`` with public
-:func:`mass_matrix`, :func:`potential` and :func:`energy` functions, so that a learned
-Lagrangian can be checked against the true one.
+Each system's :func:`mass_matrix`, :func:`potential` and :func:`input_matrix` are public, and
+:func:`energy` is generic, so that a learned Lagrangian can be checked against the true one.
 
 :func:`rk4_step` of :func:`derivative` (what the environments call) runs component by
 component: one contiguous array per state variable for a batch, cheaper than strided
@@ -35,29 +25,32 @@ numpy's do, which is checked once at import (:data:`SCALAR_EXACT`), else it is n
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from lagnet_envs import systems
+
+if TYPE_CHECKING:
+    from lagnet_envs.systems import System
+
 __all__ = [
-    "PendulumParams",
-    "AcrobotParams",
-    "CartPoleParams",
     "Params",
-    "PendulumCoefficients",
-    "AcrobotCoefficients",
-    "CartPoleCoefficients",
     "REVOLUTE",
     "PRISMATIC",
     "SYSTEMS",
     "params_for",
+    "check_params",
     "check_state",
     "PARAM_RANGE",
     "MAX_STATE",
+    "MAX_SUBSTEPS",
+    "ScalarMath",
+    "SCALAR_EXACT",
+    "SCALAR_ERRORS",
     "derivative",
     "rk4_step",
     "rollout",
@@ -65,10 +58,8 @@ __all__ = [
     "potential",
     "energy",
     "input_matrix",
+    "joint_positions",
     "positions",
-    "pendulum_derivative",
-    "acrobot_derivative",
-    "cartpole_derivative",
 ]
 
 
@@ -78,8 +69,11 @@ __all__ = [
 PARAM_RANGE = (1e-6, 1e6)
 #: The largest magnitude of a state variable (rad, rad/s, m, m/s) an episode may start from.
 MAX_STATE = 1e6
-#: Joint types of ``Params.joints``: a revolute coordinate is an angle (on the circle, wrapped
-#: and observed as cos/sin), a prismatic one a length (on the line, never wrapped).
+#: The most RK4 substeps per control period: each costs a few microseconds per state, so more
+#: would make a step take seconds (use a smaller ``dt`` instead).
+MAX_SUBSTEPS = 1000
+#: Joint types of a declaration's joints: a revolute coordinate is an angle (on the circle,
+#: wrapped and observed as cos/sin), a prismatic one a length (on the line, never wrapped).
 REVOLUTE, PRISMATIC = "revolute", "prismatic"
 
 
@@ -87,17 +81,22 @@ def _is_real(value: object) -> bool:
     return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
 
 
-def _check_params(params: object) -> None:
-    """Every field a real number in :data:`PARAM_RANGE`, but ``substeps``, an int >= 1.
+def check_params(params: object) -> None:
+    """Every field a real number in :data:`PARAM_RANGE`, but ``substeps``, an int in ``[1, MAX_SUBSTEPS]``.
 
     Numpy scalars are stored as Python ``float`` / ``int``, so parameters serialize to JSON.
+
+    Raises:
+        TypeError: a value of the wrong type (named in the message).
+        ValueError: a value out of range (named in the message).
     """
     cls = type(params).__name__
     substeps = params.substeps
+    message = f"{cls}.substeps must be an int in [1, {MAX_SUBSTEPS}], got {substeps!r}"
     if not isinstance(substeps, (int, np.integer)) or isinstance(substeps, (bool, np.bool_)):
-        raise TypeError(f"{cls}.substeps must be an int >= 1, got {substeps!r}")
-    if substeps < 1:
-        raise ValueError(f"{cls}.substeps must be an int >= 1, got {substeps!r}")
+        raise TypeError(message)
+    if not 1 <= substeps <= MAX_SUBSTEPS:
+        raise ValueError(message + " (for a finer integration use a smaller dt)" if substeps > 1 else message)
     object.__setattr__(params, "substeps", int(substeps))
     lo, hi = PARAM_RANGE
     for name in (f.name for f in dataclasses.fields(params) if f.name != "substeps"):
@@ -109,236 +108,79 @@ def _check_params(params: object) -> None:
         object.__setattr__(params, name, float(value))
 
 
+@dataclass(frozen=True)
+class Params:
+    """The base of every system's frozen parameter dataclass (SI units).
+
+    A subclass declares its constants as float fields with gymnasium's (or the reference's)
+    defaults, among them ``dt`` (the control period, s) and ``substeps`` (RK4 substeps per
+    period, an int), and the properties ``max_input`` (the bound of the input ``u``, a torque
+    or a force) and ``reach`` (a length scale of the drawing, m); a cached ``coefficients``
+    (the Lagrangian's constants, what the rates read every step) is optional. Every value is
+    validated by :func:`check_params` on construction. What the system is (joints, tasks,
+    formulas) is the declaration's, reached through :attr:`declaration`.
+    """
+
+    def __post_init__(self) -> None:
+        check_params(self)
+
+    @property
+    def declaration(self) -> System:
+        """The registered declaration of this parameter class's system."""
+        return systems.of(self)
+
+    @property
+    def name(self) -> str:
+        return systems.of(self).name
+
+    @property
+    def joints(self) -> tuple[str, ...]:
+        """The kind of each coordinate, :data:`REVOLUTE` or :data:`PRISMATIC`."""
+        return systems.of(self).joint_kinds
+
+    @property
+    def q_dim(self) -> int:
+        return systems.of(self).q_dim
+
+    @property
+    def state_dim(self) -> int:
+        return systems.of(self).state_dim
+
+    @property
+    def coefficients(self) -> Any:
+        """The constants the rates read (by default the parameters themselves)."""
+        return self
+
+
 def check_state(state: object, params: Params, *, name: str = "state") -> np.ndarray:
     """``state`` as a new float64 array of shape ``(state_dim,)``, finite and within :data:`MAX_STATE`.
 
     Raises:
         ValueError: another shape, or a non-numeric, non-finite or too large value.
     """
-    bad = ValueError(
-        f"{name} must be finite with shape ({params.state_dim},) and within +-{MAX_STATE:g}, got {state!r}"
-    )
+    dim = params.state_dim
+    bad = ValueError(f"{name} must be finite with shape ({dim},) and within +-{MAX_STATE:g}, got {state!r}")
     try:
         out = np.array(state, dtype=np.float64)  # a copy: the caller's array stays theirs
     except (TypeError, ValueError) as e:
         raise bad from e
-    if out.shape != (params.state_dim,) or not np.all(np.abs(out) <= MAX_STATE):  # also rejects nan
+    if out.shape != (dim,) or not np.all(np.abs(out) <= MAX_STATE):  # also rejects nan
         raise bad
     return out
 
 
-class PendulumCoefficients(NamedTuple):
-    """The pendulum's Lagrangian in two numbers: ``D = inertia``, ``V = gravity cos(theta)``."""
-
-    inertia: float  # m l^2 / 3, the rod's moment of inertia about the hinge (kg m^2)
-    gravity: float  # m g l / 2 (J)
-
-
-class AcrobotCoefficients(NamedTuple):
-    """The acrobot's Lagrangian: ``D11 = d11 + 2 coupling cos(theta2)``, ``D12 = d22 + coupling
-    cos(theta2)``, ``D22 = d22``; ``V = -(gravity1 cos(theta1) + gravity2 cos(theta1 + theta2))``."""
-
-    d11: float  # m1 lc1^2 + m2 (l1^2 + lc2^2) + i1 + i2 (kg m^2)
-    d22: float  # m2 lc2^2 + i2 (kg m^2)
-    coupling: float  # m2 l1 lc2 (kg m^2)
-    gravity1: float  # (m1 lc1 + m2 l1) g (J)
-    gravity2: float  # m2 lc2 g (J)
-
-
-class CartPoleCoefficients(NamedTuple):
-    """The cartpole's Lagrangian: ``D = [[total_mass, polemass_length cos(theta)], [polemass_length
-    cos(theta), pole_inertia]]``, ``V = polemass_length g cos(theta)``; the other fields are the
-    constants of CartPole-v1's closed-form accelerations."""
-
-    total_mass: float  # m_cart + m_pole (kg)
-    polemass_length: float  # m_pole l (kg m)
-    pole_inertia: float  # 4/3 m_pole l^2 = m_pole l^2 + m_pole (2 l)^2 / 12, the rod about its hinge (kg m^2)
-    m_pole: float  # (kg)
-    l: float  # half the pole's length (m)
-    g: float  # (m/s^2)
-
-
-@dataclass(frozen=True)
-class PendulumParams:
-    """Physical constants of the pendulum (gymnasium's Pendulum-v1 defaults).
-
-    Attributes:
-        g: gravity (m/s^2).
-        m: mass of the rod (kg).
-        l: length of the rod (m).
-        dt: control period (s); one env step integrates over ``dt`` with RK4.
-        max_torque: bound of the action space (N m).
-        substeps: RK4 substeps per control period (zero-order-hold action).
-    """
-
-    g: float = 10.0
-    m: float = 1.0
-    l: float = 1.0  # noqa: E741 - gymnasium's name
-    dt: float = 0.05
-    max_torque: float = 2.0
-    substeps: int = 1
-
-    def __post_init__(self) -> None:
-        _check_params(self)
-
-    state_dim = 2
-    q_dim = 1
-    name = "pendulum"
-    joints = (REVOLUTE,)
-
-    @property
-    def reach(self) -> float:
-        """Distance from the pivot to the farthest point of the arm (m)."""
-        return self.l
-
-    @property
-    def max_input(self) -> float:
-        """The bound of the input ``u`` (N m), whatever the action space."""
-        return self.max_torque
-
-    @functools.cached_property
-    def coefficients(self) -> PendulumCoefficients:
-        """The constants of the Lagrangian (computed once; the dynamics read them every step)."""
-        return PendulumCoefficients(inertia=self.m * self.l**2 / 3.0, gravity=self.m * self.g * self.l / 2.0)
-
-
-@dataclass(frozen=True)
-class AcrobotParams:
-    """Physical constants of the acrobot (gymnasium's Acrobot-v1 "book" defaults).
-
-    Attributes:
-        m1, m2: link masses (kg).
-        l1, l2: link lengths (m).
-        lc1, lc2: distance from each joint to its link's centre of mass (m).
-        i1, i2: moments of inertia of the links about their centre of mass (kg m^2).
-        g: gravity (m/s^2).
-        dt: control period (s).
-        max_torque: torque of the discrete actions / bound of the continuous one (N m).
-        substeps: RK4 substeps per control period (zero-order-hold action).
-    """
-
-    m1: float = 1.0
-    m2: float = 1.0
-    l1: float = 1.0
-    l2: float = 1.0
-    lc1: float = 0.5
-    lc2: float = 0.5
-    i1: float = 1.0
-    i2: float = 1.0
-    g: float = 9.8
-    dt: float = 0.2
-    max_torque: float = 1.0
-    substeps: int = 1
-
-    def __post_init__(self) -> None:
-        _check_params(self)
-
-    state_dim = 4
-    q_dim = 2
-    name = "acrobot"
-    joints = (REVOLUTE, REVOLUTE)
-
-    @property
-    def reach(self) -> float:
-        return self.l1 + self.l2
-
-    @property
-    def max_input(self) -> float:
-        """The bound of the input ``u`` (N m), whatever the action space."""
-        return self.max_torque
-
-    @functools.cached_property
-    def coefficients(self) -> AcrobotCoefficients:
-        """The constants of the Lagrangian (computed once; the dynamics read them every step)."""
-        return AcrobotCoefficients(
-            d11=self.m1 * self.lc1**2 + self.m2 * (self.l1**2 + self.lc2**2) + self.i1 + self.i2,
-            d22=self.m2 * self.lc2**2 + self.i2,
-            coupling=self.m2 * self.l1 * self.lc2,
-            gravity1=(self.m1 * self.lc1 + self.m2 * self.l1) * self.g,
-            gravity2=self.m2 * self.lc2 * self.g,
-        )
-
-
-@dataclass(frozen=True)
-class CartPoleParams:
-    """Physical constants of the cartpole (gymnasium's CartPole-v1 defaults).
-
-    A cart on a frictionless horizontal rail, and a pole, a uniform rod of length ``2 l``,
-    hinged at its end on the cart; a horizontal force ``u`` pushes the cart. The rail itself
-    is unbounded (no walls: a learned Lagrangian cannot represent an impact); ``rail`` is the
-    half-length the camera draws and the balance task's bound on ``|x|``.
-
-    Attributes:
-        g: gravity (m/s^2).
-        m_cart: mass of the cart (kg); gymnasium's ``masscart``.
-        m_pole: mass of the pole (kg); gymnasium's ``masspole``.
-        l: half the pole's length (m); gymnasium's ``length``.
-        dt: control period (s); gymnasium's ``tau``.
-        max_force: the force of a discrete action, and of a Box action of +-1 (N);
-            gymnasium's ``force_mag`` (and dm_control's cartpole actuator gear).
-        rail: half the length of the drawn rail (m); gymnasium's ``x_threshold``.
-        substeps: RK4 substeps per control period (zero-order-hold action).
-    """
-
-    g: float = 9.8
-    m_cart: float = 1.0
-    m_pole: float = 0.1
-    l: float = 0.5  # noqa: E741 - gymnasium's name
-    dt: float = 0.02
-    max_force: float = 10.0
-    rail: float = 2.4
-    substeps: int = 1
-
-    def __post_init__(self) -> None:
-        _check_params(self)
-
-    state_dim = 4
-    q_dim = 2
-    name = "cartpole"
-    joints = (PRISMATIC, REVOLUTE)
-
-    @property
-    def reach(self) -> float:
-        """The pole's length ``2 l`` (m)."""
-        return 2.0 * self.l
-
-    @property
-    def max_input(self) -> float:
-        """The bound of the input ``u``, a force (N), whatever the action space."""
-        return self.max_force
-
-    @functools.cached_property
-    def coefficients(self) -> CartPoleCoefficients:
-        """The constants of the Lagrangian (computed once; the dynamics read them every step)."""
-        return CartPoleCoefficients(
-            total_mass=self.m_pole + self.m_cart,  # gymnasium's order of the sum
-            polemass_length=self.m_pole * self.l,
-            pole_inertia=4.0 / 3.0 * self.m_pole * self.l**2,
-            m_pole=self.m_pole,
-            l=self.l,
-            g=self.g,
-        )
-
-
-Params = PendulumParams | AcrobotParams | CartPoleParams
-#: The parameter class of each system, by name.
-SYSTEMS: dict[str, type[PendulumParams] | type[AcrobotParams] | type[CartPoleParams]] = {
-    "pendulum": PendulumParams,
-    "acrobot": AcrobotParams,
-    "cartpole": CartPoleParams,
-}
+#: The parameter class of each registered system, by name (a live view of the registry).
+SYSTEMS = systems.view(lambda s: s.params)
 
 
 def params_for(system: str, **overrides: float) -> Params:
-    """The parameters of ``system`` (a name in :data:`SYSTEMS`) with keyword overrides.
+    """The parameters of ``system`` (a registered name) with keyword overrides.
 
     Raises:
-        ValueError: unknown system.
-        TypeError: unknown parameter name.
+        ValueError: unknown system, or a value out of range.
+        TypeError: unknown parameter name, or a value of the wrong type.
     """
-    if system not in SYSTEMS:
-        raise ValueError(f"unknown system {system!r}; expected one of {sorted(SYSTEMS)}")
-    cls = SYSTEMS[system]
+    cls = systems.get(system).params
     known = {f.name for f in dataclasses.fields(cls)}
     unknown = set(overrides) - known
     if unknown:
@@ -392,79 +234,10 @@ SCALAR_EXACT = _math_matches_numpy()
 SCALAR_ERRORS = (ValueError, ZeroDivisionError, OverflowError)
 
 
-def acrobot_inertia(c2: _Component, k: AcrobotCoefficients) -> tuple[_Component, _Component, float]:
-    """The entries ``(D11, D12, D22)`` of the acrobot's mass matrix, from ``c2 = cos(theta2)``."""
-    d11, d22, h = k[:3]  # unpacked: a NamedTuple's attribute access costs more, once per RK4 stage
-    return d11 + 2.0 * h * c2, d22 + h * c2, d22
-
-
-def pendulum_rates(s: list[_Component], u: _Component, k: PendulumCoefficients, xp=np) -> list[_Component]:
-    """``d/dt (theta, theta_dot)``: gravity's torque about the hinge plus ``u``, over the inertia."""
-    th, thd = s
-    inertia, gravity = k
-    return [thd, (gravity * xp.sin(th) + u) / inertia]
-
-
-def acrobot_rates(s: list[_Component], u: _Component, k: AcrobotCoefficients, xp=np) -> list[_Component]:
-    """``d/dt (theta1, theta2, theta1_dot, theta2_dot)`` of the book dynamics, torque ``u`` at the elbow."""
-    t1, t2, w1, w2 = s
-    h, gravity1, gravity2 = k[2:]
-    s2 = xp.sin(t2)
-    d11, d12, d22 = acrobot_inertia(xp.cos(t2), k)
-    g2 = gravity2 * xp.sin(t1 + t2)  # dV/dtheta2; dV/dtheta1 adds the first link's
-    # Coriolis/centrifugal plus gravity, per joint (the book's phi1, and phi2 + centrifugal).
-    f1 = -h * s2 * (w2 * w2 + 2.0 * w1 * w2) + gravity1 * xp.sin(t1) + g2
-    f2 = h * s2 * w1 * w1 + g2
-    # Solve [[d11, d12], [d12, d22]] q_ddot = (-f1, u - f2) in closed form.
-    det = d11 * d22 - d12 * d12
-    r1, r2 = -f1, u - f2
-    return [w1, w2, (d22 * r1 - d12 * r2) / det, (d11 * r2 - d12 * r1) / det]
-
-
-def cartpole_rates(s: list[_Component], u: _Component, k: CartPoleCoefficients, xp=np) -> list[_Component]:
-    """``d/dt (x, theta, x_dot, theta_dot)`` of CartPole-v1, force ``u`` (N) on the cart.
-
-    Gymnasium's closed form, in its order of operations::
-
-        temp = (u + m l theta_dot^2 sin) / (M + m)
-        theta_ddot = (g sin - cos temp) / (l (4/3 - m cos^2 / (M + m)))
-        x_ddot = temp - m l theta_ddot cos / (M + m)
-
-    These are exactly the Euler-Lagrange equations of ``L = 1/2 q_dot^T D q_dot - V`` with
-    ``D = [[M + m, m l cos], [m l cos, 4/3 m l^2]]``, ``V = m g l cos(theta)`` and ``B = (1, 0)``
-    (:func:`mass_matrix`, :func:`potential`, :func:`input_matrix`): the pole is a uniform rod of
-    length ``2 l`` with its centre of mass at ``l`` from the hinge, so its inertia about the hinge
-    is ``m l^2 + m (2 l)^2 / 12 = 4/3 m l^2``. Solving the second equation,
-    ``m l cos x_ddot + 4/3 m l^2 theta_ddot = m g l sin``, with the first,
-    ``(M + m) x_ddot + m l cos theta_ddot - m l sin theta_dot^2 = u``, gives the form above.
-    """
-    _, th, xd, thd = s
-    total, pml, _, m_pole, half, g = k
-    sin, cos = xp.sin(th), xp.cos(th)
-    temp = (u + pml * (thd * thd) * sin) / total
-    thacc = (g * sin - cos * temp) / (half * (4.0 / 3.0 - m_pole * (cos * cos) / total))
-    xacc = temp - pml * thacc * cos / total
-    return [xd, thd, xacc, thacc]
-
-
 def joint_positions(s: list[_Component], p: Params, xp=np) -> list[tuple[_Component, _Component]]:
-    """``(x, y)`` of the pivot and of each link's end (m), y up.
-
-    Pendulum: ``theta = 0`` points up and positive angles turn counter-clockwise (as
-    gymnasium draws it). Acrobot: ``theta1 = 0`` hangs down, as gymnasium draws it.
-    Cartpole: the rail's centre, the cart's hinge ``(x, 0)`` and the pole's tip, ``theta = 0``
-    up and positive angles clockwise (the tip towards ``+x``), as gymnasium draws it.
-    """
-    if isinstance(p, PendulumParams):
-        th = s[0]
-        return [(0.0, 0.0), (-p.l * xp.sin(th), p.l * xp.cos(th))]
-    if isinstance(p, CartPoleParams):
-        x, th = s[0], s[1]
-        reach = 2.0 * p.l
-        return [(0.0, 0.0), (x, 0.0), (x + reach * xp.sin(th), reach * xp.cos(th))]
-    t1, t2 = s[0], s[1]
-    x1, y1 = p.l1 * xp.sin(t1), -p.l1 * xp.cos(t1)
-    return [(0.0, 0.0), (x1, y1), (x1 + p.l2 * xp.sin(t1 + t2), y1 + -p.l2 * xp.cos(t1 + t2))]
+    """``(x, y)`` of the base and of each joint's point (m), y up: the declaration's kinematics
+    of the state's components ``s`` (floats with ``xp=ScalarMath``, or arrays)."""
+    return systems.of(p).kinematics(s, p, xp)
 
 
 def _columns(x: np.ndarray) -> list[np.ndarray]:
@@ -485,42 +258,17 @@ def mass_matrix(q: np.ndarray, params: Params) -> np.ndarray:
     Returns:
         ``(..., q_dim, q_dim)``, symmetric positive definite.
     """
-    q = np.asarray(q, dtype=np.float64)
-    if isinstance(params, PendulumParams):
-        return np.full(q.shape[:-1] + (1, 1), params.coefficients.inertia)
-    if isinstance(params, CartPoleParams):
-        k = params.coefficients
-        d12 = k.polemass_length * np.cos(q[..., 1])
-        d11, d22 = np.full_like(d12, k.total_mass), np.full_like(d12, k.pole_inertia)
-        return np.stack([np.stack([d11, d12], -1), np.stack([d12, d22], -1)], -2)
-    d11, d12, d22 = acrobot_inertia(np.cos(q[..., 1]), params.coefficients)
-    d22 = np.full_like(d11, d22)
-    return np.stack([np.stack([d11, d12], -1), np.stack([d12, d22], -1)], -2)
+    return systems.of(params).mass_matrix(np.asarray(q, dtype=np.float64), params)
 
 
 def potential(q: np.ndarray, params: Params) -> np.ndarray:
-    """The potential energy ``V(q)`` (J), shape ``(...)``; zero with the arms (the pole) horizontal."""
-    q = np.asarray(q, dtype=np.float64)
-    k = params.coefficients
-    if isinstance(params, PendulumParams):
-        return k.gravity * np.cos(q[..., 0])
-    if isinstance(params, CartPoleParams):
-        return k.polemass_length * k.g * np.cos(q[..., 1])
-    t1, t2 = q[..., 0], q[..., 1]
-    return -(k.gravity1 * np.cos(t1) + k.gravity2 * np.cos(t1 + t2))
+    """The potential energy ``V(q)`` (J), shape ``(...)``."""
+    return systems.of(params).potential(np.asarray(q, dtype=np.float64), params)
 
 
 def input_matrix(q: np.ndarray, params: Params) -> np.ndarray:
     """``B(q)`` mapping the input ``u`` to generalized forces, ``tau = B u``: ``(..., q_dim, 1)``."""
-    q = np.asarray(q, dtype=np.float64)
-    if isinstance(params, PendulumParams):
-        return np.ones(q.shape[:-1] + (1, 1))
-    b = np.zeros(q.shape[:-1] + (2, 1))
-    if isinstance(params, CartPoleParams):
-        b[..., 0, 0] = 1.0  # the force pushes the cart; the hinge is free
-    else:
-        b[..., 1, 0] = 1.0  # the acrobot is actuated at the elbow only
-    return b
+    return systems.of(params).input_matrix(np.asarray(q, dtype=np.float64), params)
 
 
 def energy(state: np.ndarray, params: Params) -> np.ndarray:
@@ -535,32 +283,9 @@ def energy(state: np.ndarray, params: Params) -> np.ndarray:
 # --------------------------------------------------------------------------- dynamics
 
 
-def pendulum_derivative(state: np.ndarray, torque: np.ndarray, params: PendulumParams) -> np.ndarray:
-    """``d state / dt`` of the pendulum; ``state (..., 2)``, ``torque (...)`` -> ``(..., 2)``."""
-    return np.stack(pendulum_rates(_columns(state), torque, params.coefficients), axis=-1)
-
-
-def acrobot_derivative(state: np.ndarray, torque: np.ndarray, params: AcrobotParams) -> np.ndarray:
-    """``d state / dt`` of the acrobot (book dynamics); ``state (..., 4)``, ``torque (...)``."""
-    return np.stack(acrobot_rates(_columns(state), torque, params.coefficients), axis=-1)
-
-
-def cartpole_derivative(state: np.ndarray, force: np.ndarray, params: CartPoleParams) -> np.ndarray:
-    """``d state / dt`` of the cartpole (CartPole-v1's equations); ``state (..., 4)``, ``force (...)`` in N."""
-    return np.stack(cartpole_rates(_columns(state), force, params.coefficients), axis=-1)
-
-
-#: The rates of each system's parameter class (component lists in, component lists out).
-_RATES: dict[type, Callable[..., list]] = {
-    PendulumParams: pendulum_rates,
-    AcrobotParams: acrobot_rates,
-    CartPoleParams: cartpole_rates,
-}
-
-
 def derivative(state: np.ndarray, torque: np.ndarray, params: Params) -> np.ndarray:
     """``d state / dt`` of any system; ``torque`` is the scalar input ``u`` (a torque or a force), shape ``(...)``."""
-    return np.stack(_RATES[type(params)](_columns(state), torque, params.coefficients), axis=-1)
+    return np.stack(systems.of(params).rates(_columns(state), torque, params.coefficients), axis=-1)
 
 
 def _rk4(f: Callable[..., list], s: list, args: tuple, h: float, substeps: int) -> list:
@@ -611,17 +336,18 @@ def rk4_step(
     """
     h = (params.dt if dt is None else dt) / params.substeps
     fast = fn is derivative and type(state) is np.ndarray and state.dtype == np.float64 and state.ndim > 0
-    if fast and state.shape[-1] == params.state_dim:
-        rates = _RATES[type(params)]
-        k = params.coefficients
-        if state.ndim == 1 and SCALAR_EXACT and (u := _as_float(torque)) is not None:
-            try:
-                return np.array(_rk4(rates, state.tolist(), (u, k, ScalarMath), h, params.substeps))
-            except SCALAR_ERRORS:  # math.sin(inf), x / 0.0: let numpy produce its inf / nan
-                pass
-        u = np.asarray(torque, dtype=np.float64)
-        rows = list(np.ascontiguousarray(np.moveaxis(state, -1, 0)))
-        return np.stack(_rk4(rates, rows, (u, k, np), h, params.substeps), axis=-1)
+    if fast:
+        system = systems.of(params)
+        if state.shape[-1] == system.state_dim:
+            rates, k = system.rates, params.coefficients
+            if state.ndim == 1 and SCALAR_EXACT and (u := _as_float(torque)) is not None:
+                try:
+                    return np.array(_rk4(rates, state.tolist(), (u, k, ScalarMath), h, params.substeps))
+                except SCALAR_ERRORS:  # math.sin(inf), x / 0.0: let numpy produce its inf / nan
+                    pass
+            u = np.asarray(torque, dtype=np.float64)
+            rows = list(np.ascontiguousarray(np.moveaxis(state, -1, 0)))
+            return np.stack(_rk4(rates, rows, (u, k, np), h, params.substeps), axis=-1)
     torque = np.asarray(torque, dtype=np.float64)
     return _rk4(lambda s: [fn(s[0], torque, params)], [state], (), h, params.substeps)[0]
 
@@ -643,14 +369,21 @@ def rollout(state: np.ndarray, torques: np.ndarray, params: Params) -> np.ndarra
 
 
 def positions(state: np.ndarray, params: Params) -> np.ndarray:
-    """Joint positions (m) of :func:`joint_positions`, base at the origin: ``(..., q_dim + 1, 2)``."""
+    """Joint positions (m) of :func:`joint_positions`, base first: ``(..., q_dim + 1, 2)``."""
     state = np.asarray(state, dtype=np.float64)
+    kinematics = systems.of(params).kinematics
     if state.ndim == 1 and SCALAR_EXACT:
         try:
-            return np.array(joint_positions(state.tolist(), params, ScalarMath))
+            return np.array(kinematics(state.tolist(), params, ScalarMath))
         except SCALAR_ERRORS:
             pass
-    out = np.zeros(state.shape[:-1] + (params.q_dim + 1, 2))
-    for k, (x, y) in enumerate(joint_positions(_columns(state), params)):
+    points = kinematics(_columns(state), params, np)
+    out = np.zeros(state.shape[:-1] + (len(points), 2))
+    for k, (x, y) in enumerate(points):
         out[..., k, 0], out[..., k, 1] = x, y
     return out
+
+
+def __getattr__(name: str) -> Any:
+    """Names that moved into a system's declaration module (``PendulumParams``, ``cartpole_rates``, ...)."""
+    return systems.moved(name, __name__)

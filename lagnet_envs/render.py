@@ -19,30 +19,30 @@ quantizing gives the same bytes: the images are identical to the dense pass's.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from functools import lru_cache
 from typing import NamedTuple
 
 import numpy as np
 from numpy.lib.stride_tricks import as_strided, sliding_window_view
 
-from lagnet_envs.physics import SCALAR_ERRORS, SCALAR_EXACT, CartPoleParams, ScalarMath, joint_positions, positions
+from lagnet_envs.physics import SCALAR_ERRORS, SCALAR_EXACT, ScalarMath, positions
 
 __all__ = [
     "rasterize",
     "draw",
-    "draw_cartpole",
     "to_rgb",
+    "pivot_view_extent",
+    "check_render_args",
     "PygameWindow",
-    "CartPoleScene",
-    "CARTPOLE_SCENE",
-    "cartpole_extent",
+    "MIN_SIZE",
+    "MAX_SIZE",
 ]
 
 #: The render modes of the single environments (the vector envs render ``"rgb_array"`` only).
 RENDER_MODES = ("rgb_array", "human")
-#: Smallest image side (pixels) an environment or a dataset draws.
-MIN_SIZE = 8
+#: Smallest and largest image side (pixels) an environment or a dataset draws (a 4096 x 4096
+#: frame is 16 MiB; a larger one is a typo, refused before anything is allocated).
+MIN_SIZE, MAX_SIZE = 8, 4096
 #: Defaults of the environments and datasets: observed frame side (pixels), arm width (a
 #: fraction of the reach), and side of ``render()`` frames (pixels).
 SIZE, ARM_WIDTH, RENDER_SIZE = 32, 0.25, 256
@@ -394,9 +394,9 @@ def check_render_args(
     """Validate drawing arguments, for the environments and the datasets alike.
 
     Args:
-        size: the side of observed frames, an int >= 8.
+        size: the side of observed frames, an int in ``[MIN_SIZE, MAX_SIZE]``.
         arm_width: the arm width as a fraction of the reach, in ``(0, 1]``.
-        render_size: the side of ``render()`` frames, an int >= 8, or None when not rendering.
+        render_size: the side of ``render()`` frames, as ``size``, or None when not rendering.
         render_mode: None or one of ``render_modes``.
 
     Raises:
@@ -415,6 +415,8 @@ def check_render_args(
             raise TypeError(message)
         if value < MIN_SIZE:
             raise ValueError(message)
+        if value > MAX_SIZE:
+            raise ValueError(f"{name} must be an int in [{MIN_SIZE}, {MAX_SIZE}] (pixels), got {value!r}")
     message = f"arm_width must be a real number in (0, 1] (a fraction of the arm reach), got {arm_width!r}"
     if not isinstance(arm_width, (int, float, np.integer, np.floating)) or isinstance(arm_width, (bool, np.bool_)):
         raise TypeError(message)
@@ -473,101 +475,103 @@ def to_rgb(gray: np.ndarray) -> np.ndarray:
     return np.repeat(gray[..., None], 3, axis=-1)
 
 
-@dataclass(frozen=True)
-class CartPoleScene:
-    """What the cartpole's fixed camera shows, lengths in units of the pole's length ``2 l``.
-
-    The view is centred on the rail's middle and spans ``+-(rail + margin)`` on both axes:
-    with the default ``rail = 2.4`` m (CartPole-v1's bound) and ``2 l = 1`` m, ``+-3`` m, so the
-    cart is whole in view up to ``|x| = 2.5`` m (at the bound, its end is 0.1 m inside) and the
-    pole, even lying flat outwards, up to ``|x| = 1.875`` m (dm_control's rail ends at 1.8 m).
-    The bodies are told apart by their brightness as well as their shape: the pole white, the
-    cart gray, the rail dim.
-
-    Attributes:
-        cart_length, cart_height: the cart, a capsule (a rounded box) centred on the hinge.
-        rail_width: the rail, a static line through the hinge's height from ``-rail`` to ``rail``.
-        margin: the view's half-side beyond the rail's ends.
-        pole_level, cart_level, rail_level: the brightness of each body, a fraction of 255.
-    """
-
-    cart_length: float = 1.0
-    cart_height: float = 0.4
-    rail_width: float = 0.2
-    margin: float = 0.6
-    pole_level: float = 1.0
-    cart_level: float = 0.5
-    rail_level: float = 0.25
+def pivot_view_extent(reach: float, arm_width: float) -> float:
+    """The view of a chain of arms about a pivot at the centre (m): every configuration of arms
+    that reach ``reach`` from the pivot, ``arm_width * reach`` wide, in frame with a 5 % margin."""
+    width = arm_width * reach
+    return reach + 0.5 * width + 0.05 * reach
 
 
-#: The scene every cartpole frame is drawn with.
-CARTPOLE_SCENE = CartPoleScene()
+class _Plan(NamedTuple):
+    """How a system's bodies are drawn, for one set of parameters and arm width (see :func:`draw`)."""
+
+    points: tuple[int, ...]  # the kinematic point of each chain point
+    offsets: tuple[tuple[float, float], ...]  # added to it (world frame, m)
+    width: float | tuple[float, ...]  # per arm (one value when all are equal)
+    level: float | tuple[float, ...]
+    static: tuple[tuple[tuple[tuple[float, float], tuple[float, float]], float, float], ...]  # (segment, width, level)
+    extent: float
 
 
-def cartpole_extent(params: CartPoleParams, scene: CartPoleScene = CARTPOLE_SCENE) -> float:
-    """Half the side of the cartpole's view (m): the rail's half-length plus the scene's margin."""
-    return params.rail + scene.margin * params.reach
+@lru_cache(maxsize=64)
+def _plan(params, arm_width: float) -> _Plan:
+    """The chain of the moving bodies, in their declared order: each body's start and end, a body
+    that does not start where the previous one ended joined to it by an arm of its own width and
+    level; and the static bodies, drawn apart."""
+    system = params.declaration
+    bodies = system.bodies(params, arm_width)
+    moving = [b for b in bodies if not b.static]
+    if not moving:
+        raise ValueError(f"the {system.name} declares no moving body to draw")
+    for b in moving:
+        if b.start.point is None or b.end.point is None:
+            raise ValueError(f"body {b.name!r} of the {system.name} has one end on the world and one on the "
+                             "kinematics; anchor both ends to kinematic points (with offsets)")  # fmt: skip
+    anchors, widths, levels = [moving[0].start], [], []
+    for b in moving:
+        if anchors[-1] != b.start:  # a joining arm to the body's start
+            anchors.append(b.start)
+            widths.append(b.width)
+            levels.append(b.level)
+        anchors.append(b.end)
+        widths.append(b.width)
+        levels.append(b.level)
+    static = tuple(((b.start.offset, b.end.offset), b.width, b.level) for b in bodies if b.static)
+    one = len(set(widths)) == 1 and len(set(levels)) == 1
+    return _Plan(
+        points=tuple(a.point for a in anchors),
+        offsets=tuple(a.offset for a in anchors),
+        width=widths[0] if one else tuple(widths),
+        level=levels[0] if one else tuple(levels),
+        static=static,
+        extent=float(system.extent(params, arm_width)),
+    )
 
 
 @lru_cache(maxsize=16)
-def _rail_image(size: int, rail: float, width: float, extent: float, level: float) -> np.ndarray:
-    """The static rail, ``(size, size)`` uint8 (read-only, drawn once per geometry)."""
-    img = rasterize(np.array([[-rail, 0.0], [rail, 0.0]]), size=size, width=width, extent=extent, level=level)
+def _static_image(size: int, segment: tuple, width: float, extent: float, level: float) -> np.ndarray:
+    """A static body, ``(size, size)`` uint8 (read-only, drawn once per geometry)."""
+    img = rasterize(np.array(segment, dtype=np.float64), size=size, width=width, extent=extent, level=level)
     img.setflags(write=False)
     return img
 
 
-def _cartpole_chain(states: np.ndarray, params: CartPoleParams, half_cart: float) -> np.ndarray:
-    """The chain ``(..., 4, 2)`` (m) the cartpole is drawn as: the pole's tip, the hinge, then the
-    cart's left and right ends (so the arms are the pole, half the cart, and the whole cart)."""
+def _chain(states: np.ndarray, params, plan: _Plan) -> np.ndarray:
+    """The chain points ``(..., P, 2)`` (m) of the moving bodies."""
+    kinematics = params.declaration.kinematics
     if states.ndim == 1 and SCALAR_EXACT:  # one frame: Python floats, as positions() does
         try:
-            _, (x, y), tip = joint_positions(states.tolist(), params, ScalarMath)
-            return np.array([tip, (x, y), (x - half_cart, y), (x + half_cart, y)])
+            pts = kinematics(states.tolist(), params, ScalarMath)
+            chain = []
+            for k, (dx, dy) in zip(plan.points, plan.offsets, strict=True):
+                x, y = pts[k]
+                chain.append((x + dx if dx else x, y + dy if dy else y))
+            return np.array(chain)
         except SCALAR_ERRORS:
             pass
-    pts = positions(states, params)  # (..., 3, 2): rail centre, hinge, tip
-    chain = np.concatenate([pts[..., ::-1, :], pts[..., 1:2, :]], axis=-2)  # tip, hinge, (0, 0), hinge
-    chain[..., 2, :] = chain[..., 1, :]
-    chain[..., 2, 0] -= half_cart
-    chain[..., 3, 0] += half_cart
+    pts = positions(states, params)  # (..., n + 1, 2)
+    chain = pts[..., list(plan.points), :]
+    for k, (dx, dy) in enumerate(plan.offsets):
+        if dx:
+            chain[..., k, 0] += dx
+        if dy:
+            chain[..., k, 1] += dy
     return chain
 
 
-def draw_cartpole(
-    states: np.ndarray, params: CartPoleParams, *, size: int, arm_width: float, scene: CartPoleScene = CARTPOLE_SCENE
-) -> np.ndarray:
-    """Draw cartpole states with the fixed camera of ``scene``: ``(..., 4)`` -> ``(..., size, size)`` uint8.
-
-    The pole is ``arm_width * 2 l`` wide. The pole, the cart and the rail are combined by their
-    maximum, so the pole shows in front of the cart, which shows in front of the rail.
-    """
-    reach = params.reach
-    extent = cartpole_extent(params, scene)
-    half_cart = 0.5 * (scene.cart_length - scene.cart_height) * reach  # the capsule's segment: caps excluded
-    cart_width = scene.cart_height * reach
-    pole_width = arm_width * reach
-    img = rasterize(
-        _cartpole_chain(states, params, half_cart),
-        size=size,
-        width=(pole_width, cart_width, cart_width),  # the pole, half the cart, the cart
-        extent=extent,
-        level=(scene.pole_level, scene.cart_level, scene.cart_level),
-    )
-    rail = _rail_image(size, params.rail, scene.rail_width * reach, extent, scene.rail_level)
-    return np.maximum(img, rail, out=img)
-
-
 def draw(states: np.ndarray, params, *, size: int, arm_width: float) -> np.ndarray:
-    """Draw states of a system from :mod:`lagnet_envs.physics`, with the pivot (the cartpole's rail) at the centre.
+    """Draw states of a registered system with its fixed camera, as its declaration's bodies say.
+
+    The moving bodies are one chain of capsules in one :func:`rasterize` call (a width and a
+    brightness per arm), the static ones are drawn once per image size; overlaps take the
+    maximum, so the brighter body shows in front.
 
     Args:
         states: ``(..., state_dim)``.
-        params: the system's parameters (their ``reach`` sets the scale, so every
-            configuration of the arms fits in the frame; the cartpole's view is
-            :func:`cartpole_extent`, see :class:`CartPoleScene`).
+        params: the system's parameters (the declaration's ``extent`` sets the view, so every
+            configuration it promises is in the frame).
         size: image side in pixels.
-        arm_width: arm (pole) width as a fraction of the reach.
+        arm_width: arm width as a fraction of the reach (the declaration's ``bodies`` read it).
 
     Returns:
         ``(..., size, size)`` uint8.
@@ -575,8 +579,17 @@ def draw(states: np.ndarray, params, *, size: int, arm_width: float) -> np.ndarr
     states = np.asarray(states)
     if states.ndim < 1 or states.shape[-1] != params.state_dim:
         raise ValueError(f"states must have shape (..., {params.state_dim}) for the {params.name}, got {states.shape}")
-    if isinstance(params, CartPoleParams):
-        return draw_cartpole(states, params, size=size, arm_width=arm_width)
-    width = arm_width * params.reach
-    extent = params.reach + 0.5 * width + 0.05 * params.reach
-    return rasterize(positions(states, params), size=size, width=width, extent=extent)
+    if not (isinstance(arm_width, (int, float, np.integer, np.floating)) and 0 < arm_width <= 1):
+        raise ValueError(f"need size >= 1 and finite width, extent > 0; got width {arm_width} (arm_width in (0, 1])")
+    plan = _plan(params, float(arm_width))
+    img = rasterize(_chain(states, params, plan), size=size, width=plan.width, extent=plan.extent, level=plan.level)
+    for segment, width, level in plan.static:
+        np.maximum(img, _static_image(size, segment, width, plan.extent, level), out=img)
+    return img
+
+
+def __getattr__(name: str):
+    """Names that moved into a system's declaration module (``CartPoleScene``, ``cartpole_extent``, ...)."""
+    from lagnet_envs import systems
+
+    return systems.moved(name, __name__)

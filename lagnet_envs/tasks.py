@@ -1,80 +1,63 @@
 """Tasks: what an episode is (start, actions, reward, termination), apart from physics.
 
 As in dm_control, the physics (:mod:`lagnet_envs.physics`) knows nothing of rewards; a
-task turns a physical system into gymnasium's Pendulum-v1, Acrobot-v1 or CartPole-v1, or
-dm_control's cartpole swing-up. All functions
-take batched numpy arrays with any leading dimensions; one unbatched state or action (a
-single env's step) runs the same formula on Python floats, so its results are
-bit-identical to the batched ones (see :mod:`lagnet_envs.physics`).
+task turns a physical system into an episode (gymnasium's Pendulum-v1, Acrobot-v1 or
+CartPole-v1, dm_control's cartpole swing-up, ...). Each system's tasks are
+:class:`Task` subclasses in its declaration module (:mod:`lagnet_envs.systems`); this module
+holds what they share: the action conventions, the observation layout per joint, and the
+helpers (:func:`tolerance`, :func:`angle_normalize`, :func:`check_step`). All functions take
+batched numpy arrays with any leading dimensions; one unbatched state or action (a single
+env's step) runs the same formula on Python floats, so its results are bit-identical to the
+batched ones (see :mod:`lagnet_envs.physics`).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any, ClassVar
 
 import numpy as np
 from gymnasium import spaces
 
-from lagnet_envs import physics
-from lagnet_envs.physics import (
-    PRISMATIC,
-    SCALAR_ERRORS,
-    SCALAR_EXACT,
-    AcrobotParams,
-    CartPoleParams,
-    Params,
-    PendulumParams,
-    ScalarMath,
-)
+from lagnet_envs import physics, systems
+from lagnet_envs.physics import PRISMATIC, Params, ScalarMath
 
 __all__ = [
     "Task",
-    "PendulumTask",
-    "AcrobotTask",
-    "CartPoleBalanceTask",
-    "CartPoleSwingupTask",
     "TASKS",
     "task_for",
     "tolerance",
+    "angle_normalize",
+    "check_step",
+    "is_one_state",
     "EPISODE_STEPS",
+    "STEP_STATE_MAX",
+    "NORMALIZED_ACTION_GRID",
 ]
 
-
-#: Steps after which ``TimeLimit`` truncates an episode, as gymnasium's Pendulum-v1 / Acrobot-v1 /
-#: CartPole-v1. Both cartpole tasks last 500 steps: CartPole-v1's limit, and for the swing-up
-#: dm_control's 10 s episode (1,000 steps of 0.01 s there, 500 of CartPole-v1's 0.02 s here).
-EPISODE_STEPS = {"pendulum": 200, "acrobot": 500, "cartpole": 500}
-#: CartPole-v1's bound on ``|theta|`` (rad), 12 degrees, in gymnasium's expression.
-THETA_THRESHOLD = 12 * 2 * math.pi / 360
+#: Random Box actions in ``[-1, 1]`` (a ``normalized`` task's) are drawn on this grid by the data
+#: policies: the input, the action times ``max_input``, is then exact in float32 for a
+#: ``max_input`` of few significant bits (10 N), so a stored float32 input replays as an exact action.
+NORMALIZED_ACTION_GRID = 2.0**-20
 
 
-def _is_float64_state(state: object, dim: int) -> bool:
+#: Steps after which ``TimeLimit`` truncates an episode of each system's default task (a live
+#: view of the registry; every task states its own, :attr:`Task.episode_steps`).
+EPISODE_STEPS = systems.view(lambda s: s.tasks[0].episode_steps)
+#: The task classes of each system by name, the default first (a live view of the registry).
+TASKS = systems.view(lambda s: {t.name: t for t in s.tasks})
+
+
+def is_one_state(state: object, dim: int) -> bool:
+    """Whether ``state`` is one unbatched float64 state ``(dim,)`` (a single env's step: the
+    tasks then compute on Python floats, with the bits of the batched formula)."""
     return type(state) is np.ndarray and state.shape == (dim,) and state.dtype == np.float64
 
 
 def angle_normalize(x: float | np.ndarray) -> float | np.ndarray:
     """Wrap angles to ``[-pi, pi)`` (Python's float ``%`` rounds as numpy's)."""
     return (x + np.pi) % (2 * np.pi) - np.pi
-
-
-def pendulum_reward(th: float | np.ndarray, thd: float | np.ndarray, u: float | np.ndarray) -> float | np.ndarray:
-    """Pendulum-v1's reward ``-(theta^2 + 0.1 theta_dot^2 + 0.001 u^2)``, ``theta`` wrapped.
-
-    ``x * x``, not ``x**2``: numpy's scalar power can differ from the array square by one ulp.
-    """
-    th = angle_normalize(th)
-    return -(th * th + 0.1 * (thd * thd) + 0.001 * (u * u))
-
-
-def acrobot_tip_up(t1: float | np.ndarray, t2: float | np.ndarray, xp=np) -> bool | np.ndarray:
-    """Acrobot-v1's goal: the tip more than one link length above the pivot."""
-    return -xp.cos(t1) - xp.cos(t1 + t2) > 1.0
-
-
-def acrobot_reward(done: bool | np.ndarray) -> float | np.ndarray:
-    """Acrobot-v1's reward: -1 per step, 0 on the step that reaches the goal."""
-    return done - 1.0
 
 
 _SIGMOIDS = ("gaussian", "quadratic")
@@ -94,7 +77,7 @@ def tolerance(
     At a distance ``d`` from the nearest bound the value is ``sigmoid(d / margin)``, which is 1 at 0
     and ``value_at_margin`` at 1: ``gaussian``, ``value_at_margin ** (d / margin)^2``; ``quadratic``,
     ``max(1 - (1 - value_at_margin) (d / margin)^2, 0)`` (zero from ``d = margin / sqrt(1 -
-    value_at_margin)`` on). Only the two sigmoids the cartpole's reward uses are written here.
+    value_at_margin)`` on). Only these two sigmoids are written here.
 
     Args:
         x: the value(s); floats (with ``xp=ScalarMath``) or arrays.
@@ -124,37 +107,28 @@ def tolerance(
     return xp.maximum(1.0 - s * s, 0.0)
 
 
-def cartpole_fell(x: float | np.ndarray, th: float | np.ndarray, rail: float) -> bool | np.ndarray:
-    """CartPole-v1's termination: the cart beyond ``+-rail`` or the pole beyond 12 degrees (nan: False)."""
-    return (x < -rail) | (x > rail) | (th < -THETA_THRESHOLD) | (th > THETA_THRESHOLD)
-
-
-def cartpole_swingup_reward(x, th, thd, u, xp=np):
-    """dm_control's smooth cartpole reward, in ``[0, 1]``: ``upright * centered * small_control * small_velocity``.
-
-    ``upright = (cos theta + 1) / 2``; ``centered = (1 + tolerance(x, margin=2)) / 2``;
-    ``small_control = (4 + tolerance(u, margin=1, value_at_margin=0, sigmoid="quadratic")) / 5``
-    with ``u`` the action in ``[-1, 1]`` (the force over ``max_force``); ``small_velocity = (1 +
-    tolerance(theta_dot, margin=5)) / 2``. Multiplied in dm_control's order.
-    """
-    upright = (xp.cos(th) + 1.0) / 2.0
-    centered = (1.0 + tolerance(x, margin=2.0, xp=xp)) / 2.0
-    small_control = (4.0 + tolerance(u, margin=1.0, value_at_margin=0.0, sigmoid="quadratic", xp=xp)) / 5.0
-    small_velocity = (1.0 + tolerance(thd, margin=5.0, xp=xp)) / 2.0
-    return upright * small_control * small_velocity * centered
-
-
 @dataclass(frozen=True)
 class Task:
-    """The episode rules of one system.
+    """The episode rules of one system; each system's module subclasses it once per task.
+
+    A subclass implements :meth:`initial_state`, :meth:`reward` and (if it ends episodes)
+    :meth:`terminated`, each with a scalar path of Python floats for one state
+    (:func:`is_one_state`) bit-identical to the batched one, and :attr:`reward_range`; it sets
+    the class attributes below and the default of ``params``. Its docstring holds the
+    gymnasium-style sections of its environments' documentation (Description, Action Space,
+    Rewards, Starting State, Episode End, Version History); the Observation Space and Arguments
+    sections are written from the declaration.
 
     Attributes:
         params: the physical system.
-        continuous: Box actions (always true for the pendulum); else ``Discrete(num_discrete)``.
+        continuous: Box actions; else ``Discrete(num_discrete)``.
 
     Class attributes:
-        system: the name of the physical system, a key of :data:`physics.SYSTEMS`.
-        name: the task's name within the system, a value of :data:`TASKS`.
+        name: the task's name within its system (``"swingup"``, ``"balance"``).
+        env_ids: its gym ids, ``(pixels, state)``: observed as stacked frames, or as the state.
+        episode_steps: the registered time limit (``TimeLimit`` truncates; ``step`` never does).
+        terminates: whether :meth:`terminated` can ever be true.
+        discrete_ok: whether ``continuous=False`` is allowed (a Discrete action space).
         num_discrete: the discrete actions, mapped evenly onto ``[-max_input, max_input]``.
         normalized: a Box action in ``[-1, 1]`` scaled by ``max_input`` (dm_control's actuator
             convention), instead of a Box in the input's own units ``[-max_input, max_input]``.
@@ -163,15 +137,33 @@ class Task:
     params: Params
     continuous: bool = True
 
-    system = ""
-    name = ""
-    num_discrete = 3
-    normalized = False
+    name: ClassVar[str] = ""
+    env_ids: ClassVar[tuple[str, str]] = ("", "")
+    episode_steps: ClassVar[int] = 0
+    terminates: ClassVar[bool] = False
+    discrete_ok: ClassVar[bool] = True
+    num_discrete: ClassVar[int] = 3
+    normalized: ClassVar[bool] = False
+
+    @property
+    def system(self) -> str:
+        """The name of the physical system."""
+        return self.params.name
+
+    @property
+    def declaration(self) -> systems.System:
+        return self.params.declaration
 
     @property
     def max_episode_steps(self) -> int:
-        """The registered time limit, :data:`EPISODE_STEPS` of the system."""
-        return EPISODE_STEPS[self.system]
+        """The registered time limit, :attr:`episode_steps`."""
+        return self.episode_steps
+
+    @property
+    def reward_range(self) -> tuple[float, float]:
+        """``(lo, hi)``: the bounds of one step's reward under these parameters, as the
+        reference task defines them (documented by each task)."""
+        raise NotImplementedError
 
     # ----------------------------------------------------------------- actions
     def action_space(self) -> spaces.Space:
@@ -244,12 +236,15 @@ class Task:
 
     # ----------------------------------------------------------------- episodes
     def initial_state(self, rng: np.random.Generator) -> np.ndarray:
+        """One start state ``(state_dim,)`` float64, drawn from ``rng``."""
         raise NotImplementedError
 
     def reward(self, state: np.ndarray, torque: np.ndarray, next_state: np.ndarray) -> np.ndarray:
+        """The reward of the step from ``state`` under the input ``torque`` to ``next_state``."""
         raise NotImplementedError
 
     def terminated(self, state: np.ndarray) -> np.ndarray:
+        """Whether ``state (..., state_dim)`` ends the episode: ``(...)`` bool."""
         return np.zeros(state.shape[:-1], dtype=bool)
 
     def observation_space(self) -> spaces.Box:
@@ -269,122 +264,6 @@ class Task:
             q = state[..., i : i + 1]
             parts += [q] if joint == PRISMATIC else [np.cos(q), np.sin(q)]
         return np.concatenate([*parts, state[..., n:]], axis=-1).astype(np.float32)
-
-
-@dataclass(frozen=True)
-class PendulumTask(Task):
-    """Gymnasium's Pendulum-v1: swing up and balance; reward in ``[-16.27, 0]``."""
-
-    params: PendulumParams = PendulumParams()
-    system = "pendulum"
-    name = "swingup"
-
-    def initial_state(self, rng: np.random.Generator) -> np.ndarray:
-        return rng.uniform(low=[-np.pi, -1.0], high=[np.pi, 1.0])
-
-    def reward(self, state: np.ndarray, torque: np.ndarray, next_state: np.ndarray) -> np.ndarray:
-        if _is_float64_state(state, 2) and isinstance(torque, float):  # np.float64 is a float
-            th, thd = state.tolist()
-            return np.float64(pendulum_reward(th, thd, float(torque)))
-        return pendulum_reward(state[..., 0], state[..., 1], torque)
-
-
-@dataclass(frozen=True)
-class AcrobotTask(Task):
-    """Gymnasium's Acrobot-v1: raise the tip above one link length; -1 per step until then."""
-
-    params: AcrobotParams = AcrobotParams()
-    continuous: bool = False
-    system = "acrobot"
-    name = "swingup"
-
-    def initial_state(self, rng: np.random.Generator) -> np.ndarray:
-        return rng.uniform(low=-0.1, high=0.1, size=(4,))
-
-    def terminated(self, state: np.ndarray) -> np.ndarray:
-        if SCALAR_EXACT and _is_float64_state(state, 4):
-            t1, t2 = state.tolist()[:2]
-            try:
-                return np.bool_(acrobot_tip_up(t1, t2, ScalarMath))
-            except SCALAR_ERRORS:  # math.cos(inf); numpy returns nan, hence False
-                pass
-        return acrobot_tip_up(state[..., 0], state[..., 1])
-
-    def reward(self, state: np.ndarray, torque: np.ndarray, next_state: np.ndarray) -> np.ndarray:
-        done = self.terminated(next_state)
-        if done.ndim == 0:  # one state: a Python bool, as numpy's scalar arithmetic costs more
-            return np.float64(acrobot_reward(bool(done)))
-        return acrobot_reward(done)
-
-
-@dataclass(frozen=True)
-class CartPoleTask(Task):
-    """What the cartpole's two tasks share: two discrete actions (push left, push right, at
-    ``max_force``) or a Box action in ``[-1, 1]`` times ``max_force`` (dm_control's gear)."""
-
-    params: CartPoleParams = CartPoleParams()
-    system = "cartpole"
-    num_discrete = 2
-    normalized = True
-
-
-@dataclass(frozen=True)
-class CartPoleBalanceTask(CartPoleTask):
-    """Gymnasium's CartPole-v1: keep the pole within 12 degrees and the cart within the rail; +1 per step."""
-
-    continuous: bool = False
-    name = "balance"
-
-    def initial_state(self, rng: np.random.Generator) -> np.ndarray:
-        # CartPole-v1 draws (x, x_dot, theta, theta_dot) ~ U(-0.05, 0.05) in that order: the same
-        # draws, reordered to (x, theta, x_dot, theta_dot), so a seed starts where CartPole-v1's does.
-        x, xd, th, thd = rng.uniform(low=-0.05, high=0.05, size=(4,))
-        return np.array([x, th, xd, thd])
-
-    def terminated(self, state: np.ndarray) -> np.ndarray:
-        if _is_float64_state(state, 4):
-            x, th = state.tolist()[:2]
-            return np.bool_(cartpole_fell(x, th, self.params.rail))
-        return cartpole_fell(state[..., 0], state[..., 1], self.params.rail)
-
-    def reward(self, state: np.ndarray, torque: np.ndarray, next_state: np.ndarray) -> np.ndarray:
-        """1 for every step, the one that ends the episode included (CartPole-v1's default reward)."""
-        if next_state.ndim == 1:
-            return np.float64(1.0)
-        return np.ones(next_state.shape[:-1])
-
-
-@dataclass(frozen=True)
-class CartPoleSwingupTask(CartPoleTask):
-    """dm_control's cartpole swing-up: start hanging down, reward :func:`cartpole_swingup_reward`, no termination."""
-
-    continuous: bool = True
-    name = "swingup"
-
-    def initial_state(self, rng: np.random.Generator) -> np.ndarray:
-        """dm_control's swing-up start: ``x, theta - pi, x_dot, theta_dot ~ N(0, 0.01^2)`` each."""
-        noise = 0.01 * rng.standard_normal(4)
-        return np.array([noise[0], np.pi + noise[1], noise[2], noise[3]])
-
-    def reward(self, state: np.ndarray, torque: np.ndarray, next_state: np.ndarray) -> np.ndarray:
-        """The reward of the state reached (dm_control rewards the state after the step) and of the action."""
-        t = self.params.max_input
-        if _is_float64_state(next_state, 4) and isinstance(torque, float) and SCALAR_EXACT:
-            x, th, _, thd = next_state.tolist()
-            try:
-                return np.float64(cartpole_swingup_reward(x, th, thd, float(torque) / t, ScalarMath))
-            except SCALAR_ERRORS:  # math.cos(inf); numpy returns nan
-                pass
-        s = next_state
-        return cartpole_swingup_reward(s[..., 0], s[..., 1], s[..., 3], torque / t)
-
-
-#: The tasks of each system by name, the default first.
-TASKS: dict[str, dict[str, type[Task]]] = {
-    "pendulum": {"swingup": PendulumTask},
-    "acrobot": {"swingup": AcrobotTask},
-    "cartpole": {"balance": CartPoleBalanceTask, "swingup": CartPoleSwingupTask},
-}
 
 
 #: The largest state magnitude a step may reach: the state observations are float32.
@@ -419,24 +298,24 @@ def check_step(prev: np.ndarray, state: np.ndarray, reward: float | np.ndarray) 
 
 
 def task_for(system: str, *, task: str | None = None, continuous: bool | None = None, **params: float) -> Task:
-    """The task ``task`` (by default the first of :data:`TASKS` ``[system]``) of ``system``, with
-    physical-parameter overrides.
+    """The task ``task`` (by default the system's first) of ``system``, with physical-parameter overrides.
 
     Raises:
         TypeError: an unknown parameter name, a wrongly typed value, or a ``continuous`` that is not a bool.
-        ValueError: an unknown system or task, a value out of range, or ``continuous=False`` for the pendulum.
+        ValueError: an unknown system or task, a value out of range, or ``continuous=False`` for a
+            task with continuous actions only.
     """
     if continuous is not None and not isinstance(continuous, (bool, np.bool_)):
         raise TypeError(f"continuous must be a bool, got {continuous!r}")
     p = physics.params_for(system, **params)
-    tasks = TASKS[system]
-    if task is None:
-        task = next(iter(tasks))
-    if task not in tasks:
-        raise ValueError(f"unknown {system} task {task!r}; expected one of {sorted(tasks)}")
-    cls = tasks[task]
-    if system == "pendulum" and continuous is False:
-        raise ValueError("the pendulum has continuous actions only; drop continuous=False")
+    cls = p.declaration.task(task)
+    if continuous is False and not cls.discrete_ok:
+        raise ValueError(f"the {system} has continuous actions only; drop continuous=False")
     if continuous is None:
         return cls(p)
     return cls(p, continuous=bool(continuous))
+
+
+def __getattr__(name: str) -> Any:
+    """Names that moved into a system's declaration module (``pendulum_reward``, ``THETA_THRESHOLD``, ...)."""
+    return systems.moved(name, __name__)

@@ -1,4 +1,9 @@
-"""Native batched environments: physics and rendering over the whole batch at once."""
+"""Native batched environments: physics and rendering over the whole batch at once.
+
+Every id a system's declaration registers has a vector entry point here (``gym.make_vec(id,
+num_envs=N, vectorization_mode="vector_entry_point")``), a function named after the system and
+task (``pendulum_pixel``, ``cartpole_swingup_state``) made from the declaration when first asked for.
+"""
 
 from __future__ import annotations
 
@@ -11,12 +16,19 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from lagnet_envs import physics
-from lagnet_envs.envs import FRAMES, LagShell, history_states
+from lagnet_envs import physics, systems
+from lagnet_envs.envs import FRAMES, LagShell, check_reset_options, history_states
+from lagnet_envs.limits import check_memory
 from lagnet_envs.render import ARM_WIDTH, RENDER_SIZE, SIZE, to_rgb
 from lagnet_envs.tasks import check_step
 
-__all__ = ["LagVectorEnv", "LagSubEnv", "SubEnv"]
+__all__ = ["LagVectorEnv", "LagSubEnv", "SubEnv", "make_vector", "final_obs_array", "MAX_NUM_ENVS"]
+
+#: The most sub-environments of one batch: each owns a generator (about 1 KiB, and a fraction of a
+#: millisecond to seed from the OS), so more would take minutes to make.
+MAX_NUM_ENVS = 2**17
+#: The options ``LagVectorEnv.reset`` understands.
+RESET_OPTIONS = ("state", "reset_mask")
 
 
 def seeds_for(seed: int | list[int | None] | None, num_envs: int) -> list[int | None]:
@@ -171,13 +183,13 @@ class LagSubEnv(SubEnv):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
-        """Reset this sub-env only (``reset_mask``), from ``seed`` if given; returns ``(obs, info)``."""
-        if options:
-            raise ValueError(f"a sub-environment of a LagVectorEnv resets without options, got {options!r}")
+        """Reset this sub-env only (``reset_mask``), from ``seed`` if given, or from ``options={"state": s}``
+        as a single env; returns ``(obs, info)``."""
+        check_reset_options(options, ("state",))
         venv = self._venv
         mask = np.arange(venv.num_envs) == self._index
         seeds = [seed if i == self._index else None for i in range(venv.num_envs)]
-        obs, info = venv.reset(seed=seeds, options={"reset_mask": mask})
+        obs, info = venv.reset(seed=seeds, options={**(options or {}), "reset_mask": mask})
         return obs[self._index], {"state": info["state"][self._index]}
 
     def step(self, action: Any) -> None:
@@ -201,8 +213,9 @@ class LagVectorEnv(LagShell, VectorEnv):
     ``gymnasium.error.ResetNeeded``. ``step`` before any ``reset`` raises it too.
 
     Args:
-        system: ``"pendulum"``, ``"acrobot"`` or ``"cartpole"``.
-        num_envs: batch size.
+        system: a registered system's name (:func:`lagnet_envs.systems.names`).
+        num_envs: batch size, in ``[1, MAX_NUM_ENVS]`` and within the memory limit
+            (:func:`lagnet_envs.limits.memory_limit`), checked before anything is allocated.
         pixels: stacked-frame observations ``(num_envs, 3, size, size)`` uint8.
         max_episode_steps: truncation horizon (the registered one through ``make_vec``).
         autoreset_mode: an ``AutoresetMode`` or its value (``"NextStep"``, ``"SameStep"``, ``"Disabled"``).
@@ -228,8 +241,11 @@ class LagVectorEnv(LagShell, VectorEnv):
         continuous: bool | None = None,
         **params: float,
     ) -> None:
-        if not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+        if not isinstance(num_envs, (int, np.integer)) or isinstance(num_envs, (bool, np.bool_)) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
+        if num_envs > MAX_NUM_ENVS:
+            raise ValueError(f"num_envs must be at most {MAX_NUM_ENVS:,} (each sub-environment owns a generator), "
+                             f"got {num_envs:,}")  # fmt: skip
         if render_mode == "human":
             raise ValueError("the vector environment renders 'rgb_array' only: render_mode must be None or "
                              f"'rgb_array', got {render_mode!r}")  # fmt: skip
@@ -245,6 +261,7 @@ class LagVectorEnv(LagShell, VectorEnv):
             continuous=continuous, params=params, render_modes=("rgb_array",), task=task,
         )  # fmt: skip
         self.metadata["autoreset_mode"] = self.autoreset_mode
+        self._check_memory(int(num_envs))
         self.num_envs = int(num_envs)
         self.max_episode_steps = int(max_episode_steps or self.task.max_episode_steps)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
@@ -262,16 +279,27 @@ class LagVectorEnv(LagShell, VectorEnv):
         self._batch = (n,)
 
     # ------------------------------------------------------------------ internals
+    def _check_memory(self, n: int) -> None:
+        """Refuse a batch whose frames, states and generators would not fit (before allocating them)."""
+        frame = self.size * self.size
+        per_env = 1024 + 64 * self.params.state_dim + (4 * FRAMES * frame if self.pixels else 0)
+        kind = f"pixel sub-environments of {self.size} x {self.size}" if self.pixels else "sub-environments"
+        check_memory(n * per_env, f"{n:,} {kind}", "lower num_envs" + (" or size" if self.pixels else ""))
+
     def _slots(self) -> np.ndarray:
         """Ring slots of the frames at ``t-2, t-1, t``."""
         return np.arange(self._head + 1, self._head + 1 + FRAMES) % FRAMES
 
-    def _restart(self, mask: np.ndarray) -> None:
-        """Draw new start states for the sub-environments in ``mask``, from their own RNGs."""
+    def _restart(self, mask: np.ndarray, states: np.ndarray | None = None) -> None:
+        """Restart the sub-environments in ``mask``: from ``states (num_envs, state_dim)`` (their
+        rows) if given, else from start states drawn by their own RNGs."""
         idx = np.flatnonzero(mask)
         if idx.size == 0:
             return
-        states = np.stack([self.task.initial_state(self._rngs[i]) for i in idx])
+        if states is not None:
+            states = states[idx]
+        else:
+            states = np.stack([self.task.initial_state(self._rngs[i]) for i in idx])
         self.state[idx] = states
         self._elapsed[idx] = 0
         self._needs_reset[idx] = False
@@ -294,20 +322,42 @@ class LagVectorEnv(LagShell, VectorEnv):
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Reset all sub-environments, or those in ``options["reset_mask"]``.
 
+        ``options["state"]`` starts them from given states, as a single env's: one state
+        ``(state_dim,)`` for every sub-env reset (what gymnasium's ``SyncVectorEnv`` does with the
+        same options), or one per sub-env ``(num_envs, state_dim)`` (the rows of those reset).
         ``info["state"]`` holds the current state of every sub-env either way (a superset of
         gymnasium's masked reset info).
+
+        Raises:
+            ValueError: an unknown option, a mask or states of the wrong shape, or a state that is
+                not finite or out of range.
         """
+        check_reset_options(options, RESET_OPTIONS)
         mask = np.ones(self.num_envs, dtype=bool)
         if options and "reset_mask" in options:
             mask = np.asarray(options["reset_mask"], dtype=bool)
             if mask.shape != (self.num_envs,):
                 raise ValueError(f"options['reset_mask'] must have shape ({self.num_envs},), got {mask.shape}")
+        states = self._option_states(options["state"]) if options and "state" in options else None
         for i, s in enumerate(seeds_for(seed, self.num_envs)):
             if mask[i] and s is not None:
                 self._rngs[i] = seeding.np_random(s)[0]
-        self._restart(mask)
+        self._restart(mask, states)
         self._started |= mask
         return self._observation(), self._info()
+
+    def _option_states(self, value: object) -> np.ndarray:
+        """``options["state"]`` as validated ``(num_envs, state_dim)`` float64 states (a copy)."""
+        n, dim = self.num_envs, self.params.state_dim
+        shape = np.shape(value) if isinstance(value, (np.ndarray, list, tuple)) else None
+        if shape == (dim,):
+            row = physics.check_state(value, self.params, name="options['state']")
+            return np.broadcast_to(row, (n, dim)).copy()
+        if shape != (n, dim):
+            raise ValueError(f"options['state'] must be one state ({dim},) for every sub-environment, or one "
+                             f"per sub-environment ({n}, {dim}), got {value!r}")  # fmt: skip
+        return np.stack([physics.check_state(row, self.params, name=f"options['state'][{i}]")
+                         for i, row in enumerate(np.asarray(value))])  # fmt: skip
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         self._check_can_step()
@@ -373,11 +423,16 @@ def make_vector(system: str, pixels: bool, task: str | None = None):
     return entry_point
 
 
-pendulum_pixel = make_vector("pendulum", pixels=True)
-acrobot_pixel = make_vector("acrobot", pixels=True)
-pendulum_state = make_vector("pendulum", pixels=False)
-acrobot_state = make_vector("acrobot", pixels=False)
-cartpole_pixel = make_vector("cartpole", pixels=True, task="balance")
-cartpole_state = make_vector("cartpole", pixels=False, task="balance")
-cartpole_swingup_pixel = make_vector("cartpole", pixels=True, task="swingup")
-cartpole_swingup_state = make_vector("cartpole", pixels=False, task="swingup")
+_ENTRY_POINTS: dict[str, Any] = {}
+
+
+def __getattr__(name: str) -> Any:
+    """``pendulum_pixel`` and the other vector entry points, one per registered id."""
+    if name not in _ENTRY_POINTS:
+        spec = next((s for s in map(systems.env_spec, systems.env_ids()) if s.vector_name == name), None)
+        if spec is None:
+            raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+        entry = make_vector(spec.system, pixels=spec.pixels, task=spec.task)
+        entry.__name__ = entry.__qualname__ = name
+        _ENTRY_POINTS[name] = entry
+    return _ENTRY_POINTS[name]
