@@ -17,14 +17,12 @@ from typing import Any
 
 from gymnasium.envs.registration import register, registry
 
-from lagnet_envs import (  # noqa: I001
-    datasets,
-    envs,
-    physics,
-    render,
-    systems,  # first: the declarations register themselves
-    tasks,
-)
+# First: the registry, whose declarations import the generic modules and register themselves
+# (the generic modules look the declarations up in it, so it must exist before they are imported).
+from lagnet_envs import systems
+
+# isort: split
+from lagnet_envs import datasets, envs, physics, render, tasks
 from lagnet_envs.envs import FRAMES
 from lagnet_envs.tasks import EPISODE_STEPS
 from lagnet_envs.vector import LagVectorEnv

@@ -3,12 +3,10 @@
 from __future__ import annotations
 
 import pytest
-from envs_testutil import SYSTEMS
-
-import lagnet_envs
+from envs_testutil import ENV_IDS, SYSTEMS
 
 
-@pytest.fixture(params=lagnet_envs.ENV_IDS)
+@pytest.fixture(params=ENV_IDS)
 def env_id(request) -> str:
     """Every registered real environment id."""
     return request.param
@@ -16,4 +14,5 @@ def env_id(request) -> str:
 
 @pytest.fixture(params=SYSTEMS)
 def system(request) -> str:
+    """Every registered system."""
     return request.param

@@ -3,6 +3,7 @@ time limits, observations, rendering and input validation, parametrised over eve
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import pickle
 import subprocess
@@ -12,7 +13,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
-from envs_testutil import BALANCE_IDS, PIXEL_IDS, rest_state, system_of, zero_input_kwargs
+from envs_testutil import PIXEL_IDS, rest_state, sample_state, system_of, task_of, zero_action, zero_input_kwargs
 from gymnasium import spaces
 from gymnasium.envs.classic_control.acrobot import AcrobotEnv
 from gymnasium.envs.classic_control.pendulum import PendulumEnv
@@ -20,11 +21,10 @@ from gymnasium.utils.env_checker import check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import lagnet_envs
-from lagnet_envs import physics, render, tasks
+from lagnet_envs import physics, render, systems, tasks
 from lagnet_envs.envs import history_states
 
 REPO = Path(__file__).resolve().parents[2]
-STEPS = {"pendulum": 200, "acrobot": 500, "cartpole": 500}
 
 # Both checkers advise normalised actions / finite bounds / >= 36 px images for SB3's default
 # CnnPolicy; the spaces are gymnasium's on purpose, so only those advisories are silenced.
@@ -98,7 +98,7 @@ def test_make_without_import() -> None:
 
 def test_registration(env_id: str) -> None:
     spec = gym.spec(env_id)
-    assert spec.max_episode_steps == STEPS[system_of(env_id)]
+    assert spec.max_episode_steps == task_of(env_id).episode_steps
     assert isinstance(spec.entry_point, str) and spec.entry_point.startswith("lagnet_envs.envs:")
     assert isinstance(spec.vector_entry_point, str) and spec.vector_entry_point.startswith("lagnet_envs.vector:")
     assert set(lagnet_envs.ENV_IDS) <= set(gym.registry)
@@ -143,15 +143,15 @@ def test_pickle_human_mode() -> None:
 
 
 def test_time_limit_truncates(env_id: str) -> None:
-    """The registered TimeLimit truncates at 200 / 500; the env's own step never truncates."""
+    """The registered TimeLimit truncates at the task's episode length; the env's own step never truncates."""
     env = gym.make(env_id, **zero_input_kwargs(env_id))
-    rest = rest_state(env_id)
+    rest = rest_state(env.unwrapped.params)
     env.reset(seed=0, options=None if rest is None else {"state": rest})
-    zero = np.zeros(1, np.float32) if isinstance(env.action_space, spaces.Box) else 1  # no torque
-    limit = STEPS[system_of(env_id)]
+    zero = zero_action(env)
+    limit = task_of(env_id).episode_steps
     for t in range(1, limit + 1):
         _, _, term, trunc, _ = env.step(zero)
-        assert not term  # a free acrobot near rest never raises its tip; a balanced pole at rest stays up
+        assert not term  # at rest in an equilibrium, without input, nothing ever ends the episode
         assert trunc == (t == limit)
     assert gym.make(env_id, max_episode_steps=3).spec.max_episode_steps == 3
 
@@ -192,16 +192,17 @@ def test_reset_from_state_is_physically_consistent(env_id: str) -> None:
     """``reset(options={"state": s})``: the two older frames are the free motion leading to ``s``."""
     env = gym.make(env_id)
     params = env.unwrapped.params
-    s = {"pendulum": np.array([2.0, -1.0]), "acrobot": np.array([0.5, -1.0, 0.3, 0.8]),
-         "cartpole": np.array([0.5, 2.0, -1.0, 0.8])}[system_of(env_id)]  # fmt: skip
+    s = 0.5 * sample_state(system_of(env_id))  # a state of the wide starts, well inside their range
     obs, info = env.reset(seed=0, options={"state": s})
     np.testing.assert_array_equal(info["state"], s)
     hist = history_states(s, params)  # (3, state_dim), oldest first, hist[-1] = s
     np.testing.assert_array_equal(hist[-1], s)
-    # forwards with zero torque, the history reaches s again (RK4 round trip, O(dt^5))
-    tol = {"pendulum": 1e-5, "acrobot": 1e-3, "cartpole": 1e-6}[system_of(env_id)]
-    np.testing.assert_allclose(physics.rk4_step(hist[0], 0.0, params), hist[1], atol=tol)
-    np.testing.assert_allclose(physics.rk4_step(hist[1], 0.0, params), s, atol=tol)
+    # forwards with zero torque, the history reaches s again (RK4 round trip, O(dt^5)), to within
+    # a few times the backward step's own error (estimated from a step of two substeps)
+    fine = dataclasses.replace(params, substeps=2)
+    for a, b in ((hist[0], hist[1]), (hist[1], s)):
+        local = np.abs(physics.rk4_step(b, 0.0, params, dt=-params.dt) - physics.rk4_step(b, 0.0, fine, dt=-params.dt))
+        np.testing.assert_allclose(physics.rk4_step(a, 0.0, params), b, atol=4.0 * local.max() + 1e-12)
     if env_id in PIXEL_IDS:
         np.testing.assert_array_equal(obs, render.draw(hist, params, size=32, arm_width=0.25))
     else:
@@ -321,7 +322,7 @@ def test_bad_actions() -> None:
         acro.step(np.array([1]))
 
 
-@pytest.mark.parametrize("env_id", BALANCE_IDS)
+@pytest.mark.parametrize("env_id", ["LagCartPolePixel-v0", "LagCartPole-v0"])
 def test_bad_cartpole_balance_actions(env_id: str) -> None:
     env = gym.make(env_id).unwrapped  # the bare env: gymnasium's checker wrapper asserts first otherwise
     _, info = env.reset(seed=0)
@@ -363,7 +364,10 @@ def test_bad_cartpole_swingup_actions(env_id: str) -> None:
         ({"size": 3}, ValueError, r"size must be an int >= 8 \(pixels\), got 3"),
         ({"render_size": 4.5}, TypeError, r"render_size must be an int >= 8"),
         ({"arm_width": 0.0}, ValueError, r"arm_width must be a real number in \(0, 1\]"),
-        ({"substeps": 0}, ValueError, r"substeps must be an int >= 1"),
+        ({"substeps": 0}, ValueError, r"substeps must be an int in \[1, 1000\], got 0"),
+        ({"substeps": 10**9}, ValueError, r"substeps must be an int in \[1, 1000\], got 1000000000 .*smaller dt"),
+        ({"size": 100_000}, ValueError, r"size must be an int in \[8, 4096\] \(pixels\), got 100000"),
+        ({"render_size": 10**6}, ValueError, r"render_size must be an int in \[8, 4096\] \(pixels\)"),
     ],
 )
 def test_bad_kwargs(env_id: str, kwargs: dict, error: type, match: str) -> None:
@@ -396,19 +400,18 @@ def test_reset_state_is_copied(env_id: str) -> None:
     env.reset(seed=0, options={"state": s})
     s[:] = 3.0
     np.testing.assert_array_equal(env.unwrapped.state, np.full(dim, 0.25))
-    zero = np.zeros(1, np.float32) if isinstance(env.action_space, spaces.Box) else 1
-    env.step(zero)
+    env.step(env.action_space.sample())
     np.testing.assert_array_equal(s, np.full(dim, 3.0))  # and the env does not write into it
 
 
 def test_raw_step_before_reset_raises(env_id: str) -> None:
     """The bare env (no OrderEnforcing wrapper) refuses to step from a state nobody set."""
     env = gym.make(env_id).unwrapped
-    zero = np.zeros(1, np.float32) if isinstance(env.action_space, spaces.Box) else 1
+    action = env.action_space.sample()
     with pytest.raises(gym.error.ResetNeeded, match=r"call reset\(\) before step\(\)"):
-        env.step(zero)
+        env.step(action)
     env.reset(seed=0)
-    env.step(zero)
+    env.step(action)
 
 
 @pytest.mark.parametrize(
@@ -420,8 +423,8 @@ def test_raw_step_before_reset_raises(env_id: str) -> None:
         ({"dt": [0.1]}, TypeError, r"\.dt must be a real number"),
         ({"g": 1e308}, ValueError, r"\.g must be a finite positive number in \[1e-06, 1e\+06\], got 1e\+308"),
         ({"dt": 1e-300}, ValueError, r"\.dt must be a finite positive number in \[1e-06, 1e\+06\]"),
-        ({"substeps": True}, TypeError, r"\.substeps must be an int >= 1, got True"),
-        ({"substeps": "2"}, TypeError, r"\.substeps must be an int >= 1, got '2'"),
+        ({"substeps": True}, TypeError, r"\.substeps must be an int in \[1, 1000\], got True"),
+        ({"substeps": "2"}, TypeError, r"\.substeps must be an int in \[1, 1000\], got '2'"),
         ({"size": "32"}, TypeError, r"size must be an int >= 8 \(pixels\), got '32'"),
         ({"arm_width": "0.3"}, TypeError, r"arm_width must be a real number in \(0, 1\]"),
         ({"render_size": True}, TypeError, r"render_size must be an int >= 8"),
@@ -492,13 +495,15 @@ def test_check_step() -> None:
 
 
 def test_one_home_for_episode_lengths_and_frames(env_id: str) -> None:
-    """register(), the tasks and the vector env read EPISODE_STEPS and FRAMES (public, defined once)."""
-    assert lagnet_envs.EPISODE_STEPS == STEPS and lagnet_envs.FRAMES == 3
-    system = system_of(env_id)
-    assert gym.spec(env_id).max_episode_steps == lagnet_envs.EPISODE_STEPS[system]
+    """register(), the tasks and the vector env read the task's episode length (declared once), and FRAMES."""
+    assert lagnet_envs.FRAMES == 3
+    system, steps = system_of(env_id), task_of(env_id).episode_steps
+    assert lagnet_envs.EPISODE_STEPS[system] == systems.get(system).tasks[0].episode_steps
+    assert gym.spec(env_id).max_episode_steps == steps
     env = gym.make(env_id).unwrapped
-    assert env.task.max_episode_steps == lagnet_envs.EPISODE_STEPS[system]
-    assert lagnet_envs.LagVectorEnv(system).max_episode_steps == lagnet_envs.EPISODE_STEPS[system]
+    assert env.task.max_episode_steps == steps
+    spec = systems.env_spec(env_id)
+    assert lagnet_envs.LagVectorEnv(system, task=spec.task).max_episode_steps == steps
     if env_id in PIXEL_IDS:
         assert env.observation_space.shape[0] == lagnet_envs.FRAMES
 

@@ -13,8 +13,10 @@ from scipy.linalg import solve_continuous_are
 
 import lagnet_envs  # noqa: F401 - registers the ids
 from lagnet_envs import physics, tasks
+from lagnet_envs.systems import cartpole
+from lagnet_envs.systems.cartpole import CartPoleParams
 
-P = physics.CartPoleParams()
+P = CartPoleParams()
 SETTINGS = settings(max_examples=60, deadline=None)
 finite = {"allow_nan": False, "allow_infinity": False}
 positions_ = st.floats(-3.0, 3.0, **finite)
@@ -42,7 +44,7 @@ def test_defaults_are_cartpole_v1s() -> None:
         ref.tau,
         ref.x_threshold,
     )
-    assert tasks.THETA_THRESHOLD == ref.theta_threshold_radians
+    assert cartpole.THETA_THRESHOLD == ref.theta_threshold_radians
     assert gym.spec("LagCartPolePixel-v0").max_episode_steps == gym.spec("CartPole-v1").max_episode_steps == 500
     assert P.joints == (physics.PRISMATIC, physics.REVOLUTE) and (P.q_dim, P.state_dim) == (2, 4)
 
@@ -60,7 +62,7 @@ def test_derivative_is_cartpole_v1s_euler_step(state, action) -> None:
     ref.state = gym_order(s)
     ref.step(action)
     theirs = (gym_order(np.asarray(ref.state)) - s) / ref.tau
-    ours = physics.cartpole_derivative(s, np.float64(10.0 if action else -10.0), P)
+    ours = physics.derivative(s, np.float64(10.0 if action else -10.0), P)
     np.testing.assert_allclose(ours, theirs, rtol=1e-9, atol=1e-9)
 
 
@@ -225,7 +227,8 @@ def test_swingup_reward_is_dm_controls() -> None:
         expected = ((np.cos(th) + 1) / 2 * (4 + dm_tolerance(u, 1.0, "quadratic", 0.0)) / 5
                     * (1 + dm_tolerance(thd, 5.0)) / 2 * (1 + dm_tolerance(x, 2.0)) / 2)  # fmt: skip
         assert r == pytest.approx(float(expected), rel=1e-12)
-        assert 0.0 <= r <= 1.0 and not term and not trunc
+        assert 0.0 <= r <= 1.0 and not trunc
+        assert term == (abs(x) > P.rail)  # the cart off the rail: the edge of the view
     task = env.task
     up, down = np.zeros(4), np.array([0.0, np.pi, 0.0, 0.0])
     assert task.reward(up, np.float64(0.0), up) == 1.0  # balanced, centred, at rest, no force
@@ -245,7 +248,7 @@ def test_swingup_start_is_dm_controls() -> None:
 # --------------------------------------------------------------------------- a swing-up is possible
 
 
-def lqr_gain(params: physics.CartPoleParams) -> np.ndarray:
+def lqr_gain(params: CartPoleParams) -> np.ndarray:
     """The LQR gain about the upright rest, from the linearized Lagrangian (D0 q_ddot = -K q + B u)."""
     k = params.coefficients
     d0 = np.array([[k.total_mass, k.polemass_length], [k.polemass_length, k.pole_inertia]])
@@ -256,7 +259,7 @@ def lqr_gain(params: physics.CartPoleParams) -> np.ndarray:
     return (np.linalg.solve(r, b.T @ solve_continuous_are(a, b, q, r)))[0]
 
 
-def swingup_action(s: np.ndarray, gain: np.ndarray, params: physics.CartPoleParams) -> np.ndarray:
+def swingup_action(s: np.ndarray, gain: np.ndarray, params: CartPoleParams) -> np.ndarray:
     """Energy pumping (Astrom-Furuta) with a spring-damper keeping the cart centred, then LQR near the top."""
     k = params.coefficients
     x, th, xd, thd = s

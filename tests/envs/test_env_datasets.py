@@ -8,22 +8,21 @@ import json
 import gymnasium as gym
 import numpy as np
 import pytest
-from envs_testutil import torque_to_action
+from envs_testutil import SYSTEMS, default_pixel_id, torque_to_action
 
-from lagnet_envs import datasets, physics
+from lagnet_envs import datasets, physics, systems
 
-PIXEL_ID = {"pendulum": "LagPendulumPixel-v0", "acrobot": "LagAcrobotPixel-v0", "cartpole": "LagCartPolePixel-v0"}
 N, T = 12, 6
 
 
 @pytest.fixture(scope="module")
 def random_sets() -> dict[str, datasets.Dataset]:
-    return {s: datasets.generate(s, N, T, policy="random", seed=3) for s in PIXEL_ID}
+    return {s: datasets.generate(s, N, T, policy="random", seed=3) for s in SYSTEMS}
 
 
 def test_shapes_and_dtypes(system: str, random_sets) -> None:
     d = random_sets[system]
-    dim = {"pendulum": 2, "acrobot": 4, "cartpole": 4}[system]
+    dim = systems.get(system).state_dim
     assert len(d) == N and d.horizon == T and d.system == system
     expected = {
         "obs": ((N, T, 3, 32, 32), np.uint8),
@@ -41,8 +40,13 @@ def test_shapes_and_dtypes(system: str, random_sets) -> None:
     np.testing.assert_array_equal(d.obs[:, :, 2], d.frames[:, 2:])
 
 
-def test_paper_default_sizes() -> None:
-    assert datasets.DEFAULT_SIZES == {"pendulum": (10_000, 10), "acrobot": (10_000, 2), "cartpole": (10_000, 10)}
+def test_default_sizes() -> None:
+    """The paper's sizes for its two systems; every system's from its declaration."""
+    assert datasets.DEFAULT_SIZES["pendulum"] == (10_000, 10) and datasets.DEFAULT_SIZES["acrobot"] == (10_000, 2)
+    for name in SYSTEMS:
+        assert datasets.DEFAULT_SIZES[name] == systems.get(name).default_size
+    d = datasets.generate("acrobot", num_trajectories=3, seed=0)  # the default horizon
+    assert d.horizon == 2
 
 
 def test_same_seed_same_data_other_seed_other_data(system: str, random_sets) -> None:
@@ -62,7 +66,7 @@ def test_replay_in_env_is_pixel_exact(system: str, init: str) -> None:
     Observations pixel-exact, states bit-exact; rewards to float32 rounding (stored float32).
     """
     d = datasets.generate(system, 6, 8, policy="random", init=init, seed=1)
-    env = gym.make(PIXEL_ID[system], max_episode_steps=-1).unwrapped
+    env = gym.make(default_pixel_id(system), max_episode_steps=-1).unwrapped
     for i in range(len(d)):
         obs, info = env.reset(options={"state": d.states[i, 0]})
         np.testing.assert_array_equal(obs, d.obs[i, 0])
@@ -98,7 +102,7 @@ def test_cartpole_wide_starts_and_actions() -> None:
     d = datasets.generate("cartpole", 3000, 3, policy="random", seed=0)
     assert d.meta["task"] == "balance" and d.meta["continuous"] is False
     s0 = d.states[:, 0]
-    high = np.array(datasets.WIDE_CARTPOLE)
+    high = np.array(systems.get("cartpole").wide.high)
     assert np.all(np.abs(s0) <= high) and np.all(np.abs(s0).max(0) > 0.99 * high)
     assert set(np.unique(d.actions)) == {-10.0, 10.0}
     np.testing.assert_array_equal(d.rewards, 1.0)
@@ -135,7 +139,7 @@ def test_wide_init_covers_the_circle() -> None:
     d = datasets.generate("pendulum", 2000, 2, seed=0)
     q0, qd0 = d.states[:, 0, 0], d.states[:, 0, 1]
     assert q0.min() < -3.0 and q0.max() > 3.0  # angles uniform on (-pi, pi)
-    v = datasets.WIDE_VELOCITY["pendulum"]
+    v = systems.get("pendulum").wide.high[1]
     assert np.abs(qd0).max() <= v and np.abs(qd0).max() > 0.9 * v
     env_init = datasets.generate("pendulum", 2000, 2, init="env", seed=0)
     assert np.abs(env_init.states[:, 0, 1]).max() <= 1.0  # Pendulum-v1's U(-1, 1)
@@ -215,8 +219,10 @@ def test_load_rejects_non_datasets(tmp_path) -> None:
 
 
 def test_generate_rejects_bad_arguments() -> None:
-    with pytest.raises(ValueError, match=r"unknown policy 'greedy'; expected one of \('zero', 'random'\)"):
+    with pytest.raises(ValueError, match=r"unknown policy 'greedy'; expected one of \('zero', 'random', 'centred'"):
         datasets.generate("pendulum", 2, 2, policy="greedy")
+    with pytest.raises(ValueError, match=r"policy 'centred' is not one of the pendulum's: expected one of \['zero', "):
+        datasets.generate("pendulum", 2, 2, policy="centred")
     with pytest.raises(ValueError, match="unknown init 'tight'"):
         datasets.generate("pendulum", 2, 2, init="tight")
     with pytest.raises(ValueError, match="unknown system 'segway'"):

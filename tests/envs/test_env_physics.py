@@ -7,7 +7,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from envs_testutil import random_states
+from envs_testutil import SYSTEMS, euler_lagrange_acceleration, random_states
 from gymnasium.envs.classic_control.acrobot import AcrobotEnv
 from gymnasium.envs.classic_control.pendulum import PendulumEnv
 from hypothesis import given, settings
@@ -15,27 +15,30 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from scipy.integrate import solve_ivp
 
-from lagnet_envs import physics
+from lagnet_envs import physics, systems
+from lagnet_envs.systems.acrobot import AcrobotParams
+from lagnet_envs.systems.pendulum import PendulumParams
 
-PARAMS = {
-    "pendulum": physics.PendulumParams(),
-    "acrobot": physics.AcrobotParams(),
-    "cartpole": physics.CartPoleParams(),
-}
-
-# Swings of moderate energy (no passage close to an unstable equilibrium), where the global
-# RK4 error is in its asymptotic O(h^4) regime; chaotic or near-separatrix starts are not.
-MODERATE_STARTS = {
-    "pendulum": [(np.pi - 1.0, 0.0), (np.pi + 0.5, 1.0), (2.0, -0.5)],
-    "acrobot": [(0.3, -0.2, 0.1, 0.0), (-0.5, 1.0, 0.5, -0.5)],
-    "cartpole": [(0.0, np.pi - 1.0, 0.0, 0.0), (0.5, np.pi + 0.5, 0.2, 1.0)],  # (x, theta, x_dot, theta_dot)
-}
+PARAMS = {name: systems.get(name).params() for name in SYSTEMS}
 HORIZON_S = 5.0  # seconds integrated in the reference comparisons
-# Max-over-trajectory error against DOP853 at the default dt (observed: pendulum 4e-4, acrobot 1.5e-2
-# at its coarse dt = 0.2 s, cartpole 1.1e-5 at dt = 0.02 s) and with 4 substeps (all about
-# 16^2 = 256 times smaller).
-RK4_TOL = {("pendulum", 1): 1e-3, ("pendulum", 4): 1e-5, ("acrobot", 1): 3e-2, ("acrobot", 4): 3e-4,
-           ("cartpole", 1): 3e-5, ("cartpole", 4): 2e-7}  # fmt: skip
+
+
+def stable_rest(params: physics.Params) -> np.ndarray:
+    """The configuration of least potential on a grid (revolute coordinates over the circle, prismatic
+    ones over +-1 m), found from the declared ``V`` alone."""
+    axes = [np.linspace(-np.pi, np.pi, 73) if k == physics.REVOLUTE else np.linspace(-1.0, 1.0, 41)
+            for k in params.joints]  # fmt: skip
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, params.q_dim)
+    return grid[np.argmin(physics.potential(grid, params))]
+
+
+def moderate_starts(params: physics.Params) -> list[np.ndarray]:
+    """Swings of moderate energy about the stable rest (no passage close to an unstable equilibrium),
+    where the global RK4 error is in its asymptotic O(h^4) regime; chaotic or near-separatrix starts are not."""
+    q0, n = stable_rest(params), params.q_dim
+    return [np.concatenate([q0 + 0.5 * np.resize(signs, n), 0.3 * np.resize(signs[::-1], n)])
+            for signs in (np.array([1.0, -1.0]), np.array([-1.0, 0.5]))]  # fmt: skip
+
 
 finite = {"allow_nan": False, "allow_infinity": False}
 angles = st.floats(-np.pi, np.pi, **finite)
@@ -70,18 +73,23 @@ def rk4_error(params: physics.Params, s0: np.ndarray, u: float, *, substeps: int
 @pytest.mark.parametrize("u", [0.0, 0.8], ids=["zero-torque", "const-torque"])
 @pytest.mark.parametrize("substeps", [1, 4])
 def test_rk4_matches_dop853(system: str, u: float, substeps: int) -> None:
+    """RK4's error against DOP853 is what its order predicts: the Richardson estimate from a run of
+    half the step, ``16/15 |y_h - y_h/2|``, within a factor 1.5 either way (no tolerance per system)."""
     params = PARAMS[system]
-    for s0 in MODERATE_STARTS[system]:
-        err = rk4_error(params, np.array(s0, dtype=np.float64), u, substeps=substeps)
-        assert err < RK4_TOL[system, substeps], (s0, err)
+    for s0 in moderate_starts(params):
+        err = rk4_error(params, s0, u, substeps=substeps)
+        k = int(round(HORIZON_S / params.dt))
+        runs = [physics.rollout(s0[None], np.full((1, k), u), dataclasses.replace(params, substeps=n))[0]
+                for n in (substeps, 2 * substeps)]  # fmt: skip
+        estimate = 16.0 / 15.0 * float(np.abs(runs[0] - runs[1]).max())
+        assert estimate / 1.5 < err < 1.5 * estimate, (s0, err, estimate)
 
 
 @pytest.mark.parametrize("u", [0.0, 0.8], ids=["zero-torque", "const-torque"])
 def test_rk4_is_fourth_order(system: str, u: float) -> None:
     """Halving the step (2 substeps instead of 1, then 4 instead of 2) divides the error by ~2^4 = 16."""
     params = PARAMS[system]
-    for s0 in MODERATE_STARTS[system]:
-        s0 = np.array(s0, dtype=np.float64)
+    for s0 in moderate_starts(params):
         e1, e2, e4 = (rk4_error(params, s0, u, substeps=n) for n in (1, 2, 4))
         for ratio in (e1 / e2, e2 / e4):
             assert 10.0 < ratio < 22.0, (s0, e1, e2, e4)
@@ -101,39 +109,33 @@ def test_rk4_step_and_rollout_agree(system: str) -> None:
 
 
 def test_rk4_backwards_undoes_forwards(system: str) -> None:
-    """``dt < 0`` integrates back in time (used for the reset history); the round trip is O(dt^5)."""
+    """``dt < 0`` integrates back in time (used for the reset history); the round trip's error is of
+    fifth order: a step of half the length (two substeps) leaves at least 16 times less."""
     params = PARAMS[system]
     s = random_states(params, 50, np.random.default_rng(1), q_max=np.pi, qd_max=1.0)
-    back = physics.rk4_step(physics.rk4_step(s, 0.0, params), 0.0, params, dt=-params.dt)
-    np.testing.assert_allclose(back, s, rtol=0, atol={"pendulum": 1e-5, "acrobot": 1e-3, "cartpole": 1e-7}[system])
+    errors = []
+    for n in (1, 2):
+        p = dataclasses.replace(params, substeps=n)
+        back = physics.rk4_step(physics.rk4_step(s, 0.0, p), 0.0, p, dt=-p.dt)
+        errors.append(np.abs(back - s).max())
+    assert errors[1] < errors[0] / 16 and errors[0] < 1e-2, errors
 
 
 # --------------------------------------------------------------------------- energy
 
 
-@pytest.mark.parametrize(
-    ("system", "dt", "q_max", "qd_max", "seconds", "bound"),
-    [
-        # default dt = 0.05 s, any angle, |theta_dot| <= 3 rad/s: drift observed <= 9e-4 J
-        ("pendulum", 0.05, np.pi, 3.0, 10.0, 2e-3),
-        # the env's start distribution at its default dt = 0.2 s, 500 steps (100 s): RK4 is not
-        # symplectic and drifts slowly, observed 0.012 J of |E| = 24.5 J
-        ("acrobot", 0.2, 0.1, 0.1, 100.0, 0.03),
-        # any configuration, |q_dot| <= 2 rad/s, at dt = 0.05 s: drift observed <= 0.017 J
-        ("acrobot", 0.05, np.pi, 2.0, 10.0, 0.05),
-        # CartPole-v1's dt = 0.02 s, |x| <= pi m, any angle, velocities up to 3 (8): drift observed
-        # 4.5e-6 J (7.3e-5 J, of |E| up to 37 J) over 500 steps
-        ("cartpole", 0.02, np.pi, 3.0, 10.0, 2e-5),
-        ("cartpole", 0.02, np.pi, 8.0, 10.0, 3e-4),
-    ],
-)
-def test_energy_conserved_without_torque(system, dt, q_max, qd_max, seconds, bound) -> None:
-    params = dataclasses.replace(PARAMS[system], dt=dt)
-    s = random_states(params, 500, np.random.default_rng(2), q_max=q_max, qd_max=qd_max)
-    k = int(round(seconds / dt))
-    e = physics.energy(physics.rollout(s, np.zeros((len(s), k)), params), params)  # (500, k + 1)
-    drift = np.abs(e - e[:, :1]).max()
-    assert drift < bound, drift
+def test_energy_conserved_without_torque(system: str) -> None:
+    """Free motion from any configuration with |q_dot| <= 2 for 10 s: RK4 is not symplectic, so the
+    energy drifts, but as h^4 (4 -> 8 substeps: at least 8 times less; observed 16-30) and, at an
+    eighth of the control period, by less than 1e-3 of the energy (observed <= 5.5e-5)."""
+    drifts = []
+    for n in (4, 8):
+        params = dataclasses.replace(PARAMS[system], substeps=n)
+        s = random_states(params, 500, np.random.default_rng(2), q_max=np.pi, qd_max=2.0)
+        k = int(round(10.0 / params.dt))
+        e = physics.energy(physics.rollout(s, np.zeros((len(s), k)), params), params)  # (500, k + 1)
+        drifts.append(np.abs(e - e[:, :1]).max(1) / (np.abs(e).max(1) + 1.0))
+    assert drifts[1].max() < 1e-3 and drifts[1].max() < drifts[0].max() / 8, (drifts[0].max(), drifts[1].max())
 
 
 @SETTINGS
@@ -163,7 +165,7 @@ def test_power_balance(data) -> None:
 )
 def test_acrobot_derivative_is_gymnasium_book(state, torque) -> None:
     state = np.array(state)
-    ours = physics.acrobot_derivative(state, np.float64(torque), PARAMS["acrobot"])
+    ours = physics.derivative(state, np.float64(torque), PARAMS["acrobot"])
     theirs = np.array(AcrobotEnv()._dsdt(np.append(state, torque)))[:4]
     np.testing.assert_allclose(ours, theirs, rtol=1e-10, atol=1e-10)
 
@@ -182,7 +184,7 @@ def test_pendulum_derivative_is_gymnasium_pendulum(theta, theta_dot, u) -> None:
     env.step(np.array([u]))
     gym_thdd = (env.state[1] - theta_dot) / env.dt  # Pendulum-v1 is semi-implicit Euler
     formula = 3 * p.g / (2 * p.l) * np.sin(theta) + 3 * u / (p.m * p.l**2)
-    thd, thdd = physics.pendulum_derivative(np.array([theta, theta_dot]), np.float64(u), p)
+    thd, thdd = physics.derivative(np.array([theta, theta_dot]), np.float64(u), p)
     assert thd == theta_dot
     assert thdd == pytest.approx(formula, rel=1e-12, abs=1e-12)
     assert thdd == pytest.approx(gym_thdd, rel=1e-9, abs=1e-9)  # differencing loses a few digits
@@ -204,28 +206,6 @@ def test_defaults_are_gymnasiums() -> None:
 
 
 # --------------------------------------------------------------------------- Lagrangian
-
-
-def euler_lagrange_acceleration(state: np.ndarray, u: float, params: physics.Params, h: float = 1e-5) -> np.ndarray:
-    """q_ddot from D q_ddot + (dD/dt) q_dot - 1/2 d/dq (q_dot^T D q_dot) + dV/dq = B u.
-
-    Only :func:`physics.mass_matrix`, :func:`physics.potential` and :func:`physics.input_matrix`
-    are used, their q-derivatives by central differences of step ``h`` (error ~ h^2).
-    """
-    n = params.q_dim
-    q, qd = state[:n], state[n:]
-    dD = np.empty((n, n, n))  # dD[k] = dD/dq_k
-    dV = np.empty(n)
-    for k in range(n):
-        e = np.zeros(n)
-        e[k] = h
-        dD[k] = (physics.mass_matrix(q + e, params) - physics.mass_matrix(q - e, params)) / (2 * h)
-        dV[k] = (physics.potential(q + e, params) - physics.potential(q - e, params)) / (2 * h)
-    d_dot = np.einsum("k,kij->ij", qd, dD)
-    grad_kinetic = 0.5 * np.einsum("i,kij,j->k", qd, dD, qd)
-    tau = physics.input_matrix(q, params)[:, 0] * u
-    rhs = tau - d_dot @ qd + grad_kinetic - dV
-    return np.linalg.solve(physics.mass_matrix(q, params), rhs)
 
 
 @SETTINGS
@@ -298,17 +278,19 @@ def test_batched_functions_match_single(data) -> None:
 
 @SETTINGS
 @given(data=st.data())
-def test_positions_link_lengths(data) -> None:
+def test_positions_are_a_chain_of_joints(data) -> None:
+    """The base at the origin, then point ``k + 1`` placed by joint ``k`` from point ``k``: at the fixed
+    length of a rigid link (a revolute joint), or at the distance ``|q_k|`` (a prismatic joint)."""
     system = data.draw(st.sampled_from(sorted(PARAMS)))
     params = PARAMS[system]
     s = np.array(data.draw(st.tuples(*[st.floats(-10, 10)] * params.state_dim)))
     pts = physics.positions(s, params)
-    np.testing.assert_array_equal(pts[0], [0.0, 0.0])  # the pivot (the cartpole's rail centre)
-    if system == "cartpole":  # a prismatic joint: the hinge slides along the rail
-        np.testing.assert_array_equal(pts[1], [s[0], 0.0])
-        pts = pts[1:]
-    lengths = (params.l1, params.l2) if system == "acrobot" else (params.reach,)  # the cartpole's: 2 l
-    np.testing.assert_allclose(np.linalg.norm(np.diff(pts, axis=0), axis=-1), lengths, rtol=1e-12)
+    rest = physics.positions(np.zeros(params.state_dim), params)
+    np.testing.assert_array_equal(pts[0], [0.0, 0.0])
+    for k, kind in enumerate(params.joints):
+        length = np.linalg.norm(pts[k + 1] - pts[k])
+        expected = abs(s[k]) if kind == physics.PRISMATIC else np.linalg.norm(rest[k + 1] - rest[k])
+        assert length == pytest.approx(expected, rel=1e-12, abs=1e-12), (k, kind)
 
 
 def test_positions_conventions() -> None:
@@ -334,14 +316,14 @@ def test_params_validation() -> None:
     with pytest.raises(TypeError, match="unknown pendulum parameter.*'mass'"):
         physics.params_for("pendulum", mass=2.0)
     with pytest.raises(ValueError, match=r"PendulumParams\.g must be a finite positive"):
-        physics.PendulumParams(g=-1.0)
+        PendulumParams(g=-1.0)
     with pytest.raises(ValueError, match=r"AcrobotParams\.dt must be a finite positive"):
-        physics.AcrobotParams(dt=0.0)
+        AcrobotParams(dt=0.0)
     with pytest.raises(ValueError, match=r"AcrobotParams\.l2 must be a finite positive"):
-        physics.AcrobotParams(l2=float("nan"))
-    with pytest.raises(ValueError, match=r"substeps must be an int >= 1"):
-        physics.PendulumParams(substeps=0)
+        AcrobotParams(l2=float("nan"))
+    with pytest.raises(ValueError, match=r"substeps must be an int in \[1, 1000\], got 0"):
+        PendulumParams(substeps=0)
     with pytest.raises(dataclasses.FrozenInstanceError):
-        physics.PendulumParams().g = 9.81  # type: ignore[misc]
+        PendulumParams().g = 9.81  # type: ignore[misc]
     assert physics.params_for("acrobot", g=1.6).g == 1.6
     assert physics.params_for("cartpole", rail=1.8).rail == 1.8

@@ -10,8 +10,12 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from lagnet_envs import physics, render
+from lagnet_envs.systems import cartpole
+from lagnet_envs.systems.acrobot import AcrobotParams
+from lagnet_envs.systems.cartpole import CartPoleParams
+from lagnet_envs.systems.pendulum import PendulumParams
 
-PEND, ACRO, CART = physics.PendulumParams(), physics.AcrobotParams(), physics.CartPoleParams()
+PEND, ACRO, CART = PendulumParams(), AcrobotParams(), CartPoleParams()
 SIZE, ARM = 32, 0.25  # the observation's image side (pixels) and arm width (fraction of the reach)
 
 
@@ -187,15 +191,15 @@ def test_level_scales_the_brightness() -> None:
 
 
 def cartpole_pixels_per_metre(size: int = SIZE) -> float:
-    return size / (2 * render.cartpole_extent(CART))
+    return size / (2 * cartpole.cartpole_extent(CART))
 
 
 def test_cartpole_camera_shows_the_rail_and_the_bodies_by_brightness() -> None:
     """32 px span 6 m: 5.33 px/m, so the pole (1 m) is 5.3 px long and 1.3 px wide, the cart 5.3 x
     2.1 px; 1 cm of x moves the image 0.053 px, 1 degree of theta the pole's tip 0.093 px."""
-    assert render.cartpole_extent(CART) == pytest.approx(3.0)
+    assert cartpole.cartpole_extent(CART) == pytest.approx(3.0)
     assert cartpole_pixels_per_metre() == pytest.approx(32 / 6)
-    scene = render.CARTPOLE_SCENE
+    scene = cartpole.CARTPOLE_SCENE
     pole, cart, rail = round(255 * scene.pole_level), round(255 * scene.cart_level), round(255 * scene.rail_level)
     assert pole > cart > rail > 0
     img = render.draw(np.array([0.0, np.pi / 2, 0.0, 0.0]), CART, size=256, arm_width=ARM)
@@ -213,7 +217,7 @@ def test_bodies_in_view_at_the_rail_ends(size: int, sign: float) -> None:
     reached by the anti-aliasing ramp at most (observed 46 of the cart's 128, 105 of the pole's 255
     at 32 px), never by a fully covered pixel; 20 cm further out, the cart is cut."""
     edge = 0 if sign < 0 else size - 1
-    scene = render.CARTPOLE_SCENE
+    scene = cartpole.CARTPOLE_SCENE
     cart_level, pole_level = round(255 * scene.cart_level), round(255 * scene.pole_level)
     at_bound = render.draw(np.array([sign * 2.4, 0.0, 0.0, 0.0]), CART, size=size, arm_width=ARM)
     assert at_bound[:, edge].max() < cart_level
@@ -223,15 +227,15 @@ def test_bodies_in_view_at_the_rail_ends(size: int, sign: float) -> None:
     assert beyond[:, edge].max() == cart_level
 
 
-def recover_centroid(img: np.ndarray, params: physics.CartPoleParams = CART) -> tuple[float, float]:
+def recover_centroid(img: np.ndarray, params: CartPoleParams = CART) -> tuple[float, float]:
     """``(x, theta)`` from one frame by moments: the pole alone is what is brighter than the cart;
     its centroid is the pole's middle, its principal axis the pole's direction up to a half-turn,
     which the cart (the mass of the cart band) and the sign of the centroid's height settle."""
     size = img.shape[-1]
-    scale = size / (2 * render.cartpole_extent(params))
+    scale = size / (2 * cartpole.cartpole_extent(params))
     c = (np.arange(size) - (size - 1) / 2.0) / scale  # pixel centres (m)
     gx, gy = np.meshgrid(c, -c)
-    scene = render.CARTPOLE_SCENE
+    scene = cartpole.CARTPOLE_SCENE
     cart_level = round(255 * scene.cart_level)
     img = img.astype(np.float64)
     w = np.maximum(img - cart_level, 0.0)  # the pole's core: brighter than the cart and the rail

@@ -6,23 +6,24 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
-from envs_testutil import BALANCE_IDS, system_of
+from envs_testutil import mixed_ending_kwargs, task_of
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 from lagnet_envs import LagVectorEnv
 
 N = 3
-# A short time limit and, for the acrobot, a strong motor, so that a short run sees both
-# truncations and terminations, hence autoresets of either kind (random pushes topple the
-# balanced pole in 10-40 steps).
-EPISODE = {"pendulum": 9, "acrobot": 25, "cartpole": 25}
-KWARGS = {"pendulum": {}, "acrobot": {"max_torque": 10.0}, "cartpole": {}}
+# A short time limit and a motor strong enough that a short run sees both truncations and
+# terminations, hence autoresets of either kind.
+EPISODE = 25
 STEPS = 90
 
 
+def run_kwargs(env_id: str) -> dict:
+    return {"max_episode_steps": EPISODE, **mixed_ending_kwargs(env_id, EPISODE)}
+
+
 def make_both(env_id: str, **vec_kwargs):
-    system = system_of(env_id)
-    kwargs = {"max_episode_steps": EPISODE[system], **KWARGS[system]}
+    kwargs = run_kwargs(env_id)
     venv = gym.make_vec(env_id, num_envs=N, vectorization_mode="vector_entry_point", **kwargs, **vec_kwargs)
     envs = [gym.make(env_id, **kwargs) for _ in range(N)]
     return venv, envs
@@ -73,7 +74,7 @@ def test_next_step_matches_single_envs(env_id: str) -> None:
             counts["terminated"] += te
             counts["truncated"] += tr
     assert counts["truncated"] > 0 and counts["autoreset"] > 0
-    if system_of(env_id) == "acrobot" or env_id in BALANCE_IDS:
+    if task_of(env_id).terminates:
         assert counts["terminated"] > 0, counts
 
 
@@ -204,8 +205,7 @@ def run_against_sync(env_id: str, mode: AutoresetMode, steps: int = STEPS):
     Yields ``(native step, sync step)`` for every step; when ``mode`` is DISABLED, the sub-envs
     that ended are reset through ``reset(options={"reset_mask": done})`` in both.
     """
-    system = system_of(env_id)
-    kwargs = {"max_episode_steps": EPISODE[system], **KWARGS[system]}
+    kwargs = run_kwargs(env_id)
     ours = gym.make_vec(env_id, N, vectorization_mode="vector_entry_point", autoreset_mode=mode, **kwargs)
     sync = gym.make_vec(env_id, N, vectorization_mode="sync", vector_kwargs={"autoreset_mode": mode}, **kwargs)
     for a, b in zip(ours.reset(seed=5), sync.reset(seed=5), strict=True):
