@@ -500,13 +500,7 @@ def _plan(params, arm_width: float) -> _Plan:
     level; and the static bodies, drawn apart."""
     system = params.declaration
     bodies = system.bodies(params, arm_width)
-    moving = [b for b in bodies if not b.static]
-    if not moving:
-        raise ValueError(f"the {system.name} declares no moving body to draw")
-    for b in moving:
-        if b.start.point is None or b.end.point is None:
-            raise ValueError(f"body {b.name!r} of the {system.name} has one end on the world and one on the "
-                             "kinematics; anchor both ends to kinematic points (with offsets)")  # fmt: skip
+    moving = [b for b in bodies if not b.static]  # at least one (checked when the system registers)
     anchors, widths, levels = [moving[0].start], [], []
     for b in moving:
         if anchors[-1] != b.start:  # a joining arm to the body's start

@@ -19,6 +19,7 @@ read the declaration's fields, so a new system is one module (see ``docs/adding_
 from __future__ import annotations
 
 import dataclasses
+import math
 import sys
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -112,6 +113,15 @@ class Body:
     level: float = 1.0
     parent: int | None = None
     joint: int | None = None
+
+    def __post_init__(self) -> None:
+        if (self.start.point is None) != (self.end.point is None):
+            raise ValueError(f"body {self.name!r} has one end on the world and one on the kinematics; anchor "
+                             "both ends to kinematic points (with offsets), or both to the world (a static body)")
+        if not (isinstance(self.width, (int, float)) and math.isfinite(self.width) and self.width > 0):
+            raise ValueError(f"body {self.name!r}: width must be a finite number > 0 (m), got {self.width!r}")
+        if not (isinstance(self.level, (int, float)) and 0 < self.level <= 1):
+            raise ValueError(f"body {self.name!r}: level must be in (0, 1], got {self.level!r}")
 
     @property
     def static(self) -> bool:
@@ -312,6 +322,26 @@ def _check_declaration(s: System) -> None:
         raise ValueError(f"System.collection_policy must be one of {known}, got {s.collection_policy!r}")
 
 
+def _check_bodies(system: System) -> None:
+    """The bodies of the default parameters: anchored to existing points, moved by existing joints."""
+    params = system.params()
+    bodies = system.bodies(params, 0.25)
+    points = len(system.kinematics([0.0] * system.state_dim, params, np))
+    if not bodies or all(b.static for b in bodies):
+        raise ValueError(f"the {system.name} declares no moving body to draw")
+    for b in bodies:
+        if not isinstance(b, Body):
+            raise TypeError(f"the bodies of the {system.name} must be Body, got {b!r}")
+        for anchor in (b.start, b.end):
+            if anchor.point is not None and not 0 <= anchor.point < points:
+                raise ValueError(f"body {b.name!r} of the {system.name} is anchored to point {anchor.point}; "
+                                 f"the kinematics has {points}")  # fmt: skip
+        if b.joint is not None and not 0 <= b.joint < system.q_dim:
+            raise ValueError(f"body {b.name!r} of the {system.name} names joint {b.joint}; it has {system.q_dim}")
+        if b.parent is not None and not 0 <= b.parent < len(bodies):
+            raise ValueError(f"body {b.name!r} of the {system.name} names parent {b.parent}; it has {len(bodies)}")
+
+
 # --------------------------------------------------------------------------- the registry
 
 _SYSTEMS: dict[str, System] = {}
@@ -357,6 +387,7 @@ def register(system: System) -> System:
         raise ValueError(f"a system called {system.name!r} is registered already; choose another name")
     if system.params in _BY_PARAMS:
         raise ValueError(f"{system.params.__name__} is the parameter class of {_BY_PARAMS[system.params].name!r}")
+    _check_bodies(system)
     specs = _env_specs(system)
     for spec in specs:
         if spec.id in _ENVS or spec.id in gym_registry:
