@@ -294,3 +294,24 @@ def test_a_10_newton_motor_swings_the_pole_up_within_the_episode() -> None:
         assert np.all(th_up[200:] < 0.1), seed  # up by 4 s and stays up
         assert np.abs(states[:, 0]).max() < 2.0  # on the drawn rail all along
         assert ret > 400, (seed, ret)
+
+
+# --------------------------------------------------------------------------- the edge of the view
+
+
+def test_the_swingup_cart_never_leaves_the_view() -> None:
+    """Pushing one way for the whole episode used to carry the swing-up's cart to x = 454 m, where every
+    frame is the rail alone. The episode ends when the cart passes the rail's end (|x| > 2.4 m, as
+    CartPole-v1's), and every frame until then shows the whole cart."""
+    env = gym.make("LagCartPoleSwingupPixel-v0")
+    env.reset(seed=0)
+    cart = round(255 * cartpole.CARTPOLE_SCENE.cart_level)
+    for t in range(500):
+        obs, _, term, trunc, info = env.step(np.array([1.0], np.float32))
+        frame = obs[-1]
+        if term:
+            break
+        assert abs(info["state"][0]) <= P.rail
+        cols = np.flatnonzero((frame == cart).any(0))  # fully covered cart pixels
+        assert cols.size and cols.max() < frame.shape[-1] - 1, t  # the cart's end inside the frame
+    assert term and not trunc and P.rail < info["state"][0] < P.rail + 0.5, (t, info["state"])

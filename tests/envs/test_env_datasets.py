@@ -304,3 +304,33 @@ def test_generate_rejects_what_the_envs_reject(kwargs: dict, error: type, match:
         env_id = "LagAcrobotPixel-v0" if "continuous" in env_kwargs else "LagPendulumPixel-v0"
         with pytest.raises(error, match=match):
             gym.make(env_id, **env_kwargs)
+
+
+@pytest.mark.parametrize("task", ["balance", "swingup"])
+def test_cartpole_collection_policy_keeps_the_cart_in_view(task: str) -> None:
+    """The cartpole's collection policy (random forces plus a weak pull to the rail's centre) keeps
+    the cart in view over 100-step trajectories from wide starts, where random forces drive it out.
+
+    Observed over 1,000 trajectories (docs/cartpole.md): the cart whole in view (|x| <= 2.5 m) in
+    99.8 % (balance) / 100 % (swing-up) of frames, against 92.6 % / 96.8 % with random forces.
+    """
+    assert systems.get("cartpole").collection_policy == "centred"
+    out = {}
+    for policy in ("random", "centred"):
+        d = datasets.generate("cartpole", 300, 100, policy=policy, task=task, seed=0, size=8)
+        out[policy] = (np.abs(d.states[..., 0]) <= 2.5).mean()  # frames with the whole cart in view
+    assert out["centred"] > 0.995 and out["random"] < 0.98, out
+
+
+def test_cartpole_collection_policy_replays_exactly() -> None:
+    """Its forces are closed loop (they depend on the state reached), stored as float32, and replay exactly."""
+    for task, env_id in (("swingup", "LagCartPoleSwingupPixel-v0"), ("balance", "LagCartPolePixel-v0")):
+        d = datasets.generate("cartpole", 3, 12, policy="centred", task=task, seed=2)
+        assert d.meta["policy"] == "centred"
+        env = gym.make(env_id, max_episode_steps=-1).unwrapped
+        for i in range(len(d)):
+            obs, _ = env.reset(options={"state": d.states[i, 0]})
+            for t in range(d.horizon - 1):
+                obs, reward, terminated, _, info = env.step(torque_to_action(float(d.actions[i, t, 0]), env))
+                np.testing.assert_array_equal(info["state"], d.states[i, t + 1])
+                np.testing.assert_array_equal(obs, d.obs[i, t + 1])

@@ -320,3 +320,66 @@ def test_step_after_partial_first_reset_raises() -> None:
         venv.step(np.zeros((2, 1), np.float32))
     venv.reset(options={"reset_mask": np.array([False, True])})
     venv.step(np.zeros((2, 1), np.float32))
+
+
+# --------------------------------------------------------------------------- reset options
+
+
+def test_reset_from_given_states_as_single_envs(env_id: str) -> None:
+    """``options={"state": s}`` starts every sub-env from ``s``, as it does a single env and as
+    gymnasium's ``SyncVectorEnv`` (which passes the same options to each) does; one state per
+    sub-env ``(N, state_dim)`` starts each from its own; with ``reset_mask``, only those reset."""
+    params = gym.make(env_id).unwrapped.params
+    s = 0.3 * np.arange(1, params.state_dim + 1, dtype=np.float64)
+    ours = gym.make_vec(env_id, N, vectorization_mode="vector_entry_point")
+    sync = gym.make_vec(env_id, N, vectorization_mode="sync")
+    obs, info = ours.reset(seed=0, options={"state": s})
+    sync_obs, sync_info = sync.reset(seed=0, options={"state": s})
+    np.testing.assert_array_equal(info["state"], np.tile(s, (N, 1)))
+    np.testing.assert_array_equal(obs, sync_obs)
+    np.testing.assert_array_equal(info["state"], sync_info["state"])
+    single_obs, _ = gym.make(env_id).reset(seed=0, options={"state": s})
+    np.testing.assert_array_equal(obs[1], single_obs)
+    rows = s + np.arange(N)[:, None] * 0.1
+    _, info = ours.reset(options={"state": rows})
+    np.testing.assert_array_equal(info["state"], rows)
+    mask = np.array([False, True, False])
+    _, info = ours.reset(options={"state": np.zeros((N, params.state_dim)), "reset_mask": mask})
+    np.testing.assert_array_equal(info["state"][~mask], rows[~mask])  # untouched
+    np.testing.assert_array_equal(info["state"][1], np.zeros(params.state_dim))
+    ours.step(np.stack([ours.single_action_space.sample() for _ in range(N)]))
+
+
+def test_bad_reset_options_are_refused() -> None:
+    """Unknown keys and states of the wrong shape are refused, by the single and the vector env alike
+    (they used to be ignored by the vector env, which then drew random states)."""
+    venv = LagVectorEnv("acrobot", num_envs=N, pixels=False)
+    env = gym.make("LagAcrobot-v0").unwrapped
+    for target, known in ((venv, r"\['state', 'reset_mask'\]"), (env, r"\['state'\]")):
+        with pytest.raises(ValueError, match=rf"unknown reset option\(s\) \['stat'\]; known: {known}"):
+            target.reset(options={"stat": np.zeros(4)})
+        with pytest.raises(TypeError, match=r"reset options must be a dict or None, got list"):
+            target.reset(options=[("state", np.zeros(4))])
+    with pytest.raises(ValueError, match=r"options\['state'\] must be one state \(4,\) for every sub-environment, "
+                                         r"or one per sub-environment \(3, 4\)"):  # fmt: skip
+        venv.reset(options={"state": np.zeros((2, 4))})
+    with pytest.raises(ValueError, match=r"options\['state'\]\[1\] must be finite with shape \(4,\)"):
+        venv.reset(options={"state": np.array([[0.0] * 4, [np.nan] * 4, [0.0] * 4])})
+    with pytest.raises(ValueError, match=r"options\['state'\] must be finite with shape \(4,\)"):
+        venv.reset(options={"state": np.full(4, 1e300)})
+    venv.reset(options={})  # empty options: a plain reset
+    env.reset(options={})
+
+
+def test_sub_env_reset_from_a_state() -> None:
+    """SB3's ``env_method("reset", options=...)`` on a sub-environment honours ``"state"`` as a single env."""
+    venv = LagVectorEnv("pendulum", num_envs=N, pixels=True)
+    venv.reset(seed=0)
+    before = venv.state.copy()
+    obs, info = venv.sub_env(2).reset(options={"state": np.array([0.5, -0.25])})
+    np.testing.assert_array_equal(info["state"], [0.5, -0.25])
+    np.testing.assert_array_equal(venv.state[:2], before[:2])
+    single = gym.make("LagPendulumPixel-v0")
+    np.testing.assert_array_equal(obs, single.reset(options={"state": np.array([0.5, -0.25])})[0])
+    with pytest.raises(ValueError, match=r"unknown reset option\(s\) \['reset_mask'\]; known: \['state'\]"):
+        venv.sub_env(0).reset(options={"reset_mask": np.ones(N, bool)})
