@@ -284,6 +284,12 @@ class System:
     def default_params(self) -> Params:
         return self.params()
 
+    def body_lengths(self, params: Params, arm_width: float) -> tuple[float, ...]:
+        """The length of each body's segment (m), capsule caps excluded (the bodies are rigid: the
+        length is the same in every state; measured at the all-zero state)."""
+        seg = body_segments(self, np.zeros(self.state_dim), params, arm_width=arm_width)
+        return tuple(float(v) for v in np.linalg.norm(seg[:, 1] - seg[:, 0], axis=-1))
+
     def pixels_per_metre(self, params: Params, size: int, arm_width: float) -> float:
         """The camera's scale for ``size``-pixel frames."""
         return size / (2.0 * self.extent(params, arm_width))

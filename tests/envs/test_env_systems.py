@@ -121,6 +121,8 @@ def test_bodies_follow_the_kinematics(system: str) -> None:
     alone = [render.rasterize(segments[:, b], size=32, width=body.width, extent=extent, level=body.level)
              for b, body in enumerate(bodies)]  # fmt: skip
     assert np.abs(np.max(alone, axis=0).astype(int) - frames).max() <= 1
+    lengths = np.linalg.norm(segments[:, :, 1] - segments[:, :, 0], axis=-1)  # (50, n_bodies): rigid bodies
+    np.testing.assert_allclose(lengths, np.broadcast_to(decl.body_lengths(params, 0.25), lengths.shape), atol=1e-12)
     for b, body in enumerate(bodies):
         assert body.static == (body.joint is None)  # a moving body names the joint that moves it
         if body.parent is not None:
