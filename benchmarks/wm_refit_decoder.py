@@ -24,6 +24,7 @@ from tqdm import tqdm
 
 import world_model as wm
 from lagnet_envs import datasets
+from world_model.dream import divergence
 from world_model.model.lagnetvip import LagNetViP
 
 RESET_SEED_OFFSET = 30_000  # env-reset frames: neither the training (+0) nor the evaluation (+10,000) seed
@@ -39,6 +40,8 @@ class Args:
     lr: float = 3e-4
     trajectories: int = 3000
     seed: int = 0
+    dyn_weight: float = 0.0  # > 0: add the paper's L_dyn (decoded rollouts of the training sequences)
+    dyn_batch: int = 32
 
 
 def last_frames(data: datasets.Dataset) -> torch.Tensor:
@@ -56,14 +59,20 @@ def refit(a: Args) -> LagNetViP:
     model.load_state_dict(source.state_dict())
     model.eval()
     d, system = config.data, config.model.system
+    wide = datasets.generate(system, a.trajectories, d.horizon, policy=d.policy, init=d.init, seed=d.seed)
+    seq_obs = torch.from_numpy(np.ascontiguousarray(wide.obs))  # (N, T, 3, H, W) uint8
+    seq_actions = torch.from_numpy(np.ascontiguousarray(wide.actions))
     frames = torch.cat([
-        last_frames(datasets.generate(system, a.trajectories, d.horizon, policy=d.policy, init=d.init, seed=d.seed)),
+        last_frames(wide),
         last_frames(datasets.generate(system, a.trajectories, d.horizon, policy=d.policy, init="env",
                                       seed=d.seed + RESET_SEED_OFFSET)),
     ])
     with torch.no_grad():
         q, _ = model.encode_frames(frames.view(len(frames), 1, *frames.shape[-2:]))  # (N, 1, n)
+    model.requires_grad_(False)
     params = list(model.decoder.parameters())
+    for t in params:
+        t.requires_grad_(True)
     opt = torch.optim.Adam(params, lr=a.lr)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.5 * (1 + math.cos(math.pi * s / a.steps)))
     g = torch.Generator().manual_seed(a.seed)
@@ -72,13 +81,20 @@ def refit(a: Args) -> LagNetViP:
         idx = torch.randint(len(frames), (a.batch_size,), generator=g)
         x = model.decode_configurations(q[idx]).view(a.batch_size, 1, *frames.shape[-2:])
         loss = ((x - frames[idx]) ** 2).mean()
+        if a.dyn_weight > 0:  # the decoder also draws the rollout, as L_dyn trained it; dynamics frozen
+            j = torch.randint(len(seq_obs), (a.dyn_batch,), generator=g)
+            true = seq_obs[j].float() / 255
+            pred = model.predict(true[:, 0], seq_actions[j])
+            loss = loss + a.dyn_weight * ((pred[:, 1:] - true[:, 1:]) ** 2).mean()
         opt.zero_grad()
         loss.backward()
         opt.step()
         sched.step()
     meta = dict(model.training_meta or {})
     meta["decoder_refit"] = {"overlap": a.overlap, "steps": a.steps, "lr": a.lr, "frames": len(frames),
+                             "dyn_weight": a.dyn_weight,
                              "final_loss": float(loss.detach()), "seconds": round(time.time() - t0, 1)}
+    meta[divergence.META_KEY] = divergence.bound_record(model)  # keyed by the weights, the decoder's too
     wm.save(a.out, model, config, training=meta)
     return model
 
@@ -91,6 +107,7 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=Args.steps)
     p.add_argument("--lr", type=float, default=Args.lr)
     p.add_argument("--trajectories", type=int, default=Args.trajectories)
+    p.add_argument("--dyn-weight", type=float, default=Args.dyn_weight)
     torch.set_num_threads(1)
     refit(Args(**vars(p.parse_args())))
 

@@ -39,7 +39,8 @@ def store(path: Path) -> float:
     assert new_tensors.keys() == tensors.keys() and all(torch.equal(new_tensors[k], tensors[k]) for k in tensors)
     assert {k: v for k, v in new_meta.items() if k != "training"} == {k: v for k, v in meta.items() if k != "training"}
     old, new = json.loads(meta["training"]), json.loads(new_meta["training"])
-    assert {k: v for k, v in new.items() if k != divergence.META_KEY} == old
+    others = {k: v for k, v in old.items() if k != divergence.META_KEY}  # a stale record is replaced
+    assert {k: v for k, v in new.items() if k != divergence.META_KEY} == others
     again = wm.load(path)
     assert divergence.divergence_bound(again) == training[divergence.META_KEY]["value"]
     return training[divergence.META_KEY]["value"]
