@@ -19,6 +19,7 @@ from wm_testutil import REPO, subprocess_env, usage_error
 import world_model as wm
 from lagnet_envs import datasets
 from world_model import cli, mbrl
+from world_model.mbrl import fit
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -325,8 +326,8 @@ def test_a_non_finite_batch_is_skipped_and_most_of_them_fail_the_phase(monkeypat
     from world_model.train import TensorData, TrainingDiverged
 
     config = mbrl.default_config("pendulum", "tiny")
-    model = mbrl._fresh_model(config)
-    optimizer = mbrl._optimizer(model)
+    model = fit.fresh_model(config)
+    optimizer = fit.new_optimizer(model)
     episodes = mbrl.collect(model, None, config, 0).episodes
     data = TensorData(mbrl.to_sequences(episodes, 4, 4))
     real_losses = model.losses

@@ -1,4 +1,4 @@
-"""Issue 13 D1: world_model.agent_checkpoint stores SB3 agents and replay buffers as tensors,
+"""Issue 13 D1: world_model.mbrl.agent_checkpoint stores SB3 agents and replay buffers as tensors,
 arrays and JSON, rebuilds them exactly, and refuses a tampered file (naming it) without
 running anything."""
 
@@ -14,8 +14,8 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
-from world_model.agent_checkpoint import ALGOS, load_agent, load_replay_buffer, save_agent, save_replay_buffer
 from world_model.checkpoint import CheckpointError
+from world_model.mbrl.agent_checkpoint import ALGOS, load_agent, load_replay_buffer, save_agent, save_replay_buffer
 
 #: Small budgets: a few gradient steps of each algorithm, so that optimizers have state.
 KWARGS = {

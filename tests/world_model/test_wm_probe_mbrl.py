@@ -23,6 +23,7 @@ import pytest
 from wm_testutil import REPO, subprocess_env, usage_error
 
 from world_model import cli, mbrl
+from world_model.mbrl import loop, outputs
 
 #: The tiny loop with short budgets; every run directory of this file is made with these options.
 OPTIONS = ["--preset", "tiny", "--eval-episodes", "0", "--dream-steps", "64"]
@@ -133,8 +134,8 @@ def test_planted_files_in_a_run_directory_run_nothing(run_dir: Path, tmp_path: P
 
 
 def test_planted_top_level_agent_is_refused(run_dir: Path, tmp_path: Path) -> None:
-    from world_model.agent_checkpoint import load_agent
     from world_model.checkpoint import CheckpointError
+    from world_model.mbrl.agent_checkpoint import load_agent
 
     marker = tmp_path / "code-ran"
     for content in (malicious_sb3_zip(marker), malicious_pickle(marker)):
@@ -194,14 +195,14 @@ class Killed(BaseException):
 def test_outputs_are_the_committed_iterations_after_a_kill(run_dir: Path, capsys, monkeypatch) -> None:
     """Killed between writing state.json and copying the latest model and agent to the top level:
     the top-level files used to stay stale forever (--resume: 'already has 2 iterations')."""
-    real_copy = mbrl._copy
+    real_copy = outputs._copy
 
     def killed_after_commit(src: Path, dst: Path) -> None:
         if json.loads((run_dir / "state.json").read_text())["iteration"] == 2:
             raise Killed
         real_copy(src, dst)
 
-    monkeypatch.setattr(mbrl, "_copy", killed_after_commit)
+    monkeypatch.setattr(outputs, "_copy", killed_after_commit)
     with pytest.raises(Killed):
         cli.main(argv(run_dir, "--resume", "--iterations", "2"))
     monkeypatch.undo()
@@ -245,7 +246,7 @@ def hold_lock(out: Path):
 
 @pytest.mark.parametrize("extra", [["--resume", "--iterations", "2"], ["--overwrite"]])
 def test_second_process_on_a_run_directory_is_refused(run_dir: Path, capsys, monkeypatch, extra) -> None:
-    monkeypatch.setattr(mbrl, "_iteration", lambda *a, **k: pytest.fail("a second process worked in the run"))
+    monkeypatch.setattr(loop, "_iteration", lambda *a, **k: pytest.fail("a second process worked in the run"))
     before = snapshot(run_dir)
     fd = hold_lock(run_dir)
     try:

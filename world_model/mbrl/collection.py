@@ -1,0 +1,177 @@
+"""Real episodes: recording them whole, collecting them with the loop's actor, evaluating it,
+and cutting episodes into the world model's training sequences."""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import gymnasium as gym
+import numpy as np
+
+from lagnet_envs import datasets
+from world_model.mbrl.config import EVAL_SEED, REAL_ENV_IDS, MBRLConfig, stage_seed
+from world_model.model import LagNetViP
+from world_model.wrappers import EncodeObservation
+
+__all__ = ["EpisodeRecorder", "Collected", "collect", "evaluate_agent", "to_sequences", "planner"]
+
+
+class EpisodeRecorder(gym.Wrapper):
+    """Records the current episode of a real pixel env: its frames, torques, rewards,
+    terminations and true states, in the layout of a one-trajectory :class:`Dataset`.
+
+    Wrap it in :class:`EncodeObservation` so that the agent sees latents while the raw
+    frames are kept.
+    """
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.frames: list[np.ndarray] = []
+        self.torques: list[float] = []
+        self.rewards: list[float] = []
+        self.terminated: list[bool] = []
+        self.states: list[np.ndarray] = []
+
+    def reset(self, **kwargs: Any):
+        obs, info = self.env.reset(**kwargs)
+        self.frames, self.states = list(obs), [info["state"]]  # the 3 frames of the first observation
+        self.torques, self.rewards, self.terminated = [], [], []
+        return obs, info
+
+    def step(self, action):
+        torque = float(np.asarray(self.env.unwrapped.task.torque(action)).reshape(()))
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.frames.append(obs[-1])
+        self.torques.append(torque)
+        self.rewards.append(float(reward))
+        self.terminated.append(bool(terminated))
+        self.states.append(info["state"])
+        return obs, reward, terminated, truncated, info
+
+    def episode(self, meta: dict[str, Any]) -> datasets.Dataset:
+        """The episode so far as a Dataset of one trajectory (``T`` = its observations)."""
+        return datasets.Dataset(
+            np.stack(self.frames)[None],
+            np.asarray(self.torques, np.float32).reshape(1, -1, 1),
+            np.asarray(self.rewards, np.float32)[None],
+            np.asarray(self.terminated, np.bool_)[None],
+            np.stack(self.states).astype(np.float64)[None],
+            meta={"system": self.env.unwrapped.task.system, **meta},
+        )
+
+
+def _real_env(model: LagNetViP, system: str) -> tuple[gym.Env, EpisodeRecorder]:
+    recorder = EpisodeRecorder(gym.make(REAL_ENV_IDS[system]))
+    return EncodeObservation(recorder, model), recorder
+
+
+def _play(env: gym.Env, policy, seed: int, max_steps: int | None = None) -> tuple[float, bool]:
+    """The return of one episode, and whether it ended (``False``: cut after ``max_steps``)."""
+    obs, _ = env.reset(seed=seed)
+    done, total, steps = False, 0.0, 0
+    while not done and (max_steps is None or steps < max_steps):
+        obs, reward, terminated, truncated, _ = env.step(policy(obs))
+        total += float(reward)
+        done = terminated or truncated
+        steps += 1
+    return total, done
+
+
+class Collected(NamedTuple):
+    episodes: list[datasets.Dataset]  # the last one cut short when collecting a number of steps
+    returns: list[float]  # of the episodes that ended
+
+
+def planner(model: LagNetViP, config: MBRLConfig, seed: int):
+    """The controller of ``actor="planner"`` on ``model`` (it acts on pixel observations)."""
+    from world_model.control import DEFAULT_CONTROLLER, make_controller
+
+    return make_controller(config.controller or DEFAULT_CONTROLLER[config.system], model, seed=seed)
+
+
+def _actor(model: LagNetViP, agent, config: MBRLConfig, seed: int, *, trained: bool, deterministic: bool):
+    """The real env and ``policy(obs)`` of the actor, with its ``start(seed)`` to call at each episode
+    and its name: the planner on pixels (once the model is ``trained``), the agent (stochastic unless
+    ``deterministic``) on encoded latents, or uniform random actions before there is either."""
+    if config.actor == "planner" and trained:
+        env = EpisodeRecorder(gym.make(REAL_ENV_IDS[config.system]))
+        ctrl = planner(model, config, seed)
+        return env, env, (lambda obs: ctrl.predict(obs)[0]), ctrl.reset, "planner"
+    env, recorder = _real_env(model, config.system)
+    env.action_space.seed(seed)
+    if agent is None:
+        return env, recorder, (lambda obs: env.action_space.sample()), (lambda s: None), "random"
+    return env, recorder, (lambda obs: agent.predict(obs, deterministic=deterministic)[0]), (lambda s: None), \
+        config.algo
+
+
+def collect(model: LagNetViP, agent, config: MBRLConfig, iteration: int) -> Collected:
+    """Real episodes with the actor (the agent's stochastic actions, or the planner; uniform random
+    before there is either): ``initial_episodes`` in iteration 0, ``episodes`` later, or
+    ``real_steps`` steps in every iteration if that is set."""
+    from stable_baselines3.common.utils import set_random_seed
+
+    seed = stage_seed(config.seed, iteration, "collect")
+    set_random_seed(seed)  # SB3 samples its stochastic actions from torch's global generator
+    trained = iteration > 0 or bool(config.checkpoint)
+    env, recorder, policy, start, source = _actor(model, agent, config, seed, trained=trained, deterministic=False)
+    episodes = config.initial_episodes if iteration == 0 else config.episodes
+    rng = np.random.default_rng(seed)
+    out: list[datasets.Dataset] = []
+    returns: list[float] = []
+    used = 0
+    while (used < config.real_steps) if config.real_steps else (len(out) < episodes):
+        s = int(rng.integers(2**31))
+        start(s)
+        total, ended = _play(env, policy, s, (config.real_steps - used) if config.real_steps else None)
+        out.append(recorder.episode({"policy": source, "iteration": iteration, "episode": len(out), "seed": s,
+                                     "ended": ended}))
+        used += out[-1].horizon - 1
+        if ended:
+            returns.append(total)
+    env.close()
+    return Collected(out, returns)
+
+
+def evaluate_agent(model: LagNetViP, agent, config: MBRLConfig, seeds: list[int] | None = None) -> list[float]:
+    """Returns of held-out real episodes of the actor (the agent's deterministic actions, or the
+    planner): ``seeds``, by default ``eval_episodes`` seeds ``EVAL_SEED + seed + i``."""
+    seeds = [EVAL_SEED + config.seed + i for i in range(config.eval_episodes)] if seeds is None else seeds
+    env, _, policy, start, _ = _actor(model, agent, config, stage_seed(config.seed, 0, "agent"), trained=True,
+                                      deterministic=True)
+    returns = []
+    for s in seeds:
+        start(s)
+        returns.append(_play(env, policy, s)[0])
+    env.close()
+    return returns
+
+
+def to_sequences(episodes: list[datasets.Dataset], length: int, stride: int = 1) -> datasets.Dataset:
+    """Cut trajectories into sequences of ``length`` observations starting every ``stride`` steps.
+
+    A trajectory of ``T`` observations gives the windows starting at ``0, stride, ...,
+    T - length``; one shorter than ``length`` (an acrobot episode that ended early) gives none.
+
+    Raises:
+        ValueError: no trajectory is long enough.
+    """
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("frames", "actions", "rewards", "terminated", "states")}
+    for ep in episodes:
+        starts = np.arange(0, ep.horizon - length + 1, stride)
+        if not len(starts):
+            continue
+        for n in range(len(ep)):
+            obs = starts[:, None] + np.arange(length)  # (S, T)
+            parts["frames"].append(ep.frames[n][starts[:, None] + np.arange(length + 2)])
+            parts["actions"].append(ep.actions[n][obs[:, :-1]])
+            parts["rewards"].append(ep.rewards[n][obs[:, :-1]])
+            parts["terminated"].append(ep.terminated[n][obs[:, :-1]])
+            parts["states"].append(ep.states[n][obs])
+    if not parts["frames"]:
+        longest = max((ep.horizon for ep in episodes), default=0)
+        raise ValueError(f"no trajectory has {length} observations (the longest has {longest}); "
+                         "lower sequence_length")
+    meta = {"system": episodes[0].system, "source": "mbrl", "sequence_length": length, "stride": stride}
+    return datasets.Dataset(*(np.concatenate(v) for v in parts.values()), meta=meta)
+

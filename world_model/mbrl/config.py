@@ -1,0 +1,219 @@
+"""The options of the model-based loop (:class:`MBRLConfig`), their checks, and the seeds of its stages."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from world_model.config import preset
+from world_model.mbrl.agent_checkpoint import ALGOS, MAX_BUFFER_SIZE
+
+__all__ = ["MBRLConfig", "MBRLConfigError", "default_config", "stage_seed", "OPTION_HELP", "SIZES", "STAGES"]
+
+#: The real pixel env of each system.
+REAL_ENV_IDS = {"pendulum": "LagPendulumPixel-v0", "acrobot": "LagAcrobotPixel-v0"}
+# ALGOS: the SB3 algorithms the loop can train; SAC, TD3, DDPG need a Box action space, DQN a Discrete one.
+_CONTINUOUS_ONLY = ("SAC", "TD3", "DDPG")
+_DISCRETE_ONLY = ("DQN",)
+#: Who acts in the real env (:class:`MBRLConfig` ``actor``).
+ACTORS = ("agent", "planner")
+#: Named sizes of :func:`default_config`.
+SIZES = ("default", "tiny")
+#: The random streams of one iteration (see :func:`stage_seed`).
+STAGES = ("collect", "model", "agent", "dream", "init")
+#: Held-out evaluation episodes are seeded ``EVAL_SEED + seed + i``, apart from the collection seeds.
+EVAL_SEED = 10_000
+#: One line per :class:`MBRLConfig` field, for ``lagnet mbrl --help``.
+OPTION_HELP = {
+    "model_preset": "world-model preset of SYSTEM (architecture, optimiser, phases)",
+    "checkpoint": "start from this model (a path, or a shipped name) instead of a fresh one",
+    "actor": "who acts in the real env: agent (an SB3 agent trained in the dream) or planner (a controller "
+             "on the current model, no policy: PETS-style)",
+    "controller": "the planner of --actor planner (default: the system's default controller of lagnet plan)",
+    "algo": f"SB3 agent, one of {', '.join(ALGOS)}",
+    "iterations": "loop iterations (may grow on --resume)",
+    "initial_episodes": "random-policy real episodes of the first iteration",
+    "episodes": "real episodes per later iteration, acted by the agent",
+    "real_steps": "if > 0: real steps per iteration instead of whole episodes (the last one cut short)",
+    "sequence_length": "observations per world-model training sequence",
+    "stride": "steps from one training sequence's start to the next within an episode",
+    "initial_model_steps": "Adam steps that train a fresh model in the first iteration, over the preset's phases",
+    "model_steps": "Adam steps of world-model fine-tuning per iteration",
+    "batch_size": "sequences per Adam step (0: the model preset's)",
+    "dream_steps": "agent steps in LagDream-v0 per iteration",
+    "latent_noise": "LagDream-v0's latent_noise (rad/s per step)",
+    "clip_reward": "clip dream rewards to the real task's range",
+    "learning_starts": "off-policy agents: random steps before learning (first iteration)",
+    "buffer_size": "off-policy agents: replay buffer size",
+    "eval_episodes": "held-out real episodes after each iteration (not counted as used; 0: none)",
+    "seed": "the only source of randomness of the run",
+}
+
+
+class MBRLConfigError(ValueError):
+    """A bad :class:`MBRLConfig` value; ``field`` names it (the CLI turns it into the flag)."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(f"{field}: {message}")
+        self.field = field
+
+#: The smallest value of each integer option.
+_INT_MINIMUM = {
+    "iterations": 1, "initial_episodes": 1, "episodes": 1, "real_steps": 0, "sequence_length": 2, "stride": 1,
+    "initial_model_steps": 0, "model_steps": 0, "batch_size": 0, "dream_steps": 1, "learning_starts": 0,
+    "buffer_size": 1, "eval_episodes": 0, "seed": 0,
+}
+#: The largest value of integer options that size an allocation.
+_INT_MAXIMUM = {"buffer_size": MAX_BUFFER_SIZE}
+
+
+@dataclass(frozen=True)
+class MBRLConfig:
+    """The options of :func:`run`; the defaults (``default_config("pendulum")``) aim at the
+    pendulum target of issue 8: at most 5,000 real steps (12 iterations x 2 episodes x 200
+    steps = 4,800) in at most 15 minutes on one core. The step budgets follow from the CPU
+    time per step of each stage (``timings.csv`` of a run reports the seconds per stage).
+
+    Attributes:
+        system: ``"pendulum"`` or ``"acrobot"``.
+        model_preset: world-model preset of ``system`` (architecture and optimiser); ignored
+            with ``checkpoint``.
+        checkpoint: start from this model (a path or a shipped name) instead of a fresh one.
+        actor: ``"agent"``: an SB3 agent, trained in the dream, acts (and ``algo``, ``dream_steps``
+            and the replay options apply); ``"planner"``: a controller of :mod:`world_model.control`
+            on the current model acts, with no policy and no dream stage (as PETS).
+        controller: the planner of ``actor="planner"`` (a key of ``control.CONTROLLERS``; default
+            the system's ``control.DEFAULT_CONTROLLER``).
+        algo: the SB3 agent (``ALGOS``), with SB3's default hyperparameters.
+        iterations: loop iterations (may grow on resume).
+        initial_episodes: random-policy real episodes of iteration 0.
+        episodes: real episodes per later iteration, acted by the agent.
+        real_steps: if > 0, collect this many real steps in every iteration instead (the last
+            episode cut short; the mean return is over the episodes that ended, NaN if none did).
+        sequence_length: observations per training sequence (``T``, >= 2).
+        stride: start of one sequence to the next within an episode (1: every window).
+        initial_model_steps: Adam steps that train a fresh model in iteration 0, over the phases.
+        model_steps: Adam steps of fine-tuning per iteration (after the initial training).
+        batch_size: sequences per Adam step (0: the model preset's).
+        dream_steps: agent steps in the dream per iteration.
+        latent_noise, clip_reward: the dream's options (see ``LagDream-v0``).
+        learning_starts, buffer_size: off-policy agents' (SAC, TD3, DDPG, DQN) replay settings.
+        eval_episodes: held-out real episodes after each iteration (0: none).
+        seed: the only source of randomness of the run.
+    """
+
+    system: str = "pendulum"
+    model_preset: str = "pendulum-angles"
+    checkpoint: str = ""
+    actor: str = "agent"
+    controller: str = ""
+    algo: str = "SAC"
+    iterations: int = 12
+    initial_episodes: int = 2
+    episodes: int = 2
+    real_steps: int = 0
+    sequence_length: int = 10
+    stride: int = 1
+    initial_model_steps: int = 600
+    model_steps: int = 30
+    batch_size: int = 64
+    dream_steps: int = 1500
+    latent_noise: float = 0.0
+    clip_reward: bool = True
+    learning_starts: int = 1000
+    buffer_size: int = 100_000
+    eval_episodes: int = 3
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.system not in REAL_ENV_IDS:
+            raise MBRLConfigError("system", f"unknown {self.system!r}; expected one of {sorted(REAL_ENV_IDS)}")
+        if self.algo not in ALGOS:
+            raise MBRLConfigError("algo", f"unknown {self.algo!r}; expected one of {ALGOS}")
+        if self.actor not in ACTORS:
+            raise MBRLConfigError("actor", f"unknown {self.actor!r}; expected one of {ACTORS}")
+        from world_model.control import CONTROLLERS
+
+        if not isinstance(self.controller, str) or (self.controller and self.controller not in CONTROLLERS):
+            raise MBRLConfigError("controller", f"unknown {self.controller!r}; expected one of {sorted(CONTROLLERS)}")
+        for name, low in _INT_MINIMUM.items():
+            value, high = getattr(self, name), _INT_MAXIMUM.get(name)
+            if not isinstance(value, (int, np.integer)) or isinstance(value, (bool, np.bool_)) or value < low or (
+                high is not None and value > high
+            ):
+                bounds = f">= {low}" if high is None else f"in [{low}, {high}]"
+                raise MBRLConfigError(name, f"must be an integer {bounds}, got {value!r}")
+        if isinstance(self.latent_noise, bool) or not isinstance(self.latent_noise, (int, float)) or not (
+            np.isfinite(self.latent_noise) and self.latent_noise >= 0
+        ):
+            raise MBRLConfigError("latent_noise", f"must be a finite number >= 0 (rad/s per step), got "
+                                                  f"{self.latent_noise!r}")
+        if not isinstance(self.clip_reward, bool):
+            raise MBRLConfigError("clip_reward", f"must be True or False, got {self.clip_reward!r}")
+        self._check_model_source()
+        if self.algo in _CONTINUOUS_ONLY and self.system == "acrobot":
+            raise MBRLConfigError("algo", f"{self.algo} needs continuous actions; the acrobot's are Discrete(3): "
+                                          "use DQN, PPO or A2C")
+        if self.algo in _DISCRETE_ONLY and self.system == "pendulum":
+            raise MBRLConfigError("algo", f"{self.algo} needs discrete actions; the pendulum's are a Box: "
+                                          "use SAC, TD3, DDPG, PPO or A2C")
+
+    def _check_model_source(self) -> None:
+        from lagnet_envs import EPISODE_STEPS
+
+        if 0 < self.real_steps < self.sequence_length - 1:
+            raise MBRLConfigError("real_steps", f"{self.real_steps} steps give no sequence of sequence_length "
+                                  f"{self.sequence_length} observations; collect at least {self.sequence_length - 1}")
+        if self.sequence_length > EPISODE_STEPS[self.system] + 1:
+            raise MBRLConfigError("sequence_length", f"a {self.system} episode has at most "
+                                  f"{EPISODE_STEPS[self.system] + 1} observations, got {self.sequence_length}")
+        if not isinstance(self.checkpoint, str):
+            raise MBRLConfigError("checkpoint", f"must be a path or a shipped name (a str), got {self.checkpoint!r}")
+        if self.checkpoint:
+            return
+        try:
+            model = preset(self.model_preset).model
+        except ValueError as e:
+            raise MBRLConfigError("model_preset", str(e)) from None
+        system = model.system
+        self._check_controller(model)
+        if system != self.system:
+            raise MBRLConfigError("model_preset", f"{self.model_preset!r} is a preset of the {system}, not of the "
+                                  f"{self.system}")
+
+    def _check_controller(self, model) -> None:
+        from world_model.control import DEFAULT_CONTROLLER, ENERGY_CONTROLLERS
+
+        name = self.controller or DEFAULT_CONTROLLER.get(self.system, "")
+        if self.actor == "planner" and name in ENERGY_CONTROLLERS and model.coordinates != "angles":
+            raise MBRLConfigError("model_preset", f"the {name!r} controller reads the learned energy of an angle "
+                                  f"model; {self.model_preset!r} has {model.coordinates} coordinates")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def default_config(system: str = "pendulum", size: str = "default", **overrides: Any) -> MBRLConfig:
+    """The loop's options for ``system``: ``size="default"`` (the issue's target) or ``"tiny"``
+    (tests: the tiny model preset, one 200-step episode per iteration, tiny budgets)."""
+    if size not in SIZES:
+        raise MBRLConfigError("size", f"unknown {size!r}; expected one of {SIZES}")
+    base: dict[str, Any] = {"system": system}
+    if system == "acrobot":  # episodes last up to 500 steps; discrete torques
+        base.update(model_preset="acrobot-angles", algo="DQN", initial_episodes=1, episodes=1, sequence_length=6)
+    if size == "tiny":
+        angles = "-angles" if overrides.get("actor") == "planner" else ""  # planners need an angle model
+        base.update(model_preset=f"tiny-{system}{angles}", iterations=2, initial_episodes=1, episodes=1,
+                    sequence_length=4, stride=4, initial_model_steps=8, model_steps=4, batch_size=8, dream_steps=128,
+                    learning_starts=32, buffer_size=1_000, eval_episodes=1)
+    return MBRLConfig(**{**base, **overrides})
+
+
+def stage_seed(seed: int, iteration: int, stage: str) -> int:
+    """The seed of ``stage`` (``STAGES``) of ``iteration``: independent streams, a function of the run's seed."""
+    state = np.random.SeedSequence([seed, iteration, STAGES.index(stage)]).generate_state(1)[0]
+    return int(state >> 1)  # < 2**31, as SB3 and gymnasium accept
+

@@ -1,0 +1,274 @@
+"""The model-based loop: act in the real env, fit the world model to everything seen, train the agent in the dream.
+
+``lagnet mbrl pendulum --out runs/mbrl-pendulum`` runs :func:`run`. With ``--actor planner``
+a controller of :mod:`world_model.control` on the current model acts on the pixels instead of
+an agent, and there is no dream stage (as PETS). Iteration ``k``:
+
+1. **collect**: ``episodes`` real episodes (``initial_episodes`` in iteration 0; or
+   ``real_steps`` steps, the last episode cut short) in the real pixel env, through
+   :class:`~world_model.wrappers.EncodeObservation` with the current model; the actions
+   come from the current agent (stochastic), or are uniform random while there is no agent
+   yet. Each episode is stored whole, as a one-trajectory
+   :class:`lagnet_envs.datasets.Dataset` (``data/real-KKK-EE.npz``).
+2. **model**: all real episodes so far are cut into sequences of ``sequence_length``
+   observations (every ``stride``-th start) and the world model is optimised on them for
+   ``model_steps`` Adam steps of ``model.losses`` with the config's terms (and the angle
+   model's arguments). A fresh model first trains from scratch for ``initial_model_steps``,
+   split over the config's phases (auto-encoder warm-up, dynamics on frozen encodings,
+   joint) in proportion to their epochs (see :func:`phase_plan`).
+3. **dream**: the agent (created in iteration 0) continues learning for ``dream_steps``
+   steps in ``LagDream-v0`` (``obs_type="latent"``, the model object as ``checkpoint``).
+4. **evaluate** (optional): ``eval_episodes`` held-out real episodes, the same seeds in every
+   iteration, deterministic actions. Their steps are not counted as used: nothing learns
+   from them.
+
+Outputs in ``out``: ``mbrl.csv`` (one row per iteration: real steps used so far, the mean
+return of the collected and of the held-out episodes, the model losses), ``mbrl.png`` (the
+curve), ``timings.csv`` (wall-clock seconds per stage, kept apart so that ``mbrl.csv`` is
+reproducible), ``model.safetensors`` and ``agent.safetensors`` (the latest: load them with
+:func:`world_model.load` and :func:`world_model.mbrl.agent_checkpoint.load_agent`), and
+``state.json``. The checkpoints of the last committed iteration are in ``ckpt/``: the model
+(safetensors, with its optimizer), the agent (safetensors: its policy's and optimizers'
+state dicts, with its constructor's arguments and training counters as JSON in the header)
+and, for off-policy agents, the replay buffer (``.npz`` arrays). No SB3 zip is written.
+
+**Nothing in a run directory executes code when loaded.** Every file is tensors, arrays or
+JSON, read without pickle (``allow_pickle=False``; SB3's ``load`` and
+``load_replay_buffer`` are never called): a file planted in a run directory can make a
+resume fail, never run code (``docs/security.md``). A run directory of an older lagnet (an
+SB3 ``agent-*.zip`` and a pickled ``replay-*.pkl``) is refused with a message saying so.
+
+Exact resumption: every random draw of iteration ``k`` comes from seeds derived from
+``(seed, k, stage)`` (:func:`stage_seed`), and each iteration starts from what is on disk
+(model and optimizer, agent and replay buffer, the real episodes), in a fresh run as in a
+resumed one, so there is no RNG state to carry: ``state.json``, written atomically, commits
+an iteration and names its files. The other outputs (``mbrl.csv``, ``timings.csv``,
+``mbrl.png``, the top-level model and agent) are derived from the committed state after it,
+and again whenever a run starts on the directory, so after any interruption they are the
+last committed iteration's. One process at a time: a run holds ``out/.lock`` (``flock``)
+while it works, and another ``lagnet mbrl`` on the same directory is refused.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from lagnet_envs import datasets
+from world_model import checkpoint
+from world_model.checkpoint import CheckpointError
+from world_model.mbrl.agents import load_run_agent, save_run_agent, train_agent
+from world_model.mbrl.collection import collect, evaluate_agent, to_sequences
+from world_model.mbrl.config import MBRLConfig
+from world_model.mbrl.fit import fresh_model, new_optimizer, train_model
+from world_model.mbrl.outputs import check_committed_files, commit, derived_outputs, saved_config
+from world_model.mbrl.rundir import (
+    AGENT_OUT,
+    MODEL_OUT,
+    RunDirectoryError,
+    check_resumable,
+    lock_run,
+    read_state,
+    reading,
+)
+from world_model.model import LagNetViP
+from world_model.train import TensorData
+
+__all__ = ["run", "load_run", "MBRLResult"]
+
+
+@dataclass
+class MBRLResult:
+    """What :func:`run` leaves: the rows of ``mbrl.csv`` and the latest model and agent (safetensors files)."""
+
+    history: list[dict[str, Any]]
+    model_path: Path
+    agent_path: Path
+    out: Path
+
+
+@dataclass
+class _State:
+    """What an iteration starts from (everything read from ``out``)."""
+
+    iteration: int
+    model: LagNetViP
+    optimizer: torch.optim.Optimizer
+    agent: Any  # an SB3 algorithm, or None before the first dream stage
+    episodes: list[datasets.Dataset]
+    history: list[dict[str, Any]]
+    timings: list[dict[str, Any]]
+    files: dict[str, Any]
+    fresh: bool  # the model has not been trained yet
+
+
+def _load_model(path: Path, config: MBRLConfig) -> tuple[LagNetViP, torch.optim.Optimizer]:
+    with reading(path):
+        run_config, training = checkpoint.read_metadata(path)
+        if run_config.model.system != config.system:
+            raise CheckpointError(f"{path} is a model of the {run_config.model.system}, not of the {config.system}")
+        model = LagNetViP(run_config.model, run_config=run_config, training_meta=training)
+        optimizer = new_optimizer(model)
+        checkpoint.load(path, optimizer=optimizer, model=model)
+    return model, optimizer
+
+
+def _load_episode(path: Path, config: MBRLConfig) -> datasets.Dataset:
+    with reading(path):
+        episode = datasets.load(path)
+        if episode.system != config.system:
+            raise ValueError(f"{path} holds {episode.system} episodes, not {config.system} ones")
+    return episode
+
+
+def _load_state(out: Path, config: MBRLConfig) -> _State:
+    if not (out / "state.json").exists():
+        model = fresh_model(config)
+        return _State(0, model, new_optimizer(model), None, [], [], [], {"data": []}, fresh=not config.checkpoint)
+    saved = read_state(out)
+    files = saved["files"]
+    model, optimizer = _load_model(out / files["model"], config)
+    agent = load_run_agent(out, files, config) if config.actor == "agent" else None
+    episodes = [_load_episode(out / name, config) for name in files["data"]]
+    return _State(saved["iteration"], model, optimizer, agent, episodes, saved["history"], saved["timings"], files,
+                  fresh=False)
+
+
+def load_run(out: str | os.PathLike) -> tuple[LagNetViP, Any, MBRLConfig]:
+    """The last committed iteration's model and agent (``None`` for a planner run) and the run's options.
+
+    Raises:
+        FileNotFoundError, RunDirectoryError: as :func:`read_state`, or a committed file unusable.
+    """
+    out = Path(out)
+    state = read_state(out)
+    config = saved_config(out, state)
+    st = _load_state(out, config)
+    return st.model, st.agent, config
+
+def _iteration(out: Path, config: MBRLConfig, st: _State, note) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Run iteration ``st.iteration`` from ``st`` (``note(stage)`` as each stage starts): its
+    ``mbrl.csv`` row and its timings, committed."""
+    k = st.iteration
+    clock = [time.perf_counter()]
+
+    def lap() -> float:
+        clock.append(time.perf_counter())
+        return round(clock[-1] - clock[-2], 3)
+
+    note("collecting real episodes")
+    got = collect(st.model, st.agent, config, k)
+    data_files = list(st.files["data"])
+    for e, ep in enumerate(got.episodes):
+        name = f"data/real-{k:03d}-{e:02d}.npz"
+        ep.save(out / name)
+        data_files.append(name)
+    st.episodes += got.episodes
+    t_collect = lap()
+    note("training the world model")
+    data = TensorData(to_sequences(st.episodes, config.sequence_length, config.stride))
+    losses = train_model(st.model, st.optimizer, data, config, k, fresh=st.fresh)
+    st.fresh = False
+    model_file = f"ckpt/model-{k:03d}.safetensors"
+    training = {"epoch": 0, "history": [], "mbrl_iteration": k + 1, "sequences": len(data)}
+    checkpoint.save(out / model_file, st.model, st.model.run_config, optimizer=st.optimizer, training=training)
+    t_model = lap()
+    files = {"data": data_files, "model": model_file}
+    if config.actor == "agent":
+        note("training the agent in the dream")
+        st.agent = train_agent(st.agent, st.model, config, k)
+        files.update(save_run_agent(st.agent, out, config, k))
+    t_dream = lap()
+    note("evaluating")
+    evals = evaluate_agent(st.model, st.agent, config) if config.eval_episodes else []
+    t_eval = lap()
+    real_steps = sum(ep.horizon - 1 for ep in st.episodes)
+    row: dict[str, Any] = {
+        "iteration": k + 1, "real_steps": real_steps, "episodes": len(st.episodes),
+        "collect_policy": "random" if k == 0 else (config.algo if config.actor == "agent" else "planner"),
+        "collect_return": float(np.mean(got.returns)) if got.returns else float("nan"),
+        "collect_return_std": float(np.std(got.returns)) if got.returns else float("nan"),
+        "eval_return": float(np.mean(evals)) if evals else float("nan"),
+        "eval_return_std": float(np.std(evals)) if evals else float("nan"),
+        "dream_steps": (k + 1) * config.dream_steps, "sequences": len(data),
+        **{f"model_{name}": value for name, value in losses.items()},
+    }
+    timing = {"iteration": k + 1, "collect_s": t_collect, "model_s": t_model, "dream_s": t_dream, "eval_s": t_eval,
+              "total_s": round(clock[-1] - clock[0], 3)}
+    st.history.append(row)
+    st.timings.append(timing)
+    commit(out, config, k, files=files, history=st.history, timings=st.timings)
+    st.files = files
+    return row, timing
+
+
+#: What ``overwrite`` deletes: the outputs of a run (an older lagnet's ``agent.zip`` too).
+_RUN_OUTPUTS = ("state.json", "data", "ckpt", "mbrl.csv", "timings.csv", "mbrl.png", MODEL_OUT, AGENT_OUT,
+                "agent.zip")
+
+
+def _check_start(out: Path, config: MBRLConfig, *, resume: bool, overwrite: bool) -> None:
+    if resume:
+        check_resumable(out, config)
+    elif (out / "state.json").exists() and not overwrite:
+        raise RunDirectoryError(f"{out} already holds an mbrl run; pass resume=True to continue it or "
+                                "overwrite=True", path=out / "state.json")
+
+
+def run(
+    config: MBRLConfig, out_dir: str | os.PathLike, *, resume: bool = False, overwrite: bool = False,
+    progress: bool = True, stop_after: int | None = None,
+) -> MBRLResult:
+    """Run the model-based loop of ``config`` in ``out_dir`` (see the module docstring).
+
+    Nothing that ``out_dir`` holds executes code when it is loaded: the model, the agent and
+    the replay buffer are read as tensors, arrays and JSON, never unpickled.
+
+    Args:
+        config: the options.
+        out_dir: run directory.
+        resume: continue the committed run in ``out_dir``; the result is that of an
+            uninterrupted run (only ``config.iterations`` may differ from the first call's).
+        overwrite: replace a run already in ``out_dir`` (its files are deleted first).
+        progress: a tqdm bar over the iterations.
+        stop_after: return after this many iterations of this call (for tests).
+
+    Raises:
+        FileNotFoundError: ``resume`` without a run in ``out_dir``.
+        RunInUseError: another process is running in ``out_dir`` (nothing is touched).
+        RunDirectoryError: a run exists and neither ``resume`` nor ``overwrite``; it cannot be
+            resumed with ``config``; or one of its files is missing, truncated, tampered with or
+            of an older lagnet (named in the message).
+        TrainingDiverged: the world model's loss became NaN/inf (the last committed iteration is kept).
+    """
+    out = Path(out_dir)
+    _check_start(out, config, resume=resume, overwrite=overwrite)  # before anything is created
+    with lock_run(out):
+        _check_start(out, config, resume=resume, overwrite=overwrite)  # no other process can change it now
+        if resume:
+            state = read_state(out)
+            check_committed_files(out, state["files"])
+            derived_outputs(out, config, state)  # as committed, whatever an interruption left
+        elif overwrite:
+            for name in _RUN_OUTPUTS:
+                path = out / name
+                shutil.rmtree(path) if path.is_dir() else path.unlink(missing_ok=True)
+        st = _load_state(out, config)
+        end = config.iterations if stop_after is None else min(config.iterations, st.iteration + stop_after)
+        bar = tqdm(range(st.iteration, end), desc=f"mbrl {config.system}", disable=not progress, unit="iter")
+        for _ in bar:
+            row, timing = _iteration(out, config, st, lambda stage: bar.set_postfix_str(stage))
+            st.iteration += 1
+            bar.set_postfix(real_steps=row["real_steps"], ret=f"{row['collect_return']:.0f}",
+                            eval=f"{row['eval_return']:.0f}", s=f"{timing['total_s']:.0f}")
+            if st.iteration < end:  # the next iteration starts from what is on disk, as a resumed one does
+                st = _load_state(out, config)
+    return MBRLResult(st.history, out / MODEL_OUT, out / AGENT_OUT, out)
