@@ -486,7 +486,9 @@ def check_mbrl(args) -> None:
         MBRLConfigError,
         RunDirectoryError,
         check_not_in_use,
+        check_planner,
         check_resumable,
+        check_start,
         default_config,
         sync_outputs,
     )
@@ -502,6 +504,10 @@ def check_mbrl(args) -> None:
         if model.config.system != args.system:
             p.error(f"--checkpoint {config.checkpoint} is a model of the {model.config.system}, not of the "
                     f"{args.system}")
+    try:
+        check_planner(config)  # as lagnet plan: a controller that does not fit is refused before any work
+    except MBRLConfigError as e:
+        p.error(f"{_mbrl_flag(e.field)}: {str(e).partition(': ')[2]}")
     out = Path(args.out or f"runs/mbrl-{args.system}")
     if out.is_dir():
         try:
@@ -519,6 +525,11 @@ def check_mbrl(args) -> None:
         p.error(f"--out {out} already holds an mbrl run; pass --resume to continue it, --overwrite to replace it, "
                 "or another --out")
     _check_writable(p, "--out", out, is_dir=True)
+    if not args.resume:
+        try:  # a directory of other files, or links where the run writes
+            check_start(out, config, resume=False, overwrite=args.overwrite)
+        except RunDirectoryError as e:
+            p.error(f"--out: {e}")
     args.config, args.out_dir = config, out
 
 
@@ -533,13 +544,19 @@ def cmd_mbrl(args) -> None:
         raise SystemExit(f"lagnet mbrl: {e}") from None
     except RunDirectoryError as e:  # a file of the run that cannot be used, or another process in --out
         args.parser.error(f"--out {args.out_dir}: {e}")
+    except KeyboardInterrupt:  # one line, no traceback; what was committed is kept
+        print(f"lagnet mbrl: interrupted; {args.out_dir} keeps its last committed iteration (--resume continues "
+              "it)", file=sys.stderr)
+        raise SystemExit(130) from None
     last = result.history[-1]
-    print(json.dumps({"out": str(result.out), "model": str(result.model_path), "agent": str(result.agent_path),
+    agent = None if result.agent_path is None else str(result.agent_path)
+    print(json.dumps({"out": str(result.out), "model": str(result.model_path), "agent": agent,
                       "minutes": round((time.perf_counter() - t0) / 60, 2),
                       **{k: None if last[k] != last[k] else last[k]  # NaN (no held-out episodes): null
                          for k in ("iteration", "real_steps", "collect_return", "eval_return")}},
                      indent=2))
-    print(f"wrote {result.out}/mbrl.csv, mbrl.png, timings.csv, state.json")
+    outputs = ["mbrl.csv", "mbrl.png", "timings.csv", "state.json", "model.safetensors"]
+    print(f"wrote {result.out}/{', '.join(outputs + ([] if agent is None else ['agent.safetensors']))}")
 
 
 def _add_mbrl(sub) -> None:

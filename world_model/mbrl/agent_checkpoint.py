@@ -18,6 +18,7 @@ agent's names and shapes and for non-finite values, so a tampered file is refuse
 
 from __future__ import annotations
 
+import io
 import json
 import numbers
 import os
@@ -47,22 +48,89 @@ ALGOS = ("SAC", "TD3", "DDPG", "PPO", "A2C", "DQN")
 AGENT_FORMAT = "lagnet-sb3-agent"
 AGENT_FORMAT_VERSION = 1
 REPLAY_FORMAT = "lagnet-sb3-replay"
-#: Constructor keyword arguments an agent file may carry (each a JSON number, string, bool or null).
-CONSTRUCTOR_KEYS = (
-    "seed", "learning_rate", "buffer_size", "learning_starts", "batch_size", "tau", "gamma", "train_freq",
-    "gradient_steps", "ent_coef", "target_update_interval", "target_entropy", "policy_delay",
-    "target_policy_noise", "target_noise_clip", "n_steps", "n_epochs", "gae_lambda", "clip_range", "vf_coef",
-    "max_grad_norm", "exploration_fraction", "exploration_initial_eps", "exploration_final_eps",
-)
 #: The largest replay buffer an agent file may ask for (transitions).
 MAX_BUFFER_SIZE = 10_000_000
-#: Training counters of SB3 algorithms that a continued ``learn`` reads (those an algorithm has).
+
+
+def _int_in(low: int, high: int, *also: int) -> tuple[Any, str]:
+    """A check that a value is an integer in ``[low, high]`` or one of ``also``, and what it says."""
+    extra = "".join(f" or {a}" for a in also)
+    return (lambda v: _is_int(v, low, high) or (_is_int(v, -(2**63), 2**63) and v in also),
+            f"an integer in [{low}, {high}]{extra}")
+
+
+def _is_number(v: Any, low: float, high: float, *, above: bool = False) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and bool(np.isfinite(v)) and (
+        low < v if above else low <= v) and v <= high
+
+
+def _float_in(low: float, high: float, *, above: bool = False, auto: str = "") -> tuple[Any, str]:
+    """A check that a value is a number in ``[low, high]`` (``(low, high]`` if ``above``), or the word
+    ``"auto"`` if ``auto`` says so (``"auto_X"`` too, with X such a number, if it is ``"auto_X"``)."""
+
+    def check(v: Any) -> bool:
+        if isinstance(v, str) and auto:
+            if v == "auto":
+                return True
+            word, _, number = v.partition("_")
+            return auto == "auto_X" and word == "auto" and _is_number(_number(number), low, high, above=above)
+        return _is_number(v, low, high, above=above)
+
+    bounds = f"{'(' if above else '['}{low}, {high}]"
+    return check, f"a number in {bounds}" + (f" or {auto!r}" if auto else "")
+
+
+def _number(text: str) -> float | None:
+    try:
+        return float(text)
+    except ValueError:
+        return None
+
+
+#: Constructor keyword arguments an agent file may carry, each with its check and what it must be:
+#: the types SB3 expects and ranges that keep an agent finite and a resume bounded in time and memory.
+CONSTRUCTOR_ARGS: dict[str, tuple[Any, str]] = {
+    "seed": _int_in(0, 2**32 - 1),
+    "learning_rate": _float_in(0.0, 1.0, above=True),
+    "buffer_size": _int_in(1, MAX_BUFFER_SIZE),
+    "learning_starts": _int_in(0, 10**8),
+    "batch_size": _int_in(1, 2**16),
+    "tau": _float_in(0.0, 1.0),
+    "gamma": _float_in(0.0, 1.0),
+    "train_freq": _int_in(1, 10**6),
+    "gradient_steps": _int_in(1, 1000, -1),
+    "ent_coef": _float_in(0.0, 100.0, auto="auto_X"),
+    "target_update_interval": _int_in(1, 10**8),
+    "target_entropy": _float_in(-1000.0, 1000.0, auto="auto"),
+    "policy_delay": _int_in(1, 1000),
+    "target_policy_noise": _float_in(0.0, 10.0),
+    "target_noise_clip": _float_in(0.0, 10.0),
+    "n_steps": _int_in(1, 2**16),
+    "n_epochs": _int_in(1, 1000),
+    "gae_lambda": _float_in(0.0, 1.0),
+    "clip_range": _float_in(0.0, 10.0, above=True),
+    "vf_coef": _float_in(0.0, 100.0),
+    "max_grad_norm": _float_in(0.0, 1e6, above=True),
+    "exploration_fraction": _float_in(0.0, 1.0),
+    "exploration_initial_eps": _float_in(0.0, 1.0),
+    "exploration_final_eps": _float_in(0.0, 1.0),
+}
+CONSTRUCTOR_KEYS = tuple(CONSTRUCTOR_ARGS)
+#: The action spaces each algorithm acts in (as SB3 declares them for these two kinds).
+ACTION_SPACES = {"SAC": (spaces.Box,), "TD3": (spaces.Box,), "DDPG": (spaces.Box,), "DQN": (spaces.Discrete,),
+                 "PPO": (spaces.Box, spaces.Discrete), "A2C": (spaces.Box, spaces.Discrete)}
+#: Training counters of SB3 algorithms that a continued ``learn`` reads (those an algorithm has):
+#: step and update counts (integers below 2**53, where a float still counts one by one), and fractions.
 COUNTERS = (
     "num_timesteps", "_total_timesteps", "_num_timesteps_at_start", "_episode_num", "_n_updates", "_n_calls",
     "exploration_rate", "_current_progress_remaining",
 )
+_FRACTIONS = ("exploration_rate", "_current_progress_remaining")
+MAX_COUNT = 2**53
 #: The replay buffer's arrays, as SB3's ``ReplayBuffer`` names them.
 REPLAY_ARRAYS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
+#: Room for an ``.npy`` member's header (magic, version, the dict of dtype and shape) beside its data.
+_NPY_HEADER_BYTES = 4096
 _PICKLE_HEADS = (b"\x80", b"PK")  # a pickle's protocol opcode; a zip (SB3's agent.zip, torch.save)
 
 
@@ -125,18 +193,34 @@ def _agent_class(algo: Any):
 
 
 def _check_constructor(cls, policy: Any, kwargs: Any) -> None:
+    """``policy`` and ``kwargs`` are a policy name and keyword arguments of ``cls``'s constructor, each of its
+    type and range (``CONSTRUCTOR_ARGS``)."""
+    import inspect
+
     if not isinstance(policy, str) or policy not in cls.policy_aliases:
         raise ValueError(f"unknown policy {policy!r} of {cls.__name__}; expected one of {sorted(cls.policy_aliases)}")
     if not isinstance(kwargs, dict):
         raise ValueError(f"constructor arguments must be a JSON object, got {kwargs!r}")
-    unknown = sorted(set(kwargs) - set(CONSTRUCTOR_KEYS))
+    unknown = sorted(set(kwargs) - set(CONSTRUCTOR_ARGS))
     if unknown:
         raise ValueError(f"constructor arguments {unknown} are not among those an agent file may carry")
+    accepted = inspect.signature(cls.__init__).parameters
     for key, value in kwargs.items():
-        if not (value is None or isinstance(value, (str, bool, int, float))):
-            raise ValueError(f"constructor argument {key} must be a JSON number, string, bool or null, got {value!r}")
-    if "buffer_size" in kwargs and not _is_int(kwargs["buffer_size"], 1, MAX_BUFFER_SIZE):
-        raise ValueError(f"buffer_size must be an integer in [1, {MAX_BUFFER_SIZE}], got {kwargs['buffer_size']!r}")
+        if key not in accepted:
+            raise ValueError(f"{cls.__name__} takes no constructor argument {key!r}")
+        check, expected = CONSTRUCTOR_ARGS[key]
+        if not check(value):
+            raise ValueError(f"constructor argument {key} must be {expected}, got {value!r}")
+
+
+def _check_counters(counters: dict[str, Any]) -> None:
+    for key, value in counters.items():
+        if key not in COUNTERS:
+            raise ValueError(f"unknown counter {key!r}")
+        fine = _is_number(value, 0.0, 1.0) if key in _FRACTIONS else _is_int(value, 0, MAX_COUNT)
+        if not fine:
+            kind = "a number in [0, 1]" if key in _FRACTIONS else f"an integer in [0, {MAX_COUNT}]"
+            raise ValueError(f"counter {key} must be {kind}, got {value!r}")
 
 
 def _torch_names(agent) -> tuple[list[str], list[str]]:
@@ -224,6 +308,8 @@ def _read_agent_file(path: Path) -> tuple[dict[str, Any], dict[str, torch.Tensor
         header = json.loads(meta.get("agent", ""))
     except ValueError as e:
         raise CheckpointError(f"{path} has an unreadable agent header (not JSON): {e}") from e
+    except RecursionError:
+        raise CheckpointError(f"{path} has an unreadable agent header: its JSON is nested too deeply") from None
     if not isinstance(header, dict):
         raise CheckpointError(f"{path} has an unreadable agent header: not a JSON object")
     check_finite(path, tensors)
@@ -269,11 +355,10 @@ def _restore(agent, header: dict[str, Any], tensors: dict[str, torch.Tensor]) ->
     with torch.no_grad():
         for name in _torch_names(agent)[1]:
             getattr(agent, name).data.copy_(tensors[f"var/{name}"])
+    _check_counters(counters)
     for key, value in counters.items():
-        if key not in COUNTERS or not hasattr(agent, key):
-            raise ValueError(f"unknown counter {key!r}")
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
-            raise ValueError(f"counter {key} must be a finite number, got {value!r}")
+        if not hasattr(agent, key):
+            raise ValueError(f"unknown counter {key!r} of a {type(agent).__name__}")
         setattr(agent, key, value)
 
 
@@ -300,13 +385,19 @@ def load_agent(path: str | os.PathLike, env: gym.Env | None = None, *, algo: str
         _check_constructor(cls, header.get("policy"), header.get("kwargs"))
         obs_space = _space_from_json(header.get("observation_space"))
         action_space = _space_from_json(header.get("action_space"))
+        if not isinstance(action_space, ACTION_SPACES[cls.__name__]):
+            kinds = " or ".join(s.__name__ for s in ACTION_SPACES[cls.__name__])
+            raise ValueError(f"a {cls.__name__} agent acts in a {kinds} action space, not {action_space}")
+        if isinstance(action_space, spaces.Box) and not (np.isfinite(action_space.low).all()
+                                                         and np.isfinite(action_space.high).all()):
+            raise ValueError(f"the action space {action_space} is not bounded")
         if env is not None and (env.observation_space != obs_space or env.action_space != action_space):
             raise ValueError(f"was saved for the spaces {obs_space}, {action_space}; the env has "
                              f"{env.observation_space}, {env.action_space}")
         agent = cls(header["policy"], env if env is not None else SpacesOnly(obs_space, action_space), verbose=0,
                     device="cpu", **header["kwargs"])
         _restore(agent, header, tensors)
-    except (ValueError, TypeError, KeyError, RuntimeError, IndexError) as e:
+    except (ValueError, TypeError, KeyError, RuntimeError, IndexError, AssertionError) as e:
         raise CheckpointError(f"{path}: {e}") from e
     return agent
 
@@ -328,9 +419,46 @@ def save_replay_buffer(path: str | os.PathLike, buffer) -> Path:
     return path
 
 
+def _read_members(path: Path, expected: dict[str, tuple[np.dtype, tuple[int, ...]]]) -> dict[str, np.ndarray]:
+    """The arrays ``expected`` (name -> dtype, shape) of the ``.npz`` at ``path``, nothing else: a member
+    that is not expected refuses the file, and each is read only once the archive's directory says that
+    it holds no more than its array's bytes (and never more than those are decompressed)."""
+    with zipfile.ZipFile(path) as archive:
+        infos = archive.infolist()
+        names = [i.filename for i in infos]
+        wanted = {f"{k}.npy": k for k in expected}
+        unknown = sorted(set(names) - set(wanted))
+        if unknown or len(set(names)) != len(names):
+            raise ValueError(f"holds members {unknown or 'twice'} that a replay buffer file does not have")
+        missing = sorted(set(wanted) - set(names))
+        if missing:
+            raise ValueError(f"has no member {missing[0]}")
+        arrays = {}
+        for info in infos:
+            name = wanted[info.filename]
+            dtype, shape = expected[name]
+            nbytes = dtype.itemsize * int(np.prod(shape))
+            limit = nbytes + _NPY_HEADER_BYTES
+            if info.file_size > limit:
+                raise ValueError(f"member {info.filename} holds {info.file_size} bytes; a {dtype} array of shape "
+                                 f"{shape} takes {nbytes}")
+            with archive.open(info) as f:
+                raw = f.read(limit + 1)
+            if len(raw) > limit:
+                raise ValueError(f"member {info.filename} holds more than the {limit} bytes its directory says")
+            arrays[name] = np.lib.format.read_array(io.BytesIO(raw), allow_pickle=False)
+            if arrays[name].dtype != dtype or arrays[name].shape != shape:
+                raise ValueError(f"array {name!r} is {arrays[name].dtype} {arrays[name].shape}; the agent's buffer "
+                                 f"is {dtype} {shape}")
+    return arrays
+
+
 def load_replay_buffer(path: str | os.PathLike, buffer) -> None:
     """Fill ``buffer`` (a freshly built SB3 ``ReplayBuffer`` of the same size and spaces) from
     :func:`save_replay_buffer`'s file, read with ``allow_pickle=False``.
+
+    Only the members the buffer has are read, each checked against its array's size before it is
+    decompressed (a planted member cannot exhaust memory).
 
     Raises:
         FileNotFoundError: no such file.
@@ -338,30 +466,24 @@ def load_replay_buffer(path: str | os.PathLike, buffer) -> None:
     """
     path = Path(path)
     _refuse_pickles(path, "replay buffer")
-    unreadable = (OSError, EOFError, KeyError, ValueError, zipfile.BadZipFile)
+    mine = {k: getattr(buffer, k) for k in REPLAY_ARRAYS if getattr(buffer, k, None) is not None}
+    expected = {k: (v.dtype, v.shape) for k, v in mine.items()}
+    expected.update(format=(np.array(REPLAY_FORMAT).dtype, ()), pos=(np.dtype(np.int64), ()),
+                    full=(np.dtype(np.bool_), ()))
     try:
-        f = np.load(path, allow_pickle=False)
-        if not isinstance(f, np.lib.npyio.NpzFile):
-            raise ValueError("a single array, not an .npz archive")
-        with f:
-            if "format" not in f.files or str(f["format"]) != REPLAY_FORMAT:
-                raise ValueError(f"not a lagnet replay buffer (no '{REPLAY_FORMAT}' format entry)")
-            arrays = {k: f[k] for k in f.files}
-    except unreadable as e:
-        raise CheckpointError(f"{path} is not a readable replay buffer (corrupt, truncated or pickled?): {e}") from e
-    expected = {k: getattr(buffer, k) for k in REPLAY_ARRAYS if getattr(buffer, k, None) is not None}
-    for name, mine in expected.items():
-        value = arrays.get(name)
-        if value is None or value.shape != mine.shape or value.dtype != mine.dtype:
-            got = "missing" if value is None else f"{value.dtype} {value.shape}"
-            raise CheckpointError(f"{path}: array {name!r} is {got}; the agent's buffer is {mine.dtype} {mine.shape}")
-        if not np.all(np.isfinite(value)):
+        arrays = _read_members(path, expected)
+    except (OSError, EOFError, ValueError, zipfile.BadZipFile, NotImplementedError) as e:
+        raise CheckpointError(f"{path} is not a readable replay buffer (corrupt, truncated, tampered or pickled?): "
+                              f"{e}") from e
+    if str(arrays["format"]) != REPLAY_FORMAT:
+        raise CheckpointError(f"{path} is not a lagnet replay buffer (no '{REPLAY_FORMAT}' format entry)")
+    for name in mine:
+        if not np.all(np.isfinite(arrays[name])):
             raise CheckpointError(f"{path}: array {name!r} holds non-finite values")
-    pos, full = arrays.get("pos"), arrays.get("full")
-    if pos is None or pos.shape != () or pos.dtype.kind != "i" or not 0 <= int(pos) < buffer.buffer_size \
-            or full is None or full.shape != () or full.dtype != np.bool_:
-        raise CheckpointError(f"{path}: pos {pos!r} / full {full!r} are not a position in a buffer of "
+    pos, full = int(arrays["pos"]), bool(arrays["full"])
+    if not 0 <= pos < buffer.buffer_size:
+        raise CheckpointError(f"{path}: pos {pos} / full {full} are not a position in a buffer of "
                               f"{buffer.buffer_size}")
-    for name, mine in expected.items():
-        np.copyto(mine, arrays[name])
-    buffer.pos, buffer.full = int(pos), bool(full)
+    for name, array in mine.items():
+        np.copyto(array, arrays[name])
+    buffer.pos, buffer.full = pos, full

@@ -10,19 +10,22 @@ import gymnasium as gym
 
 from world_model.checkpoint import CheckpointError
 from world_model.mbrl import agent_checkpoint
-from world_model.mbrl.config import MBRLConfig, stage_seed
-from world_model.mbrl.rundir import reading, state_error
+from world_model.mbrl.config import ON_POLICY, MBRLConfig, stage_seed
+from world_model.mbrl.rundir import checkpoint_names, reading, state_error
 from world_model.model import LagNetViP
 
 __all__ = ["POLICY", "train_agent", "load_run_agent", "save_run_agent"]
 
 
+def _dream_env(model: LagNetViP, config: MBRLConfig) -> gym.Env:
+    return gym.make("LagDream-v0", checkpoint=model, obs_type="latent", latent_noise=config.latent_noise,
+                    clip_reward=config.clip_reward)
+
+
 def _dream_vec_env(model: LagNetViP, config: MBRLConfig):
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    kwargs = {"checkpoint": model, "obs_type": "latent", "latent_noise": config.latent_noise,
-              "clip_reward": config.clip_reward}
-    return DummyVecEnv([lambda: gym.make("LagDream-v0", **kwargs)])
+    return DummyVecEnv([lambda: _dream_env(model, config)])
 
 
 #: The SB3 policy of every agent of the loop.
@@ -32,7 +35,7 @@ POLICY = "MlpPolicy"
 def _agent_kwargs(config: MBRLConfig) -> dict[str, Any]:
     """The constructor's keyword arguments of the loop's agent (stored in its file, checked on load)."""
     kwargs: dict[str, Any] = {"seed": stage_seed(config.seed, 0, "agent")}
-    if config.algo not in ("PPO", "A2C"):
+    if config.algo not in ON_POLICY:
         kwargs.update(learning_starts=config.learning_starts, buffer_size=config.buffer_size)
     return kwargs
 
@@ -60,29 +63,51 @@ def train_agent(agent, model: LagNetViP, config: MBRLConfig, iteration: int):
     return agent
 
 
-def load_run_agent(out: Path, files: dict[str, Any], config: MBRLConfig):
-    """The agent (and its replay buffer), rebuilt with the loop's constructor; never SB3's ``load``."""
+def load_run_agent(out: Path, files: dict[str, Any], config: MBRLConfig, model: LagNetViP, iterations: int):
+    """The agent (and its replay buffer) of a run at ``iterations`` committed iterations, rebuilt with the
+    loop's constructor (never SB3's ``load``) for the dream of ``model``.
+
+    The file must hold what this run wrote: the loop's policy and constructor arguments exactly, the
+    dream's spaces, ``iterations * dream_steps`` steps of training, and a replay buffer at the position
+    those steps leave it (a tampered counter would otherwise silently skip or repeat training).
+    """
     path = out / files["agent"]
+    steps = iterations * config.dream_steps
     with reading(path):
-        agent = agent_checkpoint.load_agent(path, algo=config.algo)
-        wrong = {k: getattr(agent, k, None) for k, v in _agent_kwargs(config).items() if getattr(agent, k, None) != v}
-        if wrong:
-            raise CheckpointError(f"{path} holds an agent built with other arguments than this run's: {wrong}")
+        header = agent_checkpoint.agent_header(path)
+        kwargs = _agent_kwargs(config)
+        if header.get("policy") != POLICY or header.get("kwargs") != kwargs:
+            raise CheckpointError(f"{path} holds an agent built with other arguments than this run's: "
+                                  f"{header.get('policy')!r} {header.get('kwargs')!r}, not {POLICY!r} {kwargs!r}")
+        counters = header.get("counters")
+        done = counters.get("num_timesteps") if isinstance(counters, dict) else None
+        if done != steps or isinstance(done, bool):
+            raise CheckpointError(f"{path} counts {done!r} steps of training in the dream; the run's {iterations} "
+                                  f"iterations of {config.dream_steps} made {steps}")
+        env = _dream_env(model, config)
+        agent = agent_checkpoint.load_agent(path, agent_checkpoint.SpacesOnly(env.observation_space,
+                                                                              env.action_space), algo=config.algo)
+        env.close()
     if _has_buffer(agent) != bool(files.get("replay_buffer")):
         raise state_error(out / "state.json", f"names {'no' if _has_buffer(agent) else 'a'} replay buffer for "
                                                f"its {config.algo} agent")
     if _has_buffer(agent):
         path = out / files["replay_buffer"]
+        buffer = agent.replay_buffer
         with reading(path):
-            agent_checkpoint.load_replay_buffer(path, agent.replay_buffer)
+            agent_checkpoint.load_replay_buffer(path, buffer)
+            if (buffer.pos, buffer.full) != (steps % buffer.buffer_size, steps >= buffer.buffer_size):
+                raise CheckpointError(f"{path} is at position {buffer.pos} (full: {buffer.full}); {steps} steps "
+                                      f"leave a buffer of {buffer.buffer_size} at {steps % buffer.buffer_size}")
     return agent
 
 
 def save_run_agent(agent, out: Path, config: MBRLConfig, k: int) -> dict[str, str]:
-    files = {"agent": f"ckpt/agent-{k:03d}.safetensors"}
+    """Write the agent of iteration ``k`` (and its replay buffer) into the run; the files, by kind."""
+    names = checkpoint_names(k)
+    files = {"agent": names["agent"]}
     agent_checkpoint.save_agent(out / files["agent"], agent, policy=POLICY, kwargs=_agent_kwargs(config))
     if _has_buffer(agent):
-        files["replay_buffer"] = f"ckpt/replay-{k:03d}.npz"
+        files["replay_buffer"] = names["replay_buffer"]
         agent_checkpoint.save_replay_buffer(out / files["replay_buffer"], agent.replay_buffer)
     return files
-

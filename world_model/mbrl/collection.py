@@ -7,13 +7,14 @@ from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
+import torch
 
 from lagnet_envs import datasets
-from world_model.mbrl.config import EVAL_SEED, REAL_ENV_IDS, MBRLConfig, stage_seed
+from world_model.mbrl.config import EVAL_SEED, REAL_ENV_IDS, MBRLConfig, MBRLConfigError, stage_seed
 from world_model.model import LagNetViP
 from world_model.wrappers import EncodeObservation
 
-__all__ = ["EpisodeRecorder", "Collected", "collect", "evaluate_agent", "to_sequences", "planner"]
+__all__ = ["EpisodeRecorder", "Collected", "collect", "evaluate_agent", "to_sequences", "planner", "check_planner"]
 
 
 class EpisodeRecorder(gym.Wrapper):
@@ -80,6 +81,7 @@ def _play(env: gym.Env, policy, seed: int, max_steps: int | None = None) -> tupl
 class Collected(NamedTuple):
     episodes: list[datasets.Dataset]  # the last one cut short when collecting a number of steps
     returns: list[float]  # of the episodes that ended
+    policy: str  # who acted: "random", "planner" or the agent's algorithm
 
 
 def planner(model: LagNetViP, config: MBRLConfig, seed: int):
@@ -87,6 +89,30 @@ def planner(model: LagNetViP, config: MBRLConfig, seed: int):
     from world_model.control import DEFAULT_CONTROLLER, make_controller
 
     return make_controller(config.controller or DEFAULT_CONTROLLER[config.system], model, seed=seed)
+
+
+def check_planner(config: MBRLConfig) -> None:
+    """The controller of a planner run fits the real env's action space and the run's model, as
+    ``lagnet plan`` checks (a no-op for an agent run); it builds the model the run starts from, and
+    leaves torch's global generator as it was.
+
+    Raises:
+        MBRLConfigError: ``controller``: it does not fit (the message says why).
+    """
+    if config.actor != "planner":
+        return
+    from world_model.control import DEFAULT_CONTROLLER, make_controller
+    from world_model.mbrl.fit import fresh_model
+
+    name = config.controller or DEFAULT_CONTROLLER[config.system]
+    env = gym.make(REAL_ENV_IDS[config.system])
+    try:
+        with torch.random.fork_rng():
+            make_controller(name, fresh_model(config), action_space=env.action_space)
+    except (TypeError, ValueError) as e:
+        raise MBRLConfigError("controller", f"{name!r} cannot control the {config.system}: {e}") from None
+    finally:
+        env.close()
 
 
 def _actor(model: LagNetViP, agent, config: MBRLConfig, seed: int, *, trained: bool, deterministic: bool):
@@ -130,7 +156,7 @@ def collect(model: LagNetViP, agent, config: MBRLConfig, iteration: int) -> Coll
         if ended:
             returns.append(total)
     env.close()
-    return Collected(out, returns)
+    return Collected(out, returns, source)
 
 
 def evaluate_agent(model: LagNetViP, agent, config: MBRLConfig, seeds: list[int] | None = None) -> list[float]:

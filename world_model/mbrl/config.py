@@ -18,6 +18,8 @@ REAL_ENV_IDS = {"pendulum": "LagPendulumPixel-v0", "acrobot": "LagAcrobotPixel-v
 # ALGOS: the SB3 algorithms the loop can train; SAC, TD3, DDPG need a Box action space, DQN a Discrete one.
 _CONTINUOUS_ONLY = ("SAC", "TD3", "DDPG")
 _DISCRETE_ONLY = ("DQN",)
+#: On-policy agents: no replay buffer.
+ON_POLICY = ("PPO", "A2C")
 #: Who acts in the real env (:class:`MBRLConfig` ``actor``).
 ACTORS = ("agent", "planner")
 #: Named sizes of :func:`default_config`.

@@ -10,7 +10,7 @@ from world_model.mbrl.config import MBRLConfig, MBRLConfigError, stage_seed
 from world_model.model import LagNetViP, build
 from world_model.train import LOSS_NAMES, TensorData, TrainingDiverged, flush_denormal
 
-__all__ = ["phase_plan", "fit_model", "train_model", "fresh_model", "new_optimizer"]
+__all__ = ["phase_plan", "fit_model", "train_model", "fresh_model", "new_optimizer", "run_model_config"]
 
 
 def phase_plan(config: Config, steps: int) -> list[tuple[str, int]]:
@@ -99,9 +99,19 @@ def fresh_model(config: MBRLConfig) -> LagNetViP:
                                   f"not of the {config.system}")
         model.training_meta = {"epoch": 0, "history": [], "mbrl_start": config.checkpoint}
         return model
-    run_config = preset(config.model_preset)
     torch.manual_seed(stage_seed(config.seed, 0, "init"))
-    return build(run_config.replace(name=f"mbrl-{run_config.name}"))
+    return build(run_model_config(config))
+
+
+def run_model_config(config: MBRLConfig) -> Config:
+    """The config of every model of a run of ``config``: its preset's (named ``mbrl-PRESET``), or its
+    starting checkpoint's (whose header is read, not its weights)."""
+    if config.checkpoint:
+        if config.checkpoint in checkpoint.PRETRAINED:
+            return checkpoint.load_pretrained(config.checkpoint).run_config
+        return checkpoint.read_metadata(config.checkpoint)[0]
+    run_config = preset(config.model_preset)
+    return run_config.replace(name=f"mbrl-{run_config.name}")
 
 
 def new_optimizer(model: LagNetViP) -> torch.optim.Optimizer:

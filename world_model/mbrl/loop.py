@@ -52,8 +52,8 @@ while it works, and another ``lagnet mbrl`` on the same directory is refused.
 from __future__ import annotations
 
 import os
-import shutil
 import time
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -66,32 +66,38 @@ from lagnet_envs import datasets
 from world_model import checkpoint
 from world_model.checkpoint import CheckpointError
 from world_model.mbrl.agents import load_run_agent, save_run_agent, train_agent
-from world_model.mbrl.collection import collect, evaluate_agent, to_sequences
+from world_model.mbrl.collection import check_planner, collect, evaluate_agent, to_sequences
 from world_model.mbrl.config import MBRLConfig
-from world_model.mbrl.fit import fresh_model, new_optimizer, train_model
-from world_model.mbrl.outputs import check_committed_files, commit, derived_outputs, saved_config
+from world_model.mbrl.fit import fresh_model, new_optimizer, run_model_config, train_model
+from world_model.mbrl.outputs import check_committed_files, commit, derived_outputs, run_label
 from world_model.mbrl.rundir import (
     AGENT_OUT,
     MODEL_OUT,
+    STATE_NAME,
     RunDirectoryError,
-    check_resumable,
+    check_fresh,
+    check_layout,
+    checkpoint_names,
+    clear_run,
+    episode_name,
     lock_run,
-    read_state,
     reading,
 )
+from world_model.mbrl.state import check_resumable, holds_run, read_state, saved_config
 from world_model.model import LagNetViP
 from world_model.train import TensorData
 
-__all__ = ["run", "load_run", "MBRLResult"]
+__all__ = ["run", "load_run", "MBRLResult", "check_start"]
 
 
 @dataclass
 class MBRLResult:
-    """What :func:`run` leaves: the rows of ``mbrl.csv`` and the latest model and agent (safetensors files)."""
+    """What :func:`run` leaves: the rows of ``mbrl.csv`` and the latest model and agent (safetensors
+    files; ``agent_path`` is ``None`` for a planner run, which has no agent)."""
 
     history: list[dict[str, Any]]
     model_path: Path
-    agent_path: Path
+    agent_path: Path | None
     out: Path
 
 
@@ -111,33 +117,63 @@ class _State:
 
 
 def _load_model(path: Path, config: MBRLConfig) -> tuple[LagNetViP, torch.optim.Optimizer]:
+    """The committed model and its optimizer; its config must be the run's (its preset's, or its starting
+    checkpoint's), checked from the header before any weight is read."""
+    expected = run_model_config(config)
     with reading(path):
         run_config, training = checkpoint.read_metadata(path)
-        if run_config.model.system != config.system:
-            raise CheckpointError(f"{path} is a model of the {run_config.model.system}, not of the {config.system}")
+        if run_config != expected:
+            diff = [s for s in ("name", "model", "data", "train") if getattr(run_config, s) != getattr(expected, s)]
+            raise CheckpointError(f"{path} is a model of config {run_config.name!r}, not of this run's "
+                                  f"{expected.name!r} (they differ in {', '.join(diff)})")
         model = LagNetViP(run_config.model, run_config=run_config, training_meta=training)
         optimizer = new_optimizer(model)
         checkpoint.load(path, optimizer=optimizer, model=model)
     return model, optimizer
 
 
+#: The largest episode file read (its members' sizes as the archive's directory states them, before
+#: anything is decompressed); a real episode of 32 x 32 frames takes well under 1 MB.
+MAX_EPISODE_BYTES = 64 * 2**20
+
+
 def _load_episode(path: Path, config: MBRLConfig) -> datasets.Dataset:
     with reading(path):
+        with zipfile.ZipFile(path) as archive:
+            size = sum(info.file_size for info in archive.infolist())
+        if size > MAX_EPISODE_BYTES:
+            raise ValueError(f"holds {size} bytes of arrays, more than the {MAX_EPISODE_BYTES} of an episode")
         episode = datasets.load(path)
-        if episode.system != config.system:
-            raise ValueError(f"{path} holds {episode.system} episodes, not {config.system} ones")
+        if episode.system != config.system or len(episode) != 1:
+            raise ValueError(f"holds {len(episode)} {episode.system} trajectories, not one {config.system} episode")
     return episode
 
 
+def _load_episodes(out: Path, config: MBRLConfig, saved: dict[str, Any]) -> list[datasets.Dataset]:
+    """The committed episodes; their steps must add up to the real steps each iteration counted."""
+    episodes = [_load_episode(out / name, config) for name in saved["files"]["data"]]
+    before = 0
+    for row in saved["history"]:
+        got = episodes[before : row["episodes"]]
+        before = row["episodes"]
+        steps = sum(ep.horizon - 1 for ep in episodes[:before])
+        if steps != row["real_steps"]:
+            raise RunDirectoryError(f"the episodes of {out} up to iteration {row['iteration']} "
+                                    f"({', '.join(saved['files']['data'][before - len(got):before])}) hold {steps} "
+                                    f"real steps; the state counts {row['real_steps']}: restore them, or start the "
+                                    "run again with --overwrite (or another --out)", path=out / STATE_NAME)
+    return episodes
+
+
 def _load_state(out: Path, config: MBRLConfig) -> _State:
-    if not (out / "state.json").exists():
+    if not os.path.lexists(out / STATE_NAME):
         model = fresh_model(config)
         return _State(0, model, new_optimizer(model), None, [], [], [], {"data": []}, fresh=not config.checkpoint)
     saved = read_state(out)
     files = saved["files"]
     model, optimizer = _load_model(out / files["model"], config)
-    agent = load_run_agent(out, files, config) if config.actor == "agent" else None
-    episodes = [_load_episode(out / name, config) for name in files["data"]]
+    agent = load_run_agent(out, files, config, model, saved["iteration"]) if config.actor == "agent" else None
+    episodes = _load_episodes(out, config, saved)
     return _State(saved["iteration"], model, optimizer, agent, episodes, saved["history"], saved["timings"], files,
                   fresh=False)
 
@@ -150,9 +186,11 @@ def load_run(out: str | os.PathLike) -> tuple[LagNetViP, Any, MBRLConfig]:
     """
     out = Path(out)
     state = read_state(out)
-    config = saved_config(out, state)
+    config = saved_config(out / STATE_NAME, state)
+    check_committed_files(out, state["files"])
     st = _load_state(out, config)
     return st.model, st.agent, config
+
 
 def _iteration(out: Path, config: MBRLConfig, st: _State, note) -> tuple[dict[str, Any], dict[str, Any]]:
     """Run iteration ``st.iteration`` from ``st`` (``note(stage)`` as each stage starts): its
@@ -168,7 +206,7 @@ def _iteration(out: Path, config: MBRLConfig, st: _State, note) -> tuple[dict[st
     got = collect(st.model, st.agent, config, k)
     data_files = list(st.files["data"])
     for e, ep in enumerate(got.episodes):
-        name = f"data/real-{k:03d}-{e:02d}.npz"
+        name = episode_name(k, e)
         ep.save(out / name)
         data_files.append(name)
     st.episodes += got.episodes
@@ -177,7 +215,7 @@ def _iteration(out: Path, config: MBRLConfig, st: _State, note) -> tuple[dict[st
     data = TensorData(to_sequences(st.episodes, config.sequence_length, config.stride))
     losses = train_model(st.model, st.optimizer, data, config, k, fresh=st.fresh)
     st.fresh = False
-    model_file = f"ckpt/model-{k:03d}.safetensors"
+    model_file = checkpoint_names(k)["model"]
     training = {"epoch": 0, "history": [], "mbrl_iteration": k + 1, "sequences": len(data)}
     checkpoint.save(out / model_file, st.model, st.model.run_config, optimizer=st.optimizer, training=training)
     t_model = lap()
@@ -193,12 +231,12 @@ def _iteration(out: Path, config: MBRLConfig, st: _State, note) -> tuple[dict[st
     real_steps = sum(ep.horizon - 1 for ep in st.episodes)
     row: dict[str, Any] = {
         "iteration": k + 1, "real_steps": real_steps, "episodes": len(st.episodes),
-        "collect_policy": "random" if k == 0 else (config.algo if config.actor == "agent" else "planner"),
+        "collect_policy": got.policy,
         "collect_return": float(np.mean(got.returns)) if got.returns else float("nan"),
         "collect_return_std": float(np.std(got.returns)) if got.returns else float("nan"),
         "eval_return": float(np.mean(evals)) if evals else float("nan"),
         "eval_return_std": float(np.std(evals)) if evals else float("nan"),
-        "dream_steps": (k + 1) * config.dream_steps, "sequences": len(data),
+        "dream_steps": (k + 1) * config.dream_steps if config.actor == "agent" else 0, "sequences": len(data),
         **{f"model_{name}": value for name, value in losses.items()},
     }
     timing = {"iteration": k + 1, "collect_s": t_collect, "model_s": t_model, "dream_s": t_dream, "eval_s": t_eval,
@@ -210,17 +248,32 @@ def _iteration(out: Path, config: MBRLConfig, st: _State, note) -> tuple[dict[st
     return row, timing
 
 
-#: What ``overwrite`` deletes: the outputs of a run (an older lagnet's ``agent.zip`` too).
-_RUN_OUTPUTS = ("state.json", "data", "ckpt", "mbrl.csv", "timings.csv", "mbrl.png", MODEL_OUT, AGENT_OUT,
-                "agent.zip")
-
-
-def _check_start(out: Path, config: MBRLConfig, *, resume: bool, overwrite: bool) -> None:
+def check_start(out: Path, config: MBRLConfig, *, resume: bool, overwrite: bool) -> None:
+    """``out`` can be used as asked, before anything is created or deleted in it."""
+    if os.path.isdir(out):
+        check_layout(out)
     if resume:
         check_resumable(out, config)
-    elif (out / "state.json").exists() and not overwrite:
-        raise RunDirectoryError(f"{out} already holds an mbrl run; pass resume=True to continue it or "
-                                "overwrite=True", path=out / "state.json")
+    elif os.path.lexists(out / STATE_NAME):
+        if not overwrite:
+            raise RunDirectoryError(f"{out} already holds an mbrl run; pass resume=True to continue it or "
+                                    "overwrite=True", path=out / STATE_NAME)
+        if not holds_run(out):
+            raise RunDirectoryError(f"{out / STATE_NAME} is not the state of an mbrl run, and overwrite replaces "
+                                    "only an mbrl run: pass another --out", path=out / STATE_NAME)
+    else:
+        check_fresh(out)
+
+
+def _clear(out: Path) -> None:
+    """Delete the run in ``out`` (``overwrite``): what its state names, the derived outputs, the state."""
+    try:
+        files = read_state(out)["files"]
+    except (OSError, RunDirectoryError):  # a damaged state names nothing that can be trusted
+        files = {"data": []}
+    named = [*files["data"], *(v for k, v in files.items() if k != "data")]
+    clear_run(out, named)
+    check_fresh(out)
 
 
 def run(
@@ -250,20 +303,20 @@ def run(
         TrainingDiverged: the world model's loss became NaN/inf (the last committed iteration is kept).
     """
     out = Path(out_dir)
-    _check_start(out, config, resume=resume, overwrite=overwrite)  # before anything is created
+    check_planner(config)
+    check_start(out, config, resume=resume, overwrite=overwrite)  # before anything is created
     with lock_run(out):
-        _check_start(out, config, resume=resume, overwrite=overwrite)  # no other process can change it now
+        check_start(out, config, resume=resume, overwrite=overwrite)  # no other process can change it now
         if resume:
             state = read_state(out)
             check_committed_files(out, state["files"])
             derived_outputs(out, config, state)  # as committed, whatever an interruption left
-        elif overwrite:
-            for name in _RUN_OUTPUTS:
-                path = out / name
-                shutil.rmtree(path) if path.is_dir() else path.unlink(missing_ok=True)
+        elif overwrite and os.path.lexists(out / STATE_NAME):
+            _clear(out)
         st = _load_state(out, config)
         end = config.iterations if stop_after is None else min(config.iterations, st.iteration + stop_after)
-        bar = tqdm(range(st.iteration, end), desc=f"mbrl {config.system}", disable=not progress, unit="iter")
+        bar = tqdm(range(st.iteration, end), desc=f"mbrl {config.system} ({run_label(config)})", disable=not progress,
+                   unit="iter")
         for _ in bar:
             row, timing = _iteration(out, config, st, lambda stage: bar.set_postfix_str(stage))
             st.iteration += 1
@@ -271,4 +324,4 @@ def run(
                             eval=f"{row['eval_return']:.0f}", s=f"{timing['total_s']:.0f}")
             if st.iteration < end:  # the next iteration starts from what is on disk, as a resumed one does
                 st = _load_state(out, config)
-    return MBRLResult(st.history, out / MODEL_OUT, out / AGENT_OUT, out)
+    return MBRLResult(st.history, out / MODEL_OUT, out / AGENT_OUT if config.actor == "agent" else None, out)

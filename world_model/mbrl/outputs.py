@@ -1,11 +1,14 @@
 """What follows from a committed iteration: ``state.json`` written atomically, then ``mbrl.csv``,
-``timings.csv``, ``mbrl.png`` and the top-level model and agent derived from it."""
+``timings.csv``, ``mbrl.png`` and the top-level model and agent derived from it.
+
+Every output is written atomically (a temporary file renamed over it) and compared first only if it
+is a regular file, so an output is never written through a link (:mod:`world_model.mbrl.rundir`).
+"""
 
 from __future__ import annotations
 
 import csv
 import io
-import json
 import os
 import shutil
 from pathlib import Path
@@ -15,15 +18,19 @@ import numpy as np
 
 from world_model import checkpoint
 from world_model.mbrl import agent_checkpoint
-from world_model.mbrl.config import STAGES, MBRLConfig, stage_seed
-from world_model.mbrl.rundir import AGENT_OUT, MODEL_OUT, STATE_FORMAT, STATE_VERSION, lock_run, read_state, reading
+from world_model.mbrl.config import MBRLConfig
+from world_model.mbrl.rundir import (
+    AGENT_OUT,
+    MODEL_OUT,
+    STATE_NAME,
+    check_regular_file,
+    drop_unnamed,
+    lock_run,
+    reading,
+)
+from world_model.mbrl.state import read_state, saved_config, write_state
 
-__all__ = ["sync_outputs", "plot_curve"]
-
-
-def _write_json(path: Path, value: Any) -> None:
-    with checkpoint.atomic_paths(path) as (tmp,):
-        tmp.write_text(json.dumps(value, indent=1))
+__all__ = ["sync_outputs", "plot_curve", "run_label"]
 
 
 def _csv_text(rows: list[dict[str, Any]]) -> str:
@@ -34,9 +41,18 @@ def _csv_text(rows: list[dict[str, Any]]) -> str:
     return f.getvalue()
 
 
+def _holds(path: Path, data: bytes) -> bool:
+    """Whether ``path`` is a regular file (not a link) holding ``data``."""
+    try:
+        check_regular_file(path)
+    except (OSError, ValueError):
+        return False
+    return path.stat().st_size == len(data) and path.read_bytes() == data
+
+
 def _write_text(path: Path, text: str) -> bool:
     """Write ``text`` atomically unless ``path`` already holds it; whether it was written."""
-    if path.is_file() and path.read_bytes() == text.encode():
+    if _holds(path, text.encode()):
         return False
     with checkpoint.atomic_paths(path) as (tmp,):
         with open(tmp, "w", newline="") as f:
@@ -46,10 +62,20 @@ def _write_text(path: Path, text: str) -> bool:
 
 def _copy(src: Path, dst: Path) -> None:
     """Copy atomically unless ``dst`` already holds the same bytes."""
-    if dst.is_file() and dst.stat().st_size == src.stat().st_size and dst.read_bytes() == src.read_bytes():
+    check_regular_file(src)
+    if _holds(dst, src.read_bytes()):
         return
     with checkpoint.atomic_paths(dst) as (tmp,):
         shutil.copyfile(src, tmp)
+
+
+def run_label(config: MBRLConfig) -> str:
+    """Who acted in the run: the agent's algorithm, or the planner's controller."""
+    if config.actor == "planner":
+        from world_model.control import DEFAULT_CONTROLLER
+
+        return f"planner {config.controller or DEFAULT_CONTROLLER[config.system]}"
+    return config.algo
 
 
 def plot_curve(path: Path, history: list[dict[str, Any]], *, title: str) -> None:
@@ -79,7 +105,8 @@ def plot_curve(path: Path, history: list[dict[str, Any]], *, title: str) -> None
 
 def derived_outputs(out: Path, config: MBRLConfig, state: dict[str, Any]) -> None:
     """Write what follows from the committed ``state``: the CSVs, the curve, the top-level model and agent;
-    and drop the checkpoints and episodes that no committed iteration names (an interrupted one's)."""
+    and drop the checkpoints and episodes of the run's names that no committed iteration names (an
+    interrupted one's)."""
     files = state["files"]
     for src, dst in ((files["model"], MODEL_OUT), (files.get("agent"), AGENT_OUT)):
         if src is None:  # a planner run has no agent
@@ -90,12 +117,8 @@ def derived_outputs(out: Path, config: MBRLConfig, state: dict[str, Any]) -> Non
     _write_text(out / "timings.csv", _csv_text(state["timings"]))
     if changed or not (out / "mbrl.png").is_file():
         plot_curve(out / "mbrl.png", state["history"],
-                   title=f"lagnet mbrl {config.system} ({config.algo}, seed {config.seed})")
-    named = {*files["data"], *(v for k, v in files.items() if k != "data")}
-    for pattern in ("ckpt/model-*.safetensors", "ckpt/agent-*.safetensors", "ckpt/replay-*.npz", "data/real-*.npz"):
-        for path in out.glob(pattern):
-            if path.relative_to(out).as_posix() not in named:
-                path.unlink(missing_ok=True)
+                   title=f"lagnet mbrl {config.system} ({run_label(config)}, seed {config.seed})")
+    drop_unnamed(out, {*files["data"], *(v for k, v in files.items() if k != "data")})
 
 
 def sync_outputs(out: str | os.PathLike) -> None:
@@ -111,18 +134,17 @@ def sync_outputs(out: str | os.PathLike) -> None:
     read_state(out)  # before the lock creates anything
     with lock_run(out):
         state = read_state(out)
-        config = saved_config(out, state)
+        config = saved_config(out / STATE_NAME, state)
         check_committed_files(out, state["files"])
         derived_outputs(out, config, state)
 
 
-def saved_config(out: Path, state: dict[str, Any]) -> MBRLConfig:
-    with reading(out / "state.json"):
-        return MBRLConfig(**state["config"])
-
-
 def check_committed_files(out: Path, files: dict[str, Any]) -> None:
-    """The committed model and agent exist and their headers read (before they are copied to the top level)."""
+    """Every file the state names is a regular file of the run (not a link), and the committed model's
+    and agent's headers read (before they are copied to the top level)."""
+    for rel in [*files["data"], *(v for k, v in files.items() if k != "data")]:
+        with reading(out / rel):
+            check_regular_file(out / rel)
     with reading(out / files["model"]):
         checkpoint.read_metadata(out / files["model"])
     if "agent" in files:
@@ -134,8 +156,5 @@ def commit(out: Path, config: MBRLConfig, k: int, *, files: dict[str, Any], hist
            timings: list[dict[str, Any]]) -> None:
     """Commit iteration ``k`` (its ``files``, and ``history`` and ``timings`` up to it): write
     ``state.json`` atomically, then the outputs that follow from it."""
-    state = {"format": STATE_FORMAT, "version": STATE_VERSION, "config": config.to_dict(), "iteration": k + 1,
-             "real_steps": history[-1]["real_steps"], "seeds": {s: stage_seed(config.seed, k, s) for s in STAGES},
-             "files": files, "history": history, "timings": timings}
-    _write_json(out / "state.json", state)
+    state = write_state(out, config, k, files=files, history=history, timings=timings)
     derived_outputs(out, config, state)
