@@ -109,6 +109,18 @@ def rewrite(src: Path, dst: Path, *, tensors=None, **header_changes) -> Path:
         ({"observation_space": {"type": "Box", "shape": [5], "dtype": "float32", "low": [-1] * 5,
                                 "high": [1] * 5}}, "does not fit"),
         ({"optimizers": None}, "'optimizers' and 'counters'"),
+        # every constructor argument by type and range (these used to hang, go NaN or raise raw tracebacks)
+        ({"kwargs": {"gradient_steps": 1e9}}, "gradient_steps must be an integer in \\[1, 1000\\] or -1"),
+        ({"kwargs": {"gradient_steps": 10**9}}, "gradient_steps must be an integer in"),
+        ({"kwargs": {"learning_rate": "os.system"}}, "learning_rate must be a number in \\(0.0, 1.0\\]"),
+        ({"kwargs": {"gamma": "x"}}, "gamma must be a number in"),
+        ({"kwargs": {"batch_size": "big"}}, "batch_size must be an integer in"),
+        ({"kwargs": {"tau": -5}}, "tau must be a number in \\[0.0, 1.0\\]"),
+        ({"kwargs": {"ent_coef": "auto_nan"}}, "ent_coef must be a number"),
+        ({"kwargs": {"n_epochs": 3}}, "SAC takes no constructor argument 'n_epochs'"),
+        ({"action_space": {"type": "Discrete", "n": 3, "start": 0}}, "SAC agent acts in a Box action space"),
+        ({"counters": {"num_timesteps": 1e300}}, "num_timesteps must be an integer in"),
+        ({"counters": {"exploration_rate": 2.0}}, "exploration_rate must be a number in"),
     ],
 )
 def test_tampered_header_is_refused(sac_file: Path, tmp_path: Path, change: dict, match: str) -> None:

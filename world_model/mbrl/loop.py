@@ -261,6 +261,7 @@ def check_start(out: Path, config: MBRLConfig, *, resume: bool, overwrite: bool)
         if not holds_run(out):
             raise RunDirectoryError(f"{out / STATE_NAME} is not the state of an mbrl run, and overwrite replaces "
                                     "only an mbrl run: pass another --out", path=out / STATE_NAME)
+        check_fresh(out)  # nothing but the run's own files, so that clearing them leaves a fresh directory
     else:
         check_fresh(out)
 
@@ -271,9 +272,7 @@ def _clear(out: Path) -> None:
         files = read_state(out)["files"]
     except (OSError, RunDirectoryError):  # a damaged state names nothing that can be trusted
         files = {"data": []}
-    named = [*files["data"], *(v for k, v in files.items() if k != "data")]
-    clear_run(out, named)
-    check_fresh(out)
+    clear_run(out, [*files["data"], *(v for k, v in files.items() if k != "data")])
 
 
 def run(
@@ -315,13 +314,13 @@ def run(
             _clear(out)
         st = _load_state(out, config)
         end = config.iterations if stop_after is None else min(config.iterations, st.iteration + stop_after)
-        bar = tqdm(range(st.iteration, end), desc=f"mbrl {config.system} ({run_label(config)})", disable=not progress,
-                   unit="iter")
-        for _ in bar:
-            row, timing = _iteration(out, config, st, lambda stage: bar.set_postfix_str(stage))
-            st.iteration += 1
-            bar.set_postfix(real_steps=row["real_steps"], ret=f"{row['collect_return']:.0f}",
-                            eval=f"{row['eval_return']:.0f}", s=f"{timing['total_s']:.0f}")
-            if st.iteration < end:  # the next iteration starts from what is on disk, as a resumed one does
-                st = _load_state(out, config)
+        with tqdm(range(st.iteration, end), desc=f"mbrl {config.system} ({run_label(config)})",
+                  disable=not progress, unit="iter") as bar:  # closed before an interruption is reported
+            for _ in bar:
+                row, timing = _iteration(out, config, st, lambda stage: bar.set_postfix_str(stage))
+                st.iteration += 1
+                bar.set_postfix(real_steps=row["real_steps"], ret=f"{row['collect_return']:.0f}",
+                                eval=f"{row['eval_return']:.0f}", s=f"{timing['total_s']:.0f}")
+                if st.iteration < end:  # the next iteration starts from what is on disk, as a resumed one does
+                    st = _load_state(out, config)
     return MBRLResult(st.history, out / MODEL_OUT, out / AGENT_OUT if config.actor == "agent" else None, out)
