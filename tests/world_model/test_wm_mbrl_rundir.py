@@ -21,8 +21,10 @@ from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 from wm_testutil import REPO, subprocess_env, usage_error
 
-from world_model import checkpoint, cli, mbrl
+from world_model import mbrl
+from world_model.cli import commands as cli
 from world_model.mbrl import loop, outputs
+from world_model.model import checkpoint
 
 #: The tiny loop with short budgets; every run directory of this file is made with these options.
 OPTIONS = ["--preset", "tiny", "--eval-episodes", "0", "--dream-steps", "64"]
@@ -325,8 +327,8 @@ def test_replay_buffer_members_are_size_checked_before_decompressing(run_dir: Pa
 
 
 def test_replay_buffer_member_larger_than_its_array_is_refused(run_dir: Path, tmp_path: Path) -> None:
-    from world_model.checkpoint import CheckpointError
     from world_model.mbrl.agent_checkpoint import load_replay_buffer
+    from world_model.model.checkpoint import CheckpointError
 
     model, agent, _ = mbrl.load_run(run_dir)
     path = run_dir / state_of(run_dir)["files"]["replay_buffer"]
@@ -347,9 +349,10 @@ def test_a_model_of_another_preset_is_refused_before_collection(run_dir: Path, c
     """It used to crash with a raw SB3 shape error during the collection."""
     import world_model as wm
     from world_model.mbrl.fit import new_optimizer
+    from world_model.model import build
 
     other = wm.preset("tiny-pendulum-angles")
-    model = wm.model.build(other)
+    model = build(other)
     path = run_dir / state_of(run_dir)["files"]["model"]
     checkpoint.save(path, model, other, optimizer=new_optimizer(model), training={"epoch": 0, "history": []})
     err = usage_error(argv(run_dir, *RESUME), capsys)

@@ -22,7 +22,8 @@ import numpy as np
 import pytest
 from wm_testutil import REPO, subprocess_env, usage_error
 
-from world_model import cli, mbrl
+from world_model import mbrl
+from world_model.cli import commands as cli
 from world_model.mbrl import loop, outputs
 
 #: The tiny loop with short budgets; every run directory of this file is made with these options.
@@ -134,8 +135,8 @@ def test_planted_files_in_a_run_directory_run_nothing(run_dir: Path, tmp_path: P
 
 
 def test_planted_top_level_agent_is_refused(run_dir: Path, tmp_path: Path) -> None:
-    from world_model.checkpoint import CheckpointError
     from world_model.mbrl.agent_checkpoint import load_agent
+    from world_model.model.checkpoint import CheckpointError
 
     marker = tmp_path / "code-ran"
     for content in (malicious_sb3_zip(marker), malicious_pickle(marker)):

@@ -8,11 +8,11 @@ from typing import Any
 
 import gymnasium as gym
 
-from world_model.checkpoint import CheckpointError
 from world_model.mbrl import agent_checkpoint
 from world_model.mbrl.config import ON_POLICY, MBRLConfig, stage_seed
 from world_model.mbrl.rundir import checkpoint_names, reading, state_error
-from world_model.model import LagNetViP
+from world_model.model.checkpoint import CheckpointError
+from world_model.model.lagnetvip import LagNetViP
 
 __all__ = ["POLICY", "train_agent", "load_run_agent", "save_run_agent"]
 

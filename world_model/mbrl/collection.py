@@ -10,9 +10,9 @@ import numpy as np
 import torch
 
 from lagnet_envs import datasets
+from world_model.dream.wrappers import EncodeObservation
 from world_model.mbrl.config import EVAL_SEED, REAL_ENV_IDS, MBRLConfig, MBRLConfigError, stage_seed
-from world_model.model import LagNetViP
-from world_model.wrappers import EncodeObservation
+from world_model.model.lagnetvip import LagNetViP
 
 __all__ = ["EpisodeRecorder", "Collected", "collect", "evaluate_agent", "to_sequences", "planner", "check_planner"]
 

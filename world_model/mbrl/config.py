@@ -8,8 +8,8 @@ from typing import Any
 
 import numpy as np
 
-from world_model.config import preset
 from world_model.mbrl.agent_checkpoint import ALGOS, MAX_BUFFER_SIZE
+from world_model.model.config import preset
 
 __all__ = ["MBRLConfig", "MBRLConfigError", "default_config", "stage_seed", "OPTION_HELP", "SIZES", "STAGES"]
 

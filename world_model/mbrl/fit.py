@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import torch
 
-from world_model import checkpoint
-from world_model.config import Config, preset
 from world_model.mbrl.config import MBRLConfig, MBRLConfigError, stage_seed
-from world_model.model import LagNetViP, build
-from world_model.train import LOSS_NAMES, TensorData, TrainingDiverged, flush_denormal
+from world_model.model import checkpoint
+from world_model.model.config import Config, preset
+from world_model.model.lagnetvip import LagNetViP, build
+from world_model.training.trainer import LOSS_NAMES, TensorData, TrainingDiverged, flush_denormal
 
 __all__ = ["phase_plan", "fit_model", "train_model", "fresh_model", "new_optimizer", "run_model_config"]
 

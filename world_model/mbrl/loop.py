@@ -6,7 +6,7 @@ an agent, and there is no dream stage (as PETS). Iteration ``k``:
 
 1. **collect**: ``episodes`` real episodes (``initial_episodes`` in iteration 0; or
    ``real_steps`` steps, the last episode cut short) in the real pixel env, through
-   :class:`~world_model.wrappers.EncodeObservation` with the current model; the actions
+   :class:`~world_model.dream.wrappers.EncodeObservation` with the current model; the actions
    come from the current agent (stochastic), or are uniform random while there is no agent
    yet. Each episode is stored whole, as a one-trajectory
    :class:`lagnet_envs.datasets.Dataset` (``data/real-KKK-EE.npz``).
@@ -63,8 +63,6 @@ import torch
 from tqdm.auto import tqdm
 
 from lagnet_envs import datasets
-from world_model import checkpoint
-from world_model.checkpoint import CheckpointError
 from world_model.mbrl.agents import load_run_agent, save_run_agent, train_agent
 from world_model.mbrl.collection import check_planner, collect, evaluate_agent, to_sequences
 from world_model.mbrl.config import MBRLConfig
@@ -84,8 +82,10 @@ from world_model.mbrl.rundir import (
     reading,
 )
 from world_model.mbrl.state import check_resumable, holds_run, read_state, saved_config
-from world_model.model import LagNetViP
-from world_model.train import TensorData
+from world_model.model import checkpoint
+from world_model.model.checkpoint import CheckpointError
+from world_model.model.lagnetvip import LagNetViP
+from world_model.training.trainer import TensorData
 
 __all__ = ["run", "load_run", "MBRLResult", "check_start"]
 

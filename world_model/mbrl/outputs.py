@@ -16,7 +16,6 @@ from typing import Any
 
 import numpy as np
 
-from world_model import checkpoint
 from world_model.mbrl import agent_checkpoint
 from world_model.mbrl.config import MBRLConfig
 from world_model.mbrl.rundir import (
@@ -29,6 +28,7 @@ from world_model.mbrl.rundir import (
     reading,
 )
 from world_model.mbrl.state import read_state, saved_config, write_state
+from world_model.model import checkpoint
 
 __all__ = ["sync_outputs", "plot_curve", "run_label"]
 

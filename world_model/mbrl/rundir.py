@@ -19,7 +19,7 @@ import zipfile
 from collections.abc import Iterator
 from pathlib import Path
 
-from world_model.checkpoint import CheckpointError
+from world_model.model.checkpoint import CheckpointError
 
 __all__ = ["RunDirectoryError", "RunInUseError", "lock_run", "check_not_in_use"]
 

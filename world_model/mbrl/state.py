@@ -9,7 +9,6 @@ import os
 from pathlib import Path
 from typing import Any
 
-from world_model import checkpoint
 from world_model.mbrl.config import ON_POLICY, STAGES, MBRLConfig, stage_seed
 from world_model.mbrl.rundir import (
     STATE_NAME,
@@ -19,6 +18,7 @@ from world_model.mbrl.rundir import (
     episode_name,
     state_error,
 )
+from world_model.model import checkpoint
 
 __all__ = ["read_state", "check_resumable"]
 

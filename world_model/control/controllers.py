@@ -36,8 +36,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from world_model.lagrangian import LagrangianDynamics, wrap_angle
-from world_model.model import LagNetViP, to_tensor
+from world_model.model.lagnetvip import LagNetViP, to_tensor
+from world_model.model.lagrangian import LagrangianDynamics, wrap_angle
 
 __all__ = [
     "Goal",
@@ -403,7 +403,9 @@ class MPCPlanner(ModelController):
         self.optimizer = optimizer or (CEM() if discrete else MPPI())
         if self.optimizer.discrete != discrete:
             kind = "Discrete" if discrete else "Box"
-            raise ValueError(f"{type(self.optimizer).__name__} does not fit the {kind} action space {action_space}")
+            fits = "Discrete" if self.optimizer.discrete else "Box"
+            raise ValueError(f"{type(self.optimizer).__name__} does not fit the {kind} action space "
+                             f"{self.action_space} of the {model.config.system} (it plans {fits} actions)")
         self.horizon = int(horizon)
         self.energy = None
         if energy_weight > 0:
