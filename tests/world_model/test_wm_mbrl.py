@@ -193,13 +193,15 @@ def test_to_sequences_cuts_windows_of_the_episode() -> None:
 
 
 def test_phase_plan_follows_the_preset_epochs() -> None:
+    from world_model.training.schedule import phase_plan
+
     # 6 auto-encoder, 20 dynamics, then 4 joint epochs out of 30.
     phased = wm.preset("pendulum-angles").replace(
         train={"warmup_epochs": 6, "dynamics_warmup_epochs": 20, "epochs": 30})
-    assert mbrl.phase_plan(phased, 300) == [("ae", 60), ("dynamics", 200), ("joint", 40)]
-    assert mbrl.phase_plan(wm.preset("pendulum-angles"), 230) == [("ae", 30), ("dynamics", 200)]
-    assert mbrl.phase_plan(wm.preset("tiny-pendulum"), 10) == [("joint", 10)]
-    assert mbrl.phase_plan(wm.preset("pendulum-angles"), 0) == []
+    assert phase_plan(phased.train, 300) == [("ae", 60), ("dynamics", 200), ("joint", 40)]
+    assert phase_plan(wm.preset("pendulum-angles").train, 230) == [("ae", 30), ("dynamics", 200)]
+    assert phase_plan(wm.preset("tiny-pendulum").train, 10) == [("joint", 10)]
+    assert phase_plan(wm.preset("pendulum-angles").train, 0) == []
 
 
 def test_stage_seeds_are_distinct_and_stable() -> None:
@@ -322,13 +324,13 @@ def test_planner_options_are_usage_errors(extra, names, tmp_path: Path, capsys, 
 
 
 def test_a_non_finite_batch_is_skipped_and_most_of_them_fail_the_phase(monkeypatch, pendulum_ckpt: Path) -> None:
-    """fit_model skips a step whose loss is not finite (weights unchanged by it) and raises only
+    """The loop's trainer skips a step whose loss is not finite (weights unchanged by it) and raises only
     when more than half of the phase's steps are."""
     from world_model.training.trainer import TensorData, TrainingDiverged
 
     config = mbrl.default_config("pendulum", "tiny")
     model = fit.fresh_model(config)
-    optimizer = fit.new_optimizer(model)
+    trainer = fit.new_trainer(model)
     episodes = mbrl.collect(model, None, config, 0).episodes
     data = TensorData(mbrl.to_sequences(episodes, 4, 4))
     real_losses = model.losses
@@ -342,10 +344,10 @@ def test_a_non_finite_batch_is_skipped_and_most_of_them_fail_the_phase(monkeypat
 
     every = 3  # a third of the steps: skipped
     monkeypatch.setattr(model, "losses", sometimes_nan)
-    got = mbrl.fit_model(model, optimizer, data, phase="joint", steps=6, batch_size=4, seed=0)
+    got = trainer.fit_steps(data, "joint", steps=6, batch_size=4, seed=0)
     assert got["skipped"] == 2 and np.isfinite(got["total"])
     assert all(bool(torch.isfinite(p).all()) for p in model.parameters())
     every = 1  # every step
     calls["n"] = 0
-    with pytest.raises(TrainingDiverged, match="not finite in 4 of its steps"):
-        mbrl.fit_model(model, optimizer, data, phase="joint", steps=6, batch_size=4, seed=0)
+    with pytest.raises(TrainingDiverged, match="not finite in 4 of 6 steps; the last committed iteration is kept"):
+        trainer.fit_steps(data, "joint", steps=6, batch_size=4, seed=0)

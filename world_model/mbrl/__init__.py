@@ -25,7 +25,6 @@ from world_model.mbrl.config import (
     default_config,
     stage_seed,
 )
-from world_model.mbrl.fit import fit_model, phase_plan
 from world_model.mbrl.loop import MBRLResult, check_start, load_run, run
 from world_model.mbrl.outputs import sync_outputs
 from world_model.mbrl.rundir import RunDirectoryError, RunInUseError, check_not_in_use
@@ -34,6 +33,6 @@ from world_model.mbrl.state import check_resumable, read_state
 __all__ = [
     "MBRLConfig", "MBRLConfigError", "MBRLResult", "run", "default_config", "read_state", "load_run", "evaluate_agent",
     "EpisodeRecorder", "to_sequences", "ALGOS", "RunDirectoryError", "RunInUseError", "sync_outputs", "load_agent",
-    "check_not_in_use", "check_resumable", "check_planner", "check_start", "collect", "fit_model", "phase_plan",
+    "check_not_in_use", "check_resumable", "check_planner", "check_start", "collect",
     "stage_seed", "OPTION_HELP", "SIZES", "STAGES",
 ]

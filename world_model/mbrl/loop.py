@@ -12,10 +12,11 @@ an agent, and there is no dream stage (as PETS). Iteration ``k``:
    :class:`lagnet_envs.datasets.Dataset` (``data/real-KKK-EE.npz``).
 2. **model**: all real episodes so far are cut into sequences of ``sequence_length``
    observations (every ``stride``-th start) and the world model is optimised on them for
-   ``model_steps`` Adam steps of ``model.losses`` with the config's terms (and the angle
-   model's arguments). A fresh model first trains from scratch for ``initial_model_steps``,
-   split over the config's phases (auto-encoder warm-up, dynamics on frozen encodings,
-   joint) in proportion to their epochs (see :func:`phase_plan`).
+   ``model_steps`` steps by the one trainer of ``lagnet train``
+   (:class:`~world_model.training.trainer.Trainer`: the config's terms, optimizer and learning
+   rate schedule). A fresh model first trains from scratch for ``initial_model_steps``, split
+   over the config's phases (auto-encoder warm-up, dynamics on frozen encodings, joint) in
+   proportion to their epochs (see :mod:`world_model.mbrl.fit`).
 3. **dream**: the agent (created in iteration 0) continues learning for ``dream_steps``
    steps in ``LagDream-v0`` (``obs_type="latent"``, the model object as ``checkpoint``).
 4. **evaluate** (optional): ``eval_episodes`` held-out real episodes, the same seeds in every
@@ -59,14 +60,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 from tqdm.auto import tqdm
 
 from lagnet_envs import datasets
 from world_model.mbrl.agents import load_run_agent, save_run_agent, train_agent
 from world_model.mbrl.collection import check_planner, collect, evaluate_agent, to_sequences
 from world_model.mbrl.config import MBRLConfig
-from world_model.mbrl.fit import fresh_model, new_optimizer, run_model_config, train_model
+from world_model.mbrl.fit import fresh_model, new_trainer, run_model_config, train_model
 from world_model.mbrl.outputs import check_committed_files, commit, derived_outputs, run_label
 from world_model.mbrl.rundir import (
     AGENT_OUT,
@@ -85,7 +85,7 @@ from world_model.mbrl.state import check_resumable, holds_run, read_state, saved
 from world_model.model import checkpoint
 from world_model.model.checkpoint import CheckpointError
 from world_model.model.lagnetvip import LagNetViP
-from world_model.training.trainer import TensorData
+from world_model.training.trainer import TensorData, Trainer
 
 __all__ = ["run", "load_run", "MBRLResult", "check_start"]
 
@@ -107,7 +107,7 @@ class _State:
 
     iteration: int
     model: LagNetViP
-    optimizer: torch.optim.Optimizer
+    trainer: Trainer  # the model's, with its optimizer
     agent: Any  # an SB3 algorithm, or None before the first dream stage
     episodes: list[datasets.Dataset]
     history: list[dict[str, Any]]
@@ -116,9 +116,9 @@ class _State:
     fresh: bool  # the model has not been trained yet
 
 
-def _load_model(path: Path, config: MBRLConfig) -> tuple[LagNetViP, torch.optim.Optimizer]:
-    """The committed model and its optimizer; its config must be the run's (its preset's, or its starting
-    checkpoint's), checked from the header before any weight is read."""
+def _load_model(path: Path, config: MBRLConfig) -> tuple[LagNetViP, Trainer]:
+    """The committed model and its trainer (with the optimizer restored); its config must be the run's
+    (its preset's, or its starting checkpoint's), checked from the header before any weight is read."""
     expected = run_model_config(config)
     with reading(path):
         run_config, training = checkpoint.read_metadata(path)
@@ -127,9 +127,9 @@ def _load_model(path: Path, config: MBRLConfig) -> tuple[LagNetViP, torch.optim.
             raise CheckpointError(f"{path} is a model of config {run_config.name!r}, not of this run's "
                                   f"{expected.name!r} (they differ in {', '.join(diff)})")
         model = LagNetViP(run_config.model, run_config=run_config, training_meta=training)
-        optimizer = new_optimizer(model)
-        checkpoint.load(path, optimizer=optimizer, model=model)
-    return model, optimizer
+        trainer = new_trainer(model)
+        checkpoint.load(path, optimizer=trainer.optimizer, model=model)
+    return model, trainer
 
 
 #: The largest episode file read (its members' sizes as the archive's directory states them, before
@@ -168,13 +168,13 @@ def _load_episodes(out: Path, config: MBRLConfig, saved: dict[str, Any]) -> list
 def _load_state(out: Path, config: MBRLConfig) -> _State:
     if not os.path.lexists(out / STATE_NAME):
         model = fresh_model(config)
-        return _State(0, model, new_optimizer(model), None, [], [], [], {"data": []}, fresh=not config.checkpoint)
+        return _State(0, model, new_trainer(model), None, [], [], [], {"data": []}, fresh=not config.checkpoint)
     saved = read_state(out)
     files = saved["files"]
-    model, optimizer = _load_model(out / files["model"], config)
+    model, trainer = _load_model(out / files["model"], config)
     agent = load_run_agent(out, files, config, model, saved["iteration"]) if config.actor == "agent" else None
     episodes = _load_episodes(out, config, saved)
-    return _State(saved["iteration"], model, optimizer, agent, episodes, saved["history"], saved["timings"], files,
+    return _State(saved["iteration"], model, trainer, agent, episodes, saved["history"], saved["timings"], files,
                   fresh=False)
 
 
@@ -213,11 +213,11 @@ def _iteration(out: Path, config: MBRLConfig, st: _State, note) -> tuple[dict[st
     t_collect = lap()
     note("training the world model")
     data = TensorData(to_sequences(st.episodes, config.sequence_length, config.stride))
-    losses = train_model(st.model, st.optimizer, data, config, k, fresh=st.fresh)
+    losses = train_model(st.trainer, data, config, k, fresh=st.fresh)
     st.fresh = False
     model_file = checkpoint_names(k)["model"]
     training = {"epoch": 0, "history": [], "mbrl_iteration": k + 1, "sequences": len(data)}
-    checkpoint.save(out / model_file, st.model, st.model.run_config, optimizer=st.optimizer, training=training)
+    st.trainer.save(out / model_file, training)
     t_model = lap()
     files = {"data": data_files, "model": model_file}
     if config.actor == "agent":

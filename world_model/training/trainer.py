@@ -1,8 +1,12 @@
-"""Training of LagNetViP (and its ablations and baseline): seeded, resumable, DDP-ready.
+"""The one trainer of LagNetViP (and its ablations and baseline): seeded, resumable, DDP-ready.
 
-Run ``lagnet train --preset pendulum --out runs/pendulum``; under
-``torchrun --nproc_per_node=N`` the same command trains with DistributedDataParallel
-(gloo on CPU, NCCL on GPU), each process taking a shard of every batch.
+:class:`Trainer` owns a model's optimisation for every caller: the optimizer, the phases of its
+config with their loss terms and learning rates (:mod:`world_model.training.schedule`), the
+handling of non-finite steps, the losses it reports and its checkpoints. :func:`train` runs it over
+epochs of a dataset (``lagnet train --preset pendulum --out runs/pendulum``, the ablations and the
+benchmark scripts); :meth:`Trainer.fit_plan` over a budget of steps (the model-based loop's fits).
+Under ``torchrun --nproc_per_node=N`` ``train`` trains with DistributedDataParallel (gloo on CPU,
+NCCL on GPU), each process taking a shard of every batch.
 """
 
 from __future__ import annotations
@@ -12,14 +16,14 @@ import csv
 import math
 import os
 import time
+import typing
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 import torch.distributed as dist
-from torch import Tensor, nn
+from torch import nn
 from tqdm.auto import tqdm
 
 from lagnet_envs import datasets
@@ -27,9 +31,11 @@ from world_model.dream import divergence
 from world_model.model import checkpoint
 from world_model.model.config import Config, TrainConfig
 from world_model.model.lagnetvip import Batch, LagNetViP, Losses
+from world_model.training.data import TensorData, make_data
+from world_model.training.schedule import learning_rate, phase, phase_terms, step_epoch
 
 __all__ = ["train", "train_after_autoencoder", "TrainingDiverged", "TrainResult", "make_data", "TensorData",
-           "evaluate_losses"]
+           "evaluate_losses", "Trainer", "make_optimizer"]
 
 LOSS_NAMES = Losses._fields
 
@@ -45,57 +51,6 @@ class TrainResult:
     history: list[dict[str, float]]
 
 
-class TensorData:
-    """A dataset as torch tensors, batches cut from the shared frames without copying them all.
-
-    Args:
-        data: a :class:`lagnet_envs.datasets.Dataset`.
-    """
-
-    def __init__(self, data: datasets.Dataset) -> None:
-        self.frames = torch.from_numpy(np.ascontiguousarray(data.frames))  # (N, T+2, H, W) uint8
-        self.actions = torch.from_numpy(np.ascontiguousarray(data.actions)).float()
-        self.rewards = torch.from_numpy(np.ascontiguousarray(data.rewards)).float()
-        self.terminated = torch.from_numpy(np.ascontiguousarray(data.terminated))
-        self.states = torch.from_numpy(np.ascontiguousarray(data.states))
-        self.encoded: tuple[Tensor, Tensor] | None = None  # see cache_encodings
-
-    @torch.no_grad()
-    def cache_encodings(self, model: LagNetViP, *, chunk: int = 256) -> None:
-        """Encode every frame once with an angle model's (frozen) encoder; batches then carry them."""
-        parts = [model.encode_frames(self.frames[i : i + chunk].float() / 255.0) for i in range(0, len(self), chunk)]
-        self.encoded = (torch.cat([q for q, _ in parts]), torch.cat([e for _, e in parts]))
-
-    def __len__(self) -> int:
-        return self.frames.shape[0]
-
-    @property
-    def horizon(self) -> int:
-        return self.actions.shape[1] + 1
-
-    def observations(self, flat_idx: Tensor) -> Batch:
-        """Single observations ``t`` of trajectories ``n`` for ``flat_idx = n * T + t``: a batch with T = 1."""
-        traj, t = flat_idx // self.horizon, flat_idx % self.horizon
-        obs = self.frames[traj.unsqueeze(1), t.unsqueeze(1) + torch.arange(3)]  # (B, 3, H, W)
-        b = len(flat_idx)
-        return Batch(obs.unsqueeze(1), self.actions.new_zeros(b, 0, self.actions.shape[2]),
-                     self.rewards.new_zeros(b, 0), self.terminated.new_zeros(b, 0))
-
-    def batch(self, idx: Tensor) -> Batch:
-        obs = self.frames[idx].unfold(1, 3, 1).permute(0, 1, 4, 2, 3)  # (B, T, 3, H, W)
-        encoded = None if self.encoded is None else (self.encoded[0][idx], self.encoded[1][idx])
-        return Batch(obs.contiguous(), self.actions[idx], self.rewards[idx], self.terminated[idx], encoded)
-
-
-def make_data(config: Config) -> tuple[datasets.Dataset, datasets.Dataset]:
-    """The run's train and test splits, generated from the config's data seed."""
-    d = config.data
-    data = datasets.generate(
-        config.model.system, d.num_trajectories, d.horizon, policy=d.policy, init=d.init, seed=d.seed
-    )
-    return data.split(d.test_fraction)
-
-
 class _LossModule(nn.Module):
     """What DistributedDataParallel wraps: a forward pass that returns the losses."""
 
@@ -108,6 +63,135 @@ class _LossModule(nn.Module):
         t = self.train_config
         return self.model.losses(batch, terms=terms, gamma=t.gamma, reward_weight=t.reward_weight,
                                  freeze_encoder=freeze_encoder, rollout_starts=t.rollout_starts)
+
+
+def make_optimizer(model: LagNetViP) -> torch.optim.Optimizer:
+    """The optimizer of every fit of ``model``: Adam at its config's ``lr`` and ``weight_decay``
+    (the schedule sets each phase's rate)."""
+    tc = model.run_config.train
+    return torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+
+
+def fit_reward_scale(model: LagNetViP, data: TensorData) -> None:
+    """Set the reward head's normalisation from a fresh model's first training data."""
+    model.reward_mean.fill_(float(data.rewards.mean()))
+    model.reward_std.fill_(float(data.rewards.std().clamp_min(1e-6)))
+
+
+class Trainer:
+    """The one trainer: optimizer steps of a model on its config's losses, for every caller.
+
+    It owns the phases (their loss terms, the dynamics phase's frozen encoder and its cached
+    encodings), the optimizer (:func:`make_optimizer`), the learning rate of every step (the
+    schedule of :mod:`world_model.training.schedule`), the handling of non-finite steps, the mean
+    losses it reports, and its checkpoints (:meth:`save`, with the optimizer, so that a fit resumes
+    exactly). Its random draws come only from the seeds its callers pass.
+
+    Args:
+        model: the model; its ``run_config`` is the schedule.
+        optimizer: default a fresh :func:`make_optimizer`; pass a restored one to resume.
+        module: what computes the losses (default the model's; DistributedDataParallel wraps it under torchrun).
+        skip_nonfinite: the fraction of a phase's steps whose loss may be non-finite: such a step changes
+            nothing (as a mixed-precision loss scaler skips an overflowing step), and the phase fails only
+            beyond it. 0: the first non-finite loss fails the fit.
+        kept: what a failed fit leaves behind, for its error message.
+    """
+
+    def __init__(self, model: LagNetViP, optimizer: torch.optim.Optimizer | None = None, *,
+                 module: nn.Module | None = None, skip_nonfinite: float = 0.0,
+                 kept: typing.Callable[[], str] = lambda: "nothing was saved") -> None:
+        if not (isinstance(skip_nonfinite, (int, float)) and 0.0 <= skip_nonfinite < 1.0):
+            raise ValueError(f"skip_nonfinite must be a fraction in [0, 1), got {skip_nonfinite!r}")
+        self.model, self.config = model, model.run_config
+        self.optimizer = optimizer if optimizer is not None else make_optimizer(model)
+        self.module = module if module is not None else _LossModule(model, self.config)
+        self.skip_nonfinite, self.kept = float(skip_nonfinite), kept
+        self.phase, self.terms = "joint", self.config.train.terms
+        self.skipped = self._limit = self._steps = 0
+
+    def begin_phase(self, name: str, data: TensorData, *, steps: int, lr: float) -> tuple[str, ...]:
+        """Start ``steps`` steps of phase ``name`` on ``data`` at learning rate ``lr``; its loss terms."""
+        self.phase, self.terms = name, phase_terms(self.config.train, name, angles=self.model.angles)
+        self.set_learning_rate(lr)
+        # An angle model's dynamics phase reads the frozen encoder's angles, computed once.
+        if name == "dynamics" and self.model.angles and data.encoded is None:
+            data.cache_encodings(self.model)
+        elif name != "dynamics":
+            data.encoded = None
+        self.skipped, self._steps = 0, steps
+        self._limit = int(self.skip_nonfinite * steps)
+        return self.terms
+
+    def set_learning_rate(self, lr: float) -> None:
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+
+    def step(self, batch: Batch, *, where: str) -> list[float] | None:
+        """Losses, backward, clip, optimizer step; the loss values, or ``None`` for a skipped
+        non-finite step (``where`` names it in the error if it is one too many)."""
+        losses = self.module(batch, self.terms, self.phase == "dynamics")
+        values = [float(v.detach()) for v in losses]
+        if not math.isfinite(values[0]):
+            self.skipped += 1
+            if self.skipped > self._limit:
+                detail = ", ".join(f"{k}={v:.3g}" for k, v in zip(LOSS_NAMES, values, strict=True))
+                count = f"; it was not finite in {self.skipped} of {self._steps} steps" if self._limit else ""
+                raise TrainingDiverged(f"loss is {values[0]} at {where} ({detail}){count}; {self.kept()}. "
+                                       "Lower train.lr or grad_clip.")
+            return None
+        self.optimizer.zero_grad(set_to_none=True)
+        losses.total.backward()
+        if self.config.train.grad_clip:
+            nn.utils.clip_grad_norm_(self.model.parameters(), self.config.train.grad_clip)
+        self.optimizer.step()
+        return values
+
+    def check_weights(self, where: str) -> None:
+        """A finite loss with a non-finite gradient would otherwise be saved over the last good checkpoint."""
+        if not all(bool(torch.isfinite(p).all()) for p in self.model.parameters()):
+            raise TrainingDiverged(f"the weights became NaN/inf in {where} (a non-finite gradient); {self.kept()}. "
+                                   "Lower train.lr or grad_clip.")
+
+    def fit_steps(self, data: TensorData, name: str, *, steps: int, batch_size: int, seed: int) -> dict[str, float]:
+        """``steps`` steps of phase ``name``, each at its place in the phase's schedule, on batches of
+        ``batch_size`` drawn with replacement from a generator seeded ``seed`` (single observations in
+        the ``ae`` phase); the mean losses of the steps taken, and ``skipped``."""
+        tc = self.config.train
+        gen = torch.Generator().manual_seed(seed)
+        self.begin_phase(name, data, steps=steps, lr=learning_rate(tc, step_epoch(tc, name, 0, steps), name))
+        sums = dict.fromkeys(LOSS_NAMES, 0.0)
+        self.model.train()
+        for i in range(steps):
+            self.set_learning_rate(learning_rate(tc, step_epoch(tc, name, i, steps), name))
+            if name == "ae":
+                batch = data.observations(torch.randint(len(data) * data.horizon, (batch_size,), generator=gen))
+            else:
+                batch = data.batch(torch.randint(len(data), (batch_size,), generator=gen))
+            values = self.step(batch, where=f"step {i + 1} of {steps} of the {name} phase")
+            if values is not None:
+                for k, v in zip(LOSS_NAMES, values, strict=True):
+                    sums[k] += v
+        data.encoded = None
+        self.model.eval()
+        self.check_weights(f"the {name} phase")
+        return {**{k: v / max(1, steps - self.skipped) for k, v in sums.items()}, "skipped": self.skipped}
+
+    def fit_plan(self, data: TensorData, plan: list[tuple[str, int]], *, batch_size: int,
+                 seed: int) -> dict[str, float]:
+        """The phases of ``plan`` (``(phase, steps)``, as :func:`~world_model.training.schedule.phase_plan`
+        gives), phase ``i`` seeded ``seed + i``; the last phase's mean losses and the steps skipped in all."""
+        losses: dict[str, float] = {}
+        skipped = 0
+        with flush_denormal():
+            for i, (name, steps) in enumerate(plan):
+                if steps:
+                    losses = self.fit_steps(data, name, steps=steps, batch_size=batch_size, seed=seed + i)
+                    skipped += int(losses["skipped"])
+        return {**losses, "skipped": skipped}
+
+    def save(self, path: str | os.PathLike, training: dict[str, Any]) -> Path:
+        """The model and its optimizer, atomically, with ``training`` as its metadata."""
+        return checkpoint.save(path, self.model, self.config, optimizer=self.optimizer, training=training)
 
 
 def _dist_info() -> tuple[int, int]:
@@ -211,8 +295,7 @@ class _Run:
     config: Config
     out: Path
     model: LagNetViP
-    optimizer: torch.optim.Optimizer
-    module: nn.Module  # what computes the losses (DistributedDataParallel-wrapped under torchrun)
+    trainer: Trainer
     train_data: TensorData
     test_data: TensorData
     history: list[dict[str, Any]]
@@ -220,6 +303,10 @@ class _Run:
     rank: int
     world: int
     saved: bool  # a checkpoint of this run is on disk (resumed, or an epoch finished)
+
+    @property
+    def optimizer(self) -> torch.optim.Optimizer:
+        return self.trainer.optimizer
 
     @property
     def ckpt_path(self) -> Path:
@@ -248,7 +335,7 @@ def train_after_autoencoder(
     tc = config.train
     if tc.warmup_epochs < 1:
         raise ValueError("the run has no auto-encoder phase (train.warmup_epochs >= 1)")
-    optimizer = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    optimizer = make_optimizer(model)
     history = [row for row in source.training_meta["history"] if row["phase"] == "ae"]
     out = Path(out_dir)
     checkpoint.save(out / "checkpoint.safetensors", model, config, optimizer=optimizer,
@@ -267,7 +354,7 @@ def _build(config: Config, ckpt_path: Path, *, resume: bool) -> tuple[LagNetViP,
     tc = config.train
     torch.manual_seed(tc.seed)
     model = LagNetViP(config.model, run_config=config)
-    optimizer = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    optimizer = make_optimizer(model)
     if not resume:
         return model, optimizer, [], 0
     saved, meta = checkpoint.read_metadata(ckpt_path)
@@ -290,8 +377,7 @@ def _setup(
     train_np, test_np = data if data is not None else make_data(config)
     train_data, test_data = TensorData(train_np), TensorData(test_np)
     if not resume:
-        model.reward_mean.fill_(float(train_data.rewards.mean()))
-        model.reward_std.fill_(float(train_data.rewards.std().clamp_min(1e-6)))
+        fit_reward_scale(model, train_data)
     module: nn.Module = _LossModule(model, config)
     if world > 1:
         # The potential's output bias never gets a gradient (only dV/dq enters the equations of
@@ -301,8 +387,10 @@ def _setup(
         raise ValueError(f"batch_size {tc.batch_size} is smaller than the number of processes {world}")
     if len(train_data) < tc.batch_size:
         raise ValueError(f"{len(train_data)} training trajectories is fewer than one batch of {tc.batch_size}")
-    return _Run(config, out, model, optimizer, module, train_data, test_data, history, start_epoch,
-                rank, world, saved=resume)
+    trainer = Trainer(model, optimizer, module=module)
+    run = _Run(config, out, model, trainer, train_data, test_data, history, start_epoch, rank, world, saved=resume)
+    trainer.kept = run.kept
+    return run
 
 
 def _train(
@@ -333,31 +421,18 @@ def _train(
     return TrainResult(run.model.eval(), run.ckpt_path, run.history)
 
 
-def _start_phase(run: _Run, epoch: int) -> tuple[str, tuple[str, ...]]:
-    """Set the learning rate and data of ``epoch``'s phase; its name and loss terms."""
-    tc = run.config.train
-    phase = _phase(tc, epoch)
-    for group in run.optimizer.param_groups:
-        group["lr"] = _learning_rate(tc, epoch, phase)
-    # An angle model's dynamics phase reads the frozen encoder's angles, computed once.
-    if phase == "dynamics" and run.model.angles and run.train_data.encoded is None:
-        run.train_data.cache_encodings(run.model)
-    elif phase != "dynamics":
-        run.train_data.encoded = None
-    return phase, _phase_terms(tc, phase, angles=run.model.angles)
-
-
 def _train_epoch(run: _Run, epoch: int, *, progress: bool) -> dict[str, Any]:
     """One pass over the shuffled training data; the epoch's row of ``metrics.csv`` (train columns)."""
     tc = run.config.train
-    phase, terms = _start_phase(run, epoch)
+    name = phase(tc, epoch)
     gen = torch.Generator().manual_seed(tc.seed * 1_000_003 + epoch)
     # The auto-encoder warm-up draws single observations: ten times the steps per epoch.
     data = run.train_data
-    get = data.observations if phase == "ae" else data.batch
-    n_items = len(data) * (data.horizon if phase == "ae" else 1)
+    get = data.observations if name == "ae" else data.batch
+    n_items = len(data) * (data.horizon if name == "ae" else 1)
     perm = torch.randperm(n_items, generator=gen)
     steps = n_items // tc.batch_size
+    run.trainer.begin_phase(name, data, steps=steps, lr=learning_rate(tc, epoch, name))
     per_rank = tc.batch_size // run.world
     sums = dict.fromkeys(LOSS_NAMES, 0.0)
     t0 = time.perf_counter()
@@ -365,44 +440,18 @@ def _train_epoch(run: _Run, epoch: int, *, progress: bool) -> dict[str, Any]:
                leave=False)
     for step in bar:
         idx = perm[step * tc.batch_size : (step + 1) * tc.batch_size][run.rank * per_rank : (run.rank + 1) * per_rank]
-        losses = _optimizer_step(run, get(idx), terms, freeze_encoder=phase == "dynamics", where=(epoch, step))
+        losses = run.trainer.step(get(idx), where=f"epoch {epoch + 1}, step {step + 1}")
+        assert losses is not None  # train skips no step: the first non-finite loss fails
         for k, v in zip(LOSS_NAMES, losses, strict=True):
             sums[k] += v
         if step % 10 == 0:
             bar.set_postfix(total=f"{losses[0]:.4f}", dyn=f"{losses[2]:.4f}")
-    if not all(bool(torch.isfinite(p).all()) for p in run.model.parameters()):
-        # A finite loss with a non-finite gradient (e.g. on an epoch's last step) would
-        # otherwise be saved over the last good checkpoint.
-        raise TrainingDiverged(
-            f"the weights became NaN/inf in epoch {epoch + 1} (a non-finite gradient); "
-            f"{run.kept()}. Lower train.lr or grad_clip."
-        )
+    run.trainer.check_weights(f"epoch {epoch + 1}")
     seconds = time.perf_counter() - t0
-    row: dict[str, Any] = {"epoch": epoch + 1, "phase": phase, "seconds": round(seconds, 3),
+    row: dict[str, Any] = {"epoch": epoch + 1, "phase": name, "seconds": round(seconds, 3),
                            "samples_per_s": round(steps * tc.batch_size / seconds, 1)}
     row.update({f"train_{k}": v / steps for k, v in sums.items()})
     return row
-
-
-def _optimizer_step(
-    run: _Run, batch: Batch, terms: tuple[str, ...], *, freeze_encoder: bool, where: tuple[int, int]
-) -> list[float]:
-    """Losses, backward, clip, Adam step; the loss values (``TrainingDiverged`` if not finite)."""
-    losses = run.module(batch, terms, freeze_encoder)
-    values = [float(v.detach()) for v in losses]
-    if not math.isfinite(values[0]):
-        epoch, step = where
-        raise TrainingDiverged(
-            f"loss is {values[0]} at epoch {epoch + 1}, step {step + 1} "
-            f"({', '.join(f'{k}={v:.3g}' for k, v in zip(LOSS_NAMES, values, strict=True))}); "
-            f"{run.kept()}. Lower train.lr or grad_clip."
-        )
-    run.optimizer.zero_grad(set_to_none=True)
-    losses.total.backward()
-    if run.config.train.grad_clip:
-        nn.utils.clip_grad_norm_(run.model.parameters(), run.config.train.grad_clip)
-    run.optimizer.step()
-    return values
 
 
 def _record(run: _Run, row: dict[str, Any], writer, *, progress: bool) -> None:
@@ -411,7 +460,7 @@ def _record(run: _Run, row: dict[str, Any], writer, *, progress: bool) -> None:
     # The dream's default divergence bound, so that LagDream-v0 need not generate data to find it.
     training = {"epoch": row["epoch"], "history": run.history, "world_size": run.world,
                 divergence.META_KEY: divergence.bound_record(run.model)}
-    checkpoint.save(run.ckpt_path, run.model, run.config, optimizer=run.optimizer, training=training)
+    run.trainer.save(run.ckpt_path, training)
     _write_csv(run.out / "metrics.csv", run.history)
     if writer is not None:
         for k, v in row.items():
@@ -422,42 +471,6 @@ def _record(run: _Run, row: dict[str, Any], writer, *, progress: bool) -> None:
             f"epoch {row['epoch']}: train {row['train_total']:.5f} test dyn {row['test_dyn']:.5f} "
             f"ae {row['test_ae']:.5f} ({row['samples_per_s']:.0f} samples/s)"
         )
-
-
-def _phase(tc: TrainConfig, epoch: int) -> str:
-    """``ae`` (auto-encoder warm-up), ``dynamics`` (encoder frozen) or ``joint``; only with ``ae`` kept."""
-    if "ae" not in tc.terms:
-        return "joint"
-    if epoch < tc.warmup_epochs:
-        return "ae"
-    if epoch < tc.warmup_epochs + tc.dynamics_warmup_epochs:
-        return "dynamics"
-    return "joint"
-
-
-def _phase_terms(tc: TrainConfig, phase: str, *, angles: bool) -> tuple[str, ...]:
-    """Loss terms of a phase: the warm-up reconstructs only; an angle model's dynamics phase
-    fits the rollout to the frozen encodings (``lat``) without decoding."""
-    if phase == "ae":
-        return ("ae",)
-    if phase == "dynamics" and angles and "lat" in tc.terms:
-        return ("lat",)
-    return tc.terms
-
-
-def _learning_rate(tc: TrainConfig, epoch: int, phase: str) -> float:
-    """The phase's base rate (``joint_lr`` once joint), cosine-decayed over the phase's epochs
-    to ``lr_decay`` times it."""
-    base = tc.joint_lr if phase == "joint" and tc.joint_lr else tc.lr
-    if tc.lr_decay == 1.0:
-        return base
-    starts = {"ae": 0, "dynamics": tc.warmup_epochs, "joint": tc.warmup_epochs + tc.dynamics_warmup_epochs}
-    ends = {"ae": tc.warmup_epochs, "dynamics": starts["joint"], "joint": tc.epochs}
-    if "ae" not in tc.terms:
-        starts["joint"] = 0
-    span = max(1, ends[phase] - starts[phase])
-    progress = min(1.0, (epoch - starts[phase]) / span)
-    return base * (tc.lr_decay + (1.0 - tc.lr_decay) * 0.5 * (1.0 + math.cos(math.pi * progress)))
 
 
 def _check_replicas(model: LagNetViP, path: Path, config: Config, optimizer, history, rank: int) -> None:

@@ -1,0 +1,65 @@
+"""Training data as torch tensors: batches of sequences and single observations cut from the shared
+frames of a :class:`lagnet_envs.datasets.Dataset`, and a config's generated train and test splits."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from lagnet_envs import datasets
+from world_model.model.config import Config
+from world_model.model.lagnetvip import Batch, LagNetViP
+
+__all__ = ["TensorData", "make_data"]
+
+
+class TensorData:
+    """A dataset as torch tensors, batches cut from the shared frames without copying them all.
+
+    Args:
+        data: a :class:`lagnet_envs.datasets.Dataset`.
+    """
+
+    def __init__(self, data: datasets.Dataset) -> None:
+        self.frames = torch.from_numpy(np.ascontiguousarray(data.frames))  # (N, T+2, H, W) uint8
+        self.actions = torch.from_numpy(np.ascontiguousarray(data.actions)).float()
+        self.rewards = torch.from_numpy(np.ascontiguousarray(data.rewards)).float()
+        self.terminated = torch.from_numpy(np.ascontiguousarray(data.terminated))
+        self.states = torch.from_numpy(np.ascontiguousarray(data.states))
+        self.encoded: tuple[Tensor, Tensor] | None = None  # see cache_encodings
+
+    @torch.no_grad()
+    def cache_encodings(self, model: LagNetViP, *, chunk: int = 256) -> None:
+        """Encode every frame once with an angle model's (frozen) encoder; batches then carry them."""
+        parts = [model.encode_frames(self.frames[i : i + chunk].float() / 255.0) for i in range(0, len(self), chunk)]
+        self.encoded = (torch.cat([q for q, _ in parts]), torch.cat([e for _, e in parts]))
+
+    def __len__(self) -> int:
+        return self.frames.shape[0]
+
+    @property
+    def horizon(self) -> int:
+        return self.actions.shape[1] + 1
+
+    def observations(self, flat_idx: Tensor) -> Batch:
+        """Single observations ``t`` of trajectories ``n`` for ``flat_idx = n * T + t``: a batch with T = 1."""
+        traj, t = flat_idx // self.horizon, flat_idx % self.horizon
+        obs = self.frames[traj.unsqueeze(1), t.unsqueeze(1) + torch.arange(3)]  # (B, 3, H, W)
+        b = len(flat_idx)
+        return Batch(obs.unsqueeze(1), self.actions.new_zeros(b, 0, self.actions.shape[2]),
+                     self.rewards.new_zeros(b, 0), self.terminated.new_zeros(b, 0))
+
+    def batch(self, idx: Tensor) -> Batch:
+        obs = self.frames[idx].unfold(1, 3, 1).permute(0, 1, 4, 2, 3)  # (B, T, 3, H, W)
+        encoded = None if self.encoded is None else (self.encoded[0][idx], self.encoded[1][idx])
+        return Batch(obs.contiguous(), self.actions[idx], self.rewards[idx], self.terminated[idx], encoded)
+
+
+def make_data(config: Config) -> tuple[datasets.Dataset, datasets.Dataset]:
+    """The run's train and test splits, generated from the config's data seed."""
+    d = config.data
+    data = datasets.generate(
+        config.model.system, d.num_trajectories, d.horizon, policy=d.policy, init=d.init, seed=d.seed
+    )
+    return data.split(d.test_fraction)
