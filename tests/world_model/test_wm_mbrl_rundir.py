@@ -348,13 +348,13 @@ def test_replay_buffer_member_larger_than_its_array_is_refused(run_dir: Path, tm
 def test_a_model_of_another_preset_is_refused_before_collection(run_dir: Path, capsys, no_iteration) -> None:
     """It used to crash with a raw SB3 shape error during the collection."""
     import world_model as wm
-    from world_model.mbrl.fit import new_optimizer
     from world_model.model import build
+    from world_model.training.trainer import make_optimizer
 
     other = wm.preset("tiny-pendulum-angles")
     model = build(other)
     path = run_dir / state_of(run_dir)["files"]["model"]
-    checkpoint.save(path, model, other, optimizer=new_optimizer(model), training={"epoch": 0, "history": []})
+    checkpoint.save(path, model, other, optimizer=make_optimizer(model), training={"epoch": 0, "history": []})
     err = usage_error(argv(run_dir, *RESUME), capsys)
     assert str(path) in err and "tiny-pendulum-angles" in err and "mbrl-tiny-pendulum" in err
     assert "Traceback" not in err

@@ -575,7 +575,8 @@ def _add_mbrl(sub) -> None:
                  help="model-based RL: real episodes, world-model fine-tuning, agent training in the dream, repeated")
     r.add_argument("system", choices=SYSTEMS)
     r.add_argument("--preset", choices=SIZES, default="default",
-                   help="option sizes: default (the issue's target) or tiny (tests); flags below override them")
+                   help="option sizes: default (at most 5,000 real steps on the pendulum) or tiny (tests); "
+                        "flags below override them")
     for f in _mbrl_fields():
         flag = _mbrl_flag(f.name)
         text = f"{OPTION_HELP[f.name]} (default: the --preset's)"

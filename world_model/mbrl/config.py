@@ -75,7 +75,7 @@ _INT_MAXIMUM = {"buffer_size": MAX_BUFFER_SIZE}
 @dataclass(frozen=True)
 class MBRLConfig:
     """The options of :func:`run`; the defaults (``default_config("pendulum")``) aim at the
-    pendulum target of issue 8: at most 5,000 real steps (12 iterations x 2 episodes x 200
+    pendulum target: at most 5,000 real steps (12 iterations x 2 episodes x 200
     steps = 4,800) in at most 15 minutes on one core. The step budgets follow from the CPU
     time per step of each stage (``timings.csv`` of a run reports the seconds per stage).
 
@@ -199,7 +199,7 @@ class MBRLConfig:
 
 
 def default_config(system: str = "pendulum", size: str = "default", **overrides: Any) -> MBRLConfig:
-    """The loop's options for ``system``: ``size="default"`` (the issue's target) or ``"tiny"``
+    """The loop's options for ``system``: ``size="default"`` (the pendulum target) or ``"tiny"``
     (tests: the tiny model preset, one 200-step episode per iteration, tiny budgets)."""
     if size not in SIZES:
         raise MBRLConfigError("size", f"unknown {size!r}; expected one of {SIZES}")

@@ -39,6 +39,12 @@ JSON, read without pickle (``allow_pickle=False``; SB3's ``load`` and
 resume fail, never run code (``docs/security.md``). A run directory of an older lagnet (an
 SB3 ``agent-*.zip`` and a pickled ``replay-*.pkl``) is refused with a message saying so.
 
+**Nothing outside a run directory is written, truncated or deleted** (:mod:`world_model.mbrl.rundir`):
+a link at any of the run's names refuses the run; a new run starts only in a new or empty
+directory or one of its own runs; ``overwrite`` replaces only an mbrl run, and only the files its
+state names. A resumed run's files are checked against each other before any work
+(:mod:`world_model.mbrl.state`, :func:`~world_model.mbrl.agents.load_run_agent`).
+
 Exact resumption: every random draw of iteration ``k`` comes from seeds derived from
 ``(seed, k, stage)`` (:func:`stage_seed`), and each iteration starts from what is on disk
 (model and optimizer, agent and replay buffer, the real episodes), in a fresh run as in a
