@@ -29,7 +29,11 @@ Pendulum methods: ``energy``, ``mppi`` (the planners on the shipped model, throu
 encoder on the pixel env), ``sac-state`` (SB3 SAC on ``LagPendulum-v0``, evaluated there),
 ``sac-pixel`` (SAC with ``SmallCNN`` on ``LagPendulumPixel-v0``), ``sac-dream`` (SAC only in
 the shipped model's dream, evaluated on the pixel env through ``EncodeObservation``),
-``mbrl-sac`` and ``mbrl-planner`` (``lagnet mbrl`` from no data). Acrobot: ``cem-energy``,
+``mbrl-sac`` and ``mbrl-planner`` (``lagnet mbrl`` from no data), ``dp`` (value iteration in the
+shipped model's coordinates, the pendulum's default controller), and the reference ``dp-true``: finite-horizon
+dynamic programming on the true physics and reward, acting on the true state (the physical limit; not
+a controller of pixels). Every pendulum method reports its regret to ``dp-true`` on the same episodes:
+``100 (R_ref - R) / |R_ref|`` of the mean returns over the episodes both played. Acrobot: ``cem-energy``,
 ``shooting-energy``, ``dqn-state``, ``dqn-dream``, ``mbrl-dqn``, ``mbrl-planner``.
 """
 
@@ -85,6 +89,7 @@ def controller_method(name: str) -> Callable[..., dict[str, Any]]:
         model = wm.load_pretrained(system)
         env = gym.make(REAL_PIXEL_IDS[system])
         ctrl = control.make_controller(name, model, seed=seed, action_space=env.action_space)
+        ctrl.prepare()  # per-model work (dp's value tables, cached) is not an action's time
         returns, times = [], []
         for s in episode_seeds(seed, episodes):
             ret, ms, _ = play_episode(env, ctrl, s)
@@ -171,6 +176,18 @@ def dream_agent_method(system: str, seed: int, episodes: int) -> dict[str, Any]:
             "model_steps": model_steps(model)}
 
 
+def dp_reference_method(system: str, seed: int, episodes: int) -> dict[str, Any]:
+    """Finite-horizon dynamic programming on the true physics and reward; the greedy policy on the true state."""
+    from world_model.control import dp_reference
+
+    tables = dp_reference.reference_tables(system)
+    returns = dp_reference.reference_returns(tables, episode_seeds(seed, episodes), system)
+    return {"returns": returns, "curve": [[0, float(np.mean(returns))]],
+            "expected_optimum": dp_reference.expected_optimum(tables, system),
+            "grid": [tables.grid.angles, tables.grid.velocities], "velocity_bound": tables.grid.velocity_bound,
+            "torques": len(tables.torques), "horizon": tables.horizon}
+
+
 def mbrl_method(actor: str, *, iterations: int, controller: str = "") -> Callable[..., dict[str, Any]]:
     """``lagnet mbrl`` from no data with ``actor``; its run directory is kept beside the result
     (``mbrl-runs/``, resumable); the curve is its own held-out evaluation after each iteration
@@ -199,6 +216,8 @@ def mbrl_method(actor: str, *, iterations: int, controller: str = "") -> Callabl
 
 METHODS: dict[str, dict[str, Callable[..., dict[str, Any]]]] = {
     "pendulum": {
+        "dp": controller_method("dp"),
+        "dp-true": dp_reference_method,
         "energy": controller_method("energy"),
         "mppi": controller_method("mppi"),
         "sac-state": state_agent_method,
@@ -216,6 +235,9 @@ METHODS: dict[str, dict[str, Callable[..., dict[str, Any]]]] = {
     },
 }
 
+
+#: The reference method of each system: every method of the system reports its regret to it.
+REFERENCE = {"pendulum": "dp-true"}
 
 # --------------------------------------------------------------------------- running
 
@@ -377,6 +399,27 @@ def load_results(root: Path) -> tuple[dict[tuple[str, str], list[dict[str, Any]]
     return out, rejected
 
 
+def regret_pct(results: list[dict[str, Any]], reference: list[dict[str, Any]]) -> float | None:
+    """``100 (R_ref - R) / |R_ref|``: the mean returns of ``results`` and of the ``reference`` over the
+    episodes (by episode seed) both played; None if they share none."""
+    best = {s: r for res in reference if not res.get("failed") for s, r in zip(res["episode_seeds"], res["returns"],
+                                                                                 strict=True)}
+    pairs = [(r, best[s]) for res in results if not res.get("failed")
+             for s, r in zip(res["episode_seeds"], res["returns"], strict=True) if s in best]
+    if not pairs:
+        return None
+    mean, ref = np.mean(np.asarray(pairs, dtype=np.float64), axis=0)
+    return float(100 * (ref - mean) / abs(ref))
+
+
+def add_regret(rows: list[dict[str, Any]], results: dict[tuple[str, str], list[dict[str, Any]]]) -> None:
+    """Each row's ``regret_pct`` to its system's :data:`REFERENCE` (None without one)."""
+    for row in rows:
+        ref = results.get((row["system"], REFERENCE.get(row["system"], "")))
+        mine = results.get((row["system"], row["method"]), [])
+        row["regret_pct"] = regret_pct(mine, ref) if ref else None
+
+
 #: The README's table of results sits between these lines (``summarize --readme README.md``).
 README_START, README_END = "<!-- control-summary -->", "<!-- /control-summary -->"
 #: Anything that looks like one of the markers (a misspelled one must not pass unnoticed).
@@ -423,13 +466,15 @@ def summarize(root: Path, readme: Path | None = None) -> tuple[list[dict[str, An
     if not results:
         return [], rejected
     rows = [_row(system, method, everything) for (system, method), everything in sorted(results.items())]
+    add_regret(rows, results)
     table = io.StringIO(newline="")
     writer = csv.DictWriter(table, fieldnames=list(rows[0]))
     writer.writeheader()
     writer.writerows(rows)
     _write_text(root / "summary.csv", table.getvalue())
-    lines = ["| system | method | seeds x episodes | mean [95 % CI] | IQM | real steps used | ms/action | seed means |",
-             "|---|---|---|---|---:|---:|---:|---|"]
+    lines = ["| system | method | seeds x episodes | mean [95 % CI] | IQM | regret to the DP optimum "
+             "| real steps used | ms/action | seed means |",
+             "|---|---|---|---|---:|---:|---:|---:|---|"]
     lines += [_table_line(r) for r in rows]
     _write_text(root / "summary.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
@@ -466,12 +511,18 @@ def _row(system: str, method: str, everything: list[dict[str, Any]]) -> dict[str
 def _table_line(r: dict[str, Any]) -> str:
     failed = f" ({r['failed_seeds']} failed)" if r["failed_seeds"] else ""
     if not r["seeds"]:
-        return f"| {r['system']} | {r['method']} | 0{failed} | every seed failed |  |  |  |  |"
+        return f"| {r['system']} | {r['method']} | 0{failed} | every seed failed |  |  |  |  |  |"
     ms = f"{r['ms_per_action']:.0f}" if r["ms_per_action"] is not None else ""
     seeds = f"{r['seeds']} x {r['episodes_per_seed']}{failed}"
     return (f"| {r['system']} | {r['method']} | {seeds} | "
             f"{r['mean']:.1f} [{r['ci95_low']:.1f}, {r['ci95_high']:.1f}] | {r['iqm']:.1f} | "
-            f"{_steps(r)} | {ms} | {r['seed_means']} |")
+            f"{_regret(r)} | {_steps(r)} | {ms} | {r['seed_means']} |")
+
+
+def _regret(row: dict[str, Any]) -> str:
+    if row["regret_pct"] is None:
+        return ""
+    return "reference" if row["method"] == REFERENCE.get(row["system"]) else f"{row['regret_pct']:.1f} %"
 
 
 def _steps(row: dict[str, Any]) -> str:
