@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 import tempfile
 import time
@@ -175,26 +174,24 @@ def _apply_overrides(parser: argparse.ArgumentParser, config, overrides: list[st
 
 
 def _memory_limit() -> int:
-    """The most a dataset may take in memory: half of this machine's RAM (8 GiB where it cannot be read)."""
-    try:
-        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") // 2
-    except (ValueError, OSError, AttributeError):  # no sysconf names on this platform
-        return 8 * 2**30
+    """The most a dataset or report may take in memory (lagnet_envs.limits; imported when needed,
+    so that ``lagnet --help`` stays fast)."""
+    from lagnet_envs.limits import memory_limit
+
+    return memory_limit()
 
 
 def _gib(nbytes: float) -> str:
-    return f"{nbytes / 2**30:,.1f} GiB" if nbytes < 2**40 else f"{nbytes / 2**40:,.1f} TiB"
+    from lagnet_envs.limits import gib
+
+    return gib(nbytes)
 
 
 def dataset_bytes(system: str, num_trajectories: int, horizon: int, *, size: int = 32) -> int:
-    """Bytes that generating ``num_trajectories`` x ``horizon`` observations of ``system`` holds at once:
-    the uint8 frames (``T + 2`` per trajectory), the float64 states, and the torques, rewards and
-    terminations with their float64 intermediates."""
-    from lagnet_envs import physics
+    """What generating the dataset holds at once: :func:`lagnet_envs.datasets.dataset_bytes`."""
+    from lagnet_envs.datasets import dataset_bytes as nbytes
 
-    state_dim = physics.params_for(system).state_dim
-    per_trajectory = (horizon + 2) * size * size + 8 * state_dim * horizon + 29 * (horizon - 1)
-    return num_trajectories * per_trajectory
+    return nbytes(system, num_trajectories, horizon, size=size)
 
 
 def _check_dataset_size(parser: argparse.ArgumentParser, system: str, n: int, t: int, *, flags: str) -> None:
