@@ -8,13 +8,15 @@ from typing import Any
 
 import numpy as np
 
+from lagnet_envs import systems
 from world_model.mbrl.agent_checkpoint import ALGOS, MAX_BUFFER_SIZE
 from world_model.model.config import preset
 
 __all__ = ["MBRLConfig", "MBRLConfigError", "default_config", "stage_seed", "OPTION_HELP", "SIZES", "STAGES"]
 
 #: The real pixel env of each system.
-REAL_ENV_IDS = {"pendulum": "LagPendulumPixel-v0", "acrobot": "LagAcrobotPixel-v0"}
+#: The real pixel env the loop collects in, per registered system: its default task's.
+REAL_ENV_IDS = systems.view(lambda system: system.task().env_ids[0])
 # ALGOS: the SB3 algorithms the loop can train; SAC, TD3, DDPG need a Box action space, DQN a Discrete one.
 _CONTINUOUS_ONLY = ("SAC", "TD3", "DDPG")
 _DISCRETE_ONLY = ("DQN",)
@@ -156,11 +158,12 @@ class MBRLConfig:
         if not isinstance(self.clip_reward, bool):
             raise MBRLConfigError("clip_reward", f"must be True or False, got {self.clip_reward!r}")
         self._check_model_source()
-        if self.algo in _CONTINUOUS_ONLY and self.system == "acrobot":
-            raise MBRLConfigError("algo", f"{self.algo} needs continuous actions; the acrobot's are Discrete(3): "
-                                          "use DQN, PPO or A2C")
-        if self.algo in _DISCRETE_ONLY and self.system == "pendulum":
-            raise MBRLConfigError("algo", f"{self.algo} needs discrete actions; the pendulum's are a Box: "
+        task = systems.get(self.system).task()
+        if self.algo in _CONTINUOUS_ONLY and not task.continuous:
+            raise MBRLConfigError("algo", f"{self.algo} needs continuous actions; the {self.system}'s are "
+                                          f"Discrete({task.num_discrete}): use DQN, PPO or A2C")
+        if self.algo in _DISCRETE_ONLY and task.continuous:
+            raise MBRLConfigError("algo", f"{self.algo} needs discrete actions; the {self.system}'s are a Box: "
                                           "use SAC, TD3, DDPG, PPO or A2C")
 
     def _check_model_source(self) -> None:
