@@ -1,4 +1,4 @@
-"""Issue 13 D1: world_model.agent_checkpoint stores SB3 agents and replay buffers as tensors,
+"""Issue 13 D1: world_model.mbrl.agent_checkpoint stores SB3 agents and replay buffers as tensors,
 arrays and JSON, rebuilds them exactly, and refuses a tampered file (naming it) without
 running anything."""
 
@@ -14,7 +14,7 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
-from world_model.agent_checkpoint import ALGOS, load_agent, load_replay_buffer, save_agent, save_replay_buffer
+from world_model.mbrl.agent_checkpoint import ALGOS, load_agent, load_replay_buffer, save_agent, save_replay_buffer
 from world_model.model.checkpoint import CheckpointError
 
 #: Small budgets: a few gradient steps of each algorithm, so that optimizers have state.
@@ -101,14 +101,26 @@ def rewrite(src: Path, dst: Path, *, tensors=None, **header_changes) -> Path:
         ({"algo": "PPO"}, "holds a PPO agent, not a SAC one"),
         ({"policy": "stable_baselines3.common.policies.ActorCriticPolicy"}, "unknown policy"),
         ({"kwargs": {"replay_buffer_class": "x"}}, "not among those an agent file may carry"),
-        ({"kwargs": {"seed": {"a": 1}}}, "must be a JSON number"),
+        ({"kwargs": {"seed": {"a": 1}}}, "seed must be an integer in"),
         ({"kwargs": {"buffer_size": 10**12}}, "buffer_size must be an integer"),
         ({"counters": {"__class__": 1}}, "unknown counter"),
-        ({"counters": {"num_timesteps": "x"}}, "must be a finite number"),
+        ({"counters": {"num_timesteps": "x"}}, "num_timesteps must be an integer in"),
         ({"observation_space": {"type": "Box", "shape": [10**9], "dtype": "float32"}}, "not a space"),
         ({"observation_space": {"type": "Box", "shape": [5], "dtype": "float32", "low": [-1] * 5,
                                 "high": [1] * 5}}, "does not fit"),
         ({"optimizers": None}, "'optimizers' and 'counters'"),
+        # every constructor argument by type and range (these used to hang, go NaN or raise raw tracebacks)
+        ({"kwargs": {"gradient_steps": 1e9}}, "gradient_steps must be an integer in \\[1, 1000\\] or -1"),
+        ({"kwargs": {"gradient_steps": 10**9}}, "gradient_steps must be an integer in"),
+        ({"kwargs": {"learning_rate": "os.system"}}, "learning_rate must be a number in \\(0.0, 1.0\\]"),
+        ({"kwargs": {"gamma": "x"}}, "gamma must be a number in"),
+        ({"kwargs": {"batch_size": "big"}}, "batch_size must be an integer in"),
+        ({"kwargs": {"tau": -5}}, "tau must be a number in \\[0.0, 1.0\\]"),
+        ({"kwargs": {"ent_coef": "auto_nan"}}, "ent_coef must be a number"),
+        ({"kwargs": {"n_epochs": 3}}, "SAC takes no constructor argument 'n_epochs'"),
+        ({"action_space": {"type": "Discrete", "n": 3, "start": 0}}, "SAC agent acts in a Box action space"),
+        ({"counters": {"num_timesteps": 1e300}}, "num_timesteps must be an integer in"),
+        ({"counters": {"exploration_rate": 2.0}}, "exploration_rate must be a number in"),
     ],
 )
 def test_tampered_header_is_refused(sac_file: Path, tmp_path: Path, change: dict, match: str) -> None:

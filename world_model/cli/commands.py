@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 import tempfile
 import time
@@ -177,26 +176,24 @@ def _apply_overrides(parser: argparse.ArgumentParser, config, overrides: list[st
 
 
 def _memory_limit() -> int:
-    """The most a dataset may take in memory: half of this machine's RAM (8 GiB where it cannot be read)."""
-    try:
-        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") // 2
-    except (ValueError, OSError, AttributeError):  # no sysconf names on this platform
-        return 8 * 2**30
+    """The most a dataset or report may take in memory (lagnet_envs.limits; imported when needed,
+    so that ``lagnet --help`` stays fast)."""
+    from lagnet_envs.limits import memory_limit
+
+    return memory_limit()
 
 
 def _gib(nbytes: float) -> str:
-    return f"{nbytes / 2**30:,.1f} GiB" if nbytes < 2**40 else f"{nbytes / 2**40:,.1f} TiB"
+    from lagnet_envs.limits import gib
+
+    return gib(nbytes)
 
 
 def dataset_bytes(system: str, num_trajectories: int, horizon: int, *, size: int = 32) -> int:
-    """Bytes that generating ``num_trajectories`` x ``horizon`` observations of ``system`` holds at once:
-    the uint8 frames (``T + 2`` per trajectory), the float64 states, and the torques, rewards and
-    terminations with their float64 intermediates."""
-    from lagnet_envs import physics
+    """What generating the dataset holds at once: :func:`lagnet_envs.datasets.dataset_bytes`."""
+    from lagnet_envs.datasets import dataset_bytes as nbytes
 
-    state_dim = physics.params_for(system).state_dim
-    per_trajectory = (horizon + 2) * size * size + 8 * state_dim * horizon + 29 * (horizon - 1)
-    return num_trajectories * per_trajectory
+    return nbytes(system, num_trajectories, horizon, size=size)
 
 
 def _check_dataset_size(parser: argparse.ArgumentParser, system: str, n: int, t: int, *, flags: str) -> None:
@@ -499,7 +496,9 @@ def check_mbrl(args) -> None:
         MBRLConfigError,
         RunDirectoryError,
         check_not_in_use,
+        check_planner,
         check_resumable,
+        check_start,
         default_config,
         sync_outputs,
     )
@@ -515,6 +514,10 @@ def check_mbrl(args) -> None:
         if model.config.system != args.system:
             p.error(f"--checkpoint {config.checkpoint} is a model of the {model.config.system}, not of the "
                     f"{args.system}")
+    try:
+        check_planner(config)  # as lagnet plan: a controller that does not fit is refused before any work
+    except MBRLConfigError as e:
+        p.error(f"{_mbrl_flag(e.field)}: {str(e).partition(': ')[2]}")
     out = Path(args.out or f"runs/mbrl-{args.system}")
     if out.is_dir():
         try:
@@ -532,6 +535,11 @@ def check_mbrl(args) -> None:
         p.error(f"--out {out} already holds an mbrl run; pass --resume to continue it, --overwrite to replace it, "
                 "or another --out")
     _check_writable(p, "--out", out, is_dir=True)
+    if not args.resume:
+        try:  # a directory of other files, or links where the run writes
+            check_start(out, config, resume=False, overwrite=args.overwrite)
+        except RunDirectoryError as e:
+            p.error(f"--out: {e}")
     args.config, args.out_dir = config, out
 
 
@@ -546,13 +554,17 @@ def cmd_mbrl(args) -> None:
         raise SystemExit(f"lagnet mbrl: {e}") from None
     except RunDirectoryError as e:  # a file of the run that cannot be used, or another process in --out
         args.parser.error(f"--out {args.out_dir}: {e}")
+    except KeyboardInterrupt:  # one line, no traceback; what was committed is kept
+        _interrupted("mbrl", f"{args.out_dir} keeps its last committed iteration (--resume continues it)")
     last = result.history[-1]
-    print(json.dumps({"out": str(result.out), "model": str(result.model_path), "agent": str(result.agent_path),
+    agent = None if result.agent_path is None else str(result.agent_path)
+    print(json.dumps({"out": str(result.out), "model": str(result.model_path), "agent": agent,
                       "minutes": round((time.perf_counter() - t0) / 60, 2),
                       **{k: None if last[k] != last[k] else last[k]  # NaN (no held-out episodes): null
                          for k in ("iteration", "real_steps", "collect_return", "eval_return")}},
                      indent=2))
-    print(f"wrote {result.out}/mbrl.csv, mbrl.png, timings.csv, state.json")
+    outputs = ["mbrl.csv", "mbrl.png", "timings.csv", "state.json", "model.safetensors"]
+    print(f"wrote {result.out}/{', '.join(outputs + ([] if agent is None else ['agent.safetensors']))}")
 
 
 def _add_mbrl(sub) -> None:
@@ -562,7 +574,8 @@ def _add_mbrl(sub) -> None:
                  help="model-based RL: real episodes, world-model fine-tuning, agent training in the dream, repeated")
     r.add_argument("system", choices=SYSTEMS)
     r.add_argument("--preset", choices=SIZES, default="default",
-                   help="option sizes: default (the issue's target) or tiny (tests); flags below override them")
+                   help="option sizes: default (at most 5,000 real steps on the pendulum) or tiny (tests); "
+                        "flags below override them")
     for f in _mbrl_fields():
         flag = _mbrl_flag(f.name)
         text = f"{OPTION_HELP[f.name]} (default: the --preset's)"
@@ -693,8 +706,10 @@ def _add_control(sub) -> None:
     r.add_argument("system", choices=CONTROL_SYSTEMS)
     r.add_argument("--task", help="the task of SYSTEM (the cartpole: balance or swingup; default: its first)")
     r.add_argument("--checkpoint", help="a model path (default: the shipped model of SYSTEM)")
-    r.add_argument("--controller", help="mppi, mppi-energy, mppi-prior, shooting, shooting-energy, cem, cem-energy, "
-                                        "lqr or energy (default: the best measured for SYSTEM's task)")
+    r.add_argument("--controller", help="dp, mppi, mppi-energy, mppi-prior, shooting, shooting-energy, cem, "
+                                        "cem-energy, lqr or energy (default: the best measured for SYSTEM's task; "
+                                        "dp computes its value table once per model and caches it beside the "
+                                        "checkpoint)")
     r.add_argument("--episodes", type=count, default=20)
     r.add_argument("--seed", type=seed, default=10_000, help="episode i is seeded SEED + i")
     r.add_argument("--threads", type=_thread_count, default=1,

@@ -169,6 +169,10 @@ class ModelController:
         if self.observer is not None:
             self.observer.reset()
 
+    def prepare(self) -> None:
+        """Do the per-model work the controller needs before its first action (none by default;
+        the dp controller's value tables): called before the episodes, so that it is not timed as one."""
+
     def _forget(self, rows: np.ndarray | None) -> None:
         """Drop per-episode state of the rows ``rows`` (all if None): the subclass's warm start."""
 

@@ -19,6 +19,9 @@ by name (:data:`CONTROLLERS`, :func:`make_controller`, with the settings measure
 - :class:`EnergyController`: swing-up by energy shaping with the learned ``D``, ``V`` and ``B``
   (the energy of the revolute joints pumped toward the goal's; prismatic joints, such as a cart,
   regulated to the goal position), then LQR near the goal.
+- ``"dp"`` (:class:`world_model.control.dp.DPController`, the pendulum's default): the optimal
+  finite-horizon policy of a learned model of one degree of freedom, by value iteration on a
+  grid of its latent ``(q, q_dot)``.
 
 The controllers name no system: they read the joint types (revolute, on the circle; prismatic,
 on the line) of the model's system and the task's action rules (:mod:`lagnet_envs.tasks`); only the
@@ -47,6 +50,7 @@ from lagnet_envs.tasks import Task
 from world_model.control.base import (
     EncoderFn,
     ModelController,
+    RewardFn,
     TaskScore,
     deviation,
     model_score,
@@ -90,11 +94,13 @@ __all__ = [
     "CONTROLLERS",
     "DEFAULT_CONTROLLER",
     "ENERGY_CONTROLLERS",
+    "CACHING_CONTROLLERS",
     "TASK_SETTINGS",
     "default_controller",
     "resolve_task",
     "make_controller",
     "EncoderFn",
+    "RewardFn",
 ]
 
 
@@ -121,11 +127,14 @@ CONTROLLERS: dict[str, Callable[..., ModelController]] = {
                                                            "horizon": 10, "energy_weight": 10.0, **kw}),
     "lqr": lambda model, **kw: LQRController(model, **kw),
     "energy": lambda model, **kw: EnergyController(model, **kw),
+    "dp": lambda model, **kw: _dp_controller(model, **kw),
 }
 #: Controllers that read the learned energy, hence need a Lagrangian angle model.
 ENERGY_CONTROLLERS = ("mppi-energy", "mppi-prior", "shooting-energy", "cem-energy", "lqr", "energy")
+#: Controllers that precompute per model and cache it beside the model's checkpoint file.
+CACHING_CONTROLLERS = ("dp",)
 #: The default controller of each system's first task (the best measured on its shipped model).
-DEFAULT_CONTROLLER = {"pendulum": "energy", "acrobot": "cem-energy", "cartpole": "lqr"}
+DEFAULT_CONTROLLER = {"pendulum": "dp", "acrobot": "cem-energy", "cartpole": "lqr"}
 #: Per (system, task): the default controller and the controllers' settings there, where they differ
 #: from the factories' (physical units: a cartpole's force is 10 N, its period 0.02 s).
 _CARTPOLE_LQR = {"q_weights": (1.0, 10.0, 1.0, 1.0), "r_weight": 0.1}
@@ -172,16 +181,27 @@ def default_controller(system: str, task: Task | str | None = None) -> str:
     return settings.get("default", DEFAULT_CONTROLLER[system])
 
 
+def _dp_controller(model: LagNetViP, **kw: Any) -> ModelController:
+    from world_model.control.dp import DPController  # it builds on ModelController: imported on use
+
+    return DPController(model, **kw)
+
+
 def make_controller(name: str, model: LagNetViP, *, task: Task | str | None = None, seed: int = 0,
                     action_space: gym.Space | None = None, encoder: EncoderFn | None = None,
-                    **options: Any) -> ModelController:
+                    checkpoint: str | None = None, **options: Any) -> ModelController:
     """The controller ``name`` (a key of :data:`CONTROLLERS`) on ``model`` for ``task`` (default: the
     system's first), with the task's settings (:data:`TASK_SETTINGS`) and then ``options`` over the
-    factory's; ``options`` are the controller class's keyword arguments (e.g. ``score=``)."""
+    factory's; ``options`` are the controller class's keyword arguments (e.g. ``score=``).
+    ``checkpoint``: the file the model was loaded from, if any (:data:`CACHING_CONTROLLERS` keep their
+    per-model work beside it)."""
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}; expected one of {sorted(CONTROLLERS)}")
     system = model.config.system
     resolved = resolve_task(system, task, action_space)
     settings = TASK_SETTINGS.get((system, resolved.name), {}).get(name, {})
-    return CONTROLLERS[name](model, **{**settings, **options, "task": resolved, "seed": seed,
-                                       "action_space": action_space, "encoder": encoder})
+    kw: dict[str, Any] = {**settings, **options, "task": resolved, "seed": seed, "action_space": action_space,
+                          "encoder": encoder}
+    if name in CACHING_CONTROLLERS and checkpoint:
+        kw["checkpoint"] = checkpoint
+    return CONTROLLERS[name](model, **kw)

@@ -235,8 +235,11 @@ def run(options: PlanOptions, out: str | os.PathLike, *, model: LagNetViP | None
     task = task_name(options.system, options.task or None)
     name = options.controller or default_controller(options.system, task)
     env = gym.make(real_env_id(options.system, task))
-    controller = make_controller(name, model, task=task, seed=options.seed, action_space=env.action_space)
+    checkpoint = options.checkpoint if options.checkpoint and Path(options.checkpoint).is_file() else None
+    controller = make_controller(name, model, task=task, seed=options.seed, action_space=env.action_space,
+                                 checkpoint=checkpoint)
     out.mkdir(parents=True, exist_ok=True)
+    controller.prepare()
     returns, times = [], []
     first: dict[str, list[np.ndarray]] | None = None
     bar = tqdm(range(options.episodes), desc=f"plan {options.system} {task} ({name})", disable=not progress)
