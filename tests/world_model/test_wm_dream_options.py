@@ -11,7 +11,8 @@ from gymnasium.utils.env_checker import check_env
 from wm_testutil import CHECKER_WARNINGS
 
 import lagnet_envs  # noqa: F401
-from world_model.dream.env import REWARD_RANGES, DreamVectorEnv, LagDreamEnv
+from lagnet_envs.tasks import task_for
+from world_model.dream.env import DreamVectorEnv, LagDreamEnv, reward_range
 
 
 def run(env: gym.Env, steps: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -30,7 +31,7 @@ def run(env: gym.Env, steps: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray
 def test_rewards_clipped_to_the_real_range(broken_ckpt: Path, tiny_ckpt: Path, system: str) -> None:
     """Even a model whose dynamics explode hands out rewards inside the real task's range only."""
     ckpt = broken_ckpt if system == "pendulum" else tiny_ckpt
-    lo, hi = REWARD_RANGES[(system, "swingup")]
+    lo, hi = reward_range(task_for(system))
     _, rewards = run(LagDreamEnv(ckpt, obs_type="latent"), 50)
     assert rewards.min() >= lo and rewards.max() <= hi
 
@@ -40,7 +41,7 @@ def test_clip_reward_off_gives_the_raw_head(pendulum_ckpt: Path) -> None:
     b = LagDreamEnv(pendulum_ckpt, obs_type="latent")
     _, ra = run(a, 20)
     _, rb = run(b, 20)
-    np.testing.assert_array_equal(np.clip(ra, *REWARD_RANGES[("pendulum", "swingup")]), rb)
+    np.testing.assert_array_equal(np.clip(ra, *reward_range(task_for("pendulum"))), rb)
 
 
 def test_latent_noise_is_seeded_and_changes_the_dream(pendulum_ckpt: Path) -> None:

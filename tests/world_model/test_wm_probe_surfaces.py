@@ -21,11 +21,12 @@ from wm_testutil import REPO, state_dicts_equal, subprocess_env, usage_error
 import lagnet_envs  # noqa: F401 - registers the ids
 import world_model as wm
 from lagnet_envs import datasets
+from lagnet_envs.tasks import task_for
 from world_model import threads
 from world_model.cli import commands as cli
 from world_model.control import controllers as control
 from world_model.control import inspection, plan
-from world_model.dream.env import REWARD_RANGES, DreamVectorEnv
+from world_model.dream.env import DreamVectorEnv, reward_range
 from world_model.model import checkpoint
 from world_model.model.checkpoint import CheckpointError
 
@@ -198,7 +199,7 @@ def test_inspect_writes_valid_json_for_a_degenerate_model(tmp_path: Path, monkey
 
 @pytest.mark.parametrize("clip_reward", [True, False])
 def test_a_diverged_step_pays_the_worst_reward(broken_ckpt: Path, nan_ckpt: Path, clip_reward: bool) -> None:
-    worst = REWARD_RANGES[("pendulum", "swingup")][0]
+    worst = reward_range(task_for("pendulum"))[0]
     for ckpt in (broken_ckpt, nan_ckpt):
         env = gym.make("LagDream-v0", checkpoint=str(ckpt), obs_type="latent", clip_reward=clip_reward)
         env.reset(seed=0)

@@ -13,9 +13,9 @@ import torch
 
 import lagnet_envs  # noqa: F401 - registers the ids
 import world_model as wm
-from lagnet_envs.tasks import pendulum_reward
+from lagnet_envs.tasks import pendulum_reward, task_for
 from world_model.dream import divergence
-from world_model.dream.env import REWARD_RANGES, DreamVecEnv, DreamVectorEnv, LagDreamEnv, _to_uint8
+from world_model.dream.env import DreamVecEnv, DreamVectorEnv, LagDreamEnv, _to_uint8, reward_range
 from world_model.dream.wrappers import EncodeObservation
 from world_model.model import checkpoint
 
@@ -203,18 +203,18 @@ def test_good_divergence_thresholds(value) -> None:
 def test_pendulum_reward_range_is_the_tasks_in_float32() -> None:
     """Pendulum-v1's worst reward, theta = -pi (pi wraps to -pi), speed 8 (gymnasium clips to it),
     torque 2; stated as the float32 nearest it on the side of 0, which clipping in float32 keeps."""
-    lo, hi = REWARD_RANGES[("pendulum", "swingup")]
+    lo, hi = reward_range(task_for("pendulum"))
     worst = pendulum_reward(-np.pi, 8.0, 2.0)
     assert hi == 0.0 and float(np.float32(lo)) == lo
     assert worst <= lo < worst + 2e-6
-    assert REWARD_RANGES[("acrobot", "swingup")] == (-1.0, 0.0)
+    assert reward_range(task_for("acrobot")) == (-1.0, 0.0)
 
 
 def test_no_dream_reward_leaves_the_range(pendulum_ckpt: Path) -> None:
     """A reward head scaled far beyond the task's range (before the fix, clipping in float32 to
     -16.2736044 gave -16.2736053): every reward lies inside the stated range, in float64
     (LagDreamEnv) and float32 (SB3's DreamVecEnv), and reaches its ends."""
-    lo, hi = REWARD_RANGES[("pendulum", "swingup")]
+    lo, hi = reward_range(task_for("pendulum"))
     model = wm.load(pendulum_ckpt)
     with torch.no_grad():
         model.reward_std.fill_(1e4)

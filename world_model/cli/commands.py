@@ -21,8 +21,6 @@ from typing import Any
 __all__ = ["main", "build_parser", "UsageError"]
 
 SYSTEMS = ("pendulum", "acrobot")
-#: The systems ``plan`` and ``inspect`` take: every system of the environments.
-CONTROL_SYSTEMS = ("pendulum", "acrobot", "cartpole")
 #: What ``lagnet --help`` tells a user (the module docstring is for developers).
 DESCRIPTION = (
     "LagNetViP world models of pixel pendulum and acrobot environments: generate datasets, train and "
@@ -699,11 +697,18 @@ def cmd_inspect(args) -> None:
     print(f"wrote {args.out_dir}/inspect.json, inspect.png")
 
 
+def _registered_systems():
+    """The systems ``plan`` and ``inspect`` take: every declared system (the registry, read when parsing)."""
+    from lagnet_envs import systems
+
+    return systems.LiveTuple(systems.names)
+
+
 def _add_control(sub) -> None:
     count, seed = _int_at_least(1), _int_at_least(0)
     r = _command(sub, "plan", cmd_plan, check_plan,
                  help="control the real pixel env with the model's physics (planners, energy control); no training")
-    r.add_argument("system", choices=CONTROL_SYSTEMS)
+    r.add_argument("system", choices=_registered_systems())
     r.add_argument("--task", help="the task of SYSTEM (the cartpole: balance or swingup; default: its first)")
     r.add_argument("--checkpoint", help="a model path (default: the shipped model of SYSTEM)")
     r.add_argument("--controller", help="dp, mppi, mppi-energy, mppi-prior, shooting, shooting-energy, cem, "
@@ -724,7 +729,7 @@ def _add_control(sub) -> None:
 
     i = _command(sub, "inspect", cmd_inspect, check_inspect,
                  help="the learned mass matrix, potential and input matrix against the true ones")
-    i.add_argument("system", choices=CONTROL_SYSTEMS)
+    i.add_argument("system", choices=_registered_systems())
     i.add_argument("--checkpoint", help="a model path (default: the shipped model of SYSTEM)")
     i.add_argument("--configurations", type=count, default=2000,
                    help="true configurations the learned physics is compared at (at least 100)")

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from lagnet_envs import physics
+from lagnet_envs import systems
 from lagnet_envs.tasks import Task, task_for
 from world_model.model.heads import task_heads
 from world_model.model.lagnetvip import LagNetViP
@@ -58,8 +58,8 @@ def model_score(model: LagNetViP, task: str | None = None) -> TaskScore:
 
 def revolute_joints(model: LagNetViP) -> tuple[bool, ...]:
     """Per configuration coordinate of ``model``: True for a revolute joint (an angle, wrapped on the
-    circle), False for a prismatic one (a position on the line); read off its system's joint types."""
-    return tuple(j == physics.REVOLUTE for j in physics.params_for(model.config.system).joints)
+    circle), False for a prismatic one (a position on the line); read off its system's declaration."""
+    return tuple(kind == systems.REVOLUTE for kind in systems.get(model.config.system).joint_kinds)
 
 
 def _wrap_joints(dq: Tensor, revolute: Tensor) -> Tensor:
@@ -101,8 +101,6 @@ def resolve_task(system: str, task: Task | str | None = None, action_space: gym.
     if task is not None and not isinstance(task, str):
         raise TypeError(f"task must be a task name or a lagnet_envs.tasks.Task, got {task!r}")
     continuous = None if action_space is None else not isinstance(action_space, gym.spaces.Discrete)
-    if system == "pendulum" and continuous:  # its only action space
-        continuous = None
     return task_for(system, task=task, continuous=continuous)
 
 

@@ -36,28 +36,22 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from lagnet_envs import systems
 from world_model.control.controllers import ModelController, MPCPlanner, default_controller, make_controller
 from world_model.model.checkpoint import atomic_paths, resolve_model
 from world_model.model.heads import task_name
 from world_model.model.lagnetvip import LagNetViP
 
 __all__ = ["PlanOptions", "PlanOutputError", "check_outputs", "run", "play_episode", "episode_returns",
-           "bootstrap_ci", "REAL_PIXEL_IDS", "TASK_ENV_IDS", "real_env_id", "OUTPUTS", "MAX_SEED"]
+           "bootstrap_ci", "REAL_PIXEL_IDS", "real_env_id", "OUTPUTS", "MAX_SEED"]
 
-#: The real envs of each system's tasks: ``(pixel id, state id)``.
-TASK_ENV_IDS = {
-    ("pendulum", "swingup"): ("LagPendulumPixel-v0", "LagPendulum-v0"),
-    ("acrobot", "swingup"): ("LagAcrobotPixel-v0", "LagAcrobot-v0"),
-    ("cartpole", "balance"): ("LagCartPolePixel-v0", "LagCartPole-v0"),
-    ("cartpole", "swingup"): ("LagCartPoleSwingupPixel-v0", "LagCartPoleSwingup-v0"),
-}
-#: The real pixel env of each system's first (default) task.
-REAL_PIXEL_IDS = {system: TASK_ENV_IDS[(system, task_name(system))][0] for system, _ in TASK_ENV_IDS}
+#: The real pixel env of each system's first (default) task, from the declarations.
+REAL_PIXEL_IDS = systems.view(lambda s: s.tasks[0].env_ids[0])
 
 
 def real_env_id(system: str, task: str | None = None, *, pixels: bool = True) -> str:
     """The registered id of ``system``'s real env for ``task`` (None: its first), pixel or state."""
-    return TASK_ENV_IDS[(system, task_name(system, task))][0 if pixels else 1]
+    return systems.get(system).task(task_name(system, task)).env_ids[0 if pixels else 1]
 
 
 #: The files a plan run writes in its output directory.

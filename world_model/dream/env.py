@@ -21,12 +21,10 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices
 
-from lagnet_envs import EPISODE_STEPS
 from lagnet_envs.envs import LagEnv
-from lagnet_envs.physics import PendulumParams
 from lagnet_envs.render import to_rgb
 from lagnet_envs.sb3 import SB3VecEnv
-from lagnet_envs.tasks import pendulum_reward
+from lagnet_envs.tasks import Task, task_for
 from lagnet_envs.vector import LagVectorEnv, final_obs_array
 from world_model.dream.divergence import divergence_bound
 from world_model.model.checkpoint import resolve_model
@@ -35,12 +33,10 @@ from world_model.model.lagnetvip import LagNetViP
 from world_model.model.lagrangian import array_module
 from world_model.threads import small_batch
 
-__all__ = ["LagDreamEnv", "DreamVectorEnv", "DreamVecEnv", "make_dream_vec", "resolve_model", "OBS_TYPES"]
+__all__ = ["LagDreamEnv", "DreamVectorEnv", "DreamVecEnv", "make_dream_vec", "resolve_model", "reward_range",
+           "OBS_TYPES"]
 
 OBS_TYPES = ("pixels", "latent")
-#: Gymnasium's Pendulum-v1 clips the angular velocity to this (lagnet's pendulum integrates
-#: without clipping, so its reward can go lower; the dream's range is Pendulum-v1's).
-PENDULUM_V1_MAX_SPEED = 8.0
 
 
 def _inward_float32(x: float) -> float:
@@ -51,17 +47,13 @@ def _inward_float32(x: float) -> float:
     return float(f)
 
 
-#: The rewards a dream hands out, the real tasks' ranges, as float32 values (the reward head's
-#: dtype, so that a clipped reward lies inside in float32 and float64 alike): pendulum from
-#: Pendulum-v1's worst reward ``pendulum_reward(-pi, 8, 2)`` (theta wraps to ``[-pi, pi)``, speed
-#: clipped to 8, torque to 2) to 0; acrobot -1 or 0; cartpole balance 1, swing-up 0 to 1. By (system, task).
-REWARD_RANGES = {
-    ("pendulum", "swingup"): (
-        _inward_float32(pendulum_reward(-np.pi, PENDULUM_V1_MAX_SPEED, PendulumParams().max_torque)), 0.0),
-    ("acrobot", "swingup"): (-1.0, 0.0),
-    ("cartpole", "balance"): (1.0, 1.0),  # CartPole-v1: +1 for every step; the episode's end is the head's
-    ("cartpole", "swingup"): (0.0, 1.0),  # dm_control's smooth reward
-}
+def reward_range(task: Task) -> tuple[float, float]:
+    """The rewards a dream of ``task`` hands out: the real task's range (its declaration's
+    ``reward_range``: Pendulum-v1's for the pendulum, -1 or 0 for the acrobot, 1 for the cartpole's
+    balance, 0 to 1 for its swing-up), as float32 values (the reward head's dtype, so that a
+    clipped reward lies inside in float32 and float64 alike)."""
+    lo, hi = task.reward_range
+    return _inward_float32(lo), _inward_float32(hi)
 
 
 def _check_obs_type(obs_type: str) -> None:
@@ -123,7 +115,7 @@ class _DreamCore:
         self.obs_type = obs_type
         self.heads = task_heads(model, task)
         self.threshold = float(divergence_threshold) if divergence_threshold is not None else divergence_bound(model)
-        task_range = REWARD_RANGES[(model.config.system, task)]
+        task_range = reward_range(task_for(model.config.system, task=task))
         self.reward_range = task_range if clip_reward else (-np.inf, np.inf)
         #: What a diverged step pays: the real task's worst reward, whether or not rewards are clipped,
         #: so that leaving the model's domain never pays more than staying in it.
@@ -187,7 +179,7 @@ class _DreamCore:
         u = u if xp is np else torch.from_numpy(u)
         lo, hi = self.reward_range
         reward = xp.minimum(xp.maximum(self.heads.reward(z, u), lo), hi) if xp is np else \
-            self.heads.reward(z, u).clamp(lo, hi)  # in float32, as REWARD_RANGES
+            self.heads.reward(z, u).clamp(lo, hi)  # in float32, as reward_range
         nz = self.model.step(z, u)
         n = self.model.config.q_dim
         if self.latent_noise > 0:
@@ -236,7 +228,7 @@ class LagDreamEnv(gym.Env):
 
     ## Rewards
     The model's reward head ``r(z, u)`` of the task, trained on the real task's rewards, clipped to
-    the real task's range (``REWARD_RANGES``) unless ``clip_reward=False``. A diverged step (see Episode
+    the real task's range (:func:`reward_range`) unless ``clip_reward=False``. A diverged step (see Episode
     End) pays that range's lower bound, the task's worst reward.
 
     ## Starting State
@@ -250,7 +242,7 @@ class LagDreamEnv(gym.Env):
     latent magnitude of real observations, beyond which the model only extrapolates and an
     agent would exploit its errors): then ``info["diverged"]``
     is ``True``, the observation is the last finite one, and the step pays the real task's
-    worst reward (the lower bound of ``REWARD_RANGES``, with ``clip_reward`` or without), so an
+    worst reward (the lower bound of :func:`reward_range`, with ``clip_reward`` or without), so an
     agent never gains by driving the model out of its domain.
 
     ## Arguments
@@ -295,7 +287,7 @@ class LagDreamEnv(gym.Env):
         self.metadata = {**self.metadata, "render_fps": self.real.metadata["render_fps"]}
         self.action_space = self.real.action_space
         self.observation_space = self.real.observation_space if obs_type == "pixels" else self.core.latent_space
-        self.max_episode_steps = max_episode_steps or EPISODE_STEPS[self.system]
+        self.max_episode_steps = max_episode_steps or self.task.max_episode_steps
         # The state as numpy arrays: a single dream steps on numpy (see _DreamCore).
         self._z, self._history = (x.numpy() for x in self.core.empty(1))
         self._elapsed = 0
@@ -404,7 +396,7 @@ class DreamVectorEnv(VectorEnv):
         self.autoreset_mode = AutoresetMode(autoreset_mode)
         self.metadata = {**self.metadata, "autoreset_mode": self.autoreset_mode,
                          "render_fps": self.real.metadata["render_fps"]}
-        self.max_episode_steps = max_episode_steps or EPISODE_STEPS[self.system]
+        self.max_episode_steps = max_episode_steps or self.task.max_episode_steps
         self.single_action_space = self.real.single_action_space
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.single_observation_space = (

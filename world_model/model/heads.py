@@ -11,7 +11,7 @@ from collections.abc import Callable
 from functools import partial
 from typing import NamedTuple
 
-from lagnet_envs.tasks import TASKS
+from lagnet_envs import systems
 
 __all__ = ["TaskHeads", "task_name", "task_heads"]
 
@@ -25,27 +25,28 @@ class TaskHeads(NamedTuple):
 
 
 def task_name(system: str, task: object = None) -> str:
-    """``task`` checked to be a task of ``system`` (None: its first, the default).
+    """``task`` checked to be a task of ``system``'s declaration (None: its first, the default).
 
     Raises:
         TypeError: ``task`` is not a string or None.
         ValueError: ``system`` has no such task (the message lists its tasks).
     """
-    tasks = list(TASKS[system])
-    if task is None:
-        return tasks[0]
-    if not isinstance(task, str):
-        raise TypeError(f"task must be a task name of the {system} (one of {tasks}) or None, got {task!r}")
-    if task not in tasks:
-        raise ValueError(f"unknown {system} task {task!r}; expected one of {tasks}")
-    return task
+    declaration = systems.get(system)
+    if task is not None and not isinstance(task, str):
+        raise TypeError(f"task must be a task name of the {system} (one of {sorted(declaration.task_names)}) "
+                        f"or None, got {task!r}")
+    return declaration.task(task).name
 
 
 def task_heads(model, task: str | None = None) -> TaskHeads:
-    """The heads of ``model`` for ``task`` (checked by :func:`task_name`; None: the default task)."""
-    name = task_name(model.config.system, task)
+    """The heads of ``model`` for ``task`` (checked by :func:`task_name`; None: the default task).
+
+    A task that never ends its episodes (its declaration's ``terminates`` is false: the cartpole's
+    swing-up) has no termination, whatever heads the model has."""
+    system = model.config.system
+    name = task_name(system, task)
     per_task = getattr(model, "tasks", None) is not None
     reward = partial(model.reward, task=name) if per_task else model.reward
-    if model.done_head is None:
+    if model.done_head is None or not systems.get(system).task(name).terminates:
         return TaskHeads(reward, None)
     return TaskHeads(reward, partial(model.termination_logit, task=name) if per_task else model.termination_logit)
