@@ -92,6 +92,7 @@ def resolve_task(system: str, task: Task | str | None = None, action_space: gym.
     name (None: the system's first), with Box or Discrete actions as ``action_space`` has them.
 
     Raises:
+        TypeError: ``task`` is neither a name nor a Task.
         ValueError: a task of another system, or an unknown task name (the message lists the system's tasks).
     """
     if isinstance(task, Task):
