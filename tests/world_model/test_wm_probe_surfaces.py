@@ -270,7 +270,7 @@ def test_an_empty_or_directory_checkpoint_says_so(tmp_path: Path) -> None:
 
 
 def test_no_error_suggests_loading_a_pickle(tmp_path: Path) -> None:
-    from world_model.agent_checkpoint import load_replay_buffer
+    from world_model.mbrl.agent_checkpoint import load_replay_buffer
 
     pickled = tmp_path / "episode.npz"
     pickled.write_bytes(pickle.dumps({"obs": [1, 2]}))
@@ -283,11 +283,12 @@ def test_no_error_suggests_loading_a_pickle(tmp_path: Path) -> None:
         with pytest.raises(ValueError) as e:
             datasets.load(path)
         messages.append(str(e.value))
-    with pytest.raises(CheckpointError) as e:
-        load_replay_buffer(buffer, None)
-    messages.append(str(e.value))
     for message in messages:
         assert "allow_pickle" not in message and "never loads" in message, message
+    # a replay buffer reads only its known members, with their dtypes checked first: no object is loaded
+    with pytest.raises(CheckpointError) as e:
+        load_replay_buffer(buffer, None)
+    assert "allow_pickle" not in str(e.value) and "pickled" in str(e.value), str(e.value)
 
 
 def test_checkpoint_round_trip_keeps_tensors_bit_for_bit(pendulum_ckpt: Path, tmp_path: Path) -> None:
