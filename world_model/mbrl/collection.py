@@ -87,8 +87,12 @@ class Collected(NamedTuple):
 def planner(model: LagNetViP, config: MBRLConfig, seed: int):
     """The controller of ``actor="planner"`` on ``model`` (it acts on pixel observations)."""
     from world_model.control import DEFAULT_CONTROLLER, make_controller
+    from world_model.control.controllers import CACHING_CONTROLLERS
 
-    return make_controller(config.controller or DEFAULT_CONTROLLER[config.system], model, seed=seed)
+    name = config.controller or DEFAULT_CONTROLLER[config.system]
+    # a value table is the run's own: never cached outside --out (each fit's model is new anyway)
+    options = {"cache": None} if name in CACHING_CONTROLLERS else {}
+    return make_controller(name, model, seed=seed, **options)
 
 
 def check_planner(config: MBRLConfig) -> None:
