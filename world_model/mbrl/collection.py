@@ -86,10 +86,10 @@ class Collected(NamedTuple):
 
 def planner(model: LagNetViP, config: MBRLConfig, seed: int):
     """The controller of ``actor="planner"`` on ``model`` (it acts on pixel observations)."""
-    from world_model.control import DEFAULT_CONTROLLER, make_controller
+    from world_model.control import make_controller
     from world_model.control.controllers import CACHING_CONTROLLERS
 
-    name = config.controller or DEFAULT_CONTROLLER[config.system]
+    name = config.planner_controller
     # a value table is the run's own: never cached outside --out (each fit's model is new anyway)
     options = {"cache": None} if name in CACHING_CONTROLLERS else {}
     return make_controller(name, model, seed=seed, **options)
@@ -105,10 +105,10 @@ def check_planner(config: MBRLConfig) -> None:
     """
     if config.actor != "planner":
         return
-    from world_model.control import DEFAULT_CONTROLLER, make_controller
+    from world_model.control import make_controller
     from world_model.mbrl.fit import fresh_model
 
-    name = config.controller or DEFAULT_CONTROLLER[config.system]
+    name = config.planner_controller
     env = gym.make(REAL_ENV_IDS[config.system])
     try:
         with torch.random.fork_rng():

@@ -189,10 +189,18 @@ class MBRLConfig:
             raise MBRLConfigError("model_preset", f"{self.model_preset!r} is a preset of the {system}, not of the "
                                   f"{self.system}")
 
-    def _check_controller(self, model) -> None:
-        from world_model.control import DEFAULT_CONTROLLER, ENERGY_CONTROLLERS
+    @property
+    def planner_controller(self) -> str:
+        """The controller a planner run acts with: ``controller``, or the system's default ("" if it has none)."""
+        from world_model.control import DEFAULT_CONTROLLER
+        from world_model.control.controllers import default_controller
 
-        name = self.controller or DEFAULT_CONTROLLER.get(self.system, "")
+        return self.controller or (default_controller(self.system) if self.system in DEFAULT_CONTROLLER else "")
+
+    def _check_controller(self, model) -> None:
+        from world_model.control import ENERGY_CONTROLLERS
+
+        name = self.planner_controller
         if self.actor == "planner" and name in ENERGY_CONTROLLERS and model.coordinates != "angles":
             raise MBRLConfigError("model_preset", f"the {name!r} controller reads the learned energy of an angle "
                                   f"model; {self.model_preset!r} has {model.coordinates} coordinates")

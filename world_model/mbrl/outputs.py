@@ -72,9 +72,7 @@ def _copy(src: Path, dst: Path) -> None:
 def run_label(config: MBRLConfig) -> str:
     """Who acted in the run: the agent's algorithm, or the planner's controller."""
     if config.actor == "planner":
-        from world_model.control import DEFAULT_CONTROLLER
-
-        return f"planner {config.controller or DEFAULT_CONTROLLER[config.system]}"
+        return f"planner {config.planner_controller}"
     return config.algo
 
 

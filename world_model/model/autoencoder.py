@@ -9,6 +9,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from world_model.model.config import OVERLAPS
 from world_model.model.weights import derived
 
 __all__ = ["Encoder", "Decoder", "FrameEncoder", "CoordinateDecoder", "GenericFrameDecoder", "as_float_images"]
@@ -164,13 +165,10 @@ class CoordinateDecoder(nn.Module):
     #: Frames drawn at a time without gradient (per-sample results do not depend on it).
     CHUNK = 128
 
-    #: How overlapping links combine: ``sum`` (the first models) or ``max`` (as the renderer draws them).
-    OVERLAPS = ("sum", "max")
-
     def __init__(self, joints: int, *, size: int = 32, supersample: int = 2, overlap: str = "sum") -> None:
         super().__init__()
-        if overlap not in self.OVERLAPS:
-            raise ValueError(f"unknown overlap {overlap!r}; expected one of {self.OVERLAPS}")
+        if overlap not in OVERLAPS:
+            raise ValueError(f"unknown overlap {overlap!r}; expected one of {OVERLAPS}")
         self.joints, self.size, self.supersample, self.overlap = joints, size, supersample, overlap
         fine = size * supersample  # templates and drawing at this resolution, then box-filtered down
         # Initial templates: a soft bar from the centre upwards, so that the angle gets a
@@ -245,7 +243,7 @@ class CoordinateDecoder(nn.Module):
             if isinstance(q, np.ndarray):
                 return self.render_fast(torch.from_numpy(q)).numpy()
             with torch.no_grad():
-                return torch.cat([self._exact(part) for part in q.float().split(self.CHUNK)])[:, 0]
+                return self(q.float())[:, 0]  # the exact path, in chunks without gradient
         link, bias = self._link_table()
         if isinstance(q, np.ndarray):
             if self.joints > 1:  # the further links are drawn by torch's grid_sample
