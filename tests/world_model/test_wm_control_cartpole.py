@@ -234,8 +234,8 @@ def test_the_dream_takes_a_task_and_passes_both_checkers(tiny, task, space) -> N
     model, _ = tiny
     env = gym.make("LagDream-v0", checkpoint=model, task=task)
     assert isinstance(env.action_space, space) and env.unwrapped.task.name == task
-    # the swing-up never ends an episode (its declaration), whatever termination head the model has
-    assert (env.unwrapped.core.heads.termination_logit is None) == (task == "swingup")
+    # the task's termination head when its declaration says episodes end (both: the swing-up's cart can leave the rail)
+    assert env.unwrapped.core.heads.termination_logit is not None
     assert env.observation_space == gym.make(real_env_id("cartpole", task)).observation_space
     check_env(env.unwrapped, skip_render_check=True)
     sb3_check_env(gym.make("LagDream-v0", checkpoint=model, task=task, obs_type="latent"))

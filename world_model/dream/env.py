@@ -236,7 +236,8 @@ class LagDreamEnv(gym.Env):
     seed, encoded; ``info["real_state"]`` is that environment's true state.
 
     ## Episode End
-    Terminated when the task's termination head says so (acrobot, cartpole balance); truncated
+    Terminated when the task's termination head says so (acrobot; cartpole: balance, and the
+    swing-up's cart leaving the rail); truncated
     after ``max_episode_steps`` (200 pendulum, 500 acrobot and cartpole), or as soon as the latent state is
     non-finite or exceeds ``divergence_threshold`` in magnitude (default: 3 times the largest
     latent magnitude of real observations, beyond which the model only extrapolates and an

@@ -41,8 +41,8 @@ def task_name(system: str, task: object = None) -> str:
 def task_heads(model, task: str | None = None) -> TaskHeads:
     """The heads of ``model`` for ``task`` (checked by :func:`task_name`; None: the default task).
 
-    A task that never ends its episodes (its declaration's ``terminates`` is false: the cartpole's
-    swing-up) has no termination, whatever heads the model has."""
+    A task that never ends its episodes (its declaration's ``terminates`` is false: the pendulum's)
+    has no termination, whatever heads the model has."""
     system = model.config.system
     name = task_name(system, task)
     per_task = getattr(model, "tasks", None) is not None
