@@ -225,8 +225,11 @@ def default_config(system: str = "pendulum", size: str = "default", **overrides:
     return MBRLConfig(**{**base, **overrides})
 
 
-def stage_seed(seed: int, iteration: int, stage: str) -> int:
-    """The seed of ``stage`` (``STAGES``) of ``iteration``: independent streams, a function of the run's seed."""
-    state = np.random.SeedSequence([seed, iteration, STAGES.index(stage)]).generate_state(1)[0]
+def stage_seed(seed: int, iteration: int, stage: str, attempt: int = 0) -> int:
+    """The seed of ``stage`` (``STAGES``) of ``iteration``: independent streams, a function of the run's seed.
+    ``attempt`` > 0: the stream of a model fit's ``attempt``-th retry (a restart's initialisation, a
+    continued training's batches), independent of the others."""
+    key = [seed, iteration, STAGES.index(stage)] + ([attempt] if attempt else [])
+    state = np.random.SeedSequence(key).generate_state(1)[0]
     return int(state >> 1)  # < 2**31, as SB3 and gymnasium accept
 

@@ -11,23 +11,44 @@ A fresh model's first dynamics steps see an encoder trained on a few hundred fra
 still jump, and a sequence whose encoded velocity is far beyond the real ones makes the untrained
 dynamics overflow. The loop's trainer therefore skips a step whose loss is not finite, up to
 ``SKIP_NONFINITE`` of a phase's steps.
+
+:func:`fit_checked` is what the loop runs: a fit, then :func:`~world_model.mbrl.checks.check_model`
+on the run's own frames (the tail of each episode held out). A fresh model's auto-encoder phase runs
+until its chart passes the chart's checks (up to ``1 + AE_EXTENSIONS`` times its planned share), so
+the dynamics never train on a chart that jumps. A model that fails the check trains on
+(``TRAIN_ON`` rounds of joint steps) while its chart is good, and restarts from a new
+initialisation of the run's seed (``MAX_RESTARTS`` times) when its chart is bad, its fit diverged,
+or training on did not help. A model that still fails is used, and the outcome says why; a fit
+that diverged in every attempt raises.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass
+
 import torch
 
+from lagnet_envs import datasets
+from world_model.mbrl import checks
 from world_model.mbrl.config import MBRLConfig, MBRLConfigError, stage_seed
 from world_model.model import checkpoint
 from world_model.model.config import Config, preset
 from world_model.model.lagnetvip import LagNetViP, build
 from world_model.training.schedule import phase_plan
-from world_model.training.trainer import TensorData, Trainer, fit_reward_scale, make_optimizer
+from world_model.training.trainer import TensorData, Trainer, TrainingDiverged, fit_reward_scale, make_optimizer
 
-__all__ = ["train_model", "fresh_model", "new_trainer", "run_model_config", "SKIP_NONFINITE"]
+__all__ = ["train_model", "fit_checked", "FitOutcome", "fresh_model", "new_trainer", "run_model_config",
+           "SKIP_NONFINITE", "MAX_RESTARTS", "TRAIN_ON", "AE_EXTENSIONS"]
 
 #: The fraction of a phase's steps whose loss may be non-finite before the fit fails.
 SKIP_NONFINITE = 0.5
+#: New initialisations a fit may restart from after its first (per iteration).
+MAX_RESTARTS = 2
+#: Rounds of further joint training a model with a good chart gets when it fails the check.
+TRAIN_ON = 2
+#: Further auto-encoder rounds (each the planned share of steps) until the chart passes.
+AE_EXTENSIONS = 4
 
 
 def new_trainer(model: LagNetViP, optimizer: torch.optim.Optimizer | None = None) -> Trainer:
@@ -36,9 +57,9 @@ def new_trainer(model: LagNetViP, optimizer: torch.optim.Optimizer | None = None
                    skip_nonfinite=SKIP_NONFINITE, kept=lambda: "the last committed iteration is kept")
 
 
-def fresh_model(config: MBRLConfig) -> LagNetViP:
+def fresh_model(config: MBRLConfig, *, iteration: int = 0, attempt: int = 0) -> LagNetViP:
     """The model iteration 0 starts from: the starting checkpoint, or a new model of the preset
-    (initialised from the run's seed)."""
+    (initialised from the run's seed; a restart's ``attempt`` of ``iteration`` from its own stream)."""
     if config.checkpoint:
         model = checkpoint.resolve_model(config.checkpoint)
         if model.config.system != config.system:
@@ -46,7 +67,8 @@ def fresh_model(config: MBRLConfig) -> LagNetViP:
                                   f"not of the {config.system}")
         model.training_meta = {"epoch": 0, "history": [], "mbrl_start": config.checkpoint}
         return model
-    torch.manual_seed(stage_seed(config.seed, 0, "init"))
+    torch.manual_seed(stage_seed(config.seed, iteration, "init", attempt) if attempt else stage_seed(config.seed, 0,
+                                                                                                     "init"))
     return build(run_model_config(config))
 
 
@@ -62,9 +84,14 @@ def run_model_config(config: MBRLConfig) -> Config:
 
 
 def train_model(trainer: Trainer, data: TensorData, config: MBRLConfig, iteration: int, *,
-                fresh: bool) -> dict[str, float]:
+                fresh: bool, chart: Callable[[], bool] | None = None) -> dict[str, float]:
     """The model stage of ``iteration``: the phases from scratch (a fresh model), then ``model_steps``
-    of fine-tuning; the last phase's mean losses and the steps skipped in all.
+    of fine-tuning; the last phase's mean losses, the steps skipped in all and the auto-encoder steps
+    (``ae_steps``).
+
+    ``chart()``: whether the chart is good enough for the dynamics; given, a fresh model's
+    auto-encoder phase runs again (its planned steps each time, up to ``AE_EXTENSIONS`` times) until
+    it says so.
 
     Raises:
         TrainingDiverged: more than ``SKIP_NONFINITE`` of a phase's losses, or a weight, became NaN/inf.
@@ -75,4 +102,97 @@ def train_model(trainer: Trainer, data: TensorData, config: MBRLConfig, iteratio
         fit_reward_scale(model, data)
     plan.append(("joint", config.model_steps))
     batch = config.batch_size or model.run_config.train.batch_size
-    return trainer.fit_plan(data, plan, batch_size=batch, seed=stage_seed(config.seed, iteration, "model"))
+    seed = stage_seed(config.seed, iteration, "model")
+    if chart is None or plan[0][0] != "ae":
+        return {**trainer.fit_plan(data, plan, batch_size=batch, seed=seed), "ae_steps": 0}
+    # phase i of the plan is seeded seed + i, as fit_plan seeds it; the extensions have streams of their own
+    (_, ae), rest = plan[0], plan[1:]
+    skipped = int(trainer.fit_plan(data, [plan[0]], batch_size=batch, seed=seed)["skipped"])
+    steps = ae
+    for extension in range(1, AE_EXTENSIONS + 1):
+        if chart():
+            break
+        more = trainer.fit_plan(data, [("ae", ae)], batch_size=batch,
+                                seed=stage_seed(config.seed, iteration, "model", extension))
+        skipped += int(more["skipped"])
+        steps += ae
+    losses = trainer.fit_plan(data, rest, batch_size=batch, seed=seed + 1)
+    return {**losses, "skipped": skipped + int(losses["skipped"]), "ae_steps": steps}
+
+
+@dataclass
+class FitOutcome:
+    """What :func:`fit_checked` leaves: the model to use (a restart's is a new object, with its own trainer),
+    the last training's losses, its check, and how it got there."""
+
+    model: LagNetViP
+    trainer: Trainer
+    losses: dict[str, float]
+    check: checks.CheckResult
+    restarts: int
+    train_on: int
+    ae_steps: int
+    sequences: int  # the training sequences (the held-out tails excluded)
+
+    def row(self) -> dict[str, float | int | str]:
+        """The columns of ``mbrl.csv`` this fit adds."""
+        return {**self.check.row(), "model_restarts": self.restarts, "model_train_on": self.train_on,
+                "model_ae_steps": self.ae_steps}
+
+
+def _diverged(error: TrainingDiverged) -> checks.CheckResult:
+    return checks.CheckResult({}, ("diverged",), ("diverged",), detail=str(error))
+
+
+def fit_checked(trainer: Trainer, episodes: list[datasets.Dataset], config: MBRLConfig, iteration: int, *,
+                fresh: bool, note: Callable[[str], None] = lambda message: None,
+                thresholds: checks.Thresholds = checks.DEFAULT_THRESHOLDS) -> FitOutcome:
+    """Fit the model of ``trainer`` to ``episodes`` (all the run's real episodes) and check it; train on or
+    restart a bounded number of times while it fails (see the module docstring). ``note(message)`` hears
+    each decision.
+
+    Raises:
+        TrainingDiverged: every attempt's fit diverged (no usable model; the last committed iteration is kept).
+    """
+    from world_model.mbrl.collection import to_sequences
+
+    split = [checks.split_held_out(ep) for ep in episodes]
+    heads, tails = [h for h, _ in split], [t for _, t in split if t is not None]
+    data = TensorData(to_sequences(heads, config.sequence_length, config.stride))
+    batch = config.batch_size or trainer.model.run_config.train.batch_size
+    steps = max(config.model_steps, config.initial_model_steps // 4)
+    can_restart = not config.checkpoint
+    train_on = ae_steps = 0
+    losses: dict[str, float] = {}
+    for attempt in range(MAX_RESTARTS + 1):
+        if attempt:
+            model = fresh_model(config, iteration=iteration, attempt=attempt)
+            trainer, fresh = new_trainer(model), True
+        model = trainer.model
+        try:
+            losses = train_model(trainer, data, config, iteration, fresh=fresh,
+                                 chart=lambda m=model: checks.check_chart(m, heads, thresholds=thresholds).passed)
+            ae_steps = int(losses.pop("ae_steps"))
+            result = checks.check_model(model, heads, tails, thresholds=thresholds)
+            for r in range(1, TRAIN_ON + 1):
+                if result.passed or not result.chart_ok:  # a bad chart is not trained on: it restarts
+                    break
+                note(f"the model failed its check ({result.reason()}); training on {steps} steps ({r} of {TRAIN_ON})")
+                more = trainer.fit_steps(data, "joint", steps=steps, batch_size=batch,
+                                         seed=stage_seed(config.seed, iteration, "model", 100 * (attempt + 1) + r))
+                losses = {**more, "skipped": losses["skipped"] + more["skipped"]}
+                train_on += 1
+                result = checks.check_model(model, heads, tails, thresholds=thresholds)
+        except TrainingDiverged as e:
+            result = _diverged(e)
+        if result.passed or not (can_restart and attempt < MAX_RESTARTS):
+            break
+        note(f"the model failed its check ({result.reason()}); restarting from a new initialisation "
+             f"({attempt + 1} of {MAX_RESTARTS})")
+    if result.failed == ("diverged",):
+        raise TrainingDiverged(f"the model's fit diverged in each of its {attempt + 1} attempts; the last: "
+                               f"{result.detail}")
+    if not result.passed:
+        note(f"the model still fails its check after {attempt} restarts and {train_on} rounds of training on "
+             f"({result.reason()}); the loop goes on with it, and more data may fix it")
+    return FitOutcome(model, trainer, losses, result, attempt, train_on, ae_steps, len(data))

@@ -16,7 +16,13 @@ an agent, and there is no dream stage (as PETS). Iteration ``k``:
    (:class:`~world_model.training.trainer.Trainer`: the config's terms, optimizer and learning
    rate schedule). A fresh model first trains from scratch for ``initial_model_steps``, split
    over the config's phases (auto-encoder warm-up, dynamics on frozen encodings, joint) in
-   proportion to their epochs (see :mod:`world_model.mbrl.fit`).
+   proportion to their epochs (see :mod:`world_model.mbrl.fit`). The tail of each episode is held
+   out, and the fitted model is checked on the run's frames before it is used
+   (:mod:`world_model.mbrl.checks`: the chart's coverage, plausible encoded velocities, one-step
+   prediction against copying the last frame, the potential on the inertia's scale); the auto-encoder
+   phase runs until the chart passes, and a model that fails trains on or restarts from a new
+   initialisation, a bounded number of times (``mbrl.csv``'s ``check`` and ``model_restarts``
+   columns, and the progress bar, say what happened).
 3. **dream**: the agent (created in iteration 0) continues learning for ``dream_steps``
    steps in ``LagDream-v0`` (``obs_type="latent"``, the model object as ``checkpoint``).
 4. **evaluate** (optional): ``eval_episodes`` held-out real episodes, the same seeds in every
@@ -70,9 +76,9 @@ from tqdm.auto import tqdm
 
 from lagnet_envs import datasets
 from world_model.mbrl.agents import load_run_agent, save_run_agent, train_agent
-from world_model.mbrl.collection import check_planner, collect, evaluate_agent, to_sequences
+from world_model.mbrl.collection import check_planner, collect, evaluate_agent
 from world_model.mbrl.config import MBRLConfig
-from world_model.mbrl.fit import fresh_model, new_trainer, run_model_config, train_model
+from world_model.mbrl.fit import fit_checked, fresh_model, new_trainer, run_model_config
 from world_model.mbrl.outputs import check_committed_files, commit, derived_outputs, run_label
 from world_model.mbrl.rundir import (
     AGENT_OUT,
@@ -91,7 +97,7 @@ from world_model.mbrl.state import check_resumable, holds_run, read_state, saved
 from world_model.model import checkpoint
 from world_model.model.checkpoint import CheckpointError
 from world_model.model.lagnetvip import LagNetViP
-from world_model.training.trainer import TensorData, Trainer
+from world_model.training.trainer import Trainer
 
 __all__ = ["run", "load_run", "MBRLResult", "check_start"]
 
@@ -198,9 +204,10 @@ def load_run(out: str | os.PathLike) -> tuple[LagNetViP, Any, MBRLConfig]:
     return st.model, st.agent, config
 
 
-def _iteration(out: Path, config: MBRLConfig, st: _State, note) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Run iteration ``st.iteration`` from ``st`` (``note(stage)`` as each stage starts): its
-    ``mbrl.csv`` row and its timings, committed."""
+def _iteration(out: Path, config: MBRLConfig, st: _State, note, say=lambda message: None,
+               ) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Run iteration ``st.iteration`` from ``st`` (``note(stage)`` as each stage starts, ``say(message)``
+    for what the model's check decided): its ``mbrl.csv`` row and its timings, committed."""
     k = st.iteration
     clock = [time.perf_counter()]
 
@@ -218,11 +225,13 @@ def _iteration(out: Path, config: MBRLConfig, st: _State, note) -> tuple[dict[st
     st.episodes += got.episodes
     t_collect = lap()
     note("training the world model")
-    data = TensorData(to_sequences(st.episodes, config.sequence_length, config.stride))
-    losses = train_model(st.trainer, data, config, k, fresh=st.fresh)
-    st.fresh = False
+    fitted = fit_checked(st.trainer, st.episodes, config, k, fresh=st.fresh,
+                         note=lambda message: say(f"mbrl iteration {k + 1}: {message}"))
+    st.model, st.trainer, st.fresh, losses = fitted.model, fitted.trainer, False, fitted.losses
     model_file = checkpoint_names(k)["model"]
-    training = {"epoch": 0, "history": [], "mbrl_iteration": k + 1, "sequences": len(data)}
+    sequences = fitted.sequences
+    training = {"epoch": 0, "history": [], "mbrl_iteration": k + 1, "sequences": sequences,
+                "check": fitted.check.row()}
     st.trainer.save(out / model_file, training)
     t_model = lap()
     files = {"data": data_files, "model": model_file}
@@ -242,8 +251,8 @@ def _iteration(out: Path, config: MBRLConfig, st: _State, note) -> tuple[dict[st
         "collect_return_std": float(np.std(got.returns)) if got.returns else float("nan"),
         "eval_return": float(np.mean(evals)) if evals else float("nan"),
         "eval_return_std": float(np.std(evals)) if evals else float("nan"),
-        "dream_steps": (k + 1) * config.dream_steps if config.actor == "agent" else 0, "sequences": len(data),
-        **{f"model_{name}": value for name, value in losses.items()},
+        "dream_steps": (k + 1) * config.dream_steps if config.actor == "agent" else 0, "sequences": sequences,
+        **{f"model_{name}": value for name, value in losses.items()}, **fitted.row(),
     }
     timing = {"iteration": k + 1, "collect_s": t_collect, "model_s": t_model, "dream_s": t_dream, "eval_s": t_eval,
               "total_s": round(clock[-1] - clock[0], 3)}
@@ -323,10 +332,12 @@ def run(
         with tqdm(range(st.iteration, end), desc=f"mbrl {config.system} ({run_label(config)})",
                   disable=not progress, unit="iter") as bar:  # closed before an interruption is reported
             for _ in bar:
-                row, timing = _iteration(out, config, st, lambda stage: bar.set_postfix_str(stage))
+                row, timing = _iteration(out, config, st, lambda stage: bar.set_postfix_str(stage),
+                                         say=tqdm.write if progress else (lambda message: None))
                 st.iteration += 1
                 bar.set_postfix(real_steps=row["real_steps"], ret=f"{row['collect_return']:.0f}",
-                                eval=f"{row['eval_return']:.0f}", s=f"{timing['total_s']:.0f}")
+                                eval=f"{row['eval_return']:.0f}", check=row["check"],
+                                restarts=row["model_restarts"], s=f"{timing['total_s']:.0f}")
                 if st.iteration < end:  # the next iteration starts from what is on disk, as a resumed one does
                     st = _load_state(out, config)
     return MBRLResult(st.history, out / MODEL_OUT, out / AGENT_OUT if config.actor == "agent" else None, out)

@@ -1,0 +1,337 @@
+"""The check a fitted model passes before the loop uses it, from the run's own frames and no true state.
+
+A model fitted on a few hundred frames can look trained (its losses fell) and still be unusable:
+its chart may cover only part of the circle, jump, or not follow the angle at all, and its
+potential may sit on another scale than its inertia, so that an energy controller's goal and its
+swing-up disagree. :func:`check_model` measures four things on the real episodes the loop
+collected, reading only frames, actions and the model:
+
+- ``coverage`` (the chart): per revolute joint, the widest arc of the circle that no encoded frame
+  falls in. It fails only where the data has frames there: the model's decoded frames inside the
+  arc are compared with the collected frames, and if one of them looks like a collected frame (as
+  closely as the model reconstructs its own frames) the chart has squeezed that frame elsewhere.
+- ``velocity`` (plausible encoded velocities): a physical velocity changes by at most its
+  acceleration times ``dt`` per step, so an encoded velocity that leaves its neighbours' mean by
+  far more than the data's typical step does is a chart's jump. The figure is the fraction of
+  such spikes.
+- ``one_step`` (prediction): the mean squared error of the newest frame predicted one step ahead
+  on held-out frames (the tail of each episode, which the fits never train on), over the error
+  of copying the last frame. It must be below 1.
+- ``v_scale`` (the potential on the inertia's scale): along the collected episodes the learned
+  energy changes by the learned input's work, ``T(t+k) - T(t) + V(t+k) - V(t) = W``. The least
+  squares fit of ``dT = -c_V dV + c_B W`` gives the potential's scale relative to the inertia's
+  (1 for a Lagrangian that is the true one up to its gauge); ``c_B`` is reported beside it.
+
+``coverage``, ``velocity`` and ``v_scale`` apply to Lagrangian angle models; ``one_step`` to every model.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from lagnet_envs import datasets
+from world_model.model.lagnetvip import LagNetViP
+from world_model.model.lagrangian import LagrangianDynamics, wrap_angle
+
+__all__ = ["CheckResult", "Thresholds", "DEFAULT_THRESHOLDS", "check_model", "check_chart", "split_held_out", "CHECKS",
+           "CHART_CHECKS"]
+
+#: The checks, in the order they are reported; the chart's come first (they need only the encoder and decoder).
+#: A fit that diverged fails ``"diverged"`` instead (see :func:`world_model.mbrl.fit.fit_checked`).
+CHECKS = ("coverage", "velocity", "one_step", "v_scale")
+CHART_CHECKS = ("coverage", "velocity")
+#: The share of each episode's observations held out for ``one_step`` (its tail), and the fewest held out.
+HELD_OUT_FRACTION = 0.1
+MIN_HELD_OUT = 5
+
+
+@dataclass(frozen=True)
+class Thresholds:
+    """Where each check fails.
+
+    Attributes:
+        max_gap: ``coverage`` fails if an arc this wide (rad) holds no encoded frame while the data
+            shows frames there.
+        match: a decoded frame "looks like" a collected frame if its nearest collected frame is within
+            ``match`` times the model's median reconstruction error (per-pixel MSE), or ``match_floor``.
+        match_floor: see ``match``.
+        spike: an encoded velocity is a spike if it leaves the mean of its two neighbours by more than
+            ``spike`` times the median of that difference over the data, and by more than ``spike_floor``.
+        spike_floor: rad/s; see ``spike``.
+        max_spikes: ``velocity`` fails above this fraction of spikes.
+        max_one_step: ``one_step`` fails at or above this ratio to copying the last frame.
+        v_scale: ``v_scale`` fails outside ``[1 - v_scale, 1 + v_scale]``.
+        energy_lag: steps between the two ends of each energy difference.
+    """
+
+    max_gap: float = math.pi / 6
+    match: float = 3.0
+    match_floor: float = 2e-3
+    spike: float = 10.0
+    spike_floor: float = 3.0
+    max_spikes: float = 0.01
+    max_one_step: float = 1.0
+    v_scale: float = 0.1
+    energy_lag: int = 5
+
+
+DEFAULT_THRESHOLDS = Thresholds()
+
+
+@dataclass(frozen=True)
+class CheckResult:
+    """What :func:`check_model` found.
+
+    Attributes:
+        figures: the measured numbers (``coverage``: 1 minus the widest empty arc over the circle;
+            ``gap_in_data``: 1 if the data shows frames in it; ``spikes``; ``max_speed`` (rad/s);
+            ``one_step``; ``v_scale``, ``b_scale`` and ``energy_r2``, the fit's explained variance).
+        failed: the checks that failed (a subset of ``CHECKS``, in their order).
+        checked: the checks that applied to the model.
+        detail: more about a failure (a fit that diverged: the trainer's message).
+    """
+
+    figures: dict[str, float]
+    failed: tuple[str, ...]
+    checked: tuple[str, ...] = field(default=CHECKS)
+    detail: str = ""
+
+    @property
+    def passed(self) -> bool:
+        return not self.failed
+
+    @property
+    def chart_ok(self) -> bool:
+        return not set(self.failed) & set(CHART_CHECKS)
+
+    def reason(self) -> str:
+        """One line: what failed and by how much (``"passed"`` if nothing did)."""
+        if self.passed:
+            return "passed"
+        f = self.figures
+        text = {
+            "diverged": "its fit diverged (non-finite losses or weights)",
+            "coverage": f"the chart leaves {360 * (1 - f.get('coverage', 0)):.0f} deg of the circle empty where the "
+                        "data has frames",
+            "velocity": f"{100 * f.get('spikes', 0):.1f} % of the encoded velocities jump (max "
+                        f"{f.get('max_speed', 0):.0f} rad/s)",
+            "one_step": f"one-step prediction is {f.get('one_step', float('nan')):.2f} x copying the last frame",
+            "v_scale": f"V is on {f.get('v_scale', float('nan')):.2f} x D's scale",
+        }
+        return "; ".join(text[name] for name in self.failed)
+
+    def row(self) -> dict[str, Any]:
+        """The columns of ``mbrl.csv`` (``check``: ``"pass"`` or the failed checks joined by ``+``)."""
+        f = self.figures
+        return {"check": "pass" if self.passed else "+".join(self.failed),
+                **{f"check_{k}": float(f.get(k, float("nan"))) for k in ("coverage", "spikes", "one_step",
+                                                                          "v_scale")}}
+
+
+def split_held_out(episode: datasets.Dataset) -> tuple[datasets.Dataset, datasets.Dataset | None]:
+    """An episode's first observations (trained on) and its tail (held out for ``one_step``); the tail is
+    ``HELD_OUT_FRACTION`` of the observations, at least ``MIN_HELD_OUT``, and ``None`` (nothing held out)
+    when the episode is too short to spare it (fewer than ``4 * MIN_HELD_OUT`` observations)."""
+    t = episode.horizon
+    held = max(MIN_HELD_OUT, int(round(HELD_OUT_FRACTION * t)))
+    if t < 4 * MIN_HELD_OUT:
+        return episode, None
+    cut = t - held  # observations [0, cut) trained on, [cut - 1, t) held out: their transitions are unseen
+    head = _slice(episode, 0, cut)
+    tail = _slice(episode, cut - 1, t)
+    return head, tail
+
+
+def _slice(ep: datasets.Dataset, start: int, stop: int) -> datasets.Dataset:
+    """Observations ``[start, stop)`` of a one-trajectory episode, as a Dataset."""
+    return datasets.Dataset(ep.frames[:, start : stop + 2], ep.actions[:, start : stop - 1],
+                            ep.rewards[:, start : stop - 1], ep.terminated[:, start : stop - 1],
+                            ep.states[:, start:stop], meta=dict(ep.meta))
+
+
+class _Encoded:
+    """Every frame of the episodes encoded once: angles per frame, latents per observation."""
+
+    def __init__(self, model: LagNetViP, episodes: list[datasets.Dataset]) -> None:
+        self.q: list[torch.Tensor] = []  # per episode (T + 2, n)
+        self.z: list[torch.Tensor] = []  # per episode (T, 2n)
+        self.frames: list[torch.Tensor] = []  # per episode (T + 2, H, W) float
+        for ep in episodes:
+            for i in range(len(ep)):
+                x = torch.from_numpy(np.ascontiguousarray(ep.frames[i])).float()[None] / 255.0
+                q, extra = model.encode_frames(x)
+                acts = torch.from_numpy(np.ascontiguousarray(ep.actions[i])).float()[None]
+                torques = torch.cat([acts.new_zeros(1, 2, acts.shape[2]), acts], dim=1)
+                self.q.append(q[0])
+                self.z.append(model.window_latents(q, extra, torques)[0])
+                self.frames.append(x[0])
+
+
+def _widest_gap(q: np.ndarray) -> tuple[float, float]:
+    """The widest arc of the circle holding none of the angles ``q (N,)``: its width and its midpoint (rad)."""
+    a = np.sort(np.mod(q, 2 * math.pi))
+    gaps = np.diff(np.concatenate([a, a[:1] + 2 * math.pi]))
+    i = int(np.argmax(gaps))
+    return float(gaps[i]), float(a[i] + gaps[i] / 2)
+
+
+def _coverage(model: LagNetViP, enc: _Encoded, th: Thresholds, figures: dict[str, float]) -> bool:
+    """Whether every revolute joint's chart covers the circle as far as the data does (see the module docstring)."""
+    from world_model.control.base import revolute_joints
+
+    q = torch.cat(enc.q)  # (F, n)
+    frames = torch.cat(enc.frames)  # (F, H, W)
+    recon = (model.decode_configurations(q[None])[0].clamp(0, 1) - frames).square().flatten(1).mean(1)
+    tolerance = max(th.match * float(recon.median()), th.match_floor)
+    ok, coverage, in_data = True, 1.0, 0.0
+    pick = torch.linspace(0, len(q) - 1, min(len(q), 64)).long()  # configurations of the other joints
+    for j, revolute in enumerate(revolute_joints(model)):
+        if not revolute:
+            continue
+        gap, mid = _widest_gap(q[:, j].double().numpy())
+        coverage = min(coverage, 1.0 - gap / (2 * math.pi))
+        if gap <= th.max_gap:
+            continue
+        offsets = torch.linspace(-0.3, 0.3, 3, dtype=torch.float64) * gap  # inside the arc, off its ends
+        probes = q[pick].repeat(len(offsets), 1)
+        probes[:, j] = wrap_angle((mid + offsets).repeat_interleave(len(pick)).float())
+        drawn = model.decode_configurations(probes[:, None])[:, 0].clamp(0, 1).flatten(1)  # (P, H*W)
+        nearest = torch.cdist(drawn, frames.flatten(1)).square().min(1).values / drawn.shape[1]
+        if bool((nearest <= tolerance).any()):
+            ok, in_data = False, 1.0
+    figures.update(coverage=coverage, gap_in_data=in_data, reconstruction=float(recon.median()))
+    return ok
+
+
+def _velocity(model: LagNetViP, enc: _Encoded, th: Thresholds, figures: dict[str, float]) -> bool:
+    n = model.config.q_dim
+    residuals = [qd[1:-1] - 0.5 * (qd[:-2] + qd[2:]) for qd in (z[:, n:] for z in enc.z) if len(qd) >= 3]
+    speeds = torch.cat([z[:, n:] for z in enc.z]).abs()
+    figures["max_speed"] = float(speeds.max()) if len(speeds) else 0.0
+    if not residuals:
+        figures["spikes"] = 0.0
+        return True
+    r = torch.cat(residuals).abs()
+    if not bool(torch.isfinite(r).all()):
+        figures["spikes"] = 1.0
+        return False
+    limit = max(th.spike * float(r.median()), th.spike_floor)
+    spikes = float((r > limit).any(dim=-1).float().mean())
+    figures["spikes"] = spikes
+    return spikes <= th.max_spikes
+
+
+@torch.no_grad()
+def _one_step(model: LagNetViP, held_out: list[datasets.Dataset], figures: dict[str, float]) -> bool:
+    """Predicted newest frame one step ahead against copying the last frame, on the held-out tails."""
+    model_err = copy_err = 0.0
+    for ep in held_out:
+        for i in range(len(ep)):
+            obs = torch.from_numpy(np.ascontiguousarray(ep.obs[i]))  # (T, 3, H, W)
+            acts = torch.from_numpy(np.ascontiguousarray(ep.actions[i])).float()[:, None]  # (T - 1, 1, m)
+            pred = model.predict(obs[:-1], acts)[:, 1, -1]  # (T - 1, H, W)
+            target = obs[1:, -1].float() / 255.0
+            last = obs[:-1, -1].float() / 255.0
+            model_err += float((pred - target).square().sum())
+            copy_err += float((last - target).square().sum())
+    ratio = model_err / copy_err if copy_err > 0 else (0.0 if model_err == 0 else math.inf)
+    figures["one_step"] = ratio if math.isfinite(ratio) else float("inf")
+    return math.isfinite(ratio) and ratio < 1.0
+
+
+def _energy_scale(model: LagNetViP, enc: _Encoded, episodes: list[datasets.Dataset], th: Thresholds,
+                  figures: dict[str, float]) -> bool:
+    """The potential's scale relative to the inertia's, from the learned energy balance along the episodes."""
+    from world_model.control.energy import input_matrix
+
+    dyn = model.dynamics
+    n, k = model.config.q_dim, th.energy_lag
+    d_kin, d_pot, work = [], [], []
+    actions = [torch.from_numpy(np.ascontiguousarray(ep.actions[i])).float() for ep in episodes for i in range(len(ep))]
+    for z, u in zip(enc.z, actions, strict=True):
+        if len(z) <= k:
+            continue
+        q, qd = z[:, :n], z[:, n:]
+        d, _ = dyn.inertia(q)
+        v, _ = dyn.potential(q)
+        kin = 0.5 * torch.einsum("bi,bij,bj->b", qd, d, qd)
+        # the work of the learned input over each step: B(q) u at the step's mean configuration times dq
+        mid = q[:-1] + 0.5 * wrap_angle(q[1:] - q[:-1])
+        b = input_matrix(model, mid)  # (T - 1, n, m)
+        step_work = torch.einsum("bi,bim,bm->b", wrap_angle(q[1:] - q[:-1]), b, u)
+        cum = torch.cat([step_work.new_zeros(1), torch.cumsum(step_work, 0)])
+        d_kin.append(kin[k:] - kin[:-k])
+        d_pot.append(v[k:] - v[:-k])
+        work.append(cum[k:] - cum[:-k])
+    if not d_kin:
+        figures.update(v_scale=float("nan"), b_scale=float("nan"), energy_r2=float("nan"))
+        return True
+    y = torch.cat(d_kin).double().numpy()
+    x = np.stack([-torch.cat(d_pot).double().numpy(), torch.cat(work).double().numpy()], axis=1)
+    if not (np.isfinite(x).all() and np.isfinite(y).all()):
+        figures.update(v_scale=float("nan"), b_scale=float("nan"), energy_r2=0.0)
+        return False
+    coef, *_ = np.linalg.lstsq(x, y, rcond=None)
+    resid = y - x @ coef
+    r2 = 1.0 - float((resid * resid).sum()) / max(float((y * y).sum()), 1e-30)
+    figures.update(v_scale=float(coef[0]), b_scale=float(coef[1]), energy_r2=r2)
+    return abs(float(coef[0]) - 1.0) <= th.v_scale
+
+
+def _applies(model: LagNetViP) -> tuple[str, ...]:
+    if model.angles and isinstance(model.dynamics, LagrangianDynamics):
+        return CHECKS
+    return ("one_step",)
+
+
+@torch.no_grad()
+def check_chart(model: LagNetViP, episodes: list[datasets.Dataset], *,
+                thresholds: Thresholds = DEFAULT_THRESHOLDS) -> CheckResult:
+    """The chart's checks alone (``coverage``, ``velocity``): what an auto-encoder phase must reach
+    before the dynamics train on its encodings. A model without an angle chart passes (nothing applies)."""
+    if not _applies(model) == CHECKS:
+        return CheckResult({}, (), ())
+    enc = _Encoded(model, episodes)
+    figures: dict[str, float] = {}
+    failed = [name for name, ok in (("coverage", _coverage(model, enc, thresholds, figures)),
+                                    ("velocity", _velocity(model, enc, thresholds, figures))) if not ok]
+    return CheckResult(figures, tuple(failed), CHART_CHECKS)
+
+
+@torch.no_grad()
+def check_model(model: LagNetViP, episodes: list[datasets.Dataset], held_out: list[datasets.Dataset], *,
+                thresholds: Thresholds = DEFAULT_THRESHOLDS) -> CheckResult:
+    """Check a fitted ``model`` on the run's own episodes, with no true state (see the module docstring).
+
+    Args:
+        model: the fitted model (left in eval mode).
+        episodes: the episodes it was fitted on (their frames and actions are read; their states are not).
+        held_out: episodes (tails) it never trained on, for ``one_step``; none: ``one_step`` is not checked.
+        thresholds: where each check fails.
+
+    Raises:
+        ValueError: ``episodes`` is empty.
+    """
+    if not episodes:
+        raise ValueError("check_model needs at least one episode of the run's frames")
+    model.eval()
+    applies = _applies(model)
+    figures: dict[str, float] = {}
+    failed: list[str] = []
+    if applies == CHECKS:
+        enc = _Encoded(model, episodes)
+        if not _coverage(model, enc, thresholds, figures):
+            failed.append("coverage")
+        if not _velocity(model, enc, thresholds, figures):
+            failed.append("velocity")
+    if held_out and not _one_step(model, held_out, figures):
+        failed.append("one_step")
+    if applies == CHECKS and not _energy_scale(model, enc, episodes, thresholds, figures):
+        failed.append("v_scale")
+    checked = tuple(c for c in applies if c != "one_step" or held_out)
+    return CheckResult(figures, tuple(failed), checked)
