@@ -84,14 +84,15 @@ def run_model_config(config: MBRLConfig) -> Config:
 
 
 def train_model(trainer: Trainer, data: TensorData, config: MBRLConfig, iteration: int, *,
-                fresh: bool, chart: Callable[[], bool] | None = None) -> dict[str, float]:
+                fresh: bool, chart: Callable[[], checks.CheckResult] | None = None,
+                note: Callable[[str], None] = lambda message: None) -> dict[str, float]:
     """The model stage of ``iteration``: the phases from scratch (a fresh model), then ``model_steps``
     of fine-tuning; the last phase's mean losses, the steps skipped in all and the auto-encoder steps
     (``ae_steps``).
 
-    ``chart()``: whether the chart is good enough for the dynamics; given, a fresh model's
+    ``chart()``: the chart's check (:func:`~world_model.mbrl.checks.check_chart`); given, a fresh model's
     auto-encoder phase runs again (its planned steps each time, up to ``AE_EXTENSIONS`` times) until
-    it says so.
+    the chart passes, telling ``note`` each time it does not.
 
     Raises:
         TrainingDiverged: more than ``SKIP_NONFINITE`` of a phase's losses, or a weight, became NaN/inf.
@@ -110,8 +111,10 @@ def train_model(trainer: Trainer, data: TensorData, config: MBRLConfig, iteratio
     skipped = int(trainer.fit_plan(data, [plan[0]], batch_size=batch, seed=seed)["skipped"])
     steps = ae
     for extension in range(1, AE_EXTENSIONS + 1):
-        if chart():
+        result = chart()
+        if result.passed:
             break
+        note(f"after {steps} auto-encoder steps {result.reason()}; training the auto-encoder on")
         more = trainer.fit_plan(data, [("ae", ae)], batch_size=batch,
                                 seed=stage_seed(config.seed, iteration, "model", extension))
         skipped += int(more["skipped"])
@@ -146,16 +149,17 @@ def _diverged(error: TrainingDiverged) -> checks.CheckResult:
 
 def fit_checked(trainer: Trainer, episodes: list[datasets.Dataset], config: MBRLConfig, iteration: int, *,
                 fresh: bool, note: Callable[[str], None] = lambda message: None,
-                thresholds: checks.Thresholds = checks.DEFAULT_THRESHOLDS) -> FitOutcome:
+                thresholds: checks.Thresholds | None = None) -> FitOutcome:
     """Fit the model of ``trainer`` to ``episodes`` (all the run's real episodes) and check it; train on or
     restart a bounded number of times while it fails (see the module docstring). ``note(message)`` hears
-    each decision.
+    each decision; ``thresholds`` default to :data:`~world_model.mbrl.checks.DEFAULT_THRESHOLDS`.
 
     Raises:
         TrainingDiverged: every attempt's fit diverged (no usable model; the last committed iteration is kept).
     """
     from world_model.mbrl.collection import to_sequences
 
+    thresholds = checks.DEFAULT_THRESHOLDS if thresholds is None else thresholds
     split = [checks.split_held_out(ep) for ep in episodes]
     heads, tails = [h for h, _ in split], [t for _, t in split if t is not None]
     data = TensorData(to_sequences(heads, config.sequence_length, config.stride))
@@ -171,7 +175,8 @@ def fit_checked(trainer: Trainer, episodes: list[datasets.Dataset], config: MBRL
         model = trainer.model
         try:
             losses = train_model(trainer, data, config, iteration, fresh=fresh,
-                                 chart=lambda m=model: checks.check_chart(m, heads, thresholds=thresholds).passed)
+                                 chart=lambda m=model: checks.check_chart(m, heads, thresholds=thresholds),
+                                 note=note)
             ae_steps = int(losses.pop("ae_steps"))
             result = checks.check_model(model, heads, tails, thresholds=thresholds)
             for r in range(1, TRAIN_ON + 1):

@@ -1,0 +1,213 @@
+"""The check a fitted model passes before the loop uses it (world_model.mbrl.checks), and the loop's
+retries when it fails (world_model.mbrl.fit.fit_checked)."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import world_model as wm
+from world_model import mbrl
+from world_model.mbrl import checks, fit
+from world_model.mbrl.collection import EpisodeRecorder
+from world_model.model.lagrangian import wrap_angle
+from world_model.training.trainer import TrainingDiverged
+
+
+def _episodes(n: int, seed: int, steps: int = 200) -> list:
+    """Random-torque real pendulum episodes, as the loop's first iteration collects them."""
+    env = EpisodeRecorder(gym.make("LagPendulumPixel-v0"))
+    env.action_space.seed(seed)
+    out = []
+    for i in range(n):
+        env.reset(seed=seed + i)
+        for _ in range(steps):
+            env.step(env.action_space.sample())
+        out.append(env.episode({"policy": "random"}))
+    env.close()
+    return out
+
+
+@pytest.fixture(scope="module")
+def split() -> tuple[list, list]:
+    parts = [checks.split_held_out(ep) for ep in _episodes(2, 0)]
+    return [h for h, _ in parts], [t for _, t in parts]
+
+
+@pytest.fixture()
+def shipped() -> wm.LagNetViP:
+    return wm.load_pretrained("pendulum")
+
+
+def _scramble(model: wm.LagNetViP, chart) -> None:
+    """Replace the model's chart ``q`` by ``chart(q)`` (the encoder's output, before any velocity is formed)."""
+    encode = model.encode_frames
+
+    def scrambled(frames):
+        q, extra = encode(frames)
+        return chart(q), extra
+
+    model.encode_frames = scrambled
+
+
+def test_held_out_tail_is_the_last_tenth_of_each_episode_and_overlaps_by_one_observation() -> None:
+    ep = _episodes(1, 3, steps=99)[0]  # 100 observations
+    head, tail = checks.split_held_out(ep)
+    assert (head.horizon, tail.horizon) == (90, 11)
+    np.testing.assert_array_equal(head.frames[0], ep.frames[0, :92])
+    np.testing.assert_array_equal(tail.frames[0], ep.frames[0, 89:])
+    np.testing.assert_array_equal(tail.actions[0], ep.actions[0, 89:])  # the transitions the head never holds
+    assert head.actions.shape[1] == 89
+    short = _episodes(1, 4, steps=10)[0]
+    assert checks.split_held_out(short) == (short, None)
+
+
+def test_a_good_model_passes_with_its_figures(shipped, split) -> None:
+    heads, tails = split
+    result = checks.check_model(shipped, heads, tails)
+    assert result.passed, result.reason()
+    assert result.reason() == "passed" and result.row()["check"] == "pass"
+    f = result.figures
+    assert f["coverage"] > 0.95 and f["spikes"] == 0.0
+    assert f["one_step"] < 0.05  # the shipped model: 0.004 of copying the last frame
+    assert abs(f["v_scale"] - 1.0) < 0.02 and abs(f["b_scale"] - 1.0) < 0.05  # 1.0004 and 1.002 measured
+    assert checks.check_chart(shipped, heads).passed
+
+
+@pytest.mark.parametrize("name, chart, expected", [
+    ("squeezed to +-2.1 rad", lambda q: 0.67 * q, {"coverage", "velocity", "one_step", "v_scale"}),
+    ("a jump", lambda q: torch.where((q > 0) & (q < 1.5), wrap_angle(q + 2.0), q), {"coverage", "velocity"}),
+    ("folded onto a half circle", lambda q: torch.where(q > 0, -q, q), {"coverage", "velocity"}),
+    ("twice around the circle", lambda q: wrap_angle(2 * q), {"one_step", "v_scale"}),
+])
+def test_a_scrambled_chart_fails(shipped, split, name, chart, expected) -> None:
+    heads, tails = split
+    _scramble(shipped, chart)
+    result = checks.check_model(shipped, heads, tails)
+    assert not result.passed
+    assert expected <= set(result.failed), (name, result.failed, result.figures)
+    assert result.row()["check"] == "+".join(result.failed)
+    assert not checks.check_chart(shipped, heads).passed or not ({"coverage", "velocity"} & expected)
+
+
+def test_a_potential_off_the_inertias_scale_fails(shipped, split) -> None:
+    heads, tails = split
+    with torch.no_grad():
+        for p in list(shipped.dynamics.potential.parameters())[-2:]:  # the output layer: V -> 0.85 V
+            p.mul_(0.85)
+    result = checks.check_model(shipped, heads, tails)
+    assert result.failed == ("v_scale",)
+    assert result.figures["v_scale"] == pytest.approx(1 / 0.85, rel=0.03)
+    assert "V is on 1.1" in result.reason()
+
+
+def test_a_chart_that_the_data_does_not_cover_is_not_failed(shipped) -> None:
+    """Frames of small swings about the bottom leave most of the circle empty: so may the chart."""
+    from lagnet_envs import datasets
+
+    data = datasets.generate("pendulum", 200, 40, policy="zero", init="wide", seed=0)
+    off_bottom = np.abs(np.angle(np.exp(1j * (data.states[..., 0] - np.pi)))).max(1)
+    keep = np.flatnonzero(off_bottom < 0.9)[:4]  # swings within 0.9 rad of the bottom (by the true state)
+    assert len(keep) == 4
+    episodes = [datasets.Dataset(data.frames[keep], data.actions[keep], data.rewards[keep], data.terminated[keep],
+                                 data.states[keep], meta=data.meta)]
+    result = checks.check_chart(shipped, episodes)
+    assert result.figures["coverage"] < 0.75  # under 1 - 1.8 / 2 pi of the circle holds frames
+    assert result.passed, result.figures
+
+
+def test_a_scrambled_first_model_is_caught_and_restarted(monkeypatch, shipped, split) -> None:
+    """fit_checked on a model whose chart is scrambled: the check fails, a new initialisation is fitted."""
+    heads, _ = split
+    config = mbrl.default_config("pendulum", "tiny", actor="planner")
+    good = wm.load_pretrained("pendulum")
+    _scramble(shipped, lambda q: 0.67 * q)
+    made = []
+
+    def fresh_model(config, *, iteration=0, attempt=0):
+        made.append((iteration, attempt))
+        return good
+
+    monkeypatch.setattr(fit, "fresh_model", fresh_model)
+    monkeypatch.setattr(fit, "train_model", lambda trainer, data, config, k, *, fresh, chart=None, note=None: {
+        "total": 0.0, "skipped": 0, "ae_steps": 0})
+    notes: list[str] = []
+    out = fit.fit_checked(fit.new_trainer(shipped), heads, config, 0, fresh=True, note=notes.append)
+    assert made == [(0, 1)] and out.model is good and out.restarts == 1 and out.check.passed
+    assert "restarting from a new initialisation (1 of 2)" in notes[0] and "the chart leaves" in notes[0]
+    assert out.row()["model_restarts"] == 1 and out.row()["check"] == "pass"
+
+
+def test_a_restart_draws_a_new_initialisation_from_the_runs_seed() -> None:
+    config = mbrl.default_config("pendulum", "tiny", actor="planner")
+    first = [p.detach().clone() for p in fit.fresh_model(config).parameters()]
+    again = [p.detach() for p in fit.fresh_model(config, iteration=0, attempt=0).parameters()]
+    other = [p.detach() for p in fit.fresh_model(config, iteration=0, attempt=1).parameters()]
+    same = [p.detach() for p in fit.fresh_model(config, iteration=0, attempt=1).parameters()]
+    assert all(torch.equal(a, b) for a, b in zip(first, again, strict=True))
+    assert not all(torch.equal(a, b) for a, b in zip(first, other, strict=True))
+    assert all(torch.equal(a, b) for a, b in zip(other, same, strict=True))
+
+
+def test_a_fit_that_diverges_every_time_stops_the_loop_saying_why(monkeypatch, tmp_path: Path) -> None:
+    calls = {"n": 0}
+
+    def diverging(*args, **kwargs):
+        calls["n"] += 1
+        raise TrainingDiverged("loss is nan at step 3 of 8 of the dynamics phase")
+
+    monkeypatch.setattr(fit, "train_model", diverging)
+    config = mbrl.default_config("pendulum", "tiny", actor="planner")
+    with pytest.raises(TrainingDiverged, match="diverged in each of its 3 attempts; the last: loss is nan"):
+        mbrl.run(config, tmp_path / "run", progress=False)
+    assert calls["n"] == 1 + fit.MAX_RESTARTS
+    assert not (tmp_path / "run" / "state.json").exists()  # nothing committed
+
+
+def _rows(out: Path) -> list[dict[str, str]]:
+    with open(out / "mbrl.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_the_loop_records_its_checks_and_resumes_exactly_through_restarts(monkeypatch, tmp_path: Path) -> None:
+    """A tiny loop whose first model's chart is scrambled: the restart is in mbrl.csv, and a run stopped
+    after its first iteration and resumed equals one that ran straight through."""
+    real_fresh = fit.fresh_model
+
+    def scrambled_first(config, *, iteration=0, attempt=0):
+        model = real_fresh(config, iteration=iteration, attempt=attempt)
+        if attempt == 0:
+            _scramble(model, lambda q: wrap_angle(q + 3.0 * (q > 0)))
+        return model
+
+    # Tiny models are not good models: thresholds that only a scrambled chart fails.
+    lenient = checks.Thresholds(max_gap=2 * np.pi, spike=1e9, max_one_step=np.inf, v_scale=np.inf)
+    real_check = checks.check_model
+    calls = []
+
+    def check_model(model, episodes, held_out, *, thresholds):
+        result = real_check(model, episodes, held_out, thresholds=thresholds)
+        scrambled = model.encode_frames.__name__ == "scrambled"
+        calls.append(scrambled)
+        return checks.CheckResult(result.figures, ("coverage",) if scrambled else (), result.checked)
+
+    monkeypatch.setattr(fit, "fresh_model", scrambled_first)
+    monkeypatch.setattr("world_model.mbrl.loop.fresh_model", scrambled_first)
+    monkeypatch.setattr(checks, "check_model", check_model)
+    monkeypatch.setattr(checks, "DEFAULT_THRESHOLDS", lenient)
+    config = mbrl.default_config("pendulum", "tiny", actor="agent", model_preset="tiny-pendulum-angles")
+    straight = mbrl.run(config, tmp_path / "straight", progress=False)
+    rows = _rows(tmp_path / "straight")
+    assert [r["model_restarts"] for r in rows] == ["1", "0"]
+    assert [r["check"] for r in rows] == ["pass", "pass"]
+    assert calls[:2] == [True, False]
+    mbrl.run(config, tmp_path / "resumed", progress=False, stop_after=1)
+    resumed = mbrl.run(config, tmp_path / "resumed", resume=True, progress=False)
+    assert resumed.history == straight.history
+    a, b = wm.load(straight.model_path), wm.load(resumed.model_path)
+    assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values(), strict=True))
