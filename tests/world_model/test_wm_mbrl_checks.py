@@ -82,7 +82,7 @@ def test_a_good_model_passes_with_its_figures(shipped, split) -> None:
 @pytest.mark.parametrize("name, chart, expected", [
     ("squeezed to +-2.1 rad", lambda q: 0.67 * q, {"coverage", "velocity", "one_step", "v_scale"}),
     ("a jump", lambda q: torch.where((q > 0) & (q < 1.5), wrap_angle(q + 2.0), q), {"coverage", "velocity"}),
-    ("folded onto a half circle", lambda q: torch.where(q > 0, -q, q), {"coverage", "velocity"}),
+    ("folded onto a half circle", lambda q: torch.where(q > 0, -q, q), {"velocity", "v_scale"}),
     ("twice around the circle", lambda q: wrap_angle(2 * q), {"one_step", "v_scale"}),
 ])
 def test_a_scrambled_chart_fails(shipped, split, name, chart, expected) -> None:
@@ -134,12 +134,12 @@ def test_a_scrambled_first_model_is_caught_and_restarted(monkeypatch, shipped, s
         return good
 
     monkeypatch.setattr(fit, "fresh_model", fresh_model)
-    monkeypatch.setattr(fit, "train_model", lambda trainer, data, config, k, *, fresh, chart=None, note=None: {
-        "total": 0.0, "skipped": 0, "ae_steps": 0})
+    monkeypatch.setattr(fit, "train_model", lambda *args, **kwargs: {"total": 0.0, "skipped": 0, "ae_steps": 0})
     notes: list[str] = []
     out = fit.fit_checked(fit.new_trainer(shipped), heads, config, 0, fresh=True, note=notes.append)
     assert made == [(0, 1)] and out.model is good and out.restarts == 1 and out.check.passed
-    assert "restarting from a new initialisation (1 of 2)" in notes[0] and "the chart leaves" in notes[0]
+    assert f"restarting from a new initialisation (1 of {fit.MAX_RESTARTS})" in notes[0]
+    assert "the chart leaves" in notes[0]
     assert out.row()["model_restarts"] == 1 and out.row()["check"] == "pass"
 
 
@@ -163,7 +163,8 @@ def test_a_fit_that_diverges_every_time_stops_the_loop_saying_why(monkeypatch, t
 
     monkeypatch.setattr(fit, "train_model", diverging)
     config = mbrl.default_config("pendulum", "tiny", actor="planner")
-    with pytest.raises(TrainingDiverged, match="diverged in each of its 3 attempts; the last: loss is nan"):
+    with pytest.raises(TrainingDiverged, match=f"diverged in each of its {1 + fit.MAX_RESTARTS} attempts; the last: "
+                                               "loss is nan"):
         mbrl.run(config, tmp_path / "run", progress=False)
     assert calls["n"] == 1 + fit.MAX_RESTARTS
     assert not (tmp_path / "run" / "state.json").exists()  # nothing committed

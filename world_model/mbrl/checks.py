@@ -7,9 +7,10 @@ swing-up disagree. :func:`check_model` measures four things on the real episodes
 collected, reading only frames, actions and the model:
 
 - ``coverage`` (the chart): per revolute joint, the widest arc of the circle that no encoded frame
-  falls in. It fails only where the data has frames there: the model's decoded frames inside the
-  arc are compared with the collected frames, and if one of them looks like a collected frame (as
-  closely as the model reconstructs its own frames) the chart has squeezed that frame elsewhere.
+  falls in. It fails only where the data has frames there: the motion is continuous, so if the
+  encoded angles of consecutive frames keep stepping over the arc, the true motion passes through
+  it and the chart has squeezed those frames elsewhere (an arc the motion never enters, such as
+  the top for a pendulum that only swings, is the data's own).
 - ``velocity`` (plausible encoded velocities): a physical velocity changes by at most its
   acceleration times ``dt`` per step, so an encoded velocity that leaves its neighbours' mean by
   far more than the data's typical step does is a chart's jump. The figure is the fraction of
@@ -55,11 +56,9 @@ class Thresholds:
     """Where each check fails.
 
     Attributes:
-        max_gap: ``coverage`` fails if an arc this wide (rad) holds no encoded frame while the data
-            shows frames there.
-        match: a decoded frame "looks like" a collected frame if its nearest collected frame is within
-            ``match`` times the model's median reconstruction error (per-pixel MSE), or ``match_floor``.
-        match_floor: see ``match``.
+        max_gap: ``coverage`` fails if an arc this wide (rad) holds no encoded frame while more than
+            ``max_crossings`` of the steps between consecutive frames pass through it.
+        max_crossings: see ``max_gap``.
         spike: an encoded velocity is a spike if it leaves the mean of its two neighbours by more than
             ``spike`` times the median of that difference over the data, and by more than ``spike_floor``.
         spike_floor: rad/s; see ``spike``.
@@ -70,8 +69,7 @@ class Thresholds:
     """
 
     max_gap: float = math.pi / 6
-    match: float = 3.0
-    match_floor: float = 2e-3
+    max_crossings: float = 0.01
     spike: float = 10.0
     spike_floor: float = 3.0
     max_spikes: float = 0.01
@@ -89,8 +87,9 @@ class CheckResult:
 
     Attributes:
         figures: the measured numbers (``coverage``: 1 minus the widest empty arc over the circle;
-            ``gap_in_data``: 1 if the data shows frames in it; ``spikes``; ``max_speed`` (rad/s);
-            ``one_step``; ``v_scale``, ``b_scale`` and ``energy_r2``, the fit's explained variance).
+            ``gap_crossings``: the share of steps between consecutive frames that pass over it;
+            ``spikes``; ``max_speed`` (rad/s); ``one_step``; ``v_scale``, ``b_scale`` and ``energy_r2``,
+            the energy fit's explained variance).
         failed: the checks that failed (a subset of ``CHECKS``, in their order).
         checked: the checks that applied to the model.
         detail: more about a failure (a fit that diverged: the trainer's message).
@@ -180,31 +179,33 @@ def _widest_gap(q: np.ndarray) -> tuple[float, float]:
     return float(gaps[i]), float(a[i] + gaps[i] / 2)
 
 
+def _crossings(q: torch.Tensor, mid: float) -> tuple[int, int]:
+    """How many steps between consecutive frames ``q (F,)`` (one joint, one episode) pass over the angle
+    ``mid`` on their shorter way, and how many steps there are."""
+    d = wrap_angle(q[1:] - q[:-1])
+    rel = wrap_angle(torch.as_tensor(mid, dtype=q.dtype) - q[:-1])
+    over = ((d > 0) & (rel > 0) & (rel < d)) | ((d < 0) & (rel < 0) & (rel > d))
+    return int(over.sum()), len(d)
+
+
 def _coverage(model: LagNetViP, enc: _Encoded, th: Thresholds, figures: dict[str, float]) -> bool:
-    """Whether every revolute joint's chart covers the circle as far as the data does (see the module docstring)."""
+    """Whether every revolute joint's chart covers the circle as far as the data does: its widest empty
+    arc is narrow, or the episodes' motion never passes through it (the data has no frames there)."""
     from world_model.control.base import revolute_joints
 
     q = torch.cat(enc.q)  # (F, n)
-    frames = torch.cat(enc.frames)  # (F, H, W)
-    recon = (model.decode_configurations(q[None])[0].clamp(0, 1) - frames).square().flatten(1).mean(1)
-    tolerance = max(th.match * float(recon.median()), th.match_floor)
-    ok, coverage, in_data = True, 1.0, 0.0
-    pick = torch.linspace(0, len(q) - 1, min(len(q), 64)).long()  # configurations of the other joints
+    ok, coverage, crossing = True, 1.0, 0.0
     for j, revolute in enumerate(revolute_joints(model)):
         if not revolute:
             continue
         gap, mid = _widest_gap(q[:, j].double().numpy())
         coverage = min(coverage, 1.0 - gap / (2 * math.pi))
-        if gap <= th.max_gap:
-            continue
-        offsets = torch.linspace(-0.3, 0.3, 3, dtype=torch.float64) * gap  # inside the arc, off its ends
-        probes = q[pick].repeat(len(offsets), 1)
-        probes[:, j] = wrap_angle((mid + offsets).repeat_interleave(len(pick)).float())
-        drawn = model.decode_configurations(probes[:, None])[:, 0].clamp(0, 1).flatten(1)  # (P, H*W)
-        nearest = torch.cdist(drawn, frames.flatten(1)).square().min(1).values / drawn.shape[1]
-        if bool((nearest <= tolerance).any()):
-            ok, in_data = False, 1.0
-    figures.update(coverage=coverage, gap_in_data=in_data, reconstruction=float(recon.median()))
+        counts = [_crossings(e[:, j].double(), mid) for e in enc.q]
+        share = sum(c for c, _ in counts) / max(1, sum(t for _, t in counts))
+        crossing = max(crossing, share)
+        if gap > th.max_gap and share > th.max_crossings:
+            ok = False
+    figures.update(coverage=coverage, gap_crossings=crossing)
     return ok
 
 

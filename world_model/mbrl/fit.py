@@ -36,15 +36,23 @@ from world_model.model import checkpoint
 from world_model.model.config import Config, preset
 from world_model.model.lagnetvip import LagNetViP, build
 from world_model.training.schedule import phase_plan
-from world_model.training.trainer import TensorData, Trainer, TrainingDiverged, fit_reward_scale, make_optimizer
+from world_model.training.trainer import (
+    LOSS_NAMES,
+    TensorData,
+    Trainer,
+    TrainingDiverged,
+    fit_reward_scale,
+    make_optimizer,
+)
 
 __all__ = ["train_model", "fit_checked", "FitOutcome", "fresh_model", "new_trainer", "run_model_config",
            "SKIP_NONFINITE", "MAX_RESTARTS", "TRAIN_ON", "AE_EXTENSIONS"]
 
 #: The fraction of a phase's steps whose loss may be non-finite before the fit fails.
 SKIP_NONFINITE = 0.5
-#: New initialisations a fit may restart from after its first (per iteration).
-MAX_RESTARTS = 2
+#: New initialisations a fit may restart from after its first (per iteration). Most restarts are cheap:
+#: a chart that fails is found after the auto-encoder phase, before the dynamics train.
+MAX_RESTARTS = 5
 #: Rounds of further joint training a model with a good chart gets when it fails the check.
 TRAIN_ON = 2
 #: Further auto-encoder rounds (each the planned share of steps) until the chart passes.
@@ -85,14 +93,15 @@ def run_model_config(config: MBRLConfig) -> Config:
 
 def train_model(trainer: Trainer, data: TensorData, config: MBRLConfig, iteration: int, *,
                 fresh: bool, chart: Callable[[], checks.CheckResult] | None = None,
-                note: Callable[[str], None] = lambda message: None) -> dict[str, float]:
+                note: Callable[[str], None] = lambda message: None, attempt: int = 0) -> dict[str, float]:
     """The model stage of ``iteration``: the phases from scratch (a fresh model), then ``model_steps``
     of fine-tuning; the last phase's mean losses, the steps skipped in all and the auto-encoder steps
     (``ae_steps``).
 
     ``chart()``: the chart's check (:func:`~world_model.mbrl.checks.check_chart`); given, a fresh model's
     auto-encoder phase runs again (its planned steps each time, up to ``AE_EXTENSIONS`` times) until
-    the chart passes, telling ``note`` each time it does not.
+    the chart passes, telling ``note`` each time it does not. ``attempt`` > 0: a restart's fit, whose
+    batches are drawn from streams of their own.
 
     Raises:
         TrainingDiverged: more than ``SKIP_NONFINITE`` of a phase's losses, or a weight, became NaN/inf.
@@ -103,24 +112,36 @@ def train_model(trainer: Trainer, data: TensorData, config: MBRLConfig, iteratio
         fit_reward_scale(model, data)
     plan.append(("joint", config.model_steps))
     batch = config.batch_size or model.run_config.train.batch_size
-    seed = stage_seed(config.seed, iteration, "model")
+    seed = stage_seed(config.seed, iteration, "model", attempt)
     if chart is None or plan[0][0] != "ae":
         return {**trainer.fit_plan(data, plan, batch_size=batch, seed=seed), "ae_steps": 0}
     # phase i of the plan is seeded seed + i, as fit_plan seeds it; the extensions have streams of their own
     (_, ae), rest = plan[0], plan[1:]
     skipped = int(trainer.fit_plan(data, [plan[0]], batch_size=batch, seed=seed)["skipped"])
     steps = ae
+    result = chart()
     for extension in range(1, AE_EXTENSIONS + 1):
-        result = chart()
         if result.passed:
             break
         note(f"after {steps} auto-encoder steps {result.reason()}; training the auto-encoder on")
         more = trainer.fit_plan(data, [("ae", ae)], batch_size=batch,
-                                seed=stage_seed(config.seed, iteration, "model", extension))
+                                seed=stage_seed(config.seed, iteration, "model", 1000 * (attempt + 1) + extension))
         skipped += int(more["skipped"])
         steps += ae
+        result, before = chart(), result
+        if not result.passed and not _improved(result, before):
+            break
+    if not result.passed:  # the dynamics never train on a chart that jumps
+        note(f"after {steps} auto-encoder steps {result.reason()}, and training on no longer helps")
+        return {**dict.fromkeys(LOSS_NAMES, float("nan")), "skipped": skipped, "ae_steps": steps}
     losses = trainer.fit_plan(data, rest, batch_size=batch, seed=seed + 1)
     return {**losses, "skipped": skipped + int(losses["skipped"]), "ae_steps": steps}
+
+
+def _improved(after: checks.CheckResult, before: checks.CheckResult) -> bool:
+    """Whether more auto-encoder steps moved the chart toward passing (a wider covered circle, fewer jumps)."""
+    a, b = after.figures, before.figures
+    return a["coverage"] > b["coverage"] + 0.02 or a["spikes"] < 0.8 * b["spikes"]
 
 
 @dataclass
@@ -173,12 +194,20 @@ def fit_checked(trainer: Trainer, episodes: list[datasets.Dataset], config: MBRL
             model = fresh_model(config, iteration=iteration, attempt=attempt)
             trainer, fresh = new_trainer(model), True
         model = trainer.model
+        charts: list[checks.CheckResult] = []
+
+        def chart(m: LagNetViP = model, seen: list[checks.CheckResult] = charts) -> checks.CheckResult:
+            seen.append(checks.check_chart(m, heads, thresholds=thresholds))
+            return seen[-1]
+
         try:
-            losses = train_model(trainer, data, config, iteration, fresh=fresh,
-                                 chart=lambda m=model: checks.check_chart(m, heads, thresholds=thresholds),
-                                 note=note)
+            losses = train_model(trainer, data, config, iteration, fresh=fresh, chart=chart, note=note,
+                                 attempt=attempt)
             ae_steps = int(losses.pop("ae_steps"))
-            result = checks.check_model(model, heads, tails, thresholds=thresholds)
+            if charts and not charts[-1].passed:  # stopped before the dynamics: restart
+                result = charts[-1]
+            else:
+                result = checks.check_model(model, heads, tails, thresholds=thresholds)
             for r in range(1, TRAIN_ON + 1):
                 if result.passed or not result.chart_ok:  # a bad chart is not trained on: it restarts
                     break
