@@ -65,6 +65,7 @@ while it works, and another ``lagnet mbrl`` on the same directory is refused.
 from __future__ import annotations
 
 import os
+import sys
 import time
 import zipfile
 from dataclasses import dataclass
@@ -263,6 +264,11 @@ def _iteration(out: Path, config: MBRLConfig, st: _State, note, say=lambda messa
     return row, timing
 
 
+def _say(message: str) -> None:
+    """A line above the progress bar, on stderr (stdout holds the command's result)."""
+    tqdm.write(message, file=sys.stderr)
+
+
 def check_start(out: Path, config: MBRLConfig, *, resume: bool, overwrite: bool) -> None:
     """``out`` can be used as asked, before anything is created or deleted in it."""
     if os.path.isdir(out):
@@ -333,7 +339,7 @@ def run(
                   disable=not progress, unit="iter") as bar:  # closed before an interruption is reported
             for _ in bar:
                 row, timing = _iteration(out, config, st, lambda stage: bar.set_postfix_str(stage),
-                                         say=tqdm.write if progress else (lambda message: None))
+                                         say=_say if progress else (lambda message: None))
                 st.iteration += 1
                 bar.set_postfix(real_steps=row["real_steps"], ret=f"{row['collect_return']:.0f}",
                                 eval=f"{row['eval_return']:.0f}", check=row["check"],
