@@ -25,7 +25,7 @@ from lagnet_envs.tasks import STEP_STATE_MAX, task_for
 
 __all__ = ["Dataset", "generate", "load", "POLICIES", "INITS", "DEFAULT_SIZES"]
 
-POLICIES = ("zero", "random")
+POLICIES = ("zero", "random", "centred")
 INITS = ("wide", "env")
 #: The paper's dataset sizes: (num_trajectories, horizon); the cartpole's as the pendulum's.
 DEFAULT_SIZES = {"pendulum": (10_000, 10), "acrobot": (10_000, 2), "cartpole": (10_000, 10)}
@@ -41,6 +41,10 @@ WIDE_CARTPOLE = (1.0, np.pi, 1.0, 8.0)
 #: action times ``max_force``, is then exact in float32 for a ``max_force`` of few significant
 #: bits (10 N), so the stored float32 force replays as an exact env action.
 NORMALIZED_ACTION_GRID = 2.0**-20
+#: ``policy="centred"`` (the cartpole, whose cart random forces drive out of view): the random
+#: policy's forces plus a weak PD pull of the cart towards the rail's centre, ``-(kp x + kd x_dot)``
+#: with these gains (N/m, N s/m), so that long trajectories keep the cart in the camera's view.
+CENTRING_GAINS = (1.0, 1.0)
 _ARRAYS = ("frames", "actions", "rewards", "terminated", "states")
 _DTYPES = {
     "frames": np.uint8,
@@ -222,6 +226,31 @@ def _policy_torques(task, policy: str, shape: tuple[int, ...], rng: np.random.Ge
     return (2.0 * rng.integers(0, n, size=shape) / (n - 1) - 1.0) * t
 
 
+def _centring_noise(task, shape: tuple[int, ...], rng: np.random.Generator) -> np.ndarray:
+    """The random part of ``policy="centred"``: uniform in ``[-1, 1]`` (a Box action), or in
+    ``[0, 1)`` (the draw that picks a discrete action)."""
+    if task.system != "cartpole":
+        raise ValueError(f"policy 'centred' pulls a cart to the rail's centre; the {task.system} has no cart: "
+                         "use 'random'")
+    return rng.uniform(-1.0, 1.0, size=shape) if task.continuous else rng.uniform(0.0, 1.0, size=shape)
+
+
+def _centring_force(task, state: np.ndarray, noise: np.ndarray) -> np.ndarray:
+    """``policy="centred"``'s force (N) in ``state (N, 4)``: the random force plus the PD pull
+    ``-(kp x + kd x_dot)`` (:data:`CENTRING_GAINS`), saturated at ``max_force``; a Box action on
+    :data:`NORMALIZED_ACTION_GRID` (so it replays exactly); with discrete actions, pushing right
+    with probability ``1/2 + pull / (2 max_force)`` (clipped to [0, 1]), so the mean force is the pull."""
+    t = task.params.max_input
+    kp, kd = CENTRING_GAINS
+    pull = -(kp * state[:, 0] + kd * state[:, 2]) / t
+    if not task.continuous:
+        return np.where(noise < 0.5 + 0.5 * pull, t, -t)
+    u = np.clip(noise + pull, -1.0, 1.0)
+    if task.normalized:
+        u = np.round(u / NORMALIZED_ACTION_GRID) * NORMALIZED_ACTION_GRID
+    return u * t
+
+
 def generate(
     system: str,
     num_trajectories: int | None = None,
@@ -243,8 +272,10 @@ def generate(
     Args:
         system: ``"pendulum"``, ``"acrobot"`` or ``"cartpole"``.
         num_trajectories, horizon: default to the paper's sizes (``DEFAULT_SIZES``).
-        policy: ``"zero"`` (no torque, the paper's) or ``"random"`` (uniform torques or forces, or
-            uniform discrete actions, so a forces network and a reward head can be learned).
+        policy: ``"zero"`` (no torque, the paper's), ``"random"`` (uniform torques or forces, or
+            uniform discrete actions, so a forces network and a reward head can be learned) or,
+            for the cartpole, ``"centred"`` (the random forces plus a weak pull of the cart
+            towards the rail's centre, :data:`CENTRING_GAINS`, which keeps it in view).
         init: ``"wide"``: angles uniform on the circle and velocities uniform in
             ``+-WIDE_VELOCITY`` (the cartpole: uniform in ``+-WIDE_CARTPOLE``); ``"env"``: the
             environment's own start distribution.
@@ -279,10 +310,16 @@ def generate(
     state = _initial_states(task, init, n, rng)
     # Stored as float32: integrate the float32-rounded torques, so that replaying the stored
     # actions in the environment reproduces the stored states exactly.
-    torques = _policy_torques(task, policy, (n, t - 1), rng).astype(np.float32).astype(np.float64)
+    if policy == "centred":
+        noise = _centring_noise(task, (n, t - 1), rng)
+        torques = np.empty((n, t - 1))
+    else:
+        torques = _policy_torques(task, policy, (n, t - 1), rng).astype(np.float32).astype(np.float64)
     states = np.empty((n, t, p.state_dim))
     states[:, 0] = state
     for k in range(t - 1):
+        if policy == "centred":  # closed loop: the force depends on the state reached
+            torques[:, k] = _centring_force(task, states[:, k], noise[:, k]).astype(np.float32)
         states[:, k + 1] = physics.rk4_step(states[:, k], torques[:, k], p)
     if not np.all(np.abs(states) <= STEP_STATE_MAX):
         raise ValueError(f"the {system} integration diverged: use a smaller dt or more substeps, or a shorter horizon")

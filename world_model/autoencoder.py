@@ -9,6 +9,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from world_model.lagrangian import configuration_features, feature_dim
 from world_model.weights import derived
 
 __all__ = ["Encoder", "Decoder", "FrameEncoder", "CoordinateDecoder", "GenericFrameDecoder", "as_float_images"]
@@ -90,21 +91,30 @@ class Decoder(nn.Module):
 # an angle on the circle. An observation (3 stacked frames) is three configurations.
 
 
-class FrameEncoder(nn.Module):
-    """One frame ``(B, 1, 32, 32)`` -> one unit vector ``(cos q_i, sin q_i)`` per joint, and features.
+def _joint_kinds(joints: int | tuple[bool, ...]) -> tuple[bool, ...]:
+    """``joints``: a number of revolute joints, or per joint whether it is revolute (True) or prismatic."""
+    return (True,) * joints if isinstance(joints, int) else tuple(bool(r) for r in joints)
 
-    The normalisation puts the bottleneck on the circle, the configuration space of a
-    revolute joint, so the encoder cannot spend latent capacity off the physical manifold.
+
+class FrameEncoder(nn.Module):
+    """One frame ``(B, 1, 32, 32)`` -> one coordinate per joint, and features.
+
+    A revolute joint's coordinate comes out as a unit vector ``(cos q, sin q)``, its angle: the
+    normalisation puts the bottleneck on the circle, the configuration space of a revolute joint,
+    so the encoder cannot spend latent capacity off the physical manifold. A prismatic joint's
+    is one unconstrained number, its position.
 
     Args:
-        joints: number of angles ``n``.
+        joints: the number of (revolute) joints, or per joint whether it is revolute (True) or
+            prismatic (False).
         extra: size of an additional unconstrained output (features for a direct velocity
             head; 0 for none).
     """
 
-    def __init__(self, joints: int, *, size: int = 32, extra: int = 0) -> None:
+    def __init__(self, joints: int | tuple[bool, ...], *, size: int = 32, extra: int = 0) -> None:
         super().__init__()
-        self.joints, self.extra = joints, extra
+        self.revolute = _joint_kinds(joints)
+        self.joints, self.extra = len(self.revolute), extra
         self.convs = nn.Sequential(
             nn.Conv2d(1, 16, 4, stride=2, padding=1),
             nn.ReLU(),
@@ -116,14 +126,26 @@ class FrameEncoder(nn.Module):
         )
         with torch.no_grad():
             flat = self.convs(torch.zeros(1, 1, size, size)).shape[1]
-        self.head = nn.Sequential(nn.Linear(flat, 128), nn.ReLU(), nn.Linear(128, 2 * joints + extra))
+        self.width = sum(2 if r else 1 for r in self.revolute)  # outputs of the coordinates
+        self.head = nn.Sequential(nn.Linear(flat, 128), nn.ReLU(), nn.Linear(128, self.width + extra))
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        """``(B, 1, H, W)`` -> ``angle (B, n)`` in ``(-pi, pi]``, ``extra (B, extra)``."""
+        """``(B, 1, H, W)`` -> ``q (B, n)`` (angles in ``(-pi, pi]``, positions), ``extra (B, extra)``."""
         out = self.head(self.convs(x))
-        cs = out[:, : 2 * self.joints].view(-1, self.joints, 2)
-        cs = cs / cs.norm(dim=-1, keepdim=True).clamp_min(1e-6)  # on the circle
-        return torch.atan2(cs[..., 1], cs[..., 0]), out[:, 2 * self.joints :]
+        if all(self.revolute):
+            cs = out[:, : 2 * self.joints].view(-1, self.joints, 2)
+            cs = cs / cs.norm(dim=-1, keepdim=True).clamp_min(1e-6)  # on the circle
+            return torch.atan2(cs[..., 1], cs[..., 0]), out[:, 2 * self.joints :]
+        q, i = [], 0
+        for revolute in self.revolute:
+            if revolute:
+                cs = out[:, i : i + 2]
+                cs = cs / cs.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+                q.append(torch.atan2(cs[:, 1], cs[:, 0]))
+            else:
+                q.append(out[:, i])
+            i += 2 if revolute else 1
+        return torch.stack(q, dim=-1), out[:, self.width :]
 
 
 def _rotation_grid(angle: Tensor, centre: Tensor, size: int) -> Tensor:
@@ -144,19 +166,34 @@ def _rotation_grid(angle: Tensor, centre: Tensor, size: int) -> Tensor:
 
 
 class CoordinateDecoder(nn.Module):
-    """A configuration ``q (B, n)`` -> one frame ``(B, 1, 32, 32)``: a learned image per link,
-    placed by the joint angles.
+    """A configuration ``q (B, n)`` -> one frame ``(B, 1, 32, 32)``: a learned image per body,
+    placed by the joint coordinates along the chain, over a learned static background.
 
-    Link 1's image is rotated by ``q_1`` about the image centre (the pivot); link ``k``'s by
-    ``q_1 + ... + q_k`` (relative joint angles, as the acrobot's state) about the end of
-    link ``k - 1``, whose offset from the previous pivot is a learned vector rotated with
-    that link. Drawing happens at ``supersample`` times the resolution and is box-filtered
-    down (a rotated 32 x 32 image would blur by half a pixel). The chart is continuous by
-    construction: a small change of ``q`` moves the drawn arms a little, so the angle the
-    encoder learns is the joint angle up to an offset and a sign.
+    Joint ``k`` carries body ``k``. A revolute joint turns its body by ``q_k`` about its pivot,
+    the angles adding up along the chain (relative joint angles, as the acrobot's state); a
+    prismatic joint translates its body along its axis (the image's x axis turned by the
+    angles before it) by ``q_k`` times its ``scale`` (normalised image units per unit of ``q``:
+    the camera's, so that ``q`` is metric). The first pivot is the image centre; each further
+    one is offset from the previous by a learned vector turned with the chain. Bodies are
+    combined by ``composite``: ``sum`` adds them up, ``max`` takes the brightest (as the
+    renderer draws overlapping bodies); the background (:attr:`bias`) is added (``sum``) or
+    is the floor of the maximum (``max``). Drawing happens at ``supersample`` times the
+    resolution and is box-filtered down (a rotated 32 x 32 image would blur by half a pixel).
+    The chart is continuous by construction: a small change of ``q`` moves the drawn bodies a
+    little, so the coordinate the encoder learns is the joint's up to an offset (and, for an
+    angle, a sign).
 
-    ``fast=True`` (inference only; see :meth:`render_fast`) draws the first link from images
-    pre-rendered at :attr:`TABLE_ANGLES` angles instead of resampling its template.
+    ``fast=True`` (inference only; see :meth:`render_fast`) draws the first link of a chain of
+    revolute joints from images pre-rendered at :attr:`TABLE_ANGLES` angles instead of
+    resampling its template.
+
+    Args:
+        joints: the number of (revolute) joints, or per joint whether it is revolute (True) or
+            prismatic (False).
+        scales: per joint, a prismatic joint's normalised image units per unit of ``q``.
+        spans: per joint, the half-side of its template in normalised image units (default 1,
+            the whole frame): a smaller template puts its pixels on a smaller body.
+        composite: ``"sum"`` or ``"max"``.
     """
 
     #: Angles per turn at which the fast path pre-renders the first link (0.125 degree apart).
@@ -164,22 +201,46 @@ class CoordinateDecoder(nn.Module):
     #: Frames drawn at a time without gradient (per-sample results do not depend on it).
     CHUNK = 128
 
-    def __init__(self, joints: int, *, size: int = 32, supersample: int = 2) -> None:
+    def __init__(self, joints: int | tuple[bool, ...], *, size: int = 32, supersample: int = 2,
+                 scales: tuple[float, ...] | None = None, spans: tuple[float, ...] | None = None,
+                 composite: str = "sum") -> None:
         super().__init__()
+        self.revolute = _joint_kinds(joints)
+        joints = len(self.revolute)
         self.joints, self.size, self.supersample = joints, size, supersample
+        self.scales = tuple(float(x) for x in scales) if scales is not None else (0.0,) * joints
+        self.spans = tuple(float(x) for x in spans) if spans is not None else (1.0,) * joints
+        if len(self.scales) != joints or len(self.spans) != joints or composite not in ("sum", "max"):
+            raise ValueError(f"need one scale and one span per joint ({joints}) and composite 'sum' or 'max'; got "
+                             f"scales {self.scales}, spans {self.spans}, composite {composite!r}")
+        self.composite = composite
         fine = size * supersample  # templates and drawing at this resolution, then box-filtered down
-        # Initial templates: a soft bar from the centre upwards, so that the angle gets a
-        # gradient from the first step (a blank template would give none).
+        # Initial templates: a soft bar from the pivot upwards (a link), a soft box about it (a
+        # sliding body), so that the coordinate gets a gradient from the first step (a blank
+        # template would give none).
         ys, xs = torch.meshgrid(torch.linspace(-1, 1, fine), torch.linspace(-1, 1, fine), indexing="ij")
         reach = 0.9 / joints
         bar = torch.exp(-(xs / 0.12) ** 2) * torch.sigmoid((-ys) / 0.05) * torch.sigmoid((ys + reach) / 0.05)
-        self.templates = nn.Parameter(bar.expand(joints, fine, fine).clone() * 0.5)
+        if all(self.revolute):
+            templates = bar.expand(joints, fine, fine).clone()
+        else:
+            box = torch.sigmoid((0.6 - xs.abs()) / 0.05) * torch.sigmoid((0.25 - ys.abs()) / 0.05)
+            templates = torch.stack([bar if r else box for r in self.revolute])
+        self.templates = nn.Parameter(templates * 0.5)
         self.bias = nn.Parameter(torch.zeros(1, 1, size, size))
-        # Offset of each further pivot from the previous one, in the previous link's frame.
-        self.links = nn.Parameter(torch.tensor([[0.0, -reach]] * max(joints - 1, 0)).view(-1, 2))
+        # Offset of each further pivot from the previous one, in the previous link's frame (a
+        # sliding body's pivot starts at its centre).
+        self.links = nn.Parameter(torch.tensor(
+            [[0.0, -reach] if r else [0.0, 0.0] for r in self.revolute[:-1]]).view(-1, 2))
+
+    @property
+    def tabled(self) -> bool:
+        """Whether :meth:`render_fast` draws the first body from a table (a chain of revolute joints
+        summed over full-frame templates, the first turning about the fixed centre)."""
+        return all(self.revolute) and self.composite == "sum" and all(s == 1.0 for s in self.spans)
 
     def forward(self, q: Tensor, *, fast: bool = False) -> Tensor:
-        """``q (B, n)`` (rad) -> ``(B, 1, H, W)`` unclamped intensities.
+        """``q (B, n)`` (rad, or units of ``q``) -> ``(B, 1, H, W)`` unclamped intensities.
 
         ``fast=True`` uses :meth:`render_fast` when no gradient is being recorded for the
         templates (in training the exact path runs whatever ``fast`` says).
@@ -191,18 +252,39 @@ class CoordinateDecoder(nn.Module):
         return self._exact(q)
 
     def _exact(self, q: Tensor) -> Tensor:
-        b = q.shape[0]
-        centre = q.new_zeros(b, 2)
-        absolute = torch.cumsum(q, dim=-1)
-        out = None
-        for k in range(self.joints):
-            if k > 0:  # the pivot moves to the end of the previous link
-                centre = centre + self._pivot_step(absolute[:, k - 1], k - 1)
-            drawn = self._draw(self.templates[k], absolute[:, k], centre)
-            out = drawn if out is None else out + drawn
+        bodies = self._bodies(q, range(self.joints))
+        if self.composite == "max":  # each body filtered on its own, as the renderer's coverage per arm
+            out = self.bias.expand(q.shape[0], -1, -1, -1)
+            for drawn in bodies:
+                out = torch.maximum(out, F.avg_pool2d(drawn, self.supersample) if self.supersample > 1 else drawn)
+            return out
+        out = bodies[0]
+        for drawn in bodies[1:]:
+            out = out + drawn
         if self.supersample > 1:  # anti-aliasing, as the renderer's coverage-based edges
             out = F.avg_pool2d(out, self.supersample)
         return out + self.bias
+
+    def _bodies(self, q: Tensor, which) -> list[Tensor]:
+        """The bodies ``which`` (joint indices, increasing) drawn at the fine resolution, ``(B, 1, h, w)`` each."""
+        b = q.shape[0]
+        centre = q.new_zeros(b, 2)
+        angle = None  # the chain's absolute angle; None: not turned yet
+        out = []
+        for k in range(self.joints):
+            if k > 0:  # the pivot moves to the end of the previous link
+                centre = centre + self._pivot_step(angle if angle is not None else q.new_zeros(b), k - 1)
+            if self.revolute[k]:
+                angle = q[:, k] if angle is None else angle + q[:, k]
+            else:  # a slide along the joint's axis, the image's x axis turned with the chain
+                step = q[:, k] * self.scales[k]
+                slide = (torch.stack([step, torch.zeros_like(step)], dim=-1) if angle is None else
+                         torch.stack([torch.cos(angle) * step, torch.sin(angle) * step], dim=-1))
+                centre = centre + slide
+            if k in which:
+                turned = angle if angle is not None else q.new_zeros(b)
+                out.append(self._draw(self.templates[k], turned, centre, self.spans[k]))
+        return out
 
     def _pivot_step(self, angle: Tensor, k: int) -> Tensor:
         """The offset ``(B, 2)`` of the next pivot: link ``k``'s learned vector rotated by ``angle (B,)``."""
@@ -210,9 +292,12 @@ class CoordinateDecoder(nn.Module):
         c, s = torch.cos(angle), torch.sin(angle)
         return torch.stack([c * lx - s * ly, s * lx + c * ly], dim=-1)
 
-    def _draw(self, template: Tensor, angle: Tensor, centre: Tensor) -> Tensor:
-        """One link's template rotated by ``angle (B,)`` about ``centre (B, 2)``, at the fine resolution."""
+    def _draw(self, template: Tensor, angle: Tensor, centre: Tensor, span: float = 1.0) -> Tensor:
+        """One body's template (of half-side ``span``) rotated by ``angle (B,)`` about ``centre (B, 2)``,
+        at the fine resolution."""
         grid = _rotation_grid(angle, centre, self.size * self.supersample)
+        if span != 1.0:
+            grid = grid / span
         expanded = template.expand(angle.shape[0], 1, -1, -1)
         return F.grid_sample(expanded, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
 
@@ -221,13 +306,20 @@ class CoordinateDecoder(nn.Module):
         """``q (B, n)`` (rad; a tensor or a numpy array) -> frames ``(B, H, W)`` of the same kind,
         without gradient.
 
-        Link 1, which turns about the fixed image centre, is drawn from images of it rendered
+        For a chain of revolute joints (:attr:`tabled`), link 1, which turns about the fixed image
+        centre, is drawn from images of it rendered
         by the exact path at :attr:`TABLE_ANGLES` angles (built lazily from the current
         templates and rebuilt whenever they change), box-filtered, and linearly interpolated
         between the two nearest angles. Further links, whose pivot moves, are drawn exactly.
         Against the exact path (``tests/world_model/test_wm_speed_decoder.py``): at most
-        ``4e-3`` absolute per pixel (one uint8 level), ``1e-5`` on average.
+        ``4e-3`` absolute per pixel (one uint8 level), ``1e-5`` on average. Other chains are
+        drawn by the exact path.
         """
+        if not self.tabled:  # a sliding or small first body: the exact path, without gradient
+            if isinstance(q, np.ndarray):
+                return self.render_fast(torch.from_numpy(q)).numpy()
+            with torch.no_grad():
+                return self._exact(q.float())[:, 0]
         link, bias = self._link_table()
         if isinstance(q, np.ndarray):
             if self.joints > 1:  # the further links are drawn by torch's grid_sample
@@ -278,16 +370,19 @@ def _lerp_table(xp, table, angle, count: int):
 
 class GenericFrameDecoder(nn.Module):
     """A configuration ``q (B, n)`` -> one frame ``(B, 1, 32, 32)`` through a generic network of
-    ``(cos q, sin q)``: linear layers to ``4 x 4 x 32``, then transposed convolutions.
+    its features (:func:`world_model.lagrangian.configuration_features`: ``(cos q, sin q)`` of the
+    angles, the positions as they are): linear layers to ``4 x 4 x 32``, then transposed convolutions.
 
     Nothing makes its chart continuous; the comparison with :class:`CoordinateDecoder` is
     what the prior buys.
     """
 
-    def __init__(self, joints: int, *, size: int = 32) -> None:
+    def __init__(self, joints: int | tuple[bool, ...], *, size: int = 32) -> None:
         super().__init__()
+        self.revolute = _joint_kinds(joints)
         self.side = size // 8
-        self.linear = nn.Sequential(nn.Linear(2 * joints, 256), nn.ReLU(), nn.Linear(256, 32 * self.side**2))
+        width = feature_dim(len(self.revolute), self.revolute)
+        self.linear = nn.Sequential(nn.Linear(width, 256), nn.ReLU(), nn.Linear(256, 32 * self.side**2))
         self.deconvs = nn.Sequential(
             nn.ReLU(),
             nn.ConvTranspose2d(32, 32, 4, stride=2, padding=1),
@@ -298,5 +393,7 @@ class GenericFrameDecoder(nn.Module):
         )
 
     def forward(self, q: Tensor) -> Tensor:
-        h = self.linear(torch.cat([torch.cos(q), torch.sin(q)], dim=-1)).view(-1, 32, self.side, self.side)
+        x = torch.cat([torch.cos(q), torch.sin(q)], dim=-1) if all(self.revolute) else \
+            configuration_features(q, self.revolute)
+        h = self.linear(x).view(-1, 32, self.side, self.side)
         return self.deconvs(h)

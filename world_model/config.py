@@ -9,9 +9,11 @@ import numbers
 from dataclasses import dataclass, field
 from typing import Any
 
+from world_model.joints import JOINT_TYPES
+
 __all__ = [
     "ModelConfig", "DataConfig", "TrainConfig", "Config", "ConfigError", "PRESETS", "preset",
-    "TERMS", "TRANSITIONS", "COORDINATES", "VELOCITIES", "DECODERS", "JOINTS", "FRAMES", "MAX_HIDDEN",
+    "TERMS", "TRANSITIONS", "COORDINATES", "VELOCITIES", "DECODERS", "COMPOSITES", "JOINTS", "FRAMES", "MAX_HIDDEN",
     "MAX_LATENT_DIM", "MAX_ACTION_DIM",
 ]
 
@@ -19,7 +21,9 @@ __all__ = [
 TERMS = ("ae", "dyn", "lat")
 #: ``lagrangian``: LagNetViP; ``mlp``: the unstructured latent-transition baseline.
 TRANSITIONS = ("lagrangian", "mlp")
-#: ``euclidean``: the paper's latent, q in R^n; ``angles``: one revolute joint angle per degree of freedom.
+#: ``euclidean``: the paper's latent, q in R^n; ``angles``: per-frame joint coordinates, one per
+#: degree of freedom: an angle for a revolute joint, a position for a prismatic one
+#: (:mod:`world_model.joints`).
 COORDINATES = ("euclidean", "angles")
 #: How an angle model gets ``q_dot``: ``kinematic`` (backward difference of the encoded angles of
 #: consecutive frames), ``fitted`` (that difference refined so that the learned dynamics, run
@@ -29,11 +33,15 @@ VELOCITIES = ("kinematic", "fitted", "encoder")
 #: The per-frame decoder of an angle model: ``coordinate`` (learned link images placed by the
 #: angles) or ``generic`` (a network of (cos q, sin q)).
 DECODERS = ("coordinate", "generic")
-#: Number of joints (angles) of each system.
-JOINTS = {"pendulum": 1, "acrobot": 2}
+#: How the coordinate-aware decoder combines its bodies and the static background: ``sum`` (added
+#: up) or ``max`` (the brightest wins, as the renderer draws overlapping bodies).
+COMPOSITES = ("sum", "max")
+#: Number of joints of each system (their kinds: :data:`world_model.joints.JOINT_TYPES`).
+JOINTS = {system: len(types) for system, types in JOINT_TYPES.items()}
 _SYSTEM_DEFAULTS = {
     "pendulum": {"latent_dim": 4, "dt": 0.05, "action_dim": 1, "termination_head": False},
     "acrobot": {"latent_dim": 6, "dt": 0.2, "action_dim": 1, "termination_head": True},
+    "cartpole": {"latent_dim": 4, "dt": 0.02, "action_dim": 1, "termination_head": True},
 }
 #: Frames per observation: the environments stack the 3 most recent (the only supported value).
 FRAMES = 3
@@ -83,7 +91,8 @@ class ModelConfig:
     """The architecture.
 
     Attributes:
-        system: ``"pendulum"`` or ``"acrobot"``: fixes the frames the model reads.
+        system: ``"pendulum"``, ``"acrobot"`` or ``"cartpole"``: fixes the frames the model reads,
+            its joints and its tasks (one reward and termination output per task).
         latent_dim: size of ``z = (q, q_dot)``; ``q_dim = latent_dim // 2``.
         action_dim: size of ``u`` (0: no forces network).
         dt: latent integration step, the environment's control period (s).
@@ -94,8 +103,9 @@ class ModelConfig:
         termination_head: learn ``P(terminated | z')`` (the acrobot's episodes end).
         image_size, frames: the observation ``(frames, image_size, image_size)``.
         coordinates: ``euclidean`` (the paper's) or ``angles`` (``latent_dim = 2 * joints``).
-        velocity: angle models only: ``kinematic`` or ``encoder`` (see ``VELOCITIES``).
+        velocity: angle models only: ``kinematic``, ``fitted`` or ``encoder`` (see ``VELOCITIES``).
         decoder: angle models only: ``coordinate`` or ``generic`` (see ``DECODERS``).
+        composite: the coordinate decoder's combination of its bodies (see ``COMPOSITES``).
     """
 
     system: str = "pendulum"
@@ -112,6 +122,7 @@ class ModelConfig:
     coordinates: str = "euclidean"
     velocity: str = "kinematic"
     decoder: str = "coordinate"
+    composite: str = "sum"
 
     def __post_init__(self) -> None:
         """Types and ranges, before anything is built from the config (a checkpoint's header
@@ -139,7 +150,8 @@ class ModelConfig:
         if self.frames != FRAMES or isinstance(self.frames, bool) or not isinstance(self.frames, numbers.Integral):
             raise ConfigError("model.frames", f"model.frames must be {FRAMES} (an observation stacks the "
                                               f"{FRAMES} most recent frames), got {self.frames!r}")
-        for name, allowed in (("coordinates", COORDINATES), ("velocity", VELOCITIES), ("decoder", DECODERS)):
+        for name, allowed in (("coordinates", COORDINATES), ("velocity", VELOCITIES), ("decoder", DECODERS),
+                              ("composite", COMPOSITES)):
             _check_choice(f"model.{name}", getattr(self, name), allowed, what=name)
         if self.coordinates == "angles" and self.latent_dim != 2 * JOINTS[self.system]:
             raise ConfigError("model.latent_dim",

@@ -39,6 +39,9 @@ __all__ = [
     "ControlAffineForces",
     "LagrangianDynamics",
     "wrap_angle",
+    "wrap_joints",
+    "configuration_features",
+    "feature_dim",
     "INTEGRATORS",
     "integrate",
 ]
@@ -113,18 +116,85 @@ def _eye(xp, n: int, like: Array) -> Array:
     return _numpy_eye(n, like.dtype) if xp is np else torch.eye(n, dtype=like.dtype, device=like.device)
 
 
-def _features(xp, q: Array, periodic: bool) -> tuple[Array, Array]:
+Periodic = bool | tuple[bool, ...]  # per joint: True revolute (an angle), False prismatic (a position)
+
+
+def _joint_kinds(periodic: Periodic, n: int) -> bool | tuple[tuple[int, ...], tuple[int, ...]]:
+    """``periodic`` as ``True`` / ``False`` when every joint is alike, else the indices of the
+    prismatic and of the revolute joints."""
+    if isinstance(periodic, bool):
+        return periodic
+    if len(periodic) != n:
+        raise ValueError(f"periodic has {len(periodic)} entries for {n} joints")
+    if all(periodic) or not any(periodic):
+        return bool(periodic[0]) if periodic else False
+    return (tuple(k for k in range(n) if not periodic[k]), tuple(k for k in range(n) if periodic[k]))
+
+
+def feature_dim(n: int, periodic: Periodic) -> int:
+    """Size of :func:`configuration_features` of ``n`` joints: 2 per revolute joint, 1 per prismatic one."""
+    kinds = _joint_kinds(periodic, n)
+    if isinstance(kinds, bool):
+        return 2 * n if kinds else n
+    return len(kinds[0]) + 2 * len(kinds[1])
+
+
+def configuration_features(q: Array, periodic: Periodic) -> Array:
+    """What the networks read of a configuration ``q (..., n)``: the prismatic coordinates as they
+    are, then ``cos`` and ``sin`` of the revolute ones (``(cos q, sin q)`` when every joint is
+    revolute, ``q`` when none is); ``(..., feature_dim)``."""
+    xp = array_module(q)
+    kinds = _joint_kinds(periodic, q.shape[-1])
+    if kinds is True:
+        return xp.concatenate([xp.cos(q), xp.sin(q)], axis=-1)
+    if kinds is False:
+        return q
+    prismatic, revolute = kinds
+    ang = q[..., list(revolute)]
+    return xp.concatenate([q[..., list(prismatic)], xp.cos(ang), xp.sin(ang)], axis=-1)
+
+
+def _features(xp, q: Array, periodic: Periodic) -> tuple[Array, Array]:
     """The networks' input ``x (B, in)`` of ``q (B, n)`` and its derivatives ``dx/dq_k (n B, in)``
     (rows as :func:`forward_mode`'s): ``(cos q, sin q)`` with ``(-sin q_k e_k, cos q_k e_k)`` if
-    ``periodic``, else ``q`` with ``e_k``."""
+    every joint is ``periodic``, ``q`` with ``e_k`` if none is, else the prismatic coordinates
+    then ``cos`` and ``sin`` of the revolute ones (see :func:`configuration_features`)."""
     b, n = q.shape
-    if not periodic:
+    kinds = _joint_kinds(periodic, n)
+    if kinds is False:
         return q, xp.broadcast_to(_eye(xp, n, q)[:, None, :], (n, b, n)).reshape(n * b, n)
+    if kinds is not True:
+        return _mixed_features(xp, q, *kinds)
     c, s = xp.cos(q), xp.sin(q)
     if n == 1:  # e_1 = 1 (one call less on the single dream's path)
         return xp.concatenate([c, s], axis=-1), xp.concatenate([-s, c], axis=-1)
     e = _eye(xp, n, q)[:, None, :]
     return xp.concatenate([c, s], axis=-1), xp.concatenate([-s * e, c * e], axis=-1).reshape(n * b, 2 * n)
+
+
+def _mixed_features(xp, q: Array, prismatic: tuple[int, ...], revolute: tuple[int, ...]) -> tuple[Array, Array]:
+    """:func:`_features` of a chain with both kinds of joint."""
+    b, n = q.shape
+    eye = _eye(xp, n, q)
+    pos, ang = q[:, list(prismatic)], q[:, list(revolute)]
+    c, s = xp.cos(ang), xp.sin(ang)
+    e_p, e_r = eye[:, list(prismatic)][:, None, :], eye[:, list(revolute)][:, None, :]  # (n, 1, n_p), (n, 1, n_r)
+    dpos = xp.broadcast_to(e_p, (n, b, len(prismatic)))
+    dx = xp.concatenate([dpos, -s[None] * e_r, c[None] * e_r], axis=-1).reshape(n * b, -1)
+    return xp.concatenate([pos, c, s], axis=-1), dx
+
+
+def wrap_joints(q: Array, periodic: Periodic) -> Array:
+    """Configurations (or their differences) ``(..., n)`` with the revolute coordinates wrapped to
+    ``[-pi, pi)`` by :func:`wrap_angle` and the prismatic ones unchanged."""
+    kinds = _joint_kinds(periodic, q.shape[-1])
+    if kinds is True:
+        return wrap_angle(q)
+    if kinds is False:
+        return q
+    xp = array_module(q)
+    mask = np.array(periodic) if xp is np else torch.tensor(periodic, device=q.device)
+    return xp.where(mask, wrap_angle(q), q)
 
 
 def _mm(a: Array, b: Array) -> Array:
@@ -184,7 +254,7 @@ class _Nets(NamedTuple):
     n: int
     m: int  # 0: no forces network
     eps: float
-    periodic: bool
+    periodic: Periodic
     stacked: tuple | None = None
     inertia: tuple = ()
     potential: tuple = ()
@@ -284,8 +354,9 @@ def wrap_angle(x: Array) -> Array:
     return (x + math.pi) % (2 * math.pi) - math.pi
 
 
-def _net_of_q(net: JacobianMLP, q: Tensor, periodic: bool) -> tuple[Tensor, Tensor]:
-    """``net(q)`` (or ``net(cos q, sin q)``) and its Jacobian w.r.t. ``q``: ``(B, out)``, ``(B, out, n)``."""
+def _net_of_q(net: JacobianMLP, q: Tensor, periodic: Periodic) -> tuple[Tensor, Tensor]:
+    """``net`` of :func:`configuration_features` of ``q``, and its Jacobian w.r.t. ``q``: ``(B, out)``,
+    ``(B, out, n)``."""
     b, n = q.shape
     y, dy = forward_mode(torch, _torch_layers(net), *_features(torch, q, periodic))
     return y, dy.view(n, b, -1).permute(1, 2, 0)
@@ -294,15 +365,17 @@ def _net_of_q(net: JacobianMLP, q: Tensor, periodic: bool) -> tuple[Tensor, Tens
 class LearnedInertia(nn.Module):
     """``D(q) = J(q)^T J(q) + lambda I`` with ``J`` a tanh MLP; ``lambda = q_dim`` (the paper's).
 
-    Symmetric positive definite by construction, with eigenvalues ``>= lambda``. With
-    ``periodic=True`` the network reads ``(cos q, sin q)``, so ``D`` is periodic in each angle.
+    Symmetric positive definite by construction, with eigenvalues ``>= lambda``. The network
+    reads :func:`configuration_features` of ``q``: with ``periodic`` True for a joint (revolute)
+    ``(cos q_k, sin q_k)``, so ``D`` is periodic in that angle; False (prismatic) ``q_k`` itself.
+    ``periodic`` is one bool for every joint or a tuple of one per joint.
     """
 
-    def __init__(self, q_dim: int, *, hidden: int = 200, eps: float | None = None, periodic: bool = False) -> None:
+    def __init__(self, q_dim: int, *, hidden: int = 200, eps: float | None = None, periodic: Periodic = False) -> None:
         super().__init__()
         self.q_dim, self.periodic = q_dim, periodic
         self.eps = float(q_dim if eps is None else eps)
-        self.net = JacobianMLP(q_dim * (2 if periodic else 1), q_dim * q_dim, hidden=hidden)
+        self.net = JacobianMLP(feature_dim(q_dim, periodic), q_dim * q_dim, hidden=hidden)
 
     def forward(self, q: Tensor) -> tuple[Tensor, Tensor]:
         """``q (B, n)`` -> ``D (B, n, n)``, ``dD/dq (B, n, n, n)`` indexed ``[b, i, j, k] = dD_ij/dq_k``."""
@@ -313,12 +386,12 @@ class LearnedInertia(nn.Module):
 
 
 class LearnedPotential(nn.Module):
-    """``V(q)``, a scalar tanh MLP (of ``(cos q, sin q)`` with ``periodic=True``)."""
+    """``V(q)``, a scalar tanh MLP of :func:`configuration_features` of ``q`` (see :class:`LearnedInertia`)."""
 
-    def __init__(self, q_dim: int, *, hidden: int = 200, periodic: bool = False) -> None:
+    def __init__(self, q_dim: int, *, hidden: int = 200, periodic: Periodic = False) -> None:
         super().__init__()
         self.periodic = periodic
-        self.net = JacobianMLP(q_dim * (2 if periodic else 1), 1, hidden=hidden)
+        self.net = JacobianMLP(feature_dim(q_dim, periodic), 1, hidden=hidden)
 
     def forward(self, q: Tensor) -> tuple[Tensor, Tensor]:
         """``q (B, n)`` -> ``V (B,)``, ``dV/dq (B, n)``."""
@@ -329,15 +402,14 @@ class LearnedPotential(nn.Module):
 class ControlAffineForces(nn.Module):
     """Generalized forces ``tau = B(q) u``, exact for fully or under-actuated rigid bodies."""
 
-    def __init__(self, q_dim: int, action_dim: int, *, hidden: int = 200, periodic: bool = False) -> None:
+    def __init__(self, q_dim: int, action_dim: int, *, hidden: int = 200, periodic: Periodic = False) -> None:
         super().__init__()
         self.q_dim, self.action_dim, self.periodic = q_dim, action_dim, periodic
-        self.net = JacobianMLP(q_dim * (2 if periodic else 1), q_dim * action_dim, hidden=hidden)
+        self.net = JacobianMLP(feature_dim(q_dim, periodic), q_dim * action_dim, hidden=hidden)
 
     def forward(self, q: Tensor, u: Tensor) -> Tensor:
         """``q (B, n)``, ``u (B, m)`` -> ``tau (B, n)``."""
-        x = torch.cat([torch.cos(q), torch.sin(q)], dim=-1) if self.periodic else q
-        b = self.net(x).view(-1, self.q_dim, self.action_dim)
+        b = self.net(configuration_features(q, self.periodic)).view(-1, self.q_dim, self.action_dim)
         return torch.matmul(b, u.unsqueeze(-1)).squeeze(-1)
 
 
@@ -391,7 +463,9 @@ class LagrangianDynamics(nn.Module):
             and ``V(q) (B, n) -> (B,)`` (their derivatives are taken with autograd), used
             to check the module against known equations of motion.
         forces: a given ``tau(q, u)``; by default control-affine ``B(q) u``.
-        periodic: the learned networks read ``(cos q, sin q)`` (``q`` are joint angles).
+        periodic: the learned networks read ``(cos q, sin q)`` (``q`` are joint angles); a tuple
+            of one bool per joint for a chain of revolute (True) and prismatic (False) joints
+            (see :func:`configuration_features`).
     """
 
     def __init__(
@@ -403,7 +477,7 @@ class LagrangianDynamics(nn.Module):
         inertia: Callable[[Tensor], Tensor] | None = None,
         potential: Callable[[Tensor], Tensor] | None = None,
         forces: ForcesFn | None = None,
-        periodic: bool = False,
+        periodic: Periodic = False,
     ) -> None:
         super().__init__()
         self.q_dim, self.action_dim = q_dim, action_dim

@@ -1,4 +1,4 @@
-"""LagNetViP: auto-encoder + Euler-Lagrange latent dynamics (+ reward and termination heads)."""
+"""LagNetViP: a codec + Euler-Lagrange latent dynamics (+ reward and termination heads, one per task)."""
 
 from __future__ import annotations
 
@@ -9,33 +9,25 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from world_model.autoencoder import (
-    CoordinateDecoder,
-    Decoder,
-    Encoder,
-    FrameEncoder,
-    GenericFrameDecoder,
-    as_float_images,
-)
+from world_model.autoencoder import as_float_images
+from world_model.codec import ENCODE_CHUNK, JointCodec, joint_observation, make_codec, tanh_mlp
 from world_model.config import Config, ModelConfig
-from world_model.lagrangian import LagrangianDynamics, array_module, integrate, wrap_angle
+from world_model.lagrangian import LagrangianDynamics, array_module, feature_dim, integrate
 from world_model.weights import derived
 
-__all__ = ["LagNetViP", "LatentMLP", "Batch", "Losses", "to_tensor", "angle_features", "build"]
+__all__ = ["LagNetViP", "LatentMLP", "Batch", "Losses", "to_tensor", "angle_features", "build", "system_tasks",
+           "ENCODE_CHUNK"]
 
 #: Batches up to this size step on numpy copies of the weights when no gradient is needed (a
 #: single dream, one encoded observation): there numpy's per-call cost, a fraction of torch's,
 #: is what a step pays for.
 SMALL_BATCH = 8
-#: Frames encoded at a time without gradient: the first layer's activations of 256 frames (4 MB)
-#: stay in cache (26 us per frame here, against 47 us in chunks of 1,024 and 115 us in 4,096);
-#: results per frame do not depend on it.
-ENCODE_CHUNK = 256
 
 
 class Batch(NamedTuple):
     """A training batch: ``obs (B, T, 3, 32, 32)`` uint8, ``actions (B, T-1, m)``,
-    ``rewards (B, T-1)``, ``terminated (B, T-1)``."""
+    ``rewards (B, T-1)``, ``terminated (B, T-1)`` (a model of several tasks: ``(B, T-1, tasks)``,
+    one column per task, in the order of :attr:`LagNetViP.tasks`)."""
 
     obs: Tensor
     actions: Tensor
@@ -60,26 +52,25 @@ def to_tensor(x: np.ndarray | Tensor, dtype: torch.dtype | None = None) -> Tenso
     return t if dtype is None else t.to(dtype)
 
 
-def _mlp(sizes: list[int]) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for a, b in zip(sizes[:-1], sizes[1:], strict=True):
-        layers += [nn.Linear(a, b), nn.Tanh()]
-    return nn.Sequential(*layers[:-1])
+_mlp = tanh_mlp
 
 
 def angle_features(z: Tensor) -> Tensor:
-    """``z = (q, q_dot) (..., 2n)`` of an angle model -> ``(cos q_1, sin q_1, ..., cos q_n, sin q_n, q_dot)``.
+    """``z = (q, q_dot) (..., 2n)`` of revolute joints -> ``(cos q_1, sin q_1, ..., cos q_n, sin q_n, q_dot)``.
 
-    The layout of the state environments' observations (``LagPendulum-v0``: ``(cos, sin, theta_dot)``).
-    A numpy ``z`` gives a numpy array.
+    The layout of the state environments' observations (``LagPendulum-v0``: ``(cos, sin, theta_dot)``;
+    :func:`world_model.codec.joint_observation` for chains with prismatic joints). A numpy ``z``
+    gives a numpy array.
     """
-    xp = array_module(z)
-    n = z.shape[-1] // 2
-    q, qd = z[..., :n], z[..., n:]
-    if n == 1:
-        return xp.concatenate([xp.cos(q), xp.sin(q), qd], axis=-1)
-    trig = xp.stack([xp.cos(q), xp.sin(q)], axis=-1).reshape(*q.shape[:-1], 2 * n)
-    return xp.concatenate([trig, qd], axis=-1)
+    return joint_observation(z, (True,) * (z.shape[-1] // 2))
+
+
+def system_tasks(system: str) -> tuple[str, ...]:
+    """The tasks of ``system`` (the default first): the model's reward and termination heads have
+    one output each."""
+    from lagnet_envs.tasks import TASKS
+
+    return tuple(TASKS[system])
 
 
 def _numpy_layers(mlp: nn.Sequential) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
@@ -99,17 +90,20 @@ def _apply_numpy(layers: tuple[tuple[np.ndarray, np.ndarray], ...], x: np.ndarra
 class LatentMLP(nn.Module):
     """The baseline "opaque" transition: ``z' = z + dt * f(z, u)`` with ``f`` an MLP.
 
-    With ``periodic=True`` (angle coordinates) ``f`` reads :func:`angle_features` of ``z``.
+    With ``periodic`` (joint coordinates: True for all revolute joints, or one bool per joint)
+    ``f`` reads :func:`world_model.codec.joint_observation` of ``z``.
     """
 
-    def __init__(self, latent_dim: int, action_dim: int, *, hidden: int = 200, periodic: bool = False) -> None:
+    def __init__(self, latent_dim: int, action_dim: int, *, hidden: int = 200,
+                 periodic: bool | tuple[bool, ...] = False) -> None:
         super().__init__()
+        n = latent_dim // 2
         self.periodic = periodic
-        in_dim = latent_dim + latent_dim // 2 if periodic else latent_dim
-        self.net = _mlp([in_dim + action_dim, hidden, hidden, latent_dim])
+        self.revolute = (periodic,) * n if isinstance(periodic, bool) else tuple(periodic)
+        self.net = _mlp([feature_dim(n, self.revolute) + n + action_dim, hidden, hidden, latent_dim])
 
     def forward(self, z: Tensor, u: Tensor | None = None) -> Tensor:
-        x = angle_features(z) if self.periodic else z
+        x = joint_observation(z, self.revolute) if any(self.revolute) else z
         x = x if u is None else array_module(z).concatenate([x, u], axis=-1)
         return self.net(x) if isinstance(x, Tensor) else _apply_numpy(self.numpy_layers(), x)
 
@@ -119,13 +113,19 @@ class LatentMLP(nn.Module):
 
 
 class LagNetViP(nn.Module):
-    """The world model.
+    """The world model: a codec (:mod:`world_model.codec`) beside the Lagrangian dynamics and the
+    reward and termination heads.
 
-    With ``config.coordinates == "angles"`` the latent is ``z = (q, q_dot)`` with one joint
-    angle per degree of freedom: a shared :class:`FrameEncoder` maps each of the three frames
-    of an observation to its angles, ``q_dot`` is their backward difference on the circle
-    (``velocity="kinematic"``), a per-frame decoder draws one configuration, and the learned
-    ``D``, ``V``, ``B`` are periodic. See ``DESIGN.md``, "configuration coordinates".
+    ``config.coordinates`` picks the codec: ``"euclidean"``, the paper's stacked-frame
+    auto-encoder; ``"angles"``, per-frame joint coordinates (an angle per revolute joint, a
+    position per prismatic one), with ``D``, ``V``, ``B`` reading ``(cos q, sin q)`` of the
+    angles and the positions as they are. See ``DESIGN.md``, "configuration coordinates".
+    The heads have one output per task of the system (:attr:`tasks`); ``reward`` and
+    ``termination_logit`` take the task by name (default: the first).
+
+    The codec's modules keep their names in the state dict (``encoder.*``, ``decoder.*``,
+    ``velocity_head.*``, as before the codec was an object of its own), so every checkpoint
+    keeps its layout.
 
     Args:
         config: the architecture (stored in checkpoints; ``model.config`` gives it back).
@@ -135,7 +135,9 @@ class LagNetViP(nn.Module):
     """
 
     #: Size of the extra per-frame features that feed the direct velocity head (``velocity="encoder"``).
-    VELOCITY_FEATURES = 16
+    VELOCITY_FEATURES = JointCodec.VELOCITY_FEATURES
+    #: Gauss-Newton iterations of the ``fitted`` velocity.
+    FIT_ITERATIONS = JointCodec.FIT_ITERATIONS
 
     def __init__(
         self, config: ModelConfig, *, run_config: Config | None = None, training_meta: dict | None = None
@@ -147,31 +149,65 @@ class LagNetViP(nn.Module):
         self.run_config = run_config if run_config is not None else Config(name="untrained", model=config)
         self.training_meta: dict = training_meta if training_meta is not None else {"epoch": 0, "history": []}
         c = config
-        self.angles = c.coordinates == "angles"
+        self.codec = make_codec(c)
         n = c.q_dim
-        if self.angles:
-            extra = self.VELOCITY_FEATURES if c.velocity == "encoder" else 0
-            self.encoder: nn.Module = FrameEncoder(n, size=c.image_size, extra=extra)
-            self.decoder: nn.Module = (CoordinateDecoder if c.decoder == "coordinate" else GenericFrameDecoder)(
-                n, size=c.image_size
-            )
-            self.velocity_head = (
-                _mlp([c.frames * (2 * n + extra), 64, 64, n]) if c.velocity == "encoder" else None
-            )
-        else:
-            self.encoder = Encoder(c.latent_dim, frames=c.frames, size=c.image_size)
-            self.decoder = Decoder(c.latent_dim, frames=c.frames, size=c.image_size)
-            self.velocity_head = None
+        periodic = self.codec.revolute if self.codec.angles else False
+        if all(periodic) if periodic else False:
+            periodic = True  # every joint revolute: the networks' one-flag form
         if c.transition == "lagrangian":
-            self.dynamics: nn.Module = LagrangianDynamics(n, c.action_dim, hidden=c.hidden, periodic=self.angles)
+            self.dynamics: nn.Module = LagrangianDynamics(n, c.action_dim, hidden=c.hidden, periodic=periodic)
         else:
-            self.dynamics = LatentMLP(c.latent_dim, c.action_dim, hidden=c.hidden, periodic=self.angles)
+            self.dynamics = LatentMLP(c.latent_dim, c.action_dim, hidden=c.hidden, periodic=periodic)
+        self.tasks = system_tasks(c.system)
+        k = len(self.tasks)
         feat = self.observation_dim
-        self.reward_head = _mlp([feat + c.action_dim, c.head_hidden, c.head_hidden, 1])
-        self.done_head = _mlp([feat, c.head_hidden, c.head_hidden, 1]) if c.termination_head else None
-        # Reward normalisation, fitted on the training data (restored from checkpoints).
-        self.register_buffer("reward_mean", torch.zeros(()))
-        self.register_buffer("reward_std", torch.ones(()))
+        self.reward_head = _mlp([feat + c.action_dim, c.head_hidden, c.head_hidden, k])
+        self.done_head = _mlp([feat, c.head_hidden, c.head_hidden, k]) if c.termination_head else None
+        # Reward normalisation per task, fitted on the training data (restored from checkpoints).
+        self.register_buffer("reward_mean", torch.zeros(()) if k == 1 else torch.zeros(k))
+        self.register_buffer("reward_std", torch.ones(()) if k == 1 else torch.ones(k))
+        self._register_state_dict_hook(_flatten_codec_keys)
+        self._register_load_state_dict_pre_hook(_nest_codec_keys)
+
+    # ------------------------------------------------------------------ the codec's parts
+    @property
+    def config(self) -> ModelConfig:
+        """The architecture; setting it (tests do) sets the codec's too."""
+        return self._config
+
+    @config.setter
+    def config(self, value: ModelConfig) -> None:
+        self._config = value
+        if "codec" in self._modules:
+            self.codec.config = value
+
+    @property
+    def angles(self) -> bool:
+        """Whether the latent is per-frame joint coordinates (``coordinates="angles"``)."""
+        return self.codec.angles
+
+    @property
+    def encoder(self) -> nn.Module:
+        return self.codec.encoder
+
+    @property
+    def decoder(self) -> nn.Module:
+        return self.codec.decoder
+
+    @property
+    def velocity_head(self) -> nn.Module | None:
+        return self.codec.velocity_head
+
+    @property
+    def revolute(self) -> tuple[bool, ...]:
+        """Per coordinate of ``q``, whether it is an angle (wrapped); all False for the euclidean latent."""
+        return self.codec.revolute
+
+    def wrap(self, q):
+        """Configurations (or differences of them) ``(..., q_dim)`` with their angles wrapped to ``[-pi, pi)``."""
+        from world_model.lagrangian import wrap_joints
+
+        return wrap_joints(q, self.codec.revolute)
 
     # ------------------------------------------------------------------ public API
     def encode(self, obs: Tensor | np.ndarray) -> Tensor:
@@ -180,120 +216,64 @@ class LagNetViP(nn.Module):
 
     def encode_window(self, obs: Tensor | np.ndarray) -> tuple[Tensor, Tensor]:
         """``(B, 3, 32, 32)`` -> ``z (B, 2 * q_dim)`` and the older frames' configurations
-        ``history (B, 2, q_dim)`` (an angle model's; zeros for a euclidean one, which has none)."""
+        ``history (B, 2, q_dim)`` (a joint model's; zeros for a euclidean one, which has none)."""
         c = self.config
         x = as_float_images(to_tensor(obs), frames=c.frames, size=c.image_size)
-        if not self.angles:
-            z = self.encoder(x)
-            return z, z.new_zeros(len(z), c.frames - 1, c.q_dim)
-        q, extra = self.encode_frames(x)
-        return self.window_latents(q, extra)[:, 0], q[:, :-1]
+        if self.codec.angles:
+            return self.codec.encode_window(x, step=self._step_by)
+        return self.codec.encode_window(x)
 
     def decode_window(self, z: Tensor, history: Tensor, *, fast: bool = False) -> Tensor:
         """``z (B, L)`` and ``history (B, 2, q_dim)`` (see :meth:`encode_window`) -> the observation
-        ``(B, 3, 32, 32)``, unclamped: an angle model draws the history's and ``z``'s configurations.
+        ``(B, 3, 32, 32)``, unclamped: a joint model draws the history's and ``z``'s configurations.
         ``fast``: see :meth:`decode_configurations`."""
-        if not self.angles:
-            return self.decoder(z)
-        return self.decode_configurations(torch.cat([history, z[:, None, : self.config.q_dim]], dim=1), fast=fast)
+        return self.codec.decode_window(z, history, fast=fast)
+
+    def _joint_codec(self) -> JointCodec:
+        if not self.codec.angles:
+            raise TypeError("a euclidean model has no per-frame configurations (coordinates='angles' has)")
+        return self.codec
 
     def encode_frames(self, frames: Tensor) -> tuple[Tensor, Tensor]:
-        """Angle models: frames ``(B, F, H, W)`` float in [0, 1] -> angles ``(B, F, n)``, features ``(B, F, e)``."""
-        b, f, h, w = frames.shape
-        flat = frames.reshape(b * f, 1, h, w)
-        if torch.is_grad_enabled() or len(flat) <= ENCODE_CHUNK:
-            q, extra = self.encoder(flat)
-        else:  # a big evaluation batch: gigabytes of activations at once are slower than chunks in cache
-            parts = [self.encoder(part) for part in flat.split(ENCODE_CHUNK)]
-            q, extra = torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
-        return q.view(b, f, -1), extra.view(b, f, -1)
-
-    #: Gauss-Newton iterations of the ``fitted`` velocity.
-    FIT_ITERATIONS = 2
+        """Joint models: frames ``(B, F, H, W)`` float in [0, 1] -> coordinates ``(B, F, n)``, features
+        ``(B, F, e)``."""
+        return self._joint_codec().encode_frames(frames)
 
     def window_latents(self, q: Tensor, extra: Tensor, torques: Tensor | None = None, *, fit: bool = True) -> Tensor:
-        """Angles of consecutive frames ``(B, T + 2, n)`` -> latents of the ``T`` 3-frame windows ``(B, T, 2n)``.
-
-        ``q_dot`` at the newest frame of each window is the second-order backward difference
-        ``(3 q_t - 4 q_{t-1} + q_{t-2}) / (2 dt)`` of the angles, with each difference wrapped
-        to ``[-pi, pi)`` (valid while a joint turns by less than half a turn per period).
-
-        With ``velocity="fitted"`` that estimate (whose truncation error is ``dt^2 / 3`` times the
-        third derivative of q) is refined by Gauss-Newton on
-        the residuals of running the learned dynamics back over the window: from ``(q_t, q_dot)``
-        one and two periods back should land on ``q_{t-1}`` and ``q_{t-2}``. ``torques (B, T + 1, m)``
-        are the actions held between consecutive frames (default zero, as before a reset);
-        ``fit=False`` skips the refinement.
-        """
-        d1 = wrap_angle(q[:, 2:] - q[:, 1:-1])
-        d2 = wrap_angle(q[:, 1:-1] - q[:, :-2])
-        if self.velocity_head is None:
-            qd = (1.5 * d1 - 0.5 * d2) / self.config.dt
-            if self.config.velocity == "fitted" and fit:
-                qd = self._fit_velocity(q, qd, torques)
-        else:
-            per_frame = torch.cat([torch.cos(q), torch.sin(q), extra], dim=-1)  # (B, T + 2, 2n + e)
-            window = torch.cat([per_frame[:, :-2], per_frame[:, 1:-1], per_frame[:, 2:]], dim=-1)
-            qd = self.velocity_head(window)
-        return torch.cat([q[:, 2:], qd], dim=-1)
-
-    def _fit_velocity(self, q: Tensor, qd: Tensor, torques: Tensor | None) -> Tensor:
-        b, t, n = qd.shape
-        dt, m = self.config.dt, self.config.action_dim
-        if torques is None:
-            torques = q.new_zeros(b, t + 1, m)
-        newer = torques[:, 1:].reshape(b * t, m)  # held from frame t-1 to t
-        older = torques[:, :-1].reshape(b * t, m)  # from t-2 to t-1
-        q_t, q_1, q_2 = (x.reshape(b * t, n) for x in (q[:, 2:], q[:, 1:-1], q[:, :-2]))
-        v = qd.reshape(b * t, n)
-        for _ in range(self.FIT_ITERATIONS):
-            back1 = self._step_by(torch.cat([q_t, v], -1), newer, -dt)
-            back2 = self._step_by(back1, older, -dt)
-            r1, r2 = wrap_angle(back1[:, :n] - q_1), wrap_angle(back2[:, :n] - q_2)
-            # d(back_k)/dv ~ -k dt: the least-squares step for both residuals
-            v = v + (r1 + 2 * r2) / (5 * dt)
-        return v.view(b, t, n)
+        """Joint models: coordinates of consecutive frames ``(B, T + 2, n)`` -> latents of the ``T``
+        3-frame windows ``(B, T, 2n)`` (:meth:`world_model.codec.JointCodec.window_latents`; the
+        ``fitted`` velocity runs the model's dynamics back over each window)."""
+        return self._joint_codec().window_latents(q, extra, torques, fit=fit, step=self._step_by)
 
     def decode_configurations(self, q: Tensor, *, fast: bool = False) -> Tensor:
-        """Angle models: configurations ``(B, F, n)`` -> frames ``(B, F, H, W)``, unclamped.
+        """Joint models: configurations ``(B, F, n)`` -> frames ``(B, F, H, W)``, unclamped.
 
-        ``fast=True`` (inference): the coordinate-aware decoder draws its first link from
-        pre-rendered images (:meth:`CoordinateDecoder.render_fast`, within one uint8 level of
-        the exact path); a numpy ``q`` then gives numpy frames. The generic decoder has no fast
-        path. Evaluation uses the exact path.
+        ``fast=True`` (inference): the coordinate-aware decoder's fast path
+        (:meth:`CoordinateDecoder.render_fast`, within one uint8 level of the exact path); a numpy
+        ``q`` then gives numpy frames. The generic decoder has no fast path. Evaluation uses the
+        exact path.
         """
-        b, f, n = q.shape
-        size = self.config.image_size
-        if fast and isinstance(self.decoder, CoordinateDecoder):
-            return self.decoder.render_fast(q.reshape(b * f, n)).reshape(b, f, size, size)
-        if isinstance(q, np.ndarray):
-            return self.decode_configurations(torch.from_numpy(q)).numpy()
-        return self.decoder(q.reshape(b * f, n)).view(b, f, size, size)
+        return self._joint_codec().decode_configurations(q, fast=fast)
 
     def decode(self, z: Tensor) -> Tensor:
         """``(B, 2 * q_dim)`` -> ``(B, 3, 32, 32)`` float in ``[0, 1]``.
 
-        For an angle model the two history frames are drawn at ``q - k dt q_dot`` (k = 2, 1):
+        For a joint model the two history frames are drawn at ``q - k dt q_dot`` (k = 2, 1):
         a lone latent carries no older configurations.
         """
         self._check_latent(z)
-        if not self.angles:
-            return self.decoder(z).clamp(0.0, 1.0)
-        n, dt = self.config.q_dim, self.config.dt
-        q, qd = z[:, :n], z[:, n:]
-        history = torch.stack([q - k * dt * qd for k in range(self.config.frames - 1, -1, -1)], dim=1)
-        return self.decode_configurations(history).clamp(0.0, 1.0)
+        return self.codec.decode(z)
 
     def latent_observation(self, z: Tensor) -> Tensor:
-        """What an agent sees of ``z (B, L)``: ``z`` itself, or for an angle model
-        ``(cos q, sin q, q_dot)`` per joint (the layout of ``LagPendulum-v0`` / ``LagAcrobot-v0``).
-        A numpy ``z`` gives a numpy array."""
-        return angle_features(z) if self.angles else z
+        """What an agent sees of ``z (B, L)``: ``z`` itself, or for a joint model per joint ``q``
+        (prismatic) or ``(cos q, sin q)`` (revolute), then ``q_dot`` (the layout of ``LagPendulum-v0``,
+        ``LagAcrobot-v0``, ``LagCartPole-v0``). A numpy ``z`` gives a numpy array."""
+        return self.codec.latent_observation(z)
 
     @property
     def observation_dim(self) -> int:
-        """Size of :meth:`latent_observation`: ``(cos q, sin q, q_dot)`` is 3 numbers per joint."""
-        return self.config.latent_dim + (self.config.q_dim if self.angles else 0)
+        """Size of :meth:`latent_observation`."""
+        return self.codec.observation_dim
 
     def step(self, z: Tensor, u: Tensor | None) -> Tensor:
         """One control period: ``z (B, L)``, ``u (B, m)`` -> ``(B, L)`` (angles wrapped to ``[-pi, pi)``).
@@ -307,15 +287,11 @@ class LagNetViP(nn.Module):
     def _step_by(self, z: Tensor, u: Tensor | None, dt: float) -> Tensor:
         if self._small_no_grad(z, u):
             return torch.from_numpy(self._step_by(z.numpy(), None if u is None else u.float().numpy(), dt))
-        xp = array_module(z)
         if self.config.transition == "mlp":
             nz = z + dt * self.dynamics(z, u)
         else:
             nz = integrate(self.dynamics, z, u, dt, method=self.config.integrator)
-        if not self.angles:
-            return nz
-        n = self.config.q_dim
-        return xp.concatenate([wrap_angle(nz[:, :n]), nz[:, n:]], axis=-1)
+        return self.codec.wrap(nz)
 
     def _small_no_grad(self, z: Tensor, u: Tensor | None) -> bool:
         """A small CPU float32 batch whose step records no gradient (see :data:`SMALL_BATCH`)."""
@@ -340,42 +316,53 @@ class LagNetViP(nn.Module):
     def predict(self, obs: Tensor | np.ndarray, actions: Tensor | np.ndarray) -> Tensor:
         """Decoded rollout from observations: ``(B, 3, 32, 32)``, ``(B, K, m)`` -> ``(B, K + 1, 3, 32, 32)``.
 
-        For an angle model, predicted observation ``k`` holds the frames of configurations
+        For a joint model, predicted observation ``k`` holds the frames of configurations
         ``k - 2, k - 1, k``: the encoded history frames, then the rollout's.
         """
-        if not self.angles:
-            zs = self.rollout(self.encode(obs), actions)
-            b, k1, latent = zs.shape
-            return self.decoder(zs.reshape(b * k1, latent)).clamp(0.0, 1.0).view(b, k1, *self.decoder_shape)
         z, history = self.encode_window(obs)
-        zs = self.rollout(z, actions)  # (B, K + 1, L)
-        configs = torch.cat([history, zs[:, :, : self.config.q_dim]], dim=1)  # (B, K + 3, n)
-        frames = self.decode_configurations(configs).clamp(0.0, 1.0)  # (B, K + 3, H, W)
-        return frames.unfold(1, self.config.frames, 1).permute(0, 1, 4, 2, 3)
+        return self.codec.decode_rollout(self.rollout(z, actions), history)
 
-    def reward(self, z: Tensor, u: Tensor) -> Tensor:
-        """Predicted reward of taking ``u (B, m)`` in ``z (B, L)``: ``(B,)`` (numpy in, numpy out)."""
+    def task_index(self, task: str | None) -> int:
+        """The heads' output for ``task`` (None: the first, the system's default task).
+
+        Raises:
+            ValueError: a task the system does not have.
+        """
+        if task is None:
+            return 0
+        if task not in self.tasks:
+            raise ValueError(f"unknown {self.config.system} task {task!r}; expected one of {list(self.tasks)}")
+        return self.tasks.index(task)
+
+    def reward(self, z: Tensor, u: Tensor, *, task: str | None = None) -> Tensor:
+        """Predicted reward of ``task`` for taking ``u (B, m)`` in ``z (B, L)``: ``(B,)`` (numpy in,
+        numpy out)."""
+        i = self.task_index(task)
         if isinstance(z, np.ndarray):
             head = self.reward_head
             layers = derived(self, "numpy_reward", head, lambda: _numpy_layers(head))
             buffers = (self.reward_mean, self.reward_std)
             mean, std = derived(self, "numpy_reward_scale", buffers, lambda: [b.numpy().copy() for b in buffers])
-            return _apply_numpy(layers, np.concatenate([self.latent_observation(z), u], axis=-1))[..., 0] * std + mean
-        r = self.reward_head(torch.cat([self.latent_observation(z), u], dim=-1))[..., 0]
-        return r * self.reward_std + self.reward_mean
+            out = _apply_numpy(layers, np.concatenate([self.latent_observation(z), u], axis=-1))[..., i]
+            return out * (std if std.ndim == 0 else std[i]) + (mean if mean.ndim == 0 else mean[i])
+        r = self.reward_head(torch.cat([self.latent_observation(z), u], dim=-1))[..., i]
+        if self.reward_std.ndim == 0:
+            return r * self.reward_std + self.reward_mean
+        return r * self.reward_std[i] + self.reward_mean[i]
 
-    def termination_logit(self, z: Tensor) -> Tensor:
-        """Logit of ``P(terminated)`` on arriving in ``z (B, L)``: ``(B,)`` (zeros' logit -inf if no head;
+    def termination_logit(self, z: Tensor, *, task: str | None = None) -> Tensor:
+        """Logit of ``P(terminated)`` in ``task`` on arriving in ``z (B, L)``: ``(B,)`` (-inf if no head;
         numpy in, numpy out)."""
+        i = self.task_index(task)
         if isinstance(z, np.ndarray):
             if self.done_head is None:
                 return np.full(z.shape[:1], -np.inf, dtype=z.dtype)
             head = self.done_head
             return _apply_numpy(derived(self, "numpy_done", head, lambda: _numpy_layers(head)),
-                                self.latent_observation(z))[..., 0]
+                                self.latent_observation(z))[..., i]
         if self.done_head is None:
             return torch.full(z.shape[:1], -torch.inf, device=z.device)
-        return self.done_head(self.latent_observation(z))[..., 0]
+        return self.done_head(self.latent_observation(z))[..., i]
 
     def energy(self, z: Tensor) -> Tensor:
         """Energy of the learned Lagrangian at ``z (B, L)``: ``(B,)`` (numpy in, numpy out)."""
@@ -403,106 +390,40 @@ class LagNetViP(nn.Module):
 
         ``L_ae`` reconstructs every observation; ``L_dyn`` decodes the latent rollout from the
         first encoded observation against observations 1..T-1; ``L_lat`` compares that
-        rollout with the encodings. All are means of squared errors. Angle models: see
-        :meth:`_angle_losses` (``rollout_starts`` applies to them).
+        rollout with the encodings. All are means of squared errors; the codec computes them
+        (:meth:`world_model.codec.JointCodec.loss_terms`, where ``rollout_starts`` applies).
+        The heads read every observation's :meth:`latent_observation`.
         """
-        if self.angles:
-            return self._angle_losses(batch, terms=terms, gamma=gamma, reward_weight=reward_weight,
-                                      freeze_encoder=freeze_encoder, rollout_starts=rollout_starts)
-        obs, actions = batch.obs, batch.actions
-        b, t = obs.shape[:2]
-        x = as_float_images(obs.reshape(b * t, *obs.shape[2:]))  # (B*T, 3, 32, 32)
-        z = self.encoder(x).view(b, t, -1)  # (B, T, L)
-        if freeze_encoder:
-            z = z.detach()
-        zs = [z[:, 0]]
-        for k in range(t - 1):
-            zs.append(self.step(zs[-1], actions[:, k]))
-        roll = torch.stack(zs[1:], dim=1) if t > 1 else z[:, :0]  # (B, T-1, L)
-        zero = x.new_zeros(())
-        latents, targets = [], []
-        if "ae" in terms:
-            latents.append(z.reshape(b * t, -1))
-            targets.append(x)
-        if "dyn" in terms and t > 1:
-            latents.append(roll.reshape(b * (t - 1), -1))
-            targets.append(x.view(b, t, *x.shape[1:])[:, 1:].reshape(b * (t - 1), *x.shape[1:]))
-        ae = dyn = zero
-        if latents:
-            # One decoder call, and per-image errors, so that backward never slices a big tensor.
-            err = (self.decoder(torch.cat(latents)) - torch.cat(targets)).square().flatten(1).mean(1)
-            if "ae" in terms:
-                ae = err[: b * t].mean()
-            if "dyn" in terms and t > 1:
-                dyn = err[-b * (t - 1) :].mean()
-        lat = F.mse_loss(roll, z[:, 1:]) if "lat" in terms and t > 1 else zero
-        reward = done = zero
-        if t > 1:  # (a batch of single observations, T = 1, trains the auto-encoder only)
-            r_pred = self.reward_head(torch.cat([z[:, :-1], actions], dim=-1))[..., 0]
-            reward = F.mse_loss(r_pred, (batch.rewards - self.reward_mean) / self.reward_std)
-        if self.done_head is not None and t > 1:
-            logits = self.done_head(z[:, 1:])[..., 0]
-            done = F.binary_cross_entropy_with_logits(logits, batch.terminated.float())
+        ae, dyn, lat, features = self.codec.loss_terms(
+            batch, step=self._rollout_step, dt=self.config.dt, terms=terms, freeze_encoder=freeze_encoder,
+            rollout_starts=rollout_starts)
+        reward, done = self._head_losses(batch, features)
         total = ae + dyn + gamma * lat + reward_weight * (reward + done)
         return Losses(total, ae, dyn, lat, reward, done)
 
-    def _angle_losses(
-        self, batch: Batch, *, terms: tuple[str, ...], gamma: float, reward_weight: float,
-        freeze_encoder: bool, rollout_starts: int,
-    ) -> Losses:
-        """The three terms for angle coordinates, on frames rather than stacked observations.
+    def _rollout_step(self, z: Tensor, u: Tensor | None, dt: float) -> Tensor:
+        """The codec's stepper in training: :meth:`step` forward (which a caller may replace), or by any ``dt``."""
+        return self.step(z, u) if dt == self.config.dt else self._step_by(z, u, dt)
 
-        Each of the ``T + 2`` frames of a sequence is encoded once. ``L_ae``: every frame
-        through its encoded configuration. ``L_dyn``: the newest frame of observations
-        1..T-1 drawn from the rollout's configurations (from observation 0). ``L_lat``: the
-        rollout's angles against the encoded ones by wrapped difference (rad^2), from the
-        first ``rollout_starts`` observations, so that each sequence trains several horizons.
-        With ``freeze_encoder`` the encodings are fixed targets (the dynamics catch up).
-        """
-        obs, actions = batch.obs, batch.actions
-        b, t = obs.shape[:2]
-        n = self.config.q_dim
-        frames = torch.cat([obs[:, 0, :-1], obs[:, :, -1]], dim=1)  # (B, T + 2, H, W)
-        x = frames.float() / 255.0 if frames.dtype == torch.uint8 else frames.float()
-        q, extra = self.encode_frames(x) if batch.encoded is None else batch.encoded  # (B, T + 2, n)
-        if freeze_encoder:
-            q, extra = q.detach(), extra.detach()
-        # Torques held between consecutive frames: zero before observation 0 (the free history), then the actions.
-        torques = torch.cat([actions.new_zeros(b, 2, actions.shape[2]), actions], dim=1)  # (B, T + 1, m)
-        # The heads read every window; the backward difference is enough for them.
-        z = self.window_latents(q, extra, torques, fit=False)  # (B, T, 2n)
-        zero = x.new_zeros(())
-        ae = dyn = lat = reward = done = zero
-        if "ae" in terms:
-            ae = (self.decode_configurations(q) - x).square().mean()
-        if t > 1 and ("dyn" in terms or "lat" in terms):
-            k = t - 1
-            s = max(1, min(rollout_starts, k)) if "lat" in terms else 1
-            # Roll out from starts 0..s-1 together; start j has k - j valid steps.
-            padded = torch.cat([actions, actions.new_zeros(b, s - 1, actions.shape[2])], dim=1)
-            zc = self.window_latents(q[:, : s + 2], extra[:, : s + 2], torques[:, : s + 1]).reshape(b * s, -1)
-            acts = torch.stack([padded[:, j : j + k] for j in range(s)], dim=1).reshape(b * s, k, -1)
-            rolled = []
-            for i in range(k):
-                zc = self.step(zc, acts[:, i])
-                rolled.append(zc)
-            roll = torch.stack(rolled, dim=1).view(b, s, k, -1)  # (B, s, K, 2n): z at obs j + i + 1
-            if "dyn" in terms:
-                dyn = (self.decode_configurations(roll[:, 0, :, :n]) - x[:, 3:]).square().mean()
-            if "lat" in terms:
-                target = torch.stack([torch.cat([q[:, j + 3 :], q.new_zeros(b, j, n)], dim=1) for j in range(s)], 1)
-                valid = (torch.arange(s).view(s, 1) + torch.arange(k).view(1, k) < k).to(x.dtype)  # (s, K)
-                err = wrap_angle(roll[..., :n] - target).square().mean(-1)  # (B, s, K)
-                lat = (err * valid).sum() / (b * valid.sum())
-        if t > 1:
-            features = self.latent_observation(z)
-            r_pred = self.reward_head(torch.cat([features[:, :-1], actions], dim=-1))[..., 0]
-            reward = F.mse_loss(r_pred, (batch.rewards - self.reward_mean) / self.reward_std)
-            if self.done_head is not None:
-                logits = self.done_head(features[:, 1:])[..., 0]
-                done = F.binary_cross_entropy_with_logits(logits, batch.terminated.float())
-        total = ae + dyn + gamma * lat + reward_weight * (reward + done)
-        return Losses(total, ae, dyn, lat, reward, done)
+    def _head_losses(self, batch: Batch, features: Tensor) -> tuple[Tensor, Tensor]:
+        """The reward head's MSE (normalised rewards) and the termination head's cross-entropy."""
+        zero = features.new_zeros(())
+        if batch.obs.shape[1] < 2:  # a batch of single observations (T = 1) trains the auto-encoder only
+            return zero, zero
+        k = len(self.tasks)
+        rewards, terminated = batch.rewards, batch.terminated
+        if k > 1 and rewards.ndim != 3:
+            raise ValueError(f"a model of the {self.config.system}'s {k} tasks {list(self.tasks)} needs rewards and "
+                             f"terminations per task, shape (B, T - 1, {k}); got rewards {tuple(rewards.shape)}")
+        r_pred = self.reward_head(torch.cat([features[:, :-1], batch.actions], dim=-1))
+        r_pred = r_pred[..., 0] if k == 1 else r_pred
+        reward = F.mse_loss(r_pred, (rewards - self.reward_mean) / self.reward_std)
+        done = zero
+        if self.done_head is not None:
+            logits = self.done_head(features[:, 1:])
+            logits = logits[..., 0] if k == 1 else logits
+            done = F.binary_cross_entropy_with_logits(logits, terminated.float())
+        return reward, done
 
     # ------------------------------------------------------------------ checks
     def _check_latent(self, z: Tensor) -> None:
@@ -525,3 +446,25 @@ def build(config: Config | ModelConfig) -> LagNetViP:
     if isinstance(config, Config):
         return LagNetViP(config.model, run_config=config)
     return LagNetViP(config)
+
+
+#: The codec's submodules, which the state dict names without the ``codec.`` prefix.
+_CODEC_PARTS = ("encoder.", "decoder.", "velocity_head.")
+
+
+def _flatten_codec_keys(module, state_dict, prefix, local_metadata):
+    """State-dict hook: ``codec.encoder.*`` -> ``encoder.*`` (the checkpoint layout), order kept."""
+    nested = prefix + "codec."
+    items = list(state_dict.items())
+    if not any(k.startswith(nested) for k, _ in items):
+        return state_dict
+    state_dict.clear()
+    for key, value in items:
+        state_dict[prefix + key[len(nested):] if key.startswith(nested) else key] = value
+    return state_dict
+
+
+def _nest_codec_keys(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs):
+    """Load pre-hook: the checkpoint layout's ``encoder.*`` (etc.) -> the codec's ``codec.encoder.*``."""
+    for key in [k for k in state_dict if k.startswith(prefix) and k[len(prefix):].startswith(_CODEC_PARTS)]:
+        state_dict[prefix + "codec." + key[len(prefix):]] = state_dict.pop(key)

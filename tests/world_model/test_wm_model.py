@@ -202,7 +202,7 @@ def test_config_round_trip() -> None:
     ("make", "match"),
     [
         (lambda: wm.preset("nope"), r"unknown preset 'nope'; expected one of \["),
-        (lambda: wm.ModelConfig(system="cartpole"), "unknown system 'cartpole'"),
+        (lambda: wm.ModelConfig(system="spring"), "unknown system 'spring'"),
         (lambda: wm.ModelConfig(latent_dim=3), "latent_dim must be even"),
         (lambda: wm.ModelConfig(integrator="leapfrog"), "unknown integrator 'leapfrog'"),
         (lambda: wm.ModelConfig(transition="gru"), "unknown transition 'gru'"),

@@ -1,0 +1,73 @@
+"""The per-frame joints of a system, as an angle model's codec reads them.
+
+A configuration ``q`` has one coordinate per joint, in the order of the system's state:
+a revolute joint's is an angle on the circle (encoded as ``(cos, sin)``, wrapped, read by
+the networks as ``(cos q, sin q)``), a prismatic joint's a position on the line (a scalar,
+never wrapped, read as it is). The coordinate-aware decoder places one body per joint along
+the chain: a prismatic joint translates its body (and everything after it) along the joint's
+axis by ``q`` times the camera's scale, so that ``q`` is metric; a revolute joint turns its
+body (and everything after it) about its pivot by ``q``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+__all__ = ["REVOLUTE", "PRISMATIC", "JOINT_TYPES", "JointLayout", "joint_layout"]
+
+REVOLUTE, PRISMATIC = "revolute", "prismatic"
+#: The joints of each system, in the order of its configuration ``q``.
+JOINT_TYPES = {
+    "pendulum": (REVOLUTE,),
+    "acrobot": (REVOLUTE, REVOLUTE),
+    "cartpole": (PRISMATIC, REVOLUTE),
+}
+
+
+@dataclass(frozen=True)
+class JointLayout:
+    """What the codec needs of a system's joints and camera.
+
+    Attributes:
+        types: ``"revolute"`` or ``"prismatic"``, per joint.
+        scales: per prismatic joint, the image's normalised units (the frame spans ``[-1, 1]``)
+            per unit of ``q`` (per metre), from the renderer's camera; 0 for a revolute joint.
+        spans: per joint, the half-side of its body's template in normalised image units
+            (1: the whole frame); a small body drawn from a template of its own size is drawn
+            from finer pixels.
+    """
+
+    types: tuple[str, ...]
+    scales: tuple[float, ...]
+    spans: tuple[float, ...]
+
+    @property
+    def revolute(self) -> tuple[bool, ...]:
+        """Per joint, whether it is revolute (its coordinate an angle, wrapped)."""
+        return tuple(t == REVOLUTE for t in self.types)
+
+    @property
+    def joints(self) -> int:
+        return len(self.types)
+
+
+def joint_layout(system: str) -> JointLayout:
+    """The joints of ``system`` and, for a prismatic one, its camera's scale (the default parameters').
+
+    Raises:
+        ValueError: an unknown system.
+    """
+    if system not in JOINT_TYPES:
+        raise ValueError(f"unknown system {system!r}; expected one of {sorted(JOINT_TYPES)}")
+    types = JOINT_TYPES[system]
+    if PRISMATIC not in types:
+        return JointLayout(types, (0.0,) * len(types), (1.0,) * len(types))
+    from lagnet_envs.physics import CartPoleParams
+    from lagnet_envs.render import CARTPOLE_SCENE, cartpole_extent
+
+    params, scene = CartPoleParams(), CARTPOLE_SCENE
+    per_metre = 1.0 / cartpole_extent(params, scene)  # the frame's half-side is the extent
+    reach = params.reach  # the pole's length 2 l; the scene's lengths are in units of it
+    cart = 0.5 * scene.cart_length * reach * per_metre  # the cart's half-length
+    pole = (1.0 + 0.5 * scene.cart_height) * reach * per_metre  # the pole, its width and the cap
+    return JointLayout(types, (per_metre, 0.0), (1.5 * cart, 1.2 * pole))
