@@ -191,9 +191,15 @@ class CoordinateDecoder(nn.Module):
         joints: the number of (revolute) joints, or per joint whether it is revolute (True) or
             prismatic (False).
         scales: per joint, a prismatic joint's normalised image units per unit of ``q``.
-        spans: per joint, the half-side of its template in normalised image units (default 1,
-            the whole frame): a smaller template puts its pixels on a smaller body.
+        span: the half-side of every body's template in normalised image units (default 1, the
+            whole frame); its pixels are the drawing's (``size * supersample`` per frame side),
+            so a smaller span is a smaller template, not a finer one.
         composite: ``"sum"`` or ``"max"``.
+        sizes: per body, ``(length, half-width)`` in normalised image units of the shape its
+            template starts from: a bar from the pivot up (a revolute joint's link), a box about
+            the pivot (a prismatic joint's body, ``length`` its half-length). None: bars of
+            ``0.9 / joints`` by 0.12 of the frame's half-side, boxes of 0.6 by 0.25 (a chart
+            starts learning faster from shapes of the bodies' size).
     """
 
     #: Angles per turn at which the fast path pre-renders the first link (0.125 degree apart).
@@ -202,30 +208,37 @@ class CoordinateDecoder(nn.Module):
     CHUNK = 128
 
     def __init__(self, joints: int | tuple[bool, ...], *, size: int = 32, supersample: int = 2,
-                 scales: tuple[float, ...] | None = None, spans: tuple[float, ...] | None = None,
-                 composite: str = "sum") -> None:
+                 scales: tuple[float, ...] | None = None, span: float = 1.0, composite: str = "sum",
+                 sizes: tuple[tuple[float, float], ...] | None = None) -> None:
         super().__init__()
         self.revolute = _joint_kinds(joints)
         joints = len(self.revolute)
         self.joints, self.size, self.supersample = joints, size, supersample
         self.scales = tuple(float(x) for x in scales) if scales is not None else (0.0,) * joints
-        self.spans = tuple(float(x) for x in spans) if spans is not None else (1.0,) * joints
-        if len(self.scales) != joints or len(self.spans) != joints or composite not in ("sum", "max"):
-            raise ValueError(f"need one scale and one span per joint ({joints}) and composite 'sum' or 'max'; got "
-                             f"scales {self.scales}, spans {self.spans}, composite {composite!r}")
+        if len(self.scales) != joints or not 0 < span <= 1 or composite not in ("sum", "max"):
+            raise ValueError(f"need one scale per joint ({joints}), a span in (0, 1] and composite 'sum' or 'max'; "
+                             f"got scales {self.scales}, span {span}, composite {composite!r}")
         self.composite = composite
-        fine = size * supersample  # templates and drawing at this resolution, then box-filtered down
+        fine = size * supersample  # drawing at this resolution, then box-filtered down
+        if span < 1:  # the template's pixels are the drawing's: an even number of them, centred
+            fine = max(4, 2 * round(fine * span / 2))
+            span = fine / (size * supersample)
+        self.span = float(span)
         # Initial templates: a soft bar from the pivot upwards (a link), a soft box about it (a
         # sliding body), so that the coordinate gets a gradient from the first step (a blank
         # template would give none).
         ys, xs = torch.meshgrid(torch.linspace(-1, 1, fine), torch.linspace(-1, 1, fine), indexing="ij")
         reach = 0.9 / joints
-        bar = torch.exp(-(xs / 0.12) ** 2) * torch.sigmoid((-ys) / 0.05) * torch.sigmoid((ys + reach) / 0.05)
-        if all(self.revolute):
+        if sizes is None and all(self.revolute):
+            bar = torch.exp(-(xs / 0.12) ** 2) * torch.sigmoid((-ys) / 0.05) * torch.sigmoid((ys + reach) / 0.05)
             templates = bar.expand(joints, fine, fine).clone()
         else:
-            box = torch.sigmoid((0.6 - xs.abs()) / 0.05) * torch.sigmoid((0.25 - ys.abs()) / 0.05)
-            templates = torch.stack([bar if r else box for r in self.revolute])
+            shapes = [(reach, 0.12) if r else (0.6, 0.25) for r in self.revolute] if sizes is None else \
+                [(length / self.span, width / self.span) for length, width in sizes]
+            templates = torch.stack([
+                torch.exp(-(xs / w) ** 2) * torch.sigmoid(-ys / 0.05) * torch.sigmoid((ys + length) / 0.05) if r
+                else torch.sigmoid((length - xs.abs()) / 0.05) * torch.sigmoid((w - ys.abs()) / 0.05)
+                for r, (length, w) in zip(self.revolute, shapes, strict=True)])
         self.templates = nn.Parameter(templates * 0.5)
         self.bias = nn.Parameter(torch.zeros(1, 1, size, size))
         # Offset of each further pivot from the previous one, in the previous link's frame (a
@@ -237,7 +250,7 @@ class CoordinateDecoder(nn.Module):
     def tabled(self) -> bool:
         """Whether :meth:`render_fast` draws the first body from a table (a chain of revolute joints
         summed over full-frame templates, the first turning about the fixed centre)."""
-        return all(self.revolute) and self.composite == "sum" and all(s == 1.0 for s in self.spans)
+        return all(self.revolute) and self.composite == "sum" and self.span == 1.0
 
     def forward(self, q: Tensor, *, fast: bool = False) -> Tensor:
         """``q (B, n)`` (rad, or units of ``q``) -> ``(B, 1, H, W)`` unclamped intensities.
@@ -283,7 +296,7 @@ class CoordinateDecoder(nn.Module):
                 centre = centre + slide
             if k in which:
                 turned = angle if angle is not None else q.new_zeros(b)
-                out.append(self._draw(self.templates[k], turned, centre, self.spans[k]))
+                out.append(self._draw(self.templates[k], turned, centre, self.span))
         return out
 
     def _pivot_step(self, angle: Tensor, k: int) -> Tensor:

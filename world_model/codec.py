@@ -180,7 +180,8 @@ class JointCodec(nn.Module):
         self.encoder = FrameEncoder(self.revolute, size=c.image_size, extra=extra)
         if c.decoder == "coordinate":
             self.decoder: nn.Module = CoordinateDecoder(self.revolute, size=c.image_size, scales=layout.scales,
-                                                        spans=layout.spans, composite=c.composite)
+                                                        span=layout.span, composite=c.composite,
+                                                        sizes=layout.sizes)
         else:
             self.decoder = GenericFrameDecoder(self.revolute, size=c.image_size)
         width = feature_dim(n, self.revolute)

@@ -178,6 +178,7 @@ class DataConfig:
     init: str = "wide"
     seed: int = 0
     test_fraction: float = 0.2
+    task: str | None = None  # the system's task whose actions and rewards the data has (None: its first)
 
     def __post_init__(self) -> None:
         from lagnet_envs.datasets import INITS, POLICIES
@@ -190,6 +191,8 @@ class DataConfig:
         _check_real("data.test_fraction", self.test_fraction, low=0.0, high=1.0)
         if self.test_fraction == 1:
             raise ConfigError("data.test_fraction", f"data.test_fraction must be in (0, 1), got {self.test_fraction}")
+        if self.task is not None and not isinstance(self.task, str):
+            raise ConfigError("data.task", f"data.task must be a task name or null, got {self.task!r}")
 
     def split_sizes(self) -> tuple[int, int]:
         """The numbers of training and test trajectories (as ``Dataset.split`` cuts them)."""
@@ -361,6 +364,18 @@ PRESETS: dict[str, Config] = {
         TrainConfig(epochs=72, batch_size=256, lr=3e-3, warmup_epochs=12, dynamics_warmup_epochs=60,
                     joint_lr=3e-4, rollout_starts=1, gamma=1.0, lr_decay=0.05),
     ),
+    # The cartpole: a prismatic joint (the cart, x in metres by the camera's scale) and a revolute
+    # one (the pole); bodies combined by their maximum, as the renderer draws them; data under
+    # the swing-up's continuous random forces with a weak pull to the rail's centre (which keeps
+    # the cart in view), one reward and termination head per task (balance, swing-up).
+    "cartpole": Config(
+        "cartpole",
+        _system_model("cartpole", coordinates="angles", integrator="rk4", hidden=64, velocity="fitted",
+                      composite="max"),
+        DataConfig(8_000, 10, "centred", task="swingup"),
+        TrainConfig(epochs=39, batch_size=256, lr=3e-3, warmup_epochs=3, dynamics_warmup_epochs=36,
+                    rollout_starts=1, gamma=1.0, lr_decay=0.05, threads=1),
+    ),
     # Tiny runs for tests and smoke checks.
     "tiny-pendulum": Config(
         "tiny-pendulum",
@@ -379,6 +394,13 @@ PRESETS: dict[str, Config] = {
         "tiny-pendulum-angles",
         _system_model("pendulum", coordinates="angles", latent_dim=2, integrator="rk4", hidden=16, head_hidden=8),
         DataConfig(40, 4, "random"),
+        TrainConfig(epochs=2, batch_size=8, warmup_epochs=1, dynamics_warmup_epochs=1),
+    ),
+    "tiny-cartpole": Config(
+        "tiny-cartpole",
+        _system_model("cartpole", coordinates="angles", integrator="rk4", hidden=16, head_hidden=8,
+                      velocity="fitted", composite="max"),
+        DataConfig(40, 4, "centred", task="swingup"),
         TrainConfig(epochs=2, batch_size=8, warmup_epochs=1, dynamics_warmup_epochs=1),
     ),
     "tiny-acrobot-angles": Config(

@@ -54,7 +54,7 @@ def eval_data(
     """
     d = model.run_config.data
     return datasets.generate(
-        model.config.system, num_trajectories, horizon + 1, policy=d.policy, init=init or d.init,
+        model.config.system, num_trajectories, horizon + 1, policy=d.policy, init=init or d.init, task=d.task,
         seed=d.seed + EVAL_SEED_OFFSET,
     )
 

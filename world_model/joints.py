@@ -32,14 +32,17 @@ class JointLayout:
         types: ``"revolute"`` or ``"prismatic"``, per joint.
         scales: per prismatic joint, the image's normalised units (the frame spans ``[-1, 1]``)
             per unit of ``q`` (per metre), from the renderer's camera; 0 for a revolute joint.
-        spans: per joint, the half-side of its body's template in normalised image units
-            (1: the whole frame); a small body drawn from a template of its own size is drawn
-            from finer pixels.
+        span: the half-side of the bodies' templates in normalised image units (1: the whole
+            frame), enough for the largest body about its pivot.
+        sizes: per body, its rough extent ``(length, half-width)`` in normalised image units,
+            the shape the decoder's template starts from (a link from its pivot, a sliding body
+            about its centre); None: the decoder's default start.
     """
 
     types: tuple[str, ...]
     scales: tuple[float, ...]
-    spans: tuple[float, ...]
+    span: float
+    sizes: tuple[tuple[float, float], ...] | None = None
 
     @property
     def revolute(self) -> tuple[bool, ...]:
@@ -61,7 +64,7 @@ def joint_layout(system: str) -> JointLayout:
         raise ValueError(f"unknown system {system!r}; expected one of {sorted(JOINT_TYPES)}")
     types = JOINT_TYPES[system]
     if PRISMATIC not in types:
-        return JointLayout(types, (0.0,) * len(types), (1.0,) * len(types))
+        return JointLayout(types, (0.0,) * len(types), 1.0)
     from lagnet_envs.physics import CartPoleParams
     from lagnet_envs.render import CARTPOLE_SCENE, cartpole_extent
 
@@ -70,4 +73,6 @@ def joint_layout(system: str) -> JointLayout:
     reach = params.reach  # the pole's length 2 l; the scene's lengths are in units of it
     cart = 0.5 * scene.cart_length * reach * per_metre  # the cart's half-length
     pole = (1.0 + 0.5 * scene.cart_height) * reach * per_metre  # the pole, its width and the cap
-    return JointLayout(types, (per_metre, 0.0), (1.5 * cart, 1.2 * pole))
+    sizes = ((cart, 0.5 * scene.cart_height * reach * per_metre),  # the cart: half-length, half-height
+             (reach * per_metre, 0.5 * 0.25 * reach * per_metre))  # the pole: length, half its default width
+    return JointLayout(types, (per_metre, 0.0), min(1.0, 1.2 * max(cart, pole)), sizes)

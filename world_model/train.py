@@ -44,18 +44,37 @@ class TrainResult:
     history: list[dict[str, float]]
 
 
+def task_targets(data: datasets.Dataset, tasks: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """The rewards and terminations of every task of ``tasks`` on ``data``'s transitions, one column
+    per task, ``(N, T - 1, len(tasks))`` each: the tasks' own reward and termination functions of
+    the stored states and inputs (the data's own task's columns equal its stored ones)."""
+    from lagnet_envs.tasks import task_for
+
+    params = data.meta.get("params", {})
+    rewards, terminated = [], []
+    for name in tasks:
+        task = task_for(data.system, task=name, **params)
+        torques = data.actions[..., 0].astype(np.float64)
+        rewards.append(task.reward(data.states[:, :-1], torques, data.states[:, 1:]))
+        terminated.append(task.terminated(data.states[:, 1:]))
+    return np.stack(rewards, -1).astype(np.float32), np.stack(terminated, -1)
+
+
 class TensorData:
     """A dataset as torch tensors, batches cut from the shared frames without copying them all.
 
     Args:
         data: a :class:`lagnet_envs.datasets.Dataset`.
+        tasks: the model's tasks; several give per-task rewards and terminations
+            (:func:`task_targets`), ``(N, T - 1, tasks)``.
     """
 
-    def __init__(self, data: datasets.Dataset) -> None:
+    def __init__(self, data: datasets.Dataset, *, tasks: tuple[str, ...] = ()) -> None:
         self.frames = torch.from_numpy(np.ascontiguousarray(data.frames))  # (N, T+2, H, W) uint8
         self.actions = torch.from_numpy(np.ascontiguousarray(data.actions)).float()
-        self.rewards = torch.from_numpy(np.ascontiguousarray(data.rewards)).float()
-        self.terminated = torch.from_numpy(np.ascontiguousarray(data.terminated))
+        rewards, terminated = task_targets(data, tasks) if len(tasks) > 1 else (data.rewards, data.terminated)
+        self.rewards = torch.from_numpy(np.ascontiguousarray(rewards)).float()
+        self.terminated = torch.from_numpy(np.ascontiguousarray(terminated))
         self.states = torch.from_numpy(np.ascontiguousarray(data.states))
         self.encoded: tuple[Tensor, Tensor] | None = None  # see cache_encodings
 
@@ -78,7 +97,8 @@ class TensorData:
         obs = self.frames[traj.unsqueeze(1), t.unsqueeze(1) + torch.arange(3)]  # (B, 3, H, W)
         b = len(flat_idx)
         return Batch(obs.unsqueeze(1), self.actions.new_zeros(b, 0, self.actions.shape[2]),
-                     self.rewards.new_zeros(b, 0), self.terminated.new_zeros(b, 0))
+                     self.rewards.new_zeros(b, 0, *self.rewards.shape[2:]),
+                     self.terminated.new_zeros(b, 0, *self.terminated.shape[2:]))
 
     def batch(self, idx: Tensor) -> Batch:
         obs = self.frames[idx].unfold(1, 3, 1).permute(0, 1, 4, 2, 3)  # (B, T, 3, H, W)
@@ -90,7 +110,7 @@ def make_data(config: Config) -> tuple[datasets.Dataset, datasets.Dataset]:
     """The run's train and test splits, generated from the config's data seed."""
     d = config.data
     data = datasets.generate(
-        config.model.system, d.num_trajectories, d.horizon, policy=d.policy, init=d.init, seed=d.seed
+        config.model.system, d.num_trajectories, d.horizon, policy=d.policy, init=d.init, task=d.task, seed=d.seed
     )
     return data.split(d.test_fraction)
 
@@ -287,10 +307,11 @@ def _setup(
     _set_threads(tc, world)
     model, optimizer, history, start_epoch = _build(config, out / "checkpoint.safetensors", resume=resume)
     train_np, test_np = data if data is not None else make_data(config)
-    train_data, test_data = TensorData(train_np), TensorData(test_np)
+    train_data, test_data = TensorData(train_np, tasks=model.tasks), TensorData(test_np, tasks=model.tasks)
     if not resume:
-        model.reward_mean.fill_(float(train_data.rewards.mean()))
-        model.reward_std.fill_(float(train_data.rewards.std().clamp_min(1e-6)))
+        per_task = train_data.rewards.reshape(-1, len(model.tasks))
+        model.reward_mean.copy_(per_task.mean(0).reshape(model.reward_mean.shape))
+        model.reward_std.copy_(per_task.std(0).clamp_min(1e-6).reshape(model.reward_std.shape))
     module: nn.Module = _LossModule(model, config)
     if world > 1:
         # The potential's output bias never gets a gradient (only dV/dq enters the equations of
