@@ -32,7 +32,7 @@ FORMAT = "lagnet-checkpoint"
 FORMAT_VERSION = 1
 PRETRAINED_DIR = Path(__file__).parent / "pretrained"
 #: Shipped checkpoints by name.
-PRETRAINED = {"pendulum": "pendulum.safetensors", "acrobot": "acrobot.safetensors"}
+PRETRAINED = {"pendulum": "pendulum.safetensors", "acrobot": "acrobot.safetensors", "cartpole": "cartpole.safetensors"}
 
 
 class CheckpointError(ValueError):

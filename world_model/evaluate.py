@@ -17,6 +17,8 @@ import torch
 
 from lagnet_envs import datasets
 from world_model.checkpoint import atomic_paths
+from world_model.joints import joint_layout
+from world_model.lagrangian import configuration_features
 from world_model.model import LagNetViP
 
 __all__ = [
@@ -24,10 +26,11 @@ __all__ = [
     "eval_data", "HORIZONS", "WINDOWS", "plot_error_curves", "write_gif",
 ]
 
-#: Rollout steps evaluated (the pendulum's training sequences cover 9, the acrobot's 3).
-HORIZONS = {"pendulum": 100, "acrobot": 20}
+#: Rollout steps evaluated (the pendulum's and the cartpole's training sequences cover 9, the acrobot's 3).
+HORIZONS = {"pendulum": 100, "acrobot": 20, "cartpole": 60}
 #: Reported windows of rollout steps, ``(first, last)`` inclusive.
-WINDOWS = {"pendulum": ((1, 9), (10, 20), (21, 100)), "acrobot": ((1, 3), (4, 6), (7, 20))}
+WINDOWS = {"pendulum": ((1, 9), (10, 20), (21, 100)), "acrobot": ((1, 3), (4, 6), (7, 20)),
+           "cartpole": ((1, 9), (10, 20), (21, 60))}
 #: The valid prediction horizon counts the steps before the per-step MSE first exceeds this.
 VALID_MSE = 1e-2
 EVAL_SEED_OFFSET = 10_000  # evaluation data never shares a seed with training data
@@ -68,12 +71,15 @@ def valid_horizon(curve: np.ndarray, threshold: float = VALID_MSE) -> int:
 
 @torch.no_grad()
 def angle_recovery(model: LagNetViP, data: datasets.Dataset) -> dict[str, list[float]]:
-    """How well an angle model's ``z = (q, q_dot)`` recovers the true joint angles and velocities.
+    """How well a joint model's ``z = (q, q_dot)`` recovers the true joint coordinates and velocities.
 
-    For each joint, over all observations of ``data``: the sign ``s`` and offset ``c`` that
-    best align ``q`` with the true angle ``theta`` (``q ~ s theta + c`` on the circle), the
-    median of ``|wrap(q - s theta - c)|`` in degrees, and the correlation of ``q_dot`` with
-    ``s theta_dot``.
+    For each revolute joint, over all observations of ``data``: the sign ``s`` and offset ``c``
+    that best align ``q`` with the true angle ``theta`` (``q ~ s theta + c`` on the circle), the
+    median of ``|wrap(q - s theta - c)|`` in degrees (``median_angle_error_deg``), and the
+    correlation of ``q_dot`` with ``s theta_dot``. For each prismatic joint (whose ``q`` is
+    metric, the camera fixing its scale and direction) the offset ``c`` (the mean of ``q - x``)
+    and the median of ``|q - x - c|`` in cm (``median_position_error_cm``). ``velocity_corr`` and
+    ``sign`` have one entry per joint, in the order of ``q``.
     """
     obs = np.ascontiguousarray(data.obs.reshape(-1, *data.obs.shape[2:]))
     z = torch.cat([model.encode(torch.from_numpy(obs[i : i + 1000])) for i in range(0, len(obs), 1000)])
@@ -81,8 +87,16 @@ def angle_recovery(model: LagNetViP, data: datasets.Dataset) -> dict[str, list[f
     n = model.config.q_dim
     states = data.states.reshape(-1, data.states.shape[-1])
     out: dict[str, list[float]] = {"median_angle_error_deg": [], "velocity_corr": [], "sign": []}
+    revolute = model.revolute
     for i in range(n):
         q, qd, theta, theta_dot = z[:, i], z[:, n + i], states[:, i], states[:, n + i]
+        if not revolute[i]:
+            diff = q - theta
+            err = float(np.median(np.abs(diff - diff.mean())))
+            out.setdefault("median_position_error_cm", []).append(100 * err)
+            out["velocity_corr"].append(float(np.corrcoef(qd, theta_dot)[0, 1]) if qd.std() > 0 else 0.0)
+            out["sign"].append(1.0)
+            continue
         best = None
         for sign in (1.0, -1.0):
             diff = q - sign * theta
@@ -141,19 +155,25 @@ def energy_drift(model: LagNetViP, data: datasets.Dataset, *, steps: int = 100, 
 
 @torch.no_grad()
 def angle_r2(model: LagNetViP, data: datasets.Dataset) -> float:
-    """R^2 of the best linear map from the learned ``q`` (an angle model's ``(cos q, sin q)``) to
-    ``(cos, sin)`` of the true angles.
+    """R^2 of the best linear map from the learned ``q`` (an angle model's ``(cos q, sin q)``, and
+    positions as they are) to ``(cos, sin)`` of the true angles (and the true positions).
 
     Fitted by least squares on the first half of the observations, scored on the second.
     """
     obs = np.ascontiguousarray(data.obs.reshape(-1, *data.obs.shape[2:]))
     z = model.encode(torch.from_numpy(obs))
-    # An angle model's q is a point on the circle: its linear features are (cos q, sin q).
-    q = (model.latent_observation(z)[:, : 2 * model.config.q_dim] if model.angles else z[:, : model.config.q_dim])
-    q = q.double().numpy()
+    # An angle model's q is a point on the circle: its linear features are (cos q, sin q); a
+    # position's is itself.
     n_q = data.states.shape[-1] // 2
     angles = data.states[..., :n_q].reshape(-1, n_q)
-    target = np.concatenate([np.cos(angles), np.sin(angles)], axis=1)
+    revolute = joint_layout(model.config.system).revolute
+    if all(revolute):
+        q = (model.latent_observation(z)[:, : 2 * n_q] if model.angles else z[:, :n_q])
+        target = np.concatenate([np.cos(angles), np.sin(angles)], axis=1)
+    else:
+        q = configuration_features(z[:, :n_q], model.revolute) if model.angles else z[:, :n_q]
+        target = configuration_features(angles, revolute)
+    q = q.double().numpy()
     features = np.concatenate([q, np.ones((len(q), 1))], axis=1)
     half = len(q) // 2
     coef, *_ = np.linalg.lstsq(features[:half], target[:half], rcond=None)
@@ -313,7 +333,9 @@ def summary_lines(metrics: dict[str, Any]) -> list[str]:
             lines.append(f"  {name:>10}: {recon}{windows}  horizon {s['valid_horizon']}")
         if "angle_recovery" in block:
             rec = block["angle_recovery"]
-            lines.append("  angles: median error " + ", ".join(f"{x:.2f}" for x in rec["median_angle_error_deg"])
+            position = "".join(f"{x:.2f} cm, " for x in rec.get("median_position_error_cm", []))
+            lines.append(("  coordinates" if position else "  angles") + ": median error " + position
+                         + ", ".join(f"{x:.2f}" for x in rec["median_angle_error_deg"])
                          + " deg; q_dot correlation " + ", ".join(f"{x:.4f}" for x in rec["velocity_corr"]))
     lines.append(f"angle R^2 of a linear map of q: {metrics['angle_r2']:.3f}")
     if "energy_drift" in metrics:

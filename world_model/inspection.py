@@ -1,11 +1,12 @@
 """``lagnet inspect``: the physics a LagNetViP recovered, against the true system's.
 
 A Lagrangian is defined up to a factor (``a L`` has the same motion as ``L``, with forces
-``a tau``), and an angle model's coordinates are the true joint angles up to a sign and an
-offset per joint (its encoder's chart). So the learned mass matrix ``D``, potential ``V`` and
-input matrix ``B`` can equal the true ones only after that gauge: with ``q = s theta + c``
-(``S = diag(s)``), ``S D(q) S = a D_true(theta)``, ``V(q) = a V_true(theta) + const`` and
-``S B(q) = a B_true(theta)``.
+``a tau``), and a joint model's coordinates are the true ones up to its encoder's chart: per
+revolute joint a sign and an offset, per prismatic joint an offset (the decoder's fixed camera
+scale and direction make the position metric). So the learned mass matrix ``D``, potential
+``V`` and input matrix ``B`` can equal the true ones only after that gauge: with
+``q = s theta + c`` (``S = diag(s)``, ``s = 1`` for a prismatic joint), ``S D(q) S = a D_true(theta)``,
+``V(q) = a V_true(theta) + const`` and ``S B(q) = a B_true(theta)``.
 
 :func:`physics_report` finds ``s`` and ``c`` from encoded frames of known configurations
 (circular means, as :func:`world_model.evaluate.angle_recovery`), fits the one scale ``a`` on
@@ -41,11 +42,16 @@ from world_model.model import LagNetViP
 __all__ = ["joint_gauge", "learned_quantities", "physics_report", "plot_report", "inspect"]
 
 
-def joint_gauge(q: np.ndarray, theta: np.ndarray) -> tuple[float, float, float]:
+def joint_gauge(q: np.ndarray, theta: np.ndarray, *, revolute: bool = True) -> tuple[float, float, float]:
     """Sign ``s`` and offset ``c`` with ``q ~ s theta + c`` on the circle, and the median error (rad).
 
-    ``q``, ``theta``: one joint's model and true angles ``(N,)``.
+    ``q``, ``theta``: one joint's model and true angles ``(N,)``. A prismatic joint
+    (``revolute=False``): ``s = 1``, ``c`` the mean of ``q - theta``, the median error in its units.
     """
+    if not revolute:
+        diff = q - theta
+        offset = float(diff.mean())
+        return 1.0, offset, float(np.median(np.abs(diff - offset)))
     best: tuple[float, float, float] | None = None
     for sign in (1.0, -1.0):
         diff = q - sign * theta
@@ -74,8 +80,9 @@ def _lstsq_scale(learned: np.ndarray, true: np.ndarray) -> float:
     return float((learned * true).sum() / (true * true).sum())
 
 
-def _to_model(theta: np.ndarray, sign: np.ndarray, offset: np.ndarray) -> np.ndarray:
-    return np.angle(np.exp(1j * (sign * theta + offset)))
+def _to_model(theta: np.ndarray, sign: np.ndarray, offset: np.ndarray, revolute: tuple[bool, ...]) -> np.ndarray:
+    q = sign * theta + offset
+    return np.where(np.array(revolute), np.angle(np.exp(1j * q)), q)
 
 
 def _in_true_frame(learned: dict[str, np.ndarray], sign: np.ndarray) -> dict[str, np.ndarray]:
@@ -123,36 +130,62 @@ def physics_report(model: LagNetViP, *, configurations: int = 2000, seed: int = 
     theta = data.states[:, 0, :n]
     obs = torch.from_numpy(np.ascontiguousarray(data.obs[:, 0])).to(next(model.parameters()).device)
     q_enc = model.encode(obs)[:, :n].double().cpu().numpy()
-    gauge = [joint_gauge(q_enc[:, i], theta[:, i]) for i in range(n)]
+    revolute = model.revolute
+    gauge = [joint_gauge(q_enc[:, i], theta[:, i], revolute=revolute[i]) for i in range(n)]
     sign = np.array([g[0] for g in gauge])
     offset = np.array([g[1] for g in gauge])
-    lq = _in_true_frame(learned_quantities(model, _to_model(theta, sign, offset)), sign)
+    lq = _in_true_frame(learned_quantities(model, _to_model(theta, sign, offset, revolute)), sign)
     report = _errors(lq, true_quantities(theta, params))
-    goal = potential_maximum(model)
-    goal_theta = np.angle(np.exp(1j * sign * (goal.q.double().cpu().numpy() - offset)))
-    v_true = physics.potential(goal_theta, params)
-    grid = np.linspace(-np.pi, np.pi, 721)
-    v_max = physics.potential(np.stack(np.meshgrid(*([grid] * n), indexing="ij"), -1).reshape(-1, n), params).max()
     report.update({
         "system": system,
         "configurations": configurations,
         "seed": seed,
         "gauge": {"sign": sign.tolist(), "offset_rad": offset.tolist(),
-                  "median_encoder_error_deg": [float(np.degrees(g[2])) for g in gauge]},
-        "potential_maximum": {"theta_rad": goal_theta.tolist(),
-                              "true_potential_there_over_true_maximum": float(v_true / v_max)},
+                  "median_encoder_error_deg": [float(np.degrees(g[2])) for g, r in zip(gauge, revolute, strict=True)
+                                               if r]},
+        "potential_maximum": _potential_maximum(model, params, sign, offset),
     })
+    if not all(revolute):  # the positions' offsets and errors in their units (m)
+        report["gauge"]["median_encoder_error_m"] = [g[2] for g, r in zip(gauge, revolute, strict=True) if not r]
     report["_gauge_arrays"] = (sign, offset)  # for plot_report; dropped from the JSON
     return report
 
 
+def _potential_maximum(model: LagNetViP, params: physics.Params, sign: np.ndarray, offset: np.ndarray) -> dict:
+    """Where the learned potential is highest, in true coordinates, and the true potential there
+    over its maximum (1: the learned maximum is the true one). A chain with prismatic joints is
+    searched over its angles on a grid, its positions at their true origin."""
+    revolute = model.revolute
+    n = len(revolute)
+    grid = np.linspace(-np.pi, np.pi, 721)
+    if all(revolute):
+        goal = potential_maximum(model)
+        goal_theta = np.angle(np.exp(1j * sign * (goal.q.double().cpu().numpy() - offset)))
+        v_max = physics.potential(np.stack(np.meshgrid(*([grid] * n), indexing="ij"), -1).reshape(-1, n),
+                                  params).max()
+    else:
+        angles = [i for i in range(n) if revolute[i]]
+        mesh = np.stack(np.meshgrid(*([grid] * len(angles)), indexing="ij"), -1).reshape(-1, len(angles))
+        theta = np.zeros((len(mesh), n))
+        theta[:, angles] = mesh
+        learned = learned_quantities(model, _to_model(theta, sign, offset, revolute))["V"]
+        goal_theta = theta[int(np.argmax(learned))]
+        v_max = physics.potential(theta, params).max()
+    v_true = physics.potential(goal_theta, params)
+    return {"theta_rad": goal_theta.tolist(), "true_potential_there_over_true_maximum": float(v_true / v_max)}
+
+
 def _slices(system: str) -> list[tuple[str, np.ndarray]]:
     """Configurations to plot along, ``(label, theta (K, n))``: the pendulum's angle; the acrobot's
-    ``theta1`` at ``theta2 = 0`` and ``theta2`` at ``theta1 = 0``."""
+    ``theta1`` at ``theta2 = 0`` and ``theta2`` at ``theta1 = 0``; the cartpole's ``x`` at
+    ``theta = 0`` and ``theta`` at ``x = 0``."""
     grid = np.linspace(-np.pi, np.pi, 181)
     if system == "pendulum":
         return [("theta", grid[:, None])]
     zero = np.zeros_like(grid)
+    if system == "cartpole":
+        rail = np.linspace(-1.0, 1.0, 181)  # the wide starts' positions (m)
+        return [("x (theta = 0)", np.stack([rail, zero], -1)), ("theta (x = 0)", np.stack([zero, grid], -1))]
     return [("theta1 (theta2 = 0)", np.stack([grid, zero], -1)), ("theta2 (theta1 = 0)", np.stack([zero, grid], -1))]
 
 
@@ -170,9 +203,9 @@ def plot_report(path: str | os.PathLike, model: LagNetViP, report: dict[str, Any
     slices = _slices(system)
     fig, axes = plt.subplots(len(slices), 3, figsize=(12, 3.2 * len(slices)), squeeze=False)
     for row, (label, theta) in zip(axes, slices, strict=True):
-        lq = _in_true_frame(learned_quantities(model, _to_model(theta, sign, offset)), sign)
+        lq = _in_true_frame(learned_quantities(model, _to_model(theta, sign, offset, model.revolute)), sign)
         tq = true_quantities(theta, params)
-        x = theta[:, 0] if label.startswith("theta1") or system == "pendulum" else theta[:, 1]
+        x = theta[:, 0] if label.startswith(("theta1", "x")) or system == "pendulum" else theta[:, 1]
         v_shift = (lq["V"] / a - tq["V"]).mean()
         curves = {
             "V (J)": (lq["V"] / a - v_shift, tq["V"]),
@@ -182,7 +215,7 @@ def plot_report(path: str | os.PathLike, model: LagNetViP, report: dict[str, Any
         for ax, (name, (learned, true)) in zip(row, curves.items(), strict=True):
             ax.plot(x, true, color="k", lw=1.5, label="true")
             ax.plot(x, learned, "--", color="tab:orange", lw=1.5, label="learned / a")
-            ax.set_xlabel(f"{label} (rad)")
+            ax.set_xlabel(f"{label} ({'m' if label.startswith('x') else 'rad'})")
             ax.set_title(name)
         row[0].legend(loc="best", fontsize=8)
     err = report["median_relative_error"]

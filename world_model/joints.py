@@ -13,15 +13,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from lagnet_envs.physics import PRISMATIC, REVOLUTE, SYSTEMS
+
 __all__ = ["REVOLUTE", "PRISMATIC", "JOINT_TYPES", "JointLayout", "joint_layout"]
 
-REVOLUTE, PRISMATIC = "revolute", "prismatic"
-#: The joints of each system, in the order of its configuration ``q``.
-JOINT_TYPES = {
-    "pendulum": (REVOLUTE,),
-    "acrobot": (REVOLUTE, REVOLUTE),
-    "cartpole": (PRISMATIC, REVOLUTE),
-}
+#: The joints of each system, in the order of its configuration ``q`` (the physics' declaration).
+JOINT_TYPES = {name: tuple(params.joints) for name, params in SYSTEMS.items()}
 
 
 @dataclass(frozen=True)
@@ -73,6 +70,9 @@ def joint_layout(system: str) -> JointLayout:
     reach = params.reach  # the pole's length 2 l; the scene's lengths are in units of it
     cart = 0.5 * scene.cart_length * reach * per_metre  # the cart's half-length
     pole = (1.0 + 0.5 * scene.cart_height) * reach * per_metre  # the pole, its width and the cap
-    sizes = ((cart, 0.5 * scene.cart_height * reach * per_metre),  # the cart: half-length, half-height
-             (reach * per_metre, 0.5 * 0.25 * reach * per_metre))  # the pole: length, half its default width
+    # The cart: its half-length and half-height. The pole: its length, and a half-width of 0.7 of
+    # it, a wide blur whose turning every frame's pole overlaps, so that the angle's gradient
+    # reaches any pole from the first step (a pole-wide start leaves frames whose pole is more
+    # than its width away without one: their angles stayed random for 750 steps).
+    sizes = ((cart, 0.5 * scene.cart_height * reach * per_metre), (reach * per_metre, 0.7 * reach * per_metre))
     return JointLayout(types, (per_metre, 0.0), min(1.0, 1.2 * max(cart, pole)), sizes)

@@ -39,6 +39,12 @@ def torch_mass_matrix(q: Tensor, params: physics.Params) -> Tensor:
     """:func:`lagnet_envs.physics.mass_matrix` written in torch (differentiable): ``(B, n) -> (B, n, n)``."""
     if isinstance(params, physics.PendulumParams):
         return params.m * params.l**2 / 3.0 * torch.ones_like(q)[..., None]
+    if isinstance(params, physics.CartPoleParams):  # docs/cartpole.md: a uniform rod hinged on the cart
+        p = params
+        d12 = p.m_pole * p.l * torch.cos(q[..., 1])
+        d11 = torch.full_like(d12, p.m_cart + p.m_pole)
+        d22 = torch.full_like(d12, 4.0 / 3.0 * p.m_pole * p.l**2)
+        return torch.stack([torch.stack([d11, d12], -1), torch.stack([d12, d22], -1)], -2)
     p = params
     c2 = torch.cos(q[..., 1])
     d11 = p.m1 * p.lc1**2 + p.m2 * (p.l1**2 + p.lc2**2 + 2 * p.l1 * p.lc2 * c2) + p.i1 + p.i2
@@ -51,6 +57,8 @@ def torch_potential(q: Tensor, params: physics.Params) -> Tensor:
     """:func:`lagnet_envs.physics.potential` written in torch: ``(B, n) -> (B,)``."""
     if isinstance(params, physics.PendulumParams):
         return params.m * params.g * params.l / 2.0 * torch.cos(q[..., 0])
+    if isinstance(params, physics.CartPoleParams):
+        return params.m_pole * params.g * params.l * torch.cos(q[..., 1])
     p = params
     t1, t2 = q[..., 0], q[..., 1]
     return -p.g * ((p.m1 * p.lc1 + p.m2 * p.l1) * torch.cos(t1) + p.m2 * p.lc2 * torch.cos(t1 + t2))
@@ -60,7 +68,7 @@ def analytic_dynamics(system: str) -> tuple[wm.LagrangianDynamics, physics.Param
     """:class:`LagrangianDynamics` with the true ``D``, ``V`` and ``tau = B u`` of ``system`` (float64)."""
     params = physics.params_for(system)
     n = params.q_dim
-    b = torch.from_numpy(physics.input_matrix(np.zeros(n), params))  # (n, 1), constant for both systems
+    b = torch.from_numpy(physics.input_matrix(np.zeros(n), params))  # (n, 1), constant for every system
 
     def forces(q: Tensor, u: Tensor) -> Tensor:
         return (b @ u.unsqueeze(-1)).squeeze(-1)
