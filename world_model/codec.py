@@ -120,7 +120,7 @@ class StackedFrameCodec(nn.Module):
         return z
 
     def loss_terms(self, batch, *, step: Stepper, dt: float, terms: tuple[str, ...], freeze_encoder: bool,
-                   rollout_starts: int) -> LossTerms:
+                   rollout_starts: int, track: float = 0.0) -> LossTerms:
         """The paper's ``L_ae``, ``L_dyn``, ``L_lat`` on stacked observations (means of squared errors)."""
         obs, actions = batch.obs, batch.actions
         b, t = obs.shape[:2]
@@ -297,8 +297,42 @@ class JointCodec(nn.Module):
         return frames.unfold(1, self.config.frames, 1).permute(0, 1, 4, 2, 3)
 
     # ------------------------------------------------------------------ training
+    #: A tracked proposal replaces a frame's encoding when it reconstructs the frame with at most
+    #: this fraction of the encoding's squared error.
+    TRACK_RATIO = 0.5
+
+    def tracking_pull(self, q: Tensor, frames: Tensor) -> Tensor:
+        """The tracking term of coordinates ``q (B, F, n)`` encoded from consecutive ``frames (B, F, H, W)``.
+
+        Forward in time, frame ``t``'s proposal is the extrapolation ``2 q_{t-1} - q_{t-2}`` of its
+        two tracked predecessors (revolute differences wrapped); where the proposal's drawing is at
+        most :data:`TRACK_RATIO` times as far (squared error) from the frame as its own encoding's,
+        it replaces that encoding in the track. Then backward in time from that track. The term is
+        the mean over frames of the squared (wrapped) distance from ``q`` to the tracked
+        coordinates, zero where no proposal won: it moves the encoder only where a neighbour's
+        motion explains a frame far better, which is where the chart folded.
+        """
+        with torch.no_grad():
+            tracked, changed = q.detach().clone(), torch.zeros(q.shape[:2], dtype=torch.bool, device=q.device)
+            f = q.shape[1]
+            for order in (range(2, f), range(f - 3, -1, -1)):
+                for t in order:
+                    a, b = (t - 1, t - 2) if order.step > 0 else (t + 1, t + 2)
+                    proposal = wrap_joints(tracked[:, a] + wrap_joints(tracked[:, a] - tracked[:, b], self.revolute),
+                                           self.revolute)
+                    own, theirs = (self._frame_error(c, frames[:, t]) for c in (tracked[:, t], proposal))
+                    better = theirs < self.TRACK_RATIO * own
+                    tracked[better, t] = proposal[better]
+                    changed[better, t] = True
+        pull = wrap_joints(q - tracked, self.revolute).square().sum(-1)  # (B, F)
+        return (pull * changed.to(pull.dtype)).mean()
+
+    def _frame_error(self, q: Tensor, frames: Tensor) -> Tensor:
+        """Squared error per frame of the drawing of ``q (B, n)`` against ``frames (B, H, W)``: ``(B,)``."""
+        return (self.decode_configurations(q[:, None])[:, 0] - frames).square().mean((-1, -2))
+
     def loss_terms(self, batch, *, step: Stepper, dt: float, terms: tuple[str, ...], freeze_encoder: bool,
-                   rollout_starts: int) -> LossTerms:
+                   rollout_starts: int, track: float = 0.0) -> LossTerms:
         """The three terms on frames rather than stacked observations.
 
         Each of the ``T + 2`` frames of a sequence is encoded once. ``L_ae``: every frame
@@ -307,7 +341,8 @@ class JointCodec(nn.Module):
         rollout's coordinates against the encoded ones, revolute ones by wrapped difference
         (rad^2), prismatic ones by plain difference, from the first ``rollout_starts``
         observations, so that each sequence trains several horizons. With ``freeze_encoder``
-        the encodings are fixed targets (the dynamics catch up).
+        the encodings are fixed targets (the dynamics catch up). ``track > 0`` adds that weight
+        times :meth:`tracking_pull` of the sequence's frames to ``L_ae``.
         """
         obs, actions = batch.obs, batch.actions
         b, t = obs.shape[:2]
@@ -325,6 +360,8 @@ class JointCodec(nn.Module):
         ae = dyn = lat = zero
         if "ae" in terms:
             ae = (self.decode_configurations(q) - x).square().mean()
+            if track > 0 and q.shape[1] > 3 and not freeze_encoder:
+                ae = ae + track * self.tracking_pull(q, x)
         if t > 1 and ("dyn" in terms or "lat" in terms):
             k = t - 1
             s = max(1, min(rollout_starts, k)) if "lat" in terms else 1

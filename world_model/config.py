@@ -215,6 +215,12 @@ class TrainConfig:
         joint_lr: the learning rate of the joint phase.
         gamma: weight of the latent term ``L_lat``.
         reward_weight: weight of the reward (and termination) head losses.
+        track: joint models: weight of the auto-encoder's tracking term (0: none). The
+            warm-up then reads whole sequences, and a frame whose extrapolation from its two
+            (tracked) neighbours in time reconstructs it at least twice better than its own
+            encoding pulls the encoder towards it (:meth:`world_model.codec.JointCodec.tracking_pull`):
+            a chart that folds a region of frames onto a look-alike configuration (the
+            cartpole's pole lying along the cart, pointing one way or the other) unfolds.
     """
 
     epochs: int = 100
@@ -230,6 +236,7 @@ class TrainConfig:
     warmup_epochs: int = 0  # first epochs train the auto-encoder (and heads) alone, if "ae" is kept
     dynamics_warmup_epochs: int = 0  # then epochs with the encoder frozen, so the dynamics catch up
     joint_lr: float | None = None  # learning rate once everything trains jointly (default: lr)
+    track: float = 0.0  # joint models: the auto-encoder's tracking term (whole sequences in the warm-up)
     seed: int = 0
     threads: int = 0  # torch threads per process; 0 leaves torch's default
 
@@ -243,7 +250,7 @@ class TrainConfig:
                           ("seed", 0), ("threads", 0)):
             _check_int(f"train.{name}", getattr(self, name), low)
         _check_real("train.lr", self.lr, low=0.0)
-        for name in ("weight_decay", "gamma", "reward_weight", "grad_clip"):
+        for name in ("weight_decay", "gamma", "reward_weight", "grad_clip", "track"):
             _check_real(f"train.{name}", getattr(self, name), low=0.0, low_open=False)
         try:
             _check_int("train.rollout_starts", self.rollout_starts, 1)
@@ -374,7 +381,7 @@ PRESETS: dict[str, Config] = {
                       composite="max"),
         DataConfig(8_000, 10, "centred", task="swingup"),
         TrainConfig(epochs=39, batch_size=256, lr=3e-3, warmup_epochs=3, dynamics_warmup_epochs=36,
-                    rollout_starts=1, gamma=1.0, lr_decay=0.05, threads=1),
+                    rollout_starts=1, gamma=1.0, lr_decay=0.05, threads=1, track=1e-2),
     ),
     # Tiny runs for tests and smoke checks.
     "tiny-pendulum": Config(
@@ -401,7 +408,7 @@ PRESETS: dict[str, Config] = {
         _system_model("cartpole", coordinates="angles", integrator="rk4", hidden=16, head_hidden=8,
                       velocity="fitted", composite="max"),
         DataConfig(40, 4, "centred", task="swingup"),
-        TrainConfig(epochs=2, batch_size=8, warmup_epochs=1, dynamics_warmup_epochs=1),
+        TrainConfig(epochs=2, batch_size=8, warmup_epochs=1, dynamics_warmup_epochs=1, track=1e-2),
     ),
     "tiny-acrobot-angles": Config(
         "tiny-acrobot-angles",

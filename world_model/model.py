@@ -385,18 +385,20 @@ class LagNetViP(nn.Module):
         reward_weight: float,
         freeze_encoder: bool = False,
         rollout_starts: int = 1,
+        track: float = 0.0,
     ) -> Losses:
         """The LagNetViP loss ``L_ae + L_dyn + gamma L_lat`` over the kept ``terms``, plus the heads.
 
         ``L_ae`` reconstructs every observation; ``L_dyn`` decodes the latent rollout from the
         first encoded observation against observations 1..T-1; ``L_lat`` compares that
         rollout with the encodings. All are means of squared errors; the codec computes them
-        (:meth:`world_model.codec.JointCodec.loss_terms`, where ``rollout_starts`` applies).
-        The heads read every observation's :meth:`latent_observation`.
+        (:meth:`world_model.codec.JointCodec.loss_terms`, where ``rollout_starts`` and ``track``
+        apply; the tracking term, weighted by ``track``, is added to ``L_ae``). The heads read
+        every observation's :meth:`latent_observation`.
         """
         ae, dyn, lat, features = self.codec.loss_terms(
             batch, step=self._rollout_step, dt=self.config.dt, terms=terms, freeze_encoder=freeze_encoder,
-            rollout_starts=rollout_starts)
+            rollout_starts=rollout_starts, track=track)
         reward, done = self._head_losses(batch, features)
         total = ae + dyn + gamma * lat + reward_weight * (reward + done)
         return Losses(total, ae, dyn, lat, reward, done)

@@ -126,7 +126,7 @@ class _LossModule(nn.Module):
     def forward(self, batch: Batch, terms: tuple[str, ...], freeze_encoder: bool = False) -> Losses:
         t = self.train_config
         return self.model.losses(batch, terms=terms, gamma=t.gamma, reward_weight=t.reward_weight,
-                                 freeze_encoder=freeze_encoder, rollout_starts=t.rollout_starts)
+                                 freeze_encoder=freeze_encoder, rollout_starts=t.rollout_starts, track=t.track)
 
 
 def _dist_info() -> tuple[int, int]:
@@ -372,19 +372,22 @@ def _train_epoch(run: _Run, epoch: int, *, progress: bool) -> dict[str, Any]:
     tc = run.config.train
     phase, terms = _start_phase(run, epoch)
     gen = torch.Generator().manual_seed(tc.seed * 1_000_003 + epoch)
-    # The auto-encoder warm-up draws single observations: ten times the steps per epoch.
+    # The auto-encoder warm-up draws single observations: ten times the steps per epoch (tracking:
+    # whole sequences, batch_size / horizon of them a step, about as many frames).
     data = run.train_data
-    get = data.observations if phase == "ae" else data.batch
-    n_items = len(data) * (data.horizon if phase == "ae" else 1)
+    tracking = phase == "ae" and tc.track > 0 and run.model.angles
+    get = data.observations if phase == "ae" and not tracking else data.batch
+    n_items = len(data) * (data.horizon if phase == "ae" and not tracking else 1)
+    batch_size = max(1, tc.batch_size // data.horizon) if tracking else tc.batch_size
     perm = torch.randperm(n_items, generator=gen)
-    steps = n_items // tc.batch_size
-    per_rank = tc.batch_size // run.world
+    steps = n_items // batch_size
+    per_rank = batch_size // run.world
     sums = dict.fromkeys(LOSS_NAMES, 0.0)
     t0 = time.perf_counter()
     bar = tqdm(range(steps), desc=f"epoch {epoch + 1}/{tc.epochs}", disable=not progress or run.rank != 0,
                leave=False)
     for step in bar:
-        idx = perm[step * tc.batch_size : (step + 1) * tc.batch_size][run.rank * per_rank : (run.rank + 1) * per_rank]
+        idx = perm[step * batch_size : (step + 1) * batch_size][run.rank * per_rank : (run.rank + 1) * per_rank]
         losses = _optimizer_step(run, get(idx), terms, freeze_encoder=phase == "dynamics", where=(epoch, step))
         for k, v in zip(LOSS_NAMES, losses, strict=True):
             sums[k] += v
@@ -399,7 +402,7 @@ def _train_epoch(run: _Run, epoch: int, *, progress: bool) -> dict[str, Any]:
         )
     seconds = time.perf_counter() - t0
     row: dict[str, Any] = {"epoch": epoch + 1, "phase": phase, "seconds": round(seconds, 3),
-                           "samples_per_s": round(steps * tc.batch_size / seconds, 1)}
+                           "samples_per_s": round(steps * batch_size / seconds, 1)}
     row.update({f"train_{k}": v / steps for k, v in sums.items()})
     return row
 

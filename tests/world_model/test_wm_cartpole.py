@@ -248,3 +248,18 @@ def test_the_shipped_cartpole_model() -> None:
     model = wm.load_pretrained("cartpole")
     assert model.config.system == "cartpole" and model.angles and model.tasks == ("balance", "swingup")
     assert model.run_config.data.policy == "centred"
+
+
+def test_numpy_step_equals_the_torch_step() -> None:
+    """A learned cartpole model steps small numpy batches on numpy copies of its weights (mixed
+    features included): the same state as the torch path to float32 rounding (1e-5)."""
+    torch.manual_seed(1)
+    model = LagNetViP(TINY.model)
+    z = torch.from_numpy(cartpole_states(6, np.random.default_rng(6)).astype(np.float32))
+    u = torch.linspace(-10, 10, 6)[:, None]
+    with torch.no_grad():
+        big = model.step(torch.cat([z] * 2), torch.cat([u] * 2))[:6]  # 12 rows: the torch path
+        small = model.step(z.numpy(), u.numpy())
+        assert isinstance(small, np.ndarray)
+        np.testing.assert_allclose(small, big.numpy(), rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(model.energy(z.numpy()), model.energy(torch.cat([z] * 2))[:6].numpy(), rtol=1e-5)

@@ -208,8 +208,9 @@ def test_save_is_atomic(pendulum_ckpt: Path, tmp_path: Path, monkeypatch) -> Non
 
 
 def test_load_pretrained() -> None:
-    with pytest.raises(ValueError, match=r"no pretrained model 'cartpole'; shipped: \['acrobot', 'pendulum'\]"):
-        wm.load_pretrained("cartpole")
+    shipped = r"no pretrained model 'spring'; shipped: \['acrobot', 'cartpole', 'pendulum'\]"
+    with pytest.raises(ValueError, match=shipped):
+        wm.load_pretrained("spring")
     for name, file in checkpoint.PRETRAINED.items():
         if (checkpoint.PRETRAINED_DIR / file).is_file():
             model = wm.load_pretrained(name)
