@@ -215,9 +215,11 @@ class TrainConfig:
         joint_lr: the learning rate of the joint phase.
         gamma: weight of the latent term ``L_lat``.
         reward_weight: weight of the reward (and termination) head losses.
-        track: joint models: weight of the auto-encoder's tracking term (0: none). The
-            warm-up then reads whole sequences, and a frame whose extrapolation from its two
-            (tracked) neighbours in time reconstructs it at least twice better than its own
+        track: joint models: weight of the auto-encoder's tracking term (0: none). For
+            ``track_epochs`` epochs from the warm-up's second (the first makes a chart to track;
+            None: to the warm-up's end) the warm-up then reads whole sequences, and a frame
+            whose extrapolation from its two (tracked) neighbours in time reconstructs it at
+            least twice better than its own
             encoding pulls the encoder towards it (:meth:`world_model.codec.JointCodec.tracking_pull`):
             a chart that folds a region of frames onto a look-alike configuration (the
             cartpole's pole lying along the cart, pointing one way or the other) unfolds.
@@ -237,6 +239,7 @@ class TrainConfig:
     dynamics_warmup_epochs: int = 0  # then epochs with the encoder frozen, so the dynamics catch up
     joint_lr: float | None = None  # learning rate once everything trains jointly (default: lr)
     track: float = 0.0  # joint models: the auto-encoder's tracking term (whole sequences in the warm-up)
+    track_epochs: int | None = None  # warm-up epochs that track, from the second (None: all after the first)
     seed: int = 0
     threads: int = 0  # torch threads per process; 0 leaves torch's default
 
@@ -260,6 +263,8 @@ class TrainConfig:
                                        f"{self.rollout_starts!r}, {self.lr_decay!r}") from None
         if self.joint_lr is not None:
             _check_real("train.joint_lr", self.joint_lr, low=0.0)
+        if self.track_epochs is not None:
+            _check_int("train.track_epochs", self.track_epochs, 0)
 
 
 @dataclass(frozen=True)
@@ -380,8 +385,8 @@ PRESETS: dict[str, Config] = {
         _system_model("cartpole", coordinates="angles", integrator="rk4", hidden=64, velocity="fitted",
                       composite="max"),
         DataConfig(8_000, 10, "centred", task="swingup"),
-        TrainConfig(epochs=39, batch_size=256, lr=3e-3, warmup_epochs=3, dynamics_warmup_epochs=36,
-                    rollout_starts=1, gamma=1.0, lr_decay=0.05, threads=1, track=1e-2),
+        TrainConfig(epochs=41, batch_size=256, lr=3e-3, warmup_epochs=5, dynamics_warmup_epochs=36,
+                    rollout_starts=1, gamma=1.0, lr_decay=0.05, threads=1, track=1e-2, track_epochs=2),
     ),
     # Tiny runs for tests and smoke checks.
     "tiny-pendulum": Config(
@@ -408,7 +413,7 @@ PRESETS: dict[str, Config] = {
         _system_model("cartpole", coordinates="angles", integrator="rk4", hidden=16, head_hidden=8,
                       velocity="fitted", composite="max"),
         DataConfig(40, 4, "centred", task="swingup"),
-        TrainConfig(epochs=2, batch_size=8, warmup_epochs=1, dynamics_warmup_epochs=1, track=1e-2),
+        TrainConfig(epochs=3, batch_size=8, warmup_epochs=2, dynamics_warmup_epochs=1, track=1e-2),
     ),
     "tiny-acrobot-angles": Config(
         "tiny-acrobot-angles",

@@ -399,6 +399,8 @@ class LagNetViP(nn.Module):
         ae, dyn, lat, features = self.codec.loss_terms(
             batch, step=self._rollout_step, dt=self.config.dt, terms=terms, freeze_encoder=freeze_encoder,
             rollout_starts=rollout_starts, track=track)
+        if not {"dyn", "lat"} & set(terms):  # the auto-encoder's warm-up: the heads do not move the chart
+            features = features.detach()
         reward, done = self._head_losses(batch, features)
         total = ae + dyn + gamma * lat + reward_weight * (reward + done)
         return Losses(total, ae, dyn, lat, reward, done)

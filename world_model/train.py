@@ -372,10 +372,12 @@ def _train_epoch(run: _Run, epoch: int, *, progress: bool) -> dict[str, Any]:
     tc = run.config.train
     phase, terms = _start_phase(run, epoch)
     gen = torch.Generator().manual_seed(tc.seed * 1_000_003 + epoch)
-    # The auto-encoder warm-up draws single observations: ten times the steps per epoch (tracking:
-    # whole sequences, batch_size / horizon of them a step, about as many frames).
+    # The auto-encoder warm-up draws single observations: ten times the steps per epoch. Tracking,
+    # from its second epoch on (the first makes a chart to track): whole sequences, batch_size /
+    # horizon of them a step (about as many frames).
     data = run.train_data
-    tracking = phase == "ae" and tc.track > 0 and run.model.angles
+    last = tc.warmup_epochs if tc.track_epochs is None else 1 + tc.track_epochs
+    tracking = phase == "ae" and tc.track > 0 and run.model.angles and 0 < epoch < last
     get = data.observations if phase == "ae" and not tracking else data.batch
     n_items = len(data) * (data.horizon if phase == "ae" and not tracking else 1)
     batch_size = max(1, tc.batch_size // data.horizon) if tracking else tc.batch_size

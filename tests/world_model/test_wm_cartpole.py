@@ -263,3 +263,21 @@ def test_numpy_step_equals_the_torch_step() -> None:
         assert isinstance(small, np.ndarray)
         np.testing.assert_allclose(small, big.numpy(), rtol=1e-5, atol=1e-5)
         np.testing.assert_allclose(model.energy(z.numpy()), model.energy(torch.cat([z] * 2))[:6].numpy(), rtol=1e-5)
+
+
+def test_tracking_pulls_a_folded_frame_and_nothing_else() -> None:
+    """Frames drawn by the decoder itself along a uniform motion; the encodings are the true
+    coordinates except one frame folded onto another configuration (the pole turned by pi, the
+    cart 0.5 m off). The tracked proposal (extrapolated from the neighbours) draws that frame
+    exactly, so the term is its squared distance over the frames; with no fold it is zero."""
+    torch.manual_seed(2)
+    codec = LagNetViP(TINY.model).codec
+    t = torch.arange(12, dtype=torch.float32)[:, None]
+    q = (torch.tensor([-0.4, 0.3]) + t * torch.tensor([0.05, 0.2]))[None]  # (1, 12, 2)
+    with torch.no_grad():
+        frames = codec.decode_configurations(q)
+    assert float(codec.tracking_pull(q, frames)) == 0.0
+    folded = q.clone()
+    folded[0, 6] += torch.tensor([0.5, math.pi])
+    pull = float(codec.tracking_pull(folded, frames))
+    np.testing.assert_allclose(pull, (0.25 + math.pi**2) / 12, rtol=1e-5)
