@@ -120,7 +120,8 @@ class StackedFrameCodec(nn.Module):
         return z
 
     def loss_terms(self, batch, *, step: Stepper, dt: float, terms: tuple[str, ...], freeze_encoder: bool,
-                   rollout_starts: int, track: float = 0.0) -> LossTerms:
+                   rollout_starts: int, track: float = 0.0, lat_huber: float = 0.0,
+                   lat_max_speed: float = 0.0) -> LossTerms:
         """The paper's ``L_ae``, ``L_dyn``, ``L_lat`` on stacked observations (means of squared errors)."""
         obs, actions = batch.obs, batch.actions
         b, t = obs.shape[:2]
@@ -332,7 +333,8 @@ class JointCodec(nn.Module):
         return (self.decode_configurations(q[:, None])[:, 0] - frames).square().mean((-1, -2))
 
     def loss_terms(self, batch, *, step: Stepper, dt: float, terms: tuple[str, ...], freeze_encoder: bool,
-                   rollout_starts: int, track: float = 0.0) -> LossTerms:
+                   rollout_starts: int, track: float = 0.0, lat_huber: float = 0.0,
+                   lat_max_speed: float = 0.0) -> LossTerms:
         """The three terms on frames rather than stacked observations.
 
         Each of the ``T + 2`` frames of a sequence is encoded once. ``L_ae``: every frame
@@ -342,7 +344,9 @@ class JointCodec(nn.Module):
         (rad^2), prismatic ones by plain difference, from the first ``rollout_starts``
         observations, so that each sequence trains several horizons. With ``freeze_encoder``
         the encodings are fixed targets (the dynamics catch up). ``track > 0`` adds that weight
-        times :meth:`tracking_pull` of the sequence's frames to ``L_ae``.
+        times :meth:`tracking_pull` of the sequence's frames to ``L_ae``; ``lat_huber > 0`` makes
+        ``L_lat``'s squares linear beyond that error; ``lat_max_speed > 0`` leaves out of ``L_lat``
+        the rollouts whose start velocity has a coordinate faster than that.
         """
         obs, actions = batch.obs, batch.actions
         b, t = obs.shape[:2]
@@ -369,6 +373,9 @@ class JointCodec(nn.Module):
             padded = torch.cat([actions, actions.new_zeros(b, s - 1, actions.shape[2])], dim=1)
             zc = self.window_latents(q[:, : s + 2], extra[:, : s + 2], torques[:, : s + 1], step=step)
             zc = zc.reshape(b * s, -1)
+            plausible = (zc[:, n:].abs().amax(-1) <= lat_max_speed).view(b, s, 1) if lat_max_speed > 0 else None
+            if plausible is not None:  # implausible starts roll out from rest (finite), then count for nothing
+                zc = torch.where(plausible.view(b * s, 1), zc, torch.cat([zc[:, :n], torch.zeros_like(zc[:, n:])], -1))
             acts = torch.stack([padded[:, j : j + k] for j in range(s)], dim=1).reshape(b * s, k, -1)
             rolled = []
             for i in range(k):
@@ -380,8 +387,15 @@ class JointCodec(nn.Module):
             if "lat" in terms:
                 target = torch.stack([torch.cat([q[:, j + 3 :], q.new_zeros(b, j, n)], dim=1) for j in range(s)], 1)
                 valid = (torch.arange(s).view(s, 1) + torch.arange(k).view(1, k) < k).to(x.dtype)  # (s, K)
-                err = wrap_joints(roll[..., :n] - target, self.revolute).square().mean(-1)  # (B, s, K)
-                lat = (err * valid).sum() / (b * valid.sum())
+                e = wrap_joints(roll[..., :n] - target, self.revolute)
+                sq = e.square() if lat_huber <= 0 else torch.where(e.abs() < lat_huber, e.square(),
+                                                                   lat_huber * (2 * e.abs() - lat_huber))
+                err = sq.mean(-1)  # (B, s, K)
+                if plausible is None:
+                    lat = (err * valid).sum() / (b * valid.sum())
+                else:
+                    kept = valid * plausible.to(x.dtype)  # (B, s, K)
+                    lat = (err * kept).sum() / kept.sum().clamp_min(1.0)
         return ae, dyn, lat, self.latent_observation(z)
 
 

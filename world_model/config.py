@@ -106,6 +106,11 @@ class ModelConfig:
         velocity: angle models only: ``kinematic``, ``fitted`` or ``encoder`` (see ``VELOCITIES``).
         decoder: angle models only: ``coordinate`` or ``generic`` (see ``DECODERS``).
         composite: the coordinate decoder's combination of its bodies (see ``COMPOSITES``).
+        inertia_floor: ``lambda`` of the learned ``D = J^T J + lambda I`` (None: the paper's
+            ``q_dim``). The learned Lagrangian is the true one times a free scale ``a``, and
+            ``lambda`` bounds ``a`` times the true ``D``'s smallest eigenvalue from below: a
+            system whose ``D`` is small in one direction (the cartpole's pole, 0.033 kg m^2)
+            needs a small ``lambda`` to keep ``a``, and the networks' outputs, near 1.
     """
 
     system: str = "pendulum"
@@ -123,6 +128,7 @@ class ModelConfig:
     velocity: str = "kinematic"
     decoder: str = "coordinate"
     composite: str = "sum"
+    inertia_floor: float | None = None
 
     def __post_init__(self) -> None:
         """Types and ranges, before anything is built from the config (a checkpoint's header
@@ -139,6 +145,8 @@ class ModelConfig:
         _check_real("model.dt", self.dt, low=0.0, unit=" (s, the control period)")
         _check_choice("model.integrator", self.integrator, tuple(sorted(INTEGRATORS)), what="integrator")
         _check_choice("model.transition", self.transition, TRANSITIONS, what="transition")
+        if self.inertia_floor is not None:
+            _check_real("model.inertia_floor", self.inertia_floor, low=0.0)
         _check_int("model.hidden", self.hidden, 1, MAX_HIDDEN)
         _check_int("model.head_hidden", self.head_hidden, 1, MAX_HIDDEN)
         if not isinstance(self.termination_head, bool):
@@ -223,6 +231,13 @@ class TrainConfig:
             encoding pulls the encoder towards it (:meth:`world_model.codec.JointCodec.tracking_pull`):
             a chart that folds a region of frames onto a look-alike configuration (the
             cartpole's pole lying along the cart, pointing one way or the other) unfolds.
+        lat_huber: joint models: ``L_lat`` counts a coordinate's error ``e`` as ``e^2`` up to this
+            size and ``h (2 |e| - h)`` beyond (0: ``e^2`` everywhere), so that the few windows of
+            frames the chart still gets wrong (their velocities hundreds of rad/s) do not steer
+            the dynamics.
+        lat_max_speed: joint models: ``L_lat`` leaves out the rollouts whose start velocity has a
+            coordinate beyond this (rad/s, m/s; 0: none): a window with a frame the chart folded
+            starts at hundreds of rad/s, and its rollout's accelerations overflow.
     """
 
     epochs: int = 100
@@ -240,6 +255,8 @@ class TrainConfig:
     joint_lr: float | None = None  # learning rate once everything trains jointly (default: lr)
     track: float = 0.0  # joint models: the auto-encoder's tracking term (whole sequences in the warm-up)
     track_epochs: int | None = None  # warm-up epochs that track, from the second (None: all after the first)
+    lat_huber: float = 0.0  # joint models: L_lat's squares become linear beyond this error (0: plain squares)
+    lat_max_speed: float = 0.0  # joint models: L_lat skips rollouts starting faster than this (0: none)
     seed: int = 0
     threads: int = 0  # torch threads per process; 0 leaves torch's default
 
@@ -253,7 +270,7 @@ class TrainConfig:
                           ("seed", 0), ("threads", 0)):
             _check_int(f"train.{name}", getattr(self, name), low)
         _check_real("train.lr", self.lr, low=0.0)
-        for name in ("weight_decay", "gamma", "reward_weight", "grad_clip", "track"):
+        for name in ("weight_decay", "gamma", "reward_weight", "grad_clip", "track", "lat_huber", "lat_max_speed"):
             _check_real(f"train.{name}", getattr(self, name), low=0.0, low_open=False)
         try:
             _check_int("train.rollout_starts", self.rollout_starts, 1)
@@ -382,11 +399,12 @@ PRESETS: dict[str, Config] = {
     # the cart in view), one reward and termination head per task (balance, swing-up).
     "cartpole": Config(
         "cartpole",
-        _system_model("cartpole", coordinates="angles", integrator="rk4", hidden=64, velocity="fitted",
-                      composite="max"),
+        _system_model("cartpole", coordinates="angles", integrator="rk4", hidden=64, velocity="kinematic",
+                      composite="max", inertia_floor=0.05),
         DataConfig(8_000, 10, "centred", task="swingup"),
         TrainConfig(epochs=41, batch_size=256, lr=3e-3, warmup_epochs=5, dynamics_warmup_epochs=36,
-                    rollout_starts=1, gamma=1.0, lr_decay=0.05, threads=1, track=1e-2, track_epochs=2),
+                    rollout_starts=1, gamma=1.0, lr_decay=0.05, threads=1, track=1e-2, track_epochs=2,
+                    lat_huber=0.05, lat_max_speed=25.0),
     ),
     # Tiny runs for tests and smoke checks.
     "tiny-pendulum": Config(

@@ -77,7 +77,7 @@ def angle_recovery(model: LagNetViP, data: datasets.Dataset) -> dict[str, list[f
     that best align ``q`` with the true angle ``theta`` (``q ~ s theta + c`` on the circle), the
     median of ``|wrap(q - s theta - c)|`` in degrees (``median_angle_error_deg``), and the
     correlation of ``q_dot`` with ``s theta_dot``. For each prismatic joint (whose ``q`` is
-    metric, the camera fixing its scale and direction) the offset ``c`` (the mean of ``q - x``)
+    metric, the camera fixing its scale and direction) the offset ``c`` (the median of ``q - x``)
     and the median of ``|q - x - c|`` in cm (``median_position_error_cm``). ``velocity_corr`` and
     ``sign`` have one entry per joint, in the order of ``q``.
     """
@@ -92,7 +92,7 @@ def angle_recovery(model: LagNetViP, data: datasets.Dataset) -> dict[str, list[f
         q, qd, theta, theta_dot = z[:, i], z[:, n + i], states[:, i], states[:, n + i]
         if not revolute[i]:
             diff = q - theta
-            err = float(np.median(np.abs(diff - diff.mean())))
+            err = float(np.median(np.abs(diff - np.median(diff))))  # the offset: a median, robust to folds
             out.setdefault("median_position_error_cm", []).append(100 * err)
             out["velocity_corr"].append(float(np.corrcoef(qd, theta_dot)[0, 1]) if qd.std() > 0 else 0.0)
             out["sign"].append(1.0)

@@ -46,11 +46,11 @@ def joint_gauge(q: np.ndarray, theta: np.ndarray, *, revolute: bool = True) -> t
     """Sign ``s`` and offset ``c`` with ``q ~ s theta + c`` on the circle, and the median error (rad).
 
     ``q``, ``theta``: one joint's model and true angles ``(N,)``. A prismatic joint
-    (``revolute=False``): ``s = 1``, ``c`` the mean of ``q - theta``, the median error in its units.
+    (``revolute=False``): ``s = 1``, ``c`` the median of ``q - theta``, the median error in its units.
     """
     if not revolute:
         diff = q - theta
-        offset = float(diff.mean())
+        offset = float(np.median(diff))
         return 1.0, offset, float(np.median(np.abs(diff - offset)))
     best: tuple[float, float, float] | None = None
     for sign in (1.0, -1.0):

@@ -466,6 +466,7 @@ class LagrangianDynamics(nn.Module):
         periodic: the learned networks read ``(cos q, sin q)`` (``q`` are joint angles); a tuple
             of one bool per joint for a chain of revolute (True) and prismatic (False) joints
             (see :func:`configuration_features`).
+        inertia_floor: ``lambda`` of the learned ``D = J^T J + lambda I`` (None: ``q_dim``).
     """
 
     def __init__(
@@ -478,11 +479,13 @@ class LagrangianDynamics(nn.Module):
         potential: Callable[[Tensor], Tensor] | None = None,
         forces: ForcesFn | None = None,
         periodic: Periodic = False,
+        inertia_floor: float | None = None,
     ) -> None:
         super().__init__()
         self.q_dim, self.action_dim = q_dim, action_dim
         self.inertia: InertiaFn = (
-            LearnedInertia(q_dim, hidden=hidden, periodic=periodic) if inertia is None else _autograd_inertia(inertia)
+            LearnedInertia(q_dim, hidden=hidden, periodic=periodic, eps=inertia_floor) if inertia is None
+            else _autograd_inertia(inertia)
         )
         self.potential: PotentialFn = (
             LearnedPotential(q_dim, hidden=hidden, periodic=periodic)

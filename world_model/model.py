@@ -155,7 +155,8 @@ class LagNetViP(nn.Module):
         if all(periodic) if periodic else False:
             periodic = True  # every joint revolute: the networks' one-flag form
         if c.transition == "lagrangian":
-            self.dynamics: nn.Module = LagrangianDynamics(n, c.action_dim, hidden=c.hidden, periodic=periodic)
+            self.dynamics: nn.Module = LagrangianDynamics(n, c.action_dim, hidden=c.hidden, periodic=periodic,
+                                                          inertia_floor=c.inertia_floor)
         else:
             self.dynamics = LatentMLP(c.latent_dim, c.action_dim, hidden=c.hidden, periodic=periodic)
         self.tasks = system_tasks(c.system)
@@ -386,19 +387,21 @@ class LagNetViP(nn.Module):
         freeze_encoder: bool = False,
         rollout_starts: int = 1,
         track: float = 0.0,
+        lat_huber: float = 0.0,
+        lat_max_speed: float = 0.0,
     ) -> Losses:
         """The LagNetViP loss ``L_ae + L_dyn + gamma L_lat`` over the kept ``terms``, plus the heads.
 
         ``L_ae`` reconstructs every observation; ``L_dyn`` decodes the latent rollout from the
         first encoded observation against observations 1..T-1; ``L_lat`` compares that
         rollout with the encodings. All are means of squared errors; the codec computes them
-        (:meth:`world_model.codec.JointCodec.loss_terms`, where ``rollout_starts`` and ``track``
-        apply; the tracking term, weighted by ``track``, is added to ``L_ae``). The heads read
-        every observation's :meth:`latent_observation`.
+        (:meth:`world_model.codec.JointCodec.loss_terms`, where ``rollout_starts``, ``track``,
+        ``lat_huber`` and ``lat_max_speed`` apply; the tracking term, weighted by ``track``, is
+        added to ``L_ae``). The heads read every observation's :meth:`latent_observation`.
         """
         ae, dyn, lat, features = self.codec.loss_terms(
             batch, step=self._rollout_step, dt=self.config.dt, terms=terms, freeze_encoder=freeze_encoder,
-            rollout_starts=rollout_starts, track=track)
+            rollout_starts=rollout_starts, track=track, lat_huber=lat_huber, lat_max_speed=lat_max_speed)
         if not {"dyn", "lat"} & set(terms):  # the auto-encoder's warm-up: the heads do not move the chart
             features = features.detach()
         reward, done = self._head_losses(batch, features)

@@ -126,7 +126,8 @@ class _LossModule(nn.Module):
     def forward(self, batch: Batch, terms: tuple[str, ...], freeze_encoder: bool = False) -> Losses:
         t = self.train_config
         return self.model.losses(batch, terms=terms, gamma=t.gamma, reward_weight=t.reward_weight,
-                                 freeze_encoder=freeze_encoder, rollout_starts=t.rollout_starts, track=t.track)
+                                 freeze_encoder=freeze_encoder, rollout_starts=t.rollout_starts, track=t.track,
+                                 lat_huber=t.lat_huber, lat_max_speed=t.lat_max_speed)
 
 
 def _dist_info() -> tuple[int, int]:

@@ -281,3 +281,16 @@ def test_tracking_pulls_a_folded_frame_and_nothing_else() -> None:
     folded[0, 6] += torch.tensor([0.5, math.pi])
     pull = float(codec.tracking_pull(folded, frames))
     np.testing.assert_allclose(pull, (0.25 + math.pi**2) / 12, rtol=1e-5)
+
+
+def test_the_gauge_of_a_prismatic_joint_is_an_offset() -> None:
+    """inspect's gauge: a position is the true one plus an offset (no sign, no wrapping); an angle
+    the true one times a sign plus an offset on the circle."""
+    from world_model.inspection import joint_gauge
+
+    rng = np.random.default_rng(8)
+    x, theta = rng.uniform(-2, 2, 500), rng.uniform(-np.pi, np.pi, 500)
+    sign, offset, err = joint_gauge(x + 0.3 + rng.normal(0, 0.01, 500), x, revolute=False)
+    assert sign == 1.0 and abs(offset - 0.3) < 2e-3 and 0.004 < err < 0.01
+    sign, offset, err = joint_gauge(np.angle(np.exp(1j * (-theta + 2.0))), theta)
+    assert sign == -1.0 and abs(offset - 2.0) < 1e-9 and err < 1e-9
