@@ -1,6 +1,6 @@
 """Add the dream's divergence bound to checkpoints trained before training stored it.
 
-Loads each checkpoint, computes :func:`world_model.divergence.bound_record` and saves it again
+Loads each checkpoint, computes :func:`world_model.dream.divergence.bound_record` and saves it again
 with that record added to its training metadata. Everything else is kept and checked: the same
 tensors (bit for bit), the same config, the same other metadata; a checkpoint with optimizer
 state is refused (saving a loaded model would drop it). Used once for the shipped models:
@@ -18,7 +18,8 @@ import torch
 from safetensors import safe_open
 
 import world_model as wm
-from world_model import checkpoint, divergence
+from world_model.dream import divergence
+from world_model.model import checkpoint
 
 
 def _header(path: Path) -> tuple[dict[str, str], dict[str, torch.Tensor]]:
@@ -38,7 +39,8 @@ def store(path: Path) -> float:
     assert new_tensors.keys() == tensors.keys() and all(torch.equal(new_tensors[k], tensors[k]) for k in tensors)
     assert {k: v for k, v in new_meta.items() if k != "training"} == {k: v for k, v in meta.items() if k != "training"}
     old, new = json.loads(meta["training"]), json.loads(new_meta["training"])
-    assert {k: v for k, v in new.items() if k != divergence.META_KEY} == old
+    others = {k: v for k, v in old.items() if k != divergence.META_KEY}  # a stale record is replaced
+    assert {k: v for k, v in new.items() if k != divergence.META_KEY} == others
     again = wm.load(path)
     assert divergence.divergence_bound(again) == training[divergence.META_KEY]["value"]
     return training[divergence.META_KEY]["value"]

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from lagnet_envs import datasets, physics
+from lagnet_envs.systems.cartpole import CENTRING_GAINS
 
 #: The whole cart is in view while ``|x| <= 2.5`` m (docs/cartpole.md, "The camera").
 IN_VIEW = 2.5
@@ -42,11 +43,6 @@ def test_the_centred_pull_is_the_mean_force() -> None:
     forces on (x, x_dot) recovers the gains within 20 %."""
     data = datasets.generate("cartpole", 2000, 11, policy="centred", task="balance", seed=2)
     s, u = data.states[:, :-1].reshape(-1, 4), data.actions[..., 0].reshape(-1)
-    inside = np.abs(datasets.CENTRING_GAINS[0] * s[:, 0] + datasets.CENTRING_GAINS[1] * s[:, 2]) < 10
+    inside = np.abs(CENTRING_GAINS[0] * s[:, 0] + CENTRING_GAINS[1] * s[:, 2]) < 10
     coef, *_ = np.linalg.lstsq(s[inside][:, [0, 2]], u[inside], rcond=None)
-    np.testing.assert_allclose(-coef, datasets.CENTRING_GAINS, rtol=0.2)
-
-
-def test_the_centred_policy_needs_a_cart() -> None:
-    with pytest.raises(ValueError, match="the pendulum has no cart: use 'random'"):
-        datasets.generate("pendulum", 4, 3, policy="centred")
+    np.testing.assert_allclose(-coef, CENTRING_GAINS, rtol=0.2)

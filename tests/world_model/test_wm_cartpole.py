@@ -18,12 +18,13 @@ from wm_testutil import analytic_dynamics, state_dicts_equal, torch_mass_matrix,
 import world_model as wm
 from lagnet_envs import datasets, envs, physics
 from lagnet_envs.tasks import THETA_THRESHOLD, task_for
-from world_model.autoencoder import CoordinateDecoder
-from world_model.config import DECODERS, VELOCITIES, preset
-from world_model.joints import joint_layout
-from world_model.lagrangian import _features, configuration_features, wrap_joints
-from world_model.model import Batch, LagNetViP
-from world_model.train import TensorData, evaluate_losses, task_targets, train
+from world_model.model.autoencoder import CoordinateDecoder
+from world_model.model.config import DECODERS, VELOCITIES, preset
+from world_model.model.joints import joint_layout
+from world_model.model.lagnetvip import Batch, LagNetViP
+from world_model.model.lagrangian import _features, configuration_features, wrap_joints
+from world_model.training.data import TensorData, task_targets
+from world_model.training.trainer import evaluate_losses, train
 
 PARAMS = physics.params_for("cartpole")
 TINY = preset("tiny-cartpole")
@@ -132,7 +133,7 @@ def test_decoder_slides_the_cart_by_the_cameras_scale() -> None:
     """x = 0.75 m is 4 pixels at the camera's 32 / 6 px/m: the drawn frame is the x = 0 frame moved
     4 columns right (exactly, up to float32 rounding: an integer shift of the sampling grid)."""
     layout = joint_layout("cartpole")
-    dec = CoordinateDecoder(layout.revolute, scales=layout.scales, span=layout.span, composite="max",
+    dec = CoordinateDecoder(layout.revolute, scales=layout.scales, span=layout.span, overlap="max-coverage",
                             sizes=layout.sizes)
     with torch.no_grad():
         dec.bias.zero_()
@@ -228,7 +229,7 @@ def test_fitting_the_dynamics_to_true_coordinates_lowers_the_latent_loss() -> No
 def test_cartpole_model_round_trips_through_a_checkpoint(tmp_path) -> None:
     result = train(TINY, tmp_path, progress=False)
     loaded = wm.load(result.checkpoint, system="cartpole")
-    assert loaded.config == TINY.model and loaded.config.composite == "max"
+    assert loaded.config == TINY.model and loaded.config.overlap == "max-coverage"
     assert state_dicts_equal(loaded.state_dict(), result.model.state_dict())
     data = datasets.generate("cartpole", 3, 5, policy="centred", task="swingup", seed=7)
     obs, actions = torch.from_numpy(np.ascontiguousarray(data.obs[:, 0])), torch.from_numpy(data.actions)
@@ -241,13 +242,6 @@ def test_cartpole_model_round_trips_through_a_checkpoint(tmp_path) -> None:
     assert float(loaded.reward_std[1]) != float(loaded.reward_std[0])  # fitted per task (balance's is constant)
     with pytest.raises(wm.CheckpointError, match="is a checkpoint of the cartpole, but the pendulum was asked for"):
         wm.load(result.checkpoint, system="pendulum")
-
-
-def test_the_shipped_cartpole_model() -> None:
-    """``load_pretrained("cartpole")`` is a validated checkpoint of both tasks' joint model."""
-    model = wm.load_pretrained("cartpole")
-    assert model.config.system == "cartpole" and model.angles and model.tasks == ("balance", "swingup")
-    assert model.run_config.data.policy == "centred"
 
 
 def test_numpy_step_equals_the_torch_step() -> None:
@@ -286,7 +280,7 @@ def test_tracking_pulls_a_folded_frame_and_nothing_else() -> None:
 def test_the_gauge_of_a_prismatic_joint_is_an_offset() -> None:
     """inspect's gauge: a position is the true one plus an offset (no sign, no wrapping); an angle
     the true one times a sign plus an offset on the circle."""
-    from world_model.inspection import joint_gauge
+    from world_model.control.inspection import joint_gauge
 
     rng = np.random.default_rng(8)
     x, theta = rng.uniform(-2, 2, 500), rng.uniform(-np.pi, np.pi, 500)

@@ -1,4 +1,4 @@
-"""world_model.checkpoint: exact round trips, atomic writes, and a clear CheckpointError (a
+"""world_model.model.checkpoint: exact round trips, atomic writes, and a clear CheckpointError (a
 ValueError) for every kind of unusable file."""
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ from safetensors.torch import load_file, save_file
 from wm_testutil import state_dicts_equal
 
 import world_model as wm
-from world_model import checkpoint
-from world_model.checkpoint import CheckpointError
+from world_model.model import checkpoint
+from world_model.model.checkpoint import CheckpointError
 
 
 def read_raw(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
@@ -169,7 +169,8 @@ def test_not_a_lagnet_checkpoint(pendulum_ckpt: Path, tmp_path: Path) -> None:
     with pytest.raises(CheckpointError, match="safetensors file but not a lagnet checkpoint"):
         wm.load(path)
     save_file(tensors, str(path), metadata={**meta, "format_version": "99"})
-    with pytest.raises(CheckpointError, match="format version 99; this lagnet reads up to 1: upgrade lagnet"):
+    newest = checkpoint.FORMAT_VERSION
+    with pytest.raises(CheckpointError, match=f"format version 99; this lagnet reads up to {newest}: upgrade lagnet"):
         wm.load(path)
     for bad_config in ("{not json", json.dumps({"model": {"system": "cartpole"}})):
         save_file(tensors, str(path), metadata={**meta, "config": bad_config})
@@ -208,9 +209,8 @@ def test_save_is_atomic(pendulum_ckpt: Path, tmp_path: Path, monkeypatch) -> Non
 
 
 def test_load_pretrained() -> None:
-    shipped = r"no pretrained model 'spring'; shipped: \['acrobot', 'cartpole', 'pendulum'\]"
-    with pytest.raises(ValueError, match=shipped):
-        wm.load_pretrained("spring")
+    with pytest.raises(ValueError, match=r"no pretrained model 'cartpole'; shipped: \['acrobot', 'pendulum'\]"):
+        wm.load_pretrained("cartpole")
     for name, file in checkpoint.PRETRAINED.items():
         if (checkpoint.PRETRAINED_DIR / file).is_file():
             model = wm.load_pretrained(name)
@@ -293,7 +293,7 @@ def test_shapes_are_checked_before_allocating(pendulum_ckpt: Path, tmp_path: Pat
     """A header claiming the widest ``hidden`` the config allows is refused from the header alone
     (a wider one is refused by the config itself: test_wm_probe_config.py)."""
     config = json.loads(read_raw(pendulum_ckpt)[1]["config"])
-    config["model"]["hidden"] = wm.config.MAX_HIDDEN
+    config["model"]["hidden"] = wm.model.config.MAX_HIDDEN
     path = rewrite(pendulum_ckpt, tmp_path / "huge.safetensors", config=json.dumps(config))
     real_init = checkpoint.LagNetViP.__init__
 

@@ -1,0 +1,454 @@
+"""Configuration: frozen dataclasses, presets by name, stored in every checkpoint."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import numbers
+from dataclasses import dataclass, field
+from typing import Any
+
+from lagnet_envs import systems
+
+__all__ = [
+    "ModelConfig", "DataConfig", "TrainConfig", "Config", "ConfigError", "PRESETS", "preset",
+    "TERMS", "TRANSITIONS", "COORDINATES", "VELOCITIES", "DECODERS", "OVERLAPS", "JOINTS", "FRAMES", "MAX_HIDDEN",
+    "MAX_LATENT_DIM", "MAX_ACTION_DIM",
+]
+
+#: Loss terms of LagNetViP; an ablation drops one (``-dyn``, ``-lat``, ``-ae``).
+TERMS = ("ae", "dyn", "lat")
+#: ``lagrangian``: LagNetViP; ``mlp``: the unstructured latent-transition baseline.
+TRANSITIONS = ("lagrangian", "mlp")
+#: ``euclidean``: the paper's latent, q in R^n; ``angles``: per-frame joint coordinates, one per
+#: degree of freedom: an angle for a revolute joint, a position for a prismatic one
+#: (:mod:`world_model.model.joints`).
+COORDINATES = ("euclidean", "angles")
+#: How an angle model gets ``q_dot``: ``kinematic`` (backward difference of the encoded angles of
+#: consecutive frames), ``fitted`` (that difference refined so that the learned dynamics, run
+#: backwards, pass through the three frames' angles) or ``encoder`` (a free output of the encoder,
+#: as the paper's latent).
+VELOCITIES = ("kinematic", "fitted", "encoder")
+#: The per-frame decoder of an angle model: ``coordinate`` (learned link images placed by the
+#: angles) or ``generic`` (a network of (cos q, sin q)).
+DECODERS = ("coordinate", "generic")
+#: How the coordinate decoder combines its bodies where they overlap: ``sum`` (added up, the
+#: first models), ``max`` (the brighter of the bodies at the drawing's resolution, before its
+#: box filter; the static background added) or ``max-coverage`` (each body filtered to its own
+#: anti-aliased coverage first, then the brightest of the bodies and the static background: the
+#: renderer's rule, which the static rail under the cartpole's cart needs).
+OVERLAPS = ("sum", "max", "max-coverage")
+#: Number of joints of each system (a live view of the declarations, :mod:`lagnet_envs.systems`).
+JOINTS = systems.view(lambda s: s.q_dim)
+_SYSTEM_DEFAULTS = {
+    "pendulum": {"latent_dim": 4, "dt": 0.05, "action_dim": 1, "termination_head": False},
+    "acrobot": {"latent_dim": 6, "dt": 0.2, "action_dim": 1, "termination_head": True},
+    "cartpole": {"latent_dim": 4, "dt": 0.02, "action_dim": 1, "termination_head": True},
+}
+#: Frames per observation: the environments stack the 3 most recent (the only supported value).
+FRAMES = 3
+#: Widest MLP (``hidden``, ``head_hidden``): its 4096 x 4096 layers and their Adam state take
+#: well under 1 GiB per network, so any valid config builds on an ordinary machine.
+MAX_HIDDEN = 4096
+#: Largest ``latent_dim`` and ``action_dim``: far above any system here, small enough that the
+#: ``q_dim x q_dim`` inertia and ``q_dim x action_dim`` input networks stay small.
+MAX_LATENT_DIM = 64
+MAX_ACTION_DIM = 64
+
+
+class ConfigError(ValueError):
+    """A bad config value (of a wrong type too, so that one class is caught); ``field`` names it as
+    ``section.name`` (``"model.hidden"``), and so does the message."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(message)
+        self.field = field
+
+
+def _check_int(name: str, value: Any, low: int, high: int | None = None) -> None:
+    if not isinstance(value, numbers.Integral) or isinstance(value, bool) or not (
+        low <= value and (high is None or value <= high)
+    ):
+        bounds = f">= {low}" if high is None else f"in [{low}, {high}]"
+        raise ConfigError(name, f"{name} must be an integer {bounds}, got {value!r}")
+
+
+def _check_real(name: str, value: Any, *, low: float, high: float = math.inf, low_open: bool = True,
+                unit: str = "") -> None:
+    """``value`` is a finite number above ``low`` (or at it, unless ``low_open``) and at most ``high``."""
+    ok = isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
+    if not ok or not (value > low if low_open else value >= low) or value > high:
+        cond = f"{'>' if low_open else '>='} {low:g}" + (f" and <= {high:g}" if high < math.inf else "")
+        raise ConfigError(name, f"need a finite {name} {cond}{unit}, got {value!r}")
+
+
+def _check_choice(name: str, value: Any, allowed, *, what: str | None = None) -> None:
+    if not isinstance(value, str) or value not in allowed:
+        where = f" for {name}" if what else ""
+        raise ConfigError(name, f"unknown {what or name} {value!r}{where}; expected one of {allowed}")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The architecture.
+
+    Attributes:
+        system: ``"pendulum"``, ``"acrobot"`` or ``"cartpole"``: fixes the frames the model reads,
+            its joints and its tasks (one reward and termination output per task).
+        latent_dim: size of ``z = (q, q_dot)``; ``q_dim = latent_dim // 2``.
+        action_dim: size of ``u`` (0: no forces network).
+        dt: latent integration step, the environment's control period (s).
+        integrator: ``euler`` (the paper's), ``semi_implicit`` or ``rk4``.
+        transition: ``lagrangian`` (LagNetViP) or ``mlp`` (baseline).
+        hidden: width of the J, V, B (and baseline transition) MLPs.
+        head_hidden: width of the reward / termination heads.
+        termination_head: learn ``P(terminated | z')`` (the acrobot's episodes end).
+        image_size, frames: the observation ``(frames, image_size, image_size)``.
+        coordinates: ``euclidean`` (the paper's) or ``angles`` (``latent_dim = 2 * joints``).
+        velocity: angle models only: ``kinematic``, ``fitted`` or ``encoder`` (see ``VELOCITIES``).
+        decoder: angle models only: ``coordinate`` or ``generic`` (see ``DECODERS``).
+        overlap: the coordinate decoder's overlapping bodies (see ``OVERLAPS``).
+        inertia_floor: ``lambda`` of the learned ``D = J^T J + lambda I`` (None: the paper's
+            ``q_dim``). The learned Lagrangian is the true one times a free scale ``a``, and
+            ``lambda`` bounds ``a`` times the true ``D``'s smallest eigenvalue from below: a
+            system whose ``D`` is small in one direction (the cartpole's pole, 0.033 kg m^2)
+            needs a small ``lambda`` to keep ``a``, and the networks' outputs, near 1.
+    """
+
+    system: str = "pendulum"
+    latent_dim: int = 4
+    action_dim: int = 1
+    dt: float = 0.05
+    integrator: str = "euler"
+    transition: str = "lagrangian"
+    hidden: int = 200
+    head_hidden: int = 64
+    termination_head: bool = False
+    image_size: int = 32
+    frames: int = 3
+    coordinates: str = "euclidean"
+    velocity: str = "kinematic"
+    decoder: str = "coordinate"
+    overlap: str = "sum"
+    inertia_floor: float | None = None
+
+    def __post_init__(self) -> None:
+        """Types and ranges, before anything is built from the config (a checkpoint's header
+        may carry any value: ``hidden = 10**12`` must not reach an allocation)."""
+        from world_model.model.lagrangian import INTEGRATORS
+
+        _check_choice("model.system", self.system, tuple(sorted(_SYSTEM_DEFAULTS)), what="system")
+        if isinstance(self.latent_dim, bool) or not isinstance(self.latent_dim, numbers.Integral) or not (
+            2 <= self.latent_dim <= MAX_LATENT_DIM and self.latent_dim % 2 == 0
+        ):
+            raise ConfigError("model.latent_dim", f"model.latent_dim must be even and >= 2 (z = (q, q_dot)) and "
+                                                  f"<= {MAX_LATENT_DIM}, got {self.latent_dim!r}")
+        _check_int("model.action_dim", self.action_dim, 0, MAX_ACTION_DIM)
+        _check_real("model.dt", self.dt, low=0.0, unit=" (s, the control period)")
+        _check_choice("model.integrator", self.integrator, tuple(sorted(INTEGRATORS)), what="integrator")
+        _check_choice("model.transition", self.transition, TRANSITIONS, what="transition")
+        if self.inertia_floor is not None:
+            _check_real("model.inertia_floor", self.inertia_floor, low=0.0)
+        _check_int("model.hidden", self.hidden, 1, MAX_HIDDEN)
+        _check_int("model.head_hidden", self.head_hidden, 1, MAX_HIDDEN)
+        if not isinstance(self.termination_head, bool):
+            raise ConfigError("model.termination_head", f"model.termination_head must be true or false, got "
+                                                        f"{self.termination_head!r}")
+        if self.image_size != 32 or isinstance(self.image_size, bool):
+            raise ConfigError("model.image_size", f"the paper's auto-encoder reads 32x32 frames, got "
+                                                  f"model.image_size={self.image_size!r}")
+        if self.frames != FRAMES or isinstance(self.frames, bool) or not isinstance(self.frames, numbers.Integral):
+            raise ConfigError("model.frames", f"model.frames must be {FRAMES} (an observation stacks the "
+                                              f"{FRAMES} most recent frames), got {self.frames!r}")
+        for name, allowed in (("coordinates", COORDINATES), ("velocity", VELOCITIES), ("decoder", DECODERS),
+                              ("overlap", OVERLAPS)):
+            _check_choice(f"model.{name}", getattr(self, name), allowed, what=name)
+        if self.coordinates == "angles" and self.latent_dim != 2 * JOINTS[self.system]:
+            raise ConfigError("model.latent_dim",
+                f"an angle model of the {self.system} has latent_dim 2 * {JOINTS[self.system]} joints = "
+                f"{2 * JOINTS[self.system]}, got {self.latent_dim}"
+            )
+
+    @property
+    def q_dim(self) -> int:
+        return self.latent_dim // 2
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """The training data, generated by :func:`lagnet_envs.datasets.generate`.
+
+    Its sizes are bounded here only from below: how much fits in memory is the machine's
+    business (``lagnet train`` and ``lagnet generate`` check that before generating).
+    """
+
+    num_trajectories: int = 10_000
+    horizon: int = 10
+    policy: str = "zero"
+    init: str = "wide"
+    seed: int = 0
+    test_fraction: float = 0.2
+    task: str | None = None  # the system's task whose actions and rewards the data has (None: its first)
+
+    def __post_init__(self) -> None:
+        from lagnet_envs.datasets import INITS, POLICIES
+
+        _check_int("data.num_trajectories", self.num_trajectories, 1)
+        _check_int("data.horizon", self.horizon, 2)
+        _check_choice("data.policy", self.policy, POLICIES)
+        _check_choice("data.init", self.init, INITS)
+        _check_int("data.seed", self.seed, 0)
+        _check_real("data.test_fraction", self.test_fraction, low=0.0, high=1.0)
+        if self.test_fraction == 1:
+            raise ConfigError("data.test_fraction", f"data.test_fraction must be in (0, 1), got {self.test_fraction}")
+        if self.task is not None and not isinstance(self.task, str):
+            raise ConfigError("data.task", f"data.task must be a task name or null, got {self.task!r}")
+
+    def split_sizes(self) -> tuple[int, int]:
+        """The numbers of training and test trajectories (as ``Dataset.split`` cuts them)."""
+        n_train = int(round(self.num_trajectories * (1 - self.test_fraction)))
+        return n_train, self.num_trajectories - n_train
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """The optimisation.
+
+    Attributes:
+        terms: loss terms kept (all three for LagNetViP; an ablation drops one).
+        warmup_epochs: epochs of ``L_ae`` alone (on single observations, ten times the
+            steps of a trajectory epoch) before the full loss (the angle presets use it; the
+            README's "Deviations" says why the euclidean ones do not).
+        dynamics_warmup_epochs: epochs after that with the encoder's output detached, so
+            that the dynamics catch up with a fixed latent (an angle model's dynamics phase
+            fits ``L_lat`` to the frozen encoder's angles, encoded once).
+        joint_lr: the learning rate of the joint phase.
+        gamma: weight of the latent term ``L_lat``.
+        reward_weight: weight of the reward (and termination) head losses.
+        track: joint models: weight of the auto-encoder's tracking term (0: none). For
+            ``track_epochs`` epochs from the warm-up's second (the first makes a chart to track;
+            None: to the warm-up's end) the warm-up then reads whole sequences, and a frame
+            whose extrapolation from its two (tracked) neighbours in time reconstructs it at
+            least twice better than its own
+            encoding pulls the encoder towards it (:meth:`world_model.model.codec.JointCodec.tracking_pull`):
+            a chart that folds a region of frames onto a look-alike configuration (the
+            cartpole's pole lying along the cart, pointing one way or the other) unfolds.
+        lat_huber: joint models: ``L_lat`` counts a coordinate's error ``e`` as ``e^2`` up to this
+            size and ``h (2 |e| - h)`` beyond (0: ``e^2`` everywhere), so that the few windows of
+            frames the chart still gets wrong (their velocities hundreds of rad/s) do not steer
+            the dynamics.
+        lat_max_speed: joint models: ``L_lat`` leaves out the rollouts whose start velocity has a
+            coordinate beyond this (rad/s, m/s; 0: none): a window with a frame the chart folded
+            starts at hundreds of rad/s, and its rollout's accelerations overflow.
+    """
+
+    epochs: int = 100
+    batch_size: int = 64
+    lr: float = 1e-3
+    weight_decay: float = 1e-5
+    gamma: float = 0.1
+    terms: tuple[str, ...] = TERMS
+    reward_weight: float = 0.1
+    rollout_starts: int = 1  # angle models: L_lat rolls out from this many start points per sequence
+    lr_decay: float = 1.0  # learning rate multiplied by this at the end of training (cosine)
+    grad_clip: float = 10.0
+    warmup_epochs: int = 0  # first epochs train the auto-encoder (and heads) alone, if "ae" is kept
+    dynamics_warmup_epochs: int = 0  # then epochs with the encoder frozen, so the dynamics catch up
+    joint_lr: float | None = None  # learning rate once everything trains jointly (default: lr)
+    track: float = 0.0  # joint models: the auto-encoder's tracking term (whole sequences in the warm-up)
+    track_epochs: int | None = None  # warm-up epochs that track, from the second (None: all after the first)
+    lat_huber: float = 0.0  # joint models: L_lat's squares become linear beyond this error (0: plain squares)
+    lat_max_speed: float = 0.0  # joint models: L_lat skips rollouts starting faster than this (0: none)
+    seed: int = 0
+    threads: int = 0  # torch threads per process; 0 leaves torch's default
+
+    def __post_init__(self) -> None:
+        terms = self.terms
+        if isinstance(terms, str) or not isinstance(terms, (tuple, list)) or not terms or not all(
+            isinstance(t, str) and t in TERMS for t in terms
+        ):
+            raise ConfigError("train.terms", f"train.terms must be a non-empty subset of {TERMS}, got {terms!r}")
+        for name, low in (("epochs", 1), ("batch_size", 1), ("warmup_epochs", 0), ("dynamics_warmup_epochs", 0),
+                          ("seed", 0), ("threads", 0)):
+            _check_int(f"train.{name}", getattr(self, name), low)
+        _check_real("train.lr", self.lr, low=0.0)
+        for name in ("weight_decay", "gamma", "reward_weight", "grad_clip", "track", "lat_huber", "lat_max_speed"):
+            _check_real(f"train.{name}", getattr(self, name), low=0.0, low_open=False)
+        try:
+            _check_int("train.rollout_starts", self.rollout_starts, 1)
+            _check_real("train.lr_decay", self.lr_decay, low=0.0, high=1.0)
+        except ConfigError as e:
+            raise ConfigError(e.field, f"need rollout_starts >= 1 and 0 < lr_decay <= 1 ({e.field}); got "
+                                       f"{self.rollout_starts!r}, {self.lr_decay!r}") from None
+        if self.joint_lr is not None:
+            _check_real("train.joint_lr", self.joint_lr, low=0.0)
+        if self.track_epochs is not None:
+            _check_int("train.track_epochs", self.track_epochs, 0)
+
+
+@dataclass(frozen=True)
+class Config:
+    """Everything a run needs; ``Config.from_dict(c.to_dict()) == c``."""
+
+    name: str = "custom"
+    model: ModelConfig = field(default_factory=ModelConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Config:
+        def build(kind, values):
+            known = {f.name for f in dataclasses.fields(kind)}
+            unknown = set(values) - known
+            if unknown:
+                raise ValueError(f"unknown {kind.__name__} field(s) {sorted(unknown)}")
+            if "terms" in values:
+                values = {**values, "terms": tuple(values["terms"])}
+            return kind(**values)
+
+        return cls(
+            name=d.get("name", "custom"),
+            model=build(ModelConfig, d.get("model", {})),
+            data=build(DataConfig, d.get("data", {})),
+            train=build(TrainConfig, d.get("train", {})),
+        )
+
+    def check_trainable(self) -> None:
+        """The generated data give at least one training batch and one test trajectory.
+
+        Raises:
+            ConfigError: they do not (``field`` is ``data.num_trajectories``).
+        """
+        d = self.data
+        n_train, n_test = d.split_sizes()
+        if n_train < self.train.batch_size or n_test < 1:
+            raise ConfigError("data.num_trajectories",
+                f"data.num_trajectories={d.num_trajectories} gives {n_train} training and {n_test} test "
+                f"trajectories; need at least one batch (train.batch_size={self.train.batch_size}) and one test "
+                "trajectory"
+            )
+
+    def replace(self, **sections: dict[str, Any]) -> Config:
+        """A copy with fields of ``model`` / ``data`` / ``train`` (or ``name``) changed."""
+        out = self
+        for key, value in sections.items():
+            if key == "name":
+                out = dataclasses.replace(out, name=value)
+            else:
+                out = dataclasses.replace(out, **{key: dataclasses.replace(getattr(out, key), **value)})
+        return out
+
+
+def _system_model(system: str, **kw: Any) -> ModelConfig:
+    return ModelConfig(system=system, **{**_SYSTEM_DEFAULTS[system], **kw})
+
+
+PRESETS: dict[str, Config] = {
+    # The paper's recipe: zero-torque data, N = 10,000 (8,000 train), Adam.
+    "paper-pendulum": Config(
+        "paper-pendulum",
+        _system_model("pendulum"),
+        DataConfig(10_000, 10, "zero"),
+        TrainConfig(lr=1e-3),
+    ),
+    "paper-acrobot": Config(
+        "paper-acrobot",
+        _system_model("acrobot"),
+        DataConfig(10_000, 2, "zero"),
+        TrainConfig(lr=1e-4),
+    ),
+    # The shipped models: random torques so the forces network and the reward head are learned.
+    "pendulum": Config(
+        "pendulum",
+        _system_model("pendulum", integrator="semi_implicit"),
+        DataConfig(10_000, 10, "random"),
+        TrainConfig(epochs=80, lr=1e-3),
+    ),
+    "acrobot": Config(
+        "acrobot",
+        _system_model("acrobot", integrator="rk4"),
+        DataConfig(10_000, 4, "random"),
+        TrainConfig(epochs=40, lr=1e-3),
+    ),
+    # Angle coordinates (the configuration space of revolute joints), kinematic velocity,
+    # coordinate-aware per-frame decoder; auto-encoder, then dynamics on frozen encodings,
+    # then everything jointly (see docs/experiments.md for how this recipe was chosen).
+    "pendulum-angles": Config(
+        "pendulum-angles",
+        _system_model("pendulum", coordinates="angles", latent_dim=2, integrator="rk4", hidden=64,
+                      velocity="fitted"),
+        DataConfig(10_000, 10, "random"),
+        TrainConfig(epochs=23, batch_size=256, lr=3e-3, warmup_epochs=3, dynamics_warmup_epochs=20,
+                    joint_lr=3e-4, rollout_starts=1, gamma=1.0, lr_decay=0.05),
+    ),
+    "acrobot-angles": Config(
+        "acrobot-angles",
+        _system_model("acrobot", coordinates="angles", latent_dim=4, integrator="rk4", hidden=64,
+                      velocity="fitted", overlap="max"),
+        DataConfig(10_000, 6, "random"),
+        TrainConfig(epochs=72, batch_size=256, lr=3e-3, warmup_epochs=12, dynamics_warmup_epochs=60,
+                    joint_lr=3e-4, rollout_starts=1, gamma=1.0, lr_decay=0.05),
+    ),
+    # The cartpole: a prismatic joint (the cart, x in metres by the camera's scale) and a revolute
+    # one (the pole); bodies combined by their maximum, as the renderer draws them; data under
+    # the swing-up's continuous random forces with a weak pull to the rail's centre (which keeps
+    # the cart in view), one reward and termination head per task (balance, swing-up).
+    "cartpole": Config(
+        "cartpole",
+        _system_model("cartpole", coordinates="angles", integrator="rk4", hidden=64, velocity="kinematic",
+                      overlap="max-coverage", inertia_floor=0.05),
+        DataConfig(8_000, 10, "centred", task="swingup"),
+        TrainConfig(epochs=41, batch_size=256, lr=3e-3, warmup_epochs=5, dynamics_warmup_epochs=36,
+                    rollout_starts=1, gamma=1.0, lr_decay=0.05, threads=1, track=1e-2, track_epochs=2,
+                    lat_huber=0.05, lat_max_speed=25.0),
+    ),
+    # Tiny runs for tests and smoke checks.
+    "tiny-pendulum": Config(
+        "tiny-pendulum",
+        _system_model("pendulum", hidden=16, head_hidden=8),
+        DataConfig(40, 4, "random"),
+        TrainConfig(epochs=2, batch_size=8),
+    ),
+    "tiny-acrobot": Config(
+        "tiny-acrobot",
+        _system_model("acrobot", hidden=16, head_hidden=8),
+        DataConfig(40, 3, "random"),
+        TrainConfig(epochs=2, batch_size=8, lr=1e-4),
+    ),
+    # Tiny angle models (the shipped recipes' architecture and phases, test-sized).
+    "tiny-pendulum-angles": Config(
+        "tiny-pendulum-angles",
+        _system_model("pendulum", coordinates="angles", latent_dim=2, integrator="rk4", hidden=16, head_hidden=8),
+        DataConfig(40, 4, "random"),
+        TrainConfig(epochs=2, batch_size=8, warmup_epochs=1, dynamics_warmup_epochs=1),
+    ),
+    "tiny-cartpole": Config(
+        "tiny-cartpole",
+        _system_model("cartpole", coordinates="angles", integrator="rk4", hidden=16, head_hidden=8,
+                      velocity="fitted", overlap="max-coverage"),
+        DataConfig(40, 4, "centred", task="swingup"),
+        TrainConfig(epochs=3, batch_size=8, warmup_epochs=2, dynamics_warmup_epochs=1, track=1e-2),
+    ),
+    "tiny-acrobot-angles": Config(
+        "tiny-acrobot-angles",
+        _system_model("acrobot", coordinates="angles", latent_dim=4, integrator="rk4", hidden=16, head_hidden=8,
+                      overlap="max"),
+        DataConfig(40, 3, "random"),
+        TrainConfig(epochs=2, batch_size=8, warmup_epochs=1, dynamics_warmup_epochs=1),
+    ),
+}
+
+
+def preset(name: str) -> Config:
+    """The named preset (``KeyError``-free: unknown names raise ``ValueError`` listing them)."""
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ValueError(f"unknown preset {name!r}; expected one of {sorted(PRESETS)}") from None

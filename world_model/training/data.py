@@ -1,0 +1,85 @@
+"""Training data as torch tensors: batches of sequences and single observations cut from the shared
+frames of a :class:`lagnet_envs.datasets.Dataset`, and a config's generated train and test splits."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from lagnet_envs import datasets
+from world_model.model.config import Config
+from world_model.model.lagnetvip import Batch, LagNetViP
+
+__all__ = ["TensorData", "make_data", "task_targets"]
+
+
+def task_targets(data: datasets.Dataset, tasks: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """The rewards and terminations of every task of ``tasks`` on ``data``'s transitions, one column
+    per task, ``(N, T - 1, len(tasks))`` each: the tasks' own reward and termination functions of
+    the stored states and inputs (the data's own task's columns equal its stored ones)."""
+    from lagnet_envs.tasks import task_for
+
+    params = data.meta.get("params", {})
+    rewards, terminated = [], []
+    for name in tasks:
+        task = task_for(data.system, task=name, **params)
+        torques = data.actions[..., 0].astype(np.float64)
+        rewards.append(task.reward(data.states[:, :-1], torques, data.states[:, 1:]))
+        terminated.append(task.terminated(data.states[:, 1:]))
+    return np.stack(rewards, -1).astype(np.float32), np.stack(terminated, -1)
+
+
+class TensorData:
+    """A dataset as torch tensors, batches cut from the shared frames without copying them all.
+
+    Args:
+        data: a :class:`lagnet_envs.datasets.Dataset`.
+        tasks: the model's tasks; several give per-task rewards and terminations
+            (:func:`task_targets`), ``(N, T - 1, tasks)``.
+    """
+
+    def __init__(self, data: datasets.Dataset, *, tasks: tuple[str, ...] = ()) -> None:
+        self.frames = torch.from_numpy(np.ascontiguousarray(data.frames))  # (N, T+2, H, W) uint8
+        self.actions = torch.from_numpy(np.ascontiguousarray(data.actions)).float()
+        rewards, terminated = task_targets(data, tasks) if len(tasks) > 1 else (data.rewards, data.terminated)
+        self.rewards = torch.from_numpy(np.ascontiguousarray(rewards)).float()
+        self.terminated = torch.from_numpy(np.ascontiguousarray(terminated))
+        self.states = torch.from_numpy(np.ascontiguousarray(data.states))
+        self.encoded: tuple[Tensor, Tensor] | None = None  # see cache_encodings
+
+    @torch.no_grad()
+    def cache_encodings(self, model: LagNetViP, *, chunk: int = 256) -> None:
+        """Encode every frame once with an angle model's (frozen) encoder; batches then carry them."""
+        parts = [model.encode_frames(self.frames[i : i + chunk].float() / 255.0) for i in range(0, len(self), chunk)]
+        self.encoded = (torch.cat([q for q, _ in parts]), torch.cat([e for _, e in parts]))
+
+    def __len__(self) -> int:
+        return self.frames.shape[0]
+
+    @property
+    def horizon(self) -> int:
+        return self.actions.shape[1] + 1
+
+    def observations(self, flat_idx: Tensor) -> Batch:
+        """Single observations ``t`` of trajectories ``n`` for ``flat_idx = n * T + t``: a batch with T = 1."""
+        traj, t = flat_idx // self.horizon, flat_idx % self.horizon
+        obs = self.frames[traj.unsqueeze(1), t.unsqueeze(1) + torch.arange(3)]  # (B, 3, H, W)
+        b = len(flat_idx)
+        return Batch(obs.unsqueeze(1), self.actions.new_zeros(b, 0, self.actions.shape[2]),
+                     self.rewards.new_zeros(b, 0, *self.rewards.shape[2:]),
+                     self.terminated.new_zeros(b, 0, *self.terminated.shape[2:]))
+
+    def batch(self, idx: Tensor) -> Batch:
+        obs = self.frames[idx].unfold(1, 3, 1).permute(0, 1, 4, 2, 3)  # (B, T, 3, H, W)
+        encoded = None if self.encoded is None else (self.encoded[0][idx], self.encoded[1][idx])
+        return Batch(obs.contiguous(), self.actions[idx], self.rewards[idx], self.terminated[idx], encoded)
+
+
+def make_data(config: Config) -> tuple[datasets.Dataset, datasets.Dataset]:
+    """The run's train and test splits, generated from the config's data seed."""
+    d = config.data
+    data = datasets.generate(
+        config.model.system, d.num_trajectories, d.horizon, policy=d.policy, init=d.init, task=d.task, seed=d.seed
+    )
+    return data.split(d.test_fraction)
