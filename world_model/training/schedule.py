@@ -14,7 +14,7 @@ import math
 
 from world_model.model.config import TrainConfig
 
-__all__ = ["PHASES", "phase", "phase_terms", "phase_epochs", "learning_rate", "phase_plan", "step_epoch"]
+__all__ = ["PHASES", "phase", "phase_terms", "phase_epochs", "learning_rate", "phase_plan", "step_epoch", "tracks"]
 
 #: The phases in their order: ``ae`` (auto-encoder warm-up), ``dynamics`` (encoder frozen), ``joint``.
 PHASES = ("ae", "dynamics", "joint")
@@ -39,6 +39,17 @@ def phase_terms(tc: TrainConfig, name: str, *, angles: bool) -> tuple[str, ...]:
     if name == "dynamics" and angles and "lat" in tc.terms:
         return ("lat",)
     return tc.terms
+
+
+def tracks(tc: TrainConfig, epoch: float, *, angles: bool) -> bool:
+    """Whether the auto-encoder warm-up at ``epoch`` tracks (``train.track``, joint models only): from
+    its second epoch (the first makes a chart to track) for ``track_epochs`` epochs (None: to the
+    warm-up's end). A tracking step reads whole sequences (``batch_size // horizon`` of them, about
+    as many frames as a plain step's single observations)."""
+    if tc.track <= 0 or not angles or phase(tc, epoch) != "ae":
+        return False
+    last = tc.warmup_epochs if tc.track_epochs is None else 1 + tc.track_epochs
+    return 1 <= epoch < last
 
 
 def phase_epochs(tc: TrainConfig, name: str) -> tuple[float, float]:
