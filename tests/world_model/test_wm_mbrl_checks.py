@@ -46,13 +46,13 @@ def shipped() -> wm.LagNetViP:
 
 def _scramble(model: wm.LagNetViP, chart) -> None:
     """Replace the model's chart ``q`` by ``chart(q)`` (the encoder's output, before any velocity is formed)."""
-    encode = model.encode_frames
+    encode = model.codec.encode_frames
 
     def scrambled(frames):
         q, extra = encode(frames)
         return chart(q), extra
 
-    model.encode_frames = scrambled
+    model.codec.encode_frames = scrambled
 
 
 def test_held_out_tail_is_the_last_tenth_of_each_episode_and_overlaps_by_one_observation() -> None:
@@ -193,7 +193,7 @@ def test_the_loop_records_its_checks_and_resumes_exactly_through_restarts(monkey
 
     def check_model(model, episodes, held_out, *, thresholds):
         result = real_check(model, episodes, held_out, thresholds=thresholds)
-        scrambled = model.encode_frames.__name__ == "scrambled"
+        scrambled = model.codec.encode_frames.__name__ == "scrambled"
         calls.append(scrambled)
         return checks.CheckResult(result.figures, ("coverage",) if scrambled else (), result.checked)
 

@@ -17,7 +17,8 @@ collected, reading only frames, actions and the model:
   such spikes.
 - ``one_step`` (prediction): the mean squared error of the newest frame predicted one step ahead
   on held-out frames (the tail of each episode, which the fits never train on), over the error
-  of copying the last frame. It must be below 1.
+  of copying the last frame, on the steps that move visibly (a pendulum held still is copied
+  exactly, and no drawing beats that). It must be below 1.
 - ``v_scale`` (the potential on the inertia's scale): along the collected episodes the learned
   energy changes by the learned input's work, ``T(t+k) - T(t) + V(t+k) - V(t) = W``. The least
   squares fit of ``dT = -c_V dV + c_B W`` gives the potential's scale relative to the inertia's
@@ -64,6 +65,8 @@ class Thresholds:
         spike_floor: rad/s; see ``spike``.
         max_spikes: ``velocity`` fails above this fraction of spikes.
         max_one_step: ``one_step`` fails at or above this ratio to copying the last frame.
+        moving: ``one_step`` counts the held-out steps whose newest frame changes by more than this
+            (per-pixel mean squared change, frames in [0, 1]).
         v_scale: ``v_scale`` fails outside ``[1 - v_scale, 1 + v_scale]``.
         energy_lag: steps between the two ends of each energy difference.
     """
@@ -74,6 +77,7 @@ class Thresholds:
     spike_floor: float = 3.0
     max_spikes: float = 0.01
     max_one_step: float = 1.0
+    moving: float = 1e-3
     v_scale: float = 0.1
     energy_lag: int = 5
 
@@ -228,9 +232,12 @@ def _velocity(model: LagNetViP, enc: _Encoded, th: Thresholds, figures: dict[str
 
 
 @torch.no_grad()
-def _one_step(model: LagNetViP, held_out: list[datasets.Dataset], figures: dict[str, float]) -> bool:
-    """Predicted newest frame one step ahead against copying the last frame, on the held-out tails."""
+def _one_step(model: LagNetViP, held_out: list[datasets.Dataset], th: Thresholds, figures: dict[str, float]) -> bool:
+    """Predicted newest frame one step ahead against copying the last frame, on the held-out tails' steps
+    that move visibly (copying errs by more than ``th.moving`` per pixel: a pendulum held still is
+    copied exactly, and no drawing beats that)."""
     model_err = copy_err = 0.0
+    moving = total = 0
     for ep in held_out:
         for i in range(len(ep)):
             obs = torch.from_numpy(np.ascontiguousarray(ep.obs[i]))  # (T, 3, H, W)
@@ -238,11 +245,20 @@ def _one_step(model: LagNetViP, held_out: list[datasets.Dataset], figures: dict[
             pred = model.predict(obs[:-1], acts)[:, 1, -1]  # (T - 1, H, W)
             target = obs[1:, -1].float() / 255.0
             last = obs[:-1, -1].float() / 255.0
-            model_err += float((pred - target).square().sum())
-            copy_err += float((last - target).square().sum())
-    ratio = model_err / copy_err if copy_err > 0 else (0.0 if model_err == 0 else math.inf)
+            per_model = (pred - target).square().flatten(1).mean(1)
+            per_copy = (last - target).square().flatten(1).mean(1)
+            keep = per_copy > th.moving
+            model_err += float(per_model[keep].sum())
+            copy_err += float(per_copy[keep].sum())
+            moving += int(keep.sum())
+            total += len(keep)
+    figures["moving_steps"] = moving / max(1, total)
+    if not moving:  # nothing moves in the held-out frames: copying them is exact, and nothing is to be learnt
+        figures["one_step"] = float("nan")
+        return True
+    ratio = model_err / copy_err
     figures["one_step"] = ratio if math.isfinite(ratio) else float("inf")
-    return math.isfinite(ratio) and ratio < 1.0
+    return math.isfinite(ratio) and ratio < th.max_one_step
 
 
 def _energy_scale(model: LagNetViP, enc: _Encoded, episodes: list[datasets.Dataset], th: Thresholds,
@@ -262,9 +278,9 @@ def _energy_scale(model: LagNetViP, enc: _Encoded, episodes: list[datasets.Datas
         v, _ = dyn.potential(q)
         kin = 0.5 * torch.einsum("bi,bij,bj->b", qd, d, qd)
         # the work of the learned input over each step: B(q) u at the step's mean configuration times dq
-        mid = q[:-1] + 0.5 * wrap_angle(q[1:] - q[:-1])
-        b = input_matrix(model, mid)  # (T - 1, n, m)
-        step_work = torch.einsum("bi,bim,bm->b", wrap_angle(q[1:] - q[:-1]), b, u)
+        dq = model.wrap(q[1:] - q[:-1])  # revolute coordinates' differences on the circle
+        b = input_matrix(model, q[:-1] + 0.5 * dq)  # (T - 1, n, m), at each step's mean configuration
+        step_work = torch.einsum("bi,bim,bm->b", dq, b, u)
         cum = torch.cat([step_work.new_zeros(1), torch.cumsum(step_work, 0)])
         d_kin.append(kin[k:] - kin[:-k])
         d_pot.append(v[k:] - v[:-k])
@@ -330,7 +346,7 @@ def check_model(model: LagNetViP, episodes: list[datasets.Dataset], held_out: li
             failed.append("coverage")
         if not _velocity(model, enc, thresholds, figures):
             failed.append("velocity")
-    if held_out and not _one_step(model, held_out, figures):
+    if held_out and not _one_step(model, held_out, thresholds, figures):
         failed.append("one_step")
     if applies == CHECKS and not _energy_scale(model, enc, episodes, thresholds, figures):
         failed.append("v_scale")
