@@ -45,6 +45,7 @@ OPTION_HELP = {
     "sequence_length": "observations per world-model training sequence",
     "stride": "steps from one training sequence's start to the next within an episode",
     "initial_model_steps": "Adam steps that train a fresh model in the first iteration, over the preset's phases",
+    "ae_lr": "learning rate of a fresh model's auto-encoder phase (0: the preset's)",
     "model_steps": "Adam steps of world-model fine-tuning per iteration",
     "batch_size": "sequences per Adam step (0: the model preset's)",
     "dream_steps": "agent steps in LagDream-v0 per iteration",
@@ -100,6 +101,10 @@ class MBRLConfig:
         sequence_length: observations per training sequence (``T``, >= 2).
         stride: start of one sequence to the next within an episode (1: every window).
         initial_model_steps: Adam steps that train a fresh model in iteration 0, over the phases.
+        ae_lr: the learning rate of a fresh model's auto-encoder phase (the schedule's base rate there;
+            0: the preset's ``train.lr``). The presets' 3e-3 is tuned for 10,000 trajectories; on
+            the loop's first few hundred frames it folds the pendulum's chart on some draws of the
+            initialisation and batches, 1e-3 far less often (docs/experiments.md).
         model_steps: Adam steps of fine-tuning per iteration (after the initial training).
         batch_size: sequences per Adam step (0: the model preset's).
         dream_steps: agent steps in the dream per iteration.
@@ -122,6 +127,7 @@ class MBRLConfig:
     sequence_length: int = 10
     stride: int = 1
     initial_model_steps: int = 600
+    ae_lr: float = 1e-3
     model_steps: int = 30
     batch_size: int = 64
     dream_steps: int = 1500
@@ -155,6 +161,10 @@ class MBRLConfig:
         ):
             raise MBRLConfigError("latent_noise", f"must be a finite number >= 0 (rad/s per step), got "
                                                   f"{self.latent_noise!r}")
+        if isinstance(self.ae_lr, bool) or not isinstance(self.ae_lr, (int, float)) or not (
+            np.isfinite(self.ae_lr) and 0 <= self.ae_lr <= 1
+        ):
+            raise MBRLConfigError("ae_lr", f"must be a learning rate in [0, 1] (0: the preset's), got {self.ae_lr!r}")
         if not isinstance(self.clip_reward, bool):
             raise MBRLConfigError("clip_reward", f"must be True or False, got {self.clip_reward!r}")
         self._check_model_source()
@@ -211,10 +221,13 @@ class MBRLConfig:
 
 def default_config(system: str = "pendulum", size: str = "default", **overrides: Any) -> MBRLConfig:
     """The loop's options for ``system``: ``size="default"`` (the pendulum target) or ``"tiny"``
-    (tests: the tiny model preset, one 200-step episode per iteration, tiny budgets)."""
+    (tests: the tiny model preset, one 200-step episode per iteration, tiny budgets). A planner run
+    (``actor="planner"``) defaults to 4 iterations of 2, 1, 1 and 1 episodes (1,000 pendulum steps)."""
     if size not in SIZES:
         raise MBRLConfigError("size", f"unknown {size!r}; expected one of {SIZES}")
     base: dict[str, Any] = {"system": system}
+    if overrides.get("actor") == "planner":  # a controller acts well after one fit: 2 + 1 + 1 + 1 episodes
+        base.update(iterations=4, initial_episodes=2, episodes=1)
     if system == "acrobot":  # episodes last up to 500 steps; discrete torques
         base.update(model_preset="acrobot-angles", algo="DQN", initial_episodes=1, episodes=1, sequence_length=6)
     if size == "tiny":

@@ -42,6 +42,7 @@ from world_model.training.trainer import (
     Trainer,
     TrainingDiverged,
     fit_reward_scale,
+    flush_denormal,
     make_optimizer,
 )
 
@@ -98,6 +99,7 @@ def train_model(trainer: Trainer, data: TensorData, config: MBRLConfig, iteratio
     of fine-tuning; the last phase's mean losses, the steps skipped in all and the auto-encoder steps
     (``ae_steps``).
 
+    The auto-encoder phase runs at ``config.ae_lr`` (the schedule's rates scaled to it).
     ``chart()``: the chart's check (:func:`~world_model.mbrl.checks.check_chart`); given, a fresh model's
     auto-encoder phase runs again (its planned steps each time, up to ``AE_EXTENSIONS`` times) until
     the chart passes, telling ``note`` each time it does not. ``attempt`` > 0: a restart's fit, whose
@@ -113,20 +115,25 @@ def train_model(trainer: Trainer, data: TensorData, config: MBRLConfig, iteratio
     plan.append(("joint", config.model_steps))
     batch = config.batch_size or model.run_config.train.batch_size
     seed = stage_seed(config.seed, iteration, "model", attempt)
-    if chart is None or plan[0][0] != "ae":
+    if plan[0][0] != "ae":
         return {**trainer.fit_plan(data, plan, batch_size=batch, seed=seed), "ae_steps": 0}
     # phase i of the plan is seeded seed + i, as fit_plan seeds it; the extensions have streams of their own
     (_, ae), rest = plan[0], plan[1:]
-    skipped = int(trainer.fit_plan(data, [plan[0]], batch_size=batch, seed=seed)["skipped"])
+    scale = config.ae_lr / model.run_config.train.lr if config.ae_lr else 1.0
+
+    def autoencoder(phase_seed: int) -> int:
+        with flush_denormal():
+            return int(trainer.fit_steps(data, "ae", steps=ae, batch_size=batch, seed=phase_seed,
+                                         lr_scale=scale)["skipped"])
+
+    skipped = autoencoder(seed)
     steps = ae
-    result = chart()
+    result = chart() if chart is not None else checks.CheckResult({}, (), ())
     for extension in range(1, AE_EXTENSIONS + 1):
         if result.passed:
             break
         note(f"after {steps} auto-encoder steps {result.reason()}; training the auto-encoder on")
-        more = trainer.fit_plan(data, [("ae", ae)], batch_size=batch,
-                                seed=stage_seed(config.seed, iteration, "model", 1000 * (attempt + 1) + extension))
-        skipped += int(more["skipped"])
+        skipped += autoencoder(stage_seed(config.seed, iteration, "model", 1000 * (attempt + 1) + extension))
         steps += ae
         result, before = chart(), result
         if not result.passed and not _improved(result, before):

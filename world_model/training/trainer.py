@@ -164,18 +164,20 @@ class Trainer:
             raise TrainingDiverged(f"the weights became NaN/inf in {where} (a non-finite gradient); {self.kept()}. "
                                    "Lower train.lr or grad_clip.")
 
-    def fit_steps(self, data: TensorData, name: str, *, steps: int, batch_size: int, seed: int) -> dict[str, float]:
-        """``steps`` steps of phase ``name``, each at its place in the phase's schedule, on batches of
-        ``batch_size`` drawn with replacement from a generator seeded ``seed`` (single observations in
-        the ``ae`` phase); the mean losses of the steps taken, and ``skipped``."""
+    def fit_steps(self, data: TensorData, name: str, *, steps: int, batch_size: int, seed: int,
+                  lr_scale: float = 1.0) -> dict[str, float]:
+        """``steps`` steps of phase ``name``, each at its place in the phase's schedule (its rate times
+        ``lr_scale``), on batches of ``batch_size`` drawn with replacement from a generator seeded
+        ``seed`` (single observations in the ``ae`` phase); the mean losses of the steps taken, and ``skipped``."""
         tc = self.config.train
         gen = torch.Generator().manual_seed(seed)
-        self.begin_phase(name, data, steps=steps, lr=learning_rate(tc, step_epoch(tc, name, 0, steps), name))
+        self.begin_phase(name, data, steps=steps,
+                         lr=lr_scale * learning_rate(tc, step_epoch(tc, name, 0, steps), name))
         sums = dict.fromkeys(LOSS_NAMES, 0.0)
         self.model.train()
         for i in range(steps):
             at = step_epoch(tc, name, i, steps)
-            self.set_learning_rate(learning_rate(tc, at, name))
+            self.set_learning_rate(lr_scale * learning_rate(tc, at, name))
             self.tracking = tracks(tc, at, angles=self.model.angles)
             if self.tracking:  # whole sequences, about as many frames as single observations
                 batch = data.batch(torch.randint(len(data), (max(1, batch_size // data.horizon),), generator=gen))
