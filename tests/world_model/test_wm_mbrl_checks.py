@@ -212,3 +212,18 @@ def test_the_loop_records_its_checks_and_resumes_exactly_through_restarts(monkey
     assert resumed.history == straight.history
     a, b = wm.load(straight.model_path), wm.load(resumed.model_path)
     assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values(), strict=True))
+
+
+def test_a_run_of_an_older_lagnet_without_checks_is_refused_on_resume(tmp_path: Path) -> None:
+    import json
+
+    config = mbrl.default_config("pendulum", "tiny")
+    out = tmp_path / "run"
+    mbrl.run(config, out, progress=False, stop_after=1)
+    state = json.loads((out / "state.json").read_text())
+    for row in state["history"]:
+        for key in [k for k in row if k == "check" or k.startswith("check_")]:
+            del row[key]
+    (out / "state.json").write_text(json.dumps(state))
+    with pytest.raises(mbrl.RunDirectoryError, match="started by an older lagnet, whose iterations did not check"):
+        mbrl.run(config, out, resume=True, progress=False)

@@ -206,6 +206,9 @@ def check_resumable(out: str | os.PathLike, config: MBRLConfig) -> dict[str, Any
     if not os.path.lexists(path):
         raise FileNotFoundError(f"no mbrl run to resume in {out} (no {STATE_NAME}); drop --resume to start one")
     state = read_state(out)
+    if any("check" not in row for row in state["history"]):
+        raise RunDirectoryError(f"the run in {out} was started by an older lagnet, whose iterations did not check "
+                                "their models; start it again with --overwrite (or another --out)", path=path)
     saved = saved_config(path, state)
     if dataclasses.replace(saved, iterations=config.iterations) != config:
         diff = [f"{k} {v!r} vs {getattr(config, k)!r}" for k, v in state["config"].items()
