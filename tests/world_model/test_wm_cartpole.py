@@ -19,7 +19,7 @@ import world_model as wm
 from lagnet_envs import datasets, envs, physics
 from lagnet_envs.tasks import THETA_THRESHOLD, task_for
 from world_model.model.autoencoder import CoordinateDecoder
-from world_model.model.config import DECODERS, VELOCITIES, preset
+from world_model.model.config import DECODERS, VELOCITIES, ConfigError, preset
 from world_model.model.joints import joint_layout
 from world_model.model.lagnetvip import Batch, LagNetViP
 from world_model.model.lagrangian import _features, configuration_features, wrap_joints
@@ -288,3 +288,77 @@ def test_the_gauge_of_a_prismatic_joint_is_an_offset() -> None:
     assert sign == 1.0 and abs(offset - 0.3) < 2e-3 and 0.004 < err < 0.01
     sign, offset, err = joint_gauge(np.angle(np.exp(1j * (-theta + 2.0))), theta)
     assert sign == -1.0 and abs(offset - 2.0) < 1e-9 and err < 1e-9
+
+
+# --------------------------------------------------------------------------- refinement on the decoder
+
+
+def _drawn_frames(codec, q: torch.Tensor) -> torch.Tensor:
+    with torch.no_grad():
+        return codec.decode_configurations(q).clamp(0.0, 1.0)
+
+
+def test_refinement_recovers_the_drawn_configuration() -> None:
+    """Frames drawn by the decoder at known configurations; started 2 cm and 2 degrees off (the
+    encoder's errors are of that size), two Gauss-Newton steps land within 1 mm and 0.1 degree."""
+    torch.manual_seed(3)
+    codec = LagNetViP(TINY.model).codec
+    rng = np.random.default_rng(3)
+    q = torch.from_numpy(np.stack([rng.uniform(-1, 1, 40), rng.uniform(-np.pi, np.pi, 40)], -1)).float()[:, None]
+    frames = _drawn_frames(codec, q)
+    start = q + torch.tensor([0.02, math.radians(2.0)])
+    refined = codec.refine_configurations(start, frames, 2)
+    err = wrap_joints(refined - q, codec.revolute).abs()
+    assert float(err[..., 0].max()) < 1e-3 and float(err[..., 1].max()) < math.radians(0.1)
+    assert float(codec.refine_configurations(start, frames, 0).sub(start).abs().max()) == 0.0
+
+
+def test_refinement_keeps_the_best_iterate() -> None:
+    """A frame the decoder cannot explain (blank) never ends drawn worse than at its start."""
+    torch.manual_seed(4)
+    codec = LagNetViP(TINY.model).codec
+    start = torch.tensor([[[0.3, 1.0]], [[-0.5, -2.0]]])
+    blank = torch.zeros(2, 1, 32, 32)
+    refined = codec.refine_configurations(start, blank, 3)
+    before = (_drawn_frames(codec, start) - blank).square().sum((-1, -2))
+    after = (_drawn_frames(codec, refined) - blank).square().sum((-1, -2))
+    assert bool((after <= before).all())
+
+
+def test_encodings_are_refined_only_without_gradient() -> None:
+    """``encode_frames`` refines ``model.refine`` times where no gradient is recorded (inference, the
+    dynamics phase's cache) unless told not to; the losses and any gradient read the encoder's own."""
+    torch.manual_seed(5)
+    model = LagNetViP(dataclasses.replace(TINY.model, refine=2))
+    frames = torch.from_numpy(datasets.generate("cartpole", 2, 3, policy="centred", seed=1).frames).float() / 255.0
+    raw, _ = model.codec.encoder(frames.reshape(-1, 1, 32, 32))
+    raw = raw.view(2, -1, 2)
+    with torch.no_grad():
+        refined, _ = model.encode_frames(frames)
+        unrefined, _ = model.encode_frames(frames, refine=False)
+        torch.testing.assert_close(refined, model.codec.refine_configurations(raw, frames, 2), rtol=0, atol=0)
+    torch.testing.assert_close(unrefined, raw.detach(), rtol=0, atol=0)
+    assert float((refined - raw).abs().max()) > 0
+    with_grad, _ = model.encode_frames(frames)
+    torch.testing.assert_close(with_grad.detach(), raw.detach(), rtol=0, atol=0)
+
+
+def test_refine_needs_joint_coordinates() -> None:
+    with pytest.raises(ConfigError, match="model.refine refines per-frame joint coordinates"):
+        wm.ModelConfig(system="cartpole", latent_dim=4, refine=1)
+    with pytest.raises(ConfigError, match="model.refine"):
+        dataclasses.replace(TINY.model, refine=-1)
+
+
+def test_cartpole_resume_is_exact_across_its_phases(tmp_path) -> None:
+    """The tiny cartpole recipe (a plain and a tracking auto-encoder epoch, then the dynamics on
+    refined cached encodings): stopped and resumed after each epoch, the weights equal the
+    uninterrupted run's bit for bit."""
+    data = datasets.generate("cartpole", 40, 4, policy="centred", task="swingup", seed=0).split(0.2)
+    straight = train(TINY, tmp_path / "straight", data=data, progress=False)
+    assert [row["phase"] for row in straight.history] == ["ae", "ae", "dynamics"]
+    for _ in range(3):
+        path = tmp_path / "resumed"
+        resumed = train(TINY, path, data=data, progress=False, stop_after_epochs=1,
+                        resume=(path / "checkpoint.safetensors").exists())
+    assert state_dicts_equal(resumed.model.state_dict(), straight.model.state_dict())

@@ -202,8 +202,11 @@ class JointCodec(nn.Module):
         return joint_observation(z, self.revolute)
 
     # ------------------------------------------------------------------ frames
-    def encode_frames(self, frames: Tensor) -> tuple[Tensor, Tensor]:
-        """Frames ``(B, F, H, W)`` float in [0, 1] -> configurations ``(B, F, n)``, features ``(B, F, e)``."""
+    def encode_frames(self, frames: Tensor, *, refine: bool = True) -> tuple[Tensor, Tensor]:
+        """Frames ``(B, F, H, W)`` float in [0, 1] -> configurations ``(B, F, n)``, features ``(B, F, e)``.
+
+        Without gradient, and unless ``refine`` is false, the configurations are refined on the
+        decoder (``ModelConfig.refine`` iterations of :meth:`refine_configurations`)."""
         b, f, h, w = frames.shape
         flat = frames.reshape(b * f, 1, h, w)
         if torch.is_grad_enabled() or len(flat) <= ENCODE_CHUNK:
@@ -211,7 +214,60 @@ class JointCodec(nn.Module):
         else:  # a big evaluation batch: gigabytes of activations at once are slower than chunks in cache
             parts = [self.encoder(part) for part in flat.split(ENCODE_CHUNK)]
             q, extra = torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
-        return q.view(b, f, -1), extra.view(b, f, -1)
+        q = q.view(b, f, -1)
+        if refine and self.config.refine and not torch.is_grad_enabled():
+            q = self.refine_configurations(q, frames)
+        return q, extra.view(b, f, -1)
+
+    #: Forward-difference step (rad, m) of :meth:`refine_configurations`' Jacobian.
+    REFINE_DELTA = 1e-3
+    #: The largest change of a coordinate per Gauss-Newton iteration (rad, m).
+    REFINE_STEP = 0.05
+
+    @torch.no_grad()
+    def refine_configurations(self, q: Tensor, frames: Tensor, iterations: int | None = None) -> Tensor:
+        """Configurations ``q (B, F, n)`` of ``frames (B, F, H, W)`` refined by ``iterations`` (default
+        ``ModelConfig.refine``) Gauss-Newton steps on each frame's squared reconstruction error through
+        the decoder (analysis by synthesis), keeping per frame the best of the iterates.
+
+        The decoder draws a frame from its true configuration far better than the encoder reads it
+        (the encoder's per-frame errors are independent from frame to frame, and a velocity from
+        three frames 20 ms apart multiplies them by about 70): a few steps from the encoder's
+        estimate land within the decoder's own error of the drawn configuration. The Jacobian is
+        by forward differences of :data:`REFINE_DELTA`, each step Levenberg-Marquardt damped
+        and clipped to :data:`REFINE_STEP`; a frame the decoder cannot explain better (a body
+        out of view, a configuration folded onto a look-alike) keeps the encoder's value or
+        the iterate that draws it best. Frames in chunks of :data:`ENCODE_CHUNK`.
+        """
+        iterations = self.config.refine if iterations is None else iterations
+        b, f, n = q.shape
+        h = self.REFINE_DELTA
+        eye = torch.eye(n, dtype=q.dtype, device=q.device)
+        offsets = torch.cat([q.new_zeros(1, n), h * eye])  # (n + 1, n)
+        out = []
+        for qc, xc in zip(q.reshape(b * f, n).split(ENCODE_CHUNK), frames.reshape(b * f, -1).split(ENCODE_CHUNK),
+                          strict=True):
+            best_q, best_err = qc, None
+            for i in range(iterations + 1):
+                points = qc[:, None] + offsets if i < iterations else qc[:, None]
+                drawn = self.decode_configurations(points).clamp(0.0, 1.0).flatten(2)  # (c, n + 1 or 1, P)
+                r = drawn[:, 0] - xc
+                err = r.square().sum(-1)
+                if best_err is None:
+                    best_err = err
+                else:
+                    better = err < best_err
+                    best_q = torch.where(better[:, None], qc, best_q)
+                    best_err = torch.where(better, err, best_err)
+                if i == iterations:
+                    break
+                jac = (drawn[:, 1:] - drawn[:, :1]) / h  # (c, n, P)
+                a = jac @ jac.transpose(1, 2)
+                a = a + 1e-3 * torch.diag_embed(a.diagonal(dim1=1, dim2=2)) + 1e-9 * eye
+                step = torch.linalg.solve(a, (jac @ r[..., None]))[..., 0]
+                qc = wrap_joints(qc - step.clamp(-self.REFINE_STEP, self.REFINE_STEP), self.revolute)
+            out.append(best_q)
+        return torch.cat(out).view(b, f, n)
 
     def decode_configurations(self, q: Tensor, *, fast: bool = False) -> Tensor:
         """Configurations ``(B, F, n)`` -> frames ``(B, F, H, W)``, unclamped.
@@ -353,7 +409,8 @@ class JointCodec(nn.Module):
         n = self.config.q_dim
         frames = torch.cat([obs[:, 0, :-1], obs[:, :, -1]], dim=1)  # (B, T + 2, H, W)
         x = frames.float() / 255.0 if frames.dtype == torch.uint8 else frames.float()
-        q, extra = self.encode_frames(x) if batch.encoded is None else batch.encoded  # (B, T + 2, n)
+        # The losses read the encoder's own values (or the batch's cached, refined ones).
+        q, extra = self.encode_frames(x, refine=False) if batch.encoded is None else batch.encoded  # (B, T + 2, n)
         if freeze_encoder:
             q, extra = q.detach(), extra.detach()
         # Torques held between consecutive frames: zero before observation 0 (the free history), then the actions.

@@ -46,6 +46,8 @@ _SYSTEM_DEFAULTS = {
     "acrobot": {"latent_dim": 6, "dt": 0.2, "action_dim": 1, "termination_head": True},
     "cartpole": {"latent_dim": 4, "dt": 0.02, "action_dim": 1, "termination_head": True},
 }
+#: Most Gauss-Newton iterations of ``ModelConfig.refine``.
+MAX_REFINE = 20
 #: Frames per observation: the environments stack the 3 most recent (the only supported value).
 FRAMES = 3
 #: Widest MLP (``hidden``, ``head_hidden``): its 4096 x 4096 layers and their Adam state take
@@ -114,6 +116,10 @@ class ModelConfig:
             ``lambda`` bounds ``a`` times the true ``D``'s smallest eigenvalue from below: a
             system whose ``D`` is small in one direction (the cartpole's pole, 0.033 kg m^2)
             needs a small ``lambda`` to keep ``a``, and the networks' outputs, near 1.
+        refine: joint models: Gauss-Newton iterations that refine each frame's encoded
+            configuration on the decoder wherever no gradient is recorded (inference, the dynamics
+            phase's cached encodings, evaluation; :meth:`world_model.model.codec.JointCodec.refine_configurations`);
+            0: the encoder's value.
     """
 
     system: str = "pendulum"
@@ -132,6 +138,7 @@ class ModelConfig:
     decoder: str = "coordinate"
     overlap: str = "sum"
     inertia_floor: float | None = None
+    refine: int = 0
 
     def __post_init__(self) -> None:
         """Types and ranges, before anything is built from the config (a checkpoint's header
@@ -150,6 +157,10 @@ class ModelConfig:
         _check_choice("model.transition", self.transition, TRANSITIONS, what="transition")
         if self.inertia_floor is not None:
             _check_real("model.inertia_floor", self.inertia_floor, low=0.0)
+        _check_int("model.refine", self.refine, 0, MAX_REFINE)
+        if self.refine and self.coordinates != "angles":
+            raise ConfigError("model.refine", "model.refine refines per-frame joint coordinates: it needs "
+                                              f"coordinates='angles', got {self.coordinates!r}")
         _check_int("model.hidden", self.hidden, 1, MAX_HIDDEN)
         _check_int("model.head_hidden", self.head_hidden, 1, MAX_HIDDEN)
         if not isinstance(self.termination_head, bool):
@@ -402,8 +413,8 @@ PRESETS: dict[str, Config] = {
     # the cart in view), one reward and termination head per task (balance, swing-up).
     "cartpole": Config(
         "cartpole",
-        _system_model("cartpole", coordinates="angles", integrator="rk4", hidden=64, velocity="kinematic",
-                      overlap="max-coverage", inertia_floor=0.05),
+        _system_model("cartpole", coordinates="angles", integrator="rk4", hidden=64, velocity="fitted",
+                      overlap="max-coverage", inertia_floor=0.05, refine=2),
         DataConfig(8_000, 10, "centred", task="swingup"),
         TrainConfig(epochs=41, batch_size=256, lr=3e-3, warmup_epochs=5, dynamics_warmup_epochs=36,
                     rollout_starts=1, gamma=1.0, lr_decay=0.05, threads=1, track=1e-2, track_epochs=2,
@@ -432,7 +443,7 @@ PRESETS: dict[str, Config] = {
     "tiny-cartpole": Config(
         "tiny-cartpole",
         _system_model("cartpole", coordinates="angles", integrator="rk4", hidden=16, head_hidden=8,
-                      velocity="fitted", overlap="max-coverage"),
+                      velocity="fitted", overlap="max-coverage", refine=1),
         DataConfig(40, 4, "centred", task="swingup"),
         TrainConfig(epochs=3, batch_size=8, warmup_epochs=2, dynamics_warmup_epochs=1, track=1e-2),
     ),

@@ -476,7 +476,15 @@ def _train_epoch(run: _Run, epoch: int, *, progress: bool) -> dict[str, Any]:
 
 
 def _record(run: _Run, row: dict[str, Any], writer, *, progress: bool) -> None:
-    """Rank 0 after an epoch: test losses into ``row``, checkpoint, ``metrics.csv``, TensorBoard."""
+    """Rank 0 after an epoch: test losses into ``row``, checkpoint, ``metrics.csv``, TensorBoard.
+
+    In an angle model's dynamics phase (the encoder frozen) the test frames are encoded once, as
+    the training frames are (refined on the decoder if the model refines)."""
+    if row["phase"] == "dynamics" and run.model.angles:
+        if run.test_data.encoded is None:
+            run.test_data.cache_encodings(run.model)
+    else:
+        run.test_data.encoded = None
     row.update({f"test_{k}": v for k, v in evaluate_losses(run.model, run.test_data, run.config).items()})
     # The dream's default divergence bound, so that LagDream-v0 need not generate data to find it.
     training = {"epoch": row["epoch"], "history": run.history, "world_size": run.world,
