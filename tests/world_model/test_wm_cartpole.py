@@ -362,3 +362,20 @@ def test_cartpole_resume_is_exact_across_its_phases(tmp_path) -> None:
         resumed = train(TINY, path, data=data, progress=False, stop_after_epochs=1,
                         resume=(path / "checkpoint.safetensors").exists())
     assert state_dicts_equal(resumed.model.state_dict(), straight.model.state_dict())
+
+
+def test_the_dynamics_phase_has_its_own_learning_rate() -> None:
+    """``train.dynamics_lr`` is the dynamics phase's base rate (cosine-decayed as the others); the
+    auto-encoder and joint phases keep theirs."""
+    from world_model.training import schedule
+
+    tc = dataclasses.replace(TINY.train, epochs=6, warmup_epochs=2, dynamics_warmup_epochs=2, lr=3e-3,
+                             dynamics_lr=1e-3, joint_lr=2e-4, lr_decay=0.1)
+    plain = dataclasses.replace(tc, dynamics_lr=None)
+    assert schedule.learning_rate(tc, 2.0, "dynamics") == pytest.approx(1e-3)
+    halfway = schedule.learning_rate(plain, 3.0, "dynamics")
+    assert schedule.learning_rate(tc, 3.0, "dynamics") == pytest.approx(halfway / 3)
+    for at, name in ((0.5, "ae"), (4.5, "joint")):
+        assert schedule.learning_rate(tc, at, name) == schedule.learning_rate(plain, at, name)
+    with pytest.raises(ConfigError, match="train.dynamics_lr"):
+        dataclasses.replace(tc, dynamics_lr=-1.0)

@@ -235,6 +235,7 @@ class TrainConfig:
             that the dynamics catch up with a fixed latent (an angle model's dynamics phase
             fits ``L_lat`` to the frozen encoder's angles, encoded once).
         joint_lr: the learning rate of the joint phase.
+        dynamics_lr: the learning rate of the dynamics phase (the encoder frozen; None: ``lr``).
         gamma: weight of the latent term ``L_lat``.
         reward_weight: weight of the reward (and termination) head losses.
         track: joint models: weight of the auto-encoder's tracking term (0: none). For
@@ -267,6 +268,7 @@ class TrainConfig:
     warmup_epochs: int = 0  # first epochs train the auto-encoder (and heads) alone, if "ae" is kept
     dynamics_warmup_epochs: int = 0  # then epochs with the encoder frozen, so the dynamics catch up
     joint_lr: float | None = None  # learning rate once everything trains jointly (default: lr)
+    dynamics_lr: float | None = None  # learning rate of the dynamics phase (default: lr)
     track: float = 0.0  # joint models: the auto-encoder's tracking term (whole sequences in the warm-up)
     track_epochs: int | None = None  # warm-up epochs that track, from the second (None: all after the first)
     lat_huber: float = 0.0  # joint models: L_lat's squares become linear beyond this error (0: plain squares)
@@ -294,6 +296,8 @@ class TrainConfig:
                                        f"{self.rollout_starts!r}, {self.lr_decay!r}") from None
         if self.joint_lr is not None:
             _check_real("train.joint_lr", self.joint_lr, low=0.0)
+        if self.dynamics_lr is not None:
+            _check_real("train.dynamics_lr", self.dynamics_lr, low=0.0)
         if self.track_epochs is not None:
             _check_int("train.track_epochs", self.track_epochs, 0)
 

@@ -64,9 +64,12 @@ def phase_epochs(tc: TrainConfig, name: str) -> tuple[float, float]:
 
 
 def learning_rate(tc: TrainConfig, epoch: float, name: str) -> float:
-    """The phase's base rate (``joint_lr`` once joint), cosine-decayed over the phase's epochs
+    """The phase's base rate (``joint_lr`` once joint, ``dynamics_lr`` in the dynamics phase, when
+    set), cosine-decayed over the phase's epochs
     to ``lr_decay`` times it."""
     base = tc.joint_lr if name == "joint" and tc.joint_lr else tc.lr
+    if name == "dynamics" and tc.dynamics_lr:
+        base = tc.dynamics_lr
     if tc.lr_decay == 1.0:
         return base
     start, end = phase_epochs(tc, name)
