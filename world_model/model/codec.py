@@ -232,7 +232,7 @@ class JointCodec(nn.Module):
 
         The decoder draws a frame from its true configuration far better than the encoder reads it
         (the encoder's per-frame errors are independent from frame to frame, and a velocity from
-        three frames 20 ms apart multiplies them by about 70): a few steps from the encoder's
+        three frames 20 ms apart multiplies them by 70 to 130): a few steps from the encoder's
         estimate land within the decoder's own error of the drawn configuration. The Jacobian is
         by forward differences of :data:`REFINE_DELTA`, each step Levenberg-Marquardt damped
         and clipped to :data:`REFINE_STEP`; a frame the decoder cannot explain better (a body

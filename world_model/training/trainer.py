@@ -226,7 +226,8 @@ def _maybe_init_distributed() -> bool:
 
 @torch.no_grad()
 def evaluate_losses(model: LagNetViP, data: TensorData, config: Config, *, max_items: int = 1000) -> dict[str, float]:
-    """Mean losses over (up to ``max_items`` of) ``data``, all terms computed."""
+    """Mean losses over (up to ``max_items`` of) ``data``, all terms computed (``L_lat`` as trained:
+    with the config's ``lat_huber`` and ``lat_max_speed``)."""
     model.eval()
     sums = dict.fromkeys(LOSS_NAMES, 0.0)
     n = min(len(data), max_items)
@@ -234,7 +235,8 @@ def evaluate_losses(model: LagNetViP, data: TensorData, config: Config, *, max_i
     for lo in range(0, n, bs):
         idx = torch.arange(lo, min(n, lo + bs))
         losses = model.losses(data.batch(idx), terms=("ae", "dyn", "lat"), gamma=config.train.gamma,
-                              reward_weight=config.train.reward_weight)
+                              reward_weight=config.train.reward_weight, lat_huber=config.train.lat_huber,
+                              lat_max_speed=config.train.lat_max_speed)
         for k, v in zip(LOSS_NAMES, losses, strict=True):
             sums[k] += float(v.detach()) * len(idx)
     model.train()
