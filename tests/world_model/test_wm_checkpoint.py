@@ -72,7 +72,7 @@ def test_weights_only_checkpoint_cannot_resume(pendulum_ckpt: Path, tmp_path: Pa
 def test_missing_file(tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match=r"no checkpoint at .*nope\.safetensors"):
         wm.load(tmp_path / "nope.safetensors")
-    with pytest.raises(FileNotFoundError, match=r"shipped models: \['acrobot', 'pendulum'\]"):
+    with pytest.raises(FileNotFoundError, match=r"shipped models: \['acrobot', 'cartpole', 'pendulum'\]"):
         wm.load(tmp_path / "pendulm")  # a name, not a path: the hint lists the shipped ones
     with pytest.raises(FileNotFoundError):
         checkpoint.read_metadata(tmp_path / "nope.safetensors")
@@ -209,8 +209,9 @@ def test_save_is_atomic(pendulum_ckpt: Path, tmp_path: Path, monkeypatch) -> Non
 
 
 def test_load_pretrained() -> None:
-    with pytest.raises(ValueError, match=r"no pretrained model 'cartpole'; shipped: \['acrobot', 'pendulum'\]"):
-        wm.load_pretrained("cartpole")
+    shipped = r"no pretrained model 'spring'; shipped: \['acrobot', 'cartpole', 'pendulum'\]"
+    with pytest.raises(ValueError, match=shipped):
+        wm.load_pretrained("spring")
     for name, file in checkpoint.PRETRAINED.items():
         if (checkpoint.PRETRAINED_DIR / file).is_file():
             model = wm.load_pretrained(name)

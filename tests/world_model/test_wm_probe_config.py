@@ -159,7 +159,7 @@ def test_every_preset_is_valid_and_trainable() -> None:
     for config in wm.PRESETS.values():
         assert wm.Config.from_dict(config.to_dict()) == config
         config.check_trainable()
-    for name in ("pendulum", "acrobot"):
+    for name in checkpoint.PRETRAINED:
         if (checkpoint.PRETRAINED_DIR / checkpoint.PRETRAINED[name]).is_file():
             wm.load_pretrained(name)  # the shipped checkpoints pass the checks
 

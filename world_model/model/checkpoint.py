@@ -43,7 +43,7 @@ FORMAT_VERSION = 2
 DIGEST_VERSION = 2
 PRETRAINED_DIR = Path(__file__).parents[1] / "pretrained"
 #: Shipped checkpoints by name.
-PRETRAINED = {"pendulum": "pendulum.safetensors", "acrobot": "acrobot.safetensors"}
+PRETRAINED = {"pendulum": "pendulum.safetensors", "acrobot": "acrobot.safetensors", "cartpole": "cartpole.safetensors"}
 
 
 class CheckpointError(ValueError):
@@ -207,7 +207,10 @@ def _read_header(path: Path) -> tuple[dict[str, str], Layout]:
             "give a .safetensors file written by lagnet train, or a shipped name "
             f"{sorted(PRETRAINED)}"
         )
-    if not is_safetensors and (head[:1] == b"\x80" or head[:2] == b"PK"):
+    # pickle protocols 2-5 begin with 0x80 and the protocol's number (a truncated safetensors
+    # length can begin with 0x80 alone)
+    is_pickle = head[:1] == b"\x80" and head[1:2] in (b"\x02", b"\x03", b"\x04", b"\x05")
+    if not is_safetensors and (is_pickle or head[:2] == b"PK"):
         raise CheckpointError(
             f"{path} looks like a pickle / torch.save file; lagnet only loads safetensors checkpoints"
         )
@@ -421,7 +424,8 @@ def load(
 
 
 def load_pretrained(name: str = "pendulum") -> LagNetViP:
-    """A shipped model: ``"pendulum"`` or ``"acrobot"``."""
+    """A shipped model: ``"pendulum"``, ``"acrobot"`` or ``"cartpole"`` (one model of both its tasks:
+    a reward and termination head per task)."""
     if name not in PRETRAINED:
         raise ValueError(f"no pretrained model {name!r}; shipped: {sorted(PRETRAINED)}")
     path = PRETRAINED_DIR / PRETRAINED[name]
@@ -431,7 +435,7 @@ def load_pretrained(name: str = "pendulum") -> LagNetViP:
 
 
 def resolve_model(checkpoint: str | os.PathLike | LagNetViP) -> LagNetViP:
-    """A model from a shipped name (``"pendulum"``, ``"acrobot"``), a path, or a model."""
+    """A model from a shipped name (``"pendulum"``, ``"acrobot"``, ``"cartpole"``), a path, or a model."""
     if isinstance(checkpoint, LagNetViP):
         return checkpoint.eval()  # a model declares its run config (a fresh one: the defaults)
     if isinstance(checkpoint, str) and checkpoint in PRETRAINED:

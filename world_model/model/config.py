@@ -418,11 +418,11 @@ PRESETS: dict[str, Config] = {
     "cartpole": Config(
         "cartpole",
         _system_model("cartpole", coordinates="angles", integrator="rk4", hidden=64, velocity="fitted",
-                      overlap="max-coverage", inertia_floor=0.05, refine=2),
+                      overlap="max-coverage", inertia_floor=0.05, refine=3),
         DataConfig(8_000, 10, "centred", task="swingup"),
         TrainConfig(epochs=41, batch_size=256, lr=3e-3, warmup_epochs=5, dynamics_warmup_epochs=36,
-                    rollout_starts=1, gamma=1.0, lr_decay=0.05, threads=1, track=1e-2, track_epochs=2,
-                    lat_huber=0.05, lat_max_speed=25.0),
+                    dynamics_lr=1e-3, grad_clip=1.0, rollout_starts=1, gamma=1.0, lr_decay=0.05, threads=1,
+                    track=1e-2, track_epochs=2, lat_huber=0.05, lat_max_speed=25.0),
     ),
     # Tiny runs for tests and smoke checks.
     "tiny-pendulum": Config(
