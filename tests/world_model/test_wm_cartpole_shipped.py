@@ -63,7 +63,8 @@ def test_evaluate_and_inspect_run_on_the_shipped_cartpole(shipped, tmp_path: Pat
                                                             batch_size=6, gif_trajectories=1))
     assert (tmp_path / "metrics.json").is_file() and metrics["horizon"] == 12
     assert "median_position_error_cm" in metrics["angle_recovery"]
-    assert len(metrics["mse"]["lagnetvip"]["per_step"]) == 12 and np.isfinite(metrics["mse"]["lagnetvip"]["per_step"]).all()
+    per_step = metrics["mse"]["lagnetvip"]["per_step"]
+    assert len(per_step) == 12 and np.isfinite(per_step).all()
     report = inspection.physics_report(shipped, configurations=inspection.MIN_CONFIGURATIONS)
     assert report["gauge"]["joints"] == ["prismatic", "revolute"]
     assert all(np.isfinite(v) for v in report["median_relative_error"].values())
