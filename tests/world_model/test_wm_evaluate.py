@@ -192,8 +192,8 @@ def test_cli_bad_overrides(argv: list[str], match: str, tmp_path: Path) -> None:
 
 def test_cli_usage_errors(capsys) -> None:
     with pytest.raises(SystemExit) as e:
-        cli.main(["generate", "cartpole"])
-    assert e.value.code == 2 and "invalid choice: 'cartpole'" in capsys.readouterr().err
+        cli.main(["generate", "bogus"])
+    assert e.value.code == 2 and "invalid choice: 'bogus'" in capsys.readouterr().err
     with pytest.raises(SystemExit) as e:
         cli.main([])
     assert e.value.code == 2
