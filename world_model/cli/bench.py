@@ -13,11 +13,18 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from lagnet_envs import systems
 from world_model.model.config import preset
 from world_model.model.lagnetvip import Batch, LagNetViP
 from world_model.model.lagrangian import LagrangianDynamics
 
-__all__ = ["run", "AutogradCoriolis", "throughput"]
+__all__ = ["run", "AutogradCoriolis", "throughput", "bench_system"]
+
+
+def bench_system() -> str:
+    """The system measured: the first declared one (the paper's pendulum), with its ``paper-SYSTEM``
+    preset, shipped model and pixel env, so that the figures compare with the earlier ones."""
+    return systems.names()[0]
 
 
 def throughput(fn: Callable[[], int], *, seconds: float, warmup: int = 2) -> float:
@@ -74,13 +81,13 @@ def _paper_batch(batch: int = 64, horizon: int = 10, seed: int = 0) -> Batch:
     from lagnet_envs import datasets
     from world_model.training.trainer import TensorData
 
-    data = TensorData(datasets.generate("pendulum", batch, horizon, policy="random", seed=seed))
+    data = TensorData(datasets.generate(bench_system(), batch, horizon, policy="random", seed=seed))
     return data.batch(torch.arange(batch))
 
 
 def bench_train(seconds: float) -> dict[str, float]:
     """Training trajectories/s, paper's pendulum configuration (batch 64, T = 10, fwd + bwd + Adam)."""
-    config = preset("paper-pendulum")
+    config = preset(f"paper-{bench_system()}")
     torch.manual_seed(0)
     batch = _paper_batch()
     out = {}
@@ -105,7 +112,7 @@ def bench_train(seconds: float) -> dict[str, float]:
 @torch.inference_mode()
 def bench_eval(seconds: float) -> dict[str, float]:
     """Evaluation trajectories/s: 20-step decoded rollouts from one observation, batch 250."""
-    model = LagNetViP(preset("pendulum").model).eval()
+    model = LagNetViP(preset(bench_system()).model).eval()
     obs = torch.randint(0, 255, (250, 3, 32, 32), dtype=torch.uint8)
     actions = torch.rand(250, 20, 1) * 4 - 2
     return {"predict 20 steps": throughput(lambda: model.predict(obs, actions).shape[0], seconds=seconds)}
@@ -165,20 +172,22 @@ def bench_dream(seconds: float) -> dict[str, float]:
     import lagnet_envs  # noqa: F401 - registers the ids
     from world_model.model.checkpoint import load_pretrained
 
+    system = bench_system()
+    real_id = systems.get(system).tasks[0].env_ids[0]
     try:
-        model = load_pretrained("pendulum")
+        model = load_pretrained(system)
     except FileNotFoundError:  # before the shipped model exists: same architecture, random weights
-        model = LagNetViP(preset("pendulum").model).eval()
-        model.run_config = preset("pendulum")
+        model = LagNetViP(preset(system).model).eval()
+        model.run_config = preset(system)
     rng = np.random.default_rng(0)
     n = 1024
     one, batch = rng.uniform(-2, 2, (64, 1)).astype(np.float32), rng.uniform(-2, 2, (64, n, 1)).astype(np.float32)
     vec = {"num_envs": n, "vectorization_mode": "vector_entry_point"}
     envs = {
-        "real vector env of 1024": gym.make_vec("LagPendulumPixel-v0", **vec),
+        "real vector env of 1024": gym.make_vec(real_id, **vec),
         "batched 1024 pixel dream": gym.make_vec("LagDream-v0", checkpoint=model, **vec),
         "batched 1024 latent dream": gym.make_vec("LagDream-v0", checkpoint=model, obs_type="latent", **vec),
-        "one real env": gym.make("LagPendulumPixel-v0"),
+        "one real env": gym.make(real_id),
         "one pixel dream": gym.make("LagDream-v0", checkpoint=model),
         "one latent dream": gym.make("LagDream-v0", checkpoint=model, obs_type="latent"),
     }
@@ -206,7 +215,7 @@ def _run(what: list[str], *, seconds: float) -> dict[str, dict[str, float]]:
     if "train" in what:
         r = results["train"] = bench_train(seconds)
         fast, ref = r["forward-mode (lagnet)"], r["nested autograd (reference)"]
-        print(f"train  pendulum batch 64 T=10 fwd+bwd: lagnet {fast:.0f} traj/s, nested-autograd reference "
+        print(f"train  {bench_system()} batch 64 T=10 fwd+bwd: lagnet {fast:.0f} traj/s, nested-autograd reference "
               f"{ref:.0f} traj/s, ratio {fast / ref:.2f}x (goal >= 500 traj/s)")
     if "eval" in what:
         r = results["eval"] = bench_eval(seconds)

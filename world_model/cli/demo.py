@@ -1,4 +1,4 @@
-"""``lagnet demo``: the README's main job, on the shipped pendulum model, in about a minute."""
+"""``lagnet demo``: the README's main job, on the first declared system's shipped model, in about a minute."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import os
 import time
 from pathlib import Path
 
+from lagnet_envs import systems
 from world_model.cli.dream_gif import paired_rollout
 from world_model.model.checkpoint import atomic_paths, load_pretrained
 from world_model.training.evaluate import EvalConfig, evaluate, summary_lines, write_gif
@@ -15,7 +16,7 @@ __all__ = ["demo"]
 
 
 def demo(out: str | os.PathLike = "demo", *, num_trajectories: int = 300) -> dict:
-    """Evaluate the shipped pendulum model and write its pictures.
+    """Evaluate the shipped model of the first declared system (the pendulum) and write its pictures.
 
     Writes ``metrics.json``, ``error_vs_step.png`` (pixel MSE per rollout step against
     copying the last observation), ``rollout.gif`` (true above predicted) and
@@ -26,9 +27,10 @@ def demo(out: str | os.PathLike = "demo", *, num_trajectories: int = 300) -> dic
         raise ValueError(f"num_trajectories must be >= 1, got {num_trajectories}")
     t0 = time.perf_counter()
     out = Path(out)
-    model = load_pretrained("pendulum")
+    system = systems.names()[0]
+    model = load_pretrained(system)
     meta = model.training_meta
-    print(f"shipped pendulum model: preset {model.run_config.name!r}, {meta.get('epoch')} epochs")
+    print(f"shipped {system} model: preset {model.run_config.name!r}, {meta.get('epoch')} epochs")
     real, dream, _ = paired_rollout(model, steps=60, seed=0)  # before anything is written
     metrics = evaluate(model, out, config=EvalConfig(num_trajectories=num_trajectories))
     lines = summary_lines(metrics)

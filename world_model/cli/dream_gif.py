@@ -43,9 +43,14 @@ def paired_rollout(checkpoint, *, steps: int, seed: int) -> tuple[np.ndarray, np
     return r, d, mse.mean(axis=(1, 2))
 
 
-def dream_gif(checkpoint: str | os.PathLike = "pendulum", out: str | os.PathLike = "dream.gif", *,
+def dream_gif(checkpoint: str | os.PathLike | None = None, out: str | os.PathLike = "dream.gif", *,
               steps: int = 60, seed: int = 0) -> Path:
-    """Write a GIF (atomically): left the real env, right the dream, under the same random actions."""
+    """Write a GIF (atomically): left the real env, right the dream, under the same random actions
+    (``checkpoint``: a model, a path or a shipped name; None: the first declared system's shipped model)."""
+    if checkpoint is None:
+        from lagnet_envs import systems
+
+        checkpoint = systems.names()[0]
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
     real, dream, _ = paired_rollout(checkpoint, steps=steps, seed=seed)

@@ -25,7 +25,7 @@ by name (:data:`CONTROLLERS`, :func:`make_controller`, with the settings measure
 
 The controllers name no system: they read the joint types (revolute, on the circle; prismatic,
 on the line) of the model's system and the task's action rules (:mod:`lagnet_envs.tasks`); only the
-tables of measured defaults below are per system and task.
+tables of measured defaults (:mod:`world_model.control.presets`) are per system and task.
 All act on real observations through the model's encoder (pixels by default; any ``encoder``,
 such as :func:`world_model.control.analytic.state_encoder` on a state environment). The encoded velocity
 uses the torques that were actually applied between the history frames (the controller applied
@@ -70,6 +70,7 @@ from world_model.control.energy import (
     pumped_energy,
 )
 from world_model.control.planners import CEM, MPPI, MPCPlanner
+from world_model.control.presets import DEFAULT_CONTROLLER, TASK_SETTINGS
 from world_model.model.lagnetvip import LagNetViP
 
 __all__ = [
@@ -133,36 +134,6 @@ CONTROLLERS: dict[str, Callable[..., ModelController]] = {
 ENERGY_CONTROLLERS = ("mppi-energy", "mppi-prior", "shooting-energy", "cem-energy", "lqr", "energy")
 #: Controllers that precompute per model and cache it beside the model's checkpoint file.
 CACHING_CONTROLLERS = ("dp",)
-#: The default controller of each system's first task (the best measured on its shipped model).
-DEFAULT_CONTROLLER = {"pendulum": "dp", "acrobot": "cem-energy", "cartpole": "lqr"}
-#: Per (system, task): the default controller and the controllers' settings there, where they differ
-#: from the factories' (physical units: a cartpole's force is 10 N, its period 0.02 s).
-_CARTPOLE_LQR = {"q_weights": (1.0, 10.0, 1.0, 1.0), "r_weight": 0.1}
-#: The encoder's error of a configuration (m, rad) and the model's unmodelled acceleration: at the
-#: cartpole's 0.02 s period, velocities differenced from frames are too noisy to balance on.
-_CARTPOLE_OBSERVER = {"observer": {"position_noise": 0.01, "acceleration_noise": 5.0}}
-_CARTPOLE_ENERGY = {**_CARTPOLE_LQR, **_CARTPOLE_OBSERVER, "gain": 50.0, "switch_angle": 0.35, "switch_energy": 0.25}
-TASK_SETTINGS: dict[tuple[str, str], dict[str, Any]] = {
-    ("cartpole", "balance"): {
-        "default": "lqr",
-        "lqr": {**_CARTPOLE_LQR, **_CARTPOLE_OBSERVER},
-        "energy": _CARTPOLE_ENERGY,
-        "cem": {"optimizer": CEM(samples=64, elites=8, iterations=2), "horizon": 25, "value_weight": 0.1,
-                **_CARTPOLE_LQR, **_CARTPOLE_OBSERVER},
-        "shooting": {"optimizer": CEM(samples=128, iterations=1), "horizon": 25, "value_weight": 0.1,
-                     **_CARTPOLE_LQR, **_CARTPOLE_OBSERVER},
-    },
-    ("cartpole", "swingup"): {
-        "default": "energy",
-        "lqr": {**_CARTPOLE_LQR, **_CARTPOLE_OBSERVER},
-        "energy": _CARTPOLE_ENERGY,
-        "mppi": {"optimizer": MPPI(samples=512, noise=5.0, temperature=0.1), "horizon": 60, **_CARTPOLE_OBSERVER},
-        "mppi-prior": {"optimizer": MPPI(samples=64, noise=3.0, temperature=0.1), "horizon": 30,
-                       "value_weight": 0.03, **_CARTPOLE_LQR, **_CARTPOLE_OBSERVER},
-    },
-}
-
-
 def _with_prior(model: LagNetViP, kw: dict[str, Any]) -> dict[str, Any]:
     """``kw`` with ``prior``: the task's energy controller (same task, action space and encoder)."""
     if "prior" in kw:
@@ -171,14 +142,16 @@ def _with_prior(model: LagNetViP, kw: dict[str, Any]) -> dict[str, Any]:
     return {**kw, "prior": make_controller("energy", model, observer=None, **shared)}  # acts on model latents
 
 
-def _task_name(system: str, task: Task | str | None) -> str:
-    return resolve_task(system, task).name if not isinstance(task, Task) else task.name
-
-
 def default_controller(system: str, task: Task | str | None = None) -> str:
-    """The default controller of ``system``'s ``task`` (None: its first)."""
-    settings = TASK_SETTINGS.get((system, _task_name(system, task)), {})
-    return settings.get("default", DEFAULT_CONTROLLER[system])
+    """The default controller of ``system``'s ``task`` (None: its first): the one measured best there
+    (:data:`~world_model.control.presets.TASK_SETTINGS`, :data:`~world_model.control.presets.DEFAULT_CONTROLLER`),
+    else, for a system without measured defaults, the planner of the task's actions (``"mppi"`` for
+    Box actions, ``"cem"`` for Discrete ones)."""
+    resolved = resolve_task(system, task) if not isinstance(task, Task) else task
+    settings = TASK_SETTINGS.get((system, resolved.name), {})
+    if "default" in settings:
+        return settings["default"]
+    return DEFAULT_CONTROLLER.get(system) or ("mppi" if resolved.continuous else "cem")
 
 
 def _dp_controller(model: LagNetViP, **kw: Any) -> ModelController:

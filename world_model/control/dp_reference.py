@@ -32,7 +32,18 @@ from world_model.control.dp import (
     value_iteration,
 )
 
-__all__ = ["true_model", "reference_tables", "ReferencePolicy", "reference_returns", "expected_optimum"]
+__all__ = ["true_model", "reference_tables", "ReferencePolicy", "reference_returns", "expected_optimum",
+           "default_system"]
+
+
+def default_system() -> str:
+    """The system the functions here default to: the first declared system of one revolute joint."""
+    from lagnet_envs import systems
+
+    for name in systems.names():
+        if tuple(j.kind for j in systems.get(name).joints) == (physics.REVOLUTE,):
+            return name
+    raise ValueError("no declared system has one revolute joint; pass system=")
 
 
 def true_model(task: Task) -> tuple[StepFn, TransitionReward]:
@@ -58,20 +69,20 @@ def _torques(task: Task, count: int) -> np.ndarray:
     return np.linspace(-t, t, count)
 
 
-def reference_tables(system: str = "pendulum", *, angles: int = ANGLE_POINTS, velocities: int = VELOCITY_POINTS,
+def reference_tables(system: str | None = None, *, angles: int = ANGLE_POINTS, velocities: int = VELOCITY_POINTS,
                      torques: int = TORQUE_POINTS, horizon: int | None = None, velocity_bound: float | None = None,
                      progress: bool = False) -> ValueTables:
     """The optimal value tables of ``system``'s default task on its true physics.
 
     Args:
-        system: a system of one revolute joint.
+        system: a system of one revolute joint (default: :func:`default_system`).
         angles, velocities: the grid's points.
         torques: evenly spaced torques over the action bounds (a Discrete task: its choices).
         horizon: steps (default: the task's episode length).
         velocity_bound: the grid's (default: ``VELOCITY_MARGIN`` times :func:`free_motion_speed`).
         progress: progress bars.
     """
-    task = task_for(system)
+    task = task_for(system or default_system())
     step, reward = true_model(task)
     horizon = task.max_episode_steps if horizon is None else horizon
     if velocity_bound is None:
@@ -83,11 +94,11 @@ def reference_tables(system: str = "pendulum", *, angles: int = ANGLE_POINTS, ve
 class ReferencePolicy:
     """The greedy one-step lookahead of ``tables`` on the true state: call :meth:`reset` at an
     episode's start, then ``policy(state) -> torque`` once per step (``horizon - t`` steps to go at
-    step ``t``; after the horizon, the longest table)."""
+    step ``t``; after the horizon, the longest table). ``system``: the tables' (default: :func:`default_system`)."""
 
-    def __init__(self, tables: ValueTables, system: str = "pendulum") -> None:
+    def __init__(self, tables: ValueTables, system: str | None = None) -> None:
         self.tables = tables
-        self.task = task_for(system)
+        self.task = task_for(system or default_system())
         self.step, self.reward = true_model(self.task)
         self.t = 0
 
@@ -102,7 +113,7 @@ class ReferencePolicy:
                                            remaining)[0])
 
 
-def reference_returns(tables: ValueTables, seeds: list[int], system: str = "pendulum") -> list[float]:
+def reference_returns(tables: ValueTables, seeds: list[int], system: str | None = None) -> list[float]:
     """Returns of :class:`ReferencePolicy` on the real env's episodes with these seeds (the state env;
     its episodes start where the pixel env's of the same seeds do)."""
     import gymnasium as gym
@@ -110,7 +121,7 @@ def reference_returns(tables: ValueTables, seeds: list[int], system: str = "pend
     from lagnet_envs.envs import LagEnv
 
     policy = ReferencePolicy(tables, system)
-    env = gym.wrappers.TimeLimit(LagEnv(system, pixels=False), policy.task.max_episode_steps)
+    env = gym.wrappers.TimeLimit(LagEnv(policy.task.system, pixels=False), policy.task.max_episode_steps)
     returns = []
     for seed in seeds:
         _, info = env.reset(seed=seed)
@@ -126,10 +137,11 @@ def reference_returns(tables: ValueTables, seeds: list[int], system: str = "pend
     return returns
 
 
-def expected_optimum(tables: ValueTables, system: str = "pendulum", *, samples: int = 100_000,
+def expected_optimum(tables: ValueTables, system: str | None = None, *, samples: int = 100_000,
                      seed: int = 0) -> float:
-    """The mean of ``V_horizon`` (interpolated) over ``samples`` draws of the task's start distribution."""
-    task = task_for(system)
+    """The mean of ``V_horizon`` (interpolated) over ``samples`` draws of the task's start distribution
+    (``system``: the tables', default :func:`default_system`)."""
+    task = task_for(system or default_system())
     rng = np.random.default_rng(seed)
     starts = np.stack([task.initial_state(rng) for _ in range(samples)])
     return float(tables.value(starts, tables.horizon).mean())

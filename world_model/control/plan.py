@@ -70,19 +70,24 @@ class PlanOptions:
 
     Raises:
         ValueError: ``episodes`` < 1, ``seed`` < 0, or a last episode seed ``seed + episodes - 1``
-            beyond :data:`MAX_SEED`; TypeError: they are not integers.
+            beyond :data:`MAX_SEED`, or a ``device`` :func:`world_model.device.resolve_device` refuses;
+            TypeError: they are not integers.
     """
 
-    system: str = "pendulum"
+    system: str = ""  # "" = the first declared system
     task: str = ""  # "" = the system's first task
     checkpoint: str = ""  # "" = the shipped model of the system
     controller: str = ""  # "" = default_controller(system, task)
     episodes: int = 20
     seed: int = 10_000
     gif: bool = True
-    device: str = "cpu"  # cpu, cuda or auto (world_model.device)
+    device: str = "cpu"  # cpu, cuda, cuda:N or auto (world_model.device)
 
     def __post_init__(self) -> None:
+        if not self.system:
+            from lagnet_envs import systems
+
+            object.__setattr__(self, "system", systems.names()[0])
         for name in ("episodes", "seed"):
             value = getattr(self, name)
             if not isinstance(value, (int, np.integer)) or isinstance(value, (bool, np.bool_)):
@@ -92,6 +97,9 @@ class PlanOptions:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
         if self.seed < 0:
             raise ValueError(f"seed must be >= 0, got {self.seed}")
+        from world_model.device import resolve_device
+
+        resolve_device(self.device)  # ValueError: a malformed name, or CUDA that is not here
         if self.seed + self.episodes - 1 > MAX_SEED:
             raise ValueError(f"episode seeds run from seed {self.seed} to seed + episodes - 1 = "
                              f"{self.seed + self.episodes - 1}, beyond the largest seed 2**63 - 1; "

@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from lagnet_envs import systems
+from lagnet_envs.tasks import task_for
 from world_model.mbrl.agent_checkpoint import ALGOS, MAX_BUFFER_SIZE
 from world_model.model.config import preset
 
@@ -76,15 +77,15 @@ _INT_MAXIMUM = {"buffer_size": MAX_BUFFER_SIZE}
 
 @dataclass(frozen=True)
 class MBRLConfig:
-    """The options of :func:`run`; the defaults (``default_config("pendulum")``) aim at the
-    pendulum target: at most 5,000 real steps (12 iterations x 2 episodes x 200
+    """The options of :func:`run`; the defaults (:func:`default_config` of the first declared system,
+    the pendulum) aim at the pendulum target: at most 5,000 real steps (12 iterations x 2 episodes x 200
     steps = 4,800) in at most 15 minutes on one core. The step budgets follow from the CPU
     time per step of each stage (``timings.csv`` of a run reports the seconds per stage).
 
     Attributes:
-        system: ``"pendulum"`` or ``"acrobot"``.
-        model_preset: world-model preset of ``system`` (architecture and optimiser); ignored
-            with ``checkpoint``.
+        system: a declared system (``lagnet_envs.systems.names()``).
+        model_preset: world-model preset of ``system`` (architecture and optimiser; "": the system's
+            ``SYSTEM-angles`` preset); ignored with ``checkpoint``.
         checkpoint: start from this model (a path or a shipped name) instead of a fresh one.
         actor: ``"agent"``: an SB3 agent, trained in the dream, acts (and ``algo``, ``dream_steps``
             and the replay options apply); ``"planner"``: a controller of :mod:`world_model.control`
@@ -110,7 +111,7 @@ class MBRLConfig:
     """
 
     system: str = "pendulum"
-    model_preset: str = "pendulum-angles"
+    model_preset: str = ""
     checkpoint: str = ""
     actor: str = "agent"
     controller: str = ""
@@ -135,6 +136,8 @@ class MBRLConfig:
     def __post_init__(self) -> None:
         if self.system not in REAL_ENV_IDS:
             raise MBRLConfigError("system", f"unknown {self.system!r}; expected one of {sorted(REAL_ENV_IDS)}")
+        if not self.model_preset and isinstance(self.model_preset, str):
+            object.__setattr__(self, "model_preset", f"{self.system}-angles")
         if self.algo not in ALGOS:
             raise MBRLConfigError("algo", f"unknown {self.algo!r}; expected one of {ALGOS}")
         if self.actor not in ACTORS:
@@ -191,11 +194,10 @@ class MBRLConfig:
 
     @property
     def planner_controller(self) -> str:
-        """The controller a planner run acts with: ``controller``, or the system's default ("" if it has none)."""
-        from world_model.control import DEFAULT_CONTROLLER
+        """The controller a planner run acts with: ``controller``, or the default of the system's task."""
         from world_model.control.controllers import default_controller
 
-        return self.controller or (default_controller(self.system) if self.system in DEFAULT_CONTROLLER else "")
+        return self.controller or default_controller(self.system)
 
     def _check_controller(self, model) -> None:
         from world_model.control import ENERGY_CONTROLLERS
@@ -209,14 +211,29 @@ class MBRLConfig:
         return dataclasses.asdict(self)
 
 
-def default_config(system: str = "pendulum", size: str = "default", **overrides: Any) -> MBRLConfig:
-    """The loop's options for ``system``: ``size="default"`` (the pendulum target) or ``"tiny"``
-    (tests: the tiny model preset, one 200-step episode per iteration, tiny budgets)."""
+#: Real steps per iteration the default sizes aim at: whole episodes of the system's task, at least one.
+ITERATION_STEPS = 400
+
+
+def default_config(system: str | None = None, size: str = "default", **overrides: Any) -> MBRLConfig:
+    """The loop's options for ``system`` (None: :class:`MBRLConfig`'s), read from its declaration and
+    presets: the ``SYSTEM-angles`` model preset and its training sequences' length, an agent for the
+    default task's actions (SAC for a Box, DQN for Discrete), and whole episodes of about
+    :data:`ITERATION_STEPS` real steps per iteration (two 200-step pendulum episodes, one 500-step
+    acrobot episode). ``size="default"`` (the pendulum target) or ``"tiny"`` (tests: the tiny model
+    preset, one episode per iteration, tiny budgets)."""
     if size not in SIZES:
         raise MBRLConfigError("size", f"unknown {size!r}; expected one of {SIZES}")
+    system = system if system is not None else MBRLConfig.system
     base: dict[str, Any] = {"system": system}
-    if system == "acrobot":  # episodes last up to 500 steps; discrete torques
-        base.update(model_preset="acrobot-angles", algo="DQN", initial_episodes=1, episodes=1, sequence_length=6)
+    if system in systems.names():
+        task = task_for(system)
+        episodes = max(1, ITERATION_STEPS // task.episode_steps)
+        base.update(algo="SAC" if task.continuous else "DQN", initial_episodes=episodes, episodes=episodes)
+        try:
+            base["sequence_length"] = preset(f"{system}-angles").data.horizon
+        except ValueError:  # no preset of that name: MBRLConfig says so (model_preset)
+            pass
     if size == "tiny":
         angles = "-angles" if overrides.get("actor") == "planner" else ""  # planners need an angle model
         base.update(model_preset=f"tiny-{system}{angles}", iterations=2, initial_episodes=1, episodes=1,
