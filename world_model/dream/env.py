@@ -26,6 +26,7 @@ from lagnet_envs.render import to_rgb
 from lagnet_envs.sb3 import SB3VecEnv
 from lagnet_envs.tasks import Task, task_for
 from lagnet_envs.vector import LagVectorEnv, final_obs_array
+from world_model.device import resolve_device
 from world_model.dream.divergence import divergence_bound
 from world_model.model.checkpoint import resolve_model
 from world_model.model.heads import task_heads, task_name
@@ -89,7 +90,7 @@ def _to_uint8(x):
     """Decoded intensities (1 = white, unclamped; a tensor or an array) -> uint8 images, rounded."""
     if isinstance(x, np.ndarray):
         return np.clip(x * np.float32(255.0) + np.float32(0.5), 0, 255).astype(np.uint8)
-    return x.mul(255.0).add_(0.5).clamp_(0, 255).to(torch.uint8).numpy()
+    return x.mul(255.0).add_(0.5).clamp_(0, 255).to(torch.uint8).cpu().numpy()
 
 
 class _DreamCore:
@@ -123,15 +124,17 @@ class _DreamCore:
         self.latent_noise = float(latent_noise)
         self.generator = torch.Generator().manual_seed(0)
         self.latent_space = spaces.Box(-np.inf, np.inf, (model.observation_dim,), np.float32)
+        self.device = next(model.parameters()).device
 
     def empty(self, batch: int) -> tuple[torch.Tensor, torch.Tensor]:
         c = self.model.config
-        return torch.zeros(batch, c.latent_dim), torch.zeros(batch, c.frames - 1, c.q_dim)
+        return (torch.zeros(batch, c.latent_dim, device=self.device),
+                torch.zeros(batch, c.frames - 1, c.q_dim, device=self.device))
 
     @torch.inference_mode()
     def encode(self, obs: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """Real observations ``(B, 3, 32, 32)`` uint8 -> ``z (B, L)``, ``history (B, 2, n)``."""
-        return self.model.encode_window(torch.from_numpy(obs))
+        return self.model.encode_window(torch.from_numpy(obs).to(self.device))
 
     def observe(self, z, history, previous: np.ndarray | None = None) -> np.ndarray:
         """The observations of ``z``, ``history``; ``previous``: the observations before the step
@@ -144,7 +147,9 @@ class _DreamCore:
     def _observe(self, z, history, previous: np.ndarray | None) -> np.ndarray:
         if self.obs_type == "latent":
             features = self.model.latent_observation(z)
-            return np.asarray(features, dtype=np.float32) if isinstance(features, np.ndarray) else features.numpy()
+            if isinstance(features, np.ndarray):
+                return np.asarray(features, dtype=np.float32)
+            return features.cpu().numpy()
         if previous is None or not self.model.angles:
             return _to_uint8(self.model.decode_window(_tensor(z), _tensor(history), fast=True))  # (B, 3, 32, 32)
         newest = _to_uint8(self.newest_frames(z))  # (B, 1, 32, 32)
@@ -176,7 +181,7 @@ class _DreamCore:
     def _step(self, z, history, torque: np.ndarray):
         xp = array_module(z)
         u = torque.astype(np.float32)[:, None]  # (B, 1)
-        u = u if xp is np else torch.from_numpy(u)
+        u = u if xp is np else torch.from_numpy(u).to(z.device)
         lo, hi = self.reward_range
         reward = xp.minimum(xp.maximum(self.heads.reward(z, u), lo), hi) if xp is np else \
             self.heads.reward(z, u).clamp(lo, hi)  # in float32, as reward_range
@@ -184,7 +189,7 @@ class _DreamCore:
         n = self.model.config.q_dim
         if self.latent_noise > 0:
             noise = torch.randn(nz.shape[0], n, generator=self.generator) * self.latent_noise
-            nz = xp.concatenate([nz[:, :n], nz[:, n:] + (noise.numpy() if xp is np else noise)], axis=-1)
+            nz = xp.concatenate([nz[:, :n], nz[:, n:] + (noise.numpy() if xp is np else noise.to(z.device))], axis=-1)
         # not (|z| <= bound) is also true of NaN
         largest = abs(nz).max(-1) if xp is np else nz.abs().amax(-1)
         diverged = ~(largest <= self.threshold) | ~xp.isfinite(reward)
@@ -198,7 +203,8 @@ class _DreamCore:
         else:
             terminated = (self.heads.termination_logit(nz) > 0) & ~diverged
         if xp is torch:
-            reward, terminated, diverged = reward.numpy(), np.asarray(terminated), diverged.numpy()
+            reward, diverged = reward.cpu().numpy(), diverged.cpu().numpy()
+            terminated = terminated if isinstance(terminated, np.ndarray) else terminated.cpu().numpy()
         return nz, nhist, reward.astype(np.float64), terminated, diverged
 
     def render(self, z, history, size: int) -> np.ndarray:
@@ -253,7 +259,9 @@ class LagDreamEnv(gym.Env):
     ``render_mode`` (``rgb_array``: the decoded frame enlarged to ``render_size``; ``human``: a pygame
     window); ``max_episode_steps``; ``divergence_threshold``;
     ``clip_reward``; ``latent_noise`` (std of Gaussian noise added to the latent velocities each
-    step, rad/s; 0 by default; seeded by ``reset(seed=...)``).
+    step, rad/s; 0 by default; seeded by ``reset(seed=...)``); ``device`` (None or ``"cpu"``; ``"auto"`` is the
+    CPU here: one dream steps on numpy, and the batched dream of ``gym.make_vec`` takes any device of
+    :func:`world_model.device.resolve_device`, moving the model there).
 
     ## Version History
     * v0: initial version.
@@ -273,8 +281,13 @@ class LagDreamEnv(gym.Env):
         render_size: int = 256,
         clip_reward: bool = True,
         latent_noise: float = 0.0,
+        device: str | None = None,
     ) -> None:
         _check_obs_type(obs_type)
+        if device not in (None, "auto") and resolve_device(device).type != "cpu":
+            raise ValueError(f"device {device!r}: a single dream steps on numpy copies of the weights, on the CPU; "
+                             "the batched dream runs on other devices: gym.make_vec('LagDream-v0', num_envs=N, "
+                             f"vectorization_mode='vector_entry_point', device={device!r})")
         self.model = resolve_model(checkpoint)
         self.system = self.model.config.system
         task = task_name(self.system, task)
@@ -361,6 +374,8 @@ class DreamVectorEnv(VectorEnv):
     Args:
         num_envs: batch size.
         checkpoint, task, obs_type, max_episode_steps, divergence_threshold: as :class:`LagDreamEnv`.
+        device: where the model and the batch live (:func:`world_model.device.resolve_device`; None: the
+            model's own); the model is moved there.
         autoreset_mode: gymnasium's ``NEXT_STEP`` (default) or ``SAME_STEP`` (for SB3).
     """
 
@@ -380,11 +395,15 @@ class DreamVectorEnv(VectorEnv):
         render_size: int = 256,
         clip_reward: bool = True,
         latent_noise: float = 0.0,
+        device: str | None = None,
     ) -> None:
         _check_obs_type(obs_type)
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"the dream vector env renders 'rgb_array' only, got {render_mode!r}")
+        where = None if device is None else resolve_device(device)  # ValueError before any work
         self.model = resolve_model(checkpoint)
+        if where is not None:
+            self.model = self.model.to(where)
         self.system = self.model.config.system
         task = task_name(self.system, task)
         self.core = _DreamCore(self.model, task=task, obs_type=obs_type, divergence_threshold=divergence_threshold,
@@ -437,7 +456,7 @@ class DreamVectorEnv(VectorEnv):
         torque = self.real.task.torque(actions, batch=(self.num_envs,))
         live = ~self._needs_reset
         z, history, reward, terminated, diverged = self.core.step(self.z, self.history, torque)
-        live_t = torch.from_numpy(live).unsqueeze(-1)
+        live_t = torch.from_numpy(live).unsqueeze(-1).to(self.z.device)
         self.z = torch.where(live_t, z, self.z)
         self.history = torch.where(live_t.unsqueeze(-1), history, self.history)
         reward = np.where(live, reward, 0.0)
@@ -478,7 +497,7 @@ class DreamVectorEnv(VectorEnv):
     def set_latent(self, rows, z) -> None:
         """Set the latent state of ``rows`` (indices) to ``z`` (broadcast to ``(len(rows), L)``)."""
         idx = torch.as_tensor(rows, dtype=torch.long)
-        self.z[idx] = torch.as_tensor(z, dtype=self.z.dtype).reshape(1, -1).expand(len(idx), -1)
+        self.z[idx] = torch.as_tensor(z, dtype=self.z.dtype, device=self.z.device).reshape(1, -1).expand(len(idx), -1)
         self._stale[np.asarray(rows, dtype=np.int64)] = True
 
     def render(self) -> tuple[np.ndarray, ...] | None:
