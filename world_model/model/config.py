@@ -9,6 +9,8 @@ import numbers
 from dataclasses import dataclass, field
 from typing import Any
 
+from lagnet_envs import systems
+
 __all__ = [
     "ModelConfig", "DataConfig", "TrainConfig", "Config", "ConfigError", "PRESETS", "preset",
     "TERMS", "TRANSITIONS", "COORDINATES", "VELOCITIES", "DECODERS", "OVERLAPS", "JOINTS", "FRAMES", "MAX_HIDDEN",
@@ -19,7 +21,9 @@ __all__ = [
 TERMS = ("ae", "dyn", "lat")
 #: ``lagrangian``: LagNetViP; ``mlp``: the unstructured latent-transition baseline.
 TRANSITIONS = ("lagrangian", "mlp")
-#: ``euclidean``: the paper's latent, q in R^n; ``angles``: one revolute joint angle per degree of freedom.
+#: ``euclidean``: the paper's latent, q in R^n; ``angles``: per-frame joint coordinates, one per
+#: degree of freedom: an angle for a revolute joint, a position for a prismatic one
+#: (:mod:`world_model.model.joints`).
 COORDINATES = ("euclidean", "angles")
 #: How an angle model gets ``q_dot``: ``kinematic`` (backward difference of the encoded angles of
 #: consecutive frames), ``fitted`` (that difference refined so that the learned dynamics, run
@@ -29,11 +33,14 @@ VELOCITIES = ("kinematic", "fitted", "encoder")
 #: The per-frame decoder of an angle model: ``coordinate`` (learned link images placed by the
 #: angles) or ``generic`` (a network of (cos q, sin q)).
 DECODERS = ("coordinate", "generic")
-#: How the coordinate decoder combines overlapping links: ``sum`` (the first models) or ``max``
-#: (as the renderer draws overlapping arms).
-OVERLAPS = ("sum", "max")
-#: Number of joints (angles) of each system.
-JOINTS = {"pendulum": 1, "acrobot": 2, "cartpole": 2}
+#: How the coordinate decoder combines its bodies where they overlap: ``sum`` (added up, the
+#: first models), ``max`` (the brighter of the bodies at the drawing's resolution, before its
+#: box filter; the static background added) or ``max-coverage`` (each body filtered to its own
+#: anti-aliased coverage first, then the brightest of the bodies and the static background: the
+#: renderer's rule, which the static rail under the cartpole's cart needs).
+OVERLAPS = ("sum", "max", "max-coverage")
+#: Number of joints of each system (a live view of the declarations, :mod:`lagnet_envs.systems`).
+JOINTS = systems.view(lambda s: s.q_dim)
 _SYSTEM_DEFAULTS = {
     "pendulum": {"latent_dim": 4, "dt": 0.05, "action_dim": 1, "termination_head": False},
     "acrobot": {"latent_dim": 6, "dt": 0.2, "action_dim": 1, "termination_head": True},
@@ -87,7 +94,8 @@ class ModelConfig:
     """The architecture.
 
     Attributes:
-        system: ``"pendulum"`` or ``"acrobot"``: fixes the frames the model reads.
+        system: ``"pendulum"``, ``"acrobot"`` or ``"cartpole"``: fixes the frames the model reads,
+            its joints and its tasks (one reward and termination output per task).
         latent_dim: size of ``z = (q, q_dot)``; ``q_dim = latent_dim // 2``.
         action_dim: size of ``u`` (0: no forces network).
         dt: latent integration step, the environment's control period (s).
@@ -98,9 +106,14 @@ class ModelConfig:
         termination_head: learn ``P(terminated | z')`` (the acrobot's episodes end).
         image_size, frames: the observation ``(frames, image_size, image_size)``.
         coordinates: ``euclidean`` (the paper's) or ``angles`` (``latent_dim = 2 * joints``).
-        velocity: angle models only: ``kinematic`` or ``encoder`` (see ``VELOCITIES``).
+        velocity: angle models only: ``kinematic``, ``fitted`` or ``encoder`` (see ``VELOCITIES``).
         decoder: angle models only: ``coordinate`` or ``generic`` (see ``DECODERS``).
-        overlap: the coordinate decoder's overlapping links: ``sum`` or ``max`` (see ``OVERLAPS``).
+        overlap: the coordinate decoder's overlapping bodies (see ``OVERLAPS``).
+        inertia_floor: ``lambda`` of the learned ``D = J^T J + lambda I`` (None: the paper's
+            ``q_dim``). The learned Lagrangian is the true one times a free scale ``a``, and
+            ``lambda`` bounds ``a`` times the true ``D``'s smallest eigenvalue from below: a
+            system whose ``D`` is small in one direction (the cartpole's pole, 0.033 kg m^2)
+            needs a small ``lambda`` to keep ``a``, and the networks' outputs, near 1.
     """
 
     system: str = "pendulum"
@@ -118,6 +131,7 @@ class ModelConfig:
     velocity: str = "kinematic"
     decoder: str = "coordinate"
     overlap: str = "sum"
+    inertia_floor: float | None = None
 
     def __post_init__(self) -> None:
         """Types and ranges, before anything is built from the config (a checkpoint's header
@@ -134,6 +148,8 @@ class ModelConfig:
         _check_real("model.dt", self.dt, low=0.0, unit=" (s, the control period)")
         _check_choice("model.integrator", self.integrator, tuple(sorted(INTEGRATORS)), what="integrator")
         _check_choice("model.transition", self.transition, TRANSITIONS, what="transition")
+        if self.inertia_floor is not None:
+            _check_real("model.inertia_floor", self.inertia_floor, low=0.0)
         _check_int("model.hidden", self.hidden, 1, MAX_HIDDEN)
         _check_int("model.head_hidden", self.head_hidden, 1, MAX_HIDDEN)
         if not isinstance(self.termination_head, bool):
@@ -173,6 +189,7 @@ class DataConfig:
     init: str = "wide"
     seed: int = 0
     test_fraction: float = 0.2
+    task: str | None = None  # the system's task whose actions and rewards the data has (None: its first)
 
     def __post_init__(self) -> None:
         from lagnet_envs.datasets import INITS, POLICIES
@@ -185,6 +202,8 @@ class DataConfig:
         _check_real("data.test_fraction", self.test_fraction, low=0.0, high=1.0)
         if self.test_fraction == 1:
             raise ConfigError("data.test_fraction", f"data.test_fraction must be in (0, 1), got {self.test_fraction}")
+        if self.task is not None and not isinstance(self.task, str):
+            raise ConfigError("data.task", f"data.task must be a task name or null, got {self.task!r}")
 
     def split_sizes(self) -> tuple[int, int]:
         """The numbers of training and test trajectories (as ``Dataset.split`` cuts them)."""
@@ -207,6 +226,21 @@ class TrainConfig:
         joint_lr: the learning rate of the joint phase.
         gamma: weight of the latent term ``L_lat``.
         reward_weight: weight of the reward (and termination) head losses.
+        track: joint models: weight of the auto-encoder's tracking term (0: none). For
+            ``track_epochs`` epochs from the warm-up's second (the first makes a chart to track;
+            None: to the warm-up's end) the warm-up then reads whole sequences, and a frame
+            whose extrapolation from its two (tracked) neighbours in time reconstructs it at
+            least twice better than its own
+            encoding pulls the encoder towards it (:meth:`world_model.model.codec.JointCodec.tracking_pull`):
+            a chart that folds a region of frames onto a look-alike configuration (the
+            cartpole's pole lying along the cart, pointing one way or the other) unfolds.
+        lat_huber: joint models: ``L_lat`` counts a coordinate's error ``e`` as ``e^2`` up to this
+            size and ``h (2 |e| - h)`` beyond (0: ``e^2`` everywhere), so that the few windows of
+            frames the chart still gets wrong (their velocities hundreds of rad/s) do not steer
+            the dynamics.
+        lat_max_speed: joint models: ``L_lat`` leaves out the rollouts whose start velocity has a
+            coordinate beyond this (rad/s, m/s; 0: none): a window with a frame the chart folded
+            starts at hundreds of rad/s, and its rollout's accelerations overflow.
     """
 
     epochs: int = 100
@@ -222,6 +256,10 @@ class TrainConfig:
     warmup_epochs: int = 0  # first epochs train the auto-encoder (and heads) alone, if "ae" is kept
     dynamics_warmup_epochs: int = 0  # then epochs with the encoder frozen, so the dynamics catch up
     joint_lr: float | None = None  # learning rate once everything trains jointly (default: lr)
+    track: float = 0.0  # joint models: the auto-encoder's tracking term (whole sequences in the warm-up)
+    track_epochs: int | None = None  # warm-up epochs that track, from the second (None: all after the first)
+    lat_huber: float = 0.0  # joint models: L_lat's squares become linear beyond this error (0: plain squares)
+    lat_max_speed: float = 0.0  # joint models: L_lat skips rollouts starting faster than this (0: none)
     seed: int = 0
     threads: int = 0  # torch threads per process; 0 leaves torch's default
 
@@ -235,7 +273,7 @@ class TrainConfig:
                           ("seed", 0), ("threads", 0)):
             _check_int(f"train.{name}", getattr(self, name), low)
         _check_real("train.lr", self.lr, low=0.0)
-        for name in ("weight_decay", "gamma", "reward_weight", "grad_clip"):
+        for name in ("weight_decay", "gamma", "reward_weight", "grad_clip", "track", "lat_huber", "lat_max_speed"):
             _check_real(f"train.{name}", getattr(self, name), low=0.0, low_open=False)
         try:
             _check_int("train.rollout_starts", self.rollout_starts, 1)
@@ -245,6 +283,8 @@ class TrainConfig:
                                        f"{self.rollout_starts!r}, {self.lr_decay!r}") from None
         if self.joint_lr is not None:
             _check_real("train.joint_lr", self.joint_lr, low=0.0)
+        if self.track_epochs is not None:
+            _check_int("train.track_epochs", self.track_epochs, 0)
 
 
 @dataclass(frozen=True)
@@ -356,6 +396,19 @@ PRESETS: dict[str, Config] = {
         TrainConfig(epochs=72, batch_size=256, lr=3e-3, warmup_epochs=12, dynamics_warmup_epochs=60,
                     joint_lr=3e-4, rollout_starts=1, gamma=1.0, lr_decay=0.05),
     ),
+    # The cartpole: a prismatic joint (the cart, x in metres by the camera's scale) and a revolute
+    # one (the pole); bodies combined by their maximum, as the renderer draws them; data under
+    # the swing-up's continuous random forces with a weak pull to the rail's centre (which keeps
+    # the cart in view), one reward and termination head per task (balance, swing-up).
+    "cartpole": Config(
+        "cartpole",
+        _system_model("cartpole", coordinates="angles", integrator="rk4", hidden=64, velocity="kinematic",
+                      overlap="max-coverage", inertia_floor=0.05),
+        DataConfig(8_000, 10, "centred", task="swingup"),
+        TrainConfig(epochs=41, batch_size=256, lr=3e-3, warmup_epochs=5, dynamics_warmup_epochs=36,
+                    rollout_starts=1, gamma=1.0, lr_decay=0.05, threads=1, track=1e-2, track_epochs=2,
+                    lat_huber=0.05, lat_max_speed=25.0),
+    ),
     # Tiny runs for tests and smoke checks.
     "tiny-pendulum": Config(
         "tiny-pendulum",
@@ -375,6 +428,13 @@ PRESETS: dict[str, Config] = {
         _system_model("pendulum", coordinates="angles", latent_dim=2, integrator="rk4", hidden=16, head_hidden=8),
         DataConfig(40, 4, "random"),
         TrainConfig(epochs=2, batch_size=8, warmup_epochs=1, dynamics_warmup_epochs=1),
+    ),
+    "tiny-cartpole": Config(
+        "tiny-cartpole",
+        _system_model("cartpole", coordinates="angles", integrator="rk4", hidden=16, head_hidden=8,
+                      velocity="fitted", overlap="max-coverage"),
+        DataConfig(40, 4, "centred", task="swingup"),
+        TrainConfig(epochs=3, batch_size=8, warmup_epochs=2, dynamics_warmup_epochs=1, track=1e-2),
     ),
     "tiny-acrobot-angles": Config(
         "tiny-acrobot-angles",
