@@ -28,11 +28,20 @@ def add_arguments(a) -> None:
     a.add_argument("--out")
 
 
+def _shipped(parser, system: str) -> str:
+    from world_model.model.presets import shipped_preset
+
+    try:
+        return shipped_preset(system)
+    except ValueError as e:
+        parser.error(f"--preset: {e}; pass one")
+
+
 def check(args) -> None:
     from world_model.training.ablate import ablation_plan
 
     p = args.parser
-    base = preset_config(p, args.preset or f"{args.system}-angles")
+    base = preset_config(p, args.preset or _shipped(p, args.system))
     if base.model.system != args.system:
         p.error(f"--preset {args.preset} is a preset of the {base.model.system}, but the ablation is of the "
                 f"{args.system}; pass a {args.system} preset")

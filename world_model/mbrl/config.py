@@ -12,6 +12,7 @@ from lagnet_envs import systems
 from lagnet_envs.tasks import task_for
 from world_model.mbrl.agent_checkpoint import ALGOS, MAX_BUFFER_SIZE
 from world_model.model.config import preset
+from world_model.model.presets import shipped_preset, tiny_preset
 
 __all__ = ["MBRLConfig", "MBRLConfigError", "default_config", "stage_seed", "OPTION_HELP", "SIZES", "STAGES"]
 
@@ -85,7 +86,7 @@ class MBRLConfig:
     Attributes:
         system: a declared system (``lagnet_envs.systems.names()``).
         model_preset: world-model preset of ``system`` (architecture and optimiser; "": the system's
-            ``SYSTEM-angles`` preset); ignored with ``checkpoint``.
+            shipped recipe, :func:`world_model.model.presets.shipped_preset`); ignored with ``checkpoint``.
         checkpoint: start from this model (a path or a shipped name) instead of a fresh one.
         actor: ``"agent"``: an SB3 agent, trained in the dream, acts (and ``algo``, ``dream_steps``
             and the replay options apply); ``"planner"``: a controller of :mod:`world_model.control`
@@ -137,7 +138,7 @@ class MBRLConfig:
         if self.system not in REAL_ENV_IDS:
             raise MBRLConfigError("system", f"unknown {self.system!r}; expected one of {sorted(REAL_ENV_IDS)}")
         if not self.model_preset and isinstance(self.model_preset, str):
-            object.__setattr__(self, "model_preset", f"{self.system}-angles")
+            object.__setattr__(self, "model_preset", _shipped_preset(self.system))
         if self.algo not in ALGOS:
             raise MBRLConfigError("algo", f"unknown {self.algo!r}; expected one of {ALGOS}")
         if self.actor not in ACTORS:
@@ -215,9 +216,16 @@ class MBRLConfig:
 ITERATION_STEPS = 400
 
 
+def _shipped_preset(system: str) -> str:
+    try:
+        return shipped_preset(system)
+    except ValueError:  # no shipped recipe: MBRLConfig says so when it looks the name up
+        return f"{system}-angles"
+
+
 def default_config(system: str | None = None, size: str = "default", **overrides: Any) -> MBRLConfig:
     """The loop's options for ``system`` (None: :class:`MBRLConfig`'s), read from its declaration and
-    presets: the ``SYSTEM-angles`` model preset and its training sequences' length, an agent for the
+    presets: the shipped recipe's model preset and its training sequences' length, an agent for the
     default task's actions (SAC for a Box, DQN for Discrete), and whole episodes of about
     :data:`ITERATION_STEPS` real steps per iteration (two 200-step pendulum episodes, one 500-step
     acrobot episode). ``size="default"`` (the pendulum target) or ``"tiny"`` (tests: the tiny model
@@ -231,12 +239,15 @@ def default_config(system: str | None = None, size: str = "default", **overrides
         episodes = max(1, ITERATION_STEPS // task.episode_steps)
         base.update(algo="SAC" if task.continuous else "DQN", initial_episodes=episodes, episodes=episodes)
         try:
-            base["sequence_length"] = preset(f"{system}-angles").data.horizon
-        except ValueError:  # no preset of that name: MBRLConfig says so (model_preset)
+            base["sequence_length"] = preset(_shipped_preset(system)).data.horizon
+        except ValueError:  # no shipped recipe: MBRLConfig says so (model_preset)
             pass
     if size == "tiny":
-        angles = "-angles" if overrides.get("actor") == "planner" else ""  # planners need an angle model
-        base.update(model_preset=f"tiny-{system}{angles}", iterations=2, initial_episodes=1, episodes=1,
+        try:  # planners need an angle model
+            tiny = tiny_preset(system, angles=overrides.get("actor") == "planner")
+        except ValueError:  # no tiny preset: MBRLConfig names the field
+            tiny = f"tiny-{system}"
+        base.update(model_preset=tiny, iterations=2, initial_episodes=1, episodes=1,
                     sequence_length=4, stride=4, initial_model_steps=8, model_steps=4, batch_size=8, dream_steps=128,
                     learning_starts=32, buffer_size=1_000, eval_episodes=1)
     return MBRLConfig(**{**base, **overrides})

@@ -31,6 +31,7 @@ from safetensors.torch import save_file
 
 from world_model.model.config import Config
 from world_model.model.lagnetvip import LagNetViP
+from world_model.model.presets import SHIPPED
 
 __all__ = [
     "CheckpointError", "save", "load", "load_pretrained", "resolve_model", "read_metadata", "PRETRAINED",
@@ -42,8 +43,8 @@ FORMAT_VERSION = 2
 #: The first format version whose header holds ``tensors_sha256``.
 DIGEST_VERSION = 2
 PRETRAINED_DIR = Path(__file__).parents[1] / "pretrained"
-#: Shipped checkpoints by name.
-PRETRAINED = {"pendulum": "pendulum.safetensors", "acrobot": "acrobot.safetensors"}
+#: Shipped checkpoints by name (the system's): :data:`world_model.model.presets.SHIPPED`.
+PRETRAINED = SHIPPED
 
 
 class CheckpointError(ValueError):
@@ -420,8 +421,12 @@ def load(
     return model.eval()
 
 
-def load_pretrained(name: str = "pendulum") -> LagNetViP:
-    """A shipped model: ``"pendulum"`` or ``"acrobot"``."""
+def load_pretrained(name: str | None = None) -> LagNetViP:
+    """A shipped model by its system's name (:data:`PRETRAINED`; None: the first declared system's)."""
+    if name is None:
+        from lagnet_envs import systems
+
+        name = systems.names()[0]
     if name not in PRETRAINED:
         raise ValueError(f"no pretrained model {name!r}; shipped: {sorted(PRETRAINED)}")
     path = PRETRAINED_DIR / PRETRAINED[name]
@@ -431,7 +436,7 @@ def load_pretrained(name: str = "pendulum") -> LagNetViP:
 
 
 def resolve_model(checkpoint: str | os.PathLike | LagNetViP) -> LagNetViP:
-    """A model from a shipped name (``"pendulum"``, ``"acrobot"``), a path, or a model."""
+    """A model from a shipped name (:data:`PRETRAINED`: a system's), a path, or a model."""
     if isinstance(checkpoint, LagNetViP):
         return checkpoint.eval()  # a model declares its run config (a fresh one: the defaults)
     if isinstance(checkpoint, str) and checkpoint in PRETRAINED:

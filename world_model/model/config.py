@@ -12,7 +12,7 @@ from typing import Any
 from lagnet_envs import systems
 
 __all__ = [
-    "ModelConfig", "DataConfig", "TrainConfig", "Config", "ConfigError", "PRESETS", "preset",
+    "ModelConfig", "DataConfig", "TrainConfig", "Config", "ConfigError", "preset",
     "TERMS", "TRANSITIONS", "COORDINATES", "VELOCITIES", "DECODERS", "OVERLAPS", "JOINTS", "FRAMES", "MAX_HIDDEN",
     "MAX_LATENT_DIM", "MAX_ACTION_DIM",
 ]
@@ -41,11 +41,6 @@ DECODERS = ("coordinate", "generic")
 OVERLAPS = ("sum", "max", "max-coverage")
 #: Number of joints of each system (a live view of the declarations, :mod:`lagnet_envs.systems`).
 JOINTS = systems.view(lambda s: s.q_dim)
-_SYSTEM_DEFAULTS = {
-    "pendulum": {"latent_dim": 4, "dt": 0.05, "action_dim": 1, "termination_head": False},
-    "acrobot": {"latent_dim": 6, "dt": 0.2, "action_dim": 1, "termination_head": True},
-    "cartpole": {"latent_dim": 4, "dt": 0.02, "action_dim": 1, "termination_head": True},
-}
 #: Frames per observation: the environments stack the 3 most recent (the only supported value).
 FRAMES = 3
 #: Widest MLP (``hidden``, ``head_hidden``): its 4096 x 4096 layers and their Adam state take
@@ -94,7 +89,7 @@ class ModelConfig:
     """The architecture.
 
     Attributes:
-        system: ``"pendulum"``, ``"acrobot"`` or ``"cartpole"``: fixes the frames the model reads,
+        system: a declared system (``lagnet_envs.systems.names()``): fixes the frames the model reads,
             its joints and its tasks (one reward and termination output per task).
         latent_dim: size of ``z = (q, q_dot)``; ``q_dim = latent_dim // 2``.
         action_dim: size of ``u`` (0: no forces network).
@@ -138,7 +133,7 @@ class ModelConfig:
         may carry any value: ``hidden = 10**12`` must not reach an allocation)."""
         from world_model.model.lagrangian import INTEGRATORS
 
-        _check_choice("model.system", self.system, tuple(sorted(_SYSTEM_DEFAULTS)), what="system")
+        _check_choice("model.system", self.system, tuple(sorted(systems.names())), what="system")
         if isinstance(self.latent_dim, bool) or not isinstance(self.latent_dim, numbers.Integral) or not (
             2 <= self.latent_dim <= MAX_LATENT_DIM and self.latent_dim % 2 == 0
         ):
@@ -346,109 +341,22 @@ class Config:
         return out
 
 
-def _system_model(system: str, **kw: Any) -> ModelConfig:
-    return ModelConfig(system=system, **{**_SYSTEM_DEFAULTS[system], **kw})
-
-
-PRESETS: dict[str, Config] = {
-    # The paper's recipe: zero-torque data, N = 10,000 (8,000 train), Adam.
-    "paper-pendulum": Config(
-        "paper-pendulum",
-        _system_model("pendulum"),
-        DataConfig(10_000, 10, "zero"),
-        TrainConfig(lr=1e-3),
-    ),
-    "paper-acrobot": Config(
-        "paper-acrobot",
-        _system_model("acrobot"),
-        DataConfig(10_000, 2, "zero"),
-        TrainConfig(lr=1e-4),
-    ),
-    # The shipped models: random torques so the forces network and the reward head are learned.
-    "pendulum": Config(
-        "pendulum",
-        _system_model("pendulum", integrator="semi_implicit"),
-        DataConfig(10_000, 10, "random"),
-        TrainConfig(epochs=80, lr=1e-3),
-    ),
-    "acrobot": Config(
-        "acrobot",
-        _system_model("acrobot", integrator="rk4"),
-        DataConfig(10_000, 4, "random"),
-        TrainConfig(epochs=40, lr=1e-3),
-    ),
-    # Angle coordinates (the configuration space of revolute joints), kinematic velocity,
-    # coordinate-aware per-frame decoder; auto-encoder, then dynamics on frozen encodings,
-    # then everything jointly (see docs/experiments.md for how this recipe was chosen).
-    "pendulum-angles": Config(
-        "pendulum-angles",
-        _system_model("pendulum", coordinates="angles", latent_dim=2, integrator="rk4", hidden=64,
-                      velocity="fitted"),
-        DataConfig(10_000, 10, "random"),
-        TrainConfig(epochs=23, batch_size=256, lr=3e-3, warmup_epochs=3, dynamics_warmup_epochs=20,
-                    joint_lr=3e-4, rollout_starts=1, gamma=1.0, lr_decay=0.05),
-    ),
-    "acrobot-angles": Config(
-        "acrobot-angles",
-        _system_model("acrobot", coordinates="angles", latent_dim=4, integrator="rk4", hidden=64,
-                      velocity="fitted", overlap="max"),
-        DataConfig(10_000, 6, "random"),
-        TrainConfig(epochs=72, batch_size=256, lr=3e-3, warmup_epochs=12, dynamics_warmup_epochs=60,
-                    joint_lr=3e-4, rollout_starts=1, gamma=1.0, lr_decay=0.05),
-    ),
-    # The cartpole: a prismatic joint (the cart, x in metres by the camera's scale) and a revolute
-    # one (the pole); bodies combined by their maximum, as the renderer draws them; data under
-    # the swing-up's continuous random forces with a weak pull to the rail's centre (which keeps
-    # the cart in view), one reward and termination head per task (balance, swing-up).
-    "cartpole": Config(
-        "cartpole",
-        _system_model("cartpole", coordinates="angles", integrator="rk4", hidden=64, velocity="kinematic",
-                      overlap="max-coverage", inertia_floor=0.05),
-        DataConfig(8_000, 10, "centred", task="swingup"),
-        TrainConfig(epochs=41, batch_size=256, lr=3e-3, warmup_epochs=5, dynamics_warmup_epochs=36,
-                    rollout_starts=1, gamma=1.0, lr_decay=0.05, threads=1, track=1e-2, track_epochs=2,
-                    lat_huber=0.05, lat_max_speed=25.0),
-    ),
-    # Tiny runs for tests and smoke checks.
-    "tiny-pendulum": Config(
-        "tiny-pendulum",
-        _system_model("pendulum", hidden=16, head_hidden=8),
-        DataConfig(40, 4, "random"),
-        TrainConfig(epochs=2, batch_size=8),
-    ),
-    "tiny-acrobot": Config(
-        "tiny-acrobot",
-        _system_model("acrobot", hidden=16, head_hidden=8),
-        DataConfig(40, 3, "random"),
-        TrainConfig(epochs=2, batch_size=8, lr=1e-4),
-    ),
-    # Tiny angle models (the shipped recipes' architecture and phases, test-sized).
-    "tiny-pendulum-angles": Config(
-        "tiny-pendulum-angles",
-        _system_model("pendulum", coordinates="angles", latent_dim=2, integrator="rk4", hidden=16, head_hidden=8),
-        DataConfig(40, 4, "random"),
-        TrainConfig(epochs=2, batch_size=8, warmup_epochs=1, dynamics_warmup_epochs=1),
-    ),
-    "tiny-cartpole": Config(
-        "tiny-cartpole",
-        _system_model("cartpole", coordinates="angles", integrator="rk4", hidden=16, head_hidden=8,
-                      velocity="fitted", overlap="max-coverage"),
-        DataConfig(40, 4, "centred", task="swingup"),
-        TrainConfig(epochs=3, batch_size=8, warmup_epochs=2, dynamics_warmup_epochs=1, track=1e-2),
-    ),
-    "tiny-acrobot-angles": Config(
-        "tiny-acrobot-angles",
-        _system_model("acrobot", coordinates="angles", latent_dim=4, integrator="rk4", hidden=16, head_hidden=8,
-                      overlap="max"),
-        DataConfig(40, 3, "random"),
-        TrainConfig(epochs=2, batch_size=8, warmup_epochs=1, dynamics_warmup_epochs=1),
-    ),
-}
-
-
 def preset(name: str) -> Config:
-    """The named preset (``KeyError``-free: unknown names raise ``ValueError`` listing them)."""
+    """The named preset of :data:`world_model.model.presets.PRESETS` (``KeyError``-free: unknown names
+    raise ``ValueError`` listing them)."""
+    from world_model.model.presets import PRESETS
+
     try:
         return PRESETS[name]
     except KeyError:
         raise ValueError(f"unknown preset {name!r}; expected one of {sorted(PRESETS)}") from None
+
+
+def __getattr__(name: str) -> Any:
+    """``PRESETS``: the presets, which live in :mod:`world_model.model.presets` (read on first use,
+    as that module builds on the types here)."""
+    if name == "PRESETS":
+        from world_model.model.presets import PRESETS
+
+        return PRESETS
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

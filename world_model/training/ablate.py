@@ -12,7 +12,8 @@ from pathlib import Path
 from typing import Any
 
 from world_model.model.checkpoint import CheckpointError, atomic_paths, load, read_metadata
-from world_model.model.config import DECODERS, PRESETS, TERMS, VELOCITIES, Config
+from world_model.model.config import DECODERS, TERMS, VELOCITIES, Config
+from world_model.model.presets import system_model
 from world_model.training.evaluate import HORIZONS, EvalConfig, eval_data, plot_error_curves, rollout_errors
 from world_model.training.trainer import make_data, train
 
@@ -42,7 +43,7 @@ def _angle_variants(base: Config) -> dict[str, dict[str, Any]]:
     for d in DECODERS:
         if d != m.decoder:
             out[f"{d}-decoder"] = {"decoder": d}
-    out["euclidean"] = {"coordinates": "euclidean", "latent_dim": PRESETS[f"paper-{m.system}"].model.latent_dim}
+    out["euclidean"] = {"coordinates": "euclidean", "latent_dim": system_model(m.system).latent_dim}
     return out
 
 

@@ -15,22 +15,22 @@ from typing import Any
 import numpy as np
 import torch
 
-from lagnet_envs import datasets
+from lagnet_envs import datasets, systems
 from world_model.model.checkpoint import atomic_paths
 from world_model.model.joints import joint_layout
 from world_model.model.lagnetvip import LagNetViP
 from world_model.model.lagrangian import configuration_features
+from world_model.model.presets import evaluation
 
 __all__ = [
     "EvalConfig", "evaluate", "rollout_errors", "energy_drift", "angle_r2", "angle_recovery", "valid_horizon",
     "eval_data", "HORIZONS", "WINDOWS", "plot_error_curves", "write_gif",
 ]
 
-#: Rollout steps evaluated (the pendulum's and the cartpole's training sequences cover 9, the acrobot's 3).
-HORIZONS = {"pendulum": 100, "acrobot": 20, "cartpole": 60}
-#: Reported windows of rollout steps, ``(first, last)`` inclusive.
-WINDOWS = {"pendulum": ((1, 9), (10, 20), (21, 100)), "acrobot": ((1, 3), (4, 6), (7, 20)),
-           "cartpole": ((1, 9), (10, 20), (21, 60))}
+#: Rollout steps evaluated per system (:func:`world_model.model.presets.evaluation`).
+HORIZONS = systems.view(lambda s: evaluation(s.name).horizon)
+#: Reported windows of rollout steps per system, ``(first, last)`` inclusive.
+WINDOWS = systems.view(lambda s: evaluation(s.name).windows)
 #: The valid prediction horizon counts the steps before the per-step MSE first exceeds this.
 VALID_MSE = 1e-2
 EVAL_SEED_OFFSET = 10_000  # evaluation data never shares a seed with training data
@@ -62,6 +62,11 @@ def eval_data(
     )
 
 
+def _tensor(model: LagNetViP, x: np.ndarray) -> torch.Tensor:
+    """``x`` as a tensor on ``model``'s device (the evaluation runs where the model is)."""
+    return torch.from_numpy(np.ascontiguousarray(x)).to(next(model.parameters()).device)
+
+
 def valid_horizon(curve: np.ndarray, threshold: float = VALID_MSE) -> int:
     """Steps before the per-step error ``curve (K,)`` (step 1 first) first exceeds ``threshold``
     (``K`` if it never does)."""
@@ -82,8 +87,8 @@ def angle_recovery(model: LagNetViP, data: datasets.Dataset) -> dict[str, list[f
     ``sign`` have one entry per joint, in the order of ``q``.
     """
     obs = np.ascontiguousarray(data.obs.reshape(-1, *data.obs.shape[2:]))
-    z = torch.cat([model.encode(torch.from_numpy(obs[i : i + 1000])) for i in range(0, len(obs), 1000)])
-    z = z.double().numpy()
+    z = torch.cat([model.encode(_tensor(model, obs[i : i + 1000])) for i in range(0, len(obs), 1000)])
+    z = z.double().cpu().numpy()
     n = model.config.q_dim
     states = data.states.reshape(-1, data.states.shape[-1])
     out: dict[str, list[float]] = {"median_angle_error_deg": [], "velocity_corr": [], "sign": []}
@@ -125,11 +130,12 @@ def rollout_errors(model: LagNetViP | None, data: datasets.Dataset, *, batch_siz
     sums = np.zeros(obs.shape[1] - 1)
     for lo in range(0, len(data), batch_size):
         o = torch.from_numpy(np.ascontiguousarray(obs[lo : lo + batch_size])).float() / 255.0
+        o = o if model is None else o.to(next(model.parameters()).device)
         if model is None:
             pred = o[:, :1].expand(-1, o.shape[1] - 1, -1, -1, -1)
         else:
-            pred = model.predict(o[:, 0], torch.from_numpy(actions[lo : lo + batch_size]))[:, 1:]
-        sums += ((pred - o[:, 1:]) ** 2).mean(dim=(2, 3, 4)).sum(0).numpy()
+            pred = model.predict(o[:, 0], _tensor(model, actions[lo : lo + batch_size]))[:, 1:]
+        sums += ((pred - o[:, 1:]) ** 2).mean(dim=(2, 3, 4)).sum(0).cpu().numpy()
     return sums / len(data)
 
 
@@ -142,7 +148,7 @@ def energy_drift(model: LagNetViP, data: datasets.Dataset, *, steps: int = 100, 
     """
     from world_model.model.lagrangian import integrate
 
-    z = model.encode(torch.from_numpy(np.ascontiguousarray(data.obs[:, 0])))
+    z = model.encode(_tensor(model, data.obs[:, 0]))
     e0 = model.energy(z)
     method = method or model.config.integrator
     for _ in range(steps):
@@ -161,7 +167,7 @@ def angle_r2(model: LagNetViP, data: datasets.Dataset) -> float:
     Fitted by least squares on the first half of the observations, scored on the second.
     """
     obs = np.ascontiguousarray(data.obs.reshape(-1, *data.obs.shape[2:]))
-    z = model.encode(torch.from_numpy(obs))
+    z = model.encode(_tensor(model, obs))
     # An angle model's q is a point on the circle: its linear features are (cos q, sin q); a
     # position's is itself.
     n_q = data.states.shape[-1] // 2
@@ -174,7 +180,7 @@ def angle_r2(model: LagNetViP, data: datasets.Dataset) -> float:
     else:
         q = configuration_features(z[:, :q_dim], model.revolute) if model.angles else z[:, :q_dim]
         target = configuration_features(angles, revolute)
-    q = q.double().numpy()
+    q = q.double().cpu().numpy()
     features = np.concatenate([q, np.ones((len(q), 1))], axis=1)
     half = len(q) // 2
     coef, *_ = np.linalg.lstsq(features[:half], target[:half], rcond=None)
@@ -193,8 +199,9 @@ def _curves(models: dict[str, LagNetViP], data: datasets.Dataset, batch_size: in
 def reconstruction_error(model: LagNetViP, data: datasets.Dataset, *, max_items: int = 1000) -> float:
     """Pixel MSE of the first observations through the auto-encoder (rollout step 0)."""
     obs = np.array(data.obs[:max_items, 0])  # a writable copy (obs is a read-only window)
-    pred = model.predict(torch.from_numpy(obs), torch.zeros(len(obs), 0, model.config.action_dim))[:, 0]
-    return float((pred - torch.from_numpy(obs).float() / 255.0).square().mean())
+    x = _tensor(model, obs)
+    pred = model.predict(x, torch.zeros(len(obs), 0, model.config.action_dim, device=x.device))[:, 0]
+    return float((pred - x.float() / 255.0).square().mean())
 
 
 def plot_error_curves(path: Path, curves: dict[str, np.ndarray], *, train_horizon: int, system: str) -> None:
@@ -308,8 +315,8 @@ def evaluate(
     if out_dir is not None:
         out = Path(out_dir)
         k = min(config.gif_trajectories, len(data))
-        pred = model.predict(torch.from_numpy(np.array(data.obs[:k, 0])),  # a copy: obs may be read-only
-                             torch.from_numpy(data.actions[:k])).numpy()  # (k, K+1, 3, H, W)
+        pred = model.predict(_tensor(model, np.array(data.obs[:k, 0])),  # a copy: obs may be read-only
+                             _tensor(model, data.actions[:k])).cpu().numpy()  # (k, K+1, 3, H, W)
         rows = []
         for i in range(k):  # the newest frame of each observation: truth above, prediction below
             rows += [data.obs[i, :, -1], pred[i, :, -1]]
