@@ -220,3 +220,76 @@ def test_physics_is_its_lagrangian() -> None:
     np.testing.assert_allclose(seg[0], [[0.4, 0.0], [1.0, 0.0]])  # the block about x = 0.7
     img = render.draw(np.array([0.7, 0.0]), p, size=32, arm_width=0.25)
     assert img.max() == 255
+
+
+# --------------------------------------------------------------------------- the world model's half
+# The same declaration, nothing else: a tiny model trained through the one trainer with a config of
+# no preset, its dream through both checkers, and `lagnet plan` and `lagnet inspect` on it.
+
+
+def tiny_spring_config():
+    from world_model.model.config import Config, DataConfig, ModelConfig, TrainConfig
+
+    model = ModelConfig(system="spring", coordinates="angles", latent_dim=2, dt=SpringParams().dt, integrator="rk4",
+                        hidden=16, head_hidden=8, termination_head=True)
+    return Config("tiny-spring", model, DataConfig(40, 4, "random"),
+                  TrainConfig(epochs=2, batch_size=8, warmup_epochs=1, dynamics_warmup_epochs=1))
+
+
+@pytest.fixture(scope="module")
+def spring_checkpoint(tmp_path_factory: pytest.TempPathFactory):
+    import torch
+
+    from world_model.training import train
+
+    torch.set_num_threads(1)
+    result = train(tiny_spring_config(), tmp_path_factory.mktemp("spring"), progress=False)
+    return result.checkpoint
+
+
+def test_a_tiny_model_trains_and_round_trips(spring_checkpoint) -> None:
+    import torch
+
+    import world_model as wm
+
+    model = wm.load(spring_checkpoint)
+    c = model.config
+    assert (c.system, c.q_dim, c.latent_dim) == ("spring", 1, 2)
+    assert model.observation_dim == 2  # a prismatic joint: (x, x_dot), no (cos, sin)
+    obs = torch.from_numpy(np.array(datasets.generate("spring", 4, 2, policy="random", seed=1).obs[:, 0]))
+    z = model.encode(obs)
+    assert z.shape == (4, 2) and torch.isfinite(z).all()
+    assert model.predict(obs, torch.zeros(4, 3, 1)).shape == (4, 4, 3, 32, 32)
+
+
+@pytest.mark.filterwarnings(*CHECKER_WARNINGS)
+@pytest.mark.parametrize("obs_type", ["pixels", "latent"])
+def test_its_dream_passes_both_checkers(spring_checkpoint, obs_type: str) -> None:
+    dream = gym.make("LagDream-v0", checkpoint=str(spring_checkpoint), obs_type=obs_type)
+    check_env(dream.unwrapped, skip_render_check=True)
+    sb3_check_env(gym.make("LagDream-v0", checkpoint=str(spring_checkpoint), obs_type=obs_type), warn=True)
+    assert dream.action_space == gym.make("LagSpringPixel-v0").action_space
+    assert dream.unwrapped.max_episode_steps == 100  # the task's
+    obs, info = dream.reset(seed=0)
+    assert info["real_state"].shape == (2,)
+    _, reward, *_ = dream.step(dream.action_space.sample())
+    assert 0.0 <= reward <= 1.0  # the task's reward range
+
+
+def test_plan_and_inspect_on_it(spring_checkpoint, tmp_path) -> None:
+    import json
+
+    from world_model.cli import commands as cli
+
+    out = tmp_path / "plan"
+    assert cli.main(["plan", "spring", "--checkpoint", str(spring_checkpoint), "--episodes", "1", "--no-gif",
+                     "--out", str(out)]) == 0
+    plan = json.loads((out / "plan.json").read_text())
+    assert plan["task"] == "hold" and plan["controller"] == "mppi"  # no measured default: the Box planner
+    assert len(plan["returns"]) == 1 and 0.0 <= plan["returns"][0] <= 100.0
+    out = tmp_path / "inspect"
+    assert cli.main(["inspect", "spring", "--checkpoint", str(spring_checkpoint), "--configurations", "100",
+                     "--out", str(out)]) == 0
+    report = json.loads((out / "inspect.json").read_text())
+    assert set(report["median_relative_error"]) == {"D", "V", "B"}
+    assert report["gauge"]["error_units"] == ["m"]

@@ -188,14 +188,6 @@ def physics_report(model: LagNetViP, *, configurations: int = 2000, seed: int = 
     offset = np.array([g[1] for g in gauge])
     lq = _in_true_frame(learned_quantities(model, _to_model(theta, sign, offset, revolute)), sign)
     report = _errors(lq, true_quantities(theta, params))
-    goal = potential_maximum(model)
-    goal_theta = _to_true(goal.q.double().cpu().numpy(), sign, offset, revolute)
-    v_true = physics.potential(goal_theta, params)
-    r = int(revolute.sum())  # gravity's potential depends on the revolute joints only
-    grid = np.stack(np.meshgrid(*([np.linspace(-np.pi, np.pi, 721 if r == 1 else 181)] * r), indexing="ij"), -1)
-    top = np.zeros((grid[..., 0].size, n))
-    top[:, revolute] = grid.reshape(-1, r)
-    v_max = physics.potential(top, params).max()
     report.update({
         "system": system,
         "configurations": configurations,
@@ -204,8 +196,7 @@ def physics_report(model: LagNetViP, *, configurations: int = 2000, seed: int = 
                   "median_encoder_error": [float(np.degrees(g[2])) if rev else float(g[2])
                                            for g, rev in zip(gauge, revolute, strict=True)],
                   "error_units": ["deg" if rev else "m" for rev in revolute]},
-        "potential_maximum": {"q": goal_theta.tolist(),
-                              "true_potential_there_over_true_maximum": float(v_true / v_max)},
+        "potential_maximum": _potential_maximum(model, params, sign, offset, revolute),
     })
     report["warnings"] = _finite_or_none(report)
     # for plot_report; dropped from the JSON
@@ -239,6 +230,24 @@ def _slices(revolute: np.ndarray, low: np.ndarray, high: np.ndarray) -> list[tup
         label = f"q ({unit})" if n == 1 else f"q{i + 1} ({unit}; the others 0)"
         out.append((label, i, theta))
     return out
+
+
+def _potential_maximum(model: LagNetViP, params: physics.Params, sign: np.ndarray, offset: np.ndarray,
+                       revolute: np.ndarray) -> dict[str, Any] | None:
+    """Where the learned potential is highest over the revolute joints (the swing-up's goal), in true
+    coordinates, and the true potential there over its maximum; None for a system without a
+    revolute joint (a potential on a line has no maximum to find)."""
+    r = int(revolute.sum())  # gravity's potential depends on the revolute joints only
+    if r == 0:
+        return None
+    goal = potential_maximum(model)
+    goal_theta = _to_true(goal.q.double().cpu().numpy(), sign, offset, revolute)
+    v_true = physics.potential(goal_theta, params)
+    grid = np.stack(np.meshgrid(*([np.linspace(-np.pi, np.pi, 721 if r == 1 else 181)] * r), indexing="ij"), -1)
+    top = np.zeros((grid[..., 0].size, len(revolute)))
+    top[:, revolute] = grid.reshape(-1, r)
+    v_max = physics.potential(top, params).max()
+    return {"q": goal_theta.tolist(), "true_potential_there_over_true_maximum": float(v_true / v_max)}
 
 
 def plot_report(path: str | os.PathLike, model: LagNetViP, report: dict[str, Any]) -> None:
