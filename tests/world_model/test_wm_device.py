@@ -74,7 +74,7 @@ def _commands(tmp_path: Path, pendulum_ckpt: Path) -> dict[str, list[str]]:
     }
 
 
-@pytest.mark.parametrize("command", ["plan", "inspect"])
+@pytest.mark.parametrize("command", ["train", "evaluate", "mbrl", "plan", "inspect"])
 @pytest.mark.parametrize("name", ["cuda:x", "tpu"] + ([] if CUDA else ["cuda"]))
 def test_a_bad_device_is_a_usage_error_before_any_work(command, name, tmp_path, capsys, nothing_runs,
                                                        pendulum_ckpt) -> None:
@@ -139,3 +139,38 @@ def test_plan_and_inspect_run_on_cuda(tmp_path) -> None:
                      "--out", str(tmp_path / "plan")]) == 0
     assert cli.main(["inspect", "pendulum", "--configurations", "100", "--device", "cuda",
                      "--out", str(tmp_path / "inspect")]) == 0
+
+
+@pytest.mark.skipif(not CUDA, reason="no CUDA device")
+def test_train_and_evaluate_run_on_cuda(tmp_path) -> None:
+    import world_model as wm
+    from world_model.cli import commands as cli
+
+    run = tmp_path / "run"
+    assert cli.main(["train", "--preset", "tiny-pendulum-angles", "--out", str(run), "--device", "cuda"]) == 0
+    model = wm.load(run / "checkpoint.safetensors")  # CPU tensors in the file
+    assert next(model.parameters()).device.type == "cpu"
+    assert cli.main(["evaluate", str(run / "checkpoint.safetensors"), "--num-trajectories", "20", "--device", "cuda",
+                     "--out", str(tmp_path / "eval")]) == 0
+
+
+@pytest.mark.skipif(not CUDA, reason="no CUDA device")
+def test_mbrl_runs_on_cuda(tmp_path) -> None:
+    from world_model.cli import commands as cli
+
+    assert cli.main(["mbrl", "pendulum", "--preset", "tiny", "--actor", "planner", "--controller", "mppi",
+                     "--iterations", "1", "--device", "cuda", "--out", str(tmp_path / "run")]) == 0
+
+
+def test_training_on_the_cpu_device_is_the_default(tmp_path) -> None:
+    """``device="cpu"`` trains exactly as no device (the same weights, bit for bit)."""
+    import torch
+
+    import world_model as wm
+    from world_model.training import train
+
+    config = wm.preset("tiny-pendulum").replace(train={"epochs": 1})
+    a = train(config, tmp_path / "a", progress=False).checkpoint
+    b = train(config, tmp_path / "b", progress=False, device="cpu").checkpoint
+    for (name, x), (_, y) in zip(wm.load(a).state_dict().items(), wm.load(b).state_dict().items(), strict=True):
+        assert torch.equal(x, y), name

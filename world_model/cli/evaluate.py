@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from world_model.cli.common import check_writable, int_at_least, load_model
+from world_model.cli.common import add_device, check_device, check_writable, int_at_least, load_model
 
 HELP = "per-step pixel MSE, energy drift, angle R^2 on held-out data"
 
@@ -15,12 +15,14 @@ def add_arguments(e) -> None:
     e.add_argument("--baseline", help="a latent-MLP checkpoint of the same system to compare with")
     e.add_argument("--num-trajectories", type=int_at_least(1), default=1000)
     e.add_argument("--out")
+    add_device(e)
 
 
 def check(args) -> None:
     from lagnet_envs import systems
 
     p = args.parser
+    check_device(args)
     args.checkpoint = args.checkpoint or systems.names()[0]
     model = load_model(p, "checkpoint", args.checkpoint)
     system = model.config.system
@@ -43,7 +45,8 @@ def run(args) -> None:
     from world_model.training.evaluate import EvalConfig, evaluate, summary_lines
 
     out = args.out_dir
-    metrics = evaluate(args.model, out, config=EvalConfig(num_trajectories=args.num_trajectories),
-                       baselines=args.baselines)
+    where = args.torch_device
+    metrics = evaluate(args.model.to(where), out, config=EvalConfig(num_trajectories=args.num_trajectories),
+                       baselines={name: m.to(where) for name, m in args.baselines.items()})
     print("\n".join(summary_lines(metrics)))
     print(f"wrote {out}/metrics.json, error_vs_step.png, rollout.gif")

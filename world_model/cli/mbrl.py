@@ -8,7 +8,15 @@ import json
 import time
 from pathlib import Path
 
-from world_model.cli.common import check_writable, int_at_least, interrupted, load_model, registered_systems
+from world_model.cli.common import (
+    add_device,
+    check_device,
+    check_writable,
+    int_at_least,
+    interrupted,
+    load_model,
+    registered_systems,
+)
 
 HELP = "model-based RL: real episodes, world-model fine-tuning, agent training in the dream, repeated"
 #: Flags of ``lagnet mbrl`` that override :class:`world_model.mbrl.MBRLConfig` fields (all but ``system``).
@@ -44,6 +52,7 @@ def add_arguments(r) -> None:
     again.add_argument("--resume", action="store_true",
                        help="continue the run in --out exactly (--iterations may grow)")
     again.add_argument("--overwrite", action="store_true", help="replace the run in --out with a new one")
+    add_device(r)
 
 
 def check(args) -> None:
@@ -59,6 +68,7 @@ def check(args) -> None:
     )
 
     p = args.parser
+    check_device(args)
     overrides = {f.name: getattr(args, f.name) for f in _fields() if getattr(args, f.name) is not None}
     try:
         config = default_config(args.system, args.preset, **overrides)
@@ -105,7 +115,8 @@ def run(args) -> None:
 
     t0 = time.perf_counter()
     try:
-        result = run_loop(args.config, args.out_dir, resume=args.resume, overwrite=args.overwrite)
+        result = run_loop(args.config, args.out_dir, resume=args.resume, overwrite=args.overwrite,
+                          device=args.torch_device)
     except TrainingDiverged as e:
         raise SystemExit(f"lagnet mbrl: {e}") from None
     except RunDirectoryError as e:  # a file of the run that cannot be used, or another process in --out

@@ -7,7 +7,15 @@ import json
 import time
 from pathlib import Path
 
-from world_model.cli.common import apply_overrides, check_config, check_writable, int_at_least, preset_config
+from world_model.cli.common import (
+    add_device,
+    apply_overrides,
+    check_config,
+    check_device,
+    check_writable,
+    int_at_least,
+    preset_config,
+)
 
 HELP = "train a preset (checkpoint every epoch)"
 
@@ -26,6 +34,7 @@ def add_arguments(t) -> None:
     again.add_argument("--resume", action="store_true", help="continue the run in --out exactly")
     again.add_argument("--overwrite", action="store_true", help="replace the run in --out with a new one")
     t.add_argument("--set", action="append", metavar="SECTION.FIELD=VALUE", help="override a config field")
+    add_device(t)
 
 
 def _check_resume(parser: argparse.ArgumentParser, ckpt: Path, config) -> None:
@@ -63,6 +72,7 @@ def check(args) -> None:
     from world_model.model.config import PRESETS
 
     p = args.parser
+    check_device(args)
     args.preset = args.preset or systems.names()[0]
     base = preset_config(p, args.preset)
     config = apply_overrides(p, base, args.set or [])
@@ -90,7 +100,7 @@ def run(args) -> None:
 
     t0 = time.perf_counter()
     try:
-        result = train(args.config, args.out_dir, resume=args.resume)
+        result = train(args.config, args.out_dir, resume=args.resume, device=args.torch_device)
     except TrainingDiverged as e:  # its message says which checkpoint, if any, is kept
         raise SystemExit(f"lagnet train: {e}") from None
     last = result.history[-1] if result.history else {}

@@ -58,5 +58,5 @@ class EncodeObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs)
     @small_batch
     @torch.inference_mode()
     def observation(self, observation: np.ndarray) -> np.ndarray:
-        z = self.model.encode(torch.from_numpy(np.asarray(observation)[None]))
-        return self.model.latent_observation(z)[0].numpy().astype(np.float32)
+        x = torch.from_numpy(np.asarray(observation)[None]).to(next(self.model.parameters()).device)
+        return self.model.latent_observation(self.model.encode(x))[0].cpu().numpy().astype(np.float32)

@@ -66,9 +66,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 from tqdm.auto import tqdm
 
 from lagnet_envs import datasets
+from world_model.device import resolve_device
 from world_model.mbrl.agents import load_run_agent, save_run_agent, train_agent
 from world_model.mbrl.collection import check_planner, collect, evaluate_agent, to_sequences
 from world_model.mbrl.config import MBRLConfig
@@ -171,13 +173,27 @@ def _load_episodes(out: Path, config: MBRLConfig, saved: dict[str, Any]) -> list
     return episodes
 
 
-def _load_state(out: Path, config: MBRLConfig) -> _State:
+def _place(model: LagNetViP, trainer: Trainer, device: torch.device | None) -> None:
+    """Move ``model`` and its optimizer's state to ``device`` (None: leave them where they are)."""
+    if device is None:
+        return
+    model.to(device)
+    for state in trainer.optimizer.state.values():
+        for key, value in state.items():
+            if isinstance(value, torch.Tensor) and key != "step":  # Adam keeps its step count on the CPU
+                state[key] = value.to(device)
+
+
+def _load_state(out: Path, config: MBRLConfig, device: torch.device | None = None) -> _State:
     if not os.path.lexists(out / STATE_NAME):
         model = fresh_model(config)
-        return _State(0, model, new_trainer(model), None, [], [], [], {"data": []}, fresh=not config.checkpoint)
+        trainer = new_trainer(model)
+        _place(model, trainer, device)
+        return _State(0, model, trainer, None, [], [], [], {"data": []}, fresh=not config.checkpoint)
     saved = read_state(out)
     files = saved["files"]
     model, trainer = _load_model(out / files["model"], config)
+    _place(model, trainer, device)
     agent = load_run_agent(out, files, config, model, saved["iteration"]) if config.actor == "agent" else None
     episodes = _load_episodes(out, config, saved)
     return _State(saved["iteration"], model, trainer, agent, episodes, saved["history"], saved["timings"], files,
@@ -283,7 +299,7 @@ def _clear(out: Path) -> None:
 
 def run(
     config: MBRLConfig, out_dir: str | os.PathLike, *, resume: bool = False, overwrite: bool = False,
-    progress: bool = True, stop_after: int | None = None,
+    progress: bool = True, stop_after: int | None = None, device: str | torch.device | None = None,
 ) -> MBRLResult:
     """Run the model-based loop of ``config`` in ``out_dir`` (see the module docstring).
 
@@ -298,6 +314,8 @@ def run(
         overwrite: replace a run already in ``out_dir`` (its files are deleted first).
         progress: a tqdm bar over the iterations.
         stop_after: return after this many iterations of this call (for tests).
+        device: where the world model fits, plans and dreams (:func:`world_model.device.resolve_device`;
+            None: the CPU). The files it writes hold CPU tensors, so a run resumes on any device.
 
     Raises:
         FileNotFoundError: ``resume`` without a run in ``out_dir``.
@@ -308,6 +326,7 @@ def run(
         TrainingDiverged: the world model's loss became NaN/inf (the last committed iteration is kept).
     """
     out = Path(out_dir)
+    where = None if device is None else resolve_device(device)  # ValueError before anything is touched
     check_planner(config)
     check_start(out, config, resume=resume, overwrite=overwrite)  # before anything is created
     with lock_run(out):
@@ -318,7 +337,7 @@ def run(
             derived_outputs(out, config, state)  # as committed, whatever an interruption left
         elif overwrite and os.path.lexists(out / STATE_NAME):
             _clear(out)
-        st = _load_state(out, config)
+        st = _load_state(out, config, where)
         end = config.iterations if stop_after is None else min(config.iterations, st.iteration + stop_after)
         with tqdm(range(st.iteration, end), desc=f"mbrl {config.system} ({run_label(config)})",
                   disable=not progress, unit="iter") as bar:  # closed before an interruption is reported
@@ -328,5 +347,5 @@ def run(
                 bar.set_postfix(real_steps=row["real_steps"], ret=f"{row['collect_return']:.0f}",
                                 eval=f"{row['eval_return']:.0f}", s=f"{timing['total_s']:.0f}")
                 if st.iteration < end:  # the next iteration starts from what is on disk, as a resumed one does
-                    st = _load_state(out, config)
+                    st = _load_state(out, config, where)
     return MBRLResult(st.history, out / MODEL_OUT, out / AGENT_OUT if config.actor == "agent" else None, out)

@@ -11,7 +11,7 @@ from lagnet_envs import datasets
 from world_model.model.config import Config
 from world_model.model.lagnetvip import Batch, LagNetViP
 
-__all__ = ["TensorData", "make_data", "task_targets"]
+__all__ = ["TensorData", "make_data", "task_targets", "batch_to"]
 
 
 def task_targets(data: datasets.Dataset, tasks: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
@@ -28,6 +28,14 @@ def task_targets(data: datasets.Dataset, tasks: tuple[str, ...]) -> tuple[np.nda
         rewards.append(task.reward(data.states[:, :-1], torques, data.states[:, 1:]))
         terminated.append(task.terminated(data.states[:, 1:]))
     return np.stack(rewards, -1).astype(np.float32), np.stack(terminated, -1)
+
+
+def batch_to(batch: Batch, device: torch.device) -> Batch:
+    """``batch`` with its tensors on ``device`` (the same batch if they are there already)."""
+    if batch.obs.device == device:
+        return batch
+    encoded = None if batch.encoded is None else tuple(t.to(device) for t in batch.encoded)
+    return Batch(*(t.to(device) for t in batch[:4]), encoded)
 
 
 class TensorData:
@@ -51,7 +59,9 @@ class TensorData:
     @torch.no_grad()
     def cache_encodings(self, model: LagNetViP, *, chunk: int = 256) -> None:
         """Encode every frame once with an angle model's (frozen) encoder; batches then carry them."""
-        parts = [model.encode_frames(self.frames[i : i + chunk].float() / 255.0) for i in range(0, len(self), chunk)]
+        device = next(model.parameters()).device
+        parts = [model.encode_frames(self.frames[i : i + chunk].to(device).float() / 255.0)
+                 for i in range(0, len(self), chunk)]
         self.encoded = (torch.cat([q for q, _ in parts]), torch.cat([e for _, e in parts]))
 
     def __len__(self) -> int:

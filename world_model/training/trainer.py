@@ -31,7 +31,7 @@ from world_model.dream import divergence
 from world_model.model import checkpoint
 from world_model.model.config import Config, TrainConfig
 from world_model.model.lagnetvip import Batch, LagNetViP, Losses
-from world_model.training.data import TensorData, make_data
+from world_model.training.data import TensorData, batch_to, make_data
 from world_model.training.schedule import learning_rate, phase, phase_terms, step_epoch, tracks
 
 __all__ = ["train", "train_after_autoencoder", "TrainingDiverged", "TrainResult", "make_data", "TensorData",
@@ -141,6 +141,7 @@ class Trainer:
     def step(self, batch: Batch, *, where: str) -> list[float] | None:
         """Losses, backward, clip, optimizer step; the loss values, or ``None`` for a skipped
         non-finite step (``where`` names it in the error if it is one too many)."""
+        batch = batch_to(batch, next(self.model.parameters()).device)
         losses = self.module(batch, self.terms, self.phase == "dynamics", self.tracking)
         values = [float(v.detach()) for v in losses]
         if not math.isfinite(values[0]):
@@ -233,7 +234,8 @@ def evaluate_losses(model: LagNetViP, data: TensorData, config: Config, *, max_i
     bs = 250
     for lo in range(0, n, bs):
         idx = torch.arange(lo, min(n, lo + bs))
-        losses = model.losses(data.batch(idx), terms=("ae", "dyn", "lat"), gamma=config.train.gamma,
+        batch = batch_to(data.batch(idx), next(model.parameters()).device)
+        losses = model.losses(batch, terms=("ae", "dyn", "lat"), gamma=config.train.gamma,
                               reward_weight=config.train.reward_weight)
         for k, v in zip(LOSS_NAMES, losses, strict=True):
             sums[k] += float(v.detach()) * len(idx)
@@ -265,6 +267,7 @@ def train(
     out_dir: str | os.PathLike,
     *,
     resume: bool = False,
+    device: str | torch.device | None = None,
     data: tuple[datasets.Dataset, datasets.Dataset] | None = None,
     progress: bool = True,
     stop_after_epochs: int | None = None,
@@ -278,13 +281,16 @@ def train(
             uninterrupted run (per-epoch shuffles are derived from the seed, and the
             optimizer state is restored).
         data: train and test splits (default: generated from ``config.data``).
+        device: where the model trains (:func:`world_model.device.resolve_device`; None: the CPU);
+            batches move there, checkpoints hold CPU tensors.
         stop_after_epochs: return after this many epochs of this call (for tests).
 
     Raises:
         TrainingDiverged: the loss became NaN/inf (a checkpoint this run already wrote is kept).
     """
     with flush_denormal():
-        return _train(config, out_dir, resume=resume, data=data, progress=progress, stop_after_epochs=stop_after_epochs)
+        return _train(config, out_dir, resume=resume, device=device, data=data, progress=progress,
+                      stop_after_epochs=stop_after_epochs)
 
 
 @contextlib.contextmanager
@@ -365,11 +371,16 @@ def _set_threads(tc: TrainConfig, world: int) -> None:
         torch.set_num_threads(threads)
 
 
-def _build(config: Config, ckpt_path: Path, *, resume: bool) -> tuple[LagNetViP, torch.optim.Optimizer, list, int]:
+def _build(config: Config, ckpt_path: Path, *, resume: bool,
+           device: str | torch.device | None = None) -> tuple[LagNetViP, torch.optim.Optimizer, list, int]:
     """A fresh model and optimizer, or both restored from ``ckpt_path``; and the history so far."""
     tc = config.train
     torch.manual_seed(tc.seed)
     model = LagNetViP(config.model, run_config=config)
+    if device is not None:  # built on the CPU first: the same initial weights on every device
+        from world_model.device import resolve_device
+
+        model = model.to(resolve_device(device))
     optimizer = make_optimizer(model)
     if not resume:
         return model, optimizer, [], 0
@@ -384,12 +395,14 @@ def _build(config: Config, ckpt_path: Path, *, resume: bool) -> tuple[LagNetViP,
 
 
 def _setup(
-    config: Config, out: Path, *, resume: bool, data: tuple[datasets.Dataset, datasets.Dataset] | None,
+    config: Config, out: Path, *, resume: bool, device: str | torch.device | None = None,
+    data: tuple[datasets.Dataset, datasets.Dataset] | None,
     rank: int, world: int,
 ) -> _Run:
     tc = config.train
     _set_threads(tc, world)
-    model, optimizer, history, start_epoch = _build(config, out / "checkpoint.safetensors", resume=resume)
+    model, optimizer, history, start_epoch = _build(config, out / "checkpoint.safetensors", resume=resume,
+                                                    device=device)
     train_np, test_np = data if data is not None else make_data(config)
     train_data, test_data = TensorData(train_np, tasks=model.tasks), TensorData(test_np, tasks=model.tasks)
     if not resume:
@@ -411,11 +424,12 @@ def _setup(
 
 def _train(
     config: Config, out_dir: str | os.PathLike, *, resume: bool,
+    device: str | torch.device | None = None,
     data: tuple[datasets.Dataset, datasets.Dataset] | None, progress: bool, stop_after_epochs: int | None,
 ) -> TrainResult:
     started_dist = _maybe_init_distributed()
     rank, world = _dist_info()
-    run = _setup(config, Path(out_dir), resume=resume, data=data, rank=rank, world=world)
+    run = _setup(config, Path(out_dir), resume=resume, device=device, data=data, rank=rank, world=world)
     tc = config.train
     writer = _tensorboard(run.out) if rank == 0 else None
     end_epoch = tc.epochs if stop_after_epochs is None else min(tc.epochs, run.start_epoch + stop_after_epochs)
