@@ -62,9 +62,16 @@ def eval_data(
     )
 
 
+def _device(model: LagNetViP) -> torch.device:
+    """Where ``model`` runs (the evaluation follows it); the CPU for a stand-in without parameters."""
+    params = getattr(model, "parameters", None)
+    first = next(iter(params()), None) if params is not None else None
+    return torch.device("cpu") if first is None else first.device
+
+
 def _tensor(model: LagNetViP, x: np.ndarray) -> torch.Tensor:
     """``x`` as a tensor on ``model``'s device (the evaluation runs where the model is)."""
-    return torch.from_numpy(np.ascontiguousarray(x)).to(next(model.parameters()).device)
+    return torch.from_numpy(np.ascontiguousarray(x)).to(_device(model))
 
 
 def valid_horizon(curve: np.ndarray, threshold: float = VALID_MSE) -> int:
@@ -130,7 +137,7 @@ def rollout_errors(model: LagNetViP | None, data: datasets.Dataset, *, batch_siz
     sums = np.zeros(obs.shape[1] - 1)
     for lo in range(0, len(data), batch_size):
         o = torch.from_numpy(np.ascontiguousarray(obs[lo : lo + batch_size])).float() / 255.0
-        o = o if model is None else o.to(next(model.parameters()).device)
+        o = o if model is None else o.to(_device(model))
         if model is None:
             pred = o[:, :1].expand(-1, o.shape[1] - 1, -1, -1, -1)
         else:
