@@ -197,3 +197,31 @@ def test_cli_usage_errors(capsys) -> None:
     with pytest.raises(SystemExit) as e:
         cli.main([])
     assert e.value.code == 2
+
+
+@pytest.mark.parametrize("coordinates", ["angles", "euclidean"])
+def test_encode_observations_is_encode_of_every_observation(system: str, coordinates: str) -> None:
+    """Each frame encoded once gives what encoding each observation whole gives, bit for bit."""
+    from world_model.training.evaluate import encode_observations
+
+    torch.manual_seed(0)
+    config = wm.preset(f"tiny-{system}" + ("-angles" if coordinates == "angles" else "")).model
+    assert config.coordinates == coordinates
+    model = wm.LagNetViP(config).eval()
+    data = datasets.generate(system, 5, 7, seed=3)
+    flat = torch.from_numpy(np.ascontiguousarray(data.obs.reshape(-1, *data.obs.shape[2:])))
+    with torch.no_grad():
+        whole = model.encode(flat).view(5, 7, -1)
+    assert torch.equal(encode_observations(model, data), whole)
+    if coordinates == "angles":  # q alone does not depend on the velocity's refinement
+        q = model.config.q_dim
+        assert torch.equal(encode_observations(model, data, fit=False)[..., :q], whole[..., :q])
+
+
+@pytest.mark.parametrize("size", [8, 17, 28, 32, 64])
+def test_flat_size_is_the_convolutions_output(size: int) -> None:
+    from world_model.model.autoencoder import Encoder, FrameEncoder, flat_size
+
+    for enc in (Encoder(4, size=size), FrameEncoder(1, size=size)):
+        out = enc.convs(torch.zeros(1, enc.convs[0].in_channels, size, size))
+        assert flat_size(enc.convs, size) == out.shape[1]

@@ -13,7 +13,9 @@ from world_model.model.config import OVERLAPS
 from world_model.model.lagrangian import configuration_features, feature_dim
 from world_model.model.weights import derived
 
-__all__ = ["Encoder", "Decoder", "FrameEncoder", "CoordinateDecoder", "GenericFrameDecoder", "as_float_images"]
+__all__ = [
+    "flat_size", "Encoder", "Decoder", "FrameEncoder", "CoordinateDecoder", "GenericFrameDecoder", "as_float_images",
+]
 
 
 def as_float_images(obs: Tensor, *, frames: int = 3, size: int = 32) -> Tensor:
@@ -36,6 +38,24 @@ def as_float_images(obs: Tensor, *, frames: int = 3, size: int = 32) -> Tensor:
     return obs.float()
 
 
+def flat_size(convs: nn.Sequential, size: int) -> int:
+    """Features out of ``convs`` (2-D convolutions, pointwise activations, a final flatten) for a
+    ``size x size`` input, by the convolution arithmetic.
+
+    Not by a dummy forward pass: on the meta device (where checkpoint loading builds a model to
+    check its layout) that pass imports torch's compiler stack, seconds per process.
+    """
+    channels = None
+    for layer in convs:
+        if isinstance(layer, nn.Conv2d):
+            (k, _), (st, _), (p, _), (d, _) = layer.kernel_size, layer.stride, layer.padding, layer.dilation
+            size = (size + 2 * p - d * (k - 1) - 1) // st + 1
+            channels = layer.out_channels
+    if channels is None or size < 1:
+        raise ValueError(f"images of {size} px are too small for these convolutions")
+    return channels * size * size
+
+
 class Encoder(nn.Module):
     """Conv 4x4 (3->12->24->12), stride 2, padding 1, ReLU; then Linear 192 -> latent."""
 
@@ -50,8 +70,7 @@ class Encoder(nn.Module):
             nn.ReLU(),
             nn.Flatten(),
         )
-        with torch.no_grad():  # the flatten size, from one dummy pass (192 for 32x32)
-            flat = self.convs(torch.zeros(1, frames, size, size)).shape[1]
+        flat = flat_size(self.convs, size)  # 192 for 32x32
         self.linear = nn.Linear(flat, latent_dim)
 
     def forward(self, x: Tensor) -> Tensor:
@@ -125,8 +144,7 @@ class FrameEncoder(nn.Module):
             nn.ReLU(),
             nn.Flatten(),
         )
-        with torch.no_grad():
-            flat = self.convs(torch.zeros(1, 1, size, size)).shape[1]
+        flat = flat_size(self.convs, size)
         self.width = sum(2 if r else 1 for r in self.revolute)  # outputs of the coordinates
         self.head = nn.Sequential(nn.Linear(flat, 128), nn.ReLU(), nn.Linear(128, self.width + extra))
 

@@ -309,6 +309,11 @@ def _config(path: Path, meta: dict[str, str]) -> Config:
     return config
 
 
+#: A config whose MLPs are at most this wide is built on the CPU to check a checkpoint's layout
+#: (a few MB at most); a wider one on the meta device first, so a corrupt header cannot allocate.
+EAGER_HIDDEN = 512
+
+
 def _model_layout(model_config) -> Layout | None:
     """The layout of a model of ``model_config``, built on the meta device (no memory allocated).
 
@@ -391,6 +396,10 @@ def load(
     if model is not None and model.config != config.model:
         raise CheckpointError(f"{path} was saved with a different model config: {config.model} vs {model.config}")
     found = {k[len("model.") :]: v for k, v in layout.items() if k.startswith("model.")}
+    if model is None and max(config.model.hidden, config.model.head_hidden) <= EAGER_HIDDEN:
+        # Small enough to build outright (it is built below anyway): the meta-device build of a
+        # large config costs seconds per process (it imports torch's compiler stack).
+        model = LagNetViP(config.model, run_config=config, training_meta=training)
     expected = _layout(model.state_dict()) if model is not None else _model_layout(config.model)
     if expected is not None:
         _check_layout(path, found, expected)

@@ -23,7 +23,7 @@ from world_model.model.lagrangian import configuration_features
 
 __all__ = [
     "EvalConfig", "evaluate", "rollout_errors", "energy_drift", "angle_r2", "angle_recovery", "valid_horizon",
-    "eval_data", "HORIZONS", "WINDOWS", "plot_error_curves", "write_gif",
+    "eval_data", "encode_observations", "HORIZONS", "WINDOWS", "plot_error_curves", "write_gif",
 ]
 
 #: Rollout steps evaluated (the pendulum's and the cartpole's training sequences cover 9, the acrobot's 3).
@@ -69,8 +69,48 @@ def valid_horizon(curve: np.ndarray, threshold: float = VALID_MSE) -> int:
     return int(over[0]) if len(over) else len(curve)
 
 
+#: Trajectories encoded at once by :func:`encode_observations` (bounds its memory).
+ENCODE_TRAJECTORIES = 50
+
+
 @torch.no_grad()
-def angle_recovery(model: LagNetViP, data: datasets.Dataset) -> dict[str, list[float]]:
+def encode_observations(model: LagNetViP, data: datasets.Dataset, *, fit: bool = True) -> torch.Tensor:
+    """``model.encode`` of every observation of ``data``, ``(N, T, L)``: what encoding
+    ``data.obs.reshape(N * T, ...)`` gives, but each frame encoded once.
+
+    A joint model encodes frames one at a time, and the ``T`` observations of a trajectory
+    (windows of ``data.frames``) hold only ``T + 2`` distinct frames: each is encoded once and
+    each window's latent formed from them (:meth:`LagNetViP.window_latents`, no torques, as
+    :meth:`LagNetViP.encode` assumes). ``fit=False`` skips the ``fitted`` velocity's refinement
+    (for a caller that reads only ``q``). A euclidean model encodes each observation whole.
+    """
+    obs = data.obs
+    n, t = obs.shape[:2]
+    if not model.angles:
+        flat = np.ascontiguousarray(obs.reshape(-1, *obs.shape[2:]))
+        z = torch.cat([model.encode(torch.from_numpy(flat[i : i + 1000])) for i in range(0, len(flat), 1000)])
+        return z.view(n, t, -1)
+    c = model.config
+    out = []
+    for lo in range(0, n, ENCODE_TRAJECTORIES):
+        frames = data.frames[lo : lo + ENCODE_TRAJECTORIES]  # (b, T + 2, H, W)
+        x = torch.from_numpy(np.ascontiguousarray(frames)).float() / 255.0
+        if x.shape[-1] != c.image_size:
+            raise ValueError(f"frames of {x.shape[-1]} px, the model reads {c.image_size} px")
+        q, extra = model.encode_frames(x)
+        out.append(model.window_latents(q, extra, fit=fit))
+    return torch.cat(out)
+
+
+def _flat_latents(model: LagNetViP, data: datasets.Dataset, z: torch.Tensor | None, *, fit: bool) -> np.ndarray:
+    z = encode_observations(model, data, fit=fit) if z is None else z
+    return z.reshape(-1, z.shape[-1])
+
+
+@torch.no_grad()
+def angle_recovery(
+    model: LagNetViP, data: datasets.Dataset, *, z: torch.Tensor | None = None
+) -> dict[str, list[float]]:
     """How well a joint model's ``z = (q, q_dot)`` recovers the true joint coordinates and velocities.
 
     For each revolute joint, over all observations of ``data``: the sign ``s`` and offset ``c``
@@ -80,10 +120,11 @@ def angle_recovery(model: LagNetViP, data: datasets.Dataset) -> dict[str, list[f
     metric, the camera fixing its scale and direction) the offset ``c`` (the median of ``q - x``)
     and the median of ``|q - x - c|`` in cm (``median_position_error_cm``). ``velocity_corr`` and
     ``sign`` have one entry per joint, in the order of ``q``.
+
+    ``z``: the latents of ``data``'s observations, ``(N, T, L)``, if already encoded
+    (:func:`encode_observations`).
     """
-    obs = np.ascontiguousarray(data.obs.reshape(-1, *data.obs.shape[2:]))
-    z = torch.cat([model.encode(torch.from_numpy(obs[i : i + 1000])) for i in range(0, len(obs), 1000)])
-    z = z.double().numpy()
+    z = _flat_latents(model, data, z, fit=True).double().numpy()
     n = model.config.q_dim
     states = data.states.reshape(-1, data.states.shape[-1])
     out: dict[str, list[float]] = {"median_angle_error_deg": [], "velocity_corr": [], "sign": []}
@@ -154,14 +195,14 @@ def energy_drift(model: LagNetViP, data: datasets.Dataset, *, steps: int = 100, 
 
 
 @torch.no_grad()
-def angle_r2(model: LagNetViP, data: datasets.Dataset) -> float:
+def angle_r2(model: LagNetViP, data: datasets.Dataset, *, z: torch.Tensor | None = None) -> float:
     """R^2 of the best linear map from the learned ``q`` (an angle model's ``(cos q, sin q)``, and
     positions as they are) to ``(cos, sin)`` of the true angles (and the true positions).
 
     Fitted by least squares on the first half of the observations, scored on the second.
+    ``z``: as :func:`angle_recovery`'s (only its ``q`` is read).
     """
-    obs = np.ascontiguousarray(data.obs.reshape(-1, *data.obs.shape[2:]))
-    z = model.encode(torch.from_numpy(obs))
+    z = _flat_latents(model, data, z, fit=False)
     # An angle model's q is a point on the circle: its linear features are (cos q, sin q); a
     # position's is itself.
     n_q = data.states.shape[-1] // 2
@@ -286,10 +327,11 @@ def evaluate(
         "train_horizon": train_horizon,
         "valid_mse": VALID_MSE,
         "mse": {name: summary(c, recon[name]) for name, c in curves.items()},
-        "angle_r2": angle_r2(model, data),
     }
+    z = encode_observations(model, data)  # each frame once, for both latent measures
+    metrics["angle_r2"] = angle_r2(model, data, z=z)
     if model.angles:
-        metrics["angle_recovery"] = angle_recovery(model, data.subset(slice(0, 200)))
+        metrics["angle_recovery"] = angle_recovery(model, data.subset(slice(0, 200)), z=z[:200])
     # The real environment's own reset distribution (what LagDream-v0 resets into).
     reset = eval_data(model, num_trajectories=config.num_trajectories, horizon=horizon, init="env")
     reset_recon = {name: reconstruction_error(m, reset) for name, m in models.items()} | {"copy_last": 0.0}
