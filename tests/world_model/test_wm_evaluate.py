@@ -225,3 +225,15 @@ def test_flat_size_is_the_convolutions_output(size: int) -> None:
     for enc in (Encoder(4, size=size), FrameEncoder(1, size=size)):
         out = enc.convs(torch.zeros(1, enc.convs[0].in_channels, size, size))
         assert flat_size(enc.convs, size) == out.shape[1]
+
+
+def test_a_joint_models_rollout_errors_are_its_observations_errors(system: str) -> None:
+    """Frame by frame (each frame's error once) is the mean over each whole predicted observation."""
+    torch.manual_seed(1)
+    model = wm.LagNetViP(wm.preset(f"tiny-{system}-angles").model).eval()
+    data = datasets.generate(system, 5, 6, seed=4)
+    o = torch.from_numpy(np.ascontiguousarray(data.obs)).float() / 255.0
+    with torch.no_grad():
+        pred = model.predict(o[:, 0], torch.from_numpy(data.actions))[:, 1:]
+    whole = ((pred - o[:, 1:]) ** 2).mean(dim=(2, 3, 4)).mean(0).numpy()
+    np.testing.assert_allclose(rollout_errors(model, data, batch_size=2), whole, rtol=1e-5)

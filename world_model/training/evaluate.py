@@ -90,16 +90,27 @@ def encode_observations(model: LagNetViP, data: datasets.Dataset, *, fit: bool =
         flat = np.ascontiguousarray(obs.reshape(-1, *obs.shape[2:]))
         z = torch.cat([model.encode(torch.from_numpy(flat[i : i + 1000])) for i in range(0, len(flat), 1000)])
         return z.view(n, t, -1)
-    c = model.config
-    out = []
-    for lo in range(0, n, ENCODE_TRAJECTORIES):
+    return _window_latents(model, _frame_codes(model, data), fit=fit)
+
+
+def _frame_codes(model: LagNetViP, data: datasets.Dataset) -> tuple[torch.Tensor, torch.Tensor]:
+    """A joint model's coordinates and features of every frame of ``data``, ``(N, T + 2, n)``, ``(N, T + 2, e)``."""
+    qs, extras = [], []
+    for lo in range(0, len(data), ENCODE_TRAJECTORIES):
         frames = data.frames[lo : lo + ENCODE_TRAJECTORIES]  # (b, T + 2, H, W)
         x = torch.from_numpy(np.ascontiguousarray(frames)).float() / 255.0
-        if x.shape[-1] != c.image_size:
-            raise ValueError(f"frames of {x.shape[-1]} px, the model reads {c.image_size} px")
+        if x.shape[-1] != model.config.image_size:
+            raise ValueError(f"frames of {x.shape[-1]} px, the model reads {model.config.image_size} px")
         q, extra = model.encode_frames(x)
-        out.append(model.window_latents(q, extra, fit=fit))
-    return torch.cat(out)
+        qs.append(q)
+        extras.append(extra)
+    return torch.cat(qs), torch.cat(extras)
+
+
+def _window_latents(model: LagNetViP, codes: tuple[torch.Tensor, torch.Tensor], *, fit: bool) -> torch.Tensor:
+    q, extra = codes
+    return torch.cat([model.window_latents(q[lo : lo + ENCODE_TRAJECTORIES], extra[lo : lo + ENCODE_TRAJECTORIES],
+                                           fit=fit) for lo in range(0, len(q), ENCODE_TRAJECTORIES)])
 
 
 def _flat_latents(model: LagNetViP, data: datasets.Dataset, z: torch.Tensor | None, *, fit: bool) -> np.ndarray:
@@ -165,6 +176,9 @@ def rollout_errors(model: LagNetViP | None, data: datasets.Dataset, *, batch_siz
     obs, actions = data.obs, data.actions  # (N, K+1, 3, H, W), (N, K, 1)
     sums = np.zeros(obs.shape[1] - 1)
     for lo in range(0, len(data), batch_size):
+        if getattr(model, "angles", False):  # a joint model (not a stand-in with only predict)
+            sums += _joint_rollout_errors(model, data.frames[lo : lo + batch_size], actions[lo : lo + batch_size])
+            continue
         o = torch.from_numpy(np.ascontiguousarray(obs[lo : lo + batch_size])).float() / 255.0
         if model is None:
             pred = o[:, :1].expand(-1, o.shape[1] - 1, -1, -1, -1)
@@ -172,6 +186,19 @@ def rollout_errors(model: LagNetViP | None, data: datasets.Dataset, *, batch_siz
             pred = model.predict(o[:, 0], torch.from_numpy(actions[lo : lo + batch_size]))[:, 1:]
         sums += ((pred - o[:, 1:]) ** 2).mean(dim=(2, 3, 4)).sum(0).numpy()
     return sums / len(data)
+
+
+def _joint_rollout_errors(model: LagNetViP, frames: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """:func:`rollout_errors`' sums for a joint model, frame by frame: its predicted observation
+    ``k`` holds the drawings of configurations ``k - 2 .. k``, each frame of a trajectory appears in
+    three observations, so each frame's error is computed once and an observation's is the mean
+    of its three frames' (equal to the whole observation's mean up to float rounding)."""
+    f = torch.from_numpy(np.ascontiguousarray(frames)).float() / 255.0  # (b, K + 3, H, W)
+    pred = model.predict(f[:, : model.config.frames], torch.from_numpy(actions))  # (b, K + 1, 3, H, W)
+    drawn = torch.cat([pred[:, :, 0], pred[:, -1, 1:]], dim=1)  # (b, K + 3, H, W)
+    per_frame = (drawn - f).square().mean(dim=(2, 3))  # (b, K + 3)
+    per_obs = per_frame.unfold(1, model.config.frames, 1).mean(-1)  # (b, K + 1)
+    return per_obs[:, 1:].sum(0).double().numpy()
 
 
 @torch.no_grad()
@@ -328,10 +355,14 @@ def evaluate(
         "valid_mse": VALID_MSE,
         "mse": {name: summary(c, recon[name]) for name, c in curves.items()},
     }
-    z = encode_observations(model, data)  # each frame once, for both latent measures
-    metrics["angle_r2"] = angle_r2(model, data, z=z)
-    if model.angles:
-        metrics["angle_recovery"] = angle_recovery(model, data.subset(slice(0, 200)), z=z[:200])
+    if model.angles:  # each frame encoded once for both measures; velocities refined only where read
+        codes = _frame_codes(model, data)
+        metrics["angle_r2"] = angle_r2(model, data, z=_window_latents(model, codes, fit=False))
+        first = tuple(c[:200] for c in codes)
+        metrics["angle_recovery"] = angle_recovery(model, data.subset(slice(0, 200)),
+                                                   z=_window_latents(model, first, fit=True))
+    else:
+        metrics["angle_r2"] = angle_r2(model, data)
     # The real environment's own reset distribution (what LagDream-v0 resets into).
     reset = eval_data(model, num_trajectories=config.num_trajectories, horizon=horizon, init="env")
     reset_recon = {name: reconstruction_error(m, reset) for name, m in models.items()} | {"copy_last": 0.0}
