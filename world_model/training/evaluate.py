@@ -173,23 +173,29 @@ def rollout_errors(model: LagNetViP | None, data: datasets.Dataset, *, batch_siz
     Returns:
         ``(K,)``.
     """
+    return _step_errors(model, data, batch_size=batch_size)[1:]
+
+
+def _step_errors(model: LagNetViP | None, data: datasets.Dataset, *, batch_size: int) -> np.ndarray:
+    """:func:`rollout_errors` from step 0 on, ``(K + 1,)``: step 0 is the reconstruction of the
+    first observation (0 for the copying baseline)."""
     obs, actions = data.obs, data.actions  # (N, K+1, 3, H, W), (N, K, 1)
-    sums = np.zeros(obs.shape[1] - 1)
+    sums = np.zeros(obs.shape[1])
     for lo in range(0, len(data), batch_size):
         if getattr(model, "angles", False):  # a joint model (not a stand-in with only predict)
-            sums += _joint_rollout_errors(model, data.frames[lo : lo + batch_size], actions[lo : lo + batch_size])
+            sums += _joint_step_errors(model, data.frames[lo : lo + batch_size], actions[lo : lo + batch_size])
             continue
         o = torch.from_numpy(np.ascontiguousarray(obs[lo : lo + batch_size])).float() / 255.0
         if model is None:
-            pred = o[:, :1].expand(-1, o.shape[1] - 1, -1, -1, -1)
+            pred = o[:, :1].expand(-1, o.shape[1], -1, -1, -1)
         else:
-            pred = model.predict(o[:, 0], torch.from_numpy(actions[lo : lo + batch_size]))[:, 1:]
-        sums += ((pred - o[:, 1:]) ** 2).mean(dim=(2, 3, 4)).sum(0).numpy()
+            pred = model.predict(o[:, 0], torch.from_numpy(actions[lo : lo + batch_size]))
+        sums += ((pred - o) ** 2).mean(dim=(2, 3, 4)).sum(0).numpy()
     return sums / len(data)
 
 
-def _joint_rollout_errors(model: LagNetViP, frames: np.ndarray, actions: np.ndarray) -> np.ndarray:
-    """:func:`rollout_errors`' sums for a joint model, frame by frame: its predicted observation
+def _joint_step_errors(model: LagNetViP, frames: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """:func:`_step_errors`' sums for a joint model, frame by frame: its predicted observation
     ``k`` holds the drawings of configurations ``k - 2 .. k``, each frame of a trajectory appears in
     three observations, so each frame's error is computed once and an observation's is the mean
     of its three frames' (equal to the whole observation's mean up to float rounding)."""
@@ -198,19 +204,23 @@ def _joint_rollout_errors(model: LagNetViP, frames: np.ndarray, actions: np.ndar
     drawn = torch.cat([pred[:, :, 0], pred[:, -1, 1:]], dim=1)  # (b, K + 3, H, W)
     per_frame = (drawn - f).square().mean(dim=(2, 3))  # (b, K + 3)
     per_obs = per_frame.unfold(1, model.config.frames, 1).mean(-1)  # (b, K + 1)
-    return per_obs[:, 1:].sum(0).double().numpy()
+    return per_obs.sum(0).double().numpy()
 
 
 @torch.no_grad()
-def energy_drift(model: LagNetViP, data: datasets.Dataset, *, steps: int = 100, method: str | None = None) -> float:
+def energy_drift(
+    model: LagNetViP, data: datasets.Dataset, *, steps: int = 100, method: str | None = None,
+    z0: torch.Tensor | None = None,
+) -> float:
     """Relative energy drift of free (zero-torque) latent rollouts of the learned Lagrangian.
 
     ``mean_i |E_i(steps) - E_i(0)| / std_i E_i(0)``: the drift after ``steps`` periods in
     units of the spread of energies over the start states (0 is perfect conservation).
+    ``z0``: the encoded first observations, if already encoded.
     """
     from world_model.model.lagrangian import integrate
 
-    z = model.encode(torch.from_numpy(np.ascontiguousarray(data.obs[:, 0])))
+    z = model.encode(torch.from_numpy(np.ascontiguousarray(data.obs[:, 0]))) if z0 is None else z0
     e0 = model.energy(z)
     method = method or model.config.integrator
     for _ in range(steps):
@@ -251,18 +261,15 @@ def angle_r2(model: LagNetViP, data: datasets.Dataset, *, z: torch.Tensor | None
     return float(1.0 - (resid**2).sum() / (total**2).sum())
 
 
-def _curves(models: dict[str, LagNetViP], data: datasets.Dataset, batch_size: int) -> dict[str, np.ndarray]:
-    curves = {name: rollout_errors(m, data, batch_size=batch_size) for name, m in models.items()}
+def _curves(
+    models: dict[str, LagNetViP], data: datasets.Dataset, batch_size: int
+) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+    """Each model's rollout errors (and the copying baseline's) and reconstruction error, from one
+    rollout each (step 0 of a rollout is the reconstruction)."""
+    steps = {name: _step_errors(m, data, batch_size=batch_size) for name, m in models.items()}
+    curves = {name: e[1:] for name, e in steps.items()}
     curves["copy_last"] = rollout_errors(None, data, batch_size=batch_size)
-    return curves
-
-
-@torch.no_grad()
-def reconstruction_error(model: LagNetViP, data: datasets.Dataset, *, max_items: int = 1000) -> float:
-    """Pixel MSE of the first observations through the auto-encoder (rollout step 0)."""
-    obs = np.array(data.obs[:max_items, 0])  # a writable copy (obs is a read-only window)
-    pred = model.predict(torch.from_numpy(obs), torch.zeros(len(obs), 0, model.config.action_dim))[:, 0]
-    return float((pred - torch.from_numpy(obs).float() / 255.0).square().mean())
+    return curves, {name: float(e[0]) for name, e in steps.items()} | {"copy_last": 0.0}
 
 
 def plot_error_curves(path: Path, curves: dict[str, np.ndarray], *, train_horizon: int, system: str) -> None:
@@ -332,7 +339,7 @@ def evaluate(
     train_horizon = model.run_config.data.horizon - 1  # steps seen in training
     models = {"lagnetvip": model, **{name: other.eval() for name, other in (baselines or {}).items()}}
     data = eval_data(model, num_trajectories=config.num_trajectories, horizon=horizon)
-    curves = _curves(models, data, config.batch_size)
+    curves, recon = _curves(models, data, config.batch_size)
     windows = [(lo, min(hi, horizon)) for lo, hi in WINDOWS[system] if lo <= horizon]
 
     def summary(curve: np.ndarray, recon: float) -> dict[str, Any]:
@@ -344,7 +351,6 @@ def evaluate(
             s["mean_extrapolated"] = float(curve[train_horizon:].mean())
         return s
 
-    recon = {name: reconstruction_error(m, data) for name, m in models.items()} | {"copy_last": 0.0}
     metrics: dict[str, Any] = {
         "system": system,
         "checkpoint_config": model.run_config.name,
@@ -365,16 +371,16 @@ def evaluate(
         metrics["angle_r2"] = angle_r2(model, data)
     # The real environment's own reset distribution (what LagDream-v0 resets into).
     reset = eval_data(model, num_trajectories=config.num_trajectories, horizon=horizon, init="env")
-    reset_recon = {name: reconstruction_error(m, reset) for name, m in models.items()} | {"copy_last": 0.0}
-    metrics["env_reset"] = {
-        "mse": {name: summary(c, reset_recon[name]) for name, c in _curves(models, reset, config.batch_size).items()}
-    }
+    reset_curves, reset_recon = _curves(models, reset, config.batch_size)
+    metrics["env_reset"] = {"mse": {name: summary(c, reset_recon[name]) for name, c in reset_curves.items()}}
     if model.angles:
         metrics["env_reset"]["angle_recovery"] = angle_recovery(model, reset.subset(slice(0, 200)))
     if model.config.transition == "lagrangian":
+        with torch.no_grad():  # the start states, encoded once for the three integrators
+            z0 = model.encode(torch.from_numpy(np.ascontiguousarray(data.obs[:, 0])))
         metrics["energy_drift"] = {
             # null for a single trajectory: the drift is in units of the spread of start energies
-            m: energy_drift(model, data, steps=config.energy_steps, method=m) if len(data) > 1 else None
+            m: energy_drift(model, data, steps=config.energy_steps, method=m, z0=z0) if len(data) > 1 else None
             for m in ("euler", "semi_implicit", "rk4")
         }
         metrics["energy_steps"] = config.energy_steps
