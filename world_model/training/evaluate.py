@@ -24,7 +24,7 @@ from world_model.model.presets import evaluation
 
 __all__ = [
     "EvalConfig", "evaluate", "rollout_errors", "energy_drift", "angle_r2", "angle_recovery", "valid_horizon",
-    "eval_data", "HORIZONS", "WINDOWS", "plot_error_curves", "write_gif",
+    "eval_data", "encode_observations", "HORIZONS", "WINDOWS", "plot_error_curves", "write_gif",
 ]
 
 #: Rollout steps evaluated per system (:func:`world_model.model.presets.evaluation`).
@@ -81,8 +81,59 @@ def valid_horizon(curve: np.ndarray, threshold: float = VALID_MSE) -> int:
     return int(over[0]) if len(over) else len(curve)
 
 
+#: Trajectories encoded at once by :func:`encode_observations` (bounds its memory).
+ENCODE_TRAJECTORIES = 50
+
+
 @torch.no_grad()
-def angle_recovery(model: LagNetViP, data: datasets.Dataset) -> dict[str, list[float]]:
+def encode_observations(model: LagNetViP, data: datasets.Dataset, *, fit: bool = True) -> torch.Tensor:
+    """``model.encode`` of every observation of ``data``, ``(N, T, L)``: what encoding
+    ``data.obs.reshape(N * T, ...)`` gives, but each frame encoded once.
+
+    A joint model encodes frames one at a time, and the ``T`` observations of a trajectory
+    (windows of ``data.frames``) hold only ``T + 2`` distinct frames: each is encoded once and
+    each window's latent formed from them (:meth:`LagNetViP.window_latents`, no torques, as
+    :meth:`LagNetViP.encode` assumes). ``fit=False`` skips the ``fitted`` velocity's refinement
+    (for a caller that reads only ``q``). A euclidean model encodes each observation whole.
+    """
+    obs = data.obs
+    n, t = obs.shape[:2]
+    if not model.angles:
+        flat = np.ascontiguousarray(obs.reshape(-1, *obs.shape[2:]))
+        z = torch.cat([model.encode(_tensor(model, flat[i : i + 1000])) for i in range(0, len(flat), 1000)])
+        return z.view(n, t, -1)
+    return _window_latents(model, _frame_codes(model, data), fit=fit)
+
+
+def _frame_codes(model: LagNetViP, data: datasets.Dataset) -> tuple[torch.Tensor, torch.Tensor]:
+    """A joint model's coordinates and features of every frame of ``data``, ``(N, T + 2, n)``, ``(N, T + 2, e)``."""
+    qs, extras = [], []
+    for lo in range(0, len(data), ENCODE_TRAJECTORIES):
+        frames = data.frames[lo : lo + ENCODE_TRAJECTORIES]  # (b, T + 2, H, W)
+        x = _tensor(model, frames).float() / 255.0
+        if x.shape[-1] != model.config.image_size:
+            raise ValueError(f"frames of {x.shape[-1]} px, the model reads {model.config.image_size} px")
+        q, extra = model.encode_frames(x)
+        qs.append(q)
+        extras.append(extra)
+    return torch.cat(qs), torch.cat(extras)
+
+
+def _window_latents(model: LagNetViP, codes: tuple[torch.Tensor, torch.Tensor], *, fit: bool) -> torch.Tensor:
+    q, extra = codes
+    return torch.cat([model.window_latents(q[lo : lo + ENCODE_TRAJECTORIES], extra[lo : lo + ENCODE_TRAJECTORIES],
+                                           fit=fit) for lo in range(0, len(q), ENCODE_TRAJECTORIES)])
+
+
+def _flat_latents(model: LagNetViP, data: datasets.Dataset, z: torch.Tensor | None, *, fit: bool) -> np.ndarray:
+    z = encode_observations(model, data, fit=fit) if z is None else z
+    return z.reshape(-1, z.shape[-1])
+
+
+@torch.no_grad()
+def angle_recovery(
+    model: LagNetViP, data: datasets.Dataset, *, z: torch.Tensor | None = None
+) -> dict[str, list[float]]:
     """How well a joint model's ``z = (q, q_dot)`` recovers the true joint coordinates and velocities.
 
     For each revolute joint, over all observations of ``data``: the sign ``s`` and offset ``c``
@@ -92,10 +143,11 @@ def angle_recovery(model: LagNetViP, data: datasets.Dataset) -> dict[str, list[f
     metric, the camera fixing its scale and direction) the offset ``c`` (the median of ``q - x``)
     and the median of ``|q - x - c|`` in cm (``median_position_error_cm``). ``velocity_corr`` and
     ``sign`` have one entry per joint, in the order of ``q``.
+
+    ``z``: the latents of ``data``'s observations, ``(N, T, L)``, if already encoded
+    (:func:`encode_observations`).
     """
-    obs = np.ascontiguousarray(data.obs.reshape(-1, *data.obs.shape[2:]))
-    z = torch.cat([model.encode(_tensor(model, obs[i : i + 1000])) for i in range(0, len(obs), 1000)])
-    z = z.double().cpu().numpy()
+    z = _flat_latents(model, data, z, fit=True).double().cpu().numpy()
     n = model.config.q_dim
     states = data.states.reshape(-1, data.states.shape[-1])
     out: dict[str, list[float]] = {"median_angle_error_deg": [], "velocity_corr": [], "sign": []}
@@ -133,29 +185,55 @@ def rollout_errors(model: LagNetViP | None, data: datasets.Dataset, *, batch_siz
     Returns:
         ``(K,)``.
     """
+    return _step_errors(model, data, batch_size=batch_size)[1:]
+
+
+def _step_errors(model: LagNetViP | None, data: datasets.Dataset, *, batch_size: int) -> np.ndarray:
+    """:func:`rollout_errors` from step 0 on, ``(K + 1,)``: step 0 is the reconstruction of the
+    first observation (0 for the copying baseline)."""
     obs, actions = data.obs, data.actions  # (N, K+1, 3, H, W), (N, K, 1)
-    sums = np.zeros(obs.shape[1] - 1)
+    sums = np.zeros(obs.shape[1])
     for lo in range(0, len(data), batch_size):
+        if getattr(model, "angles", False):  # a joint model (not a stand-in with only predict)
+            sums += _joint_step_errors(model, data.frames[lo : lo + batch_size], actions[lo : lo + batch_size])
+            continue
         o = torch.from_numpy(np.ascontiguousarray(obs[lo : lo + batch_size])).float() / 255.0
         o = o if model is None else o.to(_device(model))
         if model is None:
-            pred = o[:, :1].expand(-1, o.shape[1] - 1, -1, -1, -1)
+            pred = o[:, :1].expand(-1, o.shape[1], -1, -1, -1)
         else:
-            pred = model.predict(o[:, 0], _tensor(model, actions[lo : lo + batch_size]))[:, 1:]
-        sums += ((pred - o[:, 1:]) ** 2).mean(dim=(2, 3, 4)).sum(0).cpu().numpy()
+            pred = model.predict(o[:, 0], _tensor(model, actions[lo : lo + batch_size]))
+        sums += ((pred - o) ** 2).mean(dim=(2, 3, 4)).sum(0).cpu().numpy()
     return sums / len(data)
 
 
+def _joint_step_errors(model: LagNetViP, frames: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """:func:`_step_errors`' sums for a joint model, frame by frame: its predicted observation
+    ``k`` holds the drawings of configurations ``k - 2 .. k``, each frame of a trajectory appears in
+    three observations, so each frame's error is computed once and an observation's is the mean
+    of its three frames' (equal to the whole observation's mean up to float rounding)."""
+    f = _tensor(model, frames).float() / 255.0  # (b, K + 3, H, W)
+    pred = model.predict(f[:, : model.config.frames], _tensor(model, actions))  # (b, K + 1, 3, H, W)
+    drawn = torch.cat([pred[:, :, 0], pred[:, -1, 1:]], dim=1)  # (b, K + 3, H, W)
+    per_frame = (drawn - f).square().mean(dim=(2, 3))  # (b, K + 3)
+    per_obs = per_frame.unfold(1, model.config.frames, 1).mean(-1)  # (b, K + 1)
+    return per_obs.sum(0).double().cpu().numpy()
+
+
 @torch.no_grad()
-def energy_drift(model: LagNetViP, data: datasets.Dataset, *, steps: int = 100, method: str | None = None) -> float:
+def energy_drift(
+    model: LagNetViP, data: datasets.Dataset, *, steps: int = 100, method: str | None = None,
+    z0: torch.Tensor | None = None,
+) -> float:
     """Relative energy drift of free (zero-torque) latent rollouts of the learned Lagrangian.
 
     ``mean_i |E_i(steps) - E_i(0)| / std_i E_i(0)``: the drift after ``steps`` periods in
     units of the spread of energies over the start states (0 is perfect conservation).
+    ``z0``: the encoded first observations, if already encoded.
     """
     from world_model.model.lagrangian import integrate
 
-    z = model.encode(_tensor(model, data.obs[:, 0]))
+    z = model.encode(_tensor(model, data.obs[:, 0])) if z0 is None else z0
     e0 = model.energy(z)
     method = method or model.config.integrator
     for _ in range(steps):
@@ -167,14 +245,14 @@ def energy_drift(model: LagNetViP, data: datasets.Dataset, *, steps: int = 100, 
 
 
 @torch.no_grad()
-def angle_r2(model: LagNetViP, data: datasets.Dataset) -> float:
+def angle_r2(model: LagNetViP, data: datasets.Dataset, *, z: torch.Tensor | None = None) -> float:
     """R^2 of the best linear map from the learned ``q`` (an angle model's ``(cos q, sin q)``, and
     positions as they are) to ``(cos, sin)`` of the true angles (and the true positions).
 
     Fitted by least squares on the first half of the observations, scored on the second.
+    ``z``: as :func:`angle_recovery`'s (only its ``q`` is read).
     """
-    obs = np.ascontiguousarray(data.obs.reshape(-1, *data.obs.shape[2:]))
-    z = model.encode(_tensor(model, obs))
+    z = _flat_latents(model, data, z, fit=False)
     # An angle model's q is a point on the circle: its linear features are (cos q, sin q); a
     # position's is itself.
     n_q = data.states.shape[-1] // 2
@@ -196,19 +274,15 @@ def angle_r2(model: LagNetViP, data: datasets.Dataset) -> float:
     return float(1.0 - (resid**2).sum() / (total**2).sum())
 
 
-def _curves(models: dict[str, LagNetViP], data: datasets.Dataset, batch_size: int) -> dict[str, np.ndarray]:
-    curves = {name: rollout_errors(m, data, batch_size=batch_size) for name, m in models.items()}
+def _curves(
+    models: dict[str, LagNetViP], data: datasets.Dataset, batch_size: int
+) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+    """Each model's rollout errors (and the copying baseline's) and reconstruction error, from one
+    rollout each (step 0 of a rollout is the reconstruction)."""
+    steps = {name: _step_errors(m, data, batch_size=batch_size) for name, m in models.items()}
+    curves = {name: e[1:] for name, e in steps.items()}
     curves["copy_last"] = rollout_errors(None, data, batch_size=batch_size)
-    return curves
-
-
-@torch.no_grad()
-def reconstruction_error(model: LagNetViP, data: datasets.Dataset, *, max_items: int = 1000) -> float:
-    """Pixel MSE of the first observations through the auto-encoder (rollout step 0)."""
-    obs = np.array(data.obs[:max_items, 0])  # a writable copy (obs is a read-only window)
-    x = _tensor(model, obs)
-    pred = model.predict(x, torch.zeros(len(obs), 0, model.config.action_dim, device=x.device))[:, 0]
-    return float((pred - x.float() / 255.0).square().mean())
+    return curves, {name: float(e[0]) for name, e in steps.items()} | {"copy_last": 0.0}
 
 
 def plot_error_curves(path: Path, curves: dict[str, np.ndarray], *, train_horizon: int, system: str) -> None:
@@ -278,7 +352,7 @@ def evaluate(
     train_horizon = model.run_config.data.horizon - 1  # steps seen in training
     models = {"lagnetvip": model, **{name: other.eval() for name, other in (baselines or {}).items()}}
     data = eval_data(model, num_trajectories=config.num_trajectories, horizon=horizon)
-    curves = _curves(models, data, config.batch_size)
+    curves, recon = _curves(models, data, config.batch_size)
     windows = [(lo, min(hi, horizon)) for lo, hi in WINDOWS[system] if lo <= horizon]
 
     def summary(curve: np.ndarray, recon: float) -> dict[str, Any]:
@@ -290,7 +364,6 @@ def evaluate(
             s["mean_extrapolated"] = float(curve[train_horizon:].mean())
         return s
 
-    recon = {name: reconstruction_error(m, data) for name, m in models.items()} | {"copy_last": 0.0}
     metrics: dict[str, Any] = {
         "system": system,
         "checkpoint_config": model.run_config.name,
@@ -300,22 +373,27 @@ def evaluate(
         "train_horizon": train_horizon,
         "valid_mse": VALID_MSE,
         "mse": {name: summary(c, recon[name]) for name, c in curves.items()},
-        "angle_r2": angle_r2(model, data),
     }
-    if model.angles:
-        metrics["angle_recovery"] = angle_recovery(model, data.subset(slice(0, 200)))
+    if model.angles:  # each frame encoded once for both measures; velocities refined only where read
+        codes = _frame_codes(model, data)
+        metrics["angle_r2"] = angle_r2(model, data, z=_window_latents(model, codes, fit=False))
+        first = tuple(c[:200] for c in codes)
+        metrics["angle_recovery"] = angle_recovery(model, data.subset(slice(0, 200)),
+                                                   z=_window_latents(model, first, fit=True))
+    else:
+        metrics["angle_r2"] = angle_r2(model, data)
     # The real environment's own reset distribution (what LagDream-v0 resets into).
     reset = eval_data(model, num_trajectories=config.num_trajectories, horizon=horizon, init="env")
-    reset_recon = {name: reconstruction_error(m, reset) for name, m in models.items()} | {"copy_last": 0.0}
-    metrics["env_reset"] = {
-        "mse": {name: summary(c, reset_recon[name]) for name, c in _curves(models, reset, config.batch_size).items()}
-    }
+    reset_curves, reset_recon = _curves(models, reset, config.batch_size)
+    metrics["env_reset"] = {"mse": {name: summary(c, reset_recon[name]) for name, c in reset_curves.items()}}
     if model.angles:
         metrics["env_reset"]["angle_recovery"] = angle_recovery(model, reset.subset(slice(0, 200)))
     if model.config.transition == "lagrangian":
+        with torch.no_grad():  # the start states, encoded once for the three integrators
+            z0 = model.encode(_tensor(model, data.obs[:, 0]))
         metrics["energy_drift"] = {
             # null for a single trajectory: the drift is in units of the spread of start energies
-            m: energy_drift(model, data, steps=config.energy_steps, method=m) if len(data) > 1 else None
+            m: energy_drift(model, data, steps=config.energy_steps, method=m, z0=z0) if len(data) > 1 else None
             for m in ("euler", "semi_implicit", "rk4")
         }
         metrics["energy_steps"] = config.energy_steps
