@@ -164,15 +164,20 @@ class _Encoded:
         self.q: list[torch.Tensor] = []  # per episode (T + 2, n)
         self.z: list[torch.Tensor] = []  # per episode (T, 2n)
         self.frames: list[torch.Tensor] = []  # per episode (T + 2, H, W) float
+        device = _device(model)
         for ep in episodes:
             for i in range(len(ep)):
-                x = torch.from_numpy(np.ascontiguousarray(ep.frames[i])).float()[None] / 255.0
+                x = torch.from_numpy(np.ascontiguousarray(ep.frames[i])).float()[None].to(device) / 255.0
                 q, extra = model.encode_frames(x)
-                acts = torch.from_numpy(np.ascontiguousarray(ep.actions[i])).float()[None]
+                acts = torch.from_numpy(np.ascontiguousarray(ep.actions[i])).float()[None].to(device)
                 torques = torch.cat([acts.new_zeros(1, 2, acts.shape[2]), acts], dim=1)
-                self.q.append(q[0])
+                self.q.append(q[0].cpu())
                 self.z.append(model.window_latents(q, extra, torques)[0])
                 self.frames.append(x[0])
+
+
+def _device(model: LagNetViP) -> torch.device:
+    return next(model.parameters()).device
 
 
 def _widest_gap(q: np.ndarray) -> tuple[float, float]:
@@ -240,8 +245,8 @@ def _one_step(model: LagNetViP, held_out: list[datasets.Dataset], th: Thresholds
     moving = total = 0
     for ep in held_out:
         for i in range(len(ep)):
-            obs = torch.from_numpy(np.ascontiguousarray(ep.obs[i]))  # (T, 3, H, W)
-            acts = torch.from_numpy(np.ascontiguousarray(ep.actions[i])).float()[:, None]  # (T - 1, 1, m)
+            obs = torch.from_numpy(np.ascontiguousarray(ep.obs[i])).to(_device(model))  # (T, 3, H, W)
+            acts = torch.from_numpy(np.ascontiguousarray(ep.actions[i])).float()[:, None].to(obs.device)  # (T-1, 1, m)
             pred = model.predict(obs[:-1], acts)[:, 1, -1]  # (T - 1, H, W)
             target = obs[1:, -1].float() / 255.0
             last = obs[:-1, -1].float() / 255.0
@@ -269,7 +274,8 @@ def _energy_scale(model: LagNetViP, enc: _Encoded, episodes: list[datasets.Datas
     dyn = model.dynamics
     n, k = model.config.q_dim, th.energy_lag
     d_kin, d_pot, work = [], [], []
-    actions = [torch.from_numpy(np.ascontiguousarray(ep.actions[i])).float() for ep in episodes for i in range(len(ep))]
+    actions = [torch.from_numpy(np.ascontiguousarray(ep.actions[i])).float().to(_device(model))
+               for ep in episodes for i in range(len(ep))]
     for z, u in zip(enc.z, actions, strict=True):
         if len(z) <= k:
             continue
@@ -288,8 +294,8 @@ def _energy_scale(model: LagNetViP, enc: _Encoded, episodes: list[datasets.Datas
     if not d_kin:
         figures.update(v_scale=float("nan"), b_scale=float("nan"), energy_r2=float("nan"))
         return True
-    y = torch.cat(d_kin).double().numpy()
-    x = np.stack([-torch.cat(d_pot).double().numpy(), torch.cat(work).double().numpy()], axis=1)
+    y = torch.cat(d_kin).double().cpu().numpy()
+    x = np.stack([-torch.cat(d_pot).double().cpu().numpy(), torch.cat(work).double().cpu().numpy()], axis=1)
     if not (np.isfinite(x).all() and np.isfinite(y).all()):
         figures.update(v_scale=float("nan"), b_scale=float("nan"), energy_r2=0.0)
         return False

@@ -197,8 +197,9 @@ def fit_checked(trainer: Trainer, episodes: list[datasets.Dataset], config: MBRL
     train_on = ae_steps = 0
     losses: dict[str, float] = {}
     for attempt in range(MAX_RESTARTS + 1):
-        if attempt:
-            model = fresh_model(config, iteration=iteration, attempt=attempt)
+        if attempt:  # on the device the loop placed the first model on
+            device = next(trainer.model.parameters()).device
+            model = fresh_model(config, iteration=iteration, attempt=attempt).to(device)
             trainer, fresh = new_trainer(model), True
         model = trainer.model
         charts: list[checks.CheckResult] = []
