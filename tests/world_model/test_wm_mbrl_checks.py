@@ -48,8 +48,8 @@ def _scramble(model: wm.LagNetViP, chart) -> None:
     """Replace the model's chart ``q`` by ``chart(q)`` (the encoder's output, before any velocity is formed)."""
     encode = model.codec.encode_frames
 
-    def scrambled(frames):
-        q, extra = encode(frames)
+    def scrambled(frames, **options):
+        q, extra = encode(frames, **options)
         return chart(q), extra
 
     model.codec.encode_frames = scrambled
