@@ -30,6 +30,7 @@ __all__ = [
     "tolerance",
     "angle_normalize",
     "check_step",
+    "checked_speed",
     "is_one_state",
     "EPISODE_STEPS",
     "STEP_STATE_MAX",
@@ -107,6 +108,14 @@ def tolerance(
     return xp.maximum(1.0 - s * s, 0.0)
 
 
+def checked_speed(max_speed: object) -> float:
+    """``max_speed`` of :meth:`Task.reward_floor` as a float; ``ValueError`` unless a finite number >= 0."""
+    if isinstance(max_speed, (bool, np.bool_)) or not isinstance(max_speed, (int, float, np.integer, np.floating)) \
+            or not (math.isfinite(max_speed) and max_speed >= 0):
+        raise ValueError(f"max_speed must be a finite number >= 0 (a joint speed), got {max_speed!r}")
+    return float(max_speed)
+
+
 @dataclass(frozen=True)
 class Task:
     """The episode rules of one system; each system's module subclasses it once per task.
@@ -161,9 +170,32 @@ class Task:
 
     @property
     def reward_range(self) -> tuple[float, float]:
-        """``(lo, hi)``: the bounds of one step's reward under these parameters, as the
-        reference task defines them (documented by each task)."""
+        """``(lo, hi)``: the bounds of one step's reward under these parameters, over every state
+        the physics can reach (documented by each task); ``lo`` is ``-inf`` for a reward that is
+        unbounded below (the pendulum's: no velocity is clipped), and then the task defines
+        :meth:`reward_floor`."""
         raise NotImplementedError
+
+    def reward_floor(self, max_speed: float) -> float:
+        """The lowest reward of a step from any state whose joint speeds are each at most ``max_speed``
+        (the joints' units per second), under any input: what a bounded model of the task (a dream
+        that ends where its latent state leaves its bound) may pay at worst without ever paying
+        less than the real environment would.
+
+        The default is ``reward_range[0]``, which must then be finite; a task whose reward is
+        unbounded below overrides it.
+
+        Raises:
+            ValueError: ``max_speed`` is not a finite number >= 0.
+            NotImplementedError: the reward is unbounded below and the task does not override this.
+        """
+        checked_speed(max_speed)
+        lo = self.reward_range[0]
+        if not math.isfinite(lo):
+            raise NotImplementedError(
+                f"{type(self).__name__}'s reward is unbounded below (reward_range {self.reward_range}): "
+                "it must define reward_floor(max_speed)")
+        return float(lo)
 
     # ----------------------------------------------------------------- actions
     def action_space(self) -> spaces.Space:

@@ -8,6 +8,7 @@ gymnasium draws it); a torque ``u`` at the hinge:
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -16,7 +17,7 @@ import numpy as np
 from lagnet_envs.physics import REVOLUTE, Params
 from lagnet_envs.render import pivot_view_extent
 from lagnet_envs.systems import Anchor, Body, Joint, System, UniformStarts, register
-from lagnet_envs.tasks import Task, angle_normalize, is_one_state
+from lagnet_envs.tasks import Task, angle_normalize, checked_speed, is_one_state
 
 __all__ = [
     "PendulumParams",
@@ -29,7 +30,8 @@ __all__ = [
 ]
 
 #: Gymnasium's Pendulum-v1 clips the angular velocity to this (rad/s); lagnet's pendulum
-#: integrates without clipping, so this is only the bound of its reward range.
+#: integrates without clipping (its reward is unbounded below): Pendulum-v1's reward range is
+#: ``PendulumTask().reward_floor(PENDULUM_V1_MAX_SPEED)`` to 0.
 PENDULUM_V1_MAX_SPEED = 8.0
 
 
@@ -133,8 +135,9 @@ class PendulumTask(Task):
 
     ## Rewards
     ``-(theta^2 + 0.1 theta_dot^2 + 0.001 u^2)`` with ``theta`` wrapped to ``[-pi, pi)``,
-    computed on the state before the step; between about -16.3 and 0 (Pendulum-v1's range;
-    without its velocity clipping a faster swing can score lower).
+    computed on the state before the step; at most 0, and unbounded below: the velocity is not
+    clipped, so a pendulum spinning at ``w`` rad/s pays at least ``0.1 w^2`` per step
+    (Pendulum-v1's range ``[-16.27, 0]`` holds only within its clipped speed of 8 rad/s).
 
     ## Starting State
     ``theta ~ U(-pi, pi)``, ``theta_dot ~ U(-1, 1)``.
@@ -154,8 +157,13 @@ class PendulumTask(Task):
 
     @property
     def reward_range(self) -> tuple[float, float]:
-        """Pendulum-v1's: from ``theta = -pi`` at its clipped speed of 8 rad/s under the full torque, to 0."""
-        return float(pendulum_reward(-np.pi, PENDULUM_V1_MAX_SPEED, self.params.max_torque)), 0.0
+        """``(-inf, 0)``: the velocity is not clipped, so the reward is unbounded below."""
+        return -math.inf, 0.0
+
+    def reward_floor(self, max_speed: float) -> float:
+        """The reward at ``theta = -pi`` spinning at ``max_speed`` under the full torque: the lowest of any
+        step from a state within that speed (``reward_floor(8.0)`` is Pendulum-v1's lower bound, -16.27)."""
+        return float(pendulum_reward(-np.pi, checked_speed(max_speed), self.params.max_torque))
 
     def initial_state(self, rng: np.random.Generator) -> np.ndarray:
         return rng.uniform(low=[-np.pi, -1.0], high=[np.pi, 1.0])

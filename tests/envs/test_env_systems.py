@@ -137,7 +137,8 @@ def test_bodies_follow_the_kinematics(system: str) -> None:
 
 def test_reward_ranges_and_terminations_hold(system: str) -> None:
     """Over random transitions of the wide starts under random inputs, every reward lies in the task's
-    declared range (the pendulum's within Pendulum-v1's speed), and a task that does not terminate never does."""
+    declared range and above its floor at the sample's largest speed (attained by the pendulum's), and a
+    task that does not terminate never does."""
     decl = systems.get(system)
     rng = np.random.default_rng(0)
     for cls in decl.tasks:
@@ -146,19 +147,29 @@ def test_reward_ranges_and_terminations_hold(system: str) -> None:
             lo, hi = task.reward_range
             assert lo <= hi
             s = decl.wide.sample(rng, 2000)
-            if system == "pendulum":
-                s[:, 1] = np.clip(s[:, 1], -8.0, 8.0)  # Pendulum-v1's speed, which its range assumes
+            s[:len(s) // 2, decl.q_dim:] *= 3.0  # faster than any start: the physics reaches it
+            speed = float(np.abs(s[:, decl.q_dim:]).max())
+            floor = task.reward_floor(speed)
+            assert lo <= floor <= hi
             action = np.stack([task.action_space().sample() for _ in range(len(s))])
             u = task.torque(action, batch=(len(s),))
             nxt = physics.rk4_step(s, u, task.params)
             r = task.reward(s, u, nxt)
-            assert np.all((r >= lo) & (r <= hi)), (cls.name, r.min(), r.max(), lo, hi)
+            assert np.all((r >= floor) & (r <= hi)), (cls.name, r.min(), r.max(), floor, hi)
+            if system == "pendulum":  # the floor is the real reward at the worst state of that speed
+                worst = np.array([[-np.pi, speed]])
+                assert task.reward(worst, np.array([task.params.max_input]), worst)[0] == floor
             if not task.terminates:
                 assert not task.terminated(nxt).any()
 
 
 def test_reward_ranges_are_the_references() -> None:
-    assert PendulumTask().reward_range == pytest.approx((-16.2736044, 0.0))
+    assert PendulumTask().reward_range == (-np.inf, 0.0)  # no velocity clipping: unbounded below
+    assert PendulumTask().reward_floor(8.0) == pytest.approx(-16.2736044)  # Pendulum-v1's range, at its speed
+    assert tasks.task_for("acrobot").reward_floor(1e6) == -1.0  # a bounded reward: its range's lower end
+    for bad in (-1.0, np.inf, np.nan, "8", True):
+        with pytest.raises(ValueError, match="max_speed"):
+            PendulumTask().reward_floor(bad)
     assert tasks.task_for("acrobot").reward_range == (-1.0, 0.0)
     assert tasks.task_for("cartpole").reward_range == (1.0, 1.0)
     assert tasks.task_for("cartpole", task="swingup").reward_range == (0.0, 1.0)

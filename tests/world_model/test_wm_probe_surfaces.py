@@ -199,9 +199,11 @@ def test_inspect_writes_valid_json_for_a_degenerate_model(tmp_path: Path, monkey
 
 @pytest.mark.parametrize("clip_reward", [True, False])
 def test_a_diverged_step_pays_the_worst_reward(broken_ckpt: Path, nan_ckpt: Path, clip_reward: bool) -> None:
-    worst = reward_range(task_for("pendulum"))[0]
     for ckpt in (broken_ckpt, nan_ckpt):
         env = gym.make("LagDream-v0", checkpoint=str(ckpt), obs_type="latent", clip_reward=clip_reward)
+        core = env.unwrapped.core
+        worst = reward_range(task_for("pendulum"), core.speed_bound)[0]  # the real reward at the bound
+        assert worst == core.diverged_reward < -16.28  # beyond Pendulum-v1's speed: the tiny model's bound is larger
         env.reset(seed=0)
         _, reward, _, truncated, info = env.step(np.ones(1, np.float32))
         assert info["diverged"] and truncated and reward == pytest.approx(worst, abs=1e-6)

@@ -200,32 +200,55 @@ def test_good_divergence_thresholds(value) -> None:
 # --------------------------------------------------------------------------- reward range
 
 
-def test_pendulum_reward_range_is_the_tasks_in_float32() -> None:
-    """Pendulum-v1's worst reward, theta = -pi (pi wraps to -pi), speed 8 (gymnasium clips to it),
-    torque 2; stated as the float32 nearest it on the side of 0, which clipping in float32 keeps."""
-    lo, hi = reward_range(task_for("pendulum"))
-    worst = pendulum_reward(-np.pi, 8.0, 2.0)
-    assert hi == 0.0 and float(np.float32(lo)) == lo
-    assert worst <= lo < worst + 2e-6
-    assert reward_range(task_for("acrobot")) == (-1.0, 0.0)
+def test_pendulum_reward_range_is_the_real_reward_at_the_speed_bound_in_float32() -> None:
+    """The pendulum's real reward is unbounded below; a dream representing speeds up to ``w`` pays down to
+    the reward at theta = -pi (pi wraps to -pi), speed ``w``, torque 2: at 8 rad/s Pendulum-v1's range.
+    Stated as the float32 nearest it on the side of 0, which clipping in float32 keeps."""
+    task = task_for("pendulum")
+    assert task.reward_range == (-np.inf, 0.0)
+    for speed in (8.0, 25.835131645202637):
+        lo, hi = reward_range(task, speed)
+        worst = pendulum_reward(-np.pi, speed, 2.0)
+        assert hi == 0.0 and float(np.float32(lo)) == lo
+        assert worst <= lo < worst + 1e-5
+    assert reward_range(task, 8.0)[0] == pytest.approx(-16.2736044, abs=1e-6)
+    assert reward_range(task_for("acrobot"), 1e3) == (-1.0, 0.0)
 
 
 def test_no_dream_reward_leaves_the_range(pendulum_ckpt: Path) -> None:
-    """A reward head scaled far beyond the task's range (before the fix, clipping in float32 to
-    -16.2736044 gave -16.2736053): every reward lies inside the stated range, in float64
+    """A reward head scaled far beyond the task's range (once, clipping in float32 to -16.2736044 gave
+    -16.2736053): every reward lies inside the dream's stated range, in float64
     (LagDreamEnv) and float32 (SB3's DreamVecEnv), and reaches its ends."""
-    lo, hi = reward_range(task_for("pendulum"))
     model = wm.load(pendulum_ckpt)
     with torch.no_grad():
-        model.reward_std.fill_(1e4)
-    env = LagDreamEnv(model, obs_type="latent", divergence_threshold=1e9)
+        model.reward_std.fill_(1e12)  # beyond the floor at the bound's speed (about -2e8)
+    env = LagDreamEnv(model, obs_type="latent", divergence_threshold=1e3)
+    lo, hi = env.reward_range
+    assert lo == reward_range(task_for("pendulum"), env.core.speed_bound)[0]
     env.reset(seed=0)
     env.action_space.seed(0)
     rewards = np.array([env.step(env.action_space.sample())[1] for _ in range(30)])
     assert rewards.min() >= lo and rewards.max() <= hi
     assert set(rewards) <= {lo, hi}  # every reward clipped, to one end or the other
-    venv = DreamVecEnv(8, model, obs_type="latent", divergence_threshold=1e9)
+    venv = DreamVecEnv(8, model, obs_type="latent", divergence_threshold=1e3)
     venv.reset()
     for _ in range(10):
         _, r, _, _ = venv.step(np.random.default_rng(0).uniform(-2, 2, (8, 1)).astype(np.float32))
         assert r.dtype == np.float32 and float(r.min()) >= lo and float(r.max()) <= hi
+
+
+def test_speed_bound_of_angle_and_euclidean_models(pendulum_ckpt: Path) -> None:
+    """An angle model's dream represents speeds up to its latent bound; a euclidean one's, the real sample's
+    largest speed scaled by the bound over the sample's latent magnitude (stored by training: no data made)."""
+    shipped = wm.load_pretrained("pendulum")
+    assert shipped.angles and divergence.speed_bound(shipped) == divergence.divergence_bound(shipped)
+    assert divergence.speed_bound(shipped, 10.0) == 10.0
+    model = wm.load(pendulum_ckpt)
+    record = model.training_meta[divergence.META_KEY]
+    spec = divergence._sample_spec(model)
+    states = divergence._real_sample(spec)[1]
+    assert record["sample_speed"] == float(np.abs(states[:, 1:]).max()) > 0
+    if not model.angles:
+        assert divergence.speed_bound(model) == pytest.approx(divergence.FACTOR * record["sample_speed"])
+        assert divergence.speed_bound(model, 2 * record["value"]) == pytest.approx(
+            2 * divergence.FACTOR * record["sample_speed"])

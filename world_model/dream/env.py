@@ -26,7 +26,7 @@ from lagnet_envs.render import to_rgb
 from lagnet_envs.sb3 import SB3VecEnv
 from lagnet_envs.tasks import Task, task_for
 from lagnet_envs.vector import LagVectorEnv, final_obs_array
-from world_model.dream.divergence import divergence_bound
+from world_model.dream.divergence import divergence_bound, speed_bound
 from world_model.model.checkpoint import resolve_model
 from world_model.model.heads import task_heads, task_name
 from world_model.model.lagnetvip import LagNetViP
@@ -47,13 +47,19 @@ def _inward_float32(x: float) -> float:
     return float(f)
 
 
-def reward_range(task: Task) -> tuple[float, float]:
-    """The rewards a dream of ``task`` hands out: the real task's range (its declaration's
-    ``reward_range``: Pendulum-v1's for the pendulum, -1 or 0 for the acrobot, 1 for the cartpole's
-    balance, 0 to 1 for its swing-up), as float32 values (the reward head's dtype, so that a
-    clipped reward lies inside in float32 and float64 alike)."""
-    lo, hi = task.reward_range
-    return _inward_float32(lo), _inward_float32(hi)
+def reward_range(task: Task, max_speed: float) -> tuple[float, float]:
+    """The rewards a dream of ``task`` hands out when it represents states up to ``max_speed`` (each
+    joint's speed, the system's units; :func:`world_model.dream.divergence.speed_bound`): from the real
+    reward at the worst such state, ``task.reward_floor(max_speed)``, to the real task's upper bound
+    (the declaration's ``reward_range``), as float32 values nearest them on the side of 0 (the reward
+    head's dtype, so that a clipped reward lies inside in float32 and float64 alike).
+
+    Every reward the real environment pays at a state of speeds up to ``max_speed`` lies in this
+    range: clipping to it never bites on a state the dream represents. For tasks whose reward is
+    bounded (the acrobot's -1 or 0, the cartpole's) it is the declared range itself; the pendulum's
+    is unbounded below and its floor is the reward of ``theta = pi`` at ``max_speed`` under the full torque.
+    """
+    return _inward_float32(task.reward_floor(max_speed)), _inward_float32(task.reward_range[1])
 
 
 def _check_obs_type(obs_type: str) -> None:
@@ -115,11 +121,16 @@ class _DreamCore:
         self.obs_type = obs_type
         self.heads = task_heads(model, task)
         self.threshold = float(divergence_threshold) if divergence_threshold is not None else divergence_bound(model)
-        task_range = reward_range(task_for(model.config.system, task=task))
-        self.reward_range = task_range if clip_reward else (-np.inf, np.inf)
-        #: What a diverged step pays: the real task's worst reward, whether or not rewards are clipped,
-        #: so that leaving the model's domain never pays more than staying in it.
-        self.diverged_reward = task_range[0]
+        #: The fastest joint speed of a state the dream represents (its divergence bound, in the system's units).
+        self.speed_bound = speed_bound(model, self.threshold)
+        represented = reward_range(task_for(model.config.system, task=task), self.speed_bound)
+        #: The range of the rewards this dream pays: the real rewards of the states it represents
+        #: (``clip_reward``), or anything the head says.
+        self.reward_range = represented if clip_reward else (-np.inf, np.inf)
+        #: What a diverged step pays: the real reward at the worst state the dream still represents,
+        #: whether or not rewards are clipped, so that leaving the model's domain never pays more than
+        #: staying in it, and never less than the real env pays there.
+        self.diverged_reward = represented[0]
         self.latent_noise = float(latent_noise)
         self.generator = torch.Generator().manual_seed(0)
         self.latent_space = spaces.Box(-np.inf, np.inf, (model.observation_dim,), np.float32)
@@ -227,9 +238,15 @@ class LagDreamEnv(gym.Env):
     ``LagPendulum-v0`` / ``LagAcrobot-v0`` (so a policy can be compared with one trained there).
 
     ## Rewards
-    The model's reward head ``r(z, u)`` of the task, trained on the real task's rewards, clipped to
-    the real task's range (:func:`reward_range`) unless ``clip_reward=False``. A diverged step (see Episode
-    End) pays that range's lower bound, the task's worst reward.
+    The model's reward head ``r(z, u)`` of the task, trained on the real task's rewards, clipped
+    (unless ``clip_reward=False``) to the real rewards of the states the dream represents
+    (:func:`reward_range`; the attribute ``reward_range``, through wrappers
+    ``env.unwrapped.reward_range``): from the real reward at the worst such state (the task's
+    ``reward_floor`` at the dream's ``speed_bound``, the largest speed inside its divergence bound) to
+    the task's best. For the acrobot and the cartpole that is the task's declared ``reward_range``; the
+    pendulum's real reward is unbounded below (no velocity clipping), and the shipped model's dream
+    pays down to about -76.6, the real reward of ``theta = pi`` at 25.8 rad/s, so a fast spin costs
+    in the dream what it costs in the real env. A diverged step (see Episode End) pays that floor.
 
     ## Starting State
     A real first observation drawn from the matching pixel environment of the task with the given
@@ -242,9 +259,9 @@ class LagDreamEnv(gym.Env):
     non-finite or exceeds ``divergence_threshold`` in magnitude (default: 3 times the largest
     latent magnitude of real observations, beyond which the model only extrapolates and an
     agent would exploit its errors): then ``info["diverged"]``
-    is ``True``, the observation is the last finite one, and the step pays the real task's
-    worst reward (the lower bound of :func:`reward_range`, with ``clip_reward`` or without), so an
-    agent never gains by driving the model out of its domain.
+    is ``True``, the observation is the last finite one, and the step pays the real reward at the
+    worst state the dream represents (the lower bound of :func:`reward_range`, with ``clip_reward``
+    or without), so an agent never gains by driving the model out of its domain.
 
     ## Arguments
     ``checkpoint``: a path or ``"pendulum"`` / ``"acrobot"`` (shipped; default pendulum) or a
@@ -283,6 +300,8 @@ class LagDreamEnv(gym.Env):
         self.real = LagEnv(self.system, pixels=True, task=task, render_mode=render_mode, render_size=render_size)
         #: The real task the dream imitates (its ``system``, action rules and time limit), as the real envs'.
         self.task = self.real.task
+        #: The rewards this dream pays (see Rewards), inside the real task's ``task.reward_range``.
+        self.reward_range = self.core.reward_range
         self.render_mode = render_mode
         self.render_size = render_size
         self.metadata = {**self.metadata, "render_fps": self.real.metadata["render_fps"]}
@@ -392,6 +411,8 @@ class DreamVectorEnv(VectorEnv):
         self.real = LagVectorEnv(self.system, num_envs=num_envs, pixels=True, task=task)
         #: The real task the dreams imitate, as the real vector env's.
         self.task = self.real.task
+        #: The rewards these dreams pay, as :class:`LagDreamEnv`'s.
+        self.reward_range = self.core.reward_range
         self.num_envs = self.real.num_envs
         self.render_mode, self.render_size = render_mode, render_size
         self.autoreset_mode = AutoresetMode(autoreset_mode)
