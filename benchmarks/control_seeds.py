@@ -47,7 +47,7 @@ import argparse
 import csv
 import io
 import json
-import os
+import random
 import re
 import sys
 import time
@@ -62,7 +62,7 @@ import torch
 import lagnet_envs  # noqa: F401 - registers the ids
 import world_model as wm
 from world_model.control import controllers as control
-from world_model.control.plan import REAL_PIXEL_IDS, bootstrap_ci, episode_returns, play_episode, real_env_id
+from world_model.control.plan import REAL_PIXEL_IDS, episode_returns, play_episode, real_env_id
 from world_model.model.checkpoint import atomic_paths
 from world_model.training.trainer import TrainingDiverged
 
@@ -157,7 +157,9 @@ def _agent(algo: str, env, seed: int, **kwargs: Any):
     import stable_baselines3 as sb3
 
     defaults: dict[str, Any] = {}
-    if algo == "SAC":
+    if algo == "PPO":
+        defaults = {}
+    elif algo == "SAC":
         defaults = {"learning_starts": 1000}
     elif algo == "DQN":  # rl-baselines3-zoo's Acrobot-v1 hyperparameters
         defaults = {"learning_rate": 6.3e-4, "batch_size": 128, "buffer_size": 50_000, "learning_starts": 0,
@@ -168,13 +170,15 @@ def _agent(algo: str, env, seed: int, **kwargs: Any):
                               **{**defaults, **kwargs})
 
 
-def _real_agent(system: str, seed: int, episodes: int, env_id: str, **kwargs: Any) -> dict[str, Any]:
-    """SAC (pendulum) or DQN (acrobot) trained and evaluated on the real env ``env_id``."""
-    algo = "SAC" if system == "pendulum" else "DQN"
+def _real_agent(system: str, seed: int, episodes: int, env_id: str, *, algo: str | None = None,
+                steps: int | None = None, **kwargs: Any) -> dict[str, Any]:
+    """An SB3 agent (default: SAC for a Box action, DQN otherwise) trained and evaluated on the real env ``env_id``."""
+    if algo is None:
+        algo = "SAC" if system == "pendulum" else "DQN"
     agent = _agent(algo, gym.make(env_id), seed, **kwargs)
     held_out = gym.make(env_id)
     policy = lambda obs: agent.predict(obs, deterministic=True)[0]  # noqa: E731
-    steps = AGENT_STEPS[system]
+    steps = steps or AGENT_STEPS[system]
     curve = _Curve(lambda: episode_returns(held_out, policy, episode_seeds(seed, episodes)), steps // CURVE_POINTS)
     agent.learn(total_timesteps=steps, callback=curve.callback)
     returns = episode_returns(held_out, policy, episode_seeds(seed, episodes))
@@ -192,6 +196,25 @@ def pixel_agent_method(system: str, seed: int, episodes: int) -> dict[str, Any]:
     if system == "pendulum":
         kwargs["buffer_size"] = 50_000
     return _real_agent(system, seed, episodes, REAL_PIXEL_IDS[system], **kwargs)
+
+
+#: PPO on CartPole-v1 (rl-baselines3-zoo's hyperparameters, its 100k-step budget; constant rates).
+PPO_CARTPOLE = {"n_steps": 32 * 8, "batch_size": 256, "gae_lambda": 0.8, "gamma": 0.98, "n_epochs": 20,
+                "ent_coef": 0.0, "learning_rate": 1e-3, "clip_range": 0.2}
+
+
+def pixel_ppo_method(system: str, *, task: str, steps: int) -> Callable[..., dict[str, Any]]:
+    """PPO with :class:`~world_model.dream.policies.SmallCNN` on the pixel env of ``system``'s ``task``,
+    for ``steps`` real steps, evaluated on the same env's held-out episodes."""
+
+    def run(benchmark: str, seed: int, episodes: int) -> dict[str, Any]:
+        from world_model.dream.policies import SmallCNN
+
+        return {**_real_agent(system, seed, episodes, real_env_id(system, task), algo="PPO", steps=steps,
+                              policy="CnnPolicy", policy_kwargs={"features_extractor_class": SmallCNN},
+                              **PPO_CARTPOLE), "task": task}
+
+    return run
 
 
 def dream_agent_method(system: str, seed: int, episodes: int) -> dict[str, Any]:
@@ -222,10 +245,27 @@ def dp_reference_method(system: str, seed: int, episodes: int) -> dict[str, Any]
             "torques": len(tables.torques), "horizon": tables.horizon}
 
 
-def mbrl_method(actor: str, *, iterations: int, controller: str = "") -> Callable[..., dict[str, Any]]:
+#: The latent-MLP baseline of each shipped angle recipe: the same auto-encoder, phases and budgets, with the
+#: Lagrangian transition replaced by an MLP ``z' = z + dt f(z, u)`` of the same width (``transition="mlp"``).
+BASELINE_PRESETS = {"pendulum": "pendulum-angles", "acrobot": "acrobot-angles"}
+
+
+def baseline_preset(system: str) -> str:
+    """The name of ``system``'s latent-MLP preset, registered (once) beside the model presets."""
+    from world_model.model.config import PRESETS, preset
+
+    base = preset(BASELINE_PRESETS[system])
+    name = f"{base.name}-mlp"
+    PRESETS.setdefault(name, base.replace(name=name, model={"transition": "mlp"}))
+    return name
+
+
+def mbrl_method(actor: str, *, iterations: int, controller: str = "",
+                baseline: bool = False) -> Callable[..., dict[str, Any]]:
     """``lagnet mbrl`` from no data with ``actor``; its run directory is kept beside the result
     (``mbrl-runs/``, resumable); the curve is its own held-out evaluation after each iteration
-    (``eval_episodes`` 20, seeds ``10,000 + S + i``), the final returns the benchmark's episodes."""
+    (``eval_episodes`` 20, seeds ``10,000 + S + i``), the final returns the benchmark's episodes.
+    ``baseline``: the same loop and budget on the latent-MLP model (:func:`baseline_preset`)."""
 
     def run(system: str, seed: int, episodes: int) -> dict[str, Any]:
         from world_model import mbrl
@@ -233,8 +273,11 @@ def mbrl_method(actor: str, *, iterations: int, controller: str = "") -> Callabl
         overrides: dict[str, Any] = {"actor": actor, "iterations": iterations, "eval_episodes": episodes, "seed": seed}
         if actor == "planner":
             overrides.update(controller=controller, initial_episodes=2, episodes=1)
+        if baseline:
+            overrides["model_preset"] = baseline_preset(system)
         config = mbrl.default_config(system, **overrides)
-        out = ROOT.parent / "mbrl-runs" / system / f"{actor}-{controller or 'agent'}-seed-{seed}"
+        name = f"{actor}-{controller or 'agent'}{'-mlp' if baseline else ''}-seed-{seed}"
+        out = ROOT.parent / "mbrl-runs" / system / name
         resume = (out / "state.json").exists()
         if not resume or mbrl.read_state(out)["iteration"] < iterations:
             mbrl.run(config, out, resume=resume, progress=False)
@@ -243,6 +286,7 @@ def mbrl_method(actor: str, *, iterations: int, controller: str = "") -> Callabl
         returns = mbrl.evaluate_agent(model, agent, config, episode_seeds(seed, episodes))
         curve = [[row["real_steps"], row["eval_return"]] for row in state["history"]]
         return {"returns": returns, "curve": curve, "actor": actor, "controller": controller,
+                "model_preset": config.model_preset, "transition": model.config.transition,
                 "config": config.to_dict(), "mbrl_minutes": sum(t["total_s"] for t in state["timings"]) / 60}
 
     return run
@@ -259,6 +303,11 @@ METHODS: dict[str, dict[str, Callable[..., dict[str, Any]]]] = {
         "sac-pixel": pixel_agent_method,
         "mbrl-planner": mbrl_method("planner", iterations=4, controller="energy"),
         "mbrl-sac": mbrl_method("agent", iterations=5),
+        # The latent-MLP baseline in the same loops: energy shaping needs a learned D and V, so its planner
+        # is MPPI, beside the Lagrangian model's MPPI loop (the like-for-like pair).
+        "mbrl-sac-mlp": mbrl_method("agent", iterations=5, baseline=True),
+        "mbrl-planner-mlp": mbrl_method("planner", iterations=4, controller="mppi", baseline=True),
+        "mbrl-planner-mppi": mbrl_method("planner", iterations=4, controller="mppi"),
     },
     # The cartpole's tasks: controllers on the true physics (state env), and on the shipped model (pixels).
     "cartpole-balance": {
@@ -266,6 +315,7 @@ METHODS: dict[str, dict[str, Callable[..., dict[str, Any]]]] = {
         "cem-analytic": analytic_method("cem", system="cartpole", task="balance"),
         "lqr": controller_method("lqr", system="cartpole", task="balance"),
         "cem": controller_method("cem", system="cartpole", task="balance"),
+        "ppo-pixel": pixel_ppo_method("cartpole", task="balance", steps=100_000),
     },
     "cartpole-swingup": {
         "energy-analytic": analytic_method("energy", system="cartpole", task="swingup"),
@@ -273,13 +323,16 @@ METHODS: dict[str, dict[str, Callable[..., dict[str, Any]]]] = {
         "mppi-prior-analytic": analytic_method("mppi-prior", system="cartpole", task="swingup"),
         "energy": controller_method("energy", system="cartpole", task="swingup"),
         "mppi-prior": controller_method("mppi-prior", system="cartpole", task="swingup"),
+        "ppo-pixel": pixel_ppo_method("cartpole", task="swingup", steps=100_000),
     },
     "acrobot": {
         "cem-energy": controller_method("cem-energy"),
         "shooting-energy": controller_method("shooting-energy"),
         "dqn-state": state_agent_method,
         "dqn-dream": dream_agent_method,
+        "dqn-pixel": pixel_agent_method,
         "mbrl-dqn": mbrl_method("agent", iterations=20),
+        "mbrl-dqn-mlp": mbrl_method("agent", iterations=20, baseline=True),
     },
 }
 
@@ -294,59 +347,250 @@ def result_path(root: Path, system: str, method: str, seed: int) -> Path:
     return root / system / method / f"seed-{seed}.json"
 
 
-def run(system: str, methods: list[str], seeds: list[int], *, episodes: int, root: Path,
-        checkpoint: str | None = None) -> None:
+def run_cell(system: str, method: str, seed: int, *, episodes: int, checkpoint: str | None = None) -> dict[str, Any]:
+    """One (method, seed) cell: its result as the file holds it (a seed whose fit diverged is a result too)."""
     torch.set_num_threads(1)
+    torch.manual_seed(seed)
+    np.random.seed(seed)  # noqa: NPY002 - the legacy global stream, for any library that draws from it
+    random.seed(seed)
     options = {"checkpoint": checkpoint} if checkpoint else {}
+    t0 = time.perf_counter()
+    try:
+        result = METHODS[system][method](system, seed, episodes, **options)
+    except TrainingDiverged as e:  # a failed seed is a result too: summarize counts it
+        result = {"returns": [], "curve": [], "failed": str(e)}
+    result.update({"system": system, "method": method, "seed": seed, "episodes": episodes,
+                   "episode_seeds": episode_seeds(seed, episodes),
+                   "wall_seconds": time.perf_counter() - t0, "threads": torch.get_num_threads()})
+    return result
+
+
+#: What a result file may differ in between two runs of the same cell (timings, nothing else).
+TIMING_KEYS = ("wall_seconds", "ms_per_action", "mbrl_minutes")
+
+
+def result_text(result: dict[str, Any]) -> str:
+    return json.dumps(result, indent=1) + "\n"
+
+
+def write_result(path: Path, result: dict[str, Any]) -> None:
+    """Write ``result`` to ``path`` atomically (a temporary file, then a rename): complete or absent."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_paths(path) as (tmp,):
+        tmp.write_text(result_text(result))
+
+
+def _report(system: str, method: str, seed: int, result: dict[str, Any]) -> None:
+    if result.get("failed"):
+        print(f"{system} {method} seed {seed}: failed ({result['failed']})", flush=True)
+        return
+    r = np.asarray(result["returns"])
+    print(f"{system} {method} seed {seed}: {r.mean():.1f} +- {r.std():.1f} ({result['wall_seconds']:.0f} s)",
+          flush=True)
+
+
+def _cell_command(system: str, method: str, seed: int, episodes: int, checkpoint: str | None,
+                  out: Path | None) -> list[str]:
+    cmd = [sys.executable, str(Path(__file__).resolve()), "cell", system, method, str(seed),
+           "--episodes", str(episodes)]
+    if checkpoint:
+        cmd += ["--checkpoint", checkpoint]
+    if out is not None:
+        cmd += ["--out", str(out)]
+    return cmd
+
+
+def _ray_cell(cmd_tail: list[str]) -> str:
+    """On a Ray worker: run one cell of this script (shipped in the job's working directory) and return its
+    result file's text."""
+    import subprocess
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "result.json"
+        subprocess.run([sys.executable, "benchmarks/control_seeds.py", *cmd_tail, "--out", str(out)], check=True)
+        return out.read_text()
+
+
+def import_ray():
+    """Ray, or an ImportError that names the optional extra to install."""
+    try:
+        import ray
+    except ImportError:
+        raise ImportError("--ray-address needs Ray, an optional extra: pip install -e '.[ray]' "
+                          "(or pip install 'ray[default]')") from None
+    return ray
+
+
+def run(system: str, methods: list[str], seeds: list[int], *, episodes: int, root: Path,
+        checkpoint: str | None = None, jobs: int = 1, ray_address: str | None = None) -> int:
+    """Run every (method, seed) cell of ``system`` that has no result file under ``root`` yet.
+
+    ``jobs == 1``: one after the other in this process. ``jobs > 1``: that many cells at once, each in
+    its own process (this script's ``cell`` command), which writes its own file. ``ray_address``: every
+    cell as a task of that Ray cluster (this repository is its working directory), written here as its
+    result comes back. Each result file is written atomically, as soon as its cell is done, so an
+    interrupted run resumes per cell. The exit status: 0, or 1 if a cell's process failed.
+    """
+    torch.set_num_threads(1)
+    todo = []
     for method in methods:
         for seed in seeds:
             path = result_path(root, system, method, seed)
             if path.exists():
                 print(f"{system} {method} seed {seed}: done already ({path})", flush=True)
-                continue
-            torch.manual_seed(seed)
-            t0 = time.perf_counter()
-            try:
-                result = METHODS[system][method](system, seed, episodes, **options)
-            except TrainingDiverged as e:  # a failed seed is a result too: summarize counts it
-                result = {"returns": [], "curve": [], "failed": str(e)}
-            result.update({"system": system, "method": method, "seed": seed, "episodes": episodes,
-                           "episode_seeds": episode_seeds(seed, episodes),
-                           "wall_seconds": time.perf_counter() - t0, "threads": torch.get_num_threads()})
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(".tmp")
-            tmp.write_text(json.dumps(result, indent=1) + "\n")
-            os.replace(tmp, path)  # a result file is complete or absent
-            if result.get("failed"):
-                print(f"{system} {method} seed {seed}: failed ({result['failed']})", flush=True)
-                continue
-            r = np.asarray(result["returns"])
-            print(f"{system} {method} seed {seed}: {r.mean():.1f} +- {r.std():.1f} "
-                  f"({result['wall_seconds']:.0f} s)", flush=True)
+            else:
+                todo.append((method, seed, path))
+    if ray_address is not None:
+        return _run_on_ray(system, todo, episodes=episodes, checkpoint=checkpoint, address=ray_address)
+    if jobs == 1:
+        for method, seed, path in todo:
+            result = run_cell(system, method, seed, episodes=episodes, checkpoint=checkpoint)
+            write_result(path, result)
+            _report(system, method, seed, result)
+        return 0
+    import subprocess
+    from concurrent.futures import ThreadPoolExecutor
+
+    def one(cell: tuple[str, int, Path]) -> tuple[str, int, subprocess.CompletedProcess]:
+        method, seed, path = cell
+        cmd = _cell_command(system, method, seed, episodes, checkpoint, path)
+        return method, seed, subprocess.run(cmd, capture_output=True, text=True)
+
+    failed = 0
+    with ThreadPoolExecutor(max_workers=jobs) as pool:
+        for method, seed, proc in pool.map(one, todo):
+            sys.stdout.write(proc.stdout)
+            if proc.returncode != 0:
+                failed += 1
+                print(f"{system} {method} seed {seed}: its process exited with {proc.returncode}; no result "
+                      f"written:\n{proc.stderr[-2000:]}", file=sys.stderr, flush=True)
+    return 1 if failed else 0
+
+
+def _run_on_ray(system: str, todo: list[tuple[str, int, Path]], *, episodes: int, checkpoint: str | None,
+                address: str) -> int:
+    ray = import_ray()
+    repo = Path(__file__).resolve().parents[1]
+    ray.init(address=address, runtime_env={"working_dir": str(repo),
+                                           "excludes": [".git", "results", "**/__pycache__", "*.egg-info"]})
+    remote = ray.remote(num_cpus=1)(_ray_cell)
+    pending = {remote.remote(_cell_command(system, m, s, episodes, checkpoint, None)[2:]): (m, s, p)
+               for m, s, p in todo}
+    failed = 0
+    while pending:
+        done, _ = ray.wait(list(pending), num_returns=1)
+        method, seed, path = pending.pop(done[0])
+        try:
+            result = json.loads(ray.get(done[0]))
+        except Exception as e:  # noqa: BLE001 - a remote failure is reported per cell, the others go on
+            failed += 1
+            print(f"{system} {method} seed {seed}: failed on the cluster ({e}); no result written",
+                  file=sys.stderr, flush=True)
+            continue
+        write_result(path, result)
+        _report(system, method, seed, result)
+    return 1 if failed else 0
 
 
 # --------------------------------------------------------------------------- summarizing
 
 
-def iqm(x: np.ndarray) -> float:
-    """The interquartile mean: the mean of the middle 50 % (rliable's aggregate)."""
-    x = np.sort(np.asarray(x, dtype=np.float64))
-    lo, hi = int(np.floor(0.25 * len(x))), int(np.ceil(0.75 * len(x)))
-    return float(x[lo:hi].mean())
+#: Bootstrap replications of the mean and IQM intervals, and of the probability of improvement, the
+#: performance profiles (rliable's default for profiles) and the curves' bands; every bootstrap is seeded.
+REPS, PROFILE_REPS, CURVE_REPS = 5_000, 2_000, 1_000
+#: What to install for ``summarize``'s statistics.
+STATS_EXTRA = "pip install -e '.[bench]' (rliable, with arch<8 and pandas<3)"
 
 
-def hierarchical_ci(per_seed: list[np.ndarray], *, resamples: int = 10_000, seed: int = 0) -> tuple[float, float]:
-    """95 % bootstrap interval of the mean of seed means: seeds resampled, then episodes within each."""
-    rng = np.random.default_rng(seed)
-    k = len(per_seed)
-    if k == 1:
-        return bootstrap_ci(per_seed[0])
-    means = np.empty(resamples)
-    for b in range(resamples):
-        picks = rng.integers(0, k, size=k)
-        means[b] = np.mean([per_seed[i][rng.integers(0, len(per_seed[i]), len(per_seed[i]))].mean() for i in picks])
-    lo, hi = np.quantile(means, [0.025, 0.975])
-    return float(lo), float(hi)
+def import_rliable():
+    """rliable's ``library`` and ``metrics``, or an ImportError that names the optional extra to install."""
+    try:
+        from rliable import library, metrics
+    except ImportError as e:
+        raise ImportError(f"summarize computes its statistics with rliable, an optional extra: {STATS_EXTRA} "
+                          f"({e})") from None
+    return library, metrics
+
+
+def score_matrix(per_seed: list[np.ndarray]) -> np.ndarray:
+    """One method's returns as rliable's ``(runs, tasks)`` matrix: the held-out episodes of each seed as the
+    runs, the seeds as the tasks (its shortest seed's episode count), so that rliable's stratified
+    bootstrap with ``task_bootstrap`` resamples seeds, then episodes within each: the hierarchical
+    bootstrap of a seeded benchmark."""
+    n = min(len(x) for x in per_seed)
+    return np.stack([np.asarray(x[:n], dtype=np.float64) for x in per_seed], axis=1)
+
+
+def _seeded(fn: Callable[[], Any]) -> Any:
+    """``fn()`` with numpy's global stream seeded (rliable's stratified bootstrap draws from it), then restored."""
+    state = np.random.get_state()  # noqa: NPY002
+    np.random.seed(0)  # noqa: NPY002
+    try:
+        return fn()
+    finally:
+        np.random.set_state(state)  # noqa: NPY002
+
+
+def aggregates(per_seed: list[np.ndarray], *, reps: int | None = None) -> dict[str, float]:
+    """rliable's mean (of the seed means) and interquartile mean (of all episodes), each with its stratified
+    bootstrap 95 % interval (seeds, then episodes within them)."""
+    library, metrics = import_rliable()
+    matrix = score_matrix(per_seed)
+
+    def both(x: np.ndarray) -> np.ndarray:
+        return np.array([metrics.aggregate_mean(x), metrics.aggregate_iqm(x)])
+
+    point, interval = _seeded(lambda: library.get_interval_estimates(
+        {"m": matrix}, both, task_bootstrap=True, reps=reps or REPS, random_state=None))
+    (mean, iqm_), ((lo, iqm_lo), (hi, iqm_hi)) = point["m"], interval["m"]
+    return {"mean": float(mean), "ci95_low": float(lo), "ci95_high": float(hi),
+            "iqm": float(iqm_), "iqm_ci95_low": float(iqm_lo), "iqm_ci95_high": float(iqm_hi)}
+
+
+def probability_of_improvement(x: list[dict[str, Any]], y: list[dict[str, Any]], *,
+                               reps: int | None = None) -> tuple[float, float, float] | None:
+    """rliable's probability that an episode of ``x`` returns more than one of ``y`` (Mann-Whitney per seed,
+    averaged over the seeds both ran), with its 95 % interval; None if they share no seed."""
+    library, _ = import_rliable()
+    xs = {r["seed"]: np.asarray(r["returns"], dtype=np.float64) for r in x if not r["failed"]}
+    ys = {r["seed"]: np.asarray(r["returns"], dtype=np.float64) for r in y if not r["failed"]}
+    common = sorted(set(xs) & set(ys))
+    if not common:
+        return None
+    mx, my = score_matrix([xs[s] for s in common]), score_matrix([ys[s] for s in common])
+
+    def poi(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return np.array([improvement_probability(a, b)])
+
+    point, interval = _seeded(lambda: library.get_interval_estimates({"p": [mx, my]}, poi, reps=reps or PROFILE_REPS))
+    return float(point["p"][0]), float(interval["p"][0][0]), float(interval["p"][1][0])
+
+
+def improvement_probability(x: np.ndarray, y: np.ndarray) -> float:
+    """rliable's ``metrics.probability_of_improvement`` of ``(runs, tasks)`` matrices, vectorised: per task
+    the Mann-Whitney ``U / (n_x n_y)``, ``P(x > y) + P(x = y) / 2`` over all pairs of runs, averaged over
+    the tasks (the same numbers, shown by a test, without scipy's per-call cost in each bootstrap replication)."""
+    greater = (x[:, None, :] > y[None, :, :]).mean(axis=(0, 1))
+    ties = (x[:, None, :] == y[None, :, :]).mean(axis=(0, 1))
+    return float(np.mean(greater + 0.5 * ties))
+
+
+def score_distribution(scores: np.ndarray, taus: np.ndarray) -> np.ndarray:
+    """rliable's score distribution (its default performance profile), vectorised over the thresholds: the
+    fraction of all ``scores`` above each ``tau``."""
+    return (np.asarray(scores).reshape(-1)[:, None] > np.asarray(taus)[None, :]).mean(axis=0)
+
+
+def mean_interval(values: list[float], *, reps: int | None = None) -> tuple[float, float]:
+    """rliable's bootstrap 95 % interval of the mean of ``values`` (one per seed)."""
+    library, metrics = import_rliable()
+    x = np.asarray(values, dtype=np.float64)[:, None]
+    if len(x) < 2:
+        return float(x.mean()), float(x.mean())
+    _, interval = _seeded(lambda: library.get_interval_estimates(
+        {"m": x}, lambda s: np.array([metrics.aggregate_mean(s)]), reps=reps or CURVE_REPS, random_state=None))
+    return float(interval["m"][0][0]), float(interval["m"][1][0])
 
 
 class BadResult(ValueError):
@@ -517,22 +761,26 @@ def summarize(root: Path, readme: Path | None = None) -> tuple[list[dict[str, An
         return [], rejected
     rows = [_row(system, method, everything) for (system, method), everything in sorted(results.items())]
     add_regret(rows, results)
+    add_improvement(rows, results)
     table = io.StringIO(newline="")
     writer = csv.DictWriter(table, fieldnames=list(rows[0]))
     writer.writeheader()
     writer.writerows(rows)
     _write_text(root / "summary.csv", table.getvalue())
-    lines = ["| system | method | seeds x episodes | mean [95 % CI] | IQM | regret to the DP optimum "
-             "| real steps used | ms/action | seed means |",
-             "|---|---|---|---|---:|---:|---:|---:|---|"]
-    lines += [_table_line(r) for r in rows]
+    lines = TABLE_HEADER + [_table_line(r) for r in rows]
     _write_text(root / "summary.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
     if parts is not None:
         head, tail = parts
         _write_text(readme, f"{head}\n" + "\n".join(lines) + f"\n{tail}")
     plot_curves(root, results)
+    plot_profiles(root, results)
     return rows, rejected
+
+
+#: The summary's columns of numbers, None when every seed of a method failed.
+NUMBERS = ("episodes_per_seed", "mean", "ci95_low", "ci95_high", "iqm", "iqm_ci95_low", "iqm_ci95_high",
+           "seed_means", "real_steps", "model_data_steps", "ms_per_action")
 
 
 def _row(system: str, method: str, everything: list[dict[str, Any]]) -> dict[str, Any]:
@@ -541,16 +789,13 @@ def _row(system: str, method: str, everything: list[dict[str, Any]]) -> dict[str
     row: dict[str, Any] = {"system": system, "method": method, "seeds": len(results),
                            "failed_seeds": len(everything) - len(results)}
     if not results:
-        return {**row, **dict.fromkeys(("episodes_per_seed", "mean", "ci95_low", "ci95_high", "iqm", "seed_means",
-                                        "real_steps", "model_data_steps", "ms_per_action"))}
+        return {**row, **dict.fromkeys(NUMBERS)}
     per_seed = [np.asarray(r["returns"], dtype=np.float64) for r in results]
-    lo, hi = hierarchical_ci(per_seed, resamples=2000)
     timed = [r["ms_per_action"] for r in results if "ms_per_action" in r]
     return {
         **row,
         "episodes_per_seed": int(np.median([len(x) for x in per_seed])),
-        "mean": float(np.mean([x.mean() for x in per_seed])), "ci95_low": lo, "ci95_high": hi,
-        "iqm": iqm(np.concatenate(per_seed)),
+        **aggregates(per_seed),
         "seed_means": " ".join(f"{x.mean():.1f}" for x in per_seed),
         "real_steps": int(np.median([r["curve"][-1][0] for r in results])),
         "model_data_steps": int(results[0].get("model_steps", 0)),
@@ -558,14 +803,43 @@ def _row(system: str, method: str, everything: list[dict[str, Any]]) -> dict[str
     }
 
 
+def add_improvement(rows: list[dict[str, Any]], results: dict[tuple[str, str], list[dict[str, Any]]]) -> None:
+    """Each row's probability of improvement (``poi``, ``poi_low``, ``poi_high``) over ``poi_vs``: its system's
+    :data:`REFERENCE`, else the system's method of the highest IQM (None for that method itself)."""
+    for row in rows:
+        row.update(poi_vs=None, poi=None, poi_low=None, poi_high=None)
+    for system in sorted({r["system"] for r in rows}):
+        mine = [r for r in rows if r["system"] == system and r["seeds"]]
+        if len(mine) < 2:
+            continue
+        vs = REFERENCE.get(system)
+        if vs not in {r["method"] for r in mine}:
+            vs = max(mine, key=lambda r: r["iqm"])["method"]
+        for row in mine:
+            if row["method"] == vs:
+                continue
+            p = probability_of_improvement(results[(system, row["method"])], results[(system, vs)])
+            if p is not None:
+                row.update(poi_vs=vs, poi=p[0], poi_low=p[1], poi_high=p[2])
+
+
+#: The summary table's header.
+TABLE_HEADER = ["| system | method | seeds x episodes | mean [95 % CI] | IQM [95 % CI] | P(improvement) [95 % CI] "
+                "| regret to the DP optimum | real steps used | ms/action | seed means |",
+                "|---|---|---|---|---|---|---:|---:|---:|---|"]
+
+
 def _table_line(r: dict[str, Any]) -> str:
     failed = f" ({r['failed_seeds']} failed)" if r["failed_seeds"] else ""
     if not r["seeds"]:
-        return f"| {r['system']} | {r['method']} | 0{failed} | every seed failed |  |  |  |  |  |"
+        return f"| {r['system']} | {r['method']} | 0{failed} | every seed failed |  |  |  |  |  |  |"
     ms = f"{r['ms_per_action']:.0f}" if r["ms_per_action"] is not None else ""
     seeds = f"{r['seeds']} x {r['episodes_per_seed']}{failed}"
+    poi = f"{r['poi']:.2f} [{r['poi_low']:.2f}, {r['poi_high']:.2f}] over {r['poi_vs']}" if r.get("poi") is not None \
+        else ""
     return (f"| {r['system']} | {r['method']} | {seeds} | "
-            f"{r['mean']:.1f} [{r['ci95_low']:.1f}, {r['ci95_high']:.1f}] | {r['iqm']:.1f} | "
+            f"{r['mean']:.1f} [{r['ci95_low']:.1f}, {r['ci95_high']:.1f}] | "
+            f"{r['iqm']:.1f} [{r['iqm_ci95_low']:.1f}, {r['iqm_ci95_high']:.1f}] | {poi} | "
             f"{_regret(r)} | {_steps(r)} | {ms} | {r['seed_means']} |")
 
 
@@ -600,7 +874,7 @@ def plot_curves(root: Path, results: dict[tuple[str, str], list[dict[str, Any]]]
             for x in xs:
                 vals = np.array([p[1] for r in rs for p in r["curve"] if p[0] == x])
                 mean.append(vals.mean())
-                ci = bootstrap_ci(vals)
+                ci = mean_interval(list(vals))
                 lo.append(ci[0])
                 hi.append(ci[1])
             style = "o-" if len(xs) > 1 else "s"
@@ -620,6 +894,40 @@ def plot_curves(root: Path, results: dict[tuple[str, str], list[dict[str, Any]]]
         plt.close(fig)
 
 
+def plot_profiles(root: Path, results: dict[tuple[str, str], list[dict[str, Any]]]) -> None:
+    """``profiles-SYSTEM.png``: rliable's performance profiles, the fraction of held-out episodes of each
+    method (over its seeds) that return more than tau, with stratified bootstrap 95 % bands."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    library, _ = import_rliable()
+    from rliable import plot_utils
+
+    for system in sorted({s for s, _ in results}):
+        scores = {method: score_matrix([np.asarray(r["returns"]) for r in rs if not r["failed"]])
+                  for (s, method), rs in sorted(results.items()) if s == system and any(not r["failed"] for r in rs)}
+        if not scores:
+            continue
+        every = np.concatenate([m.ravel() for m in scores.values()])
+        lo, hi = np.quantile(every, [0.0, 1.0])
+        taus = np.linspace(lo, hi, 101)
+        profiles, bands = _seeded(lambda sc=scores, t=taus: library.create_performance_profile(
+            sc, t, custom_profile_func=score_distribution, reps=PROFILE_REPS, task_bootstrap=True))
+        colors = dict(zip(scores, plt.get_cmap("tab20").colors, strict=False))
+        fig, ax = plt.subplots(figsize=(7, 4.5))
+        plot_utils.plot_performance_profiles(profiles, taus, performance_profile_cis=bands, colors=colors,
+                                             xlabel=r"held-out real return $\tau$", ax=ax)
+        ax.set_ylabel(r"fraction of episodes with return > $\tau$")
+        ax.set_title(f"{system}: performance profiles (rliable), 95 % bands")
+        ax.legend([plt.Line2D([], [], color=colors[m]) for m in scores], list(scores), fontsize=7)
+        fig.tight_layout()
+        with atomic_paths(root / f"profiles-{system}.png") as (tmp,):
+            fig.savefig(tmp, dpi=110)
+        plt.close(fig)
+
+
 def _seeds(text: str) -> list[int]:
     if "-" in text:
         a, b = text.split("-")
@@ -631,6 +939,10 @@ def _summarize_command(p: argparse.ArgumentParser, root: Path, readme: Path | No
     """``summarize``: usage errors (exit 2) before any work; exit 1 if a result file was rejected."""
     if not root.is_dir():
         p.error(f"--root {root}: no such directory (the results are ROOT/SYSTEM/METHOD/seed-S.json)")
+    try:
+        import_rliable()
+    except ImportError as e:
+        p.error(str(e))
     if readme is not None:
         try:
             readme_parts(readme.read_text())
@@ -650,32 +962,77 @@ def _summarize_command(p: argparse.ArgumentParser, root: Path, readme: Path | No
     return 1 if rejected else 0
 
 
+def _positive_int(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
+    return n
+
+
+def _check_methods(p: argparse.ArgumentParser, system: str, methods: list[str], checkpoint: str | None) -> None:
+    unknown = sorted(set(methods) - set(METHODS[system]))
+    if unknown:
+        p.error(f"unknown methods {unknown} for {system}; choose from {sorted(METHODS[system])}")
+    if checkpoint:
+        fixed = sorted(m for m in methods if not getattr(METHODS[system][m], "takes_checkpoint", False))
+        if fixed:
+            p.error(f"--checkpoint: methods {fixed} do not run a given model; only the controllers on a model do")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="command", required=True)
-    r = sub.add_parser("run")
+    r = sub.add_parser("run", help="run the (method, seed) cells that have no result file yet")
     r.add_argument("system", choices=sorted(METHODS))
     r.add_argument("--methods", required=True, help="comma-separated")
     r.add_argument("--seeds", default="0-4", help="e.g. 0-4 or 0,2")
-    r.add_argument("--episodes", type=int, default=20)
+    r.add_argument("--episodes", type=_positive_int, default=20)
     r.add_argument("--root", type=Path, default=ROOT)
     r.add_argument("--checkpoint", help="a model file for the controllers instead of the shipped model")
-    s = sub.add_parser("summarize")
+    r.add_argument("--jobs", type=_positive_int, default=1,
+                   help="cells run at once, each in its own process, one torch thread each (default 1: in this one)")
+    r.add_argument("--ray-address", metavar="ADDRESS",
+                   help="run every cell as a task on this Ray cluster (e.g. auto, or ray://HOST:10001; "
+                        "needs the optional extra: pip install -e '.[ray]')")
+    c = sub.add_parser("cell", help="one (method, seed) cell, as --jobs runs it in each process")
+    c.add_argument("system", choices=sorted(METHODS))
+    c.add_argument("method")
+    c.add_argument("seed", type=int)
+    c.add_argument("--episodes", type=_positive_int, default=20)
+    c.add_argument("--checkpoint")
+    c.add_argument("--out", type=Path, required=True, help="the result file to write (atomically)")
+    s = sub.add_parser("summarize", help="the tables, intervals, profiles and curves of the result files")
     s.add_argument("--root", type=Path, default=ROOT)
     s.add_argument("--readme", type=Path, help="also write the table into this README, between its markers")
     args = p.parse_args(argv)
     if args.command == "summarize":
         return _summarize_command(p, args.root, args.readme)
+    if args.command == "cell":
+        _check_methods(p, args.system, [args.method], args.checkpoint)
+        result = run_cell(args.system, args.method, args.seed, episodes=args.episodes, checkpoint=args.checkpoint)
+        write_result(args.out, result)
+        _report(args.system, args.method, args.seed, result)
+        return 0
     methods = args.methods.split(",")
-    unknown = sorted(set(methods) - set(METHODS[args.system]))
-    if unknown:
-        p.error(f"unknown methods {unknown} for {args.system}; choose from {sorted(METHODS[args.system])}")
-    if args.checkpoint:
-        fixed = sorted(m for m in methods if not getattr(METHODS[args.system][m], "takes_checkpoint", False))
-        if fixed:
-            p.error(f"--checkpoint: methods {fixed} do not run a given model; only the controllers on a model do")
-    run(args.system, methods, _seeds(args.seeds), episodes=args.episodes, root=args.root, checkpoint=args.checkpoint)
-    return 0
+    _check_methods(p, args.system, methods, args.checkpoint)
+    if args.ray_address is not None:
+        if args.jobs != 1:
+            p.error("--jobs and --ray-address: choose one (the cluster runs as many cells at once as it has CPUs)")
+        try:
+            import_ray()
+        except ImportError as e:
+            p.error(str(e))
+    try:
+        seeds = _seeds(args.seeds)
+    except ValueError:
+        seeds = []
+    if not seeds:
+        p.error(f"--seeds {args.seeds!r}: expected a range A-B (A <= B) or a comma-separated list of seeds >= 0")
+    return run(args.system, methods, seeds, episodes=args.episodes, root=args.root,
+               checkpoint=args.checkpoint, jobs=args.jobs, ray_address=args.ray_address)
 
 
 if __name__ == "__main__":

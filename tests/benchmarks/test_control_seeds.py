@@ -9,6 +9,7 @@ import math
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[2]
@@ -29,6 +30,14 @@ intro
 
 more text
 """
+
+
+@pytest.fixture(autouse=True)
+def few_replications(monkeypatch) -> None:
+    """Fewer bootstrap replications than the benchmark's: the tests check what is computed, not its precision."""
+    monkeypatch.setattr(cs, "REPS", 300)
+    monkeypatch.setattr(cs, "PROFILE_REPS", 100)
+    monkeypatch.setattr(cs, "CURVE_REPS", 100)
 
 
 def result(system: str, method: str, seed: int, returns: list[float], **extra) -> dict:
@@ -214,3 +223,142 @@ def test_the_cartpole_runs_on_the_true_physics_and_on_a_given_model(tmp_path: Pa
         cs.main(["run", "cartpole-balance", "--methods", "cem-analytic", "--root", str(tmp_path), "--checkpoint",
                  str(path)])
     assert "do not run a given model" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- statistics through rliable
+
+
+def test_the_aggregates_are_rliables_and_resample_seeds_then_episodes() -> None:
+    """The mean of seed means and the IQM of all episodes, with intervals from rliable's stratified bootstrap
+    over seeds (tasks) and episodes (runs): a seed far from the others widens the interval of the mean far
+    more than the same spread of episodes within seeds does."""
+    from scipy import stats
+
+    rng = np.random.default_rng(0)
+    per_seed = [rng.normal(-140.0, 20.0, 20) for _ in range(5)]
+    agg = cs.aggregates(per_seed, reps=2000)
+    assert agg["mean"] == pytest.approx(np.mean([x.mean() for x in per_seed]))
+    assert agg["iqm"] == pytest.approx(stats.trim_mean(np.concatenate(per_seed), 0.25))
+    assert agg["ci95_low"] < agg["mean"] < agg["ci95_high"] and agg["iqm_ci95_low"] < agg["iqm"] < agg["iqm_ci95_high"]
+    assert cs.aggregates(per_seed, reps=2000) == agg  # seeded
+    apart = [x + 60.0 * (i - 2) for i, x in enumerate(per_seed)]  # seeds 120 apart at the ends
+    wide = cs.aggregates(apart, reps=2000)
+    assert wide["mean"] == pytest.approx(agg["mean"])
+    assert wide["ci95_high"] - wide["ci95_low"] > 4 * (agg["ci95_high"] - agg["ci95_low"])
+
+
+def test_the_vectorised_statistics_equal_rliables() -> None:
+    from rliable import library, metrics
+
+    rng = np.random.default_rng(1)
+    x = rng.integers(-5, 5, (20, 4)).astype(float)  # ties on purpose
+    y = rng.integers(-6, 4, (17, 4)).astype(float)
+    assert cs.improvement_probability(x, y) == pytest.approx(metrics.probability_of_improvement(x, y), abs=1e-12)
+    assert cs.improvement_probability(x, x) == pytest.approx(0.5)
+    taus = np.linspace(-6, 5, 23)
+    np.testing.assert_allclose(cs.score_distribution(x, taus), library.score_distributions(x, taus))
+
+
+def test_probability_of_improvement_pairs_the_seeds_both_ran() -> None:
+    better = [{"seed": s, "failed": "", "returns": list(np.arange(20.0) + 100)} for s in range(3)]
+    worse = [{"seed": s, "failed": "", "returns": list(np.arange(20.0))} for s in range(1, 5)]
+    p, lo, hi = cs.probability_of_improvement(better, worse, reps=500)
+    assert p == lo == hi == 1.0
+    assert cs.probability_of_improvement(better, [{**worse[-1]}], reps=500) is None  # seed 4 only: none shared
+
+
+def test_summarize_writes_profiles_and_improvement_over_the_reference(root: Path, capsys) -> None:
+    for seed in (0, 1):
+        write(root, f"pendulum/dp-true/seed-{seed}.json", result("pendulum", "dp-true", seed, [-90.0, -95.0]))
+    code, out, err = summarize(["--root", str(root)], capsys)
+    assert code == 0, err
+    r = rows(root)
+    assert r["energy"]["poi_vs"] == "dp-true" and float(r["energy"]["poi"]) == 0.0
+    assert r["dp-true"]["poi"] == ""  # the reference itself
+    assert "0.00 [0.00, 0.00] over dp-true" in out
+    assert (root / "profiles-pendulum.png").stat().st_size > 0
+
+
+def test_summarize_without_rliable_names_the_extra(root: Path, capsys, monkeypatch) -> None:
+    monkeypatch.setitem(sys.modules, "rliable", None)  # import rliable raises ImportError
+    code, _, err = summarize(["--root", str(root)], capsys)
+    assert code == 2 and "pip install -e '.[bench]'" in err and "rliable" in err
+    assert not (root / "summary.csv").exists()
+
+
+# --------------------------------------------------------------------------- cells in parallel
+
+
+def _cells(root: Path) -> dict[str, dict]:
+    """Every result file under ``root`` by its relative path, without its timings."""
+    out = {}
+    for path in sorted(root.glob("*/*/seed-*.json")):
+        r = json.loads(path.read_text())
+        out[str(path.relative_to(root))] = {k: v for k, v in r.items() if k not in cs.TIMING_KEYS}
+    return out
+
+
+def test_jobs_give_the_same_files_as_a_serial_run_and_resume_per_cell(tmp_path: Path, capsys, monkeypatch) -> None:
+    """``--jobs 2`` runs each (method, seed) cell in its own process; its files hold the same numbers as a
+    serial run's (everything but the timings), and a second run finds every cell done. Running needs no rliable."""
+    monkeypatch.setitem(sys.modules, "rliable", None)
+    argv = ["run", "cartpole-swingup", "--methods", "energy-analytic", "--seeds", "0-2", "--episodes", "1"]
+    assert cs.main([*argv, "--root", str(tmp_path / "serial")]) == 0
+    assert cs.main([*argv, "--root", str(tmp_path / "jobs"), "--jobs", "2"]) == 0
+    serial, jobs = _cells(tmp_path / "serial"), _cells(tmp_path / "jobs")
+    assert sorted(jobs) == [f"cartpole-swingup/energy-analytic/seed-{s}.json" for s in range(3)]
+    assert jobs == serial
+    returns = [serial[p]["returns"][0] for p in sorted(serial)]
+    assert len(set(returns)) == 3  # three seeds, three different episodes
+    for path in sorted((tmp_path / "jobs").glob("*/*/seed-*.json")):  # the same text, timings aside
+        text = path.read_text()
+        other = (tmp_path / "serial" / path.relative_to(tmp_path / "jobs")).read_text()
+        strip = lambda t: "\n".join(line for line in t.splitlines()  # noqa: E731
+                                    if not any(f'"{k}"' in line for k in cs.TIMING_KEYS))
+        assert strip(text) == strip(other)
+    capsys.readouterr()
+    before = {p: p.stat().st_mtime_ns for p in (tmp_path / "jobs").rglob("seed-*.json")}
+    assert cs.main([*argv, "--root", str(tmp_path / "jobs"), "--jobs", "2"]) == 0
+    assert capsys.readouterr().out.count("done already") == 3
+    assert {p: p.stat().st_mtime_ns for p in before} == before
+    assert not [p for p in (tmp_path / "jobs").rglob("*") if p.is_file() and not p.name.startswith("seed-")]
+
+
+@pytest.mark.parametrize(("extra", "match"), [
+    (["--jobs", "0"], "--jobs"),
+    (["--seeds", "3-1"], "--seeds"),
+    (["--methods", "nope"], "unknown methods"),
+    (["--jobs", "2", "--ray-address", "auto"], "choose one"),
+])
+def test_run_usage_errors_exit_2_before_any_work(tmp_path: Path, capsys, extra: list[str], match: str) -> None:
+    argv = ["run", "cartpole-swingup", "--methods", "energy-analytic", "--root", str(tmp_path), *extra]
+    if "--methods" in extra:
+        argv = ["run", "cartpole-swingup", "--root", str(tmp_path), *extra]
+    with pytest.raises(SystemExit) as e:
+        cs.main(argv)
+    assert e.value.code == 2 and match in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
+
+
+def test_ray_address_without_ray_names_the_extra(tmp_path: Path, capsys, monkeypatch) -> None:
+    monkeypatch.setitem(sys.modules, "ray", None)
+    with pytest.raises(SystemExit) as e:
+        cs.main(["run", "cartpole-swingup", "--methods", "energy-analytic", "--root", str(tmp_path),
+                 "--ray-address", "auto"])
+    assert e.value.code == 2 and "pip install -e '.[ray]'" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
+
+
+def test_the_latent_mlp_baseline_is_the_recipe_with_an_mlp_transition() -> None:
+    """The baseline loops' model: the shipped angle recipe with ``transition="mlp"`` and nothing else changed,
+    which the model-based loop accepts."""
+    from world_model import mbrl
+    from world_model.model.config import preset
+
+    for system in ("pendulum", "acrobot"):
+        name = cs.baseline_preset(system)
+        base, mlp = preset(cs.BASELINE_PRESETS[system]), preset(name)
+        assert mlp.model.transition == "mlp" and base.model.transition == "lagrangian"
+        assert mlp.replace(model={"transition": "lagrangian"}).replace(name=base.name) == base
+        assert cs.baseline_preset(system) == name  # registered once
+        assert mbrl.default_config(system, model_preset=name).model_preset == name
