@@ -1,11 +1,17 @@
 """Control results that hold across seeds: every method, >= 5 seeds, >= 20 held-out real episodes each.
 
     python benchmarks/control_seeds.py run pendulum --methods energy,mppi --seeds 0-4
-    python benchmarks/control_seeds.py summarize --readme README.md   # table, CSV, curves; README's table
+    python benchmarks/control_seeds.py run pendulum --methods mbrl-sac-mlp --jobs 2      # 2 cells at once
+    python benchmarks/control_seeds.py run pendulum --methods sac-pixel --ray-address auto  # on a Ray cluster
+    python benchmarks/control_seeds.py summarize --readme README.md   # table, CSV, curves, profiles; README's table
 
-Each (system, method, seed) writes one result file, ``results/control/SYSTEM/METHOD/seed-S.json``,
-as soon as it is done, so an interrupted run continues where it stopped (existing files are
-skipped) and a benchmark longer than a session is finished by the next one.
+Each (system, method, seed) cell writes one result file, ``results/control/SYSTEM/METHOD/seed-S.json``,
+atomically and as soon as it is done, so an interrupted run continues where it stopped (existing
+files are skipped) and a benchmark longer than a session is finished by the next one. ``--jobs N``
+runs N cells at once, each in its own process (the ``cell`` command, one torch thread), which writes
+its own file: the same numbers as a serial run, timings aside. ``--ray-address`` runs every cell as a
+task of that Ray cluster, this repository shipped as its working directory, and writes each file here
+as its result returns (Ray is the optional extra ``pip install -e '.[ray]'``).
 
 A result holds ``returns`` (the final held-out real episodes: seeds ``10,000 + 100 S + i``, the
 same for every method of seed ``S``, none of them seen in training) and ``curve``: held-out mean
@@ -13,10 +19,13 @@ returns against the real environment steps used so far (a learning method's samp
 one point for methods that use no real steps, such as the planners on the shipped model and
 agents trained only in its dream, whose model was trained on ``model_steps`` real transitions).
 
-``summarize`` pools the seeds: mean of the per-seed means with a 95 % hierarchical bootstrap
-interval (seeds resampled, then episodes within each), the interquartile mean (IQM) of all
-episodes, and per-seed means; ``summary.csv``, ``summary.md`` and ``curves-SYSTEM.png``
-(one line per method, its interval band across seeds).
+``summarize`` pools the seeds with rliable (the optional extra ``pip install -e '.[bench]'``): a
+method's returns are its (episodes x seeds) matrix, and rliable's stratified bootstrap resamples
+seeds, then episodes within them (``task_bootstrap``). It reports the mean of the seed means and
+the interquartile mean (IQM) of all episodes, each with its 95 % interval, the probability of
+improvement over the system's reference (else over its method of the highest IQM), per-seed means,
+and the regret to the reference; ``summary.csv``, ``summary.md``, ``curves-SYSTEM.png`` (one line per
+method, its interval band across seeds) and ``profiles-SYSTEM.png`` (rliable's performance profiles).
 
 ``summarize`` counts a file only if it sits at ``SYSTEM/METHOD/seed-S.json`` of its own
 ``system``, ``method`` and ``seed``, its ``episode_seeds`` are seed ``S``'s, and it holds finite
@@ -29,16 +38,21 @@ Pendulum methods: ``energy``, ``mppi`` (the planners on the shipped model, throu
 encoder on the pixel env), ``sac-state`` (SB3 SAC on ``LagPendulum-v0``, evaluated there),
 ``sac-pixel`` (SAC with ``SmallCNN`` on ``LagPendulumPixel-v0``), ``sac-dream`` (SAC only in
 the shipped model's dream, evaluated on the pixel env through ``EncodeObservation``),
-``mbrl-sac`` and ``mbrl-planner`` (``lagnet mbrl`` from no data), ``dp`` (value iteration in the
-shipped model's coordinates, the pendulum's default controller), and the reference ``dp-true``: finite-horizon
-dynamic programming on the true physics and reward, acting on the true state (the physical limit; not
-a controller of pixels). Every pendulum method reports its regret to ``dp-true`` on the same episodes:
-``100 (R_ref - R) / |R_ref|`` of the mean returns over the episodes both played. Acrobot: ``cem-energy``,
-``shooting-energy``, ``dqn-state``, ``dqn-dream``, ``mbrl-dqn``, ``mbrl-planner``. The cartpole's
-tasks are benchmarks of their own, ``cartpole-balance`` (``lqr``, ``cem``) and ``cartpole-swingup``
-(``energy``, ``mppi-prior``): on the shipped model through its encoder on the pixel env, and as
-``METHOD-analytic`` on the true physics (``world_model.control.analytic``) and the true reward on
-the state env, the reference (``mppi-analytic`` is MPPI with 512 samples x 60 steps).
+``mbrl-sac`` and ``mbrl-planner`` (``lagnet mbrl`` from no data; its planner the ``energy`` controller),
+``mbrl-sac-mlp`` and ``mbrl-planner-mlp`` (the same loops and budgets on the latent-MLP baseline: the
+shipped angle recipe with an MLP transition; its planner MPPI, as energy shaping needs a learned
+``D`` and ``V``), ``mbrl-planner-mppi`` (the Lagrangian loop with that MPPI planner: the like-for-like
+pair), ``dp`` (value iteration in the shipped model's coordinates, the pendulum's default controller),
+and the reference ``dp-true``: finite-horizon dynamic programming on the true physics and reward,
+acting on the true state (the physical limit; not a controller of pixels). Every pendulum method
+reports its regret to ``dp-true`` on the same episodes: ``100 (R_ref - R) / |R_ref|`` of the mean
+returns over the episodes both played. Acrobot: ``cem-energy``, ``shooting-energy``, ``dqn-state``,
+``dqn-pixel`` (DQN with ``SmallCNN`` on the pixel env), ``dqn-dream``, ``mbrl-dqn``, ``mbrl-dqn-mlp``.
+The cartpole's tasks are benchmarks of their own, ``cartpole-balance`` (``lqr``, ``cem``) and
+``cartpole-swingup`` (``energy``, ``mppi-prior``): on the shipped model through its encoder on the pixel
+env, and as ``METHOD-analytic`` on the true physics (``world_model.control.analytic``) and the true
+reward on the state env, the reference (``mppi-analytic`` is MPPI with 512 samples x 60 steps); and
+``ppo-pixel`` (PPO with ``SmallCNN`` on each task's pixel env, 100,000 real steps).
 """
 
 from __future__ import annotations

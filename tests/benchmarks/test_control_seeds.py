@@ -362,3 +362,14 @@ def test_the_latent_mlp_baseline_is_the_recipe_with_an_mlp_transition() -> None:
         assert mlp.replace(model={"transition": "lagrangian"}).replace(name=base.name) == base
         assert cs.baseline_preset(system) == name  # registered once
         assert mbrl.default_config(system, model_preset=name).model_preset == name
+
+
+@pytest.mark.slow
+def test_a_ray_cluster_gives_the_same_files_as_a_serial_run(tmp_path: Path, capsys) -> None:
+    """``--ray-address local``: a Ray cluster on this machine runs the cells from the shipped working directory;
+    the driver writes the same numbers as a serial run (about a minute: Ray starts its processes)."""
+    pytest.importorskip("ray")
+    argv = ["run", "cartpole-swingup", "--methods", "energy-analytic", "--seeds", "0-1", "--episodes", "1"]
+    assert cs.main([*argv, "--root", str(tmp_path / "serial")]) == 0
+    assert cs.main([*argv, "--root", str(tmp_path / "ray"), "--ray-address", "local"]) == 0
+    assert _cells(tmp_path / "ray") == _cells(tmp_path / "serial") and len(_cells(tmp_path / "ray")) == 2
