@@ -373,3 +373,12 @@ def test_a_ray_cluster_gives_the_same_files_as_a_serial_run(tmp_path: Path, caps
     assert cs.main([*argv, "--root", str(tmp_path / "serial")]) == 0
     assert cs.main([*argv, "--root", str(tmp_path / "ray"), "--ray-address", "local"]) == 0
     assert _cells(tmp_path / "ray") == _cells(tmp_path / "serial") and len(_cells(tmp_path / "ray")) == 2
+
+
+def test_ppo_from_pixels_runs_on_the_cartpole(tmp_path: Path) -> None:
+    """The ``ppo-pixel`` rows' method, on a budget of one PPO rollout: a curve of held-out returns and the
+    benchmark's episodes of the balance's pixel env."""
+    r = cs.pixel_ppo_method("cartpole", task="balance", steps=256)("cartpole-balance", 0, 2)
+    assert r["algo"] == "PPO" and r["env"] == "LagCartPolePixel-v0" and r["task"] == "balance"
+    assert len(r["returns"]) == 2 and all(1 <= x <= 500 for x in r["returns"])
+    assert [p[0] for p in r["curve"]] == [51, 102, 153, 204, 255]
