@@ -72,7 +72,7 @@ class AnalyticModel(LagNetViP):
                              coordinates="angles", hidden=8, head_hidden=8)
         super().__init__(config)
         self.params = p
-        self.register_buffer("revolute", torch.tensor([j == REVOLUTE for j in p.joints]), persistent=False)
+        self.register_buffer("revolute_mask", torch.tensor([j == REVOLUTE for j in p.joints]), persistent=False)
         dyn = LagrangianDynamics(p.q_dim, 1, inertia=lambda q: q, potential=lambda q: q, forces=self._forces)
         # The given functions return their derivatives too (central differences of the float64 physics).
         dyn.inertia = lambda q: _with_derivative(lambda x: physics.mass_matrix(x, p), q)
@@ -90,7 +90,7 @@ class AnalyticModel(LagNetViP):
         torque = np.zeros(len(z)) if u is None else _numpy(u)[:, 0]
         nz = torch.from_numpy(physics.rk4_step(_numpy(z), torque, self.params, dt=dt)).to(z.dtype).to(z.device)
         n = self.config.q_dim
-        return torch.cat([torch.where(self.revolute, wrap_angle(nz[:, :n]), nz[:, :n]), nz[:, n:]], dim=-1)
+        return torch.cat([torch.where(self.revolute_mask, wrap_angle(nz[:, :n]), nz[:, :n]), nz[:, n:]], dim=-1)
 
     @torch.no_grad()
     def step_jacobian(self, z: Tensor, u: Tensor) -> tuple[np.ndarray, np.ndarray]:
@@ -103,7 +103,8 @@ class AnalyticModel(LagNetViP):
         out = self._step_by(points[:, :n_z], points[:, n_z:], self.config.dt)
         diff = out[:k] - out[k:]
         q_dim = self.config.q_dim
-        diff[:, :q_dim] = torch.where(self.revolute, wrap_angle(diff[:, :q_dim]), diff[:, :q_dim])  # across the cut
+        mask = self.revolute_mask
+        diff[:, :q_dim] = torch.where(mask, wrap_angle(diff[:, :q_dim]), diff[:, :q_dim])  # across the cut
         jac = (diff / (2 * DIFF_STEP)).T.numpy()  # (L, L + m)
         return jac[:, :n_z], jac[:, n_z:]
 

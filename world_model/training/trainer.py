@@ -32,7 +32,7 @@ from world_model.model import checkpoint
 from world_model.model.config import Config, TrainConfig
 from world_model.model.lagnetvip import Batch, LagNetViP, Losses
 from world_model.training.data import TensorData, make_data
-from world_model.training.schedule import learning_rate, phase, phase_terms, step_epoch
+from world_model.training.schedule import learning_rate, phase, phase_terms, step_epoch, tracks
 
 __all__ = ["train", "train_after_autoencoder", "TrainingDiverged", "TrainResult", "make_data", "TensorData",
            "evaluate_losses", "Trainer", "make_optimizer"]
@@ -59,10 +59,13 @@ class _LossModule(nn.Module):
         self.model = model
         self.train_config = config.train
 
-    def forward(self, batch: Batch, terms: tuple[str, ...], freeze_encoder: bool = False) -> Losses:
+    def forward(self, batch: Batch, terms: tuple[str, ...], freeze_encoder: bool = False,
+                tracking: bool = False) -> Losses:
         t = self.train_config
         return self.model.losses(batch, terms=terms, gamma=t.gamma, reward_weight=t.reward_weight,
-                                 freeze_encoder=freeze_encoder, rollout_starts=t.rollout_starts)
+                                 freeze_encoder=freeze_encoder, rollout_starts=t.rollout_starts,
+                                 track=t.track if tracking else 0.0, lat_huber=t.lat_huber,
+                                 lat_max_speed=t.lat_max_speed)
 
 
 def make_optimizer(model: LagNetViP) -> torch.optim.Optimizer:
@@ -73,9 +76,14 @@ def make_optimizer(model: LagNetViP) -> torch.optim.Optimizer:
 
 
 def fit_reward_scale(model: LagNetViP, data: TensorData) -> None:
-    """Set the reward head's normalisation from a fresh model's first training data."""
-    model.reward_mean.fill_(float(data.rewards.mean()))
-    model.reward_std.fill_(float(data.rewards.std().clamp_min(1e-6)))
+    """Set the reward head's normalisation from a fresh model's first training data (per task)."""
+    if model.reward_mean.ndim == 0:
+        model.reward_mean.fill_(float(data.rewards.mean()))
+        model.reward_std.fill_(float(data.rewards.std().clamp_min(1e-6)))
+        return
+    per_task = data.rewards.reshape(-1, len(model.tasks))
+    model.reward_mean.copy_(per_task.mean(0))
+    model.reward_std.copy_(per_task.std(0).clamp_min(1e-6))
 
 
 class Trainer:
@@ -107,11 +115,15 @@ class Trainer:
         self.module = module if module is not None else _LossModule(model, self.config)
         self.skip_nonfinite, self.kept = float(skip_nonfinite), kept
         self.phase, self.terms = "joint", self.config.train.terms
+        self.tracking = False
         self.skipped = self._limit = self._steps = 0
 
-    def begin_phase(self, name: str, data: TensorData, *, steps: int, lr: float) -> tuple[str, ...]:
-        """Start ``steps`` steps of phase ``name`` on ``data`` at learning rate ``lr``; its loss terms."""
+    def begin_phase(self, name: str, data: TensorData, *, steps: int, lr: float,
+                    tracking: bool = False) -> tuple[str, ...]:
+        """Start ``steps`` steps of phase ``name`` on ``data`` at learning rate ``lr`` (``tracking``:
+        the auto-encoder's tracking term on, :func:`~world_model.training.schedule.tracks`); its loss terms."""
         self.phase, self.terms = name, phase_terms(self.config.train, name, angles=self.model.angles)
+        self.tracking = tracking
         self.set_learning_rate(lr)
         # An angle model's dynamics phase reads the frozen encoder's angles, computed once.
         if name == "dynamics" and self.model.angles and data.encoded is None:
@@ -129,7 +141,7 @@ class Trainer:
     def step(self, batch: Batch, *, where: str) -> list[float] | None:
         """Losses, backward, clip, optimizer step; the loss values, or ``None`` for a skipped
         non-finite step (``where`` names it in the error if it is one too many)."""
-        losses = self.module(batch, self.terms, self.phase == "dynamics")
+        losses = self.module(batch, self.terms, self.phase == "dynamics", self.tracking)
         values = [float(v.detach()) for v in losses]
         if not math.isfinite(values[0]):
             self.skipped += 1
@@ -162,8 +174,12 @@ class Trainer:
         sums = dict.fromkeys(LOSS_NAMES, 0.0)
         self.model.train()
         for i in range(steps):
-            self.set_learning_rate(learning_rate(tc, step_epoch(tc, name, i, steps), name))
-            if name == "ae":
+            at = step_epoch(tc, name, i, steps)
+            self.set_learning_rate(learning_rate(tc, at, name))
+            self.tracking = tracks(tc, at, angles=self.model.angles)
+            if self.tracking:  # whole sequences, about as many frames as single observations
+                batch = data.batch(torch.randint(len(data), (max(1, batch_size // data.horizon),), generator=gen))
+            elif name == "ae":
                 batch = data.observations(torch.randint(len(data) * data.horizon, (batch_size,), generator=gen))
             else:
                 batch = data.batch(torch.randint(len(data), (batch_size,), generator=gen))
@@ -375,7 +391,7 @@ def _setup(
     _set_threads(tc, world)
     model, optimizer, history, start_epoch = _build(config, out / "checkpoint.safetensors", resume=resume)
     train_np, test_np = data if data is not None else make_data(config)
-    train_data, test_data = TensorData(train_np), TensorData(test_np)
+    train_data, test_data = TensorData(train_np, tasks=model.tasks), TensorData(test_np, tasks=model.tasks)
     if not resume:
         fit_reward_scale(model, train_data)
     module: nn.Module = _LossModule(model, config)
@@ -426,20 +442,25 @@ def _train_epoch(run: _Run, epoch: int, *, progress: bool) -> dict[str, Any]:
     tc = run.config.train
     name = phase(tc, epoch)
     gen = torch.Generator().manual_seed(tc.seed * 1_000_003 + epoch)
-    # The auto-encoder warm-up draws single observations: ten times the steps per epoch.
+    # The auto-encoder warm-up draws single observations: ten times the steps per epoch. Tracking,
+    # from its second epoch on (the first makes a chart to track): whole sequences, batch_size /
+    # horizon of them a step (about as many frames).
     data = run.train_data
-    get = data.observations if name == "ae" else data.batch
-    n_items = len(data) * (data.horizon if name == "ae" else 1)
+    tracking = tracks(tc, epoch, angles=run.model.angles)
+    sequences = name != "ae" or tracking
+    get = data.batch if sequences else data.observations
+    n_items = len(data) * (1 if sequences else data.horizon)
+    batch_size = max(1, tc.batch_size // data.horizon) if tracking else tc.batch_size
     perm = torch.randperm(n_items, generator=gen)
-    steps = n_items // tc.batch_size
-    run.trainer.begin_phase(name, data, steps=steps, lr=learning_rate(tc, epoch, name))
-    per_rank = tc.batch_size // run.world
+    steps = n_items // batch_size
+    run.trainer.begin_phase(name, data, steps=steps, lr=learning_rate(tc, epoch, name), tracking=tracking)
+    per_rank = batch_size // run.world
     sums = dict.fromkeys(LOSS_NAMES, 0.0)
     t0 = time.perf_counter()
     bar = tqdm(range(steps), desc=f"epoch {epoch + 1}/{tc.epochs}", disable=not progress or run.rank != 0,
                leave=False)
     for step in bar:
-        idx = perm[step * tc.batch_size : (step + 1) * tc.batch_size][run.rank * per_rank : (run.rank + 1) * per_rank]
+        idx = perm[step * batch_size : (step + 1) * batch_size][run.rank * per_rank : (run.rank + 1) * per_rank]
         losses = run.trainer.step(get(idx), where=f"epoch {epoch + 1}, step {step + 1}")
         assert losses is not None  # train skips no step: the first non-finite loss fails
         for k, v in zip(LOSS_NAMES, losses, strict=True):
@@ -449,7 +470,7 @@ def _train_epoch(run: _Run, epoch: int, *, progress: bool) -> dict[str, Any]:
     run.trainer.check_weights(f"epoch {epoch + 1}")
     seconds = time.perf_counter() - t0
     row: dict[str, Any] = {"epoch": epoch + 1, "phase": name, "seconds": round(seconds, 3),
-                           "samples_per_s": round(steps * tc.batch_size / seconds, 1)}
+                           "samples_per_s": round(steps * batch_size / seconds, 1)}
     row.update({f"train_{k}": v / steps for k, v in sums.items()})
     return row
 
