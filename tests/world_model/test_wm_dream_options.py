@@ -85,13 +85,13 @@ def test_checker_passes_with_options(pendulum_ckpt: Path, kwargs: dict) -> None:
 # --------------------------------------------------------------------------- one reward bound
 
 
-def _exact_head(task):
+def _exact_head(true_task):
     """The task's true reward as a reward head ``(z, u) -> (B,)`` on an AnalyticModel's latents (true states)."""
 
-    def reward(z, u):
+    def reward(z, u, *, task=None):  # task=: the heads of a model with per-task outputs are called so
         zn = z.detach().double().numpy() if isinstance(z, torch.Tensor) else np.asarray(z, np.float64)
         un = u.detach().double().numpy() if isinstance(u, torch.Tensor) else np.asarray(u, np.float64)
-        r = np.asarray(task.reward(zn, un[:, 0], zn), np.float32)
+        r = np.asarray(true_task.reward(zn, un[:, 0], zn), np.float32)
         return torch.from_numpy(r) if isinstance(z, torch.Tensor) else r
 
     return reward
