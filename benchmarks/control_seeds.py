@@ -69,18 +69,23 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
-import numpy as np
-import torch
+#: This checkout: the benchmark runs its own code (installed or not, and in every cell's process).
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
 
-import lagnet_envs  # noqa: F401 - registers the ids
-import world_model as wm
-from world_model.control import controllers as control
-from world_model.control.plan import REAL_PIXEL_IDS, episode_returns, play_episode, real_env_id
-from world_model.model.checkpoint import atomic_paths
-from world_model.training.trainer import TrainingDiverged
+import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1] / "results" / "control"
+import lagnet_envs  # noqa: E402, F401 - registers the ids
+import world_model as wm  # noqa: E402
+from world_model.control import controllers as control  # noqa: E402
+from world_model.control.plan import REAL_PIXEL_IDS, episode_returns, play_episode, real_env_id  # noqa: E402
+from world_model.model.checkpoint import atomic_paths  # noqa: E402
+from world_model.training.trainer import TrainingDiverged  # noqa: E402
+
+ROOT = REPO / "results" / "control"
 STATE_IDS = {"pendulum": "LagPendulum-v0", "acrobot": "LagAcrobot-v0"}
 #: Held-out episodes of seed ``S``: ``EVAL_SEED + 100 S + i``.
 EVAL_SEED = 10_000
@@ -485,8 +490,7 @@ def run(system: str, methods: list[str], seeds: list[int], *, episodes: int, roo
 def _run_on_ray(system: str, todo: list[tuple[str, int, Path]], *, episodes: int, checkpoint: str | None,
                 address: str) -> int:
     ray = import_ray()
-    repo = Path(__file__).resolve().parents[1]
-    ray.init(address=address, runtime_env={"working_dir": str(repo),
+    ray.init(address=address, runtime_env={"working_dir": str(REPO),
                                            "excludes": [".git", "results", "**/__pycache__", "*.egg-info"]})
     remote = ray.remote(num_cpus=1)(_ray_cell)
     pending = {remote.remote(_cell_command(system, m, s, episodes, checkpoint, None)[2:]): (m, s, p)
