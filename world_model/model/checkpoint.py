@@ -207,7 +207,8 @@ def _read_header(path: Path) -> tuple[dict[str, str], Layout]:
             "give a .safetensors file written by lagnet train, or a shipped name "
             f"{sorted(PRETRAINED)}"
         )
-    if not is_safetensors and (head[:1] == b"\x80" or head[:2] == b"PK"):
+    # A file of fewer than 9 bytes is truncated whatever its first byte (a header length's low byte can be 0x80).
+    if not is_safetensors and ((head[:1] == b"\x80" and len(head) == 9) or head[:2] == b"PK"):
         raise CheckpointError(
             f"{path} looks like a pickle / torch.save file; lagnet only loads safetensors checkpoints"
         )
