@@ -914,7 +914,8 @@ def plot_curves(root: Path, results: dict[tuple[str, str], list[dict[str, Any]]]
 
 def plot_profiles(root: Path, results: dict[tuple[str, str], list[dict[str, Any]]]) -> None:
     """``profiles-SYSTEM.png``: rliable's performance profiles, the fraction of held-out episodes of each
-    method (over its seeds) that return more than tau, with stratified bootstrap 95 % bands."""
+    method (over its seeds) that return more than tau, with stratified bootstrap 95 % bands; tau runs from
+    the 5th percentile of all the system's episodes to the best."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -929,7 +930,7 @@ def plot_profiles(root: Path, results: dict[tuple[str, str], list[dict[str, Any]
         if not scores:
             continue
         every = np.concatenate([m.ravel() for m in scores.values()])
-        lo, hi = np.quantile(every, [0.0, 1.0])
+        lo, hi = np.quantile(every, [0.05, 1.0])  # a few runaway episodes would squeeze every other method
         taus = np.linspace(lo, hi, 101)
         profiles, bands = _seeded(lambda sc=scores, t=taus: library.create_performance_profile(
             sc, t, custom_profile_func=score_distribution, reps=PROFILE_REPS, task_bootstrap=True))
