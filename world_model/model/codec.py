@@ -410,7 +410,10 @@ class JointCodec(nn.Module):
         frames = torch.cat([obs[:, 0, :-1], obs[:, :, -1]], dim=1)  # (B, T + 2, H, W)
         x = frames.float() / 255.0 if frames.dtype == torch.uint8 else frames.float()
         # The losses read the encoder's own values (or the batch's cached, refined ones).
-        q, extra = self.encode_frames(x, refine=False) if batch.encoded is None else batch.encoded  # (B, T + 2, n)
+        if batch.encoded is not None:
+            q, extra = batch.encoded  # (B, T + 2, n)
+        else:
+            q, extra = self.encode_frames(x, refine=False) if self.config.refine else self.encode_frames(x)
         if freeze_encoder:
             q, extra = q.detach(), extra.detach()
         # Torques held between consecutive frames: zero before observation 0 (the free history), then the actions.

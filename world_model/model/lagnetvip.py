@@ -238,7 +238,8 @@ class LagNetViP(nn.Module):
     def encode_frames(self, frames: Tensor, *, refine: bool = True) -> tuple[Tensor, Tensor]:
         """Joint models: frames ``(B, F, H, W)`` float in [0, 1] -> coordinates ``(B, F, n)``, features
         ``(B, F, e)`` (refined on the decoder, see :meth:`world_model.model.codec.JointCodec.encode_frames`)."""
-        return self._joint_codec().encode_frames(frames, refine=refine)
+        codec = self._joint_codec()
+        return codec.encode_frames(frames) if refine else codec.encode_frames(frames, refine=False)
 
     def window_latents(self, q: Tensor, extra: Tensor, torques: Tensor | None = None, *, fit: bool = True) -> Tensor:
         """Joint models: coordinates of consecutive frames ``(B, T + 2, n)`` -> latents of the ``T``
