@@ -237,3 +237,10 @@ def test_a_joint_models_rollout_errors_are_its_observations_errors(system: str) 
         pred = model.predict(o[:, 0], torch.from_numpy(data.actions))[:, 1:]
     whole = ((pred - o[:, 1:]) ** 2).mean(dim=(2, 3, 4)).mean(0).numpy()
     np.testing.assert_allclose(rollout_errors(model, data, batch_size=2), whole, rtol=1e-5)
+
+
+def test_copying_the_first_observation_frame_by_frame_is_the_whole_observations_error(system: str) -> None:
+    data = datasets.generate(system, 4, 7, seed=5)
+    o = torch.from_numpy(np.ascontiguousarray(data.obs)).float() / 255.0
+    whole = ((o[:, :1] - o[:, 1:]) ** 2).mean(dim=(2, 3, 4)).mean(0).numpy()
+    np.testing.assert_allclose(rollout_errors(None, data, batch_size=3), whole, rtol=1e-5)

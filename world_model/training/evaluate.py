@@ -197,14 +197,24 @@ def _step_errors(model: LagNetViP | None, data: datasets.Dataset, *, batch_size:
         if getattr(model, "angles", False):  # a joint model (not a stand-in with only predict)
             sums += _joint_step_errors(model, data.frames[lo : lo + batch_size], actions[lo : lo + batch_size])
             continue
-        o = torch.from_numpy(np.ascontiguousarray(obs[lo : lo + batch_size])).float() / 255.0
-        o = o if model is None else o.to(_device(model))
         if model is None:
-            pred = o[:, :1].expand(-1, o.shape[1], -1, -1, -1)
-        else:
-            pred = model.predict(o[:, 0], _tensor(model, actions[lo : lo + batch_size]))
+            sums += _copy_step_errors(data.frames[lo : lo + batch_size], frames_per_obs=obs.shape[2])
+            continue
+        o = torch.from_numpy(np.ascontiguousarray(obs[lo : lo + batch_size])).float().to(_device(model)) / 255.0
+        pred = model.predict(o[:, 0], _tensor(model, actions[lo : lo + batch_size]))
         sums += ((pred - o) ** 2).mean(dim=(2, 3, 4)).sum(0).cpu().numpy()
     return sums / len(data)
+
+
+def _copy_step_errors(frames: np.ndarray, *, frames_per_obs: int = 3) -> np.ndarray:
+    """:func:`_step_errors`' sums for the baseline that copies the first observation, from the
+    trajectory's frames ``(b, K + 3, H, W)``: observation ``k`` against observation 0 is the mean
+    over its ``j``-th frames of frame ``k + j`` against frame ``j``."""
+    f = torch.from_numpy(np.ascontiguousarray(frames)).float() / 255.0
+    steps = f.shape[1] - frames_per_obs + 1  # K + 1
+    per_obs = sum((f[:, j : j + steps] - f[:, j : j + 1]).square().mean(dim=(2, 3))
+                  for j in range(frames_per_obs)) / frames_per_obs  # (b, K + 1)
+    return per_obs.sum(0).double().numpy()
 
 
 def _joint_step_errors(model: LagNetViP, frames: np.ndarray, actions: np.ndarray) -> np.ndarray:
