@@ -192,8 +192,55 @@ def test_cli_bad_overrides(argv: list[str], match: str, tmp_path: Path) -> None:
 
 def test_cli_usage_errors(capsys) -> None:
     with pytest.raises(SystemExit) as e:
-        cli.main(["generate", "cartpole"])
-    assert e.value.code == 2 and "invalid choice: 'cartpole'" in capsys.readouterr().err
+        cli.main(["generate", "bogus"])
+    assert e.value.code == 2 and "invalid choice: 'bogus'" in capsys.readouterr().err
     with pytest.raises(SystemExit) as e:
         cli.main([])
     assert e.value.code == 2
+
+
+@pytest.mark.parametrize("coordinates", ["angles", "euclidean"])
+def test_encode_observations_is_encode_of_every_observation(system: str, coordinates: str) -> None:
+    """Each frame encoded once gives what encoding each observation whole gives, bit for bit."""
+    from world_model.training.evaluate import encode_observations
+
+    torch.manual_seed(0)
+    config = wm.preset(f"tiny-{system}" + ("-angles" if coordinates == "angles" else "")).model
+    assert config.coordinates == coordinates
+    model = wm.LagNetViP(config).eval()
+    data = datasets.generate(system, 5, 7, seed=3)
+    flat = torch.from_numpy(np.ascontiguousarray(data.obs.reshape(-1, *data.obs.shape[2:])))
+    with torch.no_grad():
+        whole = model.encode(flat).view(5, 7, -1)
+    assert torch.equal(encode_observations(model, data), whole)
+    if coordinates == "angles":  # q alone does not depend on the velocity's refinement
+        q = model.config.q_dim
+        assert torch.equal(encode_observations(model, data, fit=False)[..., :q], whole[..., :q])
+
+
+@pytest.mark.parametrize("size", [8, 17, 28, 32, 64])
+def test_flat_size_is_the_convolutions_output(size: int) -> None:
+    from world_model.model.autoencoder import Encoder, FrameEncoder, flat_size
+
+    for enc in (Encoder(4, size=size), FrameEncoder(1, size=size)):
+        out = enc.convs(torch.zeros(1, enc.convs[0].in_channels, size, size))
+        assert flat_size(enc.convs, size) == out.shape[1]
+
+
+def test_a_joint_models_rollout_errors_are_its_observations_errors(system: str) -> None:
+    """Frame by frame (each frame's error once) is the mean over each whole predicted observation."""
+    torch.manual_seed(1)
+    model = wm.LagNetViP(wm.preset(f"tiny-{system}-angles").model).eval()
+    data = datasets.generate(system, 5, 6, seed=4)
+    o = torch.from_numpy(np.ascontiguousarray(data.obs)).float() / 255.0
+    with torch.no_grad():
+        pred = model.predict(o[:, 0], torch.from_numpy(data.actions))[:, 1:]
+    whole = ((pred - o[:, 1:]) ** 2).mean(dim=(2, 3, 4)).mean(0).numpy()
+    np.testing.assert_allclose(rollout_errors(model, data, batch_size=2), whole, rtol=1e-5)
+
+
+def test_copying_the_first_observation_frame_by_frame_is_the_whole_observations_error(system: str) -> None:
+    data = datasets.generate(system, 4, 7, seed=5)
+    o = torch.from_numpy(np.ascontiguousarray(data.obs)).float() / 255.0
+    whole = ((o[:, :1] - o[:, 1:]) ** 2).mean(dim=(2, 3, 4)).mean(0).numpy()
+    np.testing.assert_allclose(rollout_errors(None, data, batch_size=3), whole, rtol=1e-5)

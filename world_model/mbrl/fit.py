@@ -11,23 +11,52 @@ A fresh model's first dynamics steps see an encoder trained on a few hundred fra
 still jump, and a sequence whose encoded velocity is far beyond the real ones makes the untrained
 dynamics overflow. The loop's trainer therefore skips a step whose loss is not finite, up to
 ``SKIP_NONFINITE`` of a phase's steps.
+
+:func:`fit_checked` is what the loop runs: a fit, then :func:`~world_model.mbrl.checks.check_model`
+on the run's own frames (the tail of each episode held out). A fresh model's auto-encoder phase runs
+until its chart passes the chart's checks (up to ``1 + AE_EXTENSIONS`` times its planned share), so
+the dynamics never train on a chart that jumps. A model that fails the check trains on
+(``TRAIN_ON`` rounds of joint steps) while its chart is good, and restarts from a new
+initialisation of the run's seed (``MAX_RESTARTS`` times) when its chart is bad, its fit diverged,
+or training on did not help. A model that still fails is used, and the outcome says why; a fit
+that diverged in every attempt raises.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass
+
 import torch
 
+from lagnet_envs import datasets
+from world_model.mbrl import checks
 from world_model.mbrl.config import MBRLConfig, MBRLConfigError, stage_seed
 from world_model.model import checkpoint
 from world_model.model.config import Config, preset
 from world_model.model.lagnetvip import LagNetViP, build
 from world_model.training.schedule import phase_plan
-from world_model.training.trainer import TensorData, Trainer, fit_reward_scale, make_optimizer
+from world_model.training.trainer import (
+    LOSS_NAMES,
+    TensorData,
+    Trainer,
+    TrainingDiverged,
+    fit_reward_scale,
+    make_optimizer,
+)
 
-__all__ = ["train_model", "fresh_model", "new_trainer", "run_model_config", "SKIP_NONFINITE"]
+__all__ = ["train_model", "fit_checked", "FitOutcome", "fresh_model", "new_trainer", "run_model_config",
+           "SKIP_NONFINITE", "MAX_RESTARTS", "TRAIN_ON", "AE_EXTENSIONS"]
 
 #: The fraction of a phase's steps whose loss may be non-finite before the fit fails.
 SKIP_NONFINITE = 0.5
+#: New initialisations a fit may restart from after its first (per iteration). Most restarts are cheap:
+#: a chart that fails is found after the auto-encoder phase, before the dynamics train.
+MAX_RESTARTS = 5
+#: Rounds of further joint training a model with a good chart gets when it fails the check.
+TRAIN_ON = 2
+#: Further auto-encoder rounds (each the planned share of steps) until the chart passes.
+AE_EXTENSIONS = 4
 
 
 def new_trainer(model: LagNetViP, optimizer: torch.optim.Optimizer | None = None) -> Trainer:
@@ -36,9 +65,9 @@ def new_trainer(model: LagNetViP, optimizer: torch.optim.Optimizer | None = None
                    skip_nonfinite=SKIP_NONFINITE, kept=lambda: "the last committed iteration is kept")
 
 
-def fresh_model(config: MBRLConfig) -> LagNetViP:
+def fresh_model(config: MBRLConfig, *, iteration: int = 0, attempt: int = 0) -> LagNetViP:
     """The model iteration 0 starts from: the starting checkpoint, or a new model of the preset
-    (initialised from the run's seed)."""
+    (initialised from the run's seed; a restart's ``attempt`` of ``iteration`` from its own stream)."""
     if config.checkpoint:
         model = checkpoint.resolve_model(config.checkpoint)
         if model.config.system != config.system:
@@ -46,7 +75,8 @@ def fresh_model(config: MBRLConfig) -> LagNetViP:
                                   f"not of the {config.system}")
         model.training_meta = {"epoch": 0, "history": [], "mbrl_start": config.checkpoint}
         return model
-    torch.manual_seed(stage_seed(config.seed, 0, "init"))
+    torch.manual_seed(stage_seed(config.seed, iteration, "init", attempt) if attempt else stage_seed(config.seed, 0,
+                                                                                                     "init"))
     return build(run_model_config(config))
 
 
@@ -62,9 +92,16 @@ def run_model_config(config: MBRLConfig) -> Config:
 
 
 def train_model(trainer: Trainer, data: TensorData, config: MBRLConfig, iteration: int, *,
-                fresh: bool) -> dict[str, float]:
+                fresh: bool, chart: Callable[[], checks.CheckResult] | None = None,
+                note: Callable[[str], None] = lambda message: None, attempt: int = 0) -> dict[str, float]:
     """The model stage of ``iteration``: the phases from scratch (a fresh model), then ``model_steps``
-    of fine-tuning; the last phase's mean losses and the steps skipped in all.
+    of fine-tuning; the last phase's mean losses, the steps skipped in all and the auto-encoder steps
+    (``ae_steps``).
+
+    ``chart()``: the chart's check (:func:`~world_model.mbrl.checks.check_chart`); given, a fresh model's
+    auto-encoder phase runs again (its planned steps each time, up to ``AE_EXTENSIONS`` times) until
+    the chart passes, telling ``note`` each time it does not. ``attempt`` > 0: a restart's fit, whose
+    batches are drawn from streams of their own.
 
     Raises:
         TrainingDiverged: more than ``SKIP_NONFINITE`` of a phase's losses, or a weight, became NaN/inf.
@@ -75,4 +112,121 @@ def train_model(trainer: Trainer, data: TensorData, config: MBRLConfig, iteratio
         fit_reward_scale(model, data)
     plan.append(("joint", config.model_steps))
     batch = config.batch_size or model.run_config.train.batch_size
-    return trainer.fit_plan(data, plan, batch_size=batch, seed=stage_seed(config.seed, iteration, "model"))
+    seed = stage_seed(config.seed, iteration, "model", attempt)
+    if chart is None or plan[0][0] != "ae":
+        return {**trainer.fit_plan(data, plan, batch_size=batch, seed=seed), "ae_steps": 0}
+    # phase i of the plan is seeded seed + i, as fit_plan seeds it; the extensions have streams of their own
+    (_, ae), rest = plan[0], plan[1:]
+    skipped = int(trainer.fit_plan(data, [plan[0]], batch_size=batch, seed=seed)["skipped"])
+    steps = ae
+    result = chart()
+    for extension in range(1, AE_EXTENSIONS + 1):
+        if result.passed:
+            break
+        note(f"after {steps} auto-encoder steps {result.reason()}; training the auto-encoder on")
+        more = trainer.fit_plan(data, [("ae", ae)], batch_size=batch,
+                                seed=stage_seed(config.seed, iteration, "model", 1000 * (attempt + 1) + extension))
+        skipped += int(more["skipped"])
+        steps += ae
+        result, before = chart(), result
+        if not result.passed and not _improved(result, before):
+            break
+    if not result.passed:  # the dynamics never train on a chart that jumps
+        note(f"after {steps} auto-encoder steps {result.reason()}, and training on no longer helps")
+        return {**dict.fromkeys(LOSS_NAMES, float("nan")), "skipped": skipped, "ae_steps": steps}
+    losses = trainer.fit_plan(data, rest, batch_size=batch, seed=seed + 1)
+    return {**losses, "skipped": skipped + int(losses["skipped"]), "ae_steps": steps}
+
+
+def _improved(after: checks.CheckResult, before: checks.CheckResult) -> bool:
+    """Whether more auto-encoder steps moved the chart toward passing (a wider covered circle, fewer jumps)."""
+    a, b = after.figures, before.figures
+    return a["coverage"] > b["coverage"] + 0.02 or a["spikes"] < 0.8 * b["spikes"]
+
+
+@dataclass
+class FitOutcome:
+    """What :func:`fit_checked` leaves: the model to use (a restart's is a new object, with its own trainer),
+    the last training's losses, its check, and how it got there."""
+
+    model: LagNetViP
+    trainer: Trainer
+    losses: dict[str, float]
+    check: checks.CheckResult
+    restarts: int
+    train_on: int
+    ae_steps: int
+    sequences: int  # the training sequences (the held-out tails excluded)
+
+    def row(self) -> dict[str, float | int | str]:
+        """The columns of ``mbrl.csv`` this fit adds."""
+        return {**self.check.row(), "model_restarts": self.restarts, "model_train_on": self.train_on,
+                "model_ae_steps": self.ae_steps}
+
+
+def _diverged(error: TrainingDiverged) -> checks.CheckResult:
+    return checks.CheckResult({}, ("diverged",), ("diverged",), detail=str(error))
+
+
+def fit_checked(trainer: Trainer, episodes: list[datasets.Dataset], config: MBRLConfig, iteration: int, *,
+                fresh: bool, note: Callable[[str], None] = lambda message: None,
+                thresholds: checks.Thresholds | None = None) -> FitOutcome:
+    """Fit the model of ``trainer`` to ``episodes`` (all the run's real episodes) and check it; train on or
+    restart a bounded number of times while it fails (see the module docstring). ``note(message)`` hears
+    each decision; ``thresholds`` default to :data:`~world_model.mbrl.checks.DEFAULT_THRESHOLDS`.
+
+    Raises:
+        TrainingDiverged: every attempt's fit diverged (no usable model; the last committed iteration is kept).
+    """
+    from world_model.mbrl.collection import to_sequences
+
+    thresholds = checks.DEFAULT_THRESHOLDS if thresholds is None else thresholds
+    split = [checks.split_held_out(ep) for ep in episodes]
+    heads, tails = [h for h, _ in split], [t for _, t in split if t is not None]
+    data = TensorData(to_sequences(heads, config.sequence_length, config.stride))
+    batch = config.batch_size or trainer.model.run_config.train.batch_size
+    steps = max(config.model_steps, config.initial_model_steps // 4)
+    can_restart = not config.checkpoint
+    train_on = ae_steps = 0
+    losses: dict[str, float] = {}
+    for attempt in range(MAX_RESTARTS + 1):
+        if attempt:
+            model = fresh_model(config, iteration=iteration, attempt=attempt)
+            trainer, fresh = new_trainer(model), True
+        model = trainer.model
+        charts: list[checks.CheckResult] = []
+
+        def chart(m: LagNetViP = model, seen: list[checks.CheckResult] = charts) -> checks.CheckResult:
+            seen.append(checks.check_chart(m, heads, thresholds=thresholds))
+            return seen[-1]
+
+        try:
+            losses = train_model(trainer, data, config, iteration, fresh=fresh, chart=chart, note=note,
+                                 attempt=attempt)
+            ae_steps = int(losses.pop("ae_steps"))
+            if charts and not charts[-1].passed:  # stopped before the dynamics: restart
+                result = charts[-1]
+            else:
+                result = checks.check_model(model, heads, tails, thresholds=thresholds)
+            for r in range(1, TRAIN_ON + 1):
+                if result.passed or not result.chart_ok:  # a bad chart is not trained on: it restarts
+                    break
+                note(f"the model failed its check ({result.reason()}); training on {steps} steps ({r} of {TRAIN_ON})")
+                more = trainer.fit_steps(data, "joint", steps=steps, batch_size=batch,
+                                         seed=stage_seed(config.seed, iteration, "model", 100 * (attempt + 1) + r))
+                losses = {**more, "skipped": losses["skipped"] + more["skipped"]}
+                train_on += 1
+                result = checks.check_model(model, heads, tails, thresholds=thresholds)
+        except TrainingDiverged as e:
+            result = _diverged(e)
+        if result.passed or not (can_restart and attempt < MAX_RESTARTS):
+            break
+        note(f"the model failed its check ({result.reason()}); restarting from a new initialisation "
+             f"({attempt + 1} of {MAX_RESTARTS})")
+    if result.failed == ("diverged",):
+        raise TrainingDiverged(f"the model's fit diverged in each of its {attempt + 1} attempts; the last: "
+                               f"{result.detail}")
+    if not result.passed:
+        note(f"the model still fails its check after {attempt} restarts and {train_on} rounds of training on "
+             f"({result.reason()}); the loop goes on with it, and more data may fix it")
+    return FitOutcome(model, trainer, losses, result, attempt, train_on, ae_steps, len(data))

@@ -31,6 +31,7 @@ from safetensors.torch import save_file
 
 from world_model.model.config import Config
 from world_model.model.lagnetvip import LagNetViP
+from world_model.model.presets import SHIPPED
 
 __all__ = [
     "CheckpointError", "save", "load", "load_pretrained", "resolve_model", "read_metadata", "PRETRAINED",
@@ -42,8 +43,8 @@ FORMAT_VERSION = 2
 #: The first format version whose header holds ``tensors_sha256``.
 DIGEST_VERSION = 2
 PRETRAINED_DIR = Path(__file__).parents[1] / "pretrained"
-#: Shipped checkpoints by name.
-PRETRAINED = {"pendulum": "pendulum.safetensors", "acrobot": "acrobot.safetensors"}
+#: Shipped checkpoints by name (the system's): :data:`world_model.model.presets.SHIPPED`.
+PRETRAINED = SHIPPED
 
 
 class CheckpointError(ValueError):
@@ -207,8 +208,10 @@ def _read_header(path: Path) -> tuple[dict[str, str], Layout]:
             "give a .safetensors file written by lagnet train, or a shipped name "
             f"{sorted(PRETRAINED)}"
         )
-    # A file of fewer than 9 bytes is truncated whatever its first byte (a header length's low byte can be 0x80).
-    if not is_safetensors and ((head[:1] == b"\x80" and len(head) == 9) or head[:2] == b"PK"):
+    # pickle protocols 2-5 begin with 0x80 and the protocol's number (a truncated safetensors
+    # length can begin with 0x80 alone)
+    is_pickle = head[:1] == b"\x80" and head[1:2] in (b"\x02", b"\x03", b"\x04", b"\x05")
+    if not is_safetensors and (is_pickle or head[:2] == b"PK"):
         raise CheckpointError(
             f"{path} looks like a pickle / torch.save file; lagnet only loads safetensors checkpoints"
         )
@@ -310,6 +313,11 @@ def _config(path: Path, meta: dict[str, str]) -> Config:
     return config
 
 
+#: A config whose MLPs are at most this wide is built on the CPU to check a checkpoint's layout
+#: (a few MB at most); a wider one on the meta device first, so a corrupt header cannot allocate.
+EAGER_HIDDEN = 512
+
+
 def _model_layout(model_config) -> Layout | None:
     """The layout of a model of ``model_config``, built on the meta device (no memory allocated).
 
@@ -392,6 +400,10 @@ def load(
     if model is not None and model.config != config.model:
         raise CheckpointError(f"{path} was saved with a different model config: {config.model} vs {model.config}")
     found = {k[len("model.") :]: v for k, v in layout.items() if k.startswith("model.")}
+    if model is None and max(config.model.hidden, config.model.head_hidden) <= EAGER_HIDDEN:
+        # Small enough to build outright (it is built below anyway): the meta-device build of a
+        # large config costs seconds per process (it imports torch's compiler stack).
+        model = LagNetViP(config.model, run_config=config, training_meta=training)
     expected = _layout(model.state_dict()) if model is not None else _model_layout(config.model)
     if expected is not None:
         _check_layout(path, found, expected)
@@ -421,8 +433,14 @@ def load(
     return model.eval()
 
 
-def load_pretrained(name: str = "pendulum") -> LagNetViP:
-    """A shipped model: ``"pendulum"`` or ``"acrobot"``."""
+def load_pretrained(name: str | None = None) -> LagNetViP:
+    """A shipped model by its system's name (:data:`PRETRAINED`; None: the first declared system's).
+
+    The cartpole's is one model of both its tasks (a reward and termination head per task)."""
+    if name is None:
+        from lagnet_envs import systems
+
+        name = systems.names()[0]
     if name not in PRETRAINED:
         raise ValueError(f"no pretrained model {name!r}; shipped: {sorted(PRETRAINED)}")
     path = PRETRAINED_DIR / PRETRAINED[name]
@@ -432,7 +450,7 @@ def load_pretrained(name: str = "pendulum") -> LagNetViP:
 
 
 def resolve_model(checkpoint: str | os.PathLike | LagNetViP) -> LagNetViP:
-    """A model from a shipped name (``"pendulum"``, ``"acrobot"``), a path, or a model."""
+    """A model from a shipped name (:data:`PRETRAINED`: a system's), a path, or a model."""
     if isinstance(checkpoint, LagNetViP):
         return checkpoint.eval()  # a model declares its run config (a fresh one: the defaults)
     if isinstance(checkpoint, str) and checkpoint in PRETRAINED:
