@@ -374,9 +374,10 @@ def load(
 ) -> LagNetViP:
     """Load a checkpoint written by :func:`save`.
 
-    Everything is checked against the header before any weight is read or any model is
-    built: the config, the training metadata, and each tensor's name, shape and dtype
-    against a model of that config (so a corrupted ``hidden`` cannot ask for terabytes).
+    Everything is checked against the header before any weight is read: the config, the
+    training metadata, and each tensor's name, shape and dtype against a model of that config.
+    A config of MLPs at most :data:`EAGER_HIDDEN` wide is built outright for that (a few MB); a
+    wider one is first built on the meta device, so a corrupt header allocates nothing.
 
     Args:
         path: the ``.safetensors`` file.
