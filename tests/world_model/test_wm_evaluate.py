@@ -218,6 +218,20 @@ def test_encode_observations_is_encode_of_every_observation(system: str, coordin
         assert torch.equal(encode_observations(model, data, fit=False)[..., :q], whole[..., :q])
 
 
+def test_encode_observations_of_a_refining_prismatic_model() -> None:
+    """The cartpole's codec (a prismatic joint, each frame refined on the decoder) too."""
+    from world_model.training.evaluate import encode_observations
+
+    torch.manual_seed(0)
+    model = wm.LagNetViP(wm.preset("tiny-cartpole").model).eval()
+    assert model.config.refine >= 1
+    data = datasets.generate("cartpole", 5, 7, seed=3, policy="centred", task="swingup")
+    flat = torch.from_numpy(np.ascontiguousarray(data.obs.reshape(-1, *data.obs.shape[2:])))
+    with torch.no_grad():
+        whole = model.encode(flat).view(5, 7, -1)
+    assert torch.equal(encode_observations(model, data), whole)
+
+
 @pytest.mark.parametrize("size", [8, 17, 28, 32, 64])
 def test_flat_size_is_the_convolutions_output(size: int) -> None:
     from world_model.model.autoencoder import Encoder, FrameEncoder, flat_size

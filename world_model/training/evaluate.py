@@ -125,7 +125,7 @@ def _window_latents(model: LagNetViP, codes: tuple[torch.Tensor, torch.Tensor], 
                                            fit=fit) for lo in range(0, len(q), ENCODE_TRAJECTORIES)])
 
 
-def _flat_latents(model: LagNetViP, data: datasets.Dataset, z: torch.Tensor | None, *, fit: bool) -> np.ndarray:
+def _flat_latents(model: LagNetViP, data: datasets.Dataset, z: torch.Tensor | None, *, fit: bool) -> torch.Tensor:
     z = encode_observations(model, data, fit=fit) if z is None else z
     return z.reshape(-1, z.shape[-1])
 
