@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
-from wm_testutil import REPO, subprocess_env, usage_error
+from wm_testutil import REPO, interruptible, subprocess_env, usage_error
 
 from world_model import mbrl
 from world_model.cli import commands as cli
@@ -477,7 +477,7 @@ def test_an_interrupt_is_one_line_and_exit_130(tmp_path: Path) -> None:
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "world_model.cli", *argv(out)]
     proc = subprocess.Popen(cmd, cwd=REPO, env=subprocess_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+                            text=True, preexec_fn=interruptible)
     try:
         deadline = time.monotonic() + 120
         while not (out / "data/real-000-00.npz").exists() and proc.poll() is None:  # in the loop's work

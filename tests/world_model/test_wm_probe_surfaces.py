@@ -16,7 +16,7 @@ import pytest
 import torch
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
-from wm_testutil import REPO, state_dicts_equal, subprocess_env, usage_error
+from wm_testutil import REPO, interruptible, state_dicts_equal, subprocess_env, usage_error
 
 import lagnet_envs  # noqa: F401 - registers the ids
 import world_model as wm
@@ -93,7 +93,8 @@ def test_an_interrupted_plan_exits_130_and_keeps_the_earlier_outputs(used_out: P
 def test_sigint_in_plan_is_one_line_and_exit_130(used_out: Path) -> None:
     """A real SIGINT (Ctrl-C) once the first episode is done."""
     argv = [sys.executable, "-m", "world_model.cli", *plan_argv(used_out, "--overwrite", "--episodes", "100")]
-    proc = subprocess.Popen(argv, cwd=REPO, env=subprocess_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(argv, cwd=REPO, env=subprocess_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            preexec_fn=interruptible)
     seen = b""
     try:
         while b"1/100" not in seen:

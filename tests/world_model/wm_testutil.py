@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +26,13 @@ CHECKER_WARNINGS = [
     "ignore:.*Box observation space (minimum|maximum) value is.*infinity.*:UserWarning",
     "ignore:.*minimal resolution for an image is 36x36.*:UserWarning",
 ]
+
+
+def interruptible() -> None:
+    """``preexec_fn`` of a child that a test sends SIGINT: the default disposition, so the child's
+    Python raises KeyboardInterrupt even when this process was started in the background (a shell
+    starts background jobs with SIGINT ignored, and children inherit that)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def subprocess_env() -> dict[str, str]:
