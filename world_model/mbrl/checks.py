@@ -25,6 +25,15 @@ collected, reading only frames, actions and the model:
   (1 for a Lagrangian that is the true one up to its gauge); ``c_B`` is reported beside it.
 
 ``coverage``, ``velocity`` and ``v_scale`` apply to Lagrangian angle models; ``one_step`` to every model.
+
+Beside the checks, :func:`goal_gap` measures what no fit can mend: how far the goal of the energy-based
+controllers (the learned potential's maximum over the revolute joints) lies from every encoded frame.
+Where the data has no frames, the learned potential is an extrapolation: a pendulum whose first random
+episodes swing only +-65 deg about the bottom learns a flat top, its energy goal falls short of the true
+top's, and an energy controller swings to where the flat top begins and never reaches the goal, while
+every check above passes (they see only where the data is). A model whose goal lies outside the data
+(``goal_gap`` above ``Thresholds.max_goal_gap``) is not failed: the loop's next episodes explore there
+instead (:func:`world_model.mbrl.collection.explorer`).
 """
 
 from __future__ import annotations
@@ -41,7 +50,7 @@ from world_model.model.lagnetvip import LagNetViP
 from world_model.model.lagrangian import LagrangianDynamics, wrap_angle
 
 __all__ = ["CheckResult", "Thresholds", "DEFAULT_THRESHOLDS", "check_model", "check_chart", "split_held_out", "CHECKS",
-           "CHART_CHECKS"]
+           "CHART_CHECKS", "goal_gap", "goal_outside_data"]
 
 #: The checks, in the order they are reported; the chart's come first (they need only the encoder and decoder).
 #: A fit that diverged fails ``"diverged"`` instead (see :func:`world_model.mbrl.fit.fit_checked`).
@@ -69,6 +78,8 @@ class Thresholds:
             (per-pixel mean squared change, frames in [0, 1]).
         v_scale: ``v_scale`` fails outside ``[1 - v_scale, 1 + v_scale]``.
         energy_lag: steps between the two ends of each energy difference.
+        max_goal_gap: :func:`goal_outside_data` holds when the goal is farther than this (rad, on every
+            revolute joint's circle) from every encoded frame.
     """
 
     max_gap: float = math.pi / 6
@@ -80,6 +91,7 @@ class Thresholds:
     moving: float = 1e-3
     v_scale: float = 0.1
     energy_lag: int = 5
+    max_goal_gap: float = math.pi / 6
 
 
 DEFAULT_THRESHOLDS = Thresholds()
@@ -93,7 +105,7 @@ class CheckResult:
         figures: the measured numbers (``coverage``: 1 minus the widest empty arc over the circle;
             ``gap_crossings``: the share of steps between consecutive frames that pass over it;
             ``spikes``; ``max_speed`` (rad/s); ``one_step``; ``v_scale``, ``b_scale`` and ``energy_r2``,
-            the energy fit's explained variance).
+            the energy fit's explained variance; ``goal_gap``, :func:`goal_gap` (rad), not a check).
         failed: the checks that failed (a subset of ``CHECKS``, in their order).
         checked: the checks that applied to the model.
         detail: more about a failure (a fit that diverged: the trainer's message).
@@ -133,7 +145,7 @@ class CheckResult:
         f = self.figures
         return {"check": "pass" if self.passed else "+".join(self.failed),
                 **{f"check_{k}": float(f.get(k, float("nan"))) for k in ("coverage", "spikes", "one_step",
-                                                                          "v_scale")}}
+                                                                          "v_scale", "goal_gap")}}
 
 
 def split_held_out(episode: datasets.Dataset) -> tuple[datasets.Dataset, datasets.Dataset | None]:
@@ -306,6 +318,40 @@ def _energy_scale(model: LagNetViP, enc: _Encoded, episodes: list[datasets.Datas
     return abs(float(coef[0]) - 1.0) <= th.v_scale
 
 
+def _goal_gap(model: LagNetViP, enc: _Encoded) -> float:
+    from world_model.control.base import revolute_joints
+    from world_model.control.energy import potential_maximum
+
+    revolute = torch.tensor(revolute_joints(model))
+    q = torch.cat(enc.q)  # (F, n): every frame's configuration
+    if not bool(revolute.any()) or not len(q):
+        return float("nan")
+    goal = potential_maximum(model).q.cpu().to(q.dtype)
+    apart = wrap_angle(q[:, revolute] - goal[revolute]).abs().amax(-1)  # the farthest revolute joint, per frame
+    return float(apart.min()) if bool(torch.isfinite(apart).any()) else float("inf")
+
+
+@torch.no_grad()
+def goal_gap(model: LagNetViP, episodes: list[datasets.Dataset]) -> float:
+    """How far the goal of the energy-based controllers, the learned potential's maximum over the revolute
+    joints (:func:`world_model.control.energy.potential_maximum`), lies from the nearest encoded frame of
+    ``episodes``: the smallest over the frames of the largest revolute joint's angle to the goal (rad, in
+    ``[0, pi]``; prismatic joints are not compared). NaN for a model without an angle chart, a Lagrangian
+    or a revolute joint, or without frames; reads frames only, no true state."""
+    if not _applies(model) == CHECKS or not episodes:
+        return float("nan")
+    model.eval()
+    return _goal_gap(model, _Encoded(model, episodes))
+
+
+def goal_outside_data(model: LagNetViP, episodes: list[datasets.Dataset], *,
+                      thresholds: Thresholds = DEFAULT_THRESHOLDS) -> tuple[bool, float]:
+    """Whether the :func:`goal_gap` of ``model`` on ``episodes`` exceeds ``thresholds.max_goal_gap`` (the
+    learned potential there is an extrapolation: the data must go there), and the gap (rad)."""
+    gap = goal_gap(model, episodes)
+    return bool(gap > thresholds.max_goal_gap), gap
+
+
 def _applies(model: LagNetViP) -> tuple[str, ...]:
     if model.angles and isinstance(model.dynamics, LagrangianDynamics):
         return CHECKS
@@ -356,5 +402,7 @@ def check_model(model: LagNetViP, episodes: list[datasets.Dataset], held_out: li
         failed.append("one_step")
     if applies == CHECKS and not _energy_scale(model, enc, episodes, thresholds, figures):
         failed.append("v_scale")
+    if applies == CHECKS:
+        figures["goal_gap"] = _goal_gap(model, enc)
     checked = tuple(c for c in applies if c != "one_step" or held_out)
     return CheckResult(figures, tuple(failed), checked)

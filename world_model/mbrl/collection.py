@@ -14,7 +14,12 @@ from world_model.dream.wrappers import EncodeObservation
 from world_model.mbrl.config import EVAL_SEED, REAL_ENV_IDS, MBRLConfig, MBRLConfigError, stage_seed
 from world_model.model.lagnetvip import LagNetViP
 
-__all__ = ["EpisodeRecorder", "Collected", "collect", "evaluate_agent", "to_sequences", "planner", "check_planner"]
+__all__ = ["EpisodeRecorder", "Collected", "collect", "evaluate_agent", "to_sequences", "planner", "explorer",
+           "check_planner", "EXPLORE_MARGIN"]
+
+#: An exploring planner episode pumps the learned energy this fraction of the potential's range above the
+#: goal's (:func:`explorer`).
+EXPLORE_MARGIN = 0.1
 
 
 class EpisodeRecorder(gym.Wrapper):
@@ -82,6 +87,7 @@ class Collected(NamedTuple):
     episodes: list[datasets.Dataset]  # the last one cut short when collecting a number of steps
     returns: list[float]  # of the episodes that ended
     policy: str  # who acted: "random", "planner" or the agent's algorithm
+    explore: bool = False  # the planner explored (:func:`explorer`)
 
 
 def planner(model: LagNetViP, config: MBRLConfig, seed: int):
@@ -93,6 +99,22 @@ def planner(model: LagNetViP, config: MBRLConfig, seed: int):
     # a value table is the run's own: never cached outside --out (each fit's model is new anyway)
     options = {"cache": None} if name in CACHING_CONTROLLERS else {}
     return make_controller(name, model, seed=seed, **options)
+
+
+def explorer(model: LagNetViP, seed: int):
+    """The planner of an exploring episode, for a model whose goal lies outside the data
+    (:func:`world_model.mbrl.checks.goal_outside_data`): the energy controller with its goal energy
+    raised by ``EXPLORE_MARGIN`` of the learned potential's range. Where the data ends, the learned
+    potential is an extrapolation and its maximum, the goal energy, may fall short of the true top's;
+    pumping past it carries the motion through the goal's region (a pendulum over the top), so that
+    the next fit sees frames there. Near the goal the LQR still takes over, as it does for the plain
+    controller."""
+    from world_model.control import make_controller
+    from world_model.control.energy import Goal, potential_maximum
+
+    g = potential_maximum(model)
+    goal = Goal(g.q, g.energy + EXPLORE_MARGIN * g.energy_scale, g.energy_scale)
+    return make_controller("energy", model, seed=seed, goal=goal)
 
 
 def check_planner(config: MBRLConfig) -> None:
@@ -119,13 +141,15 @@ def check_planner(config: MBRLConfig) -> None:
         env.close()
 
 
-def _actor(model: LagNetViP, agent, config: MBRLConfig, seed: int, *, trained: bool, deterministic: bool):
+def _actor(model: LagNetViP, agent, config: MBRLConfig, seed: int, *, trained: bool, deterministic: bool,
+           explore: bool = False):
     """The real env and ``policy(obs)`` of the actor, with its ``start(seed)`` to call at each episode
-    and its name: the planner on pixels (once the model is ``trained``), the agent (stochastic unless
-    ``deterministic``) on encoded latents, or uniform random actions before there is either."""
+    and its name: the planner on pixels (once the model is ``trained``; the :func:`explorer` if
+    ``explore``), the agent (stochastic unless ``deterministic``) on encoded latents, or uniform random
+    actions before there is either."""
     if config.actor == "planner" and trained:
         env = EpisodeRecorder(gym.make(REAL_ENV_IDS[config.system]))
-        ctrl = planner(model, config, seed)
+        ctrl = explorer(model, seed) if explore else planner(model, config, seed)
         return env, env, (lambda obs: ctrl.predict(obs)[0]), ctrl.reset, "planner"
     env, recorder = _real_env(model, config.system)
     env.action_space.seed(seed)
@@ -135,16 +159,19 @@ def _actor(model: LagNetViP, agent, config: MBRLConfig, seed: int, *, trained: b
         config.algo
 
 
-def collect(model: LagNetViP, agent, config: MBRLConfig, iteration: int) -> Collected:
+def collect(model: LagNetViP, agent, config: MBRLConfig, iteration: int, *, explore: bool = False) -> Collected:
     """Real episodes with the actor (the agent's stochastic actions, or the planner; uniform random
     before there is either): ``initial_episodes`` in iteration 0, ``episodes`` later, or
-    ``real_steps`` steps in every iteration if that is set."""
+    ``real_steps`` steps in every iteration if that is set. ``explore``: a planner run's episodes are
+    the :func:`explorer`'s (ignored for an agent, or before there is a model)."""
     from stable_baselines3.common.utils import set_random_seed
 
     seed = stage_seed(config.seed, iteration, "collect")
     set_random_seed(seed)  # SB3 samples its stochastic actions from torch's global generator
     trained = iteration > 0 or bool(config.checkpoint)
-    env, recorder, policy, start, source = _actor(model, agent, config, seed, trained=trained, deterministic=False)
+    explore = explore and config.actor == "planner" and trained
+    env, recorder, policy, start, source = _actor(model, agent, config, seed, trained=trained, deterministic=False,
+                                                  explore=explore)
     episodes = config.initial_episodes if iteration == 0 else config.episodes
     rng = np.random.default_rng(seed)
     out: list[datasets.Dataset] = []
@@ -155,12 +182,12 @@ def collect(model: LagNetViP, agent, config: MBRLConfig, iteration: int) -> Coll
         start(s)
         total, ended = _play(env, policy, s, (config.real_steps - used) if config.real_steps else None)
         out.append(recorder.episode({"policy": source, "iteration": iteration, "episode": len(out), "seed": s,
-                                     "ended": ended}))
+                                     "ended": ended, "explore": explore}))
         used += out[-1].horizon - 1
         if ended:
             returns.append(total)
     env.close()
-    return Collected(out, returns, source)
+    return Collected(out, returns, source, explore)
 
 
 def evaluate_agent(model: LagNetViP, agent, config: MBRLConfig, seeds: list[int] | None = None) -> list[float]:

@@ -9,7 +9,10 @@ an agent, and there is no dream stage (as PETS). Iteration ``k``:
    :class:`~world_model.dream.wrappers.EncodeObservation` with the current model; the actions
    come from the current agent (stochastic), or are uniform random while there is no agent
    yet. Each episode is stored whole, as a one-trajectory
-   :class:`lagnet_envs.datasets.Dataset` (``data/real-KKK-EE.npz``).
+   :class:`lagnet_envs.datasets.Dataset` (``data/real-KKK-EE.npz``). A planner run whose model's goal
+   lies outside the data so far (:func:`~world_model.mbrl.checks.goal_outside_data`: its potential
+   there is an extrapolation, which no fit mends) explores instead: the energy controller pumps past
+   the goal's energy (:func:`~world_model.mbrl.collection.explorer`; ``mbrl.csv``'s ``collect_explore``).
 2. **model**: all real episodes so far are cut into sequences of ``sequence_length``
    observations (every ``stride``-th start) and the world model is optimised on them for
    ``model_steps`` steps by the one trainer of ``lagnet train``
@@ -64,6 +67,7 @@ while it works, and another ``lagnet mbrl`` on the same directory is refused.
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 import time
@@ -78,8 +82,9 @@ from tqdm.auto import tqdm
 
 from lagnet_envs import datasets
 from world_model.device import resolve_device
+from world_model.mbrl import checks
 from world_model.mbrl.agents import load_run_agent, save_run_agent, train_agent
-from world_model.mbrl.collection import check_planner, collect, evaluate_agent
+from world_model.mbrl.collection import EXPLORE_MARGIN, check_planner, collect, evaluate_agent
 from world_model.mbrl.config import MBRLConfig
 from world_model.mbrl.fit import fit_checked, fresh_model, new_trainer, run_model_config
 from world_model.mbrl.outputs import check_committed_files, commit, derived_outputs, run_label
@@ -233,7 +238,14 @@ def _iteration(out: Path, config: MBRLConfig, st: _State, note, say=lambda messa
         return round(clock[-1] - clock[-2], 3)
 
     note("collecting real episodes")
-    got = collect(st.model, st.agent, config, k)
+    explore = False
+    if config.actor == "planner" and st.episodes:  # the goal outside the data: no fit mends that, exploring does
+        explore, gap = checks.goal_outside_data(st.model, st.episodes)
+        if explore:
+            say(f"mbrl iteration {k + 1}: the goal is {math.degrees(gap):.0f} deg from every frame so far; this "
+                f"iteration's episodes explore (the energy pumped {100 * EXPLORE_MARGIN:.0f} % of V's range above "
+                "the goal's)")
+    got = collect(st.model, st.agent, config, k, explore=explore)
     data_files = list(st.files["data"])
     for e, ep in enumerate(got.episodes):
         name = episode_name(k, e)
@@ -263,7 +275,7 @@ def _iteration(out: Path, config: MBRLConfig, st: _State, note, say=lambda messa
     real_steps = sum(ep.horizon - 1 for ep in st.episodes)
     row: dict[str, Any] = {
         "iteration": k + 1, "real_steps": real_steps, "episodes": len(st.episodes),
-        "collect_policy": got.policy,
+        "collect_policy": got.policy, "collect_explore": int(got.explore),
         "collect_return": float(np.mean(got.returns)) if got.returns else float("nan"),
         "collect_return_std": float(np.std(got.returns)) if got.returns else float("nan"),
         "eval_return": float(np.mean(evals)) if evals else float("nan"),
