@@ -121,6 +121,96 @@ def test_a_chart_that_the_data_does_not_cover_is_not_failed(shipped) -> None:
     assert result.passed, result.figures
 
 
+def _bottom_swings(limit: float = 0.9) -> list:
+    """Episodes of small swings within ``limit`` rad of the bottom (chosen by the true state, for the test only)."""
+    from lagnet_envs import datasets
+
+    data = datasets.generate("pendulum", 200, 40, policy="zero", init="wide", seed=0)
+    off_bottom = np.abs(np.angle(np.exp(1j * (data.states[..., 0] - np.pi)))).max(1)
+    keep = np.flatnonzero(off_bottom < limit)[:4]
+    assert len(keep) == 4
+    return [datasets.Dataset(data.frames[keep], data.actions[keep], data.rewards[keep], data.terminated[keep],
+                             data.states[keep], meta=data.meta)]
+
+
+def test_the_goal_inside_the_data_is_not_flagged(shipped, split) -> None:
+    """Random-torque episodes that reach the top: the shipped model's goal (the top) is among the frames."""
+    heads, tails = split
+    outside, gap = checks.goal_outside_data(shipped, heads)
+    assert not outside and gap < 0.05, gap
+    result = checks.check_model(shipped, heads, tails)
+    assert result.figures["goal_gap"] == pytest.approx(gap) and result.row()["check_goal_gap"] == pytest.approx(gap)
+
+
+def test_a_goal_the_data_never_reaches_is_flagged_without_failing_the_model(shipped) -> None:
+    """Swings within 0.9 rad of the bottom: the goal is more than pi - 0.9 rad from every frame; the model is
+    still a good one (the checks pass): the data, not the fit, must change."""
+    episodes = _bottom_swings(0.9)
+    outside, gap = checks.goal_outside_data(shipped, episodes)
+    assert outside and np.pi - 0.9 - 0.05 < gap <= np.pi, gap
+    assert checks.check_model(shipped, episodes, []).passed
+    assert not checks.goal_outside_data(shipped, episodes, thresholds=checks.Thresholds(max_goal_gap=np.pi))[0]
+
+
+def test_a_chart_with_a_hole_at_the_goal_is_flagged(shipped, split) -> None:
+    """A chart scrambled on purpose: the frames within 0.8 rad of the top are pushed out to 0.8 rad, so no
+    encoded frame lies near the potential's maximum although the motion passes the top."""
+    heads, _ = split
+    _scramble(shipped, lambda q: torch.where(q.abs() < 0.8, 0.8 * torch.where(q < 0, -1.0, 1.0), q))
+    outside, gap = checks.goal_outside_data(shipped, heads)
+    assert outside and gap > 0.6, gap
+
+
+def test_goal_gap_does_not_apply_without_an_angle_chart(split) -> None:
+    from world_model.model.lagnetvip import build
+
+    heads, _ = split
+    baseline = build(wm.preset("tiny-pendulum"))  # euclidean coordinates: no angle, no goal on the circle
+    assert np.isnan(checks.goal_gap(baseline, heads))
+    assert checks.goal_outside_data(baseline, heads) == (False, pytest.approx(float("nan"), nan_ok=True))
+
+
+def test_the_explorer_pumps_past_the_goal_energy(shipped) -> None:
+    from world_model.control.energy import potential_maximum
+    from world_model.mbrl import collection
+
+    goal = potential_maximum(shipped)
+    explorer = collection.explorer(shipped, seed=0)
+    assert explorer.goal.energy == pytest.approx(goal.energy + collection.EXPLORE_MARGIN * goal.energy_scale)
+    assert torch.equal(explorer.goal.q, goal.q)
+
+
+def test_a_planner_loop_explores_when_its_goal_is_outside_the_data(monkeypatch, tmp_path: Path) -> None:
+    """The loop asks goal_outside_data before a planner collects: the episodes are the explorer's, and the
+    csv and the episodes say so; a resumed run decides the same from what is on disk."""
+    from world_model.mbrl import collection
+
+    asked = []
+
+    def outside(model, episodes, **kwargs):
+        asked.append(len(episodes))
+        return True, 3.0
+
+    monkeypatch.setattr(checks, "goal_outside_data", outside)
+    made = []
+    real_explorer = collection.explorer
+    monkeypatch.setattr(collection, "explorer", lambda model, seed: made.append(seed) or real_explorer(model, seed))
+    config = mbrl.default_config("pendulum", "tiny", actor="planner", controller="energy", iterations=3)
+    lenient = checks.Thresholds(max_gap=2 * np.pi, spike=1e9, max_one_step=np.inf, v_scale=np.inf)
+    monkeypatch.setattr(checks, "DEFAULT_THRESHOLDS", lenient)
+    straight = mbrl.run(config, tmp_path / "straight", progress=False)
+    rows = _rows(tmp_path / "straight")
+    assert [r["collect_policy"] for r in rows] == ["random", "planner", "planner"]
+    assert [r["collect_explore"] for r in rows] == ["0", "1", "1"]
+    assert asked == [1, 2] and len(made) == 2
+    from lagnet_envs import datasets
+
+    assert datasets.load(tmp_path / "straight" / "data" / "real-001-00.npz").meta["explore"] is True
+    mbrl.run(config, tmp_path / "resumed", progress=False, stop_after=2)
+    resumed = mbrl.run(config, tmp_path / "resumed", resume=True, progress=False)
+    assert resumed.history == straight.history
+
+
 def test_a_scrambled_first_model_is_caught_and_restarted(monkeypatch, shipped, split) -> None:
     """fit_checked on a model whose chart is scrambled: the check fails, a new initialisation is fitted."""
     heads, _ = split

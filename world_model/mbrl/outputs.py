@@ -34,8 +34,10 @@ __all__ = ["sync_outputs", "plot_curve", "run_label"]
 
 
 def _csv_text(rows: list[dict[str, Any]]) -> str:
+    """The rows as CSV; the columns of every row, in the order they first appear (a run resumed by a
+    newer lagnet may add columns: its earlier rows leave them empty)."""
     f = io.StringIO(newline="")
-    writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+    writer = csv.DictWriter(f, fieldnames=list(dict.fromkeys(k for row in rows for k in row)))
     writer.writeheader()
     writer.writerows(rows)
     return f.getvalue()
