@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -50,7 +50,7 @@ from world_model.model.lagnetvip import LagNetViP
 from world_model.model.lagrangian import LagrangianDynamics, wrap_angle
 
 __all__ = ["CheckResult", "Thresholds", "DEFAULT_THRESHOLDS", "check_model", "check_chart", "split_held_out", "CHECKS",
-           "CHART_CHECKS", "goal_gap", "goal_outside_data"]
+           "CHART_CHECKS", "goal_gap", "goal_outside_data", "GoalGap"]
 
 #: The checks, in the order they are reported; the chart's come first (they need only the encoder and decoder).
 #: A fit that diverged fails ``"diverged"`` instead (see :func:`world_model.mbrl.fit.fit_checked`).
@@ -338,18 +338,36 @@ def goal_gap(model: LagNetViP, episodes: list[datasets.Dataset]) -> float:
     ``episodes``: the smallest over the frames of the largest revolute joint's angle to the goal (rad, in
     ``[0, pi]``; prismatic joints are not compared). NaN for a model without an angle chart, a Lagrangian
     or a revolute joint, or without frames; reads frames only, no true state."""
-    if not _applies(model) == CHECKS or not episodes:
-        return float("nan")
-    model.eval()
-    return _goal_gap(model, _Encoded(model, episodes))
+    return goal_outside_data(model, episodes).gap
 
 
+class GoalGap(NamedTuple):
+    """What :func:`goal_outside_data` found: ``outside`` (the gap exceeds the threshold), the ``gap`` (rad) and
+    the fastest encoded revolute speed of the data (``max_speed``, rad/s; NaN where the gap is)."""
+
+    outside: bool
+    gap: float
+    max_speed: float
+
+
+@torch.no_grad()
 def goal_outside_data(model: LagNetViP, episodes: list[datasets.Dataset], *,
-                      thresholds: Thresholds = DEFAULT_THRESHOLDS) -> tuple[bool, float]:
+                      thresholds: Thresholds = DEFAULT_THRESHOLDS) -> GoalGap:
     """Whether the :func:`goal_gap` of ``model`` on ``episodes`` exceeds ``thresholds.max_goal_gap`` (the
-    learned potential there is an extrapolation: the data must go there), and the gap (rad)."""
-    gap = goal_gap(model, episodes)
-    return bool(gap > thresholds.max_goal_gap), gap
+    learned potential there is an extrapolation: the data must go there), the gap, and the data's fastest
+    encoded revolute speed."""
+    from world_model.control.base import revolute_joints
+
+    if not _applies(model) == CHECKS or not episodes:
+        return GoalGap(False, float("nan"), float("nan"))
+    model.eval()
+    enc = _Encoded(model, episodes)
+    gap = _goal_gap(model, enc)
+    n = model.config.q_dim
+    revolute = torch.tensor(revolute_joints(model))
+    speeds = torch.cat([z[:, n:][:, revolute] for z in enc.z]).abs()
+    speed = float(speeds.max()) if speeds.numel() else float("nan")
+    return GoalGap(bool(gap > thresholds.max_goal_gap), gap, speed)
 
 
 def _applies(model: LagNetViP) -> tuple[str, ...]:

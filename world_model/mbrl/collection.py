@@ -3,6 +3,7 @@ and cutting episodes into the world model's training sequences."""
 
 from __future__ import annotations
 
+import math
 from typing import Any, NamedTuple
 
 import gymnasium as gym
@@ -10,16 +11,18 @@ import numpy as np
 import torch
 
 from lagnet_envs import datasets
+from world_model.control.energy import EnergyController
 from world_model.dream.wrappers import EncodeObservation
 from world_model.mbrl.config import EVAL_SEED, REAL_ENV_IDS, MBRLConfig, MBRLConfigError, stage_seed
 from world_model.model.lagnetvip import LagNetViP
 
 __all__ = ["EpisodeRecorder", "Collected", "collect", "evaluate_agent", "to_sequences", "planner", "explorer",
-           "check_planner", "EXPLORE_MARGIN"]
+           "Explorer", "check_planner", "EXPLORE_SPEEDUP"]
 
-#: An exploring planner episode pumps the learned energy this fraction of the potential's range above the
-#: goal's (:func:`explorer`).
-EXPLORE_MARGIN = 0.1
+#: An exploring episode pumps only below this multiple of the fastest encoded speed of the data so far.
+EXPLORE_SPEEDUP = 2.0
+
+
 
 
 class EpisodeRecorder(gym.Wrapper):
@@ -101,20 +104,54 @@ def planner(model: LagNetViP, config: MBRLConfig, seed: int):
     return make_controller(name, model, seed=seed, **options)
 
 
-def explorer(model: LagNetViP, seed: int):
+class Explorer(EnergyController):
     """The planner of an exploring episode, for a model whose goal lies outside the data
-    (:func:`world_model.mbrl.checks.goal_outside_data`): the energy controller with its goal energy
-    raised by ``EXPLORE_MARGIN`` of the learned potential's range. Where the data ends, the learned
-    potential is an extrapolation and its maximum, the goal energy, may fall short of the true top's;
-    pumping past it carries the motion through the goal's region (a pendulum over the top), so that
-    the next fit sees frames there. Near the goal the LQR still takes over, as it does for the plain
-    controller."""
-    from world_model.control import make_controller
-    from world_model.control.energy import Goal, potential_maximum
+    (:func:`world_model.mbrl.checks.goal_outside_data`). Where the data ends the learned potential
+    is an extrapolation, and its maximum, the goal energy, may fall far short of the true top's: the
+    energy controller then swings only to where the extrapolated potential flattens. The explorer
+    instead pumps at the full input in the direction that adds energy (the sign of the learned
+    ``w(q)^T q_dot`` of :class:`~world_model.control.energy.EnergyController`), whatever the learned
+    energy says, until the encoded configuration has come within ``reach`` (rad, every revolute
+    joint) of the goal in this episode; from then on it is the energy controller (which brakes to the
+    goal's energy and catches with its LQR). Its episodes carry the motion through the goal's region,
+    so the next fit sees frames there. A chart that never encodes the goal's region must not spin the
+    motion up without end: the pump also stops while an encoded revolute speed exceeds ``max_speed``
+    (the loop's: twice the fastest encoded speed of its data, :data:`EXPLORE_SPEEDUP`).
+    """
 
-    g = potential_maximum(model)
-    goal = Goal(g.q, g.energy + EXPLORE_MARGIN * g.energy_scale, g.energy_scale)
-    return make_controller("energy", model, seed=seed, goal=goal)
+    def __init__(self, model: LagNetViP, *, reach: float, max_speed: float = math.inf, seed: int = 0,
+                 **options: Any) -> None:
+        super().__init__(model, seed=seed, **options)
+        self.reach, self.max_speed = float(reach), float(max_speed)
+        self._reached: torch.Tensor | None = None  # (N,) per env: has the episode come within reach yet
+
+    def _forget(self, rows: np.ndarray | None) -> None:
+        super()._forget(rows)
+        if rows is None or self._reached is None:
+            self._reached = None
+        else:
+            self._reached[torch.as_tensor(rows, device=self._reached.device)] = False
+
+    def act(self, z: torch.Tensor) -> torch.Tensor:
+        n = self.model.config.q_dim
+        far = self.deviation(z)[:, :n][:, self.revolute].abs().amax(-1)  # the farthest revolute joint's angle
+        reached = far < self.reach
+        if self._reached is not None and len(self._reached) == len(z):
+            reached = reached | self._reached
+        self._reached = reached
+        w, _ = self._response(z[:, :n])
+        power = (w.transpose(1, 2) @ z[:, n:, None])[..., 0]  # (N, m): dE/dt per unit input
+        pump = torch.where(power >= 0, self.high, self.low)
+        fast = z[:, n:][:, self.revolute].abs().amax(-1) > self.max_speed
+        return torch.where((reached | fast)[:, None], super().act(z), pump)
+
+
+def explorer(model: LagNetViP, seed: int, *, reach: float | None = None, max_speed: float = math.inf) -> Explorer:
+    """The :class:`Explorer` of ``model``; ``reach`` defaults to the check's ``max_goal_gap``."""
+    from world_model.mbrl.checks import DEFAULT_THRESHOLDS
+
+    return Explorer(model, reach=DEFAULT_THRESHOLDS.max_goal_gap if reach is None else reach, max_speed=max_speed,
+                    seed=seed)
 
 
 def check_planner(config: MBRLConfig) -> None:
@@ -142,14 +179,14 @@ def check_planner(config: MBRLConfig) -> None:
 
 
 def _actor(model: LagNetViP, agent, config: MBRLConfig, seed: int, *, trained: bool, deterministic: bool,
-           explore: bool = False):
+           explore: float | None = None):
     """The real env and ``policy(obs)`` of the actor, with its ``start(seed)`` to call at each episode
-    and its name: the planner on pixels (once the model is ``trained``; the :func:`explorer` if
-    ``explore``), the agent (stochastic unless ``deterministic``) on encoded latents, or uniform random
-    actions before there is either."""
+    and its name: the planner on pixels (once the model is ``trained``; the :func:`explorer` up to
+    the speed ``explore`` if that is given), the agent (stochastic unless ``deterministic``) on encoded
+    latents, or uniform random actions before there is either."""
     if config.actor == "planner" and trained:
         env = EpisodeRecorder(gym.make(REAL_ENV_IDS[config.system]))
-        ctrl = explorer(model, seed) if explore else planner(model, config, seed)
+        ctrl = explorer(model, seed, max_speed=explore) if explore is not None else planner(model, config, seed)
         return env, env, (lambda obs: ctrl.predict(obs)[0]), ctrl.reset, "planner"
     env, recorder = _real_env(model, config.system)
     env.action_space.seed(seed)
@@ -159,17 +196,19 @@ def _actor(model: LagNetViP, agent, config: MBRLConfig, seed: int, *, trained: b
         config.algo
 
 
-def collect(model: LagNetViP, agent, config: MBRLConfig, iteration: int, *, explore: bool = False) -> Collected:
+def collect(model: LagNetViP, agent, config: MBRLConfig, iteration: int, *,
+            explore: float | None = None) -> Collected:
     """Real episodes with the actor (the agent's stochastic actions, or the planner; uniform random
     before there is either): ``initial_episodes`` in iteration 0, ``episodes`` later, or
-    ``real_steps`` steps in every iteration if that is set. ``explore``: a planner run's episodes are
-    the :func:`explorer`'s (ignored for an agent, or before there is a model)."""
+    ``real_steps`` steps in every iteration if that is set. ``explore`` (a speed, rad/s): a planner run's
+    episodes are the :func:`explorer`'s, pumping below that speed (ignored for an agent, or before there
+    is a model)."""
     from stable_baselines3.common.utils import set_random_seed
 
     seed = stage_seed(config.seed, iteration, "collect")
     set_random_seed(seed)  # SB3 samples its stochastic actions from torch's global generator
     trained = iteration > 0 or bool(config.checkpoint)
-    explore = explore and config.actor == "planner" and trained
+    explore = explore if config.actor == "planner" and trained else None
     env, recorder, policy, start, source = _actor(model, agent, config, seed, trained=trained, deterministic=False,
                                                   explore=explore)
     episodes = config.initial_episodes if iteration == 0 else config.episodes
@@ -182,12 +221,12 @@ def collect(model: LagNetViP, agent, config: MBRLConfig, iteration: int, *, expl
         start(s)
         total, ended = _play(env, policy, s, (config.real_steps - used) if config.real_steps else None)
         out.append(recorder.episode({"policy": source, "iteration": iteration, "episode": len(out), "seed": s,
-                                     "ended": ended, "explore": explore}))
+                                     "ended": ended, "explore": explore is not None}))
         used += out[-1].horizon - 1
         if ended:
             returns.append(total)
     env.close()
-    return Collected(out, returns, source, explore)
+    return Collected(out, returns, source, explore is not None)
 
 
 def evaluate_agent(model: LagNetViP, agent, config: MBRLConfig, seeds: list[int] | None = None) -> list[float]:

@@ -177,10 +177,13 @@ def _diverged(error: TrainingDiverged) -> checks.CheckResult:
 
 def fit_checked(trainer: Trainer, episodes: list[datasets.Dataset], config: MBRLConfig, iteration: int, *,
                 fresh: bool, note: Callable[[str], None] = lambda message: None,
-                thresholds: checks.Thresholds | None = None) -> FitOutcome:
+                thresholds: checks.Thresholds | None = None, explored: bool = False) -> FitOutcome:
     """Fit the model of ``trainer`` to ``episodes`` (all the run's real episodes) and check it; train on or
     restart a bounded number of times while it fails (see the module docstring). ``note(message)`` hears
     each decision; ``thresholds`` default to :data:`~world_model.mbrl.checks.DEFAULT_THRESHOLDS`.
+    ``explored``: the newest episodes explored where the data had no frames (a planner's
+    :func:`~world_model.mbrl.collection.explorer`): ``model_steps`` of fine-tuning are for more of the
+    same, so a model that is not fresh first trains one round of training on's steps (``model_train_on``).
 
     Raises:
         TrainingDiverged: every attempt's fit diverged (no usable model; the last committed iteration is kept).
@@ -212,6 +215,12 @@ def fit_checked(trainer: Trainer, episodes: list[datasets.Dataset], config: MBRL
             losses = train_model(trainer, data, config, iteration, fresh=fresh, chart=chart, note=note,
                                  attempt=attempt)
             ae_steps = int(losses.pop("ae_steps"))
+            if explored and not fresh and not attempt:
+                note(f"the newest episodes explored where the data had no frames; training on {steps} steps")
+                more = trainer.fit_steps(data, "joint", steps=steps, batch_size=batch,
+                                         seed=stage_seed(config.seed, iteration, "model", 100))
+                losses = {**more, "skipped": losses["skipped"] + more["skipped"]}
+                train_on += 1
             if charts and not charts[-1].passed:  # stopped before the dynamics: restart
                 result = charts[-1]
             else:

@@ -11,8 +11,9 @@ an agent, and there is no dream stage (as PETS). Iteration ``k``:
    yet. Each episode is stored whole, as a one-trajectory
    :class:`lagnet_envs.datasets.Dataset` (``data/real-KKK-EE.npz``). A planner run whose model's goal
    lies outside the data so far (:func:`~world_model.mbrl.checks.goal_outside_data`: its potential
-   there is an extrapolation, which no fit mends) explores instead: the energy controller pumps past
-   the goal's energy (:func:`~world_model.mbrl.collection.explorer`; ``mbrl.csv``'s ``collect_explore``).
+   there is an extrapolation, which no fit mends) explores instead: it pumps energy at the full input
+   until the motion reaches the goal (:func:`~world_model.mbrl.collection.explorer`; ``mbrl.csv``'s
+   ``collect_explore``).
 2. **model**: all real episodes so far are cut into sequences of ``sequence_length``
    observations (every ``stride``-th start) and the world model is optimised on them for
    ``model_steps`` steps by the one trainer of ``lagnet train``
@@ -84,7 +85,7 @@ from lagnet_envs import datasets
 from world_model.device import resolve_device
 from world_model.mbrl import checks
 from world_model.mbrl.agents import load_run_agent, save_run_agent, train_agent
-from world_model.mbrl.collection import EXPLORE_MARGIN, check_planner, collect, evaluate_agent
+from world_model.mbrl.collection import EXPLORE_SPEEDUP, check_planner, collect, evaluate_agent
 from world_model.mbrl.config import MBRLConfig
 from world_model.mbrl.fit import fit_checked, fresh_model, new_trainer, run_model_config
 from world_model.mbrl.outputs import check_committed_files, commit, derived_outputs, run_label
@@ -238,13 +239,14 @@ def _iteration(out: Path, config: MBRLConfig, st: _State, note, say=lambda messa
         return round(clock[-1] - clock[-2], 3)
 
     note("collecting real episodes")
-    explore = False
+    explore = None
     if config.actor == "planner" and st.episodes:  # the goal outside the data: no fit mends that, exploring does
-        explore, gap = checks.goal_outside_data(st.model, st.episodes)
-        if explore:
-            say(f"mbrl iteration {k + 1}: the goal is {math.degrees(gap):.0f} deg from every frame so far; this "
-                f"iteration's episodes explore (the energy pumped {100 * EXPLORE_MARGIN:.0f} % of V's range above "
-                "the goal's)")
+        goal = checks.goal_outside_data(st.model, st.episodes)
+        if goal.outside:
+            explore = EXPLORE_SPEEDUP * goal.max_speed
+            say(f"mbrl iteration {k + 1}: the goal is {math.degrees(goal.gap):.0f} deg from every frame so far; "
+                f"this iteration's episodes explore (full input, adding energy, until they reach the goal; below "
+                f"{explore:.1f} rad/s)")
     got = collect(st.model, st.agent, config, k, explore=explore)
     data_files = list(st.files["data"])
     for e, ep in enumerate(got.episodes):
@@ -254,7 +256,7 @@ def _iteration(out: Path, config: MBRLConfig, st: _State, note, say=lambda messa
     st.episodes += got.episodes
     t_collect = lap()
     note("training the world model")
-    fitted = fit_checked(st.trainer, st.episodes, config, k, fresh=st.fresh,
+    fitted = fit_checked(st.trainer, st.episodes, config, k, fresh=st.fresh, explored=got.explore,
                          note=lambda message: say(f"mbrl iteration {k + 1}: {message}"))
     st.model, st.trainer, st.fresh, losses = fitted.model, fitted.trainer, False, fitted.losses
     model_file = checkpoint_names(k)["model"]
