@@ -136,8 +136,9 @@ def _bottom_swings(limit: float = 0.9) -> list:
 def test_the_goal_inside_the_data_is_not_flagged(shipped, split) -> None:
     """Random-torque episodes that reach the top: the shipped model's goal (the top) is among the frames."""
     heads, tails = split
-    outside, gap = checks.goal_outside_data(shipped, heads)
+    outside, gap, speed = checks.goal_outside_data(shipped, heads)
     assert not outside and gap < 0.05, gap
+    assert 3.0 < speed < 20.0  # random torques from anywhere on the circle: falls from near the top
     result = checks.check_model(shipped, heads, tails)
     assert result.figures["goal_gap"] == pytest.approx(gap) and result.row()["check_goal_gap"] == pytest.approx(gap)
 
@@ -146,8 +147,9 @@ def test_a_goal_the_data_never_reaches_is_flagged_without_failing_the_model(ship
     """Swings within 0.9 rad of the bottom: the goal is more than pi - 0.9 rad from every frame; the model is
     still a good one (the checks pass): the data, not the fit, must change."""
     episodes = _bottom_swings(0.9)
-    outside, gap = checks.goal_outside_data(shipped, episodes)
+    outside, gap, speed = checks.goal_outside_data(shipped, episodes)
     assert outside and np.pi - 0.9 - 0.05 < gap <= np.pi, gap
+    assert speed < 2 * np.sqrt(5 / 0.333 * (1 - np.cos(0.9)))  # at most a swing of 0.9 rad's (true D, V)
     assert checks.check_model(shipped, episodes, []).passed
     assert not checks.goal_outside_data(shipped, episodes, thresholds=checks.Thresholds(max_goal_gap=np.pi))[0]
 
@@ -157,7 +159,7 @@ def test_a_chart_with_a_hole_at_the_goal_is_flagged(shipped, split) -> None:
     encoded frame lies near the potential's maximum although the motion passes the top."""
     heads, _ = split
     _scramble(shipped, lambda q: torch.where(q.abs() < 0.8, 0.8 * torch.where(q < 0, -1.0, 1.0), q))
-    outside, gap = checks.goal_outside_data(shipped, heads)
+    outside, gap, _ = checks.goal_outside_data(shipped, heads)
     assert outside and gap > 0.6, gap
 
 
@@ -167,17 +169,41 @@ def test_goal_gap_does_not_apply_without_an_angle_chart(split) -> None:
     heads, _ = split
     baseline = build(wm.preset("tiny-pendulum"))  # euclidean coordinates: no angle, no goal on the circle
     assert np.isnan(checks.goal_gap(baseline, heads))
-    assert checks.goal_outside_data(baseline, heads) == (False, pytest.approx(float("nan"), nan_ok=True))
+    assert not checks.goal_outside_data(baseline, heads).outside
 
 
-def test_the_explorer_pumps_past_the_goal_energy(shipped) -> None:
-    from world_model.control.energy import potential_maximum
+def test_the_explorer_pumps_at_the_full_input_until_it_reaches_the_goal(shipped) -> None:
+    """At the bottom the explorer pushes with the full input in the direction of the motion (the energy
+    controller would too, but less once its energy is near the goal's); within reach of the goal, and
+    from then on in the episode, it acts as the energy controller; above max_speed it does not pump."""
+    from world_model.control import make_controller
     from world_model.mbrl import collection
 
-    goal = potential_maximum(shipped)
     explorer = collection.explorer(shipped, seed=0)
-    assert explorer.goal.energy == pytest.approx(goal.energy + collection.EXPLORE_MARGIN * goal.energy_scale)
-    assert torch.equal(explorer.goal.q, goal.q)
+    plain = make_controller("energy", shipped, seed=0)
+    assert explorer.reach == checks.DEFAULT_THRESHOLDS.max_goal_gap
+    goal = float(plain.goal.q[0])
+    bottom = wrap_angle(torch.tensor(goal + np.pi)).item()
+    # at the bottom with 1 % of V's range less energy than the goal's: the plain controller hardly pumps
+    q = torch.tensor([[bottom]])
+    with torch.no_grad():
+        d, v = shipped.dynamics.inertia(q)[0][0, 0, 0], shipped.dynamics.potential(q)[0][0]
+    g = plain.goal
+    speed = float(torch.sqrt(2 * (g.energy - 0.01 * g.energy_scale - v) / d))
+    z = torch.tensor([[bottom, speed], [bottom, -speed]])
+    explorer.reset()
+    pump = explorer.act(z)
+    assert torch.equal(pump.abs(), torch.full_like(pump, float(explorer.high[0])))
+    assert torch.sign(pump[0]) == -torch.sign(pump[1])
+    assert (plain.act(z).abs() < pump.abs()).all()
+    near = torch.tensor([[goal + 0.1, 0.0], [bottom, speed]])
+    torch.testing.assert_close(explorer.act(near)[0], plain.act(near)[0])  # reached: the energy controller
+    torch.testing.assert_close(explorer.act(z)[0], plain.act(z)[0])  # and it stays so in the episode
+    assert torch.equal(explorer.act(z)[1], pump[1])  # the other env has not reached the goal
+    explorer.reset()
+    assert torch.equal(explorer.act(z), pump)  # a new episode pumps again
+    slow = collection.explorer(shipped, seed=0, max_speed=0.5 * speed)
+    torch.testing.assert_close(slow.act(z), plain.act(z))
 
 
 def test_a_planner_loop_explores_when_its_goal_is_outside_the_data(monkeypatch, tmp_path: Path) -> None:
@@ -189,12 +215,13 @@ def test_a_planner_loop_explores_when_its_goal_is_outside_the_data(monkeypatch, 
 
     def outside(model, episodes, **kwargs):
         asked.append(len(episodes))
-        return True, 3.0
+        return checks.GoalGap(True, 3.0, 1.5)
 
     monkeypatch.setattr(checks, "goal_outside_data", outside)
     made = []
     real_explorer = collection.explorer
-    monkeypatch.setattr(collection, "explorer", lambda model, seed: made.append(seed) or real_explorer(model, seed))
+    monkeypatch.setattr(collection, "explorer",
+                        lambda model, seed, **kw: made.append(kw["max_speed"]) or real_explorer(model, seed, **kw))
     config = mbrl.default_config("pendulum", "tiny", actor="planner", controller="energy", iterations=3)
     lenient = checks.Thresholds(max_gap=2 * np.pi, spike=1e9, max_one_step=np.inf, v_scale=np.inf)
     monkeypatch.setattr(checks, "DEFAULT_THRESHOLDS", lenient)
@@ -202,7 +229,8 @@ def test_a_planner_loop_explores_when_its_goal_is_outside_the_data(monkeypatch, 
     rows = _rows(tmp_path / "straight")
     assert [r["collect_policy"] for r in rows] == ["random", "planner", "planner"]
     assert [r["collect_explore"] for r in rows] == ["0", "1", "1"]
-    assert asked == [1, 2] and len(made) == 2
+    assert asked == [1, 2] and made == [2 * 1.5, 2 * 1.5]
+    assert [r["model_train_on"] for r in rows][1:] == ["1", "1"]  # after exploring: one round of training on
     from lagnet_envs import datasets
 
     assert datasets.load(tmp_path / "straight" / "data" / "real-001-00.npz").meta["explore"] is True
