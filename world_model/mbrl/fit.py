@@ -19,7 +19,8 @@ the dynamics never train on a chart that jumps. A model that fails the check tra
 (``TRAIN_ON`` rounds of joint steps) while its chart is good, and restarts from a new
 initialisation of the run's seed (``MAX_RESTARTS`` times) when its chart is bad, its fit diverged,
 or training on did not help. A model that still fails is used, and the outcome says why; a fit
-that diverged in every attempt raises.
+that diverged in every attempt raises. After a planner's episodes explored where the data had no
+frames, the fit starts from a new initialisation (its old chart there was an extrapolation).
 """
 
 from __future__ import annotations
@@ -182,8 +183,9 @@ def fit_checked(trainer: Trainer, episodes: list[datasets.Dataset], config: MBRL
     restart a bounded number of times while it fails (see the module docstring). ``note(message)`` hears
     each decision; ``thresholds`` default to :data:`~world_model.mbrl.checks.DEFAULT_THRESHOLDS`.
     ``explored``: the newest episodes explored where the data had no frames (a planner's
-    :func:`~world_model.mbrl.collection.explorer`): ``model_steps`` of fine-tuning are for more of the
-    same, so a model that is not fresh first trains one round of training on's steps (``model_train_on``).
+    :func:`~world_model.mbrl.collection.explorer`). The model's chart there was an extrapolation, and
+    fine-tuning it rarely mends it, so a fresh model of the run's seed is fitted to all the data instead
+    (counted in ``model_restarts``; a run from a checkpoint fine-tunes as before).
 
     Raises:
         TrainingDiverged: every attempt's fit diverged (no usable model; the last committed iteration is kept).
@@ -199,7 +201,11 @@ def fit_checked(trainer: Trainer, episodes: list[datasets.Dataset], config: MBRL
     can_restart = not config.checkpoint
     train_on = ae_steps = 0
     losses: dict[str, float] = {}
-    for attempt in range(MAX_RESTARTS + 1):
+    first = 1 if explored and can_restart and not fresh else 0
+    if first:
+        note("the newest episodes explored where the data had no frames; fitting a new initialisation to all "
+             "the data")
+    for attempt in range(first, MAX_RESTARTS + 1):
         if attempt:  # on the device the loop placed the first model on
             device = next(trainer.model.parameters()).device
             model = fresh_model(config, iteration=iteration, attempt=attempt).to(device)
@@ -215,12 +221,6 @@ def fit_checked(trainer: Trainer, episodes: list[datasets.Dataset], config: MBRL
             losses = train_model(trainer, data, config, iteration, fresh=fresh, chart=chart, note=note,
                                  attempt=attempt)
             ae_steps = int(losses.pop("ae_steps"))
-            if explored and not fresh and not attempt:
-                note(f"the newest episodes explored where the data had no frames; training on {steps} steps")
-                more = trainer.fit_steps(data, "joint", steps=steps, batch_size=batch,
-                                         seed=stage_seed(config.seed, iteration, "model", 100))
-                losses = {**more, "skipped": losses["skipped"] + more["skipped"]}
-                train_on += 1
             if charts and not charts[-1].passed:  # stopped before the dynamics: restart
                 result = charts[-1]
             else:
@@ -241,7 +241,7 @@ def fit_checked(trainer: Trainer, episodes: list[datasets.Dataset], config: MBRL
         note(f"the model failed its check ({result.reason()}); restarting from a new initialisation "
              f"({attempt + 1} of {MAX_RESTARTS})")
     if result.failed == ("diverged",):
-        raise TrainingDiverged(f"the model's fit diverged in each of its {attempt + 1} attempts; the last: "
+        raise TrainingDiverged(f"the model's fit diverged in each of its {attempt + 1 - first} attempts; the last: "
                                f"{result.detail}")
     if not result.passed:
         note(f"the model still fails its check after {attempt} restarts and {train_on} rounds of training on "
