@@ -16,7 +16,7 @@ import argparse
 
 import world_model as wm
 from world_model.model.lagnetvip import LagNetViP
-from world_model.training.trainer import train_after_autoencoder
+from world_model.training.run import train_after_autoencoder
 
 
 def main() -> None:

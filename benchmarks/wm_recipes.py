@@ -21,7 +21,7 @@ import torch
 
 from world_model.model.config import PRESETS, Config
 from world_model.training import evaluate as ev
-from world_model.training.trainer import train
+from world_model.training.run import train
 
 #: Overrides per recipe: {"model": {...}, "train": {...}, "data": {...}}.
 RECIPES: dict[str, dict] = {

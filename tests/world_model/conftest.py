@@ -14,6 +14,10 @@ import torch
 from wm_testutil import break_checkpoint, overflow_checkpoint
 
 import world_model as wm
+from lagnet_envs import datasets
+from world_model import mbrl
+from world_model.control import inspection, plan
+from world_model.training import ablate, run
 from world_model.training.trainer import train
 
 # The suite is timed on one thread (and runs next to other jobs): tiny models gain nothing
@@ -74,3 +78,20 @@ def broken_ckpt(pendulum_ckpt: Path, tmp_path_factory: pytest.TempPathFactory) -
 def nan_ckpt(pendulum_ckpt: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The tiny pendulum with finite weights whose inertia overflows: the first step is non-finite."""
     return overflow_checkpoint(pendulum_ckpt, tmp_path_factory.mktemp("nan") / "nan.safetensors")
+
+
+@pytest.fixture
+def no_work(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Fail the test if any command's work starts: data generated, a model trained or ablated, episodes
+    planned, a model inspected or a model-based run begun (usage errors come before all of them)."""
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("work started before the arguments were checked")
+
+    monkeypatch.setattr(datasets, "generate", forbidden)
+    monkeypatch.setattr(run, "train", forbidden)
+    monkeypatch.setattr(ablate, "train", forbidden)
+    monkeypatch.setattr(ablate, "make_data", forbidden)
+    monkeypatch.setattr(plan, "run", forbidden)
+    monkeypatch.setattr(inspection, "inspect", forbidden)
+    monkeypatch.setattr(mbrl, "run", forbidden)

@@ -23,20 +23,6 @@ from world_model.training.evaluate import EvalConfig, evaluate
 PNG, GIF = b"\x89PNG\r\n\x1a\n", (b"GIF87a", b"GIF89a")
 
 
-@pytest.fixture
-def no_work(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Fail the test if data are generated or a model trained (usage errors come first)."""
-
-    def forbidden(*args, **kwargs):
-        raise AssertionError("work started before the arguments were checked")
-
-    monkeypatch.setattr(datasets, "generate", forbidden)
-    monkeypatch.setattr(train_mod, "train", forbidden)
-    monkeypatch.setattr(ablate_mod, "train", forbidden)
-    monkeypatch.setattr(ablate_mod, "make_data", forbidden)
-
-
-
 def train_tiny(out: Path, *extra: str, epochs: int = 1) -> Path:
     argv = ["train", "--preset", "tiny-pendulum", "--out", str(out), "--epochs", str(epochs), *extra]
     assert cli.main(argv) == 0
@@ -357,3 +343,21 @@ def test_demo_with_one_trajectory(tmp_path: Path, capsys) -> None:
     assert sorted(p.name for p in out.iterdir()) == [
         "dream.gif", "error_vs_step.png", "metrics.json", "rollout.gif", "summary.json"]
     assert "energy drift of free rollouts (100 steps): euler n/a" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("command", ["generate", "train", "evaluate", "ablate", "plan", "inspect", "mbrl"])
+def test_no_work_stops_every_command(command: str, tmp_path: Path, pendulum_ckpt: Path, no_work) -> None:
+    """The shared ``no_work`` fixture catches each command's first work, so a usage-error test that
+    passes with it shows that the error came before any work."""
+    out, ckpt = str(tmp_path / "out"), str(pendulum_ckpt)
+    argv = {
+        "generate": ["generate", "pendulum", "-n", "2", "-t", "3", "--out", str(tmp_path / "d.npz")],
+        "train": ["train", "--preset", "tiny-pendulum", "--out", out],
+        "evaluate": ["evaluate", ckpt, "--out", out],
+        "ablate": ["ablate", "pendulum", "--preset", "tiny-pendulum", "--out", out],
+        "plan": ["plan", "pendulum", "--checkpoint", ckpt, "--controller", "mppi", "--episodes", "1", "--out", out],
+        "inspect": ["inspect", "pendulum", "--out", out],  # the shipped model: an angle model
+        "mbrl": ["mbrl", "pendulum", "--preset", "tiny", "--out", out],
+    }[command]
+    with pytest.raises(AssertionError, match="work started before the arguments were checked"):
+        cli.main(argv)

@@ -12,11 +12,8 @@ import torch
 from wm_testutil import usage_error
 
 import lagnet_envs  # noqa: F401 - registers the ids
-from lagnet_envs import datasets
-from world_model.control import inspection as inspection_mod
 from world_model.control import plan as plan_mod
 from world_model.device import resolve_device
-from world_model.training import trainer as train_mod
 
 CUDA = torch.cuda.is_available()
 #: Names no machine accepts: malformed, of an unknown type, or an index where none is taken.
@@ -48,19 +45,6 @@ def test_plan_options_check_the_device() -> None:
     assert plan_mod.PlanOptions(device="cpu").device == "cpu"
 
 
-@pytest.fixture
-def nothing_runs(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Fail the test if data are generated, a model trained, episodes played or a report made."""
-
-    def forbidden(*args, **kwargs):
-        raise AssertionError("work started before --device was checked")
-
-    monkeypatch.setattr(datasets, "generate", forbidden)
-    monkeypatch.setattr(train_mod, "train", forbidden)
-    monkeypatch.setattr(plan_mod, "run", forbidden)
-    monkeypatch.setattr(inspection_mod, "inspect", forbidden)
-
-
 def _commands(tmp_path: Path, pendulum_ckpt: Path) -> dict[str, list[str]]:
     """A command line of each command that would start work, but for its ``--device``."""
     out = str(tmp_path / "out")
@@ -76,7 +60,7 @@ def _commands(tmp_path: Path, pendulum_ckpt: Path) -> dict[str, list[str]]:
 
 @pytest.mark.parametrize("command", ["train", "evaluate", "mbrl", "plan", "inspect"])
 @pytest.mark.parametrize("name", ["cuda:x", "tpu"] + ([] if CUDA else ["cuda"]))
-def test_a_bad_device_is_a_usage_error_before_any_work(command, name, tmp_path, capsys, nothing_runs,
+def test_a_bad_device_is_a_usage_error_before_any_work(command, name, tmp_path, capsys, no_work,
                                                        pendulum_ckpt) -> None:
     argv = [*_commands(tmp_path, pendulum_ckpt)[command], "--device", name]
     err = usage_error(argv, capsys)

@@ -116,15 +116,6 @@ def test_another_seed_gives_another_run(full_run: Path, tmp_path: Path) -> None:
 # --------------------------------------------------------------------------- usage errors
 
 
-@pytest.fixture
-def no_work(monkeypatch: pytest.MonkeyPatch) -> None:
-    def forbidden(*args, **kwargs):
-        raise AssertionError("work started before the arguments were checked")
-
-    monkeypatch.setattr(mbrl, "run", forbidden)
-
-
-
 @pytest.mark.parametrize(
     ("extra", "names"),
     [

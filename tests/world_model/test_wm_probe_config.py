@@ -15,12 +15,10 @@ from safetensors.torch import load_file, save_file
 from wm_testutil import usage_error
 
 import world_model as wm
-from lagnet_envs import datasets
 from world_model.cli import commands as cli
 from world_model.model import checkpoint
 from world_model.model.checkpoint import CheckpointError
 from world_model.model.config import MAX_HIDDEN, ConfigError, DataConfig, ModelConfig, TrainConfig
-from world_model.training import trainer as train_mod
 
 
 def rewrite_config(src: Path, dst: Path, section: str, field: str, value) -> Path:
@@ -165,15 +163,6 @@ def test_every_preset_is_valid_and_trainable() -> None:
 
 
 # --------------------------------------------------------------------------- D8: sizes, usage errors
-
-
-@pytest.fixture
-def no_work(monkeypatch: pytest.MonkeyPatch) -> None:
-    def forbidden(*args, **kwargs):
-        raise AssertionError("work started before the arguments were checked")
-
-    monkeypatch.setattr(datasets, "generate", forbidden)
-    monkeypatch.setattr(train_mod, "train", forbidden)
 
 
 def test_generate_too_large_for_memory_is_a_usage_error(tmp_path: Path, capsys, no_work) -> None:

@@ -79,7 +79,7 @@ class AutogradCoriolis(nn.Module):
 
 def _paper_batch(batch: int = 64, horizon: int = 10, seed: int = 0) -> Batch:
     from lagnet_envs import datasets
-    from world_model.training.trainer import TensorData
+    from world_model.training.data import TensorData
 
     data = TensorData(datasets.generate(bench_system(), batch, horizon, policy="random", seed=seed))
     return data.batch(torch.arange(batch))

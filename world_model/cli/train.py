@@ -96,7 +96,8 @@ def check(args) -> None:
 
 
 def run(args) -> None:
-    from world_model.training.trainer import TrainingDiverged, train
+    from world_model.training.run import train
+    from world_model.training.trainer import TrainingDiverged
 
     t0 = time.perf_counter()
     try:

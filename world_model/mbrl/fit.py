@@ -35,10 +35,10 @@ from world_model.mbrl.config import MBRLConfig, MBRLConfigError, stage_seed
 from world_model.model import checkpoint
 from world_model.model.config import Config, preset
 from world_model.model.lagnetvip import LagNetViP, build
+from world_model.training.data import TensorData
 from world_model.training.schedule import phase_plan
 from world_model.training.trainer import (
     LOSS_NAMES,
-    TensorData,
     Trainer,
     TrainingDiverged,
     fit_reward_scale,

@@ -14,8 +14,9 @@ from typing import Any
 from world_model.model.checkpoint import CheckpointError, atomic_paths, load, read_metadata
 from world_model.model.config import DECODERS, TERMS, VELOCITIES, Config
 from world_model.model.presets import system_model
+from world_model.training.data import make_data
 from world_model.training.evaluate import HORIZONS, EvalConfig, eval_data, plot_error_curves, rollout_errors
-from world_model.training.trainer import make_data, train
+from world_model.training.run import train
 
 __all__ = ["VARIANTS", "variants_for", "variant_config", "ablation_plan", "ablate"]
 
