@@ -14,18 +14,18 @@ docs/experiments.md).
 from __future__ import annotations
 
 import argparse
-import math
 import time
 from dataclasses import dataclass
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 import world_model as wm
 from lagnet_envs import datasets
 from world_model.dream import divergence
 from world_model.model.lagnetvip import LagNetViP
+from world_model.training.data import TensorData
+from world_model.training.refit import DecoderRefit, refit_decoder
 
 RESET_SEED_OFFSET = 30_000  # env-reset frames: neither the training (+0) nor the evaluation (+10,000) seed
 
@@ -44,9 +44,9 @@ class Args:
     dyn_batch: int = 32
 
 
-def last_frames(data: datasets.Dataset) -> torch.Tensor:
-    """Every observation's newest frame, ``(N * T, 1, H, W)`` float in [0, 1]."""
-    return torch.from_numpy(np.ascontiguousarray(data.obs[:, :, -1])).reshape(-1, 1, *data.obs.shape[-2:]).float() / 255
+def last_frames(data: datasets.Dataset) -> np.ndarray:
+    """Every observation's newest frame, ``(N * T, H, W)`` uint8."""
+    return np.ascontiguousarray(data.obs[:, :, -1]).reshape(-1, *data.obs.shape[-2:])
 
 
 def refit(a: Args) -> LagNetViP:
@@ -57,43 +57,23 @@ def refit(a: Args) -> LagNetViP:
     config = source.run_config.replace(model={"overlap": a.overlap})
     model = LagNetViP(config.model, run_config=config, training_meta=source.training_meta)
     model.load_state_dict(source.state_dict())
-    model.eval()
     d, system = config.data, config.model.system
     wide = datasets.generate(system, a.trajectories, d.horizon, policy=d.policy, init=d.init, seed=d.seed)
-    seq_obs = torch.from_numpy(np.ascontiguousarray(wide.obs))  # (N, T, 3, H, W) uint8
-    seq_actions = torch.from_numpy(np.ascontiguousarray(wide.actions))
-    frames = torch.cat([
+    frames = np.concatenate([
         last_frames(wide),
         last_frames(datasets.generate(system, a.trajectories, d.horizon, policy=d.policy, init="env",
                                       seed=d.seed + RESET_SEED_OFFSET)),
     ])
-    with torch.no_grad():
-        q, _ = model.encode_frames(frames.view(len(frames), 1, *frames.shape[-2:]))  # (N, 1, n)
-    model.requires_grad_(False)
-    params = list(model.decoder.parameters())
-    for t in params:
-        t.requires_grad_(True)
-    opt = torch.optim.Adam(params, lr=a.lr)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.5 * (1 + math.cos(math.pi * s / a.steps)))
-    g = torch.Generator().manual_seed(a.seed)
-    t0, loss = time.time(), torch.tensor(float("nan"))
-    for _ in tqdm(range(a.steps), desc="decoder", unit="step"):
-        idx = torch.randint(len(frames), (a.batch_size,), generator=g)
-        x = model.decode_configurations(q[idx]).view(a.batch_size, 1, *frames.shape[-2:])
-        loss = ((x - frames[idx]) ** 2).mean()
-        if a.dyn_weight > 0:  # the decoder also draws the rollout, as L_dyn trained it; dynamics frozen
-            j = torch.randint(len(seq_obs), (a.dyn_batch,), generator=g)
-            true = seq_obs[j].float() / 255
-            pred = model.predict(true[:, 0], seq_actions[j])
-            loss = loss + a.dyn_weight * ((pred[:, 1:] - true[:, 1:]) ** 2).mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
+    options = DecoderRefit(steps=a.steps, batch_size=a.batch_size, lr=a.lr, seed=a.seed, dyn_weight=a.dyn_weight,
+                           dyn_batch=a.dyn_batch)
+    t0 = time.time()
+    losses = refit_decoder(model, frames, options, sequences=TensorData(wide) if a.dyn_weight > 0 else None,
+                           progress=True)
     meta = dict(model.training_meta or {})
     meta["decoder_refit"] = {"overlap": a.overlap, "steps": a.steps, "lr": a.lr, "frames": len(frames),
-                             "dyn_weight": a.dyn_weight,
-                             "final_loss": float(loss.detach()), "seconds": round(time.time() - t0, 1)}
+                             "dyn_weight": a.dyn_weight, "final_loss": losses["last"],
+                             "mean_losses": {k: losses[k] for k in ("total", "recon", "dyn")},
+                             "skipped": losses["skipped"], "seconds": round(time.time() - t0, 1)}
     meta[divergence.META_KEY] = divergence.bound_record(model)  # keyed by the weights, the decoder's too
     wm.save(a.out, model, config, training=meta)
     return model

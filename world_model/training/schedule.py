@@ -14,7 +14,8 @@ import math
 
 from world_model.model.config import TrainConfig
 
-__all__ = ["PHASES", "phase", "phase_terms", "phase_epochs", "learning_rate", "phase_plan", "step_epoch", "tracks"]
+__all__ = ["PHASES", "phase", "phase_terms", "phase_epochs", "learning_rate", "cosine_decay", "phase_plan",
+           "step_epoch", "tracks"]
 
 #: The phases in their order: ``ae`` (auto-encoder warm-up), ``dynamics`` (encoder frozen), ``joint``.
 PHASES = ("ae", "dynamics", "joint")
@@ -73,8 +74,13 @@ def learning_rate(tc: TrainConfig, epoch: float, name: str) -> float:
     if tc.lr_decay == 1.0:
         return base
     start, end = phase_epochs(tc, name)
-    progress = min(1.0, max(0.0, (epoch - start) / (end - start)))
-    return base * (tc.lr_decay + (1.0 - tc.lr_decay) * 0.5 * (1.0 + math.cos(math.pi * progress)))
+    return cosine_decay(base, (epoch - start) / (end - start), floor=tc.lr_decay)
+
+
+def cosine_decay(base: float, progress: float, *, floor: float = 0.0) -> float:
+    """``base`` at ``progress`` 0, cosine-decayed to ``floor`` times it at 1 (``progress`` clamped to [0, 1])."""
+    progress = min(1.0, max(0.0, progress))
+    return base * (floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * progress)))
 
 
 def phase_plan(tc: TrainConfig, steps: int) -> list[tuple[str, int]]:

@@ -55,6 +55,9 @@ class LossModule(nn.Module):
                                  lat_max_speed=t.lat_max_speed)
 
 
+_LossModule = LossModule  # the name this module's callers knew
+
+
 def make_optimizer(model: LagNetViP) -> torch.optim.Optimizer:
     """The optimizer of every fit of ``model``: Adam at its config's ``lr`` and ``weight_decay``
     (the schedule sets each phase's rate)."""
@@ -104,6 +107,8 @@ class Trainer:
         self.phase, self.terms = "joint", self.config.train.terms
         self.tracking = False
         self.skipped = self._limit = self._steps = 0
+        #: What the optimizer steps (and the gradient clip bounds): all of the model, or a part of it.
+        self.parameters = [p for group in self.optimizer.param_groups for p in group["params"]]
 
     def begin_phase(self, name: str, data: TensorData, *, steps: int, lr: float,
                     tracking: bool = False) -> tuple[str, ...]:
@@ -117,32 +122,42 @@ class Trainer:
             data.cache_encodings(self.model)
         elif name != "dynamics":
             data.encoded = None
+        self.begin(steps)
+        return self.terms
+
+    def begin(self, steps: int) -> None:
+        """Start counting the non-finite steps of a phase of ``steps`` steps (:meth:`begin_phase` does)."""
         self.skipped, self._steps = 0, steps
         self._limit = int(self.skip_nonfinite * steps)
-        return self.terms
 
     def set_learning_rate(self, lr: float) -> None:
         for group in self.optimizer.param_groups:
             group["lr"] = lr
 
     def step(self, batch: Batch, *, where: str) -> list[float] | None:
-        """Losses, backward, clip, optimizer step; the loss values, or ``None`` for a skipped
-        non-finite step (``where`` names it in the error if it is one too many)."""
+        """The losses of ``batch`` in the current phase, then :meth:`update` on them."""
         batch = batch_to(batch, next(self.model.parameters()).device)
-        losses = self.module(batch, self.terms, self.phase == "dynamics", self.tracking)
+        return self.update(self.module(batch, self.terms, self.phase == "dynamics", self.tracking), where=where)
+
+    def update(self, losses: typing.Sequence[torch.Tensor], *, where: str,
+               names: tuple[str, ...] = LOSS_NAMES) -> list[float] | None:
+        """One optimizer step on ``losses[0]``, the total (the rest, its terms named ``names``, are
+        reported): backward, the gradient clipped to the config's ``grad_clip``, step. The loss values;
+        or, for a non-finite total, ``None`` and no change (``skip_nonfinite`` of the phase's steps at
+        most: one more raises :class:`TrainingDiverged`, ``where`` and the terms in its message)."""
         values = [float(v.detach()) for v in losses]
         if not math.isfinite(values[0]):
             self.skipped += 1
             if self.skipped > self._limit:
-                detail = ", ".join(f"{k}={v:.3g}" for k, v in zip(LOSS_NAMES, values, strict=True))
+                detail = ", ".join(f"{k}={v:.3g}" for k, v in zip(names, values, strict=True))
                 count = f"; it was not finite in {self.skipped} of {self._steps} steps" if self._limit else ""
                 raise TrainingDiverged(f"loss is {values[0]} at {where} ({detail}){count}; {self.kept()}. "
                                        "Lower train.lr or grad_clip.")
             return None
         self.optimizer.zero_grad(set_to_none=True)
-        losses.total.backward()
+        losses[0].backward()
         if self.config.train.grad_clip:
-            nn.utils.clip_grad_norm_(self.model.parameters(), self.config.train.grad_clip)
+            nn.utils.clip_grad_norm_(self.parameters, self.config.train.grad_clip)
         self.optimizer.step()
         return values
 

@@ -1,0 +1,158 @@
+"""The decoder refit: a trained angle model's decoder fitted again, by the one trainer, with the encoder
+(so the chart), the dynamics and the heads frozen bit for bit.
+
+A model whose drawing is wrong (another overlap rule, more or other frames) need not train again from
+scratch: :func:`refit_decoder` trains only its decoder, on single frames against the frozen encoder's
+coordinates of them, and (``dyn_weight`` > 0) on the paper's ``L_dyn``, the decoded rollouts of
+training sequences with the dynamics frozen. The steps are the :class:`~world_model.training.trainer.Trainer`'s
+(its non-finite handling, gradient clip and weight check) with an optimizer over the decoder alone;
+the learning rate decays as the schedule's cosine (:func:`~world_model.training.schedule.cosine_decay`).
+``benchmarks/wm_refit_decoder.py`` runs it on a checkpoint.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from world_model.model.lagnetvip import LagNetViP
+from world_model.training.data import TensorData
+from world_model.training.schedule import cosine_decay
+from world_model.training.trainer import Trainer, flush_denormal
+
+__all__ = ["DecoderRefit", "refit_decoder", "REFIT_LOSSES"]
+
+#: The losses a refit reports: the total, the frames' reconstruction, the decoded rollouts' error.
+REFIT_LOSSES = ("total", "recon", "dyn")
+
+
+@dataclass(frozen=True)
+class DecoderRefit:
+    """The options of :func:`refit_decoder`.
+
+    Args:
+        steps: optimizer steps.
+        batch_size: frames a step.
+        lr: Adam's learning rate at the first step, cosine-decayed to 0 at the last.
+        seed: the batches' generator (drawn with replacement).
+        dyn_weight: the weight of ``L_dyn`` on the sequences (0: frames only).
+        dyn_batch: sequences a step when ``dyn_weight`` > 0.
+        skip_nonfinite: as :class:`~world_model.training.trainer.Trainer`'s.
+    """
+
+    steps: int = 8000
+    batch_size: int = 256
+    lr: float = 3e-4
+    seed: int = 0
+    dyn_weight: float = 0.0
+    dyn_batch: int = 32
+    skip_nonfinite: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch_size", "dyn_batch", "seed"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise TypeError(f"DecoderRefit.{name} must be an int, got {value!r}")
+            if value < (0 if name == "seed" else 1):
+                raise ValueError(f"DecoderRefit.{name} must be >= {0 if name == 'seed' else 1}, got {value}")
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise ValueError(f"DecoderRefit.lr must be a finite number > 0, got {self.lr!r}")
+        if not (math.isfinite(self.dyn_weight) and self.dyn_weight >= 0):
+            raise ValueError(f"DecoderRefit.dyn_weight must be a finite number >= 0, got {self.dyn_weight!r}")
+
+
+def _check_inputs(model: LagNetViP, frames: torch.Tensor, sequences: TensorData | None, options: DecoderRefit) -> None:
+    if not isinstance(model, LagNetViP):
+        raise TypeError(f"refit_decoder needs a LagNetViP, got {type(model).__name__}")
+    if not model.angles:
+        raise ValueError("refit_decoder needs an angle model (coordinates='angles'): a euclidean model's decoder "
+                         "draws stacked frames of its latent, not frames of configurations")
+    size = model.config.image_size
+    if frames.dtype != torch.uint8 or frames.ndim != 3 or frames.shape[1:] != (size, size) or len(frames) == 0:
+        raise ValueError(f"frames must be uint8 of shape (N >= 1, {size}, {size}) (single frames, as a dataset's "
+                         f"frames), got {frames.dtype} {tuple(frames.shape)}")
+    if options.dyn_weight > 0 and sequences is None:
+        raise ValueError("dyn_weight > 0 needs sequences (a TensorData of training sequences) for L_dyn")
+
+
+def refit_decoder(model: LagNetViP, frames: np.ndarray | torch.Tensor, options: DecoderRefit = DecoderRefit(), *,
+                  sequences: TensorData | None = None, progress: bool = False) -> dict[str, float]:
+    """Refit ``model``'s decoder in place on ``frames`` (and ``sequences``); every other weight is kept.
+
+    Each step draws ``batch_size`` frames (and ``dyn_batch`` sequences) with replacement from a
+    generator seeded ``options.seed``: the loss is the mean squared error of the decoded frames
+    against them, plus ``dyn_weight`` times that of the decoded rollouts from each sequence's first
+    observation against its later ones. The frames' coordinates are the frozen encoder's, computed
+    once (refined on the decoder as it was before the refit, when the model refines). The model is in
+    eval mode throughout; its mode and its parameters' ``requires_grad`` are restored after.
+    The same model, inputs and options give the same weights.
+
+    Args:
+        model: a trained angle model.
+        frames: single frames ``(N, H, W)`` uint8 (for example a dataset's newest frames).
+        options: steps, batch sizes, learning rate, seed, ``L_dyn``'s weight (:class:`DecoderRefit`).
+        sequences: training sequences for ``L_dyn`` (needed when ``dyn_weight`` > 0).
+        progress: a progress bar.
+
+    Returns:
+        The mean losses of the steps taken (:data:`REFIT_LOSSES`), ``last`` (the last step's total),
+        ``skipped`` (non-finite steps) and ``frames`` (their number).
+
+    Raises:
+        TypeError, ValueError: not an angle model, frames of another shape or type, ``L_dyn`` without
+            sequences.
+        TrainingDiverged: a non-finite loss (beyond ``skip_nonfinite``) or non-finite weights.
+    """
+    frames = torch.as_tensor(frames)
+    _check_inputs(model, frames, sequences, options)
+    was_training = model.training
+    grads = [p.requires_grad for p in model.parameters()]
+    model.eval().requires_grad_(False)
+    model.decoder.requires_grad_(True)
+    try:
+        with flush_denormal():
+            return _refit(model, frames, options, sequences, progress)
+    finally:
+        for p, g in zip(model.parameters(), grads, strict=True):
+            p.requires_grad_(g)
+        model.train(was_training)
+
+
+@torch.no_grad()
+def _encode(model: LagNetViP, frames: torch.Tensor, chunk: int = 256) -> torch.Tensor:
+    """The frozen encoder's coordinates of single frames ``(N, H, W)`` uint8: ``(N, 1, n)``."""
+    return torch.cat([model.encode_frames(frames[i : i + chunk, None].float() / 255.0)[0]
+                      for i in range(0, len(frames), chunk)])
+
+
+def _refit(model: LagNetViP, frames: torch.Tensor, o: DecoderRefit, sequences: TensorData | None,
+           progress: bool) -> dict[str, float]:
+    q = _encode(model, frames)  # (N, 1, n)
+    trainer = Trainer(model, torch.optim.Adam(model.decoder.parameters(), lr=o.lr), skip_nonfinite=o.skip_nonfinite,
+                      kept=lambda: "the decoder holds the last finite step's weights; nothing was saved")
+    trainer.begin(o.steps)
+    gen = torch.Generator().manual_seed(o.seed)
+    sums, last = dict.fromkeys(REFIT_LOSSES, 0.0), math.nan
+    for i in tqdm(range(o.steps), desc="decoder", unit="step", disable=not progress):
+        trainer.set_learning_rate(cosine_decay(o.lr, i / o.steps))
+        idx = torch.randint(len(frames), (o.batch_size,), generator=gen)
+        recon = ((model.decode_configurations(q[idx])[:, 0] - frames[idx].float() / 255.0) ** 2).mean()
+        dyn = recon.new_zeros(())
+        if o.dyn_weight > 0:  # the decoder also draws the rollout, as L_dyn trained it; the dynamics frozen
+            batch = sequences.batch(torch.randint(len(sequences), (o.dyn_batch,), generator=gen))
+            true = batch.obs.float() / 255.0  # (B, T, 3, H, W)
+            dyn = ((model.predict(true[:, 0], batch.actions)[:, 1:] - true[:, 1:]) ** 2).mean()
+        values = trainer.update((recon + o.dyn_weight * dyn, recon, dyn), where=f"step {i + 1} of {o.steps} of the "
+                                "decoder refit", names=REFIT_LOSSES)
+        if values is not None:
+            for k, v in zip(REFIT_LOSSES, values, strict=True):
+                sums[k] += v
+            last = values[0]
+    trainer.check_weights("the decoder refit")
+    taken = max(1, o.steps - trainer.skipped)
+    return {**{k: v / taken for k, v in sums.items()}, "last": last, "skipped": trainer.skipped,
+            "frames": len(frames)}
