@@ -39,6 +39,11 @@ DECODERS = ("coordinate", "generic")
 #: anti-aliased coverage first, then the brightest of the bodies and the static background: the
 #: renderer's rule, which the static rail under the cartpole's cart needs).
 OVERLAPS = ("sum", "max", "max-coverage")
+#: Which entries of the learned input matrix ``B(q)`` may be nonzero: ``any`` (the paper's: every
+#: joint may be driven) or ``declared`` (those the system's own input matrix drives; the others are
+#: held at zero, so that an under-actuated system such as the cartpole, whose force pushes only the
+#: cart, moves its pole through the mass matrix's coupling and not a learned direct force).
+ACTUATIONS = ("any", "declared")
 #: Number of joints of each system (a live view of the declarations, :mod:`lagnet_envs.systems`).
 JOINTS = systems.view(lambda s: s.q_dim)
 #: Most Gauss-Newton iterations of ``ModelConfig.refine``.
@@ -111,6 +116,7 @@ class ModelConfig:
             ``lambda`` bounds ``a`` times the true ``D``'s smallest eigenvalue from below: a
             system whose ``D`` is small in one direction (the cartpole's pole, 0.033 kg m^2)
             needs a small ``lambda`` to keep ``a``, and the networks' outputs, near 1.
+        actuation: which entries of the learned ``B(q)`` may be nonzero (see ``ACTUATIONS``).
         refine: joint models: Gauss-Newton iterations that refine each frame's encoded
             configuration on the decoder wherever no gradient is recorded (inference, the dynamics
             phase's cached encodings, evaluation; :meth:`world_model.model.codec.JointCodec.refine_configurations`);
@@ -133,6 +139,7 @@ class ModelConfig:
     decoder: str = "coordinate"
     overlap: str = "sum"
     inertia_floor: float | None = None
+    actuation: str = "any"
     refine: int = 0
 
     def __post_init__(self) -> None:
@@ -168,7 +175,7 @@ class ModelConfig:
             raise ConfigError("model.frames", f"model.frames must be {FRAMES} (an observation stacks the "
                                               f"{FRAMES} most recent frames), got {self.frames!r}")
         for name, allowed in (("coordinates", COORDINATES), ("velocity", VELOCITIES), ("decoder", DECODERS),
-                              ("overlap", OVERLAPS)):
+                              ("overlap", OVERLAPS), ("actuation", ACTUATIONS)):
             _check_choice(f"model.{name}", getattr(self, name), allowed, what=name)
         if self.coordinates == "angles" and self.latent_dim != 2 * JOINTS[self.system]:
             raise ConfigError("model.latent_dim",

@@ -9,6 +9,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from lagnet_envs import systems
 from world_model.model.autoencoder import as_float_images
 from world_model.model.codec import ENCODE_CHUNK, JointCodec, joint_observation, make_codec, tanh_mlp
 from world_model.model.config import Config, ModelConfig
@@ -112,6 +113,20 @@ class LatentMLP(nn.Module):
         return derived(self, "numpy", self.net, lambda: _numpy_layers(self.net))
 
 
+def _force_mask(c: ModelConfig) -> np.ndarray | None:
+    """The entries of ``B`` the learned forces may use: with ``actuation="declared"`` the nonzero
+    pattern of the system's own input matrix (at seeded random configurations), else None (all)."""
+    if c.actuation == "any" or not c.action_dim:
+        return None
+    decl = systems.get(c.system)
+    q = np.random.default_rng(0).uniform(-np.pi, np.pi, size=(64, decl.q_dim))
+    b = np.asarray(decl.input_matrix(q, decl.params()))  # (64, n, m)
+    if b.shape[1:] != (c.q_dim, c.action_dim):
+        raise ValueError(f"actuation='declared' needs the {c.system}'s input matrix to be (q_dim, action_dim) = "
+                         f"{(c.q_dim, c.action_dim)}, got {b.shape[1:]}: a model of the declared joints only")
+    return np.any(b != 0, axis=0)
+
+
 class LagNetViP(nn.Module):
     """The world model: a codec (:mod:`world_model.model.codec`) beside the Lagrangian dynamics and the
     reward and termination heads.
@@ -156,7 +171,7 @@ class LagNetViP(nn.Module):
             periodic = True  # every joint revolute: the networks' one-flag form
         if c.transition == "lagrangian":
             self.dynamics: nn.Module = LagrangianDynamics(n, c.action_dim, hidden=c.hidden, periodic=periodic,
-                                                          inertia_floor=c.inertia_floor)
+                                                          inertia_floor=c.inertia_floor, force_mask=_force_mask(c))
         else:
             self.dynamics = LatentMLP(c.latent_dim, c.action_dim, hidden=c.hidden, periodic=periodic)
         self.tasks = system_tasks(c.system)

@@ -259,6 +259,7 @@ class _Nets(NamedTuple):
     inertia: tuple = ()
     potential: tuple = ()
     forces: tuple = ()
+    force_mask: Any = None  # (n m,) in the namespace's arrays: B's entries that may be nonzero (None: all)
 
 
 def _learned_field(nets: _Nets, xp, z: Array, u: Array | None) -> Array:
@@ -273,6 +274,8 @@ def _learned_field(nets: _Nets, xp, z: Array, u: Array | None) -> Array:
         j, dj = forward_mode(xp, nets.inertia, x, dx)
         dv = forward_mode(xp, nets.potential, x, dx)[1][:, 0]
         bq = forward_values(xp, nets.forces, x) if m else None
+    if nets.force_mask is not None:
+        bq = bq * nets.force_mask
     if n == 1:
         return _one_joint_field(xp, nets, z, u, j, dj, dv, bq)
     d, dd = _inertia(xp, j.reshape(b, n, n), dj.reshape(n, b, n, n), nets.eps)
@@ -400,17 +403,30 @@ class LearnedPotential(nn.Module):
 
 
 class ControlAffineForces(nn.Module):
-    """Generalized forces ``tau = B(q) u``, exact for fully or under-actuated rigid bodies."""
+    """Generalized forces ``tau = B(q) u``, exact for fully or under-actuated rigid bodies.
 
-    def __init__(self, q_dim: int, action_dim: int, *, hidden: int = 200, periodic: Periodic = False) -> None:
+    ``mask`` (``(n, m)`` bools, optional): the entries of ``B`` that may be nonzero; the others are
+    held at zero (an input that drives only some joints, as the cartpole's force pushes only the
+    cart). Without it every entry is learned.
+    """
+
+    def __init__(self, q_dim: int, action_dim: int, *, hidden: int = 200, periodic: Periodic = False,
+                 mask: np.ndarray | None = None) -> None:
         super().__init__()
         self.q_dim, self.action_dim, self.periodic = q_dim, action_dim, periodic
         self.net = JacobianMLP(feature_dim(q_dim, periodic), q_dim * action_dim, hidden=hidden)
+        if mask is not None and np.shape(mask) != (q_dim, action_dim):
+            raise ValueError(f"the forces mask must have shape (q_dim, action_dim) = {(q_dim, action_dim)}, "
+                             f"got {np.shape(mask)}")
+        flat = None if mask is None else torch.as_tensor(np.asarray(mask, dtype=bool).reshape(-1), dtype=torch.float32)
+        self.register_buffer("mask", flat, persistent=False)  # not in the state dict: the config rebuilds it
 
     def forward(self, q: Tensor, u: Tensor) -> Tensor:
         """``q (B, n)``, ``u (B, m)`` -> ``tau (B, n)``."""
-        b = self.net(configuration_features(q, self.periodic)).view(-1, self.q_dim, self.action_dim)
-        return torch.matmul(b, u.unsqueeze(-1)).squeeze(-1)
+        b = self.net(configuration_features(q, self.periodic))
+        if self.mask is not None:
+            b = b * self.mask
+        return torch.matmul(b.view(-1, self.q_dim, self.action_dim), u.unsqueeze(-1)).squeeze(-1)
 
 
 InertiaFn = Callable[[Tensor], tuple[Tensor, Tensor]]
@@ -467,6 +483,8 @@ class LagrangianDynamics(nn.Module):
             of one bool per joint for a chain of revolute (True) and prismatic (False) joints
             (see :func:`configuration_features`).
         inertia_floor: ``lambda`` of the learned ``D = J^T J + lambda I`` (None: ``q_dim``).
+        force_mask: ``(n, m)`` bools, the entries of the learned ``B`` that may be nonzero (None: all;
+            see :class:`ControlAffineForces`).
     """
 
     def __init__(
@@ -480,6 +498,7 @@ class LagrangianDynamics(nn.Module):
         forces: ForcesFn | None = None,
         periodic: Periodic = False,
         inertia_floor: float | None = None,
+        force_mask: np.ndarray | None = None,
     ) -> None:
         super().__init__()
         self.q_dim, self.action_dim = q_dim, action_dim
@@ -495,7 +514,7 @@ class LagrangianDynamics(nn.Module):
         if forces is not None:
             self.forces: ForcesFn | None = forces
         elif action_dim > 0:
-            self.forces = ControlAffineForces(q_dim, action_dim, hidden=hidden, periodic=periodic)
+            self.forces = ControlAffineForces(q_dim, action_dim, hidden=hidden, periodic=periodic, mask=force_mask)
         else:
             self.forces = None
         self._found: tuple[tuple, Any] = ((None,) * 4, None)  # (modules, _learned's answer)
@@ -549,13 +568,16 @@ class LagrangianDynamics(nn.Module):
             return None
         nets, params = learned
         if xp is torch:
-            return self._shape()._replace(inertia=_torch_layers(nets[0]), potential=_torch_layers(nets[1]),
-                                          forces=_torch_layers(nets[2]) if len(nets) > 2 else ())
-        return derived(self, "numpy", params, lambda: self._shape()._replace(stacked=_stack_numpy(nets)))
+            return self._shape(xp)._replace(inertia=_torch_layers(nets[0]), potential=_torch_layers(nets[1]),
+                                            forces=_torch_layers(nets[2]) if len(nets) > 2 else ())
+        return derived(self, "numpy", params, lambda: self._shape(xp)._replace(stacked=_stack_numpy(nets)))
 
-    def _shape(self) -> _Nets:
+    def _shape(self, xp) -> _Nets:
         m = self.forces.action_dim if self.forces is not None else 0
-        return _Nets(self.q_dim, m, self.inertia.eps, self.inertia.periodic)
+        mask = self.forces.mask if m else None
+        if mask is not None and xp is np:
+            mask = mask.cpu().numpy()
+        return _Nets(self.q_dim, m, self.inertia.eps, self.inertia.periodic, force_mask=mask)
 
     def energy(self, z: Array) -> Array:
         """Total energy ``1/2 q_dot^T D q_dot + V``: ``(B, 2n)`` -> ``(B,)``."""
