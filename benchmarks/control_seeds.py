@@ -236,20 +236,33 @@ def pixel_ppo_method(system: str, *, task: str, steps: int) -> Callable[..., dic
     return run
 
 
-def dream_agent_method(system: str, seed: int, episodes: int) -> dict[str, Any]:
-    from world_model.dream.wrappers import EncodeObservation
+#: rl-baselines3-zoo's DQN hyperparameters for CartPole-v1 (50,000 steps).
+DQN_CARTPOLE = {"learning_rate": 2.3e-3, "batch_size": 64, "buffer_size": 100_000, "learning_starts": 1000,
+                "gamma": 0.99, "target_update_interval": 10, "train_freq": 256, "gradient_steps": 128,
+                "exploration_fraction": 0.16, "exploration_final_eps": 0.04, "policy_kwargs": {"net_arch": [256, 256]}}
 
-    algo = "SAC" if system == "pendulum" else "DQN"
-    model = wm.load_pretrained(system)
-    dream = gym.make("LagDream-v0", checkpoint=model, obs_type="latent")
-    agent = _agent(algo, dream, seed)
-    steps = AGENT_STEPS[system] if system == "pendulum" else 50_000
-    agent.learn(total_timesteps=steps)
-    real = EncodeObservation(gym.make(REAL_PIXEL_IDS[system]), model)
-    policy = lambda obs: agent.predict(obs, deterministic=True)[0]  # noqa: E731
-    returns = episode_returns(real, policy, episode_seeds(seed, episodes))
-    return {"returns": returns, "curve": [[0, float(np.mean(returns))]], "algo": algo, "dream_steps": steps,
-            "model_steps": model_steps(model)}
+
+def dream_agent_method(algo: str, steps: int, *, system: str | None = None, task: str | None = None,
+                       **kwargs: Any) -> Callable[..., dict[str, Any]]:
+    """An SB3 ``algo`` trained for ``steps`` only in the dream of the shipped model of ``system`` (default:
+    the benchmark's) on its latent, then evaluated on the real pixel env of ``task`` through the model's
+    encoder (:class:`~world_model.dream.wrappers.EncodeObservation`); ``kwargs`` over ``algo``'s defaults."""
+
+    def run(benchmark: str, seed: int, episodes: int) -> dict[str, Any]:
+        from world_model.dream.wrappers import EncodeObservation
+
+        model = wm.load_pretrained(system or benchmark)
+        extra = {} if task is None else {"task": task}
+        dream = gym.make("LagDream-v0", checkpoint=model, obs_type="latent", **extra)
+        agent = _agent(algo, dream, seed, **kwargs)
+        agent.learn(total_timesteps=steps)
+        real = EncodeObservation(gym.make(real_env_id(model.config.system, task)), model)
+        policy = lambda obs: agent.predict(obs, deterministic=True)[0]  # noqa: E731
+        returns = episode_returns(real, policy, episode_seeds(seed, episodes))
+        return {"returns": returns, "curve": [[0, float(np.mean(returns))]], "algo": algo, "dream_steps": steps,
+                "model_steps": model_steps(model), "task": task or ""}
+
+    return run
 
 
 def dp_reference_method(system: str, seed: int, episodes: int) -> dict[str, Any]:
@@ -318,7 +331,7 @@ METHODS: dict[str, dict[str, Callable[..., dict[str, Any]]]] = {
         "energy": controller_method("energy"),
         "mppi": controller_method("mppi"),
         "sac-state": state_agent_method,
-        "sac-dream": dream_agent_method,
+        "sac-dream": dream_agent_method("SAC", AGENT_STEPS["pendulum"]),
         "sac-pixel": pixel_agent_method,
         "mbrl-planner": mbrl_method("planner", iterations=4, controller="energy"),
         "mbrl-sac": mbrl_method("agent", iterations=5),
@@ -335,6 +348,7 @@ METHODS: dict[str, dict[str, Callable[..., dict[str, Any]]]] = {
         "lqr": controller_method("lqr", system="cartpole", task="balance"),
         "cem": controller_method("cem", system="cartpole", task="balance"),
         "ppo-pixel": pixel_ppo_method("cartpole", task="balance", steps=100_000),
+        "dqn-dream": dream_agent_method("DQN", 50_000, system="cartpole", task="balance", **DQN_CARTPOLE),
     },
     "cartpole-swingup": {
         "energy-analytic": analytic_method("energy", system="cartpole", task="swingup"),
@@ -348,7 +362,7 @@ METHODS: dict[str, dict[str, Callable[..., dict[str, Any]]]] = {
         "cem-energy": controller_method("cem-energy"),
         "shooting-energy": controller_method("shooting-energy"),
         "dqn-state": state_agent_method,
-        "dqn-dream": dream_agent_method,
+        "dqn-dream": dream_agent_method("DQN", 50_000),
         "dqn-pixel": pixel_agent_method,
         "mbrl-dqn": mbrl_method("agent", iterations=20),
         "mbrl-dqn-mlp": mbrl_method("agent", iterations=20, baseline=True),
@@ -492,6 +506,9 @@ def _run_on_ray(system: str, todo: list[tuple[str, int, Path]], *, episodes: int
     ray = import_ray()
     ray.init(address=address, runtime_env={"working_dir": str(REPO),
                                            "excludes": [".git", "results", "**/__pycache__", "*.egg-info"]})
+    module = sys.modules[_ray_cell.__module__]
+    if module.__name__ != "__main__":  # imported (as the tests do): a worker cannot import it by name
+        ray.cloudpickle.register_pickle_by_value(module)
     remote = ray.remote(num_cpus=1)(_ray_cell)
     pending = {remote.remote(_cell_command(system, m, s, episodes, checkpoint, None)[2:]): (m, s, p)
                for m, s, p in todo}
