@@ -45,6 +45,8 @@ __all__ = ["train", "train_after_autoencoder", "TrainResult"]
 
 @dataclass
 class TrainResult:
+    """What :func:`train` returns: the trained model (in eval mode), its checkpoint and the rows of ``metrics.csv``."""
+
     model: LagNetViP
     checkpoint: Path
     history: list[dict[str, float]]
