@@ -25,8 +25,9 @@ from lagnet_envs.physics import PRISMATIC, REVOLUTE
 from lagnet_envs.tasks import Task
 from world_model.control.base import EncoderFn, TaskScore
 from world_model.model.config import ModelConfig
+from world_model.model.coordinates import wrap_angle
 from world_model.model.lagnetvip import LagNetViP
-from world_model.model.lagrangian import LagrangianDynamics, wrap_angle
+from world_model.model.lagrangian import LagrangianDynamics
 
 __all__ = ["AnalyticModel", "true_score", "state_encoder"]
 

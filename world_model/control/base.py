@@ -21,9 +21,9 @@ from torch import Tensor
 
 from lagnet_envs import systems
 from lagnet_envs.tasks import Task, task_for
+from world_model.model.coordinates import wrap_angle
 from world_model.model.heads import task_heads
 from world_model.model.lagnetvip import LagNetViP
-from world_model.model.lagrangian import wrap_angle
 
 __all__ = ["EncoderFn", "RewardFn", "TaskScore", "model_score", "revolute_joints", "deviation", "model_device",
            "check_positive", "resolve_task", "ModelController"]

@@ -28,8 +28,9 @@ from world_model.control.base import (
     model_device,
     revolute_joints,
 )
+from world_model.model.coordinates import wrap_angle
 from world_model.model.lagnetvip import LagNetViP, to_tensor
-from world_model.model.lagrangian import LagrangianDynamics, wrap_angle
+from world_model.model.lagrangian import LagrangianDynamics
 
 __all__ = ["Goal", "dare", "input_matrix", "pumped_energy", "potential_maximum", "goal_from_observation", "linearise",
            "lqr", "lqr_gain", "LQRController", "EnergyController"]

@@ -12,9 +12,9 @@ from gymnasium import spaces
 from lagnet_envs.render import to_rgb
 from lagnet_envs.tasks import Task, task_for
 from world_model.dream.divergence import divergence_bound, speed_bound
+from world_model.model.arrays import array_module
 from world_model.model.heads import task_heads
 from world_model.model.lagnetvip import LagNetViP
-from world_model.model.lagrangian import array_module
 
 __all__ = ["DreamCore", "OBS_TYPES", "reward_range", "check_obs_type", "to_uint8"]
 

@@ -37,8 +37,9 @@ import numpy as np
 import torch
 
 from lagnet_envs import datasets
+from world_model.model.coordinates import wrap_angle
 from world_model.model.lagnetvip import LagNetViP
-from world_model.model.lagrangian import LagrangianDynamics, wrap_angle
+from world_model.model.lagrangian import LagrangianDynamics
 
 __all__ = ["CheckResult", "Thresholds", "DEFAULT_THRESHOLDS", "check_model", "check_chart", "split_held_out", "CHECKS",
            "CHART_CHECKS"]

@@ -10,7 +10,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from world_model.model.config import OVERLAPS
-from world_model.model.lagrangian import configuration_features, feature_dim
+from world_model.model.coordinates import configuration_features, feature_dim
 from world_model.model.weights import derived
 
 __all__ = [
@@ -415,7 +415,7 @@ def _lerp_table(xp, table, angle, count: int):
 
 class GenericFrameDecoder(nn.Module):
     """A configuration ``q (B, n)`` -> one frame ``(B, 1, 32, 32)`` through a generic network of
-    its features (:func:`world_model.model.lagrangian.configuration_features`: ``(cos q, sin q)`` of the
+    its features (:func:`world_model.model.coordinates.configuration_features`: ``(cos q, sin q)`` of the
     angles, the positions as they are): linear layers to ``4 x 4 x 32``, then transposed convolutions.
 
     Nothing makes its chart continuous; the comparison with :class:`CoordinateDecoder` is

@@ -20,6 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from world_model.model.arrays import array_module
 from world_model.model.autoencoder import (
     CoordinateDecoder,
     Decoder,
@@ -29,8 +30,8 @@ from world_model.model.autoencoder import (
     as_float_images,
 )
 from world_model.model.config import ModelConfig
+from world_model.model.coordinates import configuration_features, feature_dim, wrap_joints
 from world_model.model.joints import joint_layout
-from world_model.model.lagrangian import array_module, configuration_features, feature_dim, wrap_joints
 
 __all__ = ["StackedFrameCodec", "JointCodec", "make_codec", "tanh_mlp", "joint_observation", "LossTerms"]
 

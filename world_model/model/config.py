@@ -145,7 +145,7 @@ class ModelConfig:
     def __post_init__(self) -> None:
         """Types and ranges, before anything is built from the config (a checkpoint's header
         may carry any value: ``hidden = 10**12`` must not reach an allocation)."""
-        from world_model.model.lagrangian import INTEGRATORS
+        from world_model.model.integrators import INTEGRATORS
 
         _check_choice("model.system", self.system, tuple(sorted(systems.names())), what="system")
         if isinstance(self.latent_dim, bool) or not isinstance(self.latent_dim, numbers.Integral) or not (

@@ -14,7 +14,8 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from lagnet_envs.datasets import Dataset
-from world_model.model.lagrangian import LagrangianDynamics, integrate
+from world_model.model.integrators import integrate
+from world_model.model.lagrangian import LagrangianDynamics
 
 __all__ = ["StateSpaceConfig", "train_state_space", "state_rollout", "state_mae"]
 

@@ -10,10 +10,13 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from lagnet_envs import systems
+from world_model.model.arrays import array_module
 from world_model.model.autoencoder import as_float_images
 from world_model.model.codec import ENCODE_CHUNK, JointCodec, joint_observation, make_codec, tanh_mlp
 from world_model.model.config import Config, ModelConfig
-from world_model.model.lagrangian import LagrangianDynamics, array_module, feature_dim, integrate
+from world_model.model.coordinates import feature_dim
+from world_model.model.integrators import integrate
+from world_model.model.lagrangian import LagrangianDynamics
 from world_model.model.weights import derived
 
 __all__ = ["LagNetViP", "LatentMLP", "Batch", "Losses", "to_tensor", "angle_features", "build", "system_tasks",
@@ -221,7 +224,7 @@ class LagNetViP(nn.Module):
 
     def wrap(self, q):
         """Configurations (or differences of them) ``(..., q_dim)`` with their angles wrapped to ``[-pi, pi)``."""
-        from world_model.model.lagrangian import wrap_joints
+        from world_model.model.coordinates import wrap_joints
 
         return wrap_joints(q, self.codec.revolute)
 

@@ -17,9 +17,9 @@ import torch
 
 from lagnet_envs import datasets, systems
 from world_model.model.checkpoint import atomic_paths
+from world_model.model.coordinates import configuration_features
 from world_model.model.joints import joint_layout
 from world_model.model.lagnetvip import LagNetViP
-from world_model.model.lagrangian import configuration_features
 from world_model.model.presets import evaluation
 
 __all__ = [
@@ -241,7 +241,7 @@ def energy_drift(
     units of the spread of energies over the start states (0 is perfect conservation).
     ``z0``: the encoded first observations, if already encoded.
     """
-    from world_model.model.lagrangian import integrate
+    from world_model.model.integrators import integrate
 
     z = model.encode(_tensor(model, data.obs[:, 0])) if z0 is None else z0
     e0 = model.energy(z)
