@@ -259,7 +259,7 @@ class _Nets(NamedTuple):
     inertia: tuple = ()
     potential: tuple = ()
     forces: tuple = ()
-    force_mask: Any = None  # (n m,) in the namespace's arrays: B's entries that may be nonzero (None: all)
+    force_mask: Any = None  # (n m,) in the namespace's arrays: factors on B's entries (None: all 1)
 
 
 def _learned_field(nets: _Nets, xp, z: Array, u: Array | None) -> Array:
@@ -405,9 +405,10 @@ class LearnedPotential(nn.Module):
 class ControlAffineForces(nn.Module):
     """Generalized forces ``tau = B(q) u``, exact for fully or under-actuated rigid bodies.
 
-    ``mask`` (``(n, m)`` bools, optional): the entries of ``B`` that may be nonzero; the others are
-    held at zero (an input that drives only some joints, as the cartpole's force pushes only the
-    cart). Without it every entry is learned.
+    ``mask`` (``(n, m)``, optional): a constant factor on each entry of the network's ``B``. Zero holds
+    an entry at zero (an input that drives only some joints, as the cartpole's force pushes only the
+    cart); a factor above 1 sets the learned Lagrangian's scale (see ``ModelConfig.force_scale``).
+    Without it every entry is the network's output.
     """
 
     def __init__(self, q_dim: int, action_dim: int, *, hidden: int = 200, periodic: Periodic = False,
@@ -418,7 +419,7 @@ class ControlAffineForces(nn.Module):
         if mask is not None and np.shape(mask) != (q_dim, action_dim):
             raise ValueError(f"the forces mask must have shape (q_dim, action_dim) = {(q_dim, action_dim)}, "
                              f"got {np.shape(mask)}")
-        flat = None if mask is None else torch.as_tensor(np.asarray(mask, dtype=bool).reshape(-1), dtype=torch.float32)
+        flat = None if mask is None else torch.as_tensor(np.asarray(mask, dtype=np.float32).reshape(-1))
         self.register_buffer("mask", flat, persistent=False)  # not in the state dict: the config rebuilds it
 
     def forward(self, q: Tensor, u: Tensor) -> Tensor:
@@ -483,7 +484,7 @@ class LagrangianDynamics(nn.Module):
             of one bool per joint for a chain of revolute (True) and prismatic (False) joints
             (see :func:`configuration_features`).
         inertia_floor: ``lambda`` of the learned ``D = J^T J + lambda I`` (None: ``q_dim``).
-        force_mask: ``(n, m)`` bools, the entries of the learned ``B`` that may be nonzero (None: all;
+        force_mask: ``(n, m)`` factors on the learned ``B``'s entries, 0 holding one at zero (None: all 1;
             see :class:`ControlAffineForces`).
     """
 
