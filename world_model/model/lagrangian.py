@@ -109,7 +109,7 @@ class LagrangianDynamics(nn.Module):
             of one bool per joint for a chain of revolute (True) and prismatic (False) joints
             (see :func:`configuration_features`).
         inertia_floor: ``lambda`` of the learned ``D = J^T J + lambda I`` (None: ``q_dim``).
-        force_mask: ``(n, m)`` bools, the entries of the learned ``B`` that may be nonzero (None: all;
+        force_mask: ``(n, m)`` factors on the learned ``B``'s entries, 0 holding one at zero (None: all 1;
             see :class:`ControlAffineForces`).
     """
 

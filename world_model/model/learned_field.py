@@ -46,7 +46,7 @@ class LearnedNets(NamedTuple):
     inertia: tuple = ()
     potential: tuple = ()
     forces: tuple = ()
-    force_mask: Any = None  # (n m,) in the namespace's arrays: B's entries that may be nonzero (None: all)
+    force_mask: Any = None  # (n m,) in the namespace's arrays: factors on B's entries (None: all 1)
 
 
 def fusable_networks(inertia, potential, forces, given_forces) -> list[JacobianMLP] | None:

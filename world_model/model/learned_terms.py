@@ -69,9 +69,10 @@ class LearnedPotential(nn.Module):
 class ControlAffineForces(nn.Module):
     """Generalized forces ``tau = B(q) u``, exact for fully or under-actuated rigid bodies.
 
-    ``mask`` (``(n, m)`` bools, optional): the entries of ``B`` that may be nonzero; the others are
-    held at zero (an input that drives only some joints, as the cartpole's force pushes only the
-    cart). Without it every entry is learned.
+    ``mask`` (``(n, m)``, optional): a constant factor on each entry of the network's ``B``. Zero holds
+    an entry at zero (an input that drives only some joints, as the cartpole's force pushes only the
+    cart); a factor above 1 sets the learned Lagrangian's scale (see ``ModelConfig.force_scale``).
+    Without it every entry is the network's output.
     """
 
     def __init__(self, q_dim: int, action_dim: int, *, hidden: int = 200, periodic: Periodic = False,
@@ -82,7 +83,7 @@ class ControlAffineForces(nn.Module):
         if mask is not None and np.shape(mask) != (q_dim, action_dim):
             raise ValueError(f"the forces mask must have shape (q_dim, action_dim) = {(q_dim, action_dim)}, "
                              f"got {np.shape(mask)}")
-        flat = None if mask is None else torch.as_tensor(np.asarray(mask, dtype=bool).reshape(-1), dtype=torch.float32)
+        flat = None if mask is None else torch.as_tensor(np.asarray(mask, dtype=np.float32).reshape(-1))
         self.register_buffer("mask", flat, persistent=False)  # not in the state dict: the config rebuilds it
 
     def forward(self, q: Tensor, u: Tensor) -> Tensor:
