@@ -117,10 +117,6 @@ class ModelConfig:
             system whose ``D`` is small in one direction (the cartpole's pole, 0.033 kg m^2)
             needs a small ``lambda`` to keep ``a``, and the networks' outputs, near 1.
         actuation: which entries of the learned ``B(q)`` may be nonzero (see ``ACTUATIONS``).
-        force_scale: a constant factor on the forces network's output. The learned Lagrangian is the
-            true one times a free scale ``a``, and the fit settles near the ``a`` at which ``B`` is the
-            networks' natural output size (about 0.2): a larger factor makes ``a`` larger, so that
-            ``inertia_floor`` stays below ``a`` times a light joint's inertia.
         refine: joint models: Gauss-Newton iterations that refine each frame's encoded
             configuration on the decoder wherever no gradient is recorded (inference, the dynamics
             phase's cached encodings, evaluation; :meth:`world_model.model.codec.JointCodec.refine_configurations`);
@@ -144,7 +140,6 @@ class ModelConfig:
     overlap: str = "sum"
     inertia_floor: float | None = None
     actuation: str = "any"
-    force_scale: float = 1.0
     refine: int = 0
 
     def __post_init__(self) -> None:
@@ -164,7 +159,6 @@ class ModelConfig:
         _check_choice("model.transition", self.transition, TRANSITIONS, what="transition")
         if self.inertia_floor is not None:
             _check_real("model.inertia_floor", self.inertia_floor, low=0.0)
-        _check_real("model.force_scale", self.force_scale, low=0.0)
         _check_int("model.refine", self.refine, 0, MAX_REFINE)
         if self.refine and self.coordinates != "angles":
             raise ConfigError("model.refine", "model.refine refines per-frame joint coordinates: it needs "

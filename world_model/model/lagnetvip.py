@@ -117,20 +117,17 @@ class LatentMLP(nn.Module):
 
 
 def _force_mask(c: ModelConfig) -> np.ndarray | None:
-    """The factors on the learned ``B``'s entries: ``force_scale`` on those the inputs may drive (with
-    ``actuation="declared"``, the nonzero pattern of the system's own input matrix at seeded random
-    configurations; else all), 0 elsewhere; None when that is 1 everywhere."""
-    if not c.action_dim or (c.actuation == "any" and c.force_scale == 1):
+    """The entries of ``B`` the learned forces may use: with ``actuation="declared"`` the nonzero
+    pattern of the system's own input matrix (at seeded random configurations), else None (all)."""
+    if c.actuation == "any" or not c.action_dim:
         return None
-    if c.actuation == "any":
-        return np.full((c.q_dim, c.action_dim), float(c.force_scale))
     decl = systems.get(c.system)
     q = np.random.default_rng(0).uniform(-np.pi, np.pi, size=(64, decl.q_dim))
     b = np.asarray(decl.input_matrix(q, decl.params()))  # (64, n, m)
     if b.shape[1:] != (c.q_dim, c.action_dim):
         raise ValueError(f"actuation='declared' needs the {c.system}'s input matrix to be (q_dim, action_dim) = "
                          f"{(c.q_dim, c.action_dim)}, got {b.shape[1:]}: a model of the declared joints only")
-    return np.any(b != 0, axis=0) * float(c.force_scale)
+    return np.any(b != 0, axis=0)
 
 
 class LagNetViP(nn.Module):

@@ -71,8 +71,7 @@ class ControlAffineForces(nn.Module):
 
     ``mask`` (``(n, m)``, optional): a constant factor on each entry of the network's ``B``. Zero holds
     an entry at zero (an input that drives only some joints, as the cartpole's force pushes only the
-    cart); a factor above 1 sets the learned Lagrangian's scale (see ``ModelConfig.force_scale``).
-    Without it every entry is the network's output.
+    cart). Without it every entry is the network's output.
     """
 
     def __init__(self, q_dim: int, action_dim: int, *, hidden: int = 200, periodic: Periodic = False,
