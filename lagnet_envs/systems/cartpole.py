@@ -439,8 +439,9 @@ SYSTEM = register(
         tasks=(CartPoleBalanceTask, CartPoleSwingupTask),
         # (x, theta, x_dot, theta_dot) uniform in +- these (m, rad, m/s, rad/s), in one draw: the pole
         # anywhere on the circle and fast enough to go over the top (8 rad/s at the bottom, beyond the
-        # 7.7 rad/s of the separatrix); the cart within 1 m of the rail's centre at up to 1 m/s
-        wide=UniformStarts((1.0, np.pi, 1.0, 8.0)),
+        # 7.7 rad/s of the separatrix); the cart within 2 m of the rail's centre (a swing-up takes it
+        # 1.5-1.7 m out, and a chart is only as wide as its data) at up to 1 m/s
+        wide=UniformStarts((2.0, np.pi, 1.0, 8.0)),
         default_size=(10_000, 10),  # as the pendulum's
         policies=(CENTRED,),
         collection_policy="centred",

@@ -4,7 +4,9 @@ The shipped world models were trained on these environments, so their bits are p
 contract: seeded rollouts of every id (single and vector), datasets of every system and task,
 and the true D, V, B, energy, positions and rates, hashed (SHA-256 of dtype, shape and bytes)
 and compared with the values main 6896c34 printed with the same functions (x86-64 Linux,
-numpy's float64 sin/cos; :data:`lagnet_envs.physics.SCALAR_EXACT` true).
+numpy's float64 sin/cos; :data:`lagnet_envs.physics.SCALAR_EXACT` true). One change since, on
+purpose: the cartpole's wide starts reach 2 m from the rail's centre instead of 1 (its model's
+chart must cover a swing-up's excursion), which changes its two wide datasets.
 """
 
 from __future__ import annotations
@@ -65,9 +67,9 @@ DATASETS = {
     "data/pendulum/None/env": "351bd2f5cf96c288",
     "data/acrobot/None/wide": "7a7506f1df6e64d5",
     "data/acrobot/None/env": "eb9a6a7fbd2e6946",
-    "data/cartpole/balance/wide": "d34f3fec5c0bc6a7",
+    "data/cartpole/balance/wide": "feaf58218aed30db",  # wide starts to +-2 m since (was d34f3fec5c0bc6a7)
     "data/cartpole/balance/env": "e65b580110313459",
-    "data/cartpole/swingup/wide": "cb35a03dce25b2ae",
+    "data/cartpole/swingup/wide": "0972a2e7a5ccc16a",  # (was cb35a03dce25b2ae)
     "data/cartpole/swingup/env": "d88b14ae780e6d84",
 }
 LAGRANGIANS = {
