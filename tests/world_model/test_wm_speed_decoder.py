@@ -1,5 +1,6 @@
 """The coordinate-aware decoder's fast path (a pre-rendered first link) against the exact
-``grid_sample`` path, the exact path's broadcast grid against ``affine_grid``, and its chunks.
+``grid_sample`` path, the exact path's broadcast grid against ``affine_grid``, its chunks, and its
+box filter and strided grid against ``avg_pool2d`` and a contiguous grid, bit for bit.
 
 Stated tolerances of the fast path (CoordinateDecoder.render_fast), measured on the shipped models
 over the whole circle: at most 4e-3 absolute per pixel (images in [0, 1]; one uint8 level), mean
@@ -15,7 +16,7 @@ import torch.nn.functional as F
 
 import world_model as wm
 from lagnet_envs import datasets
-from world_model.model.autoencoder import CoordinateDecoder, _rotation_grid
+from world_model.model.autoencoder import CoordinateDecoder, _box_filter, _rotation_grid
 
 MAX_ABS = 4e-3
 MEAN_ABS = 1e-5
@@ -91,6 +92,30 @@ def test_broadcast_grid_equals_affine_grid() -> None:
     theta = torch.cat([rot, -(rot @ centre[..., None])], -1)
     ref = F.affine_grid(theta, [256, 1, 64, 64], align_corners=False)
     torch.testing.assert_close(_rotation_grid(angle, centre, 64), ref, rtol=0, atol=3e-7)
+
+
+@pytest.mark.parametrize("k", [2, 3])
+def test_box_filter_is_avg_pool_bit_for_bit(k: int) -> None:
+    """The decoder's box filter gives avg_pool2d's bits, and its gradient."""
+    g = torch.Generator().manual_seed(k)
+    x = torch.rand(7, 2, 12 * k, 10 * k, generator=g, requires_grad=True)
+    ours, ref = _box_filter(x, k), F.avg_pool2d(x, k)
+    assert ours.shape == ref.shape and torch.equal(ours, ref)
+    w = torch.rand(ref.shape, generator=g)
+    (g_ours,), (g_ref,) = torch.autograd.grad((ours * w).sum(), x), torch.autograd.grad((ref * w).sum(), x)
+    torch.testing.assert_close(g_ours, g_ref, rtol=0, atol=1e-7)
+
+
+def test_strided_grid_samples_as_a_contiguous_one() -> None:
+    """The grid is a view of two planes; grid_sample reads it as the same grid made contiguous."""
+    g = torch.Generator().manual_seed(2)
+    angle = torch.rand(64, generator=g) * 12 - 6
+    centre = torch.rand(64, 2, generator=g) - 0.5
+    grid = _rotation_grid(angle, centre, 64)
+    assert not grid.is_contiguous()
+    template = torch.rand(1, 1, 64, 64, generator=g).expand(64, 1, -1, -1)
+    assert torch.equal(F.grid_sample(template, grid, align_corners=False),
+                       F.grid_sample(template, grid.contiguous(), align_corners=False))
 
 
 @torch.inference_mode()

@@ -181,7 +181,23 @@ def _rotation_grid(angle: Tensor, centre: Tensor, size: int) -> Tensor:
     px, py = pixels - centre[:, :1], pixels - centre[:, 1:]  # (B, W) x - cx, (B, H) y - cy
     gx = (c * px)[:, None, :] + (s * py)[:, :, None]  # R(-angle) = [[c, s], [-s, c]]
     gy = (-s * px)[:, None, :] + (c * py)[:, :, None]
-    return torch.stack([gx, gy], dim=-1)  # (B, H, W, 2)
+    # Stacked as two planes and viewed as (B, H, W, 2): grid_sample reads the strided view as fast
+    # as a contiguous grid, and interleaving the planes would cost 10x the two sums.
+    return torch.stack([gx, gy]).permute(1, 2, 3, 0)  # (B, H, W, 2)
+
+
+def _box_filter(x: Tensor, k: int) -> Tensor:
+    """``F.avg_pool2d(x, k)`` of ``x (B, C, k h, k w)``: the ``k x k`` blocks' means, summed in
+    the pooling kernel's order (row by row) and divided by ``k^2`` as it does, so the bits agree;
+    strided slices added whole run several times faster than the pooling kernel on one thread."""
+    b, c, h, w = x.shape
+    blocks = x.reshape(b, c, h // k, k, w // k, k)
+    total = None
+    for i in range(k):
+        for j in range(k):
+            part = blocks[:, :, :, i, :, j]
+            total = part if total is None else total + part
+    return total / (k * k)
 
 
 class CoordinateDecoder(nn.Module):
@@ -293,13 +309,13 @@ class CoordinateDecoder(nn.Module):
         if self.overlap == "max-coverage":  # each body filtered on its own, as the renderer's coverage per arm
             out = self.bias.expand(q.shape[0], -1, -1, -1)
             for drawn in bodies:
-                out = torch.maximum(out, F.avg_pool2d(drawn, self.supersample) if self.supersample > 1 else drawn)
+                out = torch.maximum(out, _box_filter(drawn, self.supersample) if self.supersample > 1 else drawn)
             return out
         out = bodies[0]
         for drawn in bodies[1:]:
             out = self._combine(out, drawn)
         if self.supersample > 1:  # anti-aliasing, as the renderer's coverage-based edges
-            out = F.avg_pool2d(out, self.supersample)
+            out = _box_filter(out, self.supersample)
         return out + self.bias
 
     def _bodies(self, q: Tensor, which) -> list[Tensor]:
@@ -383,7 +399,7 @@ class CoordinateDecoder(nn.Module):
                 centre = centre + self._pivot_step(absolute[:, k - 1], k - 1)
                 drawn = self._draw(self.templates[k], absolute[:, k], centre)
                 fine = drawn if fine is None else fine + drawn
-            out = out + (F.avg_pool2d(fine, self.supersample) if self.supersample > 1 else fine)[:, 0]
+            out = out + (_box_filter(fine, self.supersample) if self.supersample > 1 else fine)[:, 0]
         return out
 
     def _link_table(self) -> tuple[Tensor, Tensor]:
@@ -398,7 +414,7 @@ class CoordinateDecoder(nn.Module):
         template = self.templates[0].detach()
         drawn = torch.cat([self._draw(template, a, a.new_zeros(len(a), 2)) for a in angles.split(256)])
         if self.supersample > 1:
-            drawn = F.avg_pool2d(drawn, self.supersample)
+            drawn = _box_filter(drawn, self.supersample)
         return drawn[:, 0].contiguous(), self.bias.detach()[0].clone()
 
 
