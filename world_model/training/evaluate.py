@@ -206,15 +206,22 @@ def _step_errors(model: LagNetViP | None, data: datasets.Dataset, *, batch_size:
     return sums / len(data)
 
 
+#: Trajectories whose per-frame errors are computed at once (each row's mean does not depend on it;
+#: 10 trajectories of 103 frames keep the differences in cache: 4x faster than a batch of 250).
+ERROR_TRAJECTORIES = 10
+
+
 def _copy_step_errors(frames: np.ndarray, *, frames_per_obs: int = 3) -> np.ndarray:
     """:func:`_step_errors`' sums for the baseline that copies the first observation, from the
     trajectory's frames ``(b, K + 3, H, W)``: observation ``k`` against observation 0 is the mean
     over its ``j``-th frames of frame ``k + j`` against frame ``j``."""
-    f = torch.from_numpy(np.ascontiguousarray(frames)).float() / 255.0
-    steps = f.shape[1] - frames_per_obs + 1  # K + 1
-    per_obs = sum((f[:, j : j + steps] - f[:, j : j + 1]).square().mean(dim=(2, 3))
-                  for j in range(frames_per_obs)) / frames_per_obs  # (b, K + 1)
-    return per_obs.sum(0).double().numpy()
+    rows = []
+    for lo in range(0, len(frames), ERROR_TRAJECTORIES):  # a few MB at a time: in cache, not paged in
+        f = torch.from_numpy(np.ascontiguousarray(frames[lo : lo + ERROR_TRAJECTORIES])).float() / 255.0
+        steps = f.shape[1] - frames_per_obs + 1  # K + 1
+        rows.append(sum((f[:, j : j + steps] - f[:, j : j + 1]).square_().mean(dim=(2, 3))
+                        for j in range(frames_per_obs)) / frames_per_obs)  # (b, K + 1)
+    return torch.cat(rows).sum(0).double().numpy()
 
 
 def _joint_step_errors(model: LagNetViP, frames: np.ndarray, actions: np.ndarray) -> np.ndarray:
@@ -225,7 +232,8 @@ def _joint_step_errors(model: LagNetViP, frames: np.ndarray, actions: np.ndarray
     f = _tensor(model, frames).float() / 255.0  # (b, K + 3, H, W)
     pred = model.predict(f[:, : model.config.frames], _tensor(model, actions))  # (b, K + 1, 3, H, W)
     drawn = torch.cat([pred[:, :, 0], pred[:, -1, 1:]], dim=1)  # (b, K + 3, H, W)
-    per_frame = (drawn - f).square().mean(dim=(2, 3))  # (b, K + 3)
+    per_frame = torch.cat([(d - x).square_().mean(dim=(2, 3)) for d, x in  # (b, K + 3), in cache
+                           zip(drawn.split(ERROR_TRAJECTORIES), f.split(ERROR_TRAJECTORIES), strict=True)])
     per_obs = per_frame.unfold(1, model.config.frames, 1).mean(-1)  # (b, K + 1)
     return per_obs.sum(0).double().cpu().numpy()
 
