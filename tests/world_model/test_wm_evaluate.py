@@ -258,3 +258,21 @@ def test_copying_the_first_observation_frame_by_frame_is_the_whole_observations_
     o = torch.from_numpy(np.ascontiguousarray(data.obs)).float() / 255.0
     whole = ((o[:, :1] - o[:, 1:]) ** 2).mean(dim=(2, 3, 4)).mean(0).numpy()
     np.testing.assert_allclose(rollout_errors(None, data, batch_size=3), whole, rtol=1e-5)
+
+
+def test_per_frame_errors_do_not_depend_on_how_many_trajectories_run_at_once(system: str, monkeypatch) -> None:
+    """The per-frame errors are computed ERROR_TRAJECTORIES trajectories at a time: any chunk size,
+    one that leaves a remainder included, gives the same bits as the whole batch at once."""
+    from world_model.training import evaluate as ev
+
+    torch.manual_seed(2)
+    model = wm.LagNetViP(wm.preset(f"tiny-{system}-angles").model).eval()
+    data = datasets.generate(system, 7, 5, seed=6)
+    results = {}
+    for chunk in (1, 3, 100):
+        monkeypatch.setattr(ev, "ERROR_TRAJECTORIES", chunk)
+        results[chunk] = [rollout_errors(m, data, batch_size=5) for m in (None, model)]
+    for chunk in (1, 3):
+        for ours, whole in zip(results[chunk], results[100], strict=True):
+            assert np.array_equal(ours, whole)
+    assert results[100][1].min() > 0  # a model's errors, not the baseline's zeros
