@@ -141,6 +141,9 @@ class Task:
         num_discrete: the discrete actions, mapped evenly onto ``[-max_input, max_input]``.
         normalized: a Box action in ``[-1, 1]`` scaled by ``max_input`` (dm_control's actuator
             convention), instead of a Box in the input's own units ``[-max_input, max_input]``.
+        goal_state: the state at rest the task drives toward, where the learned potential's maximum
+            does not say it (a cart's place on its rail); controllers are shown it as an observation.
+            None: the potential's maximum is the goal (the upright pendulum or acrobot).
     """
 
     params: Params
@@ -153,6 +156,7 @@ class Task:
     discrete_ok: ClassVar[bool] = True
     num_discrete: ClassVar[int] = 3
     normalized: ClassVar[bool] = False
+    goal_state: ClassVar[tuple[float, ...] | None] = None
 
     @property
     def system(self) -> str:

@@ -276,6 +276,7 @@ class CartPoleTask(Task):
     normalized = True
     terminates = True
     episode_steps = 500
+    goal_state = (0.0, 0.0, 0.0, 0.0)  # the pole upright over the cart at the rail's centre
 
 
 @dataclass(frozen=True)

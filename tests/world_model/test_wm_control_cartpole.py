@@ -348,3 +348,26 @@ def test_the_gauge_of_a_prismatic_joint_is_on_the_line() -> None:
     np.testing.assert_allclose(q[:, 0], 0.3 - theta[:, 0])  # on the line: never wrapped
     assert np.abs(q[:, 1]).max() <= np.pi
     np.testing.assert_allclose(inspection._to_true(q, s, c, revolute), theta, atol=1e-12)
+
+
+def test_a_declared_goal_is_shown_to_the_controller_as_an_observation() -> None:
+    """The cartpole's goal (the pole upright over the rail's centre) is where the chart puts that image:
+    a cart's place on its rail is not the chart's origin, and the potential's maximum cannot say it.
+    A task that declares no goal state keeps the potential's maximum."""
+    from world_model.control.base import resolve_task
+
+    model = wm.load_pretrained("cartpole")
+    task = resolve_task("cartpole", "swingup", None)
+    goal = control.task_goal(model, task)
+    env = gym.make("LagCartPoleSwingupPixel-v0")
+    obs, _ = env.reset(seed=0, options={"state": np.zeros(4)})
+    with torch.no_grad():
+        q = model.encode(torch.from_numpy(obs[None]))[0, :2]
+    assert torch.allclose(goal.q, q, atol=1e-6)
+    top = control.potential_maximum(model)
+    assert abs(float(goal.q[1] - top.q[1])) < math.radians(3)  # the pole's upright agrees with V's maximum
+    assert abs(float(goal.q[0] - top.q[0])) > 0.01  # while the rail's centre is not the chart's origin
+    assert torch.equal(control.task_goal(model, task, pixels=False).q, top.q)  # the true state's encoder
+    pendulum = wm.load_pretrained("pendulum")
+    free = control.task_goal(pendulum, resolve_task("pendulum", None, None))
+    assert torch.equal(free.q, control.potential_maximum(pendulum).q)

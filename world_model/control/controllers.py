@@ -36,7 +36,8 @@ so that ``stable_baselines3.common.evaluation.evaluate_policy`` scores them like
 Goals (:class:`Goal`) come from the learned potential's maximum over the revolute joints
 (:func:`potential_maximum`: the upright pendulum, acrobot or pole, found without labels; a
 prismatic joint's goal is its chart's origin) or from an encoded goal image
-(:func:`goal_from_observation`).
+(:func:`goal_from_observation`); a task that declares its ``goal_state`` (the cartpole's: the pole
+upright over the rail's centre) is shown it as an image (:func:`task_goal`).
 """
 
 from __future__ import annotations
@@ -68,6 +69,7 @@ from world_model.control.energy import (
     lqr_gain,
     potential_maximum,
     pumped_energy,
+    task_goal,
 )
 from world_model.control.planners import CEM, MPPI, MPCPlanner
 from world_model.control.presets import DEFAULT_CONTROLLER, TASK_SETTINGS
@@ -82,6 +84,7 @@ __all__ = [
     "pumped_energy",
     "potential_maximum",
     "goal_from_observation",
+    "task_goal",
     "lqr",
     "lqr_gain",
     "linearise",

@@ -32,8 +32,8 @@ from world_model.model.coordinates import wrap_angle
 from world_model.model.lagnetvip import LagNetViP, to_tensor
 from world_model.model.lagrangian import LagrangianDynamics
 
-__all__ = ["Goal", "dare", "input_matrix", "pumped_energy", "potential_maximum", "goal_from_observation", "linearise",
-           "lqr", "lqr_gain", "LQRController", "EnergyController"]
+__all__ = ["Goal", "dare", "input_matrix", "pumped_energy", "potential_maximum", "goal_from_observation", "task_goal",
+           "linearise", "lqr", "lqr_gain", "LQRController", "EnergyController"]
 
 
 def input_matrix(model: LagNetViP, q: Tensor) -> Tensor:
@@ -140,6 +140,26 @@ def goal_from_observation(model: LagNetViP, obs: np.ndarray | Tensor) -> Goal:
     return Goal(q, float(pumped_energy(model, rest)[0]), potential_maximum(model).energy_scale)
 
 
+def task_goal(model: LagNetViP, task: Any, *, pixels: bool = True) -> Goal:
+    """The goal of a controller of ``model`` for ``task`` (a :class:`lagnet_envs.tasks.Task`): the
+    task's declared ``goal_state`` shown as its pixel observation at rest and encoded
+    (:func:`goal_from_observation`: the chart's own coordinates of the goal, a cart's place on the
+    rail included), else the learned potential's maximum (:func:`potential_maximum`). ``pixels``
+    False (a controller whose encoder is not the model's, such as the true state's): the potential's
+    maximum, whose prismatic coordinates are then the true ones' origin."""
+    goal_state = getattr(task, "goal_state", None)
+    if goal_state is None or not pixels:
+        return potential_maximum(model)
+    import gymnasium as gym
+
+    env = gym.make(task.env_ids[0])
+    try:
+        obs, _ = env.reset(seed=0, options={"state": np.asarray(goal_state, dtype=np.float64)})
+    finally:
+        env.close()
+    return goal_from_observation(model, obs)
+
+
 def dare(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, *, iterations: int = 20_000) -> np.ndarray:
     """The discrete algebraic Riccati equation's solution ``P`` by fixed-point iteration."""
     p = q.copy()
@@ -219,7 +239,7 @@ class LQRController(ModelController):
         if model.dynamics.forces is None:
             raise ValueError("the model has no forces network (action_dim=0): nothing to control")
         check_positive("r_weight", r_weight)
-        self.goal = goal if goal is not None else potential_maximum(model)
+        self.goal = goal if goal is not None else task_goal(model, self.task, pixels=common.get("encoder") is None)
         self.k = torch.from_numpy(lqr_gain(model, self.goal, q_weights=q_weights, r_weight=r_weight)).float()
         self.k = self.k.to(self.device)  # (m, L)
         n = model.config.q_dim

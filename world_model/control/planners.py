@@ -27,7 +27,7 @@ from world_model.control.base import (
     model_score,
     revolute_joints,
 )
-from world_model.control.energy import Goal, lqr, potential_maximum, pumped_energy
+from world_model.control.energy import Goal, lqr, pumped_energy, task_goal
 from world_model.model.lagnetvip import LagNetViP
 
 __all__ = ["MPPI", "CEM", "MPCPlanner"]
@@ -194,7 +194,7 @@ class MPCPlanner(ModelController):
         self.horizon = int(horizon)
         self.energy = None
         if (energy_weight > 0 or value_weight > 0) and goal is None:
-            goal = potential_maximum(model)
+            goal = task_goal(model, self.task, pixels=common.get("encoder") is None)
         if energy_weight > 0:
             self.energy = EnergyTerm(goal, float(energy_weight))
         self.value: tuple[float, Tensor, Tensor, Tensor] | None = None  # weight, P, z_goal, revolute
