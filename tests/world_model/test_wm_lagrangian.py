@@ -316,3 +316,35 @@ def test_unknown_integrator_raises() -> None:
         integrate(dyn, z, None, 0.1, method="leapfrog")
     with pytest.raises(ValueError, match="unknown integrator"):
         dyn.step(z, None, 0.1, method="RK4")
+
+
+
+def test_declared_actuation_drives_only_the_declared_joints() -> None:
+    """``actuation="declared"``: the cartpole's force moves the pole only through the mass matrix's
+    coupling, on the torch and the numpy path alike; ``"any"`` learns every entry of ``B``; a model
+    whose coordinates are not the declaration's joints is refused."""
+    import dataclasses
+
+    from world_model.control.energy import input_matrix
+    from world_model.model.config import ConfigError, preset
+    from world_model.model.lagnetvip import LagNetViP
+
+    torch.manual_seed(0)
+    joints = preset("tiny-cartpole").model
+    declared = LagNetViP(dataclasses.replace(joints, actuation="declared"))
+    free = LagNetViP(dataclasses.replace(joints, actuation="any"))
+    q = torch.randn(16, 2)
+    with torch.no_grad():
+        b, b_free = input_matrix(declared, q), input_matrix(free, q)
+    assert torch.all(b[:, 1] == 0) and torch.all(b[:, 0] != 0)  # the cart driven, the pole not
+    assert torch.all(b_free[:, 1] != 0)
+    z, u = torch.randn(16, 4), torch.randn(16, 1)
+    for model in (declared, free):
+        with torch.no_grad():
+            ft = model.dynamics(z, u).numpy()
+        np.testing.assert_allclose(model.dynamics.vector_field(np)(z.numpy(), u.numpy()), ft, rtol=1e-4, atol=1e-5)
+    with pytest.raises(ConfigError, match="actuation"):
+        dataclasses.replace(joints, actuation="some")
+    euclidean = dataclasses.replace(joints, coordinates="euclidean", velocity="kinematic", refine=0, latent_dim=6)
+    with pytest.raises(ValueError, match="declared joints"):
+        LagNetViP(dataclasses.replace(euclidean, actuation="declared"))
