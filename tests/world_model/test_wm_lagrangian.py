@@ -348,3 +348,15 @@ def test_declared_actuation_drives_only_the_declared_joints() -> None:
     euclidean = dataclasses.replace(joints, coordinates="euclidean", velocity="kinematic", refine=0, latent_dim=6)
     with pytest.raises(ValueError, match="declared joints"):
         LagNetViP(dataclasses.replace(euclidean, actuation="declared"))
+
+
+@pytest.mark.parametrize("q_dim", [1, 2])
+def test_no_forces_network_runs_on_numpy_as_on_torch(q_dim: int) -> None:
+    """A Lagrangian without inputs (``action_dim=0``: no forces network) steps on the numpy path as on torch."""
+    torch.manual_seed(0)
+    dyn = LagrangianDynamics(q_dim, 0, hidden=8, periodic=True)
+    z = torch.randn(5, 2 * q_dim)
+    with torch.no_grad():
+        ft = dyn(z).numpy()
+    np.testing.assert_allclose(dyn.vector_field(np)(z.numpy(), None), ft, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(dyn.vector_field(np)(z[:1].numpy(), None), ft[:1], rtol=1e-4, atol=1e-5)

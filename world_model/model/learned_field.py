@@ -87,7 +87,8 @@ def learned_field(nets: LearnedNets, xp, z: Array, u: Array | None) -> Array:
     x, dx = features_and_derivatives(xp, q, nets.periodic)
     if nets.stacked is not None:
         y, dy = forward_mode(xp, nets.stacked, x, dx)  # (3, B, out), (3, n B, out): J, V, B
-        j, dj, dv, bq = y[0, :, : n * n], dy[0, :, : n * n], dy[1, :, 0], y[2, :, : n * m]
+        j, dj, dv = y[0, :, : n * n], dy[0, :, : n * n], dy[1, :, 0]
+        bq = y[2, :, : n * m] if m else None  # no forces network: a stack of two
     else:
         j, dj = forward_mode(xp, nets.inertia, x, dx)
         dv = forward_mode(xp, nets.potential, x, dx)[1][:, 0]
