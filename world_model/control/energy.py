@@ -17,6 +17,7 @@ import math
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
+import gymnasium as gym
 import numpy as np
 import torch
 from torch import Tensor
@@ -150,8 +151,6 @@ def task_goal(model: LagNetViP, task: Any, *, pixels: bool = True) -> Goal:
     goal_state = getattr(task, "goal_state", None)
     if goal_state is None or not pixels:
         return potential_maximum(model)
-    import gymnasium as gym
-
     env = gym.make(task.env_ids[0])
     try:
         obs, _ = env.reset(seed=0, options={"state": np.asarray(goal_state, dtype=np.float64)})
