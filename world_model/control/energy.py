@@ -33,8 +33,8 @@ from world_model.model.coordinates import wrap_angle
 from world_model.model.lagnetvip import LagNetViP, to_tensor
 from world_model.model.lagrangian import LagrangianDynamics
 
-__all__ = ["Goal", "dare", "input_matrix", "pumped_energy", "potential_maximum", "goal_from_observation", "task_goal",
-           "linearise", "lqr", "lqr_gain", "LQRController", "EnergyController"]
+__all__ = ["Goal", "NotStabilisable", "dare", "input_matrix", "pumped_energy", "potential_maximum", "goal_from_observation",
+           "task_goal", "linearise", "lqr", "lqr_gain", "LQRController", "EnergyController"]
 
 
 def input_matrix(model: LagNetViP, q: Tensor) -> Tensor:
@@ -159,6 +159,11 @@ def task_goal(model: LagNetViP, task: Any, *, pixels: bool = True) -> Goal:
     return goal_from_observation(model, obs)
 
 
+class NotStabilisable(RuntimeError):
+    """The model's linearisation at its goal is not stabilisable: no LQR gain exists (a model fitted
+    from too little data, whose learned input cannot move the goal's unstable mode)."""
+
+
 def dare(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, *, iterations: int = 20_000) -> np.ndarray:
     """The discrete algebraic Riccati equation's solution ``P`` by fixed-point iteration."""
     p = q.copy()
@@ -168,7 +173,7 @@ def dare(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, *, iteratio
         if np.allclose(nxt, p, rtol=1e-10, atol=1e-12):
             return nxt
         p = nxt
-    raise RuntimeError("the Riccati iteration did not converge: the linearised model is not stabilisable")
+    raise NotStabilisable("the Riccati iteration did not converge: the linearised model is not stabilisable")
 
 
 def _state_weights(q_weights: Sequence[float], n: int) -> np.ndarray:

@@ -19,7 +19,7 @@ __all__ = ["POLICY", "train_agent", "load_run_agent", "save_run_agent"]
 
 def _dream_env(model: LagNetViP, config: MBRLConfig) -> gym.Env:
     return gym.make("LagDream-v0", checkpoint=model, obs_type="latent", latent_noise=config.latent_noise,
-                    clip_reward=config.clip_reward)
+                    clip_reward=config.clip_reward, task=config.task)
 
 
 def _dream_vec_env(model: LagNetViP, config: MBRLConfig):

@@ -51,7 +51,7 @@ from world_model.model.lagnetvip import LagNetViP
 from world_model.model.lagrangian import LagrangianDynamics
 
 __all__ = ["CheckResult", "Thresholds", "DEFAULT_THRESHOLDS", "check_model", "check_chart", "split_held_out", "CHECKS",
-           "CHART_CHECKS", "goal_gap", "goal_outside_data", "GoalGap"]
+           "CHART_CHECKS", "goal_gap", "goal_outside_data", "GoalGap", "controller_goal", "episodes_task"]
 
 #: The checks, in the order they are reported; the chart's come first (they need only the encoder and decoder).
 #: A fit that diverged fails ``"diverged"`` instead (see :func:`world_model.mbrl.fit.fit_checked`).
@@ -319,27 +319,47 @@ def _energy_scale(model: LagNetViP, enc: _Encoded, episodes: list[datasets.Datas
     return abs(float(coef[0]) - 1.0) <= th.v_scale
 
 
-def _goal_gap(model: LagNetViP, enc: _Encoded) -> float:
+def episodes_task(model: LagNetViP, episodes: list[datasets.Dataset], task: str | None = None):
+    """The task of the episodes (a :class:`lagnet_envs.tasks.Task` of the model's system): ``task`` by name,
+    else the one the episodes' ``meta["task"]`` names (a loop's episodes record it), else the system's first."""
+    from lagnet_envs.tasks import task_for
+
+    if task is None:
+        named = {ep.meta.get("task") for ep in episodes} - {None}
+        task = named.pop() if len(named) == 1 else None
+    return task_for(model.config.system, task=task)
+
+
+def controller_goal(model: LagNetViP, episodes: list[datasets.Dataset], task: str | None = None) -> torch.Tensor:
+    """The configuration the task's controllers drive to (:func:`world_model.control.energy.task_goal`): the
+    task's declared ``goal_state`` rendered and encoded, else the learned potential's maximum. ``(n,)``"""
+    from world_model.control.energy import task_goal
+
+    return task_goal(model, episodes_task(model, episodes, task)).q
+
+
+def _goal_gap(model: LagNetViP, enc: _Encoded, goal: torch.Tensor) -> float:
     from world_model.control.base import revolute_joints
-    from world_model.control.energy import potential_maximum
 
     revolute = torch.tensor(revolute_joints(model))
     q = torch.cat(enc.q)  # (F, n): every frame's configuration
     if not bool(revolute.any()) or not len(q):
         return float("nan")
-    goal = potential_maximum(model).q.cpu().to(q.dtype)
+    goal = goal.cpu().to(q.dtype)
     apart = wrap_angle(q[:, revolute] - goal[revolute]).abs().amax(-1)  # the farthest revolute joint, per frame
     return float(apart.min()) if bool(torch.isfinite(apart).any()) else float("inf")
 
 
 @torch.no_grad()
-def goal_gap(model: LagNetViP, episodes: list[datasets.Dataset]) -> float:
-    """How far the goal of the energy-based controllers, the learned potential's maximum over the revolute
-    joints (:func:`world_model.control.energy.potential_maximum`), lies from the nearest encoded frame of
-    ``episodes``: the smallest over the frames of the largest revolute joint's angle to the goal (rad, in
-    ``[0, pi]``; prismatic joints are not compared). NaN for a model without an angle chart, a Lagrangian
-    or a revolute joint, or without frames; reads frames only, no true state."""
-    return goal_outside_data(model, episodes).gap
+def goal_gap(model: LagNetViP, episodes: list[datasets.Dataset], *, task: str | None = None) -> float:
+    """How far the goal of the task's controllers (:func:`controller_goal`: the task's declared goal state
+    as the chart encodes its image, else the learned potential's maximum over the revolute joints) lies
+    from the nearest encoded frame of ``episodes``: the smallest over the frames of the largest revolute
+    joint's angle to the goal (rad, in ``[0, pi]``; prismatic joints, whose goal the controllers' position
+    terms reach, are not compared). ``task``: by name (None: :func:`episodes_task`). NaN for a model
+    without an angle chart, a Lagrangian or a revolute joint, or without frames; reads frames only, no
+    true state."""
+    return goal_outside_data(model, episodes, task=task).gap
 
 
 class GoalGap(NamedTuple):
@@ -353,7 +373,7 @@ class GoalGap(NamedTuple):
 
 @torch.no_grad()
 def goal_outside_data(model: LagNetViP, episodes: list[datasets.Dataset], *,
-                      thresholds: Thresholds = DEFAULT_THRESHOLDS) -> GoalGap:
+                      thresholds: Thresholds = DEFAULT_THRESHOLDS, task: str | None = None) -> GoalGap:
     """Whether the :func:`goal_gap` of ``model`` on ``episodes`` exceeds ``thresholds.max_goal_gap`` (the
     learned potential there is an extrapolation: the data must go there), the gap, and the data's fastest
     encoded revolute speed."""
@@ -363,7 +383,7 @@ def goal_outside_data(model: LagNetViP, episodes: list[datasets.Dataset], *,
         return GoalGap(False, float("nan"), float("nan"))
     model.eval()
     enc = _Encoded(model, episodes)
-    gap = _goal_gap(model, enc)
+    gap = _goal_gap(model, enc, controller_goal(model, episodes, task))
     n = model.config.q_dim
     revolute = torch.tensor(revolute_joints(model))
     speeds = torch.cat([z[:, n:][:, revolute] for z in enc.z]).abs()
@@ -422,6 +442,6 @@ def check_model(model: LagNetViP, episodes: list[datasets.Dataset], held_out: li
     if applies == CHECKS and not _energy_scale(model, enc, episodes, thresholds, figures):
         failed.append("v_scale")
     if applies == CHECKS:
-        figures["goal_gap"] = _goal_gap(model, enc)
+        figures["goal_gap"] = _goal_gap(model, enc, controller_goal(model, episodes))
     checked = tuple(c for c in applies if c != "one_step" or held_out)
     return CheckResult(figures, tuple(failed), checked)

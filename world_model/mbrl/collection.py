@@ -11,9 +11,9 @@ import numpy as np
 import torch
 
 from lagnet_envs import datasets
-from world_model.control.energy import EnergyController
+from world_model.control.energy import EnergyController, NotStabilisable
 from world_model.dream.wrappers import EncodeObservation
-from world_model.mbrl.config import EVAL_SEED, REAL_ENV_IDS, MBRLConfig, MBRLConfigError, stage_seed
+from world_model.mbrl.config import EVAL_SEED, MBRLConfig, MBRLConfigError, stage_seed
 from world_model.model.lagnetvip import LagNetViP
 
 __all__ = ["EpisodeRecorder", "Collected", "collect", "evaluate_agent", "to_sequences", "planner", "explorer",
@@ -65,12 +65,12 @@ class EpisodeRecorder(gym.Wrapper):
             np.asarray(self.rewards, np.float32)[None],
             np.asarray(self.terminated, np.bool_)[None],
             np.stack(self.states).astype(np.float64)[None],
-            meta={"system": self.env.unwrapped.task.system, **meta},
+            meta={"system": self.env.unwrapped.task.system, "task": self.env.unwrapped.task.name, **meta},
         )
 
 
-def _real_env(model: LagNetViP, system: str) -> tuple[gym.Env, EpisodeRecorder]:
-    recorder = EpisodeRecorder(gym.make(REAL_ENV_IDS[system]))
+def _real_env(model: LagNetViP, config: MBRLConfig) -> tuple[gym.Env, EpisodeRecorder]:
+    recorder = EpisodeRecorder(gym.make(config.env_id))
     return EncodeObservation(recorder, model), recorder
 
 
@@ -101,7 +101,7 @@ def planner(model: LagNetViP, config: MBRLConfig, seed: int):
     name = config.planner_controller
     # a value table is the run's own: never cached outside --out (each fit's model is new anyway)
     options = {"cache": None} if name in CACHING_CONTROLLERS else {}
-    return make_controller(name, model, seed=seed, **options)
+    return make_controller(name, model, task=config.task, seed=seed, **options)
 
 
 class Explorer(EnergyController):
@@ -146,12 +146,14 @@ class Explorer(EnergyController):
         return torch.where((reached | fast)[:, None], super().act(z), pump)
 
 
-def explorer(model: LagNetViP, seed: int, *, reach: float | None = None, max_speed: float = math.inf) -> Explorer:
-    """The :class:`Explorer` of ``model``; ``reach`` defaults to the check's ``max_goal_gap``."""
+def explorer(model: LagNetViP, seed: int, *, reach: float | None = None, max_speed: float = math.inf,
+             task: str | None = None) -> Explorer:
+    """The :class:`Explorer` of ``model`` for ``task`` (None: the system's first; its goal is the
+    task's, :func:`world_model.control.energy.task_goal`); ``reach`` defaults to the check's ``max_goal_gap``."""
     from world_model.mbrl.checks import DEFAULT_THRESHOLDS
 
     return Explorer(model, reach=DEFAULT_THRESHOLDS.max_goal_gap if reach is None else reach, max_speed=max_speed,
-                    seed=seed)
+                    seed=seed, task=task)
 
 
 def check_planner(config: MBRLConfig) -> None:
@@ -168,10 +170,10 @@ def check_planner(config: MBRLConfig) -> None:
     from world_model.mbrl.fit import fresh_model
 
     name = config.planner_controller
-    env = gym.make(REAL_ENV_IDS[config.system])
+    env = gym.make(config.env_id)
     try:
         with torch.random.fork_rng():
-            make_controller(name, fresh_model(config), action_space=env.action_space)
+            make_controller(name, fresh_model(config), task=config.task, action_space=env.action_space)
     except (TypeError, ValueError) as e:
         raise MBRLConfigError("controller", f"{name!r} cannot control the {config.system}: {e}") from None
     finally:
@@ -183,12 +185,22 @@ def _actor(model: LagNetViP, agent, config: MBRLConfig, seed: int, *, trained: b
     """The real env and ``policy(obs)`` of the actor, with its ``start(seed)`` to call at each episode
     and its name: the planner on pixels (once the model is ``trained``; the :func:`explorer` up to
     the speed ``explore`` if that is given), the agent (stochastic unless ``deterministic``) on encoded
-    latents, or uniform random actions before there is either."""
+    latents, or uniform random actions before there is either, or while the model admits no planner
+    (its linearisation at the goal is not stabilisable, so no LQR gain exists: ``"unplannable"``, random
+    actions, which bring the data that the next fit needs)."""
     if config.actor == "planner" and trained:
-        env = EpisodeRecorder(gym.make(REAL_ENV_IDS[config.system]))
-        ctrl = explorer(model, seed, max_speed=explore) if explore is not None else planner(model, config, seed)
-        return env, env, (lambda obs: ctrl.predict(obs)[0]), ctrl.reset, "planner"
-    env, recorder = _real_env(model, config.system)
+        env = EpisodeRecorder(gym.make(config.env_id))
+        try:
+            ctrl = (explorer(model, seed, max_speed=explore, task=config.task) if explore is not None
+                    else planner(model, config, seed))
+        except NotStabilisable:
+            env.close()
+        else:
+            return env, env, (lambda obs: ctrl.predict(obs)[0]), ctrl.reset, "planner"
+    env, recorder = _real_env(model, config)
+    if config.actor == "planner" and trained:
+        env.action_space.seed(seed)
+        return env, recorder, (lambda obs: env.action_space.sample()), (lambda s: None), "unplannable"
     env.action_space.seed(seed)
     if agent is None:
         return env, recorder, (lambda obs: env.action_space.sample()), (lambda s: None), "random"

@@ -34,6 +34,7 @@ STAGES = ("collect", "model", "agent", "dream", "init")
 EVAL_SEED = 10_000
 #: One line per :class:`MBRLConfig` field, for ``lagnet mbrl --help``.
 OPTION_HELP = {
+    "task": "the system's task the loop acts in (default: its first)",
     "model_preset": "world-model preset of SYSTEM (architecture, optimiser, phases)",
     "checkpoint": "start from this model (a path, or a shipped name) instead of a fresh one",
     "actor": "who acts in the real env: agent (an SB3 agent trained in the dream) or planner (a controller "
@@ -86,6 +87,8 @@ class MBRLConfig:
 
     Attributes:
         system: a declared system (``lagnet_envs.systems.names()``).
+        task: the system's task the loop acts in, by name ("": its first; resolved to the name): the real
+            env is the task's (:attr:`env_id`), and so are the planner's goal, reward and default.
         model_preset: world-model preset of ``system`` (architecture and optimiser; "": the system's
             shipped recipe, :func:`world_model.model.presets.shipped_preset`); ignored with ``checkpoint``.
         checkpoint: start from this model (a path or a shipped name) instead of a fresh one.
@@ -117,6 +120,7 @@ class MBRLConfig:
     """
 
     system: str = "pendulum"
+    task: str = ""
     model_preset: str = ""
     checkpoint: str = ""
     actor: str = "agent"
@@ -143,6 +147,11 @@ class MBRLConfig:
     def __post_init__(self) -> None:
         if self.system not in REAL_ENV_IDS:
             raise MBRLConfigError("system", f"unknown {self.system!r}; expected one of {sorted(REAL_ENV_IDS)}")
+        decl = systems.get(self.system)
+        if not isinstance(self.task, str) or (self.task and self.task not in decl.task_names):
+            raise MBRLConfigError("task", f"unknown {self.system} task {self.task!r}; expected one of "
+                                          f"{list(decl.task_names)}")
+        object.__setattr__(self, "task", self.task or decl.task().name)
         if not self.model_preset and isinstance(self.model_preset, str):
             object.__setattr__(self, "model_preset", _shipped_preset(self.system))
         if self.algo not in ALGOS:
@@ -172,7 +181,7 @@ class MBRLConfig:
         if not isinstance(self.clip_reward, bool):
             raise MBRLConfigError("clip_reward", f"must be True or False, got {self.clip_reward!r}")
         self._check_model_source()
-        task = systems.get(self.system).task()
+        task = self.task_class
         if self.algo in _CONTINUOUS_ONLY and not task.continuous:
             raise MBRLConfigError("algo", f"{self.algo} needs continuous actions; the {self.system}'s are "
                                           f"Discrete({task.num_discrete}): use DQN, PPO or A2C")
@@ -180,15 +189,28 @@ class MBRLConfig:
             raise MBRLConfigError("algo", f"{self.algo} needs discrete actions; the {self.system}'s are a Box: "
                                           "use SAC, TD3, DDPG, PPO or A2C")
 
-    def _check_model_source(self) -> None:
-        from lagnet_envs import EPISODE_STEPS
+    @property
+    def task_class(self):
+        """The declaration's class of :attr:`task`."""
+        return systems.get(self.system).task(self.task)
 
+    @property
+    def env_id(self) -> str:
+        """The real pixel env the loop acts in: :attr:`task`'s."""
+        return self.task_class.env_ids[0]
+
+    @property
+    def episode_steps(self) -> int:
+        """The real env's episode limit (steps)."""
+        return self.task_class.episode_steps
+
+    def _check_model_source(self) -> None:
         if 0 < self.real_steps < self.sequence_length - 1:
             raise MBRLConfigError("real_steps", f"{self.real_steps} steps give no sequence of sequence_length "
                                   f"{self.sequence_length} observations; collect at least {self.sequence_length - 1}")
-        if self.sequence_length > EPISODE_STEPS[self.system] + 1:
-            raise MBRLConfigError("sequence_length", f"a {self.system} episode has at most "
-                                  f"{EPISODE_STEPS[self.system] + 1} observations, got {self.sequence_length}")
+        if self.sequence_length > self.episode_steps + 1:
+            raise MBRLConfigError("sequence_length", f"a {self.system} {self.task} episode has at most "
+                                  f"{self.episode_steps + 1} observations, got {self.sequence_length}")
         if not isinstance(self.checkpoint, str):
             raise MBRLConfigError("checkpoint", f"must be a path or a shipped name (a str), got {self.checkpoint!r}")
         if self.checkpoint:
@@ -208,7 +230,7 @@ class MBRLConfig:
         """The controller a planner run acts with: ``controller``, or the default of the system's task."""
         from world_model.control.controllers import default_controller
 
-        return self.controller or default_controller(self.system)
+        return self.controller or default_controller(self.system, self.task)
 
     def _check_controller(self, model) -> None:
         from world_model.control import ENERGY_CONTROLLERS
@@ -247,7 +269,8 @@ def default_config(system: str | None = None, size: str = "default", **overrides
     system = system if system is not None else MBRLConfig.system
     base: dict[str, Any] = {"system": system}
     if system in systems.names():
-        task = task_for(system)
+        name = overrides.get("task") or None
+        task = task_for(system, task=name if name in systems.get(system).task_names else None)
         episodes = max(1, ITERATION_STEPS // task.episode_steps)
         base.update(algo="SAC" if task.continuous else "DQN", initial_episodes=episodes, episodes=episodes)
         if overrides.get("actor") == "planner":

@@ -195,7 +195,9 @@ def fit_checked(trainer: Trainer, episodes: list[datasets.Dataset], config: MBRL
     thresholds = checks.DEFAULT_THRESHOLDS if thresholds is None else thresholds
     split = [checks.split_held_out(ep) for ep in episodes]
     heads, tails = [h for h, _ in split], [t for _, t in split if t is not None]
-    data = TensorData(to_sequences(heads, config.sequence_length, config.stride))
+    # real episodes show their own task's rewards alone: a model of several tasks leaves the others' unknown
+    data = TensorData(to_sequences(heads, config.sequence_length, config.stride), tasks=trainer.model.tasks,
+                      observed=config.task)
     batch = config.batch_size or trainer.model.run_config.train.batch_size
     steps = max(config.model_steps, config.initial_model_steps // 4)
     can_restart = not config.checkpoint

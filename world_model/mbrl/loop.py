@@ -241,7 +241,7 @@ def _iteration(out: Path, config: MBRLConfig, st: _State, note, say=lambda messa
     note("collecting real episodes")
     explore = None
     if config.actor == "planner" and st.episodes:  # the goal outside the data: no fit mends that, exploring does
-        goal = checks.goal_outside_data(st.model, st.episodes)
+        goal = checks.goal_outside_data(st.model, st.episodes, task=config.task)
         if goal.outside:
             explore = EXPLORE_SPEEDUP * goal.max_speed
             say(f"mbrl iteration {k + 1}: the goal is {math.degrees(goal.gap):.0f} deg from every frame so far; "

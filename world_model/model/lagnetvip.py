@@ -443,12 +443,15 @@ class LagNetViP(nn.Module):
                              f"terminations per task, shape (B, T - 1, {k}); got rewards {tuple(rewards.shape)}")
         r_pred = self.reward_head(torch.cat([features[:, :-1], batch.actions], dim=-1))
         r_pred = r_pred[..., 0] if k == 1 else r_pred
-        reward = F.mse_loss(r_pred, (rewards - self.reward_mean) / self.reward_std)
+        target = (rewards - self.reward_mean) / self.reward_std
+        reward = _masked_mean(F.mse_loss(r_pred, target.nan_to_num(0.0), reduction="none"), torch.isfinite(target))
         done = zero
         if self.done_head is not None:
             logits = self.done_head(features[:, 1:])
             logits = logits[..., 0] if k == 1 else logits
-            done = F.binary_cross_entropy_with_logits(logits, terminated.float())
+            target = terminated.float()
+            done = _masked_mean(F.binary_cross_entropy_with_logits(logits, target.nan_to_num(0.0), reduction="none"),
+                                torch.isfinite(target))
         return reward, done
 
     # ------------------------------------------------------------------ checks
@@ -465,6 +468,16 @@ class LagNetViP(nn.Module):
         if not torch.isfinite(actions).all():
             raise ValueError("actions contain NaN or inf")
         return actions
+
+
+def _masked_mean(loss: Tensor, keep: Tensor) -> Tensor:
+    """The mean of ``loss`` over ``keep``; 0 where nothing is kept. ``keep`` False marks a NaN target: a
+    task whose reward or termination the data did not observe (a loop's real episodes show only their
+    own task's), which trains nothing (the caller replaces such targets before the loss, so that no NaN
+    reaches a gradient)."""
+    if bool(keep.all()):
+        return loss.mean()
+    return torch.where(keep, loss, loss.new_zeros(())).sum() / keep.sum().clamp_min(1)
 
 
 def build(config: Config | ModelConfig) -> LagNetViP:

@@ -11,7 +11,7 @@ from lagnet_envs import datasets
 from world_model.model.config import Config
 from world_model.model.lagnetvip import Batch, LagNetViP
 
-__all__ = ["TensorData", "make_data", "task_targets", "batch_to"]
+__all__ = ["TensorData", "make_data", "task_targets", "observed_targets", "batch_to"]
 
 
 def task_targets(data: datasets.Dataset, tasks: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
@@ -30,6 +30,23 @@ def task_targets(data: datasets.Dataset, tasks: tuple[str, ...]) -> tuple[np.nda
     return np.stack(rewards, -1).astype(np.float32), np.stack(terminated, -1)
 
 
+def observed_targets(data: datasets.Dataset, tasks: tuple[str, ...], observed: str) -> tuple[np.ndarray, np.ndarray]:
+    """The targets of a model of several ``tasks`` on data whose rewards and terminations are those of the
+    task ``observed`` alone (real episodes of one task): that task's column as stored, NaN in the others
+    (the losses skip NaN targets); float32 ``(N, T - 1, len(tasks))`` each. No true state is read.
+
+    Raises:
+        ValueError: ``observed`` is not one of ``tasks``.
+    """
+    if observed not in tasks:
+        raise ValueError(f"the observed task {observed!r} is not one of the model's tasks {list(tasks)}")
+    shape = (*data.rewards.shape, len(tasks))
+    rewards, terminated = np.full(shape, np.nan, np.float32), np.full(shape, np.nan, np.float32)
+    i = tasks.index(observed)
+    rewards[..., i], terminated[..., i] = data.rewards, data.terminated
+    return rewards, terminated
+
+
 def batch_to(batch: Batch, device: torch.device) -> Batch:
     """``batch`` with its tensors on ``device`` (the same batch if they are there already)."""
     if batch.obs.device == device:
@@ -45,12 +62,19 @@ class TensorData:
         data: a :class:`lagnet_envs.datasets.Dataset`.
         tasks: the model's tasks; several give per-task rewards and terminations
             (:func:`task_targets`), ``(N, T - 1, tasks)``.
+        observed: with several ``tasks``: the one task whose rewards and terminations ``data`` holds
+            (:func:`observed_targets`: the others are unknown, NaN) instead of every task's from the states.
     """
 
-    def __init__(self, data: datasets.Dataset, *, tasks: tuple[str, ...] = ()) -> None:
+    def __init__(self, data: datasets.Dataset, *, tasks: tuple[str, ...] = (), observed: str | None = None) -> None:
         self.frames = torch.from_numpy(np.ascontiguousarray(data.frames))  # (N, T+2, H, W) uint8
         self.actions = torch.from_numpy(np.ascontiguousarray(data.actions)).float()
-        rewards, terminated = task_targets(data, tasks) if len(tasks) > 1 else (data.rewards, data.terminated)
+        if len(tasks) > 1 and observed is not None:
+            rewards, terminated = observed_targets(data, tasks, observed)
+        elif len(tasks) > 1:
+            rewards, terminated = task_targets(data, tasks)
+        else:
+            rewards, terminated = data.rewards, data.terminated
         self.rewards = torch.from_numpy(np.ascontiguousarray(rewards)).float()
         self.terminated = torch.from_numpy(np.ascontiguousarray(terminated))
         self.states = torch.from_numpy(np.ascontiguousarray(data.states))

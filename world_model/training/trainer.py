@@ -72,8 +72,11 @@ def fit_reward_scale(model: LagNetViP, data: TensorData) -> None:
         model.reward_std.fill_(float(data.rewards.std().clamp_min(1e-6)))
         return
     per_task = data.rewards.reshape(-1, len(model.tasks))
-    model.reward_mean.copy_(per_task.mean(0))
-    model.reward_std.copy_(per_task.std(0).clamp_min(1e-6))
+    for i in range(len(model.tasks)):  # a task the data did not observe (NaN rewards) keeps (0, 1)
+        seen = per_task[:, i][torch.isfinite(per_task[:, i])]
+        if len(seen) > 1:
+            model.reward_mean[i] = seen.mean()
+            model.reward_std[i] = seen.std().clamp_min(1e-6)
 
 
 class Trainer:
