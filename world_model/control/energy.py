@@ -33,8 +33,8 @@ from world_model.model.coordinates import wrap_angle
 from world_model.model.lagnetvip import LagNetViP, to_tensor
 from world_model.model.lagrangian import LagrangianDynamics
 
-__all__ = ["Goal", "NotStabilisable", "dare", "input_matrix", "pumped_energy", "potential_maximum", "goal_from_observation",
-           "task_goal", "linearise", "lqr", "lqr_gain", "LQRController", "EnergyController"]
+__all__ = ["Goal", "NotStabilisable", "dare", "input_matrix", "pumped_energy", "potential_maximum",
+           "goal_from_observation", "task_goal", "linearise", "lqr", "lqr_gain", "LQRController", "EnergyController"]
 
 
 def input_matrix(model: LagNetViP, q: Tensor) -> Tensor:
