@@ -77,8 +77,14 @@ class Thresholds:
         max_one_step: ``one_step`` fails at or above this ratio to copying the last frame.
         moving: ``one_step`` counts the held-out steps whose newest frame changes by more than this
             (per-pixel mean squared change, frames in [0, 1]).
-        v_scale: ``v_scale`` fails outside ``[1 - v_scale, 1 + v_scale]``.
-        energy_lag: steps between the two ends of each energy difference.
+        v_scale: ``v_scale`` fails outside ``[1 - v_scale, 1 + v_scale]``, and only if it is also more than
+            ``v_scale_sigmas`` standard errors from 1 (a motion that hardly changes the potential, such as
+            a pole balanced within a few degrees, does not determine its scale).
+        v_scale_sigmas: see ``v_scale``.
+        energy_lag: steps between the two ends of each energy difference, at least ``energy_time``
+            seconds (a short control period, such as a cartpole's 0.02 s, would otherwise compare
+            energies too close in time for the potential to change beyond the velocities' noise).
+        energy_time: see ``energy_lag``.
         max_goal_gap: :func:`goal_outside_data` holds when the goal is farther than this (rad, on every
             revolute joint's circle) from every encoded frame.
     """
@@ -92,6 +98,8 @@ class Thresholds:
     moving: float = 1e-3
     v_scale: float = 0.1
     energy_lag: int = 5
+    v_scale_sigmas: float = 3.0
+    energy_time: float = 0.25
     max_goal_gap: float = math.pi / 6
 
 
@@ -285,7 +293,7 @@ def _energy_scale(model: LagNetViP, enc: _Encoded, episodes: list[datasets.Datas
     from world_model.control.energy import input_matrix
 
     dyn = model.dynamics
-    n, k = model.config.q_dim, th.energy_lag
+    n, k = model.config.q_dim, max(th.energy_lag, math.ceil(th.energy_time / model.config.dt - 1e-9))
     d_kin, d_pot, work = [], [], []
     actions = [torch.from_numpy(np.ascontiguousarray(ep.actions[i])).float().to(_device(model))
                for ep in episodes for i in range(len(ep))]
@@ -314,9 +322,16 @@ def _energy_scale(model: LagNetViP, enc: _Encoded, episodes: list[datasets.Datas
         return False
     coef, *_ = np.linalg.lstsq(x, y, rcond=None)
     resid = y - x @ coef
-    r2 = 1.0 - float((resid * resid).sum()) / max(float((y * y).sum()), 1e-30)
-    figures.update(v_scale=float(coef[0]), b_scale=float(coef[1]), energy_r2=r2)
-    return abs(float(coef[0]) - 1.0) <= th.v_scale
+    rss = float((resid * resid).sum())
+    r2 = 1.0 - rss / max(float((y * y).sum()), 1e-30)
+    # the standard error of c_V; each difference over k steps overlaps its k - 1 neighbours, which
+    # inflates the least squares variance about k-fold. A fit the data do not determine (a motion that
+    # hardly changes V) cannot fail the check.
+    sigma2 = rss / max(len(y) - 2, 1)
+    se = math.sqrt(max(k * sigma2 * float(np.linalg.pinv(x.T @ x)[0, 0]), 0.0))
+    figures.update(v_scale=float(coef[0]), b_scale=float(coef[1]), energy_r2=r2, v_scale_se=se)
+    off = abs(float(coef[0]) - 1.0)
+    return off <= th.v_scale or off <= th.v_scale_sigmas * se
 
 
 def episodes_task(model: LagNetViP, episodes: list[datasets.Dataset], task: str | None = None):

@@ -244,8 +244,11 @@ class MBRLConfig:
         return dataclasses.asdict(self)
 
 
-#: Real steps per iteration the default sizes aim at: whole episodes of the system's task, at least one.
+#: Real steps per iteration the default sizes aim at: whole episodes of the system's task, at least one;
+#: a task whose episodes can end early collects this many steps instead (``real_steps``).
 ITERATION_STEPS = 400
+#: The tiny size's real steps per iteration of a task whose episodes can end early.
+TINY_STEPS = 40
 
 
 def _shipped_preset(system: str) -> str:
@@ -259,8 +262,9 @@ def default_config(system: str | None = None, size: str = "default", **overrides
     """The loop's options for ``system`` (None: :class:`MBRLConfig`'s), read from its declaration and
     presets: the shipped recipe's model preset and its training sequences' length, an agent for the
     default task's actions (SAC for a Box, DQN for Discrete), and whole episodes of about
-    :data:`ITERATION_STEPS` real steps per iteration (two 200-step pendulum episodes, one 500-step
-    acrobot episode). ``size="default"`` (the pendulum target) or ``"tiny"`` (tests: the tiny model
+    :data:`ITERATION_STEPS` real steps per iteration (two 200-step pendulum episodes; a task whose
+    episodes can end early, such as the acrobot's or the cartpole's, collects ``real_steps`` =
+    :data:`ITERATION_STEPS` instead, the last episode cut short). ``size="default"`` (the pendulum target) or ``"tiny"`` (tests: the tiny model
     preset, one episode per iteration, tiny budgets). A planner run (``actor="planner"``) acts well
     after one fit: 4 iterations, the first of those episodes, the later ones of half as many (2, 1, 1
     and 1 pendulum episodes: 1,000 real steps)."""
@@ -275,6 +279,8 @@ def default_config(system: str | None = None, size: str = "default", **overrides
         base.update(algo="SAC" if task.continuous else "DQN", initial_episodes=episodes, episodes=episodes)
         if overrides.get("actor") == "planner":
             base.update(iterations=4, episodes=max(1, episodes // 2))
+        if task.terminates:  # episodes of unknown length (a random cartpole balance lasts ~20 steps)
+            base.update(real_steps=ITERATION_STEPS)
         try:
             base["sequence_length"] = preset(_shipped_preset(system)).data.horizon
         except ValueError:  # no shipped recipe: MBRLConfig says so (model_preset)
@@ -285,6 +291,7 @@ def default_config(system: str | None = None, size: str = "default", **overrides
         except ValueError:  # no tiny preset: MBRLConfig names the field
             tiny = f"tiny-{system}"
         base.update(model_preset=tiny, iterations=2, initial_episodes=1, episodes=1,
+                    real_steps=TINY_STEPS if base.get("real_steps") else 0,
                     sequence_length=4, stride=4, initial_model_steps=8, model_steps=4, batch_size=8, dream_steps=128,
                     learning_starts=32, buffer_size=1_000, eval_episodes=1)
     return MBRLConfig(**{**base, **overrides})
