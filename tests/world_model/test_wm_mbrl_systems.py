@@ -40,11 +40,11 @@ def _tensors(path: Path) -> dict[str, np.ndarray]:
 # cartpole tasks, the planner and an agent of each action space (the acrobot's and the balance's Discrete
 # actions, the swing-up's Box). Few real steps per iteration and short evaluations keep each run small.
 CASES = [
-    ("acrobot", "", "planner", {"controller": "cem", "real_steps": 30}),
-    ("acrobot", "", "agent", {"real_steps": 30}),
+    ("acrobot", "", "planner", {"eval_episodes": 0}),  # a planner's 500-step acrobot evaluation is slow
+    ("acrobot", "", "agent", {}),
     ("cartpole", "balance", "planner", {}),
-    ("cartpole", "swingup", "planner", {"real_steps": 40}),
-    ("cartpole", "swingup", "agent", {"real_steps": 40}),
+    ("cartpole", "swingup", "planner", {}),
+    ("cartpole", "swingup", "agent", {"eval_episodes": 0}),  # 500 steps of encoding and acting: slow
 ]
 
 
@@ -59,7 +59,8 @@ def test_tiny_loop_runs_and_resumes_exactly(system, task, actor, extra, tmp_path
     assert [int(r["iteration"]) for r in rows] == [1, 2]
     assert rows[0]["collect_policy"] == "random"
     assert rows[1]["collect_policy"] in ({"planner", "unplannable"} if actor == "planner" else {config.algo})
-    assert np.isfinite(float(rows[-1]["eval_return"])) and np.isfinite(float(rows[-1]["model_total"]))
+    assert np.isfinite(float(rows[-1]["eval_return"])) == bool(config.eval_episodes)
+    assert np.isfinite(float(rows[-1]["model_total"])) and int(rows[-1]["real_steps"]) == 2 * config.real_steps
     episodes = sorted((tmp_path / "full" / "data").glob("*.npz"))
     from lagnet_envs import datasets
 
