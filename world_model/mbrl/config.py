@@ -261,11 +261,11 @@ def _shipped_preset(system: str) -> str:
 def default_config(system: str | None = None, size: str = "default", **overrides: Any) -> MBRLConfig:
     """The loop's options for ``system`` (None: :class:`MBRLConfig`'s), read from its declaration and
     presets: the shipped recipe's model preset and its training sequences' length, an agent for the
-    default task's actions (SAC for a Box, DQN for Discrete), and whole episodes of about
-    :data:`ITERATION_STEPS` real steps per iteration (two 200-step pendulum episodes; a task whose
-    episodes can end early, such as the acrobot's or the cartpole's, collects ``real_steps`` =
-    :data:`ITERATION_STEPS` instead, the last episode cut short). ``size="default"`` (the pendulum target) or ``"tiny"`` (tests: the tiny model
-    preset, one episode per iteration, tiny budgets). A planner run (``actor="planner"``) acts well
+    task's actions (``overrides["task"]``, default the first; SAC for a Box, DQN for Discrete), and
+    whole episodes of about :data:`ITERATION_STEPS` real steps per iteration (two 200-step episodes);
+    a task whose episodes can end early collects ``real_steps`` = :data:`ITERATION_STEPS` instead, the
+    last episode cut short. ``size="default"`` (the pendulum target) or ``"tiny"`` (tests: the tiny
+    model preset, one episode or :data:`TINY_STEPS` steps per iteration, tiny budgets). A planner run (``actor="planner"``) acts well
     after one fit: 4 iterations, the first of those episodes, the later ones of half as many (2, 1, 1
     and 1 pendulum episodes: 1,000 real steps)."""
     if size not in SIZES:
