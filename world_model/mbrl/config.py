@@ -265,9 +265,9 @@ def default_config(system: str | None = None, size: str = "default", **overrides
     whole episodes of about :data:`ITERATION_STEPS` real steps per iteration (two 200-step episodes);
     a task whose episodes can end early collects ``real_steps`` = :data:`ITERATION_STEPS` instead, the
     last episode cut short. ``size="default"`` (the pendulum target) or ``"tiny"`` (tests: the tiny
-    model preset, one episode or :data:`TINY_STEPS` steps per iteration, tiny budgets). A planner run (``actor="planner"``) acts well
-    after one fit: 4 iterations, the first of those episodes, the later ones of half as many (2, 1, 1
-    and 1 pendulum episodes: 1,000 real steps)."""
+    model preset, one episode or :data:`TINY_STEPS` steps per iteration, tiny budgets). A planner run
+    (``actor="planner"``) acts well after one fit: 4 iterations, the first of those episodes, the later
+    ones of half as many (2, 1, 1 and 1 pendulum episodes: 1,000 real steps)."""
     if size not in SIZES:
         raise MBRLConfigError("size", f"unknown {size!r}; expected one of {SIZES}")
     system = system if system is not None else MBRLConfig.system
