@@ -149,3 +149,16 @@ def test_the_goal_is_the_tasks_declared_one_not_the_potentials_maximum(cartpole,
     assert checks.goal_gap(cartpole, [balance]) == pytest.approx(near)
     pendulum = wm.load_pretrained("pendulum")  # no declared goal: the potential's maximum, as before
     assert checks.controller_goal(pendulum, []).tolist() == wrong.q.tolist()
+
+
+def test_short_episodes_are_held_out_whole() -> None:
+    """Random balance episodes end after a few dozen steps, too short to spare a tail: every tenth is held
+    out whole instead, so that one-step prediction is still checked; long ones keep their tails."""
+    drawn = (_cartpole_episode("balance", 500, seed=s) for s in range(100))
+    short = [ep for ep in drawn if checks.split_held_out(ep)[1] is None][:20]
+    assert len(short) == 20
+    long = _cartpole_episode("swingup", 99)
+    heads, tails = checks.split_episodes([*short[:12], long, *short[12:]])
+    assert len(tails) == 3
+    assert tails[0] is short[9] and tails[2] is short[19] and tails[1].horizon == 11  # the long one's tail
+    assert len(heads) == 21 - 2 and all(h is not short[9] and h is not short[19] for h in heads)

@@ -50,7 +50,8 @@ from world_model.model.coordinates import wrap_angle
 from world_model.model.lagnetvip import LagNetViP
 from world_model.model.lagrangian import LagrangianDynamics
 
-__all__ = ["CheckResult", "Thresholds", "DEFAULT_THRESHOLDS", "check_model", "check_chart", "split_held_out", "CHECKS",
+__all__ = ["CheckResult", "Thresholds", "DEFAULT_THRESHOLDS", "check_model", "check_chart", "split_held_out",
+           "split_episodes", "CHECKS",
            "CHART_CHECKS", "goal_gap", "goal_outside_data", "GoalGap", "controller_goal", "episodes_task"]
 
 #: The checks, in the order they are reported; the chart's come first (they need only the encoder and decoder).
@@ -169,6 +170,29 @@ def split_held_out(episode: datasets.Dataset) -> tuple[datasets.Dataset, dataset
     head = _slice(episode, 0, cut)
     tail = _slice(episode, cut - 1, t)
     return head, tail
+
+
+#: Of the episodes too short to spare a tail, every ``SHORT_HELD_OUT``-th is held out whole.
+SHORT_HELD_OUT = 10
+
+
+def split_episodes(episodes: list[datasets.Dataset]) -> tuple[list[datasets.Dataset], list[datasets.Dataset]]:
+    """The run's episodes trained on and held out for ``one_step``: each episode's tail
+    (:func:`split_held_out`), and of the episodes too short for that (a task whose episodes end after a
+    few dozen steps, such as a pole that falls) every :data:`SHORT_HELD_OUT`-th whole, counted in the
+    order of the run, so that an episode is held out in every later fit too."""
+    heads, tails, short = [], [], 0
+    for ep in episodes:
+        head, tail = split_held_out(ep)
+        if tail is None:
+            short += 1
+            if short % SHORT_HELD_OUT == 0 and ep.horizon >= 2:
+                tails.append(ep)
+                continue
+        heads.append(head)
+        if tail is not None:
+            tails.append(tail)
+    return heads, tails
 
 
 def _slice(ep: datasets.Dataset, start: int, stop: int) -> datasets.Dataset:

@@ -193,8 +193,7 @@ def fit_checked(trainer: Trainer, episodes: list[datasets.Dataset], config: MBRL
     from world_model.mbrl.collection import to_sequences
 
     thresholds = checks.DEFAULT_THRESHOLDS if thresholds is None else thresholds
-    split = [checks.split_held_out(ep) for ep in episodes]
-    heads, tails = [h for h, _ in split], [t for _, t in split if t is not None]
+    heads, tails = checks.split_episodes(episodes)
     # real episodes show their own task's rewards alone: a model of several tasks leaves the others' unknown
     data = TensorData(to_sequences(heads, config.sequence_length, config.stride), tasks=trainer.model.tasks,
                       observed=config.task)
