@@ -162,3 +162,12 @@ def test_short_episodes_are_held_out_whole() -> None:
     assert len(tails) == 3
     assert tails[0] is short[9] and tails[2] is short[19] and tails[1].horizon == 11  # the long one's tail
     assert len(heads) == 21 - 2 and all(h is not short[9] and h is not short[19] for h in heads)
+
+
+def test_an_unknown_task_is_a_usage_error(tmp_path: Path, capsys, no_work) -> None:
+    from wm_testutil import usage_error
+
+    out = tmp_path / "run"
+    err = usage_error(["mbrl", "cartpole", "--task", "spin", "--out", str(out)], capsys)
+    assert "--task" in err and "'spin'" in err and "swingup" in err
+    assert not out.exists()
