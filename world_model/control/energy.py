@@ -29,6 +29,7 @@ from world_model.control.base import (
     model_device,
     revolute_joints,
 )
+from world_model.control.streaming import FrameStream
 from world_model.model.coordinates import wrap_angle
 from world_model.model.lagnetvip import LagNetViP, to_tensor
 from world_model.model.lagrangian import LagrangianDynamics
@@ -244,6 +245,16 @@ class LQRController(ModelController):
         n = model.config.q_dim
         self.z_goal = torch.cat([self.goal.q, self.goal.q.new_zeros(n)])
         self.revolute = torch.tensor(revolute_joints(model), device=self.device)
+        self.stream: FrameStream | None = None
+        if common.get("encoder") is None and self.observer is not None and model.angles:
+            # the observer reads the encoded configurations only: encode each frame once, no fitted velocity
+            self.stream = FrameStream(model)
+            self.encoder = self.stream
+
+    def _forget(self, rows: np.ndarray | None) -> None:
+        super()._forget(rows)
+        if self.stream is not None:
+            self.stream.reset(rows)
 
     def deviation(self, z: Tensor) -> Tensor:
         """``z - z_goal`` ``(N, L)``, the revolute coordinates' differences wrapped."""
