@@ -279,23 +279,34 @@ class EnergyController(LQRController):
     revolute joint) of the goal configuration and ``switch_energy`` (fraction of ``E_scale``) of
     its energy, the LQR of :class:`LQRController` holds the goal.
 
+    With ``prismatic_at_goal`` (the default), ``E``, ``w`` and ``[D^-1 B]_p`` are read with the
+    prismatic coordinates at the goal's, the revolute ones and all velocities as they are: the
+    energy pumped is the revolute joints' own, whatever the cart's place. Gravity does not depend
+    on a cart's place on a level rail, but a learned ``V`` and ``D`` may (a fit leaves them free
+    where the data did not pin them), and a potential that falls toward the rail's ends misreads
+    the pole's energy there, which overshoots the catch (docs/experiments.md).
+    Without prismatic joints the option changes nothing.
+
     Args:
         model, goal, q_weights, r_weight, **common: see :class:`LQRController`.
         gain: ``k`` (input units).
         switch_angle, switch_energy: where LQR takes over.
         position_gain, velocity_gain: the prismatic joints' spring-damper (1/s^2, 1/s).
+        prismatic_at_goal: read the energy and the input's response at the goal's prismatic coordinates.
     """
 
     def __init__(self, model: LagNetViP, *, goal: Goal | None = None, gain: float = 10.0,
                  switch_angle: float = 0.6, switch_energy: float = 0.3, position_gain: float = 10.0,
-                 velocity_gain: float = 10.0, q_weights: Sequence[float] = (1.0, 0.1), r_weight: float = 0.001,
-                 **common: Any) -> None:
+                 velocity_gain: float = 10.0, prismatic_at_goal: bool = True, q_weights: Sequence[float] = (1.0, 0.1),
+                 r_weight: float = 0.001, **common: Any) -> None:
         for name, value in (("gain", gain), ("switch_angle", switch_angle), ("switch_energy", switch_energy),
                             ("position_gain", position_gain), ("velocity_gain", velocity_gain)):
             check_positive(name, value)
         super().__init__(model, goal=goal, q_weights=q_weights, r_weight=r_weight, **common)
         self.gain, self.switch_angle, self.switch_energy = float(gain), float(switch_angle), float(switch_energy)
         self.position_gain, self.velocity_gain = float(position_gain), float(velocity_gain)
+        self.prismatic_at_goal = bool(prismatic_at_goal)
+        self.last_near: Tensor | None = None  # (N,) bool: the rows the LQR acted for, at the last call
         self._all_revolute = bool(self.revolute.all())
         with torch.no_grad():
             w_goal, _ = self._response(self.goal.q[None])
@@ -316,8 +327,11 @@ class EnergyController(LQRController):
         n = self.model.config.q_dim
         qd = z[:, n:]
         g = self.goal
-        gap = (g.energy - pumped_energy(self.model, z)) / g.energy_scale  # (N,)
-        w, prismatic = self._response(z[:, :n])
+        q_read = z[:, :n]
+        if self.prismatic_at_goal:  # the revolute joints' energy and response read at the goal's prismatic place
+            q_read = torch.where(self.revolute, q_read, g.q)
+        gap = (g.energy - pumped_energy(self.model, torch.cat([q_read, qd], dim=-1))) / g.energy_scale  # (N,)
+        w, prismatic = self._response(q_read)
         power = (w.transpose(1, 2) @ qd[..., None])[..., 0]  # (N, m): dE/dt per unit input
         swing = self.gain * gap[:, None] * power / self._w_goal
         dz = self.deviation(z)
@@ -326,4 +340,5 @@ class EnergyController(LQRController):
             accel = -(self.position_gain * dz[:, :n][:, p] + self.velocity_gain * qd[:, p])  # (N, n_p)
             swing = swing + (torch.linalg.pinv(prismatic) @ accel[..., None])[..., 0]
         near = (dz[:, :n][:, self.revolute].abs() < self.switch_angle).all(-1) & (gap.abs() < self.switch_energy)
+        self.last_near = near
         return torch.where(near[:, None], super().act(z), swing.clamp(self.low, self.high))
