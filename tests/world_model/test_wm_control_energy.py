@@ -77,15 +77,16 @@ def test_the_pumped_energy_is_read_at_the_goals_cart_place() -> None:
 
 
 def test_a_potential_falling_toward_the_rails_ends_does_not_spoil_the_swing_up() -> None:
-    """With the tilt read where the cart is, the pole's energy is misread on the swing's far side and
-    the pole is not held (observed: 0.25 rad off upright after step 200, returns 364-368); read at the
+    """With the tilt read where the cart is, the pole's energy is misread on the swing's far side: the
+    pump overshoots and the cart leaves the rail (observed: at step ~110, returns 26-27); read at the
     goal's cart place, the swing-up is the true model's (observed: 424-429, within 0.003 rad)."""
-    tilted = tilted_cartpole(0.05)
+    tilted = tilted_cartpole(0.1)
     for seed in (0, 1):
         total, states = swing_up(tilted, seed)
-        assert np.abs(angle_normalize(states[200:, 1])).max() < 0.05 and total > 415, (seed, total)
+        assert len(states) == 500 and total > 415, (seed, total)
+        assert np.abs(angle_normalize(states[200:, 1])).max() < 0.05 and np.abs(states[:, 0]).max() < 2.0
     total, states = swing_up(tilted, 0, prismatic_at_goal=False)
-    assert np.abs(angle_normalize(states[200:, 1])).max() > 0.1 and total < 400, total
+    assert len(states) < 500 and abs(states[-1, 0]) > P.rail and total < 100, total
 
 
 def test_prismatic_at_goal_changes_nothing_without_prismatic_joints() -> None:

@@ -27,6 +27,9 @@ _CARTPOLE_LQR = {"q_weights": (1.0, 10.0, 1.0, 1.0), "r_weight": 0.1}
 #: cartpole's 0.02 s period, velocities differenced from frames are too noisy to balance on.
 _CARTPOLE_OBSERVER = {"observer": {"position_noise": 0.01, "acceleration_noise": 5.0}}
 _CARTPOLE_ENERGY = {**_CARTPOLE_LQR, **_CARTPOLE_OBSERVER, "gain": 50.0, "switch_angle": 0.35, "switch_energy": 0.25}
+#: The swing-up's: a catch that weighs the cart's place and speed ten times balance's (a pole caught
+#: over a moving cart is brought back to the centre, not left to run), a softer pump.
+_CARTPOLE_SWINGUP_ENERGY = {**_CARTPOLE_ENERGY, "q_weights": (10.0, 10.0, 10.0, 1.0), "gain": 45.0}
 TASK_SETTINGS: dict[tuple[str, str], dict[str, Any]] = {
     ("cartpole", "balance"): {
         "default": "lqr",
@@ -40,7 +43,7 @@ TASK_SETTINGS: dict[tuple[str, str], dict[str, Any]] = {
     ("cartpole", "swingup"): {
         "default": "energy",
         "lqr": {**_CARTPOLE_LQR, **_CARTPOLE_OBSERVER},
-        "energy": _CARTPOLE_ENERGY,
+        "energy": _CARTPOLE_SWINGUP_ENERGY,
         "mppi": {"optimizer": MPPI(samples=512, noise=5.0, temperature=0.1), "horizon": 60, **_CARTPOLE_OBSERVER},
         "mppi-prior": {"optimizer": MPPI(samples=64, noise=3.0, temperature=0.1), "horizon": 30,
                        "value_weight": 0.03, **_CARTPOLE_LQR, **_CARTPOLE_OBSERVER},

@@ -39,16 +39,22 @@ class FrameStream:
         model: a LagNetViP with per-frame joint coordinates (``coordinates="angles"``).
         fit_continuations: fit the velocity of continuing rows too (the model's full estimate every
             step; the cost the stream otherwise saves).
+        refine: Gauss-Newton iterations that refine each frame's encoded configuration on the decoder
+            (:meth:`world_model.model.codec.JointCodec.refine_configurations`); None: the model's own
+            ``ModelConfig.refine``.
 
     Raises:
         TypeError: a model without per-frame coordinates (the stacked-frame euclidean codec
             encodes an observation as a whole).
     """
 
-    def __init__(self, model: LagNetViP, *, fit_continuations: bool = False) -> None:
+    def __init__(self, model: LagNetViP, *, fit_continuations: bool = False, refine: int | None = None) -> None:
         if not model.angles:
             raise TypeError("a frame stream needs a model of per-frame joint coordinates (coordinates='angles'); "
                             "a stacked-frame euclidean model encodes observations whole")
+        if refine is not None and (isinstance(refine, bool) or not isinstance(refine, int) or refine < 0):
+            raise ValueError(f"refine must be None (the model's) or an integer >= 0, got {refine!r}")
+        self.refine = refine
         self.model = model
         self.fit_continuations = bool(fit_continuations)
         self.device = model_device(model)
@@ -71,9 +77,15 @@ class FrameStream:
             return np.zeros(len(obs), dtype=bool)
         return self._valid & (obs[:, :-1] == prev[:, 1:]).reshape(len(obs), -1).all(-1)
 
-    def _pixels(self, obs: np.ndarray) -> Tensor:
+    def _encode(self, obs: np.ndarray) -> tuple[Tensor, Tensor]:
+        """Observations ``(B, F, H, W)`` -> configurations ``(B, F, n)`` and features ``(B, F, e)``."""
         x = torch.from_numpy(np.ascontiguousarray(obs)).to(self.device)
-        return x.float().div_(255.0) if x.dtype == torch.uint8 else x.float()
+        x = x.float().div_(255.0) if x.dtype == torch.uint8 else x.float()
+        m = self.model
+        if self.refine is None:
+            return m.encode_frames(x)
+        q, extra = m.encode_frames(x, refine=False)
+        return (m.codec.refine_configurations(q, x, self.refine) if self.refine else q), extra
 
     @torch.no_grad()
     def __call__(self, obs: np.ndarray, torques: Tensor) -> Tensor:
@@ -91,9 +103,9 @@ class FrameStream:
                 continue
             index = torch.from_numpy(rows).to(self.device)
             if whole:
-                q, extra = m.encode_frames(self._pixels(obs[rows]))
+                q, extra = self._encode(obs[rows])
             else:
-                q_new, e_new = m.encode_frames(self._pixels(obs[rows, -1:]))
+                q_new, e_new = self._encode(obs[rows, -1:])
                 q = torch.cat([self._q[index, 1:], q_new], dim=1)
                 extra = torch.cat([self._extra[index, 1:], e_new], dim=1)
             fit = whole or self.fit_continuations
