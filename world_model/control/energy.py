@@ -225,6 +225,10 @@ class LQRController(ModelController):
     (:func:`lqr_gain`), revolute differences wrapped: balancing at the goal (for a Discrete action
     space the nearest input, i.e. bang-bang with two actions).
 
+    With an observer and the model's own pixel encoder, observations are encoded through a
+    :class:`~world_model.control.streaming.FrameStream` (each frame once; the observer reads the
+    encoded configurations only), kept in :attr:`stream`.
+
     Args:
         model: see :class:`ModelController`; ``**common``: its other arguments (``task``,
             ``action_space``, ``encoder``, ``observer``, ``seed``).
