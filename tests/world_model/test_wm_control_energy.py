@@ -188,6 +188,26 @@ def test_the_controllers_behind_an_observer_read_the_stream(tiny) -> None:
         assert control.make_controller(name, tiny, task="swingup", observer=None).stream is None
 
 
+def test_a_frame_stream_fits_continuations_and_refines_as_told(tiny) -> None:
+    """``fit_continuations``: every step gets the model's fitted velocity; ``refine=0``: the encoder's own
+    configurations, unrefined (the tiny model refines once by default)."""
+    obs, _ = observations(3, 2)
+    torques = torch.zeros(1, 2, 1)
+    fitting = FrameStream(tiny, fit_continuations=True)
+    for o in obs:
+        z = fitting(o[None], torques)
+    torch.testing.assert_close(z, whole(tiny, obs[-1][None], torques, fit=True), rtol=0, atol=1e-4)
+    raw = FrameStream(tiny, refine=0)(obs[0][None], torques)
+    with torch.no_grad():
+        q, _ = tiny.encode_frames(torch.from_numpy(obs[0][None]).float() / 255.0, refine=False)
+        refined, _ = tiny.encode_frames(torch.from_numpy(obs[0][None]).float() / 255.0)
+    torch.testing.assert_close(raw[:, :2], q[:, -1], rtol=0, atol=1e-6)
+    assert (refined[:, -1] - q[:, -1]).abs().max() > 1e-4  # refinement moves it: the test can tell
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="refine"):
+            FrameStream(tiny, refine=bad)
+
+
 def test_a_frame_stream_needs_per_frame_coordinates() -> None:
     config = wm.ModelConfig(system="cartpole", latent_dim=4, dt=P.dt, hidden=8, head_hidden=8)
     with pytest.raises(TypeError, match="per-frame joint coordinates"):

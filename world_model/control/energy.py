@@ -310,7 +310,6 @@ class EnergyController(LQRController):
         self.gain, self.switch_angle, self.switch_energy = float(gain), float(switch_angle), float(switch_energy)
         self.position_gain, self.velocity_gain = float(position_gain), float(velocity_gain)
         self.prismatic_at_goal = bool(prismatic_at_goal)
-        self.last_near: Tensor | None = None  # (N,) bool: the rows the LQR acted for, at the last call
         self._all_revolute = bool(self.revolute.all())
         with torch.no_grad():
             w_goal, _ = self._response(self.goal.q[None])
@@ -344,5 +343,4 @@ class EnergyController(LQRController):
             accel = -(self.position_gain * dz[:, :n][:, p] + self.velocity_gain * qd[:, p])  # (N, n_p)
             swing = swing + (torch.linalg.pinv(prismatic) @ accel[..., None])[..., 0]
         near = (dz[:, :n][:, self.revolute].abs() < self.switch_angle).all(-1) & (gap.abs() < self.switch_energy)
-        self.last_near = near
         return torch.where(near[:, None], super().act(z), swing.clamp(self.low, self.high))

@@ -4,7 +4,7 @@ An observation holds the frames ``t-2, t-1, t``; the next one holds ``t-1, t, t+
 frame encoder (and its refinement on the decoder, :meth:`world_model.model.codec.JointCodec.encode_frames`)
 reads each frame on its own, so the two older frames' configurations are the ones the previous
 call computed: :class:`FrameStream` keeps them and encodes only the newest frame, which gives the
-same configurations as encoding all three, at about a third of the cost.
+same configurations as encoding all three, for one frame's encoding instead of three.
 
 Behind an :class:`~world_model.control.observer.Observer`, which corrects its prediction with the
 encoded configurations only, the velocity of a continuing stream is not read: there the stream
