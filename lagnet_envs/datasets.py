@@ -203,10 +203,22 @@ def load(path: str | os.PathLike) -> Dataset:
     return Dataset(**arrays, meta=meta)
 
 
-def _initial_states(task: Task, init: str, n: int, rng: np.random.Generator) -> np.ndarray:
+def _initial_states(task: Task, init: str | systems.UniformStarts, n: int, rng: np.random.Generator) -> np.ndarray:
+    if isinstance(init, systems.UniformStarts):
+        return init.sample(rng, n)
     if init == "env":
         return np.stack([task.initial_state(rng) for _ in range(n)])
     return task.declaration.wide.sample(rng, n)
+
+
+def _check_init(init: object, task: Task) -> None:
+    if isinstance(init, systems.UniformStarts):
+        dim = 2 * len(task.declaration.joints)
+        if len(init.high) != dim or not all(np.isfinite(h) and h >= 0 for h in init.high):
+            raise ValueError(f"init=UniformStarts needs {dim} finite half-ranges >= 0 (the {task.system}'s state "
+                             f"(q..., q_dot...)), got {init.high!r}")
+    elif not isinstance(init, str) or init not in INITS:
+        raise ValueError(f"unknown init {init!r}; expected one of {INITS} or a lagnet_envs.systems.UniformStarts")
 
 
 def _random_inputs(task: Task, shape: tuple[int, ...], rng: np.random.Generator) -> np.ndarray:
@@ -270,7 +282,7 @@ def generate(
     horizon: int | None = None,
     *,
     policy: str = "zero",
-    init: str = "wide",
+    init: str | systems.UniformStarts = "wide",
     task: str | None = None,
     seed: int = 0,
     size: int = SIZE,
@@ -291,7 +303,8 @@ def generate(
             that keeps it in view, e.g. the cartpole's ``"centred"``).
         init: ``"wide"``: the declaration's wide start states (``System.wide``: angles uniform on
             the circle, velocities and positions uniform in ranges); ``"env"``: the task's own
-            start distribution.
+            start distribution; a :class:`lagnet_envs.systems.UniformStarts`: states uniform in
+            its half-ranges (for example wider than ``System.wide``, to show a task's bounds).
         task: the system's task (its declaration's ``tasks``), which sets the rewards, the
             terminations, the ``"env"`` starts and the actions; None for the system's first.
         seed: the only source of randomness; the same seed gives the same dataset.
@@ -301,10 +314,9 @@ def generate(
     """
     if policy not in POLICIES:
         raise ValueError(f"unknown policy {policy!r}; expected one of {tuple(POLICIES)}")
-    if init not in INITS:
-        raise ValueError(f"unknown init {init!r}; expected one of {INITS}")
     check_render_args(size=size, arm_width=arm_width)  # the environments' own check
     task = task_for(system, task=task, continuous=continuous, **params)
+    _check_init(init, task)
     chosen = _policy(task, policy)
     default_n, default_t = task.declaration.default_size
     n = default_n if num_trajectories is None else num_trajectories
@@ -337,7 +349,8 @@ def generate(
         "system": system,
         "task": task.name,
         "policy": policy,
-        "init": init,
+        "init": init if isinstance(init, str) else "uniform",
+        **({} if isinstance(init, str) else {"starts": [float(h) for h in init.high]}),
         "seed": int(seed),
         "size": int(size),
         "arm_width": float(arm_width),

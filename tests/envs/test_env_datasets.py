@@ -145,6 +145,21 @@ def test_wide_init_covers_the_circle() -> None:
     assert np.abs(env_init.states[:, 0, 1]).max() <= 1.0  # Pendulum-v1's U(-1, 1)
 
 
+def test_uniform_starts_init_draws_in_its_half_ranges_and_says_so() -> None:
+    starts = systems.UniformStarts((2.7, 0.3, 1.0, 1.0))
+    d = datasets.generate("cartpole", 400, 2, init=starts, seed=3)
+    x0, th0 = d.states[:, 0, 0], d.states[:, 0, 1]
+    assert np.abs(x0).max() <= 2.7 and np.abs(x0).max() > 2.5  # beyond the wide starts' 2 m
+    assert np.abs(th0).max() <= 0.3
+    assert d.meta["init"] == "uniform" and d.meta["starts"] == [2.7, 0.3, 1.0, 1.0]
+    again = datasets.generate("cartpole", 400, 2, init=systems.UniformStarts((2.7, 0.3, 1.0, 1.0)), seed=3)
+    np.testing.assert_array_equal(d.frames, again.frames)
+    with pytest.raises(ValueError, match=r"needs 4 finite half-ranges >= 0 .*got \(1.0, 2.0\)"):
+        datasets.generate("cartpole", 2, 2, init=systems.UniformStarts((1.0, 2.0)))
+    with pytest.raises(ValueError, match="unknown init 'wider'"):
+        datasets.generate("cartpole", 2, 2, init="wider")
+
+
 def test_split_is_reproducible_80_20() -> None:
     d = datasets.generate("pendulum", 50, 3, seed=0)
     train, test = d.split()

@@ -1,6 +1,7 @@
 """world_model.training.refit: the decoder refit by the one trainer changes the decoder alone, lowers the
 reconstruction, is a function of its seed, and fails as the trainer's other phases do; the benchmark
-script runs it."""
+script runs it. The head refit changes the chosen heads alone, learns a termination its model's data
+never showed, and is a function of its seed."""
 
 from __future__ import annotations
 
@@ -15,9 +16,10 @@ from wm_testutil import REPO
 
 import world_model as wm
 from lagnet_envs import datasets
+from lagnet_envs.systems import UniformStarts
 from world_model.model.lagnetvip import LagNetViP
 from world_model.training.data import TensorData
-from world_model.training.refit import DecoderRefit, refit_decoder
+from world_model.training.refit import DecoderRefit, HeadRefit, refit_decoder, refit_heads
 from world_model.training.run import train
 from world_model.training.trainer import TrainingDiverged
 
@@ -143,3 +145,61 @@ def test_the_benchmark_script_refits_through_the_library(acrobot_angles: Path, t
     assert record["steps"] == 3 and record["frames"] == 2 * 4 * 3 and record["skipped"] == 0
     decoder = decoder_keys(refitted)
     assert all(torch.equal(v, source.state_dict()[k]) for k, v in refitted.state_dict().items() if k not in decoder)
+
+
+# ----------------------------------------------------------------------------------- the head refit
+
+
+@pytest.fixture(scope="module")
+def cartpole_angles(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A trained ``tiny-cartpole`` checkpoint: its data keep the cart within the wide starts' 2 m."""
+    return train(wm.preset("tiny-cartpole"), tmp_path_factory.mktemp("heads"), progress=False).checkpoint
+
+
+def off_rail(model: LagNetViP, seed: int) -> TensorData:
+    """Sequences whose carts start anywhere within 2.7 m: some leave the 2.4 m rail."""
+    return TensorData(datasets.generate("cartpole", 160, 3, policy="centred", init=UniformStarts((2.7, 0.3, 1.0, 1.0)),
+                                        seed=seed), tasks=model.tasks)
+
+
+@torch.no_grad()
+def termination_loss(model: LagNetViP, data: TensorData) -> float:
+    """The termination head's cross-entropy on ``data`` (both tasks; the swing-up's ends only off the rail)."""
+    data.cache_encodings(model)
+    batch = data.batch(torch.arange(len(data)))
+    *_, features = model.codec.loss_terms(batch, step=model._rollout_step, dt=model.config.dt, terms=(),
+                                          freeze_encoder=True, rollout_starts=1)
+    assert batch.terminated[..., model.tasks.index("swingup")].sum() >= 10  # the data show the bound
+    return float(model._head_losses(batch, features)[1])
+
+
+def test_head_refit_learns_a_bound_its_data_never_showed_and_changes_only_that_head(cartpole_angles) -> None:
+    model = wm.load(cartpole_angles)
+    held_out = off_rail(model, seed=11)
+    error = termination_loss(model, held_out)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    ptrs = {p.data_ptr() for p in model.done_head.parameters()}
+    head = {k for k, v in model.state_dict().items() if v.data_ptr() in ptrs}
+    losses = refit_heads(model, off_rail(model, seed=5), HeadRefit(steps=300, batch_size=64, lr=3e-3, seed=2))
+    after = model.state_dict()
+    for k in before:
+        if k not in head:
+            assert torch.equal(after[k], before[k]), f"{k} changed but is not the termination head's"
+    assert any(not torch.equal(after[k], before[k]) for k in head)
+    assert termination_loss(model, held_out) < 0.9 * error  # 0.78 of it when written (a tiny, rough chart)
+    assert losses["skipped"] == 0 and losses["reward"] > 0 and losses["total"] == losses["termination"]
+
+
+def test_head_refit_is_a_function_of_its_seed_and_checks_its_options(cartpole_angles) -> None:
+    options = HeadRefit(steps=20, batch_size=16, seed=9)
+    models = [wm.load(cartpole_angles) for _ in range(3)]
+    refit_heads(models[0], off_rail(models[0], 5), options)
+    refit_heads(models[1], off_rail(models[1], 5), options)
+    refit_heads(models[2], off_rail(models[2], 5), HeadRefit(steps=20, batch_size=16, seed=10))
+    for k, v in models[0].state_dict().items():
+        assert torch.equal(v, models[1].state_dict()[k])
+    assert any(not torch.equal(v, models[2].state_dict()[k]) for k, v in models[0].state_dict().items())
+    with pytest.raises(ValueError, match=r"HeadRefit.heads must be a non-empty tuple"):
+        HeadRefit(heads=("decoder",))
+    with pytest.raises(TypeError, match=r"HeadRefit.steps must be an int"):
+        HeadRefit(steps=2.5)

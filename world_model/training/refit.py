@@ -1,5 +1,5 @@
-"""The decoder refit: a trained angle model's decoder fitted again, by the one trainer, with the encoder
-(so the chart), the dynamics and the heads frozen bit for bit.
+"""Refits of one part of a trained angle model, by the one trainer, with every other weight frozen bit
+for bit: the decoder (:func:`refit_decoder`) or the reward and termination heads (:func:`refit_heads`).
 
 A model whose drawing is wrong (another overlap rule, more or other frames) need not train again from
 scratch: :func:`refit_decoder` trains only its decoder, on single frames against the frozen encoder's
@@ -8,6 +8,13 @@ training sequences with the dynamics frozen. The steps are the :class:`~world_mo
 (its non-finite handling, gradient clip and weight check) with an optimizer over the decoder alone;
 the learning rate decays as the schedule's cosine (:func:`~world_model.training.schedule.cosine_decay`).
 ``benchmarks/wm_refit_decoder.py`` runs it on a checkpoint.
+
+A head learns only what its data show: a termination head trained where the task never ends for
+one of its reasons (the cartpole's data keep the cart on the rail, so no episode ends off it) says
+that reason never ends an episode, and an agent trained in the dream learns to ignore it.
+:func:`refit_heads` fits the heads again on data that show it (for example starts beyond the
+task's bounds, ``lagnet_envs.datasets.generate(init=UniformStarts(...))``), on the frozen
+encoder's latents; ``benchmarks/wm_refit_heads.py`` runs it on a checkpoint.
 """
 
 from __future__ import annotations
@@ -24,7 +31,7 @@ from world_model.training.data import TensorData
 from world_model.training.schedule import cosine_decay
 from world_model.training.trainer import Trainer, flush_denormal
 
-__all__ = ["DecoderRefit", "refit_decoder", "REFIT_LOSSES"]
+__all__ = ["DecoderRefit", "refit_decoder", "REFIT_LOSSES", "HeadRefit", "refit_heads", "HEAD_LOSSES"]
 
 #: The losses a refit reports: the total, the frames' reconstruction, the decoded rollouts' error.
 REFIT_LOSSES = ("total", "recon", "dyn")
@@ -156,3 +163,123 @@ def _refit(model: LagNetViP, frames: torch.Tensor, o: DecoderRefit, sequences: T
     taken = max(1, o.steps - trainer.skipped)
     return {**{k: v / taken for k, v in sums.items()}, "last": last, "skipped": trainer.skipped,
             "frames": len(frames)}
+
+
+#: The losses a head refit reports: the total, the reward head's MSE, the termination head's cross-entropy.
+HEAD_LOSSES = ("total", "reward", "termination")
+HEADS = ("reward", "termination")
+
+
+@dataclass(frozen=True)
+class HeadRefit:
+    """The options of :func:`refit_heads`.
+
+    Args:
+        heads: which heads train, of ``("reward", "termination")``; the others keep their weights.
+        steps: optimizer steps.
+        batch_size: sequences a step.
+        lr: Adam's learning rate at the first step, cosine-decayed to 0 at the last.
+        seed: the batches' generator (drawn with replacement).
+    """
+
+    heads: tuple[str, ...] = ("termination",)
+    steps: int = 3000
+    batch_size: int = 128
+    lr: float = 1e-3
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.heads, tuple) or not self.heads or not set(self.heads) <= set(HEADS):
+            raise ValueError(f"HeadRefit.heads must be a non-empty tuple of {HEADS}, got {self.heads!r}")
+        for name in ("steps", "batch_size", "seed"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise TypeError(f"HeadRefit.{name} must be an int, got {value!r}")
+            if value < (0 if name == "seed" else 1):
+                raise ValueError(f"HeadRefit.{name} must be >= {0 if name == 'seed' else 1}, got {value}")
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise ValueError(f"HeadRefit.lr must be a finite number > 0, got {self.lr!r}")
+
+
+def _head_modules(model: LagNetViP, heads: tuple[str, ...]) -> list[torch.nn.Module]:
+    if not isinstance(model, LagNetViP):
+        raise TypeError(f"refit_heads needs a LagNetViP, got {type(model).__name__}")
+    if not model.angles:
+        raise ValueError("refit_heads needs an angle model (coordinates='angles'): its heads read the frozen "
+                         "encoder's latents of each frame")
+    if "termination" in heads and model.done_head is None:
+        raise ValueError("the model has no termination head (ModelConfig.termination_head=False) to refit")
+    return [model.reward_head if h == "reward" else model.done_head for h in heads]
+
+
+def refit_heads(model: LagNetViP, data: TensorData, options: HeadRefit = HeadRefit(), *,
+                progress: bool = False) -> dict[str, float]:
+    """Refit ``model``'s reward and/or termination heads (``options.heads``) in place on ``data``.
+
+    The heads' losses are the training's own (the reward head's MSE on the model's normalised
+    rewards, the termination head's cross-entropy, per task), on the latents the frozen encoder gives
+    each observation (computed once). Each step draws ``batch_size`` sequences with replacement from
+    a generator seeded ``options.seed``; the learning rate decays as the schedule's cosine. The
+    model is in eval mode throughout; its mode and its parameters' ``requires_grad`` are restored
+    after. The same model, data and options give the same weights.
+
+    Args:
+        model: a trained angle model.
+        data: sequences with the rewards and terminations of the model's tasks
+            (``TensorData(dataset, tasks=model.tasks)``), at least two observations each.
+        options: the heads, steps, batch size, learning rate, seed (:class:`HeadRefit`).
+        progress: a progress bar.
+
+    Returns:
+        The mean losses of the steps taken (:data:`HEAD_LOSSES`), ``skipped`` (non-finite steps) and
+        ``sequences`` (their number).
+
+    Raises:
+        TypeError, ValueError: not an angle model, no termination head to refit, sequences of one
+            observation.
+        TrainingDiverged: a non-finite loss or non-finite weights.
+    """
+    modules = _head_modules(model, options.heads)
+    if data.horizon < 2:
+        raise ValueError(f"refit_heads needs sequences of at least 2 observations, got {data.horizon}")
+    was_training = model.training
+    grads = [p.requires_grad for p in model.parameters()]
+    model.eval().requires_grad_(False)
+    for m in modules:
+        m.requires_grad_(True)
+    try:
+        with flush_denormal():
+            if data.encoded is None:
+                data.cache_encodings(model)
+            return _refit_heads(model, data, modules, options, progress)
+    finally:
+        for p, g in zip(model.parameters(), grads, strict=True):
+            p.requires_grad_(g)
+        model.train(was_training)
+
+
+def _refit_heads(model: LagNetViP, data: TensorData, modules: list[torch.nn.Module], o: HeadRefit,
+                 progress: bool) -> dict[str, float]:
+    params = [p for m in modules for p in m.parameters()]
+    trainer = Trainer(model, torch.optim.Adam(params, lr=o.lr),
+                      kept=lambda: "the heads hold the last finite step's weights; nothing was saved")
+    trainer.begin(o.steps)
+    gen = torch.Generator().manual_seed(o.seed)
+    weights = {"reward": float("reward" in o.heads), "termination": float("termination" in o.heads)}
+    sums = dict.fromkeys(HEAD_LOSSES, 0.0)
+    for i in tqdm(range(o.steps), desc="heads", unit="step", disable=not progress):
+        trainer.set_learning_rate(cosine_decay(o.lr, i / o.steps))
+        batch = data.batch(torch.randint(len(data), (o.batch_size,), generator=gen))
+        with torch.no_grad():
+            *_, features = model.codec.loss_terms(batch, step=model._rollout_step, dt=model.config.dt, terms=(),
+                                                  freeze_encoder=True, rollout_starts=1)
+        reward, done = model._head_losses(batch, features)
+        total = weights["reward"] * reward + weights["termination"] * done
+        values = trainer.update((total, reward, done), where=f"step {i + 1} of {o.steps} of the head refit",
+                                names=HEAD_LOSSES)
+        if values is not None:
+            for k, v in zip(HEAD_LOSSES, values, strict=True):
+                sums[k] += v
+    trainer.check_weights("the head refit")
+    taken = max(1, o.steps - trainer.skipped)
+    return {**{k: v / taken for k, v in sums.items()}, "skipped": trainer.skipped, "sequences": len(data)}
