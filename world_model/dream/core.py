@@ -12,6 +12,7 @@ from gymnasium import spaces
 from lagnet_envs.render import to_rgb
 from lagnet_envs.tasks import Task, task_for
 from world_model.dream.divergence import divergence_bound, speed_bound
+from world_model.dream.termination import resolve_termination
 from world_model.model.arrays import array_module
 from world_model.model.heads import task_heads
 from world_model.model.lagnetvip import LagNetViP
@@ -97,12 +98,14 @@ class DreamCore:
 
     def __init__(
         self, model: LagNetViP, *, task: str, obs_type: str, divergence_threshold: float | None,
-        clip_reward: bool = True, latent_noise: float = 0.0,
+        clip_reward: bool = True, latent_noise: float = 0.0, termination: str = "auto",
     ) -> None:
         _check_dream_options(clip_reward, latent_noise, divergence_threshold)
         self.model = model
         self.obs_type = obs_type
         self.heads = task_heads(model, task)
+        #: The task's declared termination on the latent's states, or None: the learned head decides.
+        self.declared = resolve_termination(termination, model, task_for(model.config.system, task=task))
         self.threshold = float(divergence_threshold) if divergence_threshold is not None else divergence_bound(model)
         #: The fastest joint speed of a state the dream represents (its divergence bound, in the system's units).
         self.speed_bound = speed_bound(model, self.threshold)
@@ -191,7 +194,9 @@ class DreamCore:
             nz = xp.where(diverged[:, None], z, nz)
             nhist = xp.where(diverged[:, None, None], history, nhist)
             reward = xp.where(diverged, xp.full_like(reward, self.diverged_reward), reward)
-        if self.heads.termination_logit is None:  # no termination (the pendulum)
+        if self.declared is not None:  # the task's own rule (see world_model.dream.termination)
+            terminated = self.declared(nz) & ~(diverged if xp is np else diverged.cpu().numpy())
+        elif self.heads.termination_logit is None:  # no termination (the pendulum)
             terminated = np.zeros(len(diverged), dtype=bool)
         else:
             terminated = (self.heads.termination_logit(nz) > 0) & ~diverged

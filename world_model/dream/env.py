@@ -3,8 +3,9 @@
 An agent acts in the model's imagination: ``reset`` encodes a real first observation,
 ``step`` maps the action to generalized forces, integrates the latent state with the
 learned Euler-Lagrange equations and decodes the next observation; the reward (and the
-termination of the acrobot and of the cartpole's balance) come from heads trained with the
-model, for the task the dream imitates (``task=``: the cartpole's ``"balance"``, the default, or
+acrobot's termination) come from heads trained with the model, the cartpole's terminations from
+its tasks' own rules on the latent's states (:mod:`world_model.dream.termination`), for the task
+the dream imitates (``task=``: the cartpole's ``"balance"``, the default, or
 ``"swingup"``).
 
 This module holds the single dream, :class:`LagDreamEnv`; the batched ones are
@@ -66,8 +67,10 @@ class LagDreamEnv(gym.Env):
     seed, encoded; ``info["real_state"]`` is that environment's true state.
 
     ## Episode End
-    Terminated when the task's termination head says so (acrobot; cartpole: balance, and the
-    swing-up's cart leaving the rail); truncated
+    Terminated when the task's termination head says so (the acrobot), or (``termination="auto"``
+    where the task declares a goal state: the cartpole) when the task's own rule does on the state
+    the latent stands for (balance: the pole beyond 12 degrees or the cart off the rail; swing-up:
+    the cart off the rail); truncated
     after ``max_episode_steps`` (200 pendulum, 500 acrobot and cartpole), or as soon as the latent state is
     non-finite or exceeds ``divergence_threshold`` in magnitude (default: 3 times the largest
     latent magnitude of real observations, beyond which the model only extrapolates and an
@@ -83,7 +86,8 @@ class LagDreamEnv(gym.Env):
     ``render_mode`` (``rgb_array``: the decoded frame enlarged to ``render_size``; ``human``: a pygame
     window); ``max_episode_steps``; ``divergence_threshold``;
     ``clip_reward``; ``latent_noise`` (std of Gaussian noise added to the latent velocities each
-    step, rad/s; 0 by default; seeded by ``reset(seed=...)``); ``device`` (None or ``"cpu"``; ``"auto"`` is the
+    step, rad/s; 0 by default; seeded by ``reset(seed=...)``); ``termination`` (``"auto"``,
+    ``"learned"`` or ``"declared"``, see Episode End); ``device`` (None or ``"cpu"``; ``"auto"`` is the
     CPU here: one dream steps on numpy, and the batched dream of ``gym.make_vec`` takes any device of
     :func:`world_model.device.resolve_device`, moving the model there).
 
@@ -105,6 +109,7 @@ class LagDreamEnv(gym.Env):
         render_size: int = 256,
         clip_reward: bool = True,
         latent_noise: float = 0.0,
+        termination: str = "auto",
         device: str | None = None,
     ) -> None:
         check_obs_type(obs_type)
@@ -116,7 +121,7 @@ class LagDreamEnv(gym.Env):
         self.system = self.model.config.system
         task = task_name(self.system, task)
         self.core = DreamCore(self.model, task=task, obs_type=obs_type, divergence_threshold=divergence_threshold,
-                               clip_reward=clip_reward, latent_noise=latent_noise)
+                               clip_reward=clip_reward, latent_noise=latent_noise, termination=termination)
         self.real = LagEnv(self.system, pixels=True, task=task, render_mode=render_mode, render_size=render_size)
         #: The real task the dream imitates (its ``system``, action rules and time limit), as the real envs'.
         self.task = self.real.task

@@ -53,6 +53,7 @@ class DreamVectorEnv(VectorEnv):
         render_size: int = 256,
         clip_reward: bool = True,
         latent_noise: float = 0.0,
+        termination: str = "auto",
         device: str | None = None,
     ) -> None:
         check_obs_type(obs_type)
@@ -65,7 +66,7 @@ class DreamVectorEnv(VectorEnv):
         self.system = self.model.config.system
         task = task_name(self.system, task)
         self.core = DreamCore(self.model, task=task, obs_type=obs_type, divergence_threshold=divergence_threshold,
-                               clip_reward=clip_reward, latent_noise=latent_noise)
+                               clip_reward=clip_reward, latent_noise=latent_noise, termination=termination)
         self.real = LagVectorEnv(self.system, num_envs=num_envs, pixels=True, task=task)
         #: The real task the dreams imitate, as the real vector env's.
         self.task = self.real.task
