@@ -166,6 +166,9 @@ def test_config_errors_name_the_field() -> None:
     with pytest.raises(mbrl.MBRLConfigError, match="algo"):
         mbrl.MBRLConfig(system="acrobot", model_preset="tiny-acrobot")  # SAC cannot act on Discrete(3)
     assert mbrl.default_config("acrobot").algo == "DQN"
+    for margin in (0.5, -1.0, float("inf"), True):
+        with pytest.raises(mbrl.MBRLConfigError, match="dream_margin"):
+            mbrl.default_config("pendulum", "tiny", dream_margin=margin)
 
 
 # --------------------------------------------------------------------------- pieces
@@ -342,3 +345,35 @@ def test_a_non_finite_batch_is_skipped_and_most_of_them_fail_the_phase(monkeypat
     calls["n"] = 0
     with pytest.raises(TrainingDiverged, match="not finite in 4 of 6 steps; the last committed iteration is kept"):
         trainer.fit_steps(data, "joint", steps=6, batch_size=4, seed=0)
+
+
+def test_the_agents_dream_ends_beyond_the_latents_of_the_real_data() -> None:
+    """The dream an agent trains in represents the encoded real data with a margin: its divergence bound is
+    dream_margin times the data's largest latent (never beyond the dream's own), its reward floor the real
+    reward's there, and a dream that leaves it ends."""
+    from lagnet_envs.tasks import task_for
+    from world_model.dream.divergence import divergence_bound
+    from world_model.mbrl import agents
+
+    model = wm.load_pretrained("pendulum")
+    slow = datasets.generate("pendulum", 2, 30, policy="random", seed=5)  # starts within +-1 rad/s
+    with torch.no_grad():
+        largest = float(model.encode_window(torch.from_numpy(slow.obs.reshape(-1, *slow.obs.shape[2:])))[0]
+                        .abs().max())
+    config = mbrl.default_config("pendulum", "tiny")
+    bound = agents.dream_bound(model, [slow], config)
+    assert bound == pytest.approx(config.dream_margin * largest, rel=1e-5)
+    assert bound < divergence_bound(model)
+    assert agents.dream_bound(model, [slow], mbrl.default_config("pendulum", "tiny", dream_margin=0)) == \
+        divergence_bound(model)
+    assert agents.dream_bound(model, [slow], mbrl.default_config("pendulum", "tiny", dream_margin=1e6)) == \
+        divergence_bound(model)
+    env = agents._dream_env(model, config, bound)
+    assert env.unwrapped.reward_range[0] == pytest.approx(task_for("pendulum").reward_floor(bound), rel=1e-6)
+    env.reset(seed=0)
+    steps, truncated = 0, False
+    while not truncated:  # the full torque one way pumps the pendulum past the data's speeds
+        *_, truncated, info = env.step(env.action_space.high)
+        steps += 1
+    assert info["diverged"] and steps < 200
+    env.close()

@@ -106,6 +106,54 @@ def test_a_potential_off_the_inertias_scale_fails(shipped, split) -> None:
     assert "V is on 1.1" in result.reason()
 
 
+def _negate_reward_head(model: wm.LagNetViP) -> None:
+    with torch.no_grad():  # the head's output layer: every predicted reward mirrored about the mean
+        model.reward_head[-1].weight.mul_(-1)
+
+
+def test_a_scrambled_reward_head_fails_its_check_and_a_refit_of_the_head_alone_mends_it(shipped, split) -> None:
+    heads, tails = split
+    assert checks.check_model(shipped, heads, tails).figures["reward"] < 0.02  # the shipped model: 0.006
+    _negate_reward_head(shipped)
+    result = checks.check_model(shipped, heads, tails)
+    assert result.failed == ("reward",)
+    assert result.figures["reward"] > 1.0  # 4.2 measured: worse than predicting the mean reward
+    assert "the reward head's held-out error is" in result.reason()
+    assert result.row()["check"] == "reward" and result.row()["check_reward"] == result.figures["reward"]
+    before = {k: v.clone() for k, v in shipped.state_dict().items()}
+    mse = fit.refit_reward_head(shipped, heads, seed=0)
+    assert mse < 0.05
+    again = checks.check_model(shipped, heads, tails)
+    assert again.passed and again.figures["reward"] < 0.02, again.figures
+    changed = {k for k, v in shipped.state_dict().items() if not torch.equal(v, before[k])}
+    assert changed and all(k.startswith(("reward_head.", "reward_mean", "reward_std")) for k in changed), changed
+
+
+def test_a_refit_moves_the_reward_normalisation_to_the_data_keeping_the_heads_predictions(shipped, split) -> None:
+    heads, _ = split
+    z, u, r = checks.encoded_rewards(shipped, heads)
+    with torch.no_grad():
+        before = shipped.reward(z, u)
+    fit._renormalise_reward(shipped, float(r.mean()), float(r.std()))
+    assert float(shipped.reward_mean) == pytest.approx(float(r.mean()))
+    assert float(shipped.reward_std) == pytest.approx(float(r.std()))
+    with torch.no_grad():
+        torch.testing.assert_close(shipped.reward(z, u), before, rtol=1e-4, atol=1e-4)
+
+
+def test_a_model_whose_reward_head_fails_is_refitted_not_restarted(monkeypatch, shipped, split) -> None:
+    heads, _ = split
+    config = mbrl.default_config("pendulum", "tiny")
+    _negate_reward_head(shipped)
+    monkeypatch.setattr(fit, "fresh_model", lambda *args, **kwargs: pytest.fail("restarted"))
+    monkeypatch.setattr(fit, "train_model", lambda *args, **kwargs: {"total": 0.0, "skipped": 0, "ae_steps": 0})
+    notes: list[str] = []
+    out = fit.fit_checked(fit.new_trainer(shipped), heads, config, 0, fresh=True, note=notes.append)
+    assert out.model is shipped and out.restarts == 0 and out.train_on == 0 and out.check.passed
+    assert out.reward_refits == 1 and out.row()["model_reward_refits"] == 1
+    assert "refitting its reward head to the real rewards (1 of 2)" in notes[0]
+
+
 def test_a_chart_that_the_data_does_not_cover_is_not_failed(shipped) -> None:
     """Frames of small swings about the bottom leave most of the circle empty: so may the chart."""
     from lagnet_envs import datasets

@@ -7,25 +7,51 @@ from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
+import torch
 
+from lagnet_envs import datasets
 from world_model.mbrl import agent_checkpoint
 from world_model.mbrl.config import ON_POLICY, MBRLConfig, stage_seed
 from world_model.mbrl.rundir import checkpoint_names, reading, state_error
 from world_model.model.checkpoint import CheckpointError
 from world_model.model.lagnetvip import LagNetViP
 
-__all__ = ["POLICY", "train_agent", "load_run_agent", "save_run_agent"]
+__all__ = ["POLICY", "train_agent", "load_run_agent", "save_run_agent", "dream_bound"]
 
 
-def _dream_env(model: LagNetViP, config: MBRLConfig) -> gym.Env:
+@torch.no_grad()
+def dream_bound(model: LagNetViP, episodes: list[datasets.Dataset], config: MBRLConfig) -> float:
+    """The divergence bound of the agent's dream (``config.dream_margin``): ``dream_margin`` times the
+    largest latent magnitude of ``episodes``' frames encoded by ``model`` (``encode_window``, as the agent
+    sees them), never beyond the dream's own bound
+    (:func:`world_model.dream.divergence.divergence_bound`), which a margin of 0 gives."""
+    from world_model.dream.divergence import divergence_bound
+
+    own = divergence_bound(model)
+    if not config.dream_margin or not episodes:
+        return own
+    model.eval()
+    device = next(model.parameters()).device
+    largest = 0.0
+    for ep in episodes:
+        for i in range(len(ep)):
+            z = model.encode_window(torch.from_numpy(np.ascontiguousarray(ep.obs[i])).to(device))[0]
+            largest = max(largest, float(z.abs().max()))
+    if not np.isfinite(largest) or largest <= 0:
+        return own
+    return min(own, config.dream_margin * largest)
+
+
+def _dream_env(model: LagNetViP, config: MBRLConfig, bound: float | None = None) -> gym.Env:
     return gym.make("LagDream-v0", checkpoint=model, obs_type="latent", latent_noise=config.latent_noise,
-                    clip_reward=config.clip_reward)
+                    clip_reward=config.clip_reward, divergence_threshold=bound)
 
 
-def _dream_vec_env(model: LagNetViP, config: MBRLConfig):
+def _dream_vec_env(model: LagNetViP, config: MBRLConfig, bound: float | None = None):
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    return DummyVecEnv([lambda: _dream_env(model, config)])
+    return DummyVecEnv([lambda: _dream_env(model, config, bound)])
 
 
 #: The SB3 policy of every agent of the loop.
@@ -50,9 +76,10 @@ def _has_buffer(agent) -> bool:
     return getattr(agent, "replay_buffer", None) is not None
 
 
-def train_agent(agent, model: LagNetViP, config: MBRLConfig, iteration: int):
-    """The dream stage: ``dream_steps`` more steps of ``agent`` (created if ``None``) in ``LagDream-v0``."""
-    venv = _dream_vec_env(model, config)
+def train_agent(agent, model: LagNetViP, config: MBRLConfig, iteration: int, bound: float | None = None):
+    """The dream stage: ``dream_steps`` more steps of ``agent`` (created if ``None``) in ``LagDream-v0``,
+    whose divergence bound is ``bound`` (None: the dream's own; the loop passes :func:`dream_bound`)."""
+    venv = _dream_vec_env(model, config, bound)
     seed = stage_seed(config.seed, iteration, "dream")
     if agent is None:
         agent = _new_agent(config, venv)

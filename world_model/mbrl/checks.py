@@ -19,12 +19,20 @@ collected, reading only frames, actions and the model:
   on held-out frames (the tail of each episode, which the fits never train on), over the error
   of copying the last frame, on the steps that move visibly (a pendulum held still is copied
   exactly, and no drawing beats that). It must be below 1.
+- ``reward`` (the reward head): the mean squared error of the reward head's prediction of the real
+  rewards on the held-out tails (encoded as the agent and the dream encode them), over the variance of
+  the real rewards it was fitted on. The agent observes the real rewards, so this needs no true state.
+  An agent that learns to do something the first data never did (a pendulum spinning faster than any
+  random episode) brings rewards far outside what the head was fitted on; a head still on the old
+  range tells the dream that the new behaviour pays what it never does. It must be below
+  ``Thresholds.max_reward_error``; a model that fails it has its reward head refitted
+  (:func:`world_model.mbrl.fit.refit_reward_head`).
 - ``v_scale`` (the potential on the inertia's scale): along the collected episodes the learned
   energy changes by the learned input's work, ``T(t+k) - T(t) + V(t+k) - V(t) = W``. The least
   squares fit of ``dT = -c_V dV + c_B W`` gives the potential's scale relative to the inertia's
   (1 for a Lagrangian that is the true one up to its gauge); ``c_B`` is reported beside it.
 
-``coverage``, ``velocity`` and ``v_scale`` apply to Lagrangian angle models; ``one_step`` to every model.
+``coverage``, ``velocity`` and ``v_scale`` apply to Lagrangian angle models; ``one_step`` and ``reward`` to every model.
 
 Beside the checks, :func:`goal_gap` measures what no fit can mend: how far the goal of the energy-based
 controllers (the learned potential's maximum over the revolute joints) lies from every encoded frame.
@@ -51,11 +59,13 @@ from world_model.model.lagnetvip import LagNetViP
 from world_model.model.lagrangian import LagrangianDynamics
 
 __all__ = ["CheckResult", "Thresholds", "DEFAULT_THRESHOLDS", "check_model", "check_chart", "split_held_out", "CHECKS",
-           "CHART_CHECKS", "goal_gap", "goal_outside_data", "GoalGap"]
+           "CHART_CHECKS", "HELD_OUT_CHECKS", "goal_gap", "goal_outside_data", "GoalGap", "encoded_rewards"]
 
 #: The checks, in the order they are reported; the chart's come first (they need only the encoder and decoder).
 #: A fit that diverged fails ``"diverged"`` instead (see :func:`world_model.mbrl.fit.fit_checked`).
-CHECKS = ("coverage", "velocity", "one_step", "v_scale")
+CHECKS = ("coverage", "velocity", "one_step", "reward", "v_scale")
+#: The checks of every model (with held-out data); the others apply to Lagrangian angle models only.
+HELD_OUT_CHECKS = ("one_step", "reward")
 CHART_CHECKS = ("coverage", "velocity")
 #: The share of each episode's observations held out for ``one_step`` (its tail), and the fewest held out.
 HELD_OUT_FRACTION = 0.1
@@ -77,6 +87,8 @@ class Thresholds:
         max_one_step: ``one_step`` fails at or above this ratio to copying the last frame.
         moving: ``one_step`` counts the held-out steps whose newest frame changes by more than this
             (per-pixel mean squared change, frames in [0, 1]).
+        max_reward_error: ``reward`` fails at or above this ratio of the held-out reward error to the
+            variance of the rewards fitted on.
         v_scale: ``v_scale`` fails outside ``[1 - v_scale, 1 + v_scale]``.
         energy_lag: steps between the two ends of each energy difference.
         max_goal_gap: :func:`goal_outside_data` holds when the goal is farther than this (rad, on every
@@ -90,6 +102,7 @@ class Thresholds:
     max_spikes: float = 0.01
     max_one_step: float = 1.0
     moving: float = 1e-3
+    max_reward_error: float = 0.1
     v_scale: float = 0.1
     energy_lag: int = 5
     max_goal_gap: float = math.pi / 6
@@ -137,6 +150,8 @@ class CheckResult:
             "velocity": f"{100 * f.get('spikes', 0):.1f} % of the encoded velocities jump (max "
                         f"{f.get('max_speed', 0):.0f} rad/s)",
             "one_step": f"one-step prediction is {f.get('one_step', float('nan')):.2f} x copying the last frame",
+            "reward": f"the reward head's held-out error is {f.get('reward', float('nan')):.2f} x the rewards' "
+                      "variance",
             "v_scale": f"V is on {f.get('v_scale', float('nan')):.2f} x D's scale",
         }
         return "; ".join(text[name] for name in self.failed)
@@ -145,7 +160,7 @@ class CheckResult:
         """The columns of ``mbrl.csv`` (``check``: ``"pass"`` or the failed checks joined by ``+``)."""
         f = self.figures
         return {"check": "pass" if self.passed else "+".join(self.failed),
-                **{f"check_{k}": float(f.get(k, float("nan"))) for k in ("coverage", "spikes", "one_step",
+                **{f"check_{k}": float(f.get(k, float("nan"))) for k in ("coverage", "spikes", "one_step", "reward",
                                                                           "v_scale", "goal_gap")}}
 
 
@@ -279,6 +294,49 @@ def _one_step(model: LagNetViP, held_out: list[datasets.Dataset], th: Thresholds
     return math.isfinite(ratio) and ratio < th.max_one_step
 
 
+def encoded_rewards(model: LagNetViP, episodes: list[datasets.Dataset]) -> tuple[torch.Tensor, torch.Tensor,
+                                                                                   torch.Tensor]:
+    """Every step of ``episodes`` as the reward head reads it: the encoded latent of the observation the
+    step starts from (``model.encode_window``, as the agent and the dream encode it), its input and the
+    real reward of the model's default task: ``z (S, L)``, ``u (S, m)``, ``r (S,)``, on the model's device."""
+    device = _device(model)
+    zs, us, rs = [], [], []
+    for ep in episodes:
+        for i in range(len(ep)):
+            obs = torch.from_numpy(np.ascontiguousarray(ep.obs[i][:-1])).to(device)  # (T - 1, 3, H, W)
+            zs.append(model.encode_window(obs)[0])
+            us.append(torch.from_numpy(np.ascontiguousarray(ep.actions[i])).float().reshape(len(obs), -1).to(device))
+            rewards = torch.from_numpy(np.ascontiguousarray(ep.rewards[i])).float().reshape(len(obs), -1)
+            rs.append(rewards[:, 0].to(device))  # the default task's
+    latent = model.config.latent_dim
+    if not zs:
+        return torch.zeros(0, latent), torch.zeros(0, model.config.action_dim), torch.zeros(0)
+    return torch.cat(zs), torch.cat(us), torch.cat(rs)
+
+
+def _default_task_rewards(ep: datasets.Dataset) -> torch.Tensor:
+    """The real rewards of ``ep``'s steps (its default task's, the first column of per-task rewards): ``(S,)``."""
+    r = torch.from_numpy(np.ascontiguousarray(ep.rewards)).float()
+    return r.reshape(r.shape[0] * r.shape[1], -1)[:, 0]
+
+
+def _reward(model: LagNetViP, episodes: list[datasets.Dataset], held_out: list[datasets.Dataset], th: Thresholds,
+            figures: dict[str, float]) -> bool:
+    """The reward head's mean squared error on the held-out tails' real rewards, over the variance of the
+    real rewards of ``episodes`` (what the head was fitted on)."""
+    z, u, r = encoded_rewards(model, held_out)
+    fitted = [_default_task_rewards(ep) for ep in episodes]
+    fitted = torch.cat(fitted) if fitted else torch.zeros(0)
+    if not len(r) or len(fitted) < 2:
+        figures["reward"] = float("nan")
+        return True
+    error = float((model.reward(z, u) - r).square().mean())
+    variance = max(float(fitted.double().var()), 1e-12)
+    ratio = error / variance
+    figures["reward"] = ratio if math.isfinite(ratio) else float("inf")
+    return math.isfinite(ratio) and ratio < th.max_reward_error
+
+
 def _energy_scale(model: LagNetViP, enc: _Encoded, episodes: list[datasets.Dataset], th: Thresholds,
                   figures: dict[str, float]) -> bool:
     """The potential's scale relative to the inertia's, from the learned energy balance along the episodes."""
@@ -374,7 +432,7 @@ def goal_outside_data(model: LagNetViP, episodes: list[datasets.Dataset], *,
 def _applies(model: LagNetViP) -> tuple[str, ...]:
     if model.angles and isinstance(model.dynamics, LagrangianDynamics):
         return CHECKS
-    return ("one_step",)
+    return HELD_OUT_CHECKS
 
 
 @torch.no_grad()
@@ -399,7 +457,8 @@ def check_model(model: LagNetViP, episodes: list[datasets.Dataset], held_out: li
     Args:
         model: the fitted model (left in eval mode).
         episodes: the episodes it was fitted on (their frames and actions are read; their states are not).
-        held_out: episodes (tails) it never trained on, for ``one_step``; none: ``one_step`` is not checked.
+        held_out: episodes (tails) it never trained on, for ``one_step`` and ``reward``; none: those are not
+            checked.
         thresholds: where each check fails.
 
     Raises:
@@ -419,9 +478,11 @@ def check_model(model: LagNetViP, episodes: list[datasets.Dataset], held_out: li
             failed.append("velocity")
     if held_out and not _one_step(model, held_out, thresholds, figures):
         failed.append("one_step")
+    if held_out and not _reward(model, episodes, held_out, thresholds, figures):
+        failed.append("reward")
     if applies == CHECKS and not _energy_scale(model, enc, episodes, thresholds, figures):
         failed.append("v_scale")
     if applies == CHECKS:
         figures["goal_gap"] = _goal_gap(model, enc)
-    checked = tuple(c for c in applies if c != "one_step" or held_out)
+    checked = tuple(c for c in applies if c not in HELD_OUT_CHECKS or held_out)
     return CheckResult(figures, tuple(failed), checked)

@@ -53,6 +53,8 @@ OPTION_HELP = {
     "dream_steps": "agent steps in LagDream-v0 per iteration",
     "latent_noise": "LagDream-v0's latent_noise (rad/s per step)",
     "clip_reward": "clip dream rewards to the real task's range",
+    "dream_margin": "the agent's dream ends where a latent leaves this many times the largest one of the real "
+                    "data so far (0: the dream's own bound)",
     "learning_starts": "off-policy agents: random steps before learning (first iteration)",
     "buffer_size": "off-policy agents: replay buffer size",
     "eval_episodes": "held-out real episodes after each iteration (not counted as used; 0: none)",
@@ -111,6 +113,10 @@ class MBRLConfig:
         batch_size: sequences per Adam step (0: the model preset's).
         dream_steps: agent steps in the dream per iteration.
         latent_noise, clip_reward: the dream's options (see ``LagDream-v0``).
+        dream_margin: the agent's dream represents the latent states of the real data so far: it ends (a
+            diverged step, paying the real reward's floor at that bound) where a latent leaves
+            ``dream_margin`` times the largest magnitude of the run's encoded real frames (never beyond
+            the dream's own bound; 0: the dream's own bound). The reward head is fitted only there.
         learning_starts, buffer_size: off-policy agents' (SAC, TD3, DDPG, DQN) replay settings.
         eval_episodes: held-out real episodes after each iteration (0: none).
         seed: the only source of randomness of the run.
@@ -135,6 +141,7 @@ class MBRLConfig:
     dream_steps: int = 1500
     latent_noise: float = 0.0
     clip_reward: bool = True
+    dream_margin: float = 1.5
     learning_starts: int = 1000
     buffer_size: int = 100_000
     eval_episodes: int = 3
@@ -169,6 +176,11 @@ class MBRLConfig:
             np.isfinite(self.ae_lr) and 0 <= self.ae_lr <= 1
         ):
             raise MBRLConfigError("ae_lr", f"must be a learning rate in [0, 1] (0: the preset's), got {self.ae_lr!r}")
+        if isinstance(self.dream_margin, bool) or not isinstance(self.dream_margin, (int, float)) or not (
+            np.isfinite(self.dream_margin) and (self.dream_margin == 0 or self.dream_margin >= 1)
+        ):
+            raise MBRLConfigError("dream_margin", f"must be 0 (the dream's own bound) or a number >= 1, got "
+                                                  f"{self.dream_margin!r}")
         if not isinstance(self.clip_reward, bool):
             raise MBRLConfigError("clip_reward", f"must be True or False, got {self.clip_reward!r}")
         self._check_model_source()

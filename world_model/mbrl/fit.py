@@ -18,7 +18,12 @@ until its chart passes the chart's checks (up to ``1 + AE_EXTENSIONS`` times its
 the dynamics never train on a chart that jumps. A model that fails the check trains on
 (``TRAIN_ON`` rounds of joint steps) while its chart is good, and restarts from a new
 initialisation of the run's seed (``MAX_RESTARTS`` times) when its chart is bad, its fit diverged,
-or training on did not help. A model that still fails is used, and the outcome says why; a fit
+or training on did not help. A model whose reward head fails its check (``reward``: the held-out real
+rewards, of behaviour the head was not fitted on, are mispredicted) has its reward head refitted first
+(:func:`refit_reward_head`, up to ``REWARD_REFITS`` times; ``mbrl.csv``'s ``model_reward_refits``): the
+head is a tanh network, so beyond the rewards it was fitted on it saturates, and an agent that learnt
+to spin a pendulum faster than the first data did would be told by the dream that spinning pays as
+little as the slowest swing. A model that still fails is used, and the outcome says why; a fit
 that diverged in every attempt raises. After a planner's episodes explored where the data had no
 frames, the fit starts from a new initialisation (its old chart there was an extrapolation).
 """
@@ -48,7 +53,8 @@ from world_model.training.trainer import (
 )
 
 __all__ = ["train_model", "fit_checked", "FitOutcome", "fresh_model", "new_trainer", "run_model_config",
-           "SKIP_NONFINITE", "MAX_RESTARTS", "TRAIN_ON", "AE_EXTENSIONS"]
+           "refit_reward_head", "SKIP_NONFINITE", "MAX_RESTARTS", "TRAIN_ON", "AE_EXTENSIONS", "REWARD_REFITS",
+           "REWARD_STEPS"]
 
 #: The fraction of a phase's steps whose loss may be non-finite before the fit fails.
 SKIP_NONFINITE = 0.5
@@ -59,6 +65,64 @@ MAX_RESTARTS = 5
 TRAIN_ON = 2
 #: Further auto-encoder rounds (each the planned share of steps) until the chart passes.
 AE_EXTENSIONS = 4
+#: Refits of a reward head that fails its check, per attempt of a fit.
+REWARD_REFITS = 2
+#: Adam steps of one reward-head refit, their learning rate and minibatch (steps of the training data).
+REWARD_STEPS = 600
+REWARD_LR = 3e-3
+REWARD_BATCH = 256
+
+
+def _renormalise_reward(model: LagNetViP, mean: float, std: float) -> None:
+    """Set the default task's reward normalisation to ``mean``, ``std`` without changing what the head
+    predicts: its last layer's output for that task is rescaled to the new units."""
+    last = model.reward_head[-1]
+    scale = model.reward_std if model.reward_std.ndim == 0 else model.reward_std[0]
+    shift = model.reward_mean if model.reward_mean.ndim == 0 else model.reward_mean[0]
+    old_std, old_mean = float(scale), float(shift)
+    with torch.no_grad():
+        last.weight[0].mul_(old_std / std)
+        last.bias[0].mul_(old_std).add_(old_mean - mean).div_(std)
+        scale.fill_(std)
+        shift.fill_(mean)
+
+
+def refit_reward_head(model: LagNetViP, episodes: list[datasets.Dataset], *, seed: int,
+                      steps: int = REWARD_STEPS) -> float:
+    """Refit ``model``'s reward head to the real rewards of ``episodes``, on the frozen encoder's latents
+    (as :func:`~world_model.mbrl.checks.encoded_rewards` reads them): its normalisation moves to these
+    rewards' mean and standard deviation (the head's outputs kept), then ``steps`` Adam steps of the head
+    alone on minibatches drawn with replacement from ``seed``. Every other weight, and the model's own
+    optimizer, is left as it was; the outputs of a multi-task head's other tasks are held to what they
+    were (their current predictions are their targets). The final mean squared error, in the
+    normalised units."""
+    with torch.no_grad():
+        z, u, r = checks.encoded_rewards(model, episodes)
+        x = torch.cat([model.latent_observation(z), u], dim=-1).detach()
+    if len(r) < 2:
+        return float("nan")
+    _renormalise_reward(model, float(r.mean()), max(float(r.std()), 1e-6))
+    head = model.reward_head
+    with torch.no_grad():
+        target = head(x).detach().clone()  # (S, k): the other tasks keep their predictions
+        scale = model.reward_std if model.reward_std.ndim == 0 else model.reward_std[0]
+        shift = model.reward_mean if model.reward_mean.ndim == 0 else model.reward_mean[0]
+        target[:, 0] = (r - shift) / scale
+    generator = torch.Generator().manual_seed(int(seed))
+    params = list(head.parameters())
+    optimizer = torch.optim.Adam(params, lr=REWARD_LR)
+    loss = torch.zeros(())
+    with torch.enable_grad():
+        for _ in range(steps):
+            idx = torch.randint(len(x), (min(REWARD_BATCH, len(x)),), generator=generator).to(x.device)
+            loss = (head(x[idx]) - target[idx]).square().mean()
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+    for p in params:
+        p.grad = None
+    with torch.no_grad():
+        return float((head(x) - target).square().mean())
 
 
 def new_trainer(model: LagNetViP, optimizer: torch.optim.Optimizer | None = None) -> Trainer:
@@ -165,11 +229,18 @@ class FitOutcome:
     train_on: int
     ae_steps: int
     sequences: int  # the training sequences (the held-out tails excluded)
+    reward_refits: int = 0  # the reward head's refits (its check failed)
 
     def row(self) -> dict[str, float | int | str]:
         """The columns of ``mbrl.csv`` this fit adds."""
         return {**self.check.row(), "model_restarts": self.restarts, "model_train_on": self.train_on,
-                "model_ae_steps": self.ae_steps}
+                "model_ae_steps": self.ae_steps, "model_reward_refits": self.reward_refits}
+
+
+def _usable(result: checks.CheckResult) -> bool:
+    """Whether nothing but the reward head failed: its refits are its remedy (neither training on nor a new
+    initialisation fits a head better than refitting it), and a head still off is reported and used."""
+    return not set(result.failed) - {"reward"}
 
 
 def _diverged(error: TrainingDiverged) -> checks.CheckResult:
@@ -201,6 +272,23 @@ def fit_checked(trainer: Trainer, episodes: list[datasets.Dataset], config: MBRL
     can_restart = not config.checkpoint
     train_on = ae_steps = 0
     losses: dict[str, float] = {}
+    reward_refits = 0
+
+    def checked(m: LagNetViP, attempt: int, round_: int) -> checks.CheckResult:
+        """The model's check, its reward head refitted (``REWARD_REFITS`` times at most) while that fails."""
+        nonlocal reward_refits
+        result = checks.check_model(m, heads, tails, thresholds=thresholds)
+        for r in range(REWARD_REFITS):
+            if "reward" not in result.failed:
+                break
+            note(f"the model failed its check ({result.reason()}); refitting its reward head to the real rewards "
+                 f"({r + 1} of {REWARD_REFITS})")
+            refit_reward_head(m, heads, seed=stage_seed(config.seed, iteration, "model",
+                                                        10_000 * (attempt + 1) + 10 * round_ + r))
+            reward_refits += 1
+            result = checks.check_model(m, heads, tails, thresholds=thresholds)
+        return result
+
     first = 1 if explored and can_restart and not fresh else 0
     if first:
         note("the newest episodes explored where the data had no frames; fitting a new initialisation to all "
@@ -224,19 +312,19 @@ def fit_checked(trainer: Trainer, episodes: list[datasets.Dataset], config: MBRL
             if charts and not charts[-1].passed:  # stopped before the dynamics: restart
                 result = charts[-1]
             else:
-                result = checks.check_model(model, heads, tails, thresholds=thresholds)
+                result = checked(model, attempt, 0)
             for r in range(1, TRAIN_ON + 1):
-                if result.passed or not result.chart_ok:  # a bad chart is not trained on: it restarts
+                if _usable(result) or not result.chart_ok:  # a bad chart is not trained on: it restarts
                     break
                 note(f"the model failed its check ({result.reason()}); training on {steps} steps ({r} of {TRAIN_ON})")
                 more = trainer.fit_steps(data, "joint", steps=steps, batch_size=batch,
                                          seed=stage_seed(config.seed, iteration, "model", 100 * (attempt + 1) + r))
                 losses = {**more, "skipped": losses["skipped"] + more["skipped"]}
                 train_on += 1
-                result = checks.check_model(model, heads, tails, thresholds=thresholds)
+                result = checked(model, attempt, r)
         except TrainingDiverged as e:
             result = _diverged(e)
-        if result.passed or not (can_restart and attempt < MAX_RESTARTS):
+        if _usable(result) or not (can_restart and attempt < MAX_RESTARTS):
             break
         note(f"the model failed its check ({result.reason()}); restarting from a new initialisation "
              f"({attempt + 1} of {MAX_RESTARTS})")
@@ -246,4 +334,4 @@ def fit_checked(trainer: Trainer, episodes: list[datasets.Dataset], config: MBRL
     if not result.passed:
         note(f"the model still fails its check after {attempt} restarts and {train_on} rounds of training on "
              f"({result.reason()}); the loop goes on with it, and more data may fix it")
-    return FitOutcome(model, trainer, losses, result, attempt, train_on, ae_steps, len(data))
+    return FitOutcome(model, trainer, losses, result, attempt, train_on, ae_steps, len(data), reward_refits)

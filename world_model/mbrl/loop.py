@@ -28,7 +28,11 @@ an agent, and there is no dream stage (as PETS). Iteration ``k``:
    initialisation, a bounded number of times (``mbrl.csv``'s ``check`` and ``model_restarts``
    columns, and the progress bar, say what happened).
 3. **dream**: the agent (created in iteration 0) continues learning for ``dream_steps``
-   steps in ``LagDream-v0`` (``obs_type="latent"``, the model object as ``checkpoint``).
+   steps in ``LagDream-v0`` (``obs_type="latent"``, the model object as ``checkpoint``), which
+   represents the latent states of the real data so far: it ends where a latent leaves
+   ``dream_margin`` times the largest encoded one (:func:`~world_model.mbrl.agents.dream_bound`;
+   ``mbrl.csv``'s ``dream_bound``), so the agent never learns from the reward head where the head
+   has seen no reward.
 4. **evaluate** (optional): ``eval_episodes`` held-out real episodes, the same seeds in every
    iteration, deterministic actions. Their steps are not counted as used: nothing learns
    from them.
@@ -84,7 +88,7 @@ from tqdm.auto import tqdm
 from lagnet_envs import datasets
 from world_model.device import resolve_device
 from world_model.mbrl import checks
-from world_model.mbrl.agents import load_run_agent, save_run_agent, train_agent
+from world_model.mbrl.agents import dream_bound, load_run_agent, save_run_agent, train_agent
 from world_model.mbrl.collection import EXPLORE_SPEEDUP, check_planner, collect, evaluate_agent
 from world_model.mbrl.config import MBRLConfig
 from world_model.mbrl.fit import fit_checked, fresh_model, new_trainer, run_model_config
@@ -266,9 +270,11 @@ def _iteration(out: Path, config: MBRLConfig, st: _State, note, say=lambda messa
     st.trainer.save(out / model_file, training)
     t_model = lap()
     files = {"data": data_files, "model": model_file}
+    bound = float("nan")
     if config.actor == "agent":
         note("training the agent in the dream")
-        st.agent = train_agent(st.agent, st.model, config, k)
+        bound = dream_bound(st.model, st.episodes, config)
+        st.agent = train_agent(st.agent, st.model, config, k, bound=bound)
         files.update(save_run_agent(st.agent, out, config, k))
     t_dream = lap()
     note("evaluating")
@@ -282,7 +288,8 @@ def _iteration(out: Path, config: MBRLConfig, st: _State, note, say=lambda messa
         "collect_return_std": float(np.std(got.returns)) if got.returns else float("nan"),
         "eval_return": float(np.mean(evals)) if evals else float("nan"),
         "eval_return_std": float(np.std(evals)) if evals else float("nan"),
-        "dream_steps": (k + 1) * config.dream_steps if config.actor == "agent" else 0, "sequences": sequences,
+        "dream_steps": (k + 1) * config.dream_steps if config.actor == "agent" else 0, "dream_bound": bound,
+        "sequences": sequences,
         **{f"model_{name}": value for name, value in losses.items()}, **fitted.row(),
     }
     timing = {"iteration": k + 1, "collect_s": t_collect, "model_s": t_model, "dream_s": t_dream, "eval_s": t_eval,
