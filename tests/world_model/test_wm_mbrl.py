@@ -371,9 +371,13 @@ def test_the_agents_dream_ends_beyond_the_latents_of_the_real_data() -> None:
     env = agents._dream_env(model, config, bound)
     assert env.unwrapped.reward_range[0] == pytest.approx(task_for("pendulum").reward_floor(bound), rel=1e-6)
     env.reset(seed=0)
-    steps, truncated = 0, False
-    while not truncated:  # the full torque one way pumps the pendulum past the data's speeds
-        *_, truncated, info = env.step(env.action_space.high)
-        steps += 1
+    steps, done = 0, False
+    while not done:  # the full torque one way pumps the pendulum past the data's speeds
+        _, reward, terminated, truncated, info = env.step(env.action_space.high)
+        steps, done = steps + 1, terminated or truncated
     assert info["diverged"] and steps < 200
+    assert terminated and not truncated  # leaving the data ends the dream for good, at the floor for ever
+    assert reward == pytest.approx(env.unwrapped.reward_range[0] / (1 - agents.GAMMA), rel=1e-6)
+    assert not isinstance(agents._dream_env(model, mbrl.default_config("pendulum", "tiny", dream_margin=0)),
+                          agents.LeavingTheData)
     env.close()

@@ -271,7 +271,8 @@ def test_a_planner_loop_explores_when_its_goal_is_outside_the_data(monkeypatch, 
     monkeypatch.setattr(collection, "explorer",
                         lambda model, seed, **kw: made.append(kw["max_speed"]) or real_explorer(model, seed, **kw))
     config = mbrl.default_config("pendulum", "tiny", actor="planner", controller="energy", iterations=3)
-    lenient = checks.Thresholds(max_gap=2 * np.pi, spike=1e9, max_one_step=np.inf, v_scale=np.inf)
+    lenient = checks.Thresholds(max_gap=2 * np.pi, spike=1e9, max_one_step=np.inf, max_reward_error=np.inf,
+                               v_scale=np.inf)
     monkeypatch.setattr(checks, "DEFAULT_THRESHOLDS", lenient)
     straight = mbrl.run(config, tmp_path / "straight", progress=False)
     rows = _rows(tmp_path / "straight")
@@ -354,7 +355,8 @@ def test_the_loop_records_its_checks_and_resumes_exactly_through_restarts(monkey
         return model
 
     # Tiny models are not good models: thresholds that only a scrambled chart fails.
-    lenient = checks.Thresholds(max_gap=2 * np.pi, spike=1e9, max_one_step=np.inf, v_scale=np.inf)
+    lenient = checks.Thresholds(max_gap=2 * np.pi, spike=1e9, max_one_step=np.inf, max_reward_error=np.inf,
+                               v_scale=np.inf)
     real_check = checks.check_model
     calls = []
 

@@ -17,7 +17,7 @@ from world_model.mbrl.rundir import checkpoint_names, reading, state_error
 from world_model.model.checkpoint import CheckpointError
 from world_model.model.lagnetvip import LagNetViP
 
-__all__ = ["POLICY", "train_agent", "load_run_agent", "save_run_agent", "dream_bound"]
+__all__ = ["POLICY", "train_agent", "load_run_agent", "save_run_agent", "dream_bound", "LeavingTheData", "GAMMA"]
 
 
 @torch.no_grad()
@@ -43,9 +43,34 @@ def dream_bound(model: LagNetViP, episodes: list[datasets.Dataset], config: MBRL
     return min(own, config.dream_margin * largest)
 
 
+#: The discount of every agent the loop builds (SB3's default for each of ``ALGOS``).
+GAMMA = 0.99
+
+
+class LeavingTheData(gym.Wrapper):
+    """A dream that the agent leaves the data's bound in ends there for good: the diverged step is
+    terminal and pays the dream's floor reward (the real reward at the worst state inside the bound)
+    for ever, ``floor / (1 - gamma)``, instead of once before the value is bootstrapped from the last
+    state. Once out of the data, the real env pays at least that much per step (the pendulum's reward
+    falls with the speed without end), while a truncated dream would let an agent learn to push to the
+    edge of the data and beyond at the price of one step."""
+
+    def __init__(self, env: gym.Env, gamma: float = GAMMA) -> None:
+        super().__init__(env)
+        self.gamma = float(gamma)
+        self.floor = float(env.unwrapped.core.diverged_reward)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if info.get("diverged"):
+            return obs, self.floor / (1.0 - self.gamma), True, False, info
+        return obs, reward, terminated, truncated, info
+
+
 def _dream_env(model: LagNetViP, config: MBRLConfig, bound: float | None = None) -> gym.Env:
-    return gym.make("LagDream-v0", checkpoint=model, obs_type="latent", latent_noise=config.latent_noise,
-                    clip_reward=config.clip_reward, divergence_threshold=bound)
+    env = gym.make("LagDream-v0", checkpoint=model, obs_type="latent", latent_noise=config.latent_noise,
+                   clip_reward=config.clip_reward, divergence_threshold=bound)
+    return LeavingTheData(env) if bound is not None and config.dream_margin else env
 
 
 def _dream_vec_env(model: LagNetViP, config: MBRLConfig, bound: float | None = None):
@@ -83,6 +108,8 @@ def train_agent(agent, model: LagNetViP, config: MBRLConfig, iteration: int, bou
     seed = stage_seed(config.seed, iteration, "dream")
     if agent is None:
         agent = _new_agent(config, venv)
+    if getattr(agent, "gamma", GAMMA) != GAMMA:
+        raise ValueError(f"the loop's {config.algo} discounts by {agent.gamma}, not the {GAMMA} its dream assumes")
     else:
         agent.set_env(venv)  # force_reset: the episode starts from a fresh, seeded dream
     agent.set_random_seed(seed)  # global generators, the action space and the dream's resets

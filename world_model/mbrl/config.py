@@ -113,10 +113,11 @@ class MBRLConfig:
         batch_size: sequences per Adam step (0: the model preset's).
         dream_steps: agent steps in the dream per iteration.
         latent_noise, clip_reward: the dream's options (see ``LagDream-v0``).
-        dream_margin: the agent's dream represents the latent states of the real data so far: it ends (a
-            diverged step, paying the real reward's floor at that bound) where a latent leaves
-            ``dream_margin`` times the largest magnitude of the run's encoded real frames (never beyond
-            the dream's own bound; 0: the dream's own bound). The reward head is fitted only there.
+        dream_margin: the agent's dream represents the latent states of the real data so far: it ends
+            where a latent leaves ``dream_margin`` times the largest magnitude of the run's encoded real
+            frames (never beyond the dream's own bound), and that end is terminal and pays the real
+            reward's floor at the bound for ever (:class:`~world_model.mbrl.agents.LeavingTheData`).
+            The reward head is fitted only on the data. 0: the dream's own bound and its diverged steps.
         learning_starts, buffer_size: off-policy agents' (SAC, TD3, DDPG, DQN) replay settings.
         eval_episodes: held-out real episodes after each iteration (0: none).
         seed: the only source of randomness of the run.

@@ -19,8 +19,9 @@ the dynamics never train on a chart that jumps. A model that fails the check tra
 (``TRAIN_ON`` rounds of joint steps) while its chart is good, and restarts from a new
 initialisation of the run's seed (``MAX_RESTARTS`` times) when its chart is bad, its fit diverged,
 or training on did not help. A model whose reward head fails its check (``reward``: the held-out real
-rewards, of behaviour the head was not fitted on, are mispredicted) has its reward head refitted first
-(:func:`refit_reward_head`, up to ``REWARD_REFITS`` times; ``mbrl.csv``'s ``model_reward_refits``): the
+rewards, of behaviour the head was not fitted on, are mispredicted) neither trains on nor restarts for
+it: the model the loop goes on with has its reward head refitted (:func:`refit_reward_head`, up to
+``REWARD_REFITS`` times; ``mbrl.csv``'s ``model_reward_refits``): the
 head is a tanh network, so beyond the rewards it was fitted on it saturates, and an agent that learnt
 to spin a pendulum faster than the first data did would be told by the dream that spinning pays as
 little as the slowest swing. A model that still fails is used, and the outcome says why; a fit
@@ -272,23 +273,6 @@ def fit_checked(trainer: Trainer, episodes: list[datasets.Dataset], config: MBRL
     can_restart = not config.checkpoint
     train_on = ae_steps = 0
     losses: dict[str, float] = {}
-    reward_refits = 0
-
-    def checked(m: LagNetViP, attempt: int, round_: int) -> checks.CheckResult:
-        """The model's check, its reward head refitted (``REWARD_REFITS`` times at most) while that fails."""
-        nonlocal reward_refits
-        result = checks.check_model(m, heads, tails, thresholds=thresholds)
-        for r in range(REWARD_REFITS):
-            if "reward" not in result.failed:
-                break
-            note(f"the model failed its check ({result.reason()}); refitting its reward head to the real rewards "
-                 f"({r + 1} of {REWARD_REFITS})")
-            refit_reward_head(m, heads, seed=stage_seed(config.seed, iteration, "model",
-                                                        10_000 * (attempt + 1) + 10 * round_ + r))
-            reward_refits += 1
-            result = checks.check_model(m, heads, tails, thresholds=thresholds)
-        return result
-
     first = 1 if explored and can_restart and not fresh else 0
     if first:
         note("the newest episodes explored where the data had no frames; fitting a new initialisation to all "
@@ -312,7 +296,7 @@ def fit_checked(trainer: Trainer, episodes: list[datasets.Dataset], config: MBRL
             if charts and not charts[-1].passed:  # stopped before the dynamics: restart
                 result = charts[-1]
             else:
-                result = checked(model, attempt, 0)
+                result = checks.check_model(model, heads, tails, thresholds=thresholds)
             for r in range(1, TRAIN_ON + 1):
                 if _usable(result) or not result.chart_ok:  # a bad chart is not trained on: it restarts
                     break
@@ -321,13 +305,22 @@ def fit_checked(trainer: Trainer, episodes: list[datasets.Dataset], config: MBRL
                                          seed=stage_seed(config.seed, iteration, "model", 100 * (attempt + 1) + r))
                 losses = {**more, "skipped": losses["skipped"] + more["skipped"]}
                 train_on += 1
-                result = checked(model, attempt, r)
+                result = checks.check_model(model, heads, tails, thresholds=thresholds)
         except TrainingDiverged as e:
             result = _diverged(e)
         if _usable(result) or not (can_restart and attempt < MAX_RESTARTS):
             break
         note(f"the model failed its check ({result.reason()}); restarting from a new initialisation "
              f"({attempt + 1} of {MAX_RESTARTS})")
+    reward_refits = 0
+    for r in range(REWARD_REFITS):  # the model to use: its reward head refitted while that alone fails
+        if "reward" not in result.failed:
+            break
+        note(f"the model failed its check ({result.reason()}); refitting its reward head to the real rewards "
+             f"({r + 1} of {REWARD_REFITS})")
+        refit_reward_head(model, heads, seed=stage_seed(config.seed, iteration, "model", 10_000 + r))
+        reward_refits += 1
+        result = checks.check_model(model, heads, tails, thresholds=thresholds)
     if result.failed == ("diverged",):
         raise TrainingDiverged(f"the model's fit diverged in each of its {attempt + 1 - first} attempts; the last: "
                                f"{result.detail}")

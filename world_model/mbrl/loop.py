@@ -270,11 +270,11 @@ def _iteration(out: Path, config: MBRLConfig, st: _State, note, say=lambda messa
     st.trainer.save(out / model_file, training)
     t_model = lap()
     files = {"data": data_files, "model": model_file}
-    bound = float("nan")
+    dream: dict[str, float] = {}
     if config.actor == "agent":
         note("training the agent in the dream")
-        bound = dream_bound(st.model, st.episodes, config)
-        st.agent = train_agent(st.agent, st.model, config, k, bound=bound)
+        dream["dream_bound"] = dream_bound(st.model, st.episodes, config)
+        st.agent = train_agent(st.agent, st.model, config, k, bound=dream["dream_bound"])
         files.update(save_run_agent(st.agent, out, config, k))
     t_dream = lap()
     note("evaluating")
@@ -288,7 +288,7 @@ def _iteration(out: Path, config: MBRLConfig, st: _State, note, say=lambda messa
         "collect_return_std": float(np.std(got.returns)) if got.returns else float("nan"),
         "eval_return": float(np.mean(evals)) if evals else float("nan"),
         "eval_return_std": float(np.std(evals)) if evals else float("nan"),
-        "dream_steps": (k + 1) * config.dream_steps if config.actor == "agent" else 0, "dream_bound": bound,
+        "dream_steps": (k + 1) * config.dream_steps if config.actor == "agent" else 0, **dream,
         "sequences": sequences,
         **{f"model_{name}": value for name, value in losses.items()}, **fitted.row(),
     }
