@@ -31,7 +31,7 @@ from lagnet_envs.systems import UniformStarts
 from world_model.dream import divergence
 from world_model.model.lagnetvip import LagNetViP
 from world_model.training.data import TensorData
-from world_model.training.refit import HeadRefit, refit_heads
+from world_model.training.refit import HeadRefit, head_features, refit_heads
 
 HELD_OUT_SEED_OFFSET = 40_000  # neither the training (+0), the evaluation (+10,000) nor the decoder refit's (+30,000)
 WIDE_SEED_OFFSET = 1  # the wide starts' training data: the recipe's seed + 1
@@ -49,10 +49,12 @@ class Args:
     trajectories: int = 0  # per dataset; 0: the recipe's number
     held_out: int = 1000
     seed: int = 0
+    horizon: int = 0  # observations of every sequence (both kinds); 0: the recipe's
+    rollout: bool = False  # the heads read the latent rollout (HeadRefit.rollout)
 
 
 @torch.no_grad()
-def termination_errors(model: LagNetViP, data: TensorData) -> dict[str, list[float]]:
+def termination_errors(model: LagNetViP, data: TensorData, rollout: bool = False) -> dict[str, list[float]]:
     """Per task: the fraction of terminated transitions the head calls alive, and of alive ones it calls
     terminated (logit > 0 is terminated, as the dream decides), and how many of each there are."""
     if data.encoded is None:
@@ -60,8 +62,7 @@ def termination_errors(model: LagNetViP, data: TensorData) -> dict[str, list[flo
     logits = []
     for lo in range(0, len(data), 256):
         batch = data.batch(torch.arange(lo, min(len(data), lo + 256)))
-        *_, features = model.codec.loss_terms(batch, step=model._rollout_step, dt=model.config.dt, terms=(),
-                                              freeze_encoder=True, rollout_starts=1)
+        features = head_features(model, batch, rollout=rollout)
         logits.append(model.done_head(features[:, 1:]))
     said = torch.cat(logits).reshape(-1, len(model.tasks)) > 0
     truth = data.terminated.reshape(-1, len(model.tasks)).bool()
@@ -73,9 +74,10 @@ def termination_errors(model: LagNetViP, data: TensorData) -> dict[str, list[flo
     return out
 
 
-def _data(model: LagNetViP, n: int, init, seed: int) -> datasets.Dataset:
+def _data(model: LagNetViP, n: int, init, seed: int, horizon: int = 0) -> datasets.Dataset:
     d = model.run_config.data
-    return datasets.generate(model.config.system, n, d.horizon, policy=d.policy, init=init, task=d.task, seed=seed)
+    return datasets.generate(model.config.system, n, horizon or d.horizon, policy=d.policy, init=init, task=d.task,
+                             seed=seed)
 
 
 def _concat(a: datasets.Dataset, b: datasets.Dataset) -> datasets.Dataset:
@@ -91,20 +93,23 @@ def refit(a: Args) -> LagNetViP:
     d = model.run_config.data
     n = a.trajectories or d.num_trajectories
     wide = UniformStarts(tuple(a.starts))
-    train = _data(model, n, d.init, d.seed)
-    train_wide = _data(model, n, wide, d.seed + WIDE_SEED_OFFSET)
+    train = _data(model, n, d.init, d.seed, a.horizon)
+    train_wide = _data(model, n, wide, d.seed + WIDE_SEED_OFFSET, a.horizon)
     held = {"recipe": TensorData(_data(model, a.held_out, d.init, d.seed + HELD_OUT_SEED_OFFSET), tasks=model.tasks),
-            "wide": TensorData(_data(model, a.held_out, wide, d.seed + HELD_OUT_SEED_OFFSET + 1), tasks=model.tasks)}
-    before = {k: termination_errors(model, v) for k, v in held.items()}
+            "wide": TensorData(_data(model, a.held_out, wide, d.seed + HELD_OUT_SEED_OFFSET + 1, a.horizon),
+                               tasks=model.tasks)}
+    before = {k: termination_errors(model, v, a.rollout) for k, v in held.items()}
     both = TensorData(_concat(train, train_wide), tasks=model.tasks)
     t0 = time.time()
-    losses = refit_heads(model, both, HeadRefit(heads=a.heads, steps=a.steps, batch_size=a.batch_size, lr=a.lr,
-                                               seed=a.seed), progress=True)
-    after = {k: termination_errors(model, v) for k, v in held.items()}
+    options = HeadRefit(heads=a.heads, steps=a.steps, batch_size=a.batch_size, lr=a.lr, seed=a.seed,
+                        rollout=a.rollout)
+    losses = refit_heads(model, both, options, progress=True)
+    after = {k: termination_errors(model, v, a.rollout) for k, v in held.items()}
     report = {"before": before, "after": after, "losses": losses, "seconds": round(time.time() - t0, 1)}
     print(json.dumps(report, indent=1))
     meta = dict(model.training_meta or {})
     meta["head_refit"] = {"heads": list(a.heads), "starts": list(a.starts), "steps": a.steps, "lr": a.lr,
+                          "rollout": a.rollout, "horizon": a.horizon or d.horizon,
                           "sequences": len(both), "held_out_errors": after, "mean_losses": losses,
                           "seconds": report["seconds"]}
     meta[divergence.META_KEY] = divergence.bound_record(model)  # keyed by the weights, the heads' too
@@ -123,6 +128,8 @@ def main() -> None:
     p.add_argument("--lr", type=float, default=Args.lr)
     p.add_argument("--trajectories", type=int, default=Args.trajectories)
     p.add_argument("--held-out", type=int, default=Args.held_out)
+    p.add_argument("--horizon", type=int, default=Args.horizon)
+    p.add_argument("--rollout", action="store_true", help="the heads read the latent rollout, as in the dream")
     args = vars(p.parse_args())
     args["starts"], args["heads"] = tuple(args["starts"]), tuple(args["heads"])
     torch.set_num_threads(1)

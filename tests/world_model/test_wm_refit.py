@@ -19,7 +19,7 @@ from lagnet_envs import datasets
 from lagnet_envs.systems import UniformStarts
 from world_model.model.lagnetvip import LagNetViP
 from world_model.training.data import TensorData
-from world_model.training.refit import DecoderRefit, HeadRefit, refit_decoder, refit_heads
+from world_model.training.refit import DecoderRefit, HeadRefit, head_features, refit_decoder, refit_heads
 from world_model.training.run import train
 from world_model.training.trainer import TrainingDiverged
 
@@ -203,3 +203,20 @@ def test_head_refit_is_a_function_of_its_seed_and_checks_its_options(cartpole_an
         HeadRefit(heads=("decoder",))
     with pytest.raises(TypeError, match=r"HeadRefit.steps must be an int"):
         HeadRefit(steps=2.5)
+
+
+def test_head_features_of_the_rollout_start_at_the_encoding_and_follow_the_step(cartpole_angles) -> None:
+    model = wm.load(cartpole_angles)
+    data = off_rail(model, seed=5)
+    data.cache_encodings(model)
+    batch = data.batch(torch.arange(8))
+    encoded = head_features(model, batch)
+    rolled = head_features(model, batch, rollout=True)
+    assert rolled.shape == encoded.shape == (8, 3, model.observation_dim)
+    configuration = slice(0, 3)  # (x, cos theta, sin theta); the rollout starts from the fitted velocity
+    torch.testing.assert_close(rolled[:, 0, configuration], encoded[:, 0, configuration])
+    q, extra = batch.encoded
+    z0 = model.codec.window_latents(q[:, :3], extra[:, :3], torch.zeros(8, 2, 1), step=model._rollout_step)[:, 0]
+    z2 = model.step(model.step(z0, batch.actions[:, 0]), batch.actions[:, 1])
+    torch.testing.assert_close(rolled[:, 2], model.latent_observation(z2))
+    assert not torch.allclose(rolled[:, 2], encoded[:, 2])  # the encoding of observation 2 is not the rollout's

@@ -31,7 +31,7 @@ from world_model.training.data import TensorData
 from world_model.training.schedule import cosine_decay
 from world_model.training.trainer import Trainer, flush_denormal
 
-__all__ = ["DecoderRefit", "refit_decoder", "REFIT_LOSSES", "HeadRefit", "refit_heads", "HEAD_LOSSES"]
+__all__ = ["DecoderRefit", "refit_decoder", "REFIT_LOSSES", "HeadRefit", "refit_heads", "head_features", "HEAD_LOSSES"]
 
 #: The losses a refit reports: the total, the frames' reconstruction, the decoded rollouts' error.
 REFIT_LOSSES = ("total", "recon", "dyn")
@@ -180,6 +180,10 @@ class HeadRefit:
         batch_size: sequences a step.
         lr: Adam's learning rate at the first step, cosine-decayed to 0 at the last.
         seed: the batches' generator (drawn with replacement).
+        rollout: the heads read the latent rollout from each sequence's first encoded observation
+            (with its actions), as the dream and the planners use them, instead of each observation's
+            encoding; so they learn where the dynamics carry the latent beyond the chart's data (a
+            cart rolled past the rail's end, which the encoder, trained on carts within 2 m, folds).
     """
 
     heads: tuple[str, ...] = ("termination",)
@@ -187,6 +191,7 @@ class HeadRefit:
     batch_size: int = 128
     lr: float = 1e-3
     seed: int = 0
+    rollout: bool = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.heads, tuple) or not self.heads or not set(self.heads) <= set(HEADS):
@@ -258,6 +263,23 @@ def refit_heads(model: LagNetViP, data: TensorData, options: HeadRefit = HeadRef
         model.train(was_training)
 
 
+@torch.no_grad()
+def head_features(model: LagNetViP, batch, *, rollout: bool = False) -> torch.Tensor:
+    """What the heads read on ``batch``'s observations, ``(B, T, F)``: the latent observation of each
+    one's encoding (as the training), or (``rollout``) of the latent rollout from the first one's."""
+    if not rollout:
+        return model.codec.loss_terms(batch, step=model._rollout_step, dt=model.config.dt, terms=(),
+                                      freeze_encoder=True, rollout_starts=1)[-1]
+    q, extra = batch.encoded
+    actions = batch.actions
+    z = model.codec.window_latents(q[:, :3], extra[:, :3], actions.new_zeros(len(q), 2, actions.shape[2]),
+                                   step=model._rollout_step)[:, 0]
+    zs = [z]
+    for k in range(actions.shape[1]):
+        zs.append(model.step(zs[-1], actions[:, k]))
+    return model.latent_observation(torch.stack(zs, dim=1))
+
+
 def _refit_heads(model: LagNetViP, data: TensorData, modules: list[torch.nn.Module], o: HeadRefit,
                  progress: bool) -> dict[str, float]:
     params = [p for m in modules for p in m.parameters()]
@@ -271,8 +293,7 @@ def _refit_heads(model: LagNetViP, data: TensorData, modules: list[torch.nn.Modu
         trainer.set_learning_rate(cosine_decay(o.lr, i / o.steps))
         batch = data.batch(torch.randint(len(data), (o.batch_size,), generator=gen))
         with torch.no_grad():
-            *_, features = model.codec.loss_terms(batch, step=model._rollout_step, dt=model.config.dt, terms=(),
-                                                  freeze_encoder=True, rollout_starts=1)
+            features = head_features(model, batch, rollout=o.rollout)
         reward, done = model._head_losses(batch, features)
         total = weights["reward"] * reward + weights["termination"] * done
         values = trainer.update((total, reward, done), where=f"step {i + 1} of {o.steps} of the head refit",
