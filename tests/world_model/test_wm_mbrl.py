@@ -381,3 +381,52 @@ def test_the_agents_dream_ends_beyond_the_latents_of_the_real_data() -> None:
     assert not isinstance(agents._dream_env(model, mbrl.default_config("pendulum", "tiny", dream_margin=0)),
                           agents.LeavingTheData)
     env.close()
+
+
+class _FullInput:
+    """An agent that pumps at the full input, in the direction of the encoded motion times the learned
+    input's sign ``b`` (as a policy that learnt to swing up and extrapolates beyond its dream)."""
+
+    def __init__(self, space, b: float = 1.0) -> None:
+        self.high, self.b = np.asarray(space.high, np.float32), b
+
+    def predict(self, obs, deterministic=True):
+        return (self.high * (1.0 if obs[-1] * self.b >= 0 else -1.0)).astype(np.float32), None
+
+
+def test_beyond_the_dreams_bound_the_agent_brakes_on_the_learned_input() -> None:
+    import gymnasium as gym
+
+    from world_model.dream.wrappers import EncodeObservation
+    from world_model.mbrl import collection
+    from world_model.mbrl.collection import EpisodeRecorder
+
+    model = wm.load_pretrained("pendulum")
+    z = torch.tensor([[0.3, 15.0], [-2.5, -4.0]])
+    obs = model.latent_observation(z).numpy()
+    np.testing.assert_allclose(collection.latent_from_observation(model, obs), z.numpy(), rtol=1e-5, atol=1e-5)
+    from world_model.control.energy import input_matrix
+
+    with torch.no_grad():
+        b = float(input_matrix(model, z[:1, :1])[0, 0, 0])  # the learned input's sign is the chart's
+    space = gym.make("LagPendulumPixel-v0").action_space
+    pump = _FullInput(space, b)
+    agent = collection.BoundedAgent(pump, model, space, 10.0, deterministic=True)
+    np.testing.assert_array_equal(agent(obs[0]), -np.sign(15.0 * b) * space.high)  # beyond 10 rad/s: brake
+    np.testing.assert_array_equal(agent(obs[1]), pump.predict(obs[1])[0])  # inside: the agent's own action
+    assert agent.braked == 1
+    unbounded = collection.BoundedAgent(pump, model, space, None, deterministic=True)
+    np.testing.assert_array_equal(unbounded(obs[0]), pump.predict(obs[0])[0])
+
+    def top_speed(policy) -> float:
+        recorder = EpisodeRecorder(gym.make("LagPendulumPixel-v0"))
+        env = EncodeObservation(recorder, model)
+        o, _ = env.reset(seed=3)
+        for _ in range(150):
+            o, *_ = env.step(policy(o))
+        speed = float(np.abs(recorder.episode({}).states[0, :, 1]).max())  # the true state: the test's only
+        env.close()
+        return speed
+
+    assert top_speed(unbounded) > 20.0  # the full input spins the real pendulum up without end
+    assert top_speed(collection.BoundedAgent(pump, model, space, 10.0, deterministic=True)) < 13.0

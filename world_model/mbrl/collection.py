@@ -179,11 +179,12 @@ def check_planner(config: MBRLConfig) -> None:
 
 
 def _actor(model: LagNetViP, agent, config: MBRLConfig, seed: int, *, trained: bool, deterministic: bool,
-           explore: float | None = None):
+           explore: float | None = None, bound: float | None = None):
     """The real env and ``policy(obs)`` of the actor, with its ``start(seed)`` to call at each episode
     and its name: the planner on pixels (once the model is ``trained``; the :func:`explorer` up to
     the speed ``explore`` if that is given), the agent (stochastic unless ``deterministic``) on encoded
-    latents, or uniform random actions before there is either."""
+    latents, braking beyond the dream's ``bound`` (:class:`BoundedAgent`), or uniform random actions
+    before there is either."""
     if config.actor == "planner" and trained:
         env = EpisodeRecorder(gym.make(REAL_ENV_IDS[config.system]))
         ctrl = explorer(model, seed, max_speed=explore) if explore is not None else planner(model, config, seed)
@@ -192,17 +193,78 @@ def _actor(model: LagNetViP, agent, config: MBRLConfig, seed: int, *, trained: b
     env.action_space.seed(seed)
     if agent is None:
         return env, recorder, (lambda obs: env.action_space.sample()), (lambda s: None), "random"
-    return env, recorder, (lambda obs: agent.predict(obs, deterministic=deterministic)[0]), (lambda s: None), \
-        config.algo
+    act = BoundedAgent(agent, model, env.action_space, bound, deterministic=deterministic)
+    return env, recorder, act, (lambda s: None), config.algo
+
+
+def latent_from_observation(model: LagNetViP, obs: np.ndarray) -> np.ndarray:
+    """The latent ``z = (q, q_dot)`` of a joint model's latent observation ``obs`` (per joint ``q``, or
+    ``(cos q, sin q)`` for a revolute one, then ``q_dot``: :meth:`LagNetViP.latent_observation`'s
+    layout); a euclidean model's observation is its latent."""
+    if not model.angles:
+        return np.asarray(obs, np.float64)
+    obs = np.asarray(obs, np.float64)
+    q, at = [], 0
+    for revolute in model.codec.revolute:
+        if revolute:
+            q.append(np.arctan2(obs[..., at + 1], obs[..., at]))
+            at += 2
+        else:
+            q.append(obs[..., at])
+            at += 1
+    return np.concatenate([np.stack(q, axis=-1), obs[..., at:]], axis=-1)
+
+
+class BoundedAgent:
+    """The agent's action where its dream was, and outside it the input that takes the learned energy
+    out fastest. The agent never trained beyond the dream's bound (:func:`~world_model.mbrl.agents.dream_bound`:
+    the dream ends there), so its policy there is whatever its network extrapolates, often the full input
+    that carried it out, and the real env (the pendulum's reward falls with the speed without end) pays
+    for that on every step. While a latent of the encoded observation exceeds ``bound``, a Lagrangian
+    angle model with a Box action space brakes instead: per input ``u_j = -sign(q_dot^T B(q)_j) u_max``,
+    the learned input's power at its most negative (no true state: ``B`` is the learned input matrix).
+    Other models and action spaces, and ``bound`` None, act as the agent does.
+
+    ``braked``: the steps it braked on (of every episode since it was made)."""
+
+    def __init__(self, agent, model: LagNetViP, action_space: gym.Space, bound: float | None, *,
+                 deterministic: bool) -> None:
+        from world_model.model.lagrangian import LagrangianDynamics
+
+        self.agent, self.model, self.deterministic = agent, model, deterministic
+        can_brake = (model.angles and isinstance(model.dynamics, LagrangianDynamics)
+                     and isinstance(action_space, gym.spaces.Box))
+        self.bound = float(bound) if bound is not None and can_brake and math.isfinite(bound) else None
+        self.high = np.asarray(action_space.high, np.float32) if can_brake else None
+        self.braked = 0
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        if self.bound is not None:
+            z = latent_from_observation(self.model, obs)
+            if float(np.abs(z).max()) > self.bound:
+                self.braked += 1
+                return self._brake(z)
+        return self.agent.predict(obs, deterministic=self.deterministic)[0]
+
+    @torch.no_grad()
+    def _brake(self, z: np.ndarray) -> np.ndarray:
+        from world_model.control.energy import input_matrix
+
+        n = self.model.config.q_dim
+        device = next(self.model.parameters()).device
+        zt = torch.as_tensor(z, dtype=torch.float32, device=device).reshape(1, -1)
+        b = input_matrix(self.model, zt[:, :n])[0]  # (n, m)
+        power = (zt[0, n:] @ b).cpu().numpy()  # (m,): the learned input's power per unit input
+        return (-np.sign(power) * self.high).astype(np.float32).reshape(self.high.shape)
 
 
 def collect(model: LagNetViP, agent, config: MBRLConfig, iteration: int, *,
-            explore: float | None = None) -> Collected:
+            explore: float | None = None, bound: float | None = None) -> Collected:
     """Real episodes with the actor (the agent's stochastic actions, or the planner; uniform random
     before there is either): ``initial_episodes`` in iteration 0, ``episodes`` later, or
     ``real_steps`` steps in every iteration if that is set. ``explore`` (a speed, rad/s): a planner run's
     episodes are the :func:`explorer`'s, pumping below that speed (ignored for an agent, or before there
-    is a model)."""
+    is a model). ``bound``: the divergence bound of the dream the agent trained in (it brakes beyond it)."""
     from stable_baselines3.common.utils import set_random_seed
 
     seed = stage_seed(config.seed, iteration, "collect")
@@ -210,7 +272,7 @@ def collect(model: LagNetViP, agent, config: MBRLConfig, iteration: int, *,
     trained = iteration > 0 or bool(config.checkpoint)
     explore = explore if config.actor == "planner" and trained else None
     env, recorder, policy, start, source = _actor(model, agent, config, seed, trained=trained, deterministic=False,
-                                                  explore=explore)
+                                                  explore=explore, bound=bound)
     episodes = config.initial_episodes if iteration == 0 else config.episodes
     rng = np.random.default_rng(seed)
     out: list[datasets.Dataset] = []
@@ -229,12 +291,14 @@ def collect(model: LagNetViP, agent, config: MBRLConfig, iteration: int, *,
     return Collected(out, returns, source, explore is not None)
 
 
-def evaluate_agent(model: LagNetViP, agent, config: MBRLConfig, seeds: list[int] | None = None) -> list[float]:
-    """Returns of held-out real episodes of the actor (the agent's deterministic actions, or the
-    planner): ``seeds``, by default ``eval_episodes`` seeds ``EVAL_SEED + seed + i``."""
+def evaluate_agent(model: LagNetViP, agent, config: MBRLConfig, seeds: list[int] | None = None, *,
+                   bound: float | None = None) -> list[float]:
+    """Returns of held-out real episodes of the actor (the agent's deterministic actions, braking beyond
+    the dream's ``bound``, or the planner): ``seeds``, by default ``eval_episodes`` seeds
+    ``EVAL_SEED + seed + i``."""
     seeds = [EVAL_SEED + config.seed + i for i in range(config.eval_episodes)] if seeds is None else seeds
     env, _, policy, start, _ = _actor(model, agent, config, stage_seed(config.seed, 0, "agent"), trained=True,
-                                      deterministic=True)
+                                      deterministic=True, bound=bound)
     returns = []
     for s in seeds:
         start(s)

@@ -31,8 +31,10 @@ an agent, and there is no dream stage (as PETS). Iteration ``k``:
    steps in ``LagDream-v0`` (``obs_type="latent"``, the model object as ``checkpoint``), which
    represents the latent states of the real data so far: it ends where a latent leaves
    ``dream_margin`` times the largest encoded one (:func:`~world_model.mbrl.agents.dream_bound`;
-   ``mbrl.csv``'s ``dream_bound``), so the agent never learns from the reward head where the head
-   has seen no reward.
+   ``mbrl.csv``'s ``dream_bound``; leaving it is terminal, at the real reward's floor for ever), so
+   the agent never learns from the reward head where the head has seen no reward. In the real env
+   (collecting and evaluating) the agent acts only inside that bound: beyond it, where its policy never
+   trained, the actor brakes (:class:`~world_model.mbrl.collection.BoundedAgent`).
 4. **evaluate** (optional): ``eval_episodes`` held-out real episodes, the same seeds in every
    iteration, deterministic actions. Their steps are not counted as used: nothing learns
    from them.
@@ -251,7 +253,8 @@ def _iteration(out: Path, config: MBRLConfig, st: _State, note, say=lambda messa
             say(f"mbrl iteration {k + 1}: the goal is {math.degrees(goal.gap):.0f} deg from every frame so far; "
                 f"this iteration's episodes explore (full input, adding energy, until they reach the goal; below "
                 f"{explore:.1f} rad/s)")
-    got = collect(st.model, st.agent, config, k, explore=explore)
+    trained_in = st.history[-1].get("dream_bound") if st.history and st.agent is not None else None
+    got = collect(st.model, st.agent, config, k, explore=explore, bound=trained_in)
     data_files = list(st.files["data"])
     for e, ep in enumerate(got.episodes):
         name = episode_name(k, e)
@@ -278,7 +281,7 @@ def _iteration(out: Path, config: MBRLConfig, st: _State, note, say=lambda messa
         files.update(save_run_agent(st.agent, out, config, k))
     t_dream = lap()
     note("evaluating")
-    evals = evaluate_agent(st.model, st.agent, config) if config.eval_episodes else []
+    evals = evaluate_agent(st.model, st.agent, config, bound=dream.get("dream_bound")) if config.eval_episodes else []
     t_eval = lap()
     real_steps = sum(ep.horizon - 1 for ep in st.episodes)
     row: dict[str, Any] = {
