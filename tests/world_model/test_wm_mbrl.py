@@ -245,7 +245,14 @@ def test_start_from_a_checkpoint_fine_tunes_it(pendulum_ckpt: Path, tmp_path: Pa
             "--dream-steps", "64")
     start, tuned = wm.load(pendulum_ckpt), wm.load(out / "model.safetensors")
     assert tuned.run_config == start.run_config  # the checkpoint's config, not the --model-preset's
-    assert float(tuned.reward_mean) == float(start.reward_mean)  # kept: the reward head was fitted with it
+    if int(rows(out)[0]["model_reward_refits"]) == 0:  # kept: the reward head was fitted with it
+        assert float(tuned.reward_mean) == float(start.reward_mean)
+    else:  # the head failed its check on the run's rewards: refitted, on their scale
+        from world_model.mbrl import checks
+
+        heads = [checks.split_held_out(datasets.load(out / name))[0] for name in mbrl.read_state(out)["files"]["data"]]
+        rewards = np.concatenate([h.rewards.reshape(-1) for h in heads])
+        assert float(tuned.reward_mean) == pytest.approx(float(rewards.mean()), rel=1e-4)
     before, after = start.state_dict(), tuned.state_dict()
     assert any(not np.array_equal(before[k].numpy(), after[k].numpy()) for k in before)  # fine-tuned
     assert rows(out)[0]["collect_policy"] == "random"
