@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from world_model.model.lagnetvip import LagNetViP
+from world_model.model.lagnetvip import Batch, LagNetViP
 from world_model.training.data import TensorData
 from world_model.training.schedule import cosine_decay
 from world_model.training.trainer import Trainer, flush_denormal
@@ -282,6 +282,9 @@ def head_features(model: LagNetViP, batch, *, rollout: bool = False) -> torch.Te
 
 def _refit_heads(model: LagNetViP, data: TensorData, modules: list[torch.nn.Module], o: HeadRefit,
                  progress: bool) -> dict[str, float]:
+    # The model is frozen: what the heads read is computed once, then only the heads run a step.
+    features = torch.cat([head_features(model, data.batch(torch.arange(lo, min(len(data), lo + 256))),
+                                        rollout=o.rollout) for lo in range(0, len(data), 256)])
     params = [p for m in modules for p in m.parameters()]
     trainer = Trainer(model, torch.optim.Adam(params, lr=o.lr),
                       kept=lambda: "the heads hold the last finite step's weights; nothing was saved")
@@ -291,10 +294,12 @@ def _refit_heads(model: LagNetViP, data: TensorData, modules: list[torch.nn.Modu
     sums = dict.fromkeys(HEAD_LOSSES, 0.0)
     for i in tqdm(range(o.steps), desc="heads", unit="step", disable=not progress):
         trainer.set_learning_rate(cosine_decay(o.lr, i / o.steps))
-        batch = data.batch(torch.randint(len(data), (o.batch_size,), generator=gen))
-        with torch.no_grad():
-            features = head_features(model, batch, rollout=o.rollout)
-        reward, done = model._head_losses(batch, features)
+        idx = torch.randint(len(data), (o.batch_size,), generator=gen)
+        f = features[idx]
+        # The heads' losses read the batch's actions and targets; its frames only for their number (T).
+        batch = Batch(f.new_empty(len(idx), f.shape[1], 0), data.actions[idx], data.rewards[idx],
+                      data.terminated[idx])
+        reward, done = model._head_losses(batch, f)
         total = weights["reward"] * reward + weights["termination"] * done
         values = trainer.update((total, reward, done), where=f"step {i + 1} of {o.steps} of the head refit",
                                 names=HEAD_LOSSES)
