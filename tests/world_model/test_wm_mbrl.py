@@ -166,6 +166,9 @@ def test_config_errors_name_the_field() -> None:
     with pytest.raises(mbrl.MBRLConfigError, match="algo"):
         mbrl.MBRLConfig(system="acrobot", model_preset="tiny-acrobot")  # SAC cannot act on Discrete(3)
     assert mbrl.default_config("acrobot").algo == "DQN"
+    for margin in (0.5, -1.0, float("inf"), True):
+        with pytest.raises(mbrl.MBRLConfigError, match="dream_margin"):
+            mbrl.default_config("pendulum", "tiny", dream_margin=margin)
 
 
 # --------------------------------------------------------------------------- pieces
@@ -242,7 +245,14 @@ def test_start_from_a_checkpoint_fine_tunes_it(pendulum_ckpt: Path, tmp_path: Pa
             "--dream-steps", "64")
     start, tuned = wm.load(pendulum_ckpt), wm.load(out / "model.safetensors")
     assert tuned.run_config == start.run_config  # the checkpoint's config, not the --model-preset's
-    assert float(tuned.reward_mean) == float(start.reward_mean)  # kept: the reward head was fitted with it
+    if int(rows(out)[0]["model_reward_refits"]) == 0:  # kept: the reward head was fitted with it
+        assert float(tuned.reward_mean) == float(start.reward_mean)
+    else:  # the head failed its check on the run's rewards: refitted, on their scale
+        from world_model.mbrl import checks
+
+        heads = [checks.split_held_out(datasets.load(out / name))[0] for name in mbrl.read_state(out)["files"]["data"]]
+        rewards = np.concatenate([h.rewards.reshape(-1) for h in heads])
+        assert float(tuned.reward_mean) == pytest.approx(float(rewards.mean()), rel=1e-4)
     before, after = start.state_dict(), tuned.state_dict()
     assert any(not np.array_equal(before[k].numpy(), after[k].numpy()) for k in before)  # fine-tuned
     assert rows(out)[0]["collect_policy"] == "random"
@@ -342,3 +352,88 @@ def test_a_non_finite_batch_is_skipped_and_most_of_them_fail_the_phase(monkeypat
     calls["n"] = 0
     with pytest.raises(TrainingDiverged, match="not finite in 4 of 6 steps; the last committed iteration is kept"):
         trainer.fit_steps(data, "joint", steps=6, batch_size=4, seed=0)
+
+
+def test_the_agents_dream_ends_beyond_the_latents_of_the_real_data() -> None:
+    """The dream an agent trains in represents the encoded real data with a margin: its divergence bound is
+    dream_margin times the data's largest latent (never beyond the dream's own), its reward floor the real
+    reward's there, and a dream that leaves it ends."""
+    from lagnet_envs.tasks import task_for
+    from world_model.dream.divergence import divergence_bound
+    from world_model.mbrl import agents
+
+    model = wm.load_pretrained("pendulum")
+    slow = datasets.generate("pendulum", 2, 30, policy="random", seed=5)  # starts within +-1 rad/s
+    with torch.no_grad():
+        largest = float(model.encode_window(torch.from_numpy(slow.obs.reshape(-1, *slow.obs.shape[2:])))[0]
+                        .abs().max())
+    config = mbrl.default_config("pendulum", "tiny")
+    bound = agents.dream_bound(model, [slow], config)
+    assert bound == pytest.approx(config.dream_margin * largest, rel=1e-5)
+    assert bound < divergence_bound(model)
+    assert agents.dream_bound(model, [slow], mbrl.default_config("pendulum", "tiny", dream_margin=0)) == \
+        divergence_bound(model)
+    assert agents.dream_bound(model, [slow], mbrl.default_config("pendulum", "tiny", dream_margin=1e6)) == \
+        divergence_bound(model)
+    env = agents._dream_env(model, config, bound)
+    assert env.unwrapped.reward_range[0] == pytest.approx(task_for("pendulum").reward_floor(bound), rel=1e-6)
+    env.reset(seed=0)
+    steps, done = 0, False
+    while not done:  # the full torque one way pumps the pendulum past the data's speeds
+        _, reward, terminated, truncated, info = env.step(env.action_space.high)
+        steps, done = steps + 1, terminated or truncated
+    assert info["diverged"] and steps < 200
+    assert terminated and not truncated  # leaving the data ends the dream for good, at the floor for ever
+    assert reward == pytest.approx(env.unwrapped.reward_range[0] / (1 - agents.GAMMA), rel=1e-6)
+    assert not isinstance(agents._dream_env(model, mbrl.default_config("pendulum", "tiny", dream_margin=0)),
+                          agents.LeavingTheData)
+    env.close()
+
+
+class _FullInput:
+    """An agent that pumps at the full input, in the direction of the encoded motion times the learned
+    input's sign ``b`` (as a policy that learnt to swing up and extrapolates beyond its dream)."""
+
+    def __init__(self, space, b: float = 1.0) -> None:
+        self.high, self.b = np.asarray(space.high, np.float32), b
+
+    def predict(self, obs, deterministic=True):
+        return (self.high * (1.0 if obs[-1] * self.b >= 0 else -1.0)).astype(np.float32), None
+
+
+def test_beyond_the_dreams_bound_the_agent_brakes_on_the_learned_input() -> None:
+    import gymnasium as gym
+
+    from world_model.dream.wrappers import EncodeObservation
+    from world_model.mbrl import collection
+    from world_model.mbrl.collection import EpisodeRecorder
+
+    model = wm.load_pretrained("pendulum")
+    z = torch.tensor([[0.3, 15.0], [-2.5, -4.0]])
+    obs = model.latent_observation(z).numpy()
+    np.testing.assert_allclose(collection.latent_from_observation(model, obs), z.numpy(), rtol=1e-5, atol=1e-5)
+    from world_model.control.energy import input_matrix
+
+    with torch.no_grad():
+        b = float(input_matrix(model, z[:1, :1])[0, 0, 0])  # the learned input's sign is the chart's
+    space = gym.make("LagPendulumPixel-v0").action_space
+    pump = _FullInput(space, b)
+    agent = collection.BoundedAgent(pump, model, space, 10.0, deterministic=True)
+    np.testing.assert_array_equal(agent(obs[0]), -np.sign(15.0 * b) * space.high)  # beyond 10 rad/s: brake
+    np.testing.assert_array_equal(agent(obs[1]), pump.predict(obs[1])[0])  # inside: the agent's own action
+    assert agent.braked == 1
+    unbounded = collection.BoundedAgent(pump, model, space, None, deterministic=True)
+    np.testing.assert_array_equal(unbounded(obs[0]), pump.predict(obs[0])[0])
+
+    def top_speed(policy) -> float:
+        recorder = EpisodeRecorder(gym.make("LagPendulumPixel-v0"))
+        env = EncodeObservation(recorder, model)
+        o, _ = env.reset(seed=3)
+        for _ in range(150):
+            o, *_ = env.step(policy(o))
+        speed = float(np.abs(recorder.episode({}).states[0, :, 1]).max())  # the true state: the test's only
+        env.close()
+        return speed
+
+    assert top_speed(unbounded) > 20.0  # the full input spins the real pendulum up without end
+    assert top_speed(collection.BoundedAgent(pump, model, space, 10.0, deterministic=True)) < 13.0

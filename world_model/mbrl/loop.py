@@ -28,7 +28,13 @@ an agent, and there is no dream stage (as PETS). Iteration ``k``:
    initialisation, a bounded number of times (``mbrl.csv``'s ``check`` and ``model_restarts``
    columns, and the progress bar, say what happened).
 3. **dream**: the agent (created in iteration 0) continues learning for ``dream_steps``
-   steps in ``LagDream-v0`` (``obs_type="latent"``, the model object as ``checkpoint``).
+   steps in ``LagDream-v0`` (``obs_type="latent"``, the model object as ``checkpoint``), which
+   represents the latent states of the real data so far: it ends where a latent leaves
+   ``dream_margin`` times the largest encoded one (:func:`~world_model.mbrl.agents.dream_bound`;
+   ``mbrl.csv``'s ``dream_bound``; leaving it is terminal, at the real reward's floor for ever), so
+   the agent never learns from the reward head where the head has seen no reward. In the real env
+   (collecting and evaluating) the agent acts only inside that bound: beyond it, where its policy never
+   trained, the actor brakes (:class:`~world_model.mbrl.collection.BoundedAgent`).
 4. **evaluate** (optional): ``eval_episodes`` held-out real episodes, the same seeds in every
    iteration, deterministic actions. Their steps are not counted as used: nothing learns
    from them.
@@ -84,7 +90,7 @@ from tqdm.auto import tqdm
 from lagnet_envs import datasets
 from world_model.device import resolve_device
 from world_model.mbrl import checks
-from world_model.mbrl.agents import load_run_agent, save_run_agent, train_agent
+from world_model.mbrl.agents import dream_bound, load_run_agent, save_run_agent, train_agent
 from world_model.mbrl.collection import EXPLORE_SPEEDUP, check_planner, collect, evaluate_agent
 from world_model.mbrl.config import MBRLConfig
 from world_model.mbrl.fit import fit_checked, fresh_model, new_trainer, run_model_config
@@ -247,7 +253,8 @@ def _iteration(out: Path, config: MBRLConfig, st: _State, note, say=lambda messa
             say(f"mbrl iteration {k + 1}: the goal is {math.degrees(goal.gap):.0f} deg from every frame so far; "
                 f"this iteration's episodes explore (full input, adding energy, until they reach the goal; below "
                 f"{explore:.1f} rad/s)")
-    got = collect(st.model, st.agent, config, k, explore=explore)
+    trained_in = st.history[-1].get("dream_bound") if st.history and st.agent is not None else None
+    got = collect(st.model, st.agent, config, k, explore=explore, bound=trained_in)
     data_files = list(st.files["data"])
     for e, ep in enumerate(got.episodes):
         name = episode_name(k, e)
@@ -266,13 +273,15 @@ def _iteration(out: Path, config: MBRLConfig, st: _State, note, say=lambda messa
     st.trainer.save(out / model_file, training)
     t_model = lap()
     files = {"data": data_files, "model": model_file}
+    dream: dict[str, float] = {}
     if config.actor == "agent":
         note("training the agent in the dream")
-        st.agent = train_agent(st.agent, st.model, config, k)
+        dream["dream_bound"] = dream_bound(st.model, st.episodes, config)
+        st.agent = train_agent(st.agent, st.model, config, k, bound=dream["dream_bound"])
         files.update(save_run_agent(st.agent, out, config, k))
     t_dream = lap()
     note("evaluating")
-    evals = evaluate_agent(st.model, st.agent, config) if config.eval_episodes else []
+    evals = evaluate_agent(st.model, st.agent, config, bound=dream.get("dream_bound")) if config.eval_episodes else []
     t_eval = lap()
     real_steps = sum(ep.horizon - 1 for ep in st.episodes)
     row: dict[str, Any] = {
@@ -282,7 +291,8 @@ def _iteration(out: Path, config: MBRLConfig, st: _State, note, say=lambda messa
         "collect_return_std": float(np.std(got.returns)) if got.returns else float("nan"),
         "eval_return": float(np.mean(evals)) if evals else float("nan"),
         "eval_return_std": float(np.std(evals)) if evals else float("nan"),
-        "dream_steps": (k + 1) * config.dream_steps if config.actor == "agent" else 0, "sequences": sequences,
+        "dream_steps": (k + 1) * config.dream_steps if config.actor == "agent" else 0, **dream,
+        "sequences": sequences,
         **{f"model_{name}": value for name, value in losses.items()}, **fitted.row(),
     }
     timing = {"iteration": k + 1, "collect_s": t_collect, "model_s": t_model, "dream_s": t_dream, "eval_s": t_eval,
