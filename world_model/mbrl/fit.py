@@ -111,15 +111,16 @@ def refit_reward_head(model: LagNetViP, episodes: list[datasets.Dataset], *, see
         target[:, 0] = (r - shift) / scale
     generator = torch.Generator().manual_seed(int(seed))
     params = list(head.parameters())
-    optimizer = torch.optim.Adam(params, lr=REWARD_LR)
-    loss = torch.zeros(())
+    # The one trainer's steps (its gradient clip, and a non-finite loss or weights raise TrainingDiverged).
+    trainer = Trainer(model, torch.optim.Adam(params, lr=REWARD_LR),
+                      kept=lambda: "the reward head holds its last finite step's weights; nothing was saved")
+    trainer.begin(steps)
     with torch.enable_grad():
-        for _ in range(steps):
+        for i in range(steps):
             idx = torch.randint(len(x), (min(REWARD_BATCH, len(x)),), generator=generator).to(x.device)
             loss = (head(x[idx]) - target[idx]).square().mean()
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
+            trainer.update((loss,), where=f"step {i + 1} of {steps} of the reward head's refit", names=("reward",))
+    trainer.check_weights("the reward head's refit")
     for p in params:
         p.grad = None
     with torch.no_grad():
