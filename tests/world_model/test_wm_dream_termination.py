@@ -53,7 +53,8 @@ def test_the_latents_stand_for_the_true_states_and_end_where_the_task_does(cartp
 def test_the_cartpole_dream_ends_when_its_cart_leaves_the_rail(task) -> None:
     dream = gym.make("LagDream-v0", checkpoint="cartpole", task=task, obs_type="latent")
     learned = gym.make("LagDream-v0", checkpoint="cartpole", task=task, obs_type="latent", termination="learned")
-    assert dream.unwrapped.core.declared is not None and learned.unwrapped.core.declared is None
+    assert dream.unwrapped.core.declared is not None and dream.unwrapped.core.use_head  # "auto": either
+    assert learned.unwrapped.core.declared is None and learned.unwrapped.core.use_head
     push = 1 if task == "balance" else np.array([1.0], np.float32)  # to the right, full force
     ends = {}
     for name, env in (("declared", dream), ("learned", learned)):
@@ -77,9 +78,25 @@ def test_the_cartpole_dream_ends_when_its_cart_leaves_the_rail(task) -> None:
 
 def test_the_termination_option_is_checked(cartpole) -> None:
     pendulum = wm.load_pretrained("pendulum")
-    assert resolve_termination("auto", pendulum, task_for("pendulum")) is None  # no goal state: the head
-    assert resolve_termination("learned", cartpole, task_for("cartpole")) is None
+    assert resolve_termination("auto", pendulum, task_for("pendulum")) == (None, True)  # no goal state: the head
+    assert resolve_termination("learned", cartpole, task_for("cartpole")) == (None, True)
+    rule, head = resolve_termination("declared", cartpole, task_for("cartpole"))
+    assert isinstance(rule, DeclaredTermination) and not head
     with pytest.raises(ValueError, match="needs a task that declares its goal_state"):
         resolve_termination("declared", pendulum, task_for("pendulum"))
-    with pytest.raises(ValueError, match=r"termination must be one of \('auto', 'learned', 'declared'\)"):
+    with pytest.raises(ValueError, match=r"termination must be one of \('auto', 'learned', 'declared', 'either'\)"):
         gym.make("LagDream-v0", checkpoint="cartpole", termination="head")
+
+
+def test_auto_ends_when_either_the_head_or_the_rule_says_so(cartpole, declared) -> None:
+    z = encoded(cartpole, STATES[:1]).repeat(3, axis=0).astype(np.float32)
+    z[1, 1] += 0.19  # the pole 11 degrees from upright: the head ends it (at about 9), the rule does not (12)
+    z[2, 0] += 2.6  # the cart off the rail, the pole upright: the rule ends it, the head does not
+    ends = {}
+    for termination in ("auto", "learned", "declared"):
+        core = gym.make("LagDream-v0", checkpoint=cartpole, task="balance", obs_type="latent",
+                        termination=termination).unwrapped.core
+        ends[termination] = core.step(z, np.zeros((3, 2, 2), np.float32), np.zeros(3, np.float32))[3].tolist()
+    assert ends["learned"] == [False, True, False]
+    assert ends["declared"] == [False, False, True]
+    assert ends["auto"] == [False, True, True]

@@ -104,8 +104,9 @@ class DreamCore:
         self.model = model
         self.obs_type = obs_type
         self.heads = task_heads(model, task)
-        #: The task's declared termination on the latent's states, or None: the learned head decides.
-        self.declared = resolve_termination(termination, model, task_for(model.config.system, task=task))
+        #: The task's declared termination on the latent's states (None: not used), and whether the
+        #: learned head ends episodes too (:mod:`world_model.dream.termination`).
+        self.declared, self.use_head = resolve_termination(termination, model, task_for(model.config.system, task=task))
         self.threshold = float(divergence_threshold) if divergence_threshold is not None else divergence_bound(model)
         #: The fastest joint speed of a state the dream represents (its divergence bound, in the system's units).
         self.speed_bound = speed_bound(model, self.threshold)
@@ -194,15 +195,16 @@ class DreamCore:
             nz = xp.where(diverged[:, None], z, nz)
             nhist = xp.where(diverged[:, None, None], history, nhist)
             reward = xp.where(diverged, xp.full_like(reward, self.diverged_reward), reward)
-        if self.declared is not None:  # the task's own rule (see world_model.dream.termination)
-            terminated = self.declared(nz) & ~(diverged if xp is np else diverged.cpu().numpy())
-        elif self.heads.termination_logit is None:  # no termination (the pendulum)
+        if self.heads.termination_logit is None or not self.use_head:  # no head (the pendulum), or not used
             terminated = np.zeros(len(diverged), dtype=bool)
         else:
-            terminated = (self.heads.termination_logit(nz) > 0) & ~diverged
+            terminated = self.heads.termination_logit(nz) > 0
+            terminated = terminated if isinstance(terminated, np.ndarray) else terminated.cpu().numpy()
         if xp is torch:
             reward, diverged = reward.cpu().numpy(), diverged.cpu().numpy()
-            terminated = terminated if isinstance(terminated, np.ndarray) else terminated.cpu().numpy()
+        if self.declared is not None:  # the task's own rule (see world_model.dream.termination)
+            terminated = terminated | self.declared(nz)
+        terminated = terminated & ~diverged
         return nz, nhist, reward.astype(np.float64), terminated, diverged
 
     def render(self, z, history, size: int) -> np.ndarray:

@@ -9,8 +9,12 @@ coordinates are the declared system's own (a prismatic joint metric by the decod
 a revolute one in radians), up to an offset per joint that the task's declared goal fixes: the goal
 state, rendered and encoded (:func:`world_model.control.energy.task_goal`), gives its coordinates
 in the chart. :class:`DeclaredTermination` applies the task's ``terminated`` to
-``goal_state + (z - z_goal)``. It assumes the chart turns each revolute joint the declaration's
-way round (a bound symmetric in the angle, as CartPole-v1's, does not depend on it).
+``goal_state + (z - z_goal)``. By default (``"auto"``) a dream of such a task ends when either the
+head or the rule says so: the head keeps the endings it did learn (the cartpole's pole past 12
+degrees, which the shipped head calls at about 9 degrees at rest: a margin that an agent trained
+in the dream keeps on the real cart), the rule adds those it could not (the rail). The rule
+assumes the chart turns each revolute joint the declaration's way round (a bound symmetric in
+the angle, as CartPole-v1's, does not depend on it).
 """
 
 from __future__ import annotations
@@ -24,9 +28,10 @@ from world_model.model.lagnetvip import LagNetViP
 
 __all__ = ["TERMINATIONS", "DeclaredTermination", "resolve_termination"]
 
-#: ``termination=`` of the dreams: ``"auto"`` (declared where the task declares a goal and the model
-#: has joint coordinates, else learned), ``"learned"`` (the model's head), ``"declared"``.
-TERMINATIONS = ("auto", "learned", "declared")
+#: ``termination=`` of the dreams: ``"learned"`` (the model's head), ``"declared"`` (the task's rule),
+#: ``"either"`` (an episode ends when the head or the rule says so), ``"auto"`` (``"either"`` where the
+#: task declares a goal and the model has joint coordinates, else ``"learned"``).
+TERMINATIONS = ("auto", "learned", "declared", "either")
 
 
 class DeclaredTermination:
@@ -67,12 +72,15 @@ class DeclaredTermination:
         return np.asarray(self.task.terminated(self.states(z)), dtype=bool).reshape(-1)
 
 
-def resolve_termination(termination: object, model: LagNetViP, task: Any) -> DeclaredTermination | None:
-    """``termination`` (one of :data:`TERMINATIONS`) -> a :class:`DeclaredTermination`, or None for the head."""
+def resolve_termination(termination: object, model: LagNetViP, task: Any) -> tuple[DeclaredTermination | None, bool]:
+    """``termination`` (one of :data:`TERMINATIONS`) -> the task's rule (None: not used) and whether the
+    learned head is used too."""
     if not isinstance(termination, str) or termination not in TERMINATIONS:
         raise ValueError(f"termination must be one of {TERMINATIONS}, got {termination!r}")
     if termination == "learned":
-        return None
-    if termination == "auto" and (not model.angles or getattr(task, "goal_state", None) is None):
-        return None
-    return DeclaredTermination(model, task)
+        return None, True
+    if termination == "auto":
+        if not model.angles or getattr(task, "goal_state", None) is None:
+            return None, True
+        termination = "either"
+    return DeclaredTermination(model, task), termination == "either"
