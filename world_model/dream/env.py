@@ -67,10 +67,10 @@ class LagDreamEnv(gym.Env):
     seed, encoded; ``info["real_state"]`` is that environment's true state.
 
     ## Episode End
-    Terminated when the task's termination head says so (the acrobot), or (``termination="auto"``
-    where the task declares a goal state: the cartpole) when the task's own rule does on the state
-    the latent stands for (balance: the pole beyond 12 degrees or the cart off the rail; swing-up:
-    the cart off the rail); truncated
+    Terminated when the task's termination head says so (the acrobot), and (``termination="auto"``
+    where the task declares a goal state: the cartpole) also when the task's own rule does on the
+    state the latent stands for (balance: the pole beyond 12 degrees or the cart off the rail;
+    swing-up: the cart off the rail); truncated
     after ``max_episode_steps`` (200 pendulum, 500 acrobot and cartpole), or as soon as the latent state is
     non-finite or exceeds ``divergence_threshold`` in magnitude (default: 3 times the largest
     latent magnitude of real observations, beyond which the model only extrapolates and an
@@ -87,7 +87,7 @@ class LagDreamEnv(gym.Env):
     window); ``max_episode_steps``; ``divergence_threshold``;
     ``clip_reward``; ``latent_noise`` (std of Gaussian noise added to the latent velocities each
     step, rad/s; 0 by default; seeded by ``reset(seed=...)``); ``termination`` (``"auto"``,
-    ``"learned"`` or ``"declared"``, see Episode End); ``device`` (None or ``"cpu"``; ``"auto"`` is the
+    ``"learned"``, ``"declared"`` or ``"either"``, see Episode End); ``device`` (None or ``"cpu"``; ``"auto"`` is the
     CPU here: one dream steps on numpy, and the batched dream of ``gym.make_vec`` takes any device of
     :func:`world_model.device.resolve_device`, moving the model there).
 
