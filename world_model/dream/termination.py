@@ -46,11 +46,11 @@ class DeclaredTermination:
         from world_model.control.energy import task_goal
 
         if not model.angles:
-            raise ValueError("termination='declared' needs a model with joint coordinates (coordinates='angles'): a "
-                             "euclidean latent is not the system's state")
+            raise ValueError("the task's declared termination ('declared', 'either') needs a model with joint "
+                             "coordinates (coordinates='angles'): a euclidean latent is not the system's state")
         if getattr(task, "goal_state", None) is None:
-            raise ValueError(f"termination='declared' needs a task that declares its goal_state (the {task.system}'s "
-                             f"{task.name} does not): use termination='learned'")
+            raise ValueError(f"the task's declared termination ('declared', 'either') needs a task that declares its "
+                             f"goal_state (the {task.system}'s {task.name} does not): use termination='learned'")
         n = model.config.q_dim
         goal = task_goal(model, task)
         self.task = task
