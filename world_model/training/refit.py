@@ -20,6 +20,7 @@ encoder's latents; ``benchmarks/wm_refit_heads.py`` runs it on a checkpoint.
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -116,13 +117,22 @@ def refit_decoder(model: LagNetViP, frames: np.ndarray | torch.Tensor, options: 
     """
     frames = torch.as_tensor(frames)
     _check_inputs(model, frames, sequences, options)
+    with _training_only(model, [model.decoder]):
+        return _refit(model, frames, options, sequences, progress)
+
+
+@contextmanager
+def _training_only(model: LagNetViP, modules: list[torch.nn.Module]):
+    """``model`` in eval mode with every parameter frozen but ``modules``' (and denormals flushed); its
+    mode and its parameters' ``requires_grad`` restored after."""
     was_training = model.training
     grads = [p.requires_grad for p in model.parameters()]
     model.eval().requires_grad_(False)
-    model.decoder.requires_grad_(True)
+    for m in modules:
+        m.requires_grad_(True)
     try:
         with flush_denormal():
-            return _refit(model, frames, options, sequences, progress)
+            yield
     finally:
         for p, g in zip(model.parameters(), grads, strict=True):
             p.requires_grad_(g)
@@ -247,20 +257,10 @@ def refit_heads(model: LagNetViP, data: TensorData, options: HeadRefit = HeadRef
     modules = _head_modules(model, options.heads)
     if data.horizon < 2:
         raise ValueError(f"refit_heads needs sequences of at least 2 observations, got {data.horizon}")
-    was_training = model.training
-    grads = [p.requires_grad for p in model.parameters()]
-    model.eval().requires_grad_(False)
-    for m in modules:
-        m.requires_grad_(True)
-    try:
-        with flush_denormal():
-            if data.encoded is None:
-                data.cache_encodings(model)
-            return _refit_heads(model, data, modules, options, progress)
-    finally:
-        for p, g in zip(model.parameters(), grads, strict=True):
-            p.requires_grad_(g)
-        model.train(was_training)
+    with _training_only(model, modules):
+        if data.encoded is None:
+            data.cache_encodings(model)
+        return _refit_heads(model, data, modules, options, progress)
 
 
 @torch.no_grad()
