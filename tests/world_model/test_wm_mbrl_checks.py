@@ -396,3 +396,28 @@ def test_a_run_of_an_older_lagnet_without_checks_is_refused_on_resume(tmp_path: 
     (out / "state.json").write_text(json.dumps(state))
     with pytest.raises(mbrl.RunDirectoryError, match="started by an older lagnet, whose iterations did not check"):
         mbrl.run(config, out, resume=True, progress=False)
+
+
+def test_the_reward_check_and_refit_read_the_head_of_the_episodes_own_task() -> None:
+    """A two-task model (the cartpole's) checked on swing-up episodes compares its swing-up head; refitting
+    moves that head's column and normalisation alone."""
+    from lagnet_envs import datasets
+
+    model = wm.load_pretrained("cartpole")
+    data = datasets.generate("cartpole", 6, 40, policy="centred", task="swingup", seed=21)
+    episodes = [data.subset(slice(i, i + 1)) for i in range(len(data))]
+    fitted, held = episodes[:4], episodes[4:]
+    figures: dict[str, float] = {}
+    assert checks._reward(model, fitted, held, checks.DEFAULT_THRESHOLDS, figures)
+    own = figures["reward"]
+    relabelled = [datasets.Dataset(ep.frames, ep.actions, ep.rewards, ep.terminated, ep.states,
+                                   {**ep.meta, "task": "balance"}) for ep in held]
+    checks._reward(model, fitted, relabelled, checks.DEFAULT_THRESHOLDS, figures)
+    assert figures["reward"] > 10 * own  # the balance head does not predict swing-up rewards
+    z = torch.zeros(8, model.config.latent_dim)
+    u = torch.zeros(8, 1)
+    balance = model.reward(z, u, task="balance").detach().clone()
+    std = model.reward_std.clone()
+    fit.refit_reward_head(model, fitted, seed=0, steps=20)
+    torch.testing.assert_close(model.reward(z, u, task="balance").detach(), balance, atol=0.05, rtol=0.0)
+    assert model.reward_std[0] == std[0] and model.reward_std[1] != std[1]

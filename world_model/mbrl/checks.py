@@ -60,7 +60,7 @@ from world_model.model.lagrangian import LagrangianDynamics
 
 __all__ = ["CheckResult", "Thresholds", "DEFAULT_THRESHOLDS", "check_model", "check_chart", "split_held_out",
            "split_episodes", "CHECKS", "CHART_CHECKS", "HELD_OUT_CHECKS", "goal_gap", "goal_outside_data", "GoalGap",
-           "controller_goal", "episodes_task", "encoded_rewards"]
+           "controller_goal", "episodes_task", "observed_task", "encoded_rewards"]
 
 #: The checks, in the order they are reported; the chart's come first (they need only the encoder and decoder).
 #: A fit that diverged fails ``"diverged"`` instead (see :func:`world_model.mbrl.fit.fit_checked`).
@@ -330,7 +330,8 @@ def encoded_rewards(model: LagNetViP, episodes: list[datasets.Dataset]) -> tuple
                                                                                    torch.Tensor]:
     """Every step of ``episodes`` as the reward head reads it: the encoded latent of the observation the
     step starts from (``model.encode_window``, as the agent and the dream encode it), its input and the
-    real reward of the model's default task: ``z (S, L)``, ``u (S, m)``, ``r (S,)``, on the model's device."""
+    real reward the episode holds (its own task's, :func:`observed_task`): ``z (S, L)``, ``u (S, m)``,
+    ``r (S,)``, on the model's device."""
     device = _device(model)
     zs, us, rs = [], [], []
     for ep in episodes:
@@ -357,12 +358,13 @@ def _reward(model: LagNetViP, episodes: list[datasets.Dataset], held_out: list[d
     """The reward head's mean squared error on the held-out tails' real rewards, over the variance of the
     real rewards of ``episodes`` (what the head was fitted on)."""
     z, u, r = encoded_rewards(model, held_out)
+    task = observed_task(model, held_out)
     fitted = [_default_task_rewards(ep) for ep in episodes]
     fitted = torch.cat(fitted) if fitted else torch.zeros(0)
     if not len(r) or len(fitted) < 2:
         figures["reward"] = float("nan")
         return True
-    error = float((model.reward(z, u) - r).square().mean())
+    error = float((model.reward(z, u, task=task) - r).square().mean())
     variance = max(float(fitted.double().var()), 1e-12)
     ratio = error / variance
     figures["reward"] = ratio if math.isfinite(ratio) else float("inf")
@@ -414,6 +416,12 @@ def _energy_scale(model: LagNetViP, enc: _Encoded, episodes: list[datasets.Datas
     figures.update(v_scale=float(coef[0]), b_scale=float(coef[1]), energy_r2=r2, v_scale_se=se)
     off = abs(float(coef[0]) - 1.0)
     return off <= th.v_scale or off <= th.v_scale_sigmas * se
+
+
+def observed_task(model: LagNetViP, episodes: list[datasets.Dataset]) -> str | None:
+    """The model's task whose rewards ``episodes`` hold (their ``meta["task"]``), for its heads' ``task=``:
+    None (the first) for a model of one task."""
+    return episodes_task(model, episodes).name if len(model.tasks) > 1 else None
 
 
 def episodes_task(model: LagNetViP, episodes: list[datasets.Dataset], task: str | None = None):

@@ -74,16 +74,22 @@ REWARD_LR = 3e-3
 REWARD_BATCH = 256
 
 
-def _renormalise_reward(model: LagNetViP, mean: float, std: float) -> None:
-    """Set the default task's reward normalisation to ``mean``, ``std`` without changing what the head
-    predicts: its last layer's output for that task is rescaled to the new units."""
+def _reward_normalisation(model: LagNetViP, i: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Views of task ``i``'s reward normalisation ``(std, mean)`` (scalars for a model of one task)."""
+    if model.reward_std.ndim == 0:
+        return model.reward_std, model.reward_mean
+    return model.reward_std[i], model.reward_mean[i]
+
+
+def _renormalise_reward(model: LagNetViP, mean: float, std: float, i: int = 0) -> None:
+    """Set task ``i``'s reward normalisation to ``mean``, ``std`` without changing what the head predicts:
+    its last layer's output for that task is rescaled to the new units."""
     last = model.reward_head[-1]
-    scale = model.reward_std if model.reward_std.ndim == 0 else model.reward_std[0]
-    shift = model.reward_mean if model.reward_mean.ndim == 0 else model.reward_mean[0]
+    scale, shift = _reward_normalisation(model, i)
     old_std, old_mean = float(scale), float(shift)
     with torch.no_grad():
-        last.weight[0].mul_(old_std / std)
-        last.bias[0].mul_(old_std).add_(old_mean - mean).div_(std)
+        last.weight[i].mul_(old_std / std)
+        last.bias[i].mul_(old_std).add_(old_mean - mean).div_(std)
         scale.fill_(std)
         shift.fill_(mean)
 
@@ -91,7 +97,8 @@ def _renormalise_reward(model: LagNetViP, mean: float, std: float) -> None:
 def refit_reward_head(model: LagNetViP, episodes: list[datasets.Dataset], *, seed: int,
                       steps: int = REWARD_STEPS) -> float:
     """Refit ``model``'s reward head to the real rewards of ``episodes``, on the frozen encoder's latents
-    (as :func:`~world_model.mbrl.checks.encoded_rewards` reads them): its normalisation moves to these
+    (as :func:`~world_model.mbrl.checks.encoded_rewards` reads them), for the task they hold
+    (:func:`~world_model.mbrl.checks.observed_task`): its normalisation moves to these
     rewards' mean and standard deviation (the head's outputs kept), then ``steps`` Adam steps of the head
     alone on minibatches drawn with replacement from ``seed``. Every other weight, and the model's own
     optimizer, is left as it was; the outputs of a multi-task head's other tasks are held to what they
@@ -102,13 +109,13 @@ def refit_reward_head(model: LagNetViP, episodes: list[datasets.Dataset], *, see
         x = torch.cat([model.latent_observation(z), u], dim=-1).detach()
     if len(r) < 2:
         return float("nan")
-    _renormalise_reward(model, float(r.mean()), max(float(r.std()), 1e-6))
+    i = model.task_index(checks.observed_task(model, episodes))  # the task whose rewards the episodes hold
+    _renormalise_reward(model, float(r.mean()), max(float(r.std()), 1e-6), i)
     head = model.reward_head
     with torch.no_grad():
         target = head(x).detach().clone()  # (S, k): the other tasks keep their predictions
-        scale = model.reward_std if model.reward_std.ndim == 0 else model.reward_std[0]
-        shift = model.reward_mean if model.reward_mean.ndim == 0 else model.reward_mean[0]
-        target[:, 0] = (r - shift) / scale
+        scale, shift = _reward_normalisation(model, i)
+        target[:, i] = (r - shift) / scale
     generator = torch.Generator().manual_seed(int(seed))
     params = list(head.parameters())
     # The one trainer's steps (its gradient clip, and a non-finite loss or weights raise TrainingDiverged).
