@@ -108,10 +108,10 @@ def train_agent(agent, model: LagNetViP, config: MBRLConfig, iteration: int, bou
     seed = stage_seed(config.seed, iteration, "dream")
     if agent is None:
         agent = _new_agent(config, venv)
-    if getattr(agent, "gamma", GAMMA) != GAMMA:
-        raise ValueError(f"the loop's {config.algo} discounts by {agent.gamma}, not the {GAMMA} its dream assumes")
     else:
         agent.set_env(venv)  # force_reset: the episode starts from a fresh, seeded dream
+    if getattr(agent, "gamma", GAMMA) != GAMMA:
+        raise ValueError(f"the loop's {config.algo} discounts by {agent.gamma}, not the {GAMMA} its dream assumes")
     agent.set_random_seed(seed)  # global generators, the action space and the dream's resets
     agent.learn(total_timesteps=config.dream_steps, reset_num_timesteps=False)
     return agent
