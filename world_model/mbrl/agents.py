@@ -86,6 +86,8 @@ POLICY = "MlpPolicy"
 def _agent_kwargs(config: MBRLConfig) -> dict[str, Any]:
     """The constructor's keyword arguments of the loop's agent (stored in its file, checked on load)."""
     kwargs: dict[str, Any] = {"seed": stage_seed(config.seed, 0, "agent")}
+    if config.agent_lr:
+        kwargs["learning_rate"] = float(config.agent_lr)
     if config.algo not in ON_POLICY:
         kwargs.update(learning_starts=config.learning_starts, buffer_size=config.buffer_size)
     return kwargs

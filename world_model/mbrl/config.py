@@ -41,6 +41,7 @@ OPTION_HELP = {
              "on the current model, no policy: PETS-style)",
     "controller": "the planner of --actor planner (default: the system's default controller of lagnet plan)",
     "algo": f"SB3 agent, one of {', '.join(ALGOS)}",
+    "agent_lr": "the agent's learning rate (0: SB3's default of --algo)",
     "iterations": "loop iterations (may grow on --resume)",
     "initial_episodes": "random-policy real episodes of the first iteration",
     "episodes": "real episodes per later iteration, acted by the agent",
@@ -80,6 +81,12 @@ _INT_MINIMUM = {
 _INT_MAXIMUM = {"buffer_size": MAX_BUFFER_SIZE}
 
 
+def _check_rate(name: str, value: Any, zero: str) -> None:
+    """``value`` of option ``name`` is a learning rate in [0, 1] (0 meaning ``zero``)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (np.isfinite(value) and 0 <= value <= 1):
+        raise MBRLConfigError(name, f"must be a learning rate in [0, 1] (0: {zero}), got {value!r}")
+
+
 @dataclass(frozen=True)
 class MBRLConfig:
     """The options of :func:`run`; the defaults (:func:`default_config` of the first declared system,
@@ -99,7 +106,10 @@ class MBRLConfig:
             on the current model acts, with no policy and no dream stage (as PETS).
         controller: the planner of ``actor="planner"`` (a key of ``control.CONTROLLERS``; default
             the system's ``control.DEFAULT_CONTROLLER``).
-        algo: the SB3 agent (``ALGOS``), with SB3's default hyperparameters.
+        algo: the SB3 agent (``ALGOS``), with SB3's default hyperparameters but ``agent_lr``.
+        agent_lr: the agent's learning rate (0: SB3's default of ``algo``; :func:`default_config` gives a
+            continuous task's SAC rl-baselines3-zoo's Pendulum-v1 rate, 1e-3, which learns in the dream in a
+            fraction of the steps SB3's 3e-4 needs: docs/experiments.md).
         iterations: loop iterations (may grow on resume).
         initial_episodes: random-policy real episodes of iteration 0.
         episodes: real episodes per later iteration, acted by the agent.
@@ -133,6 +143,7 @@ class MBRLConfig:
     actor: str = "agent"
     controller: str = ""
     algo: str = "SAC"
+    agent_lr: float = 0.0
     iterations: int = 12
     initial_episodes: int = 2
     episodes: int = 2
@@ -182,10 +193,8 @@ class MBRLConfig:
         ):
             raise MBRLConfigError("latent_noise", f"must be a finite number >= 0 (rad/s per step), got "
                                                   f"{self.latent_noise!r}")
-        if isinstance(self.ae_lr, bool) or not isinstance(self.ae_lr, (int, float)) or not (
-            np.isfinite(self.ae_lr) and 0 <= self.ae_lr <= 1
-        ):
-            raise MBRLConfigError("ae_lr", f"must be a learning rate in [0, 1] (0: the preset's), got {self.ae_lr!r}")
+        _check_rate("ae_lr", self.ae_lr, "the preset's")
+        _check_rate("agent_lr", self.agent_lr, "SB3's default")
         if isinstance(self.dream_margin, bool) or not isinstance(self.dream_margin, (int, float)) or not (
             np.isfinite(self.dream_margin) and (self.dream_margin == 0 or self.dream_margin >= 1)
         ):
@@ -260,6 +269,8 @@ class MBRLConfig:
 #: Real steps per iteration the default sizes aim at: whole episodes of the system's task, at least one;
 #: a task whose episodes can end early collects this many steps instead (``real_steps``).
 ITERATION_STEPS = 400
+#: The learning rate of :func:`default_config`'s SAC agents: rl-baselines3-zoo's for Pendulum-v1.
+SAC_LR = 1e-3
 #: The tiny size's real steps per iteration of a task whose episodes can end early.
 TINY_STEPS = 40
 
@@ -307,7 +318,10 @@ def default_config(system: str | None = None, size: str = "default", **overrides
                     real_steps=TINY_STEPS if base.get("real_steps") else 0,
                     sequence_length=4, stride=4, initial_model_steps=8, model_steps=4, batch_size=8, dream_steps=128,
                     learning_starts=32, buffer_size=1_000, eval_episodes=1)
-    return MBRLConfig(**{**base, **overrides})
+    options = {**base, **overrides}
+    if "agent_lr" not in overrides and options.get("algo", MBRLConfig.algo) == "SAC":
+        options["agent_lr"] = SAC_LR
+    return MBRLConfig(**options)
 
 
 def stage_seed(seed: int, iteration: int, stage: str, attempt: int = 0) -> int:
