@@ -132,6 +132,8 @@ def test_another_seed_gives_another_run(full_run: Path, tmp_path: Path) -> None:
         (["--latent-noise", "nan"], ["--latent-noise", "finite"]),
         (["--latent-noise", "-1"], ["--latent-noise", ">= 0"]),
         (["--buffer-size", "100000000000"], ["--buffer-size", "in [1, 10000000]"]),
+        (["--agent-lr", "2"], ["--agent-lr", "learning rate in [0, 1]"]),
+        (["--agent-lr", "nan"], ["--agent-lr", "learning rate in [0, 1]"]),
         (["--preset", "huge"], ["--preset", "invalid choice"]),
         (["--checkpoint", "/nonexistent/model.safetensors"], ["--checkpoint", "neither a shipped model"]),
         (["--resume", "--overwrite"], ["--overwrite", "not allowed with"]),
@@ -169,6 +171,22 @@ def test_config_errors_name_the_field() -> None:
     for margin in (0.5, -1.0, float("inf"), True):
         with pytest.raises(mbrl.MBRLConfigError, match="dream_margin"):
             mbrl.default_config("pendulum", "tiny", dream_margin=margin)
+
+
+def test_the_agents_learning_rate_is_the_options() -> None:
+    """SAC learns at rl-zoo's Pendulum rate unless told otherwise; 0 leaves SB3's default of the algorithm."""
+    from world_model.mbrl import agents
+
+    model = wm.LagNetViP(wm.preset("tiny-pendulum").model)
+    for config, rate in [(mbrl.default_config("pendulum", "tiny"), 1e-3),
+                         (mbrl.default_config("pendulum", "tiny", agent_lr=5e-4), 5e-4),
+                         (mbrl.default_config("pendulum", "tiny", agent_lr=0), 3e-4),  # SB3's SAC default
+                         (mbrl.default_config("pendulum", "tiny", algo="PPO"), 3e-4)]:
+        agent = agents._new_agent(config, agents._dream_vec_env(model, config))
+        assert agent.learning_rate == rate, config
+        optimizer = agent.actor.optimizer if config.algo == "SAC" else agent.policy.optimizer
+        assert agent.lr_schedule(1.0) == optimizer.param_groups[0]["lr"] == pytest.approx(rate)
+    assert mbrl.default_config("acrobot").agent_lr == 0  # DQN: SB3's own
 
 
 # --------------------------------------------------------------------------- pieces
