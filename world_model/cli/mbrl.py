@@ -38,7 +38,7 @@ def add_arguments(r) -> None:
 
     r.add_argument("system", choices=registered_systems())
     r.add_argument("--preset", choices=SIZES, default="default",
-                   help="option sizes: default (at most 5,000 real steps on the pendulum) or tiny (tests); "
+                   help="option sizes: default (2,000 real steps on the pendulum) or tiny (tests); "
                         "flags below override them")
     for f in _fields():
         flag = _flag(f.name)

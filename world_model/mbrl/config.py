@@ -90,9 +90,10 @@ def _check_rate(name: str, value: Any, zero: str) -> None:
 @dataclass(frozen=True)
 class MBRLConfig:
     """The options of :func:`run`; the defaults (:func:`default_config` of the first declared system,
-    the pendulum) aim at the pendulum target: at most 5,000 real steps (12 iterations x 2 episodes x 200
-    steps = 4,800) in at most 15 minutes on one core. The step budgets follow from the CPU
-    time per step of each stage (``timings.csv`` of a run reports the seconds per stage).
+    the pendulum) aim at the pendulum target: at most 2,000 real steps (5 iterations x 2 episodes x 200
+    steps) in at most 10 minutes on one core, the agent (SAC at ``agent_lr``) trained in the dream for
+    ``dream_steps`` steps per iteration. The step budgets follow from the CPU time per step of each
+    stage (``timings.csv`` of a run reports the seconds per stage; docs/experiments.md the figures).
 
     Attributes:
         system: a declared system (``lagnet_envs.systems.names()``).
@@ -144,7 +145,7 @@ class MBRLConfig:
     controller: str = ""
     algo: str = "SAC"
     agent_lr: float = 0.0
-    iterations: int = 12
+    iterations: int = 5
     initial_episodes: int = 2
     episodes: int = 2
     real_steps: int = 0
@@ -154,7 +155,7 @@ class MBRLConfig:
     ae_lr: float = 1e-3
     model_steps: int = 30
     batch_size: int = 64
-    dream_steps: int = 1500
+    dream_steps: int = 3000
     latent_noise: float = 0.0
     clip_reward: bool = True
     dream_margin: float = 1.5
