@@ -173,20 +173,37 @@ def test_config_errors_name_the_field() -> None:
             mbrl.default_config("pendulum", "tiny", dream_margin=margin)
 
 
-def test_the_agents_learning_rate_is_the_options() -> None:
-    """SAC learns at rl-zoo's Pendulum rate unless told otherwise; 0 leaves SB3's default of the algorithm."""
+def test_the_agents_learning_rate_and_width_are_the_options() -> None:
+    """SAC learns at rl-zoo's Pendulum rate with 64 units per hidden layer unless told otherwise; 0 leaves
+    SB3's default of the algorithm."""
     from world_model.mbrl import agents
 
     model = wm.LagNetViP(wm.preset("tiny-pendulum").model)
-    for config, rate in [(mbrl.default_config("pendulum", "tiny"), 1e-3),
-                         (mbrl.default_config("pendulum", "tiny", agent_lr=5e-4), 5e-4),
-                         (mbrl.default_config("pendulum", "tiny", agent_lr=0), 3e-4),  # SB3's SAC default
-                         (mbrl.default_config("pendulum", "tiny", algo="PPO"), 3e-4)]:
+    for config, rate, width in [(mbrl.default_config("pendulum", "tiny"), 1e-3, 64),
+                                (mbrl.default_config("pendulum", "tiny", agent_lr=5e-4, agent_width=32), 5e-4, 32),
+                                (mbrl.default_config("pendulum", "tiny", agent_lr=0, agent_width=0), 3e-4, 256),
+                                (mbrl.default_config("pendulum", "tiny", algo="PPO"), 3e-4, 64)]:  # SB3's PPO
         agent = agents._new_agent(config, agents._dream_vec_env(model, config))
         assert agent.learning_rate == rate, config
         optimizer = agent.actor.optimizer if config.algo == "SAC" else agent.policy.optimizer
         assert agent.lr_schedule(1.0) == optimizer.param_groups[0]["lr"] == pytest.approx(rate)
-    assert mbrl.default_config("acrobot").agent_lr == 0  # DQN: SB3's own
+        layers = [m for m in agent.policy.modules() if isinstance(m, torch.nn.Linear)]
+        assert {m.out_features for m in layers} >= {width} and max(m.out_features for m in layers) == width, config
+    assert (mbrl.default_config("acrobot").agent_lr, mbrl.default_config("acrobot").agent_width) == (0, 0)  # DQN
+    with pytest.raises(mbrl.MBRLConfigError, match="agent_width"):
+        mbrl.default_config("pendulum", "tiny", agent_width=10**5)
+
+
+def test_an_agent_file_carries_only_hidden_widths_as_policy_arguments() -> None:
+    from stable_baselines3 import SAC
+
+    from world_model.mbrl.agent_checkpoint import _check_constructor
+
+    _check_constructor(SAC, "MlpPolicy", {"policy_kwargs": {"net_arch": [64, 64]}})
+    for bad in ({"net_arch": [64, "x"]}, {"net_arch": [0]}, {"net_arch": []}, {"net_arch": [64] * 9},
+                {"net_arch": [64], "activation_fn": "torch.nn.ReLU"}, {"net_arch": {"pi": [64]}}, [64]):
+        with pytest.raises(ValueError, match="policy_kwargs must be"):
+            _check_constructor(SAC, "MlpPolicy", {"policy_kwargs": bad})
 
 
 # --------------------------------------------------------------------------- pieces

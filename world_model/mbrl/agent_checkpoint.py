@@ -88,6 +88,17 @@ def _number(text: str) -> float | None:
         return None
 
 
+#: The largest hidden layer, and the most hidden layers, of an agent file's ``policy_kwargs``.
+MAX_WIDTH, MAX_LAYERS = 4096, 8
+
+
+def _net_arch(v: Any) -> bool:
+    """``v`` is ``{"net_arch": [w, ...]}``: 1 to ``MAX_LAYERS`` hidden widths in [1, ``MAX_WIDTH``] (nothing else:
+    the policy's other keyword arguments, classes among them, are never read from a file)."""
+    arch = v.get("net_arch") if isinstance(v, dict) and set(v) == {"net_arch"} else None
+    return isinstance(arch, list) and 1 <= len(arch) <= MAX_LAYERS and all(_is_int(w, 1, MAX_WIDTH) for w in arch)
+
+
 #: Constructor keyword arguments an agent file may carry, each with its check and what it must be:
 #: the types SB3 expects and ranges that keep an agent finite and a resume bounded in time and memory.
 CONSTRUCTOR_ARGS: dict[str, tuple[Any, str]] = {
@@ -115,6 +126,7 @@ CONSTRUCTOR_ARGS: dict[str, tuple[Any, str]] = {
     "exploration_fraction": _float_in(0.0, 1.0),
     "exploration_initial_eps": _float_in(0.0, 1.0),
     "exploration_final_eps": _float_in(0.0, 1.0),
+    "policy_kwargs": (_net_arch, f"{{'net_arch': [1 to {MAX_LAYERS} integers in [1, {MAX_WIDTH}]]}}"),
 }
 CONSTRUCTOR_KEYS = tuple(CONSTRUCTOR_ARGS)
 #: The action spaces each algorithm acts in (as SB3 declares them for these two kinds).

@@ -88,6 +88,8 @@ def _agent_kwargs(config: MBRLConfig) -> dict[str, Any]:
     kwargs: dict[str, Any] = {"seed": stage_seed(config.seed, 0, "agent")}
     if config.agent_lr:
         kwargs["learning_rate"] = float(config.agent_lr)
+    if config.agent_width:
+        kwargs["policy_kwargs"] = {"net_arch": [int(config.agent_width)] * 2}
     if config.algo not in ON_POLICY:
         kwargs.update(learning_starts=config.learning_starts, buffer_size=config.buffer_size)
     return kwargs

@@ -10,7 +10,7 @@ import numpy as np
 
 from lagnet_envs import systems
 from lagnet_envs.tasks import task_for
-from world_model.mbrl.agent_checkpoint import ALGOS, MAX_BUFFER_SIZE
+from world_model.mbrl.agent_checkpoint import ALGOS, MAX_BUFFER_SIZE, MAX_WIDTH
 from world_model.model.config import preset
 from world_model.model.presets import shipped_preset, tiny_preset
 
@@ -42,6 +42,7 @@ OPTION_HELP = {
     "controller": "the planner of --actor planner (default: the system's default controller of lagnet plan)",
     "algo": f"SB3 agent, one of {', '.join(ALGOS)}",
     "agent_lr": "the agent's learning rate (0: SB3's default of --algo)",
+    "agent_width": "units of each of the agent's two hidden layers, its actor's and critics' (0: SB3's default)",
     "iterations": "loop iterations (may grow on --resume)",
     "initial_episodes": "random-policy real episodes of the first iteration",
     "episodes": "real episodes per later iteration, acted by the agent",
@@ -75,10 +76,10 @@ class MBRLConfigError(ValueError):
 _INT_MINIMUM = {
     "iterations": 1, "initial_episodes": 1, "episodes": 1, "real_steps": 0, "sequence_length": 2, "stride": 1,
     "initial_model_steps": 0, "model_steps": 0, "batch_size": 0, "dream_steps": 1, "learning_starts": 0,
-    "buffer_size": 1, "eval_episodes": 0, "seed": 0,
+    "buffer_size": 1, "eval_episodes": 0, "seed": 0, "agent_width": 0,
 }
 #: The largest value of integer options that size an allocation.
-_INT_MAXIMUM = {"buffer_size": MAX_BUFFER_SIZE}
+_INT_MAXIMUM = {"buffer_size": MAX_BUFFER_SIZE, "agent_width": MAX_WIDTH}
 
 
 def _check_rate(name: str, value: Any, zero: str) -> None:
@@ -111,6 +112,9 @@ class MBRLConfig:
         agent_lr: the agent's learning rate (0: SB3's default of ``algo``; :func:`default_config` gives a
             continuous task's SAC rl-baselines3-zoo's Pendulum-v1 rate, 1e-3, which learns in the dream in a
             fraction of the steps SB3's 3e-4 needs: docs/experiments.md).
+        agent_width: units of each of the two hidden layers of the agent's networks (0: SB3's default, 256 for
+            SAC); :func:`default_config` gives SAC 64, which learns the pendulum in the dream as well per step at
+            less than half the CPU time per step (docs/experiments.md).
         iterations: loop iterations (may grow on resume).
         initial_episodes: random-policy real episodes of iteration 0.
         episodes: real episodes per later iteration, acted by the agent.
@@ -145,6 +149,7 @@ class MBRLConfig:
     controller: str = ""
     algo: str = "SAC"
     agent_lr: float = 0.0
+    agent_width: int = 0
     iterations: int = 5
     initial_episodes: int = 2
     episodes: int = 2
@@ -155,7 +160,7 @@ class MBRLConfig:
     ae_lr: float = 1e-3
     model_steps: int = 30
     batch_size: int = 64
-    dream_steps: int = 3000
+    dream_steps: int = 4000
     latent_noise: float = 0.0
     clip_reward: bool = True
     dream_margin: float = 1.5
@@ -272,6 +277,8 @@ class MBRLConfig:
 ITERATION_STEPS = 400
 #: The learning rate of :func:`default_config`'s SAC agents: rl-baselines3-zoo's for Pendulum-v1.
 SAC_LR = 1e-3
+#: The hidden width of :func:`default_config`'s SAC agents.
+SAC_WIDTH = 64
 #: The tiny size's real steps per iteration of a task whose episodes can end early.
 TINY_STEPS = 40
 
@@ -320,8 +327,8 @@ def default_config(system: str | None = None, size: str = "default", **overrides
                     sequence_length=4, stride=4, initial_model_steps=8, model_steps=4, batch_size=8, dream_steps=128,
                     learning_starts=32, buffer_size=1_000, eval_episodes=1)
     options = {**base, **overrides}
-    if "agent_lr" not in overrides and options.get("algo", MBRLConfig.algo) == "SAC":
-        options["agent_lr"] = SAC_LR
+    if options.get("algo", MBRLConfig.algo) == "SAC":
+        options = {"agent_lr": SAC_LR, "agent_width": SAC_WIDTH, **options}
     return MBRLConfig(**options)
 
 
