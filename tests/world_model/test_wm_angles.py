@@ -226,6 +226,35 @@ def test_fitted_velocity_with_true_dynamics_removes_the_truncation_error() -> No
     np.testing.assert_allclose(fitted, state[:, 1], atol=1e-4)
 
 
+def test_a_window_too_fast_to_fit_keeps_a_finite_gradient() -> None:
+    """``max_speed``: a window whose backward difference is implausibly fast (a frame encoded in the
+    wrong place) keeps that estimate instead of being fitted through learned dynamics that overflow
+    from it, so the gradient of a loss that leaves it out is finite; without the bound it is NaN."""
+    from world_model.model.config import preset
+    from world_model.model.lagnetvip import LagNetViP
+
+    codec = LagNetViP(preset("tiny-cartpole").model).codec
+    n, dt = 2, codec.config.dt
+
+    def overflowing(z: torch.Tensor, u: torch.Tensor, h: float) -> torch.Tensor:
+        """A stand-in learned step that overflows when run back from a state faster than 50."""
+        q, v = z[:, :n], z[:, n:]
+        blow = torch.where(v.abs().amax(-1, keepdim=True) > 50, float("inf"), 1.0)
+        return torch.cat([q + h * v, v * blow], dim=-1)
+
+    q = torch.tensor([[[0.0, 0.0], [0.01, 0.02], [0.02, 0.04]],  # a slow window
+                      [[0.0, 0.0], [0.0, 0.0], [2.0, 0.0]]])  # the cart jumps 2 m in one period
+    for max_speed, finite in ((25.0, True), (0.0, False)):
+        leaf = q.clone().requires_grad_(True)
+        z = codec.window_latents(leaf, leaf[..., :0], step=overflowing, max_speed=max_speed)[:, 0]
+        plausible = z[:, n:].abs().amax(-1, keepdim=True) <= 25.0
+        torch.where(plausible, z, torch.zeros_like(z)).square().sum().backward()
+        assert bool(torch.isfinite(leaf.grad).all()) is finite
+        if finite:
+            assert torch.allclose(z[1, n:].detach(), torch.tensor([1.5 * 2.0 / dt, 0.0]))  # the estimate, kept
+            assert torch.isfinite(z).all()
+
+
 def test_ablate_covers_the_angle_switches(tmp_path) -> None:
     """An angle base adds one variant per switched prior, each differing from the base in that
     field only; all train and are evaluated on the same held-out data."""

@@ -350,6 +350,62 @@ def test_declared_actuation_drives_only_the_declared_joints() -> None:
         LagNetViP(dataclasses.replace(euclidean, actuation="declared"))
 
 
+def test_cyclic_joints_are_the_ones_no_declared_term_depends_on() -> None:
+    """The cartpole's place on its level rail is cyclic (D, V and B do not depend on it); no joint
+    of the pendulum or the acrobot is; nor a joint with a term that depends on it only weakly."""
+    import dataclasses
+
+    from lagnet_envs import systems
+    from world_model.model.lagnetvip import cyclic_joints
+
+    assert cyclic_joints("cartpole") == (0,)
+    assert cyclic_joints("pendulum") == () and cyclic_joints("acrobot") == ()
+    decl = systems.get("cartpole")
+    sloped = dataclasses.replace(decl, potential=lambda q, p: decl.potential(q, p) + 1e-6 * q[..., 0])
+    original = systems.get
+    try:
+        systems.get = lambda name: sloped if name == "cartpole" else original(name)
+        assert cyclic_joints("cartpole") == ()
+    finally:
+        systems.get = original
+
+
+def test_declared_cyclic_coordinates_are_not_read() -> None:
+    """``cyclic="declared"``: the cartpole's learned field, D and V do not change when the cart
+    moves, on the torch and the numpy path alike (derivatives along the cart zero, along the pole
+    as autograd's); ``"none"`` reads every coordinate; a euclidean model is refused."""
+    import dataclasses
+
+    from world_model.model.config import ConfigError, preset
+    from world_model.model.lagnetvip import LagNetViP
+
+    torch.manual_seed(0)
+    joints = preset("tiny-cartpole").model
+    cyclic, free = LagNetViP(dataclasses.replace(joints, cyclic="declared")), LagNetViP(joints)
+    z, u = torch.randn(16, 4), torch.randn(16, 1)
+    moved = z.clone()
+    moved[:, 0] += torch.linspace(-3.0, 3.0, 16)
+    with torch.no_grad():
+        assert torch.equal(cyclic.dynamics(z, u)[:, 2:], cyclic.dynamics(moved, u)[:, 2:])
+        assert not torch.allclose(free.dynamics(z, u)[:, 2:], free.dynamics(moved, u)[:, 2:])
+        for model in (cyclic, free):
+            np.testing.assert_allclose(model.dynamics.vector_field(np)(moved.numpy(), u.numpy()),
+                                       model.dynamics(moved, u).numpy(), rtol=1e-4, atol=1e-5)
+    q = moved[:, :2].clone().requires_grad_(True)
+    v, dv = cyclic.dynamics.potential(q)
+    (grad,) = torch.autograd.grad(v.sum(), q)
+    assert torch.all(dv[:, 0] == 0) and torch.all(grad[:, 0] == 0)
+    torch.testing.assert_close(dv[:, 1], grad[:, 1])
+    d, dd = cyclic.dynamics.inertia(q)
+    assert torch.all(dd[..., 0] == 0) and torch.any(dd[..., 1] != 0)
+    assert torch.allclose(d, cyclic.dynamics.inertia(z[:, :2])[0])
+    with pytest.raises(ConfigError, match="model.cyclic"):
+        dataclasses.replace(joints, cyclic="x")
+    with pytest.raises(ConfigError, match="model.cyclic.*coordinates='angles'"):
+        dataclasses.replace(joints, coordinates="euclidean", velocity="kinematic", refine=0, latent_dim=6,
+                            cyclic="declared")
+
+
 @pytest.mark.parametrize("q_dim", [1, 2])
 def test_no_forces_network_runs_on_numpy_as_on_torch(q_dim: int) -> None:
     """A Lagrangian without inputs (``action_dim=0``: no forces network) steps on the numpy path as on torch."""

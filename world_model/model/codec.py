@@ -286,7 +286,7 @@ class JointCodec(nn.Module):
         return self.decoder(q.reshape(b * f, n)).view(b, f, size, size)
 
     def window_latents(self, q: Tensor, extra: Tensor, torques: Tensor | None = None, *, fit: bool = True,
-                       step: Stepper | None = None) -> Tensor:
+                       step: Stepper | None = None, max_speed: float = 0.0) -> Tensor:
         """Coordinates of consecutive frames ``(B, T + 2, n)`` -> latents of the ``T`` 3-frame windows ``(B, T, 2n)``.
 
         ``q_dot`` at the newest frame of each window is the second-order backward difference
@@ -298,21 +298,25 @@ class JointCodec(nn.Module):
         Gauss-Newton on the residuals of running the learned dynamics back over the window:
         from ``(q_t, q_dot)`` one and two periods back should land on ``q_{t-1}`` and ``q_{t-2}``.
         ``torques (B, T + 1, m)`` are the actions held between consecutive frames (default zero,
-        as before a reset); ``fit=False`` skips the refinement.
+        as before a reset); ``fit=False`` skips the refinement. ``max_speed > 0``: a window whose
+        estimate has a coordinate faster than that keeps its estimate unrefined (a frame encoded in
+        the wrong place gives such a speed, and the learned dynamics run back from it can overflow,
+        which no later mask could keep out of the gradient).
         """
         d1 = wrap_joints(q[:, 2:] - q[:, 1:-1], self.revolute)
         d2 = wrap_joints(q[:, 1:-1] - q[:, :-2], self.revolute)
         if self.velocity_head is None:
             qd = (1.5 * d1 - 0.5 * d2) / self.config.dt
             if self.config.velocity == "fitted" and fit and step is not None:
-                qd = self._fit_velocity(q, qd, torques, step)
+                qd = self._fit_velocity(q, qd, torques, step, max_speed)
         else:
             per_frame = torch.cat([configuration_features(q, self.revolute), extra], dim=-1)  # (B, T + 2, w + e)
             window = torch.cat([per_frame[:, :-2], per_frame[:, 1:-1], per_frame[:, 2:]], dim=-1)
             qd = self.velocity_head(window)
         return torch.cat([q[:, 2:], qd], dim=-1)
 
-    def _fit_velocity(self, q: Tensor, qd: Tensor, torques: Tensor | None, step: Stepper) -> Tensor:
+    def _fit_velocity(self, q: Tensor, qd: Tensor, torques: Tensor | None, step: Stepper,
+                      max_speed: float = 0.0) -> Tensor:
         b, t, n = qd.shape
         dt, m = self.config.dt, self.config.action_dim
         if torques is None:
@@ -320,7 +324,13 @@ class JointCodec(nn.Module):
         newer = torques[:, 1:].reshape(b * t, m)  # held from frame t-1 to t
         older = torques[:, :-1].reshape(b * t, m)  # from t-2 to t-1
         q_t, q_1, q_2 = (x.reshape(b * t, n) for x in (q[:, 2:], q[:, 1:-1], q[:, :-2]))
-        v = qd.reshape(b * t, n)
+        v = estimate = qd.reshape(b * t, n)
+        ok = None
+        if max_speed > 0:  # an implausible window is fitted from rest on its newest frame alone (finite all the
+            # way, as its gradient must be), and keeps its estimate
+            ok = v.abs().amax(-1, keepdim=True) <= max_speed
+            v = torch.where(ok, v, torch.zeros_like(v))
+            q_1, q_2 = torch.where(ok, q_1, q_t), torch.where(ok, q_2, q_t)
         for _ in range(self.FIT_ITERATIONS):
             back1 = step(torch.cat([q_t, v], -1), newer, -dt)
             back2 = step(back1, older, -dt)
@@ -328,6 +338,8 @@ class JointCodec(nn.Module):
             r2 = wrap_joints(back2[:, :n] - q_2, self.revolute)
             # d(back_k)/dv ~ -k dt: the least-squares step for both residuals
             v = v + (r1 + 2 * r2) / (5 * dt)
+        if ok is not None:
+            v = torch.where(ok, v, estimate)
         return v.view(b, t, n)
 
     # ------------------------------------------------------------------ observations
@@ -432,7 +444,8 @@ class JointCodec(nn.Module):
             s = max(1, min(rollout_starts, k)) if "lat" in terms else 1
             # Roll out from starts 0..s-1 together; start j has k - j valid steps.
             padded = torch.cat([actions, actions.new_zeros(b, s - 1, actions.shape[2])], dim=1)
-            zc = self.window_latents(q[:, : s + 2], extra[:, : s + 2], torques[:, : s + 1], step=step)
+            zc = self.window_latents(q[:, : s + 2], extra[:, : s + 2], torques[:, : s + 1], step=step,
+                                     max_speed=lat_max_speed)
             zc = zc.reshape(b * s, -1)
             plausible = (zc[:, n:].abs().amax(-1) <= lat_max_speed).view(b, s, 1) if lat_max_speed > 0 else None
             if plausible is not None:  # implausible starts roll out from rest (finite), then count for nothing

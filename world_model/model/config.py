@@ -44,6 +44,11 @@ OVERLAPS = ("sum", "max", "max-coverage")
 #: held at zero, so that an under-actuated system such as the cartpole, whose force pushes only the
 #: cart, moves its pole through the mass matrix's coupling and not a learned direct force).
 ACTUATIONS = ("any", "declared")
+#: Which coordinates the learned ``D(q)``, ``V(q)`` and ``B(q)`` ignore: ``none`` (they read every
+#: one, the paper's) or ``declared`` (the system's cyclic coordinates, on which none of its own terms
+#: depends, such as the cartpole's place on its level rail: the learned Lagrangian cannot then
+#: invent a slope, or a mass that changes along the rail).
+CYCLIC = ("none", "declared")
 #: Number of joints of each system (a live view of the declarations, :mod:`lagnet_envs.systems`).
 JOINTS = systems.view(lambda s: s.q_dim)
 #: Most Gauss-Newton iterations of ``ModelConfig.refine``.
@@ -117,6 +122,7 @@ class ModelConfig:
             system whose ``D`` is small in one direction (the cartpole's pole, 0.033 kg m^2)
             needs a small ``lambda`` to keep ``a``, and the networks' outputs, near 1.
         actuation: which entries of the learned ``B(q)`` may be nonzero (see ``ACTUATIONS``).
+        cyclic: which coordinates the learned ``D``, ``V`` and ``B`` ignore (see ``CYCLIC``).
         refine: joint models: Gauss-Newton iterations that refine each frame's encoded
             configuration on the decoder wherever no gradient is recorded (inference, the dynamics
             phase's cached encodings, evaluation; :meth:`world_model.model.codec.JointCodec.refine_configurations`);
@@ -140,6 +146,7 @@ class ModelConfig:
     overlap: str = "sum"
     inertia_floor: float | None = None
     actuation: str = "any"
+    cyclic: str = "none"
     refine: int = 0
 
     def __post_init__(self) -> None:
@@ -175,8 +182,11 @@ class ModelConfig:
             raise ConfigError("model.frames", f"model.frames must be {FRAMES} (an observation stacks the "
                                               f"{FRAMES} most recent frames), got {self.frames!r}")
         for name, allowed in (("coordinates", COORDINATES), ("velocity", VELOCITIES), ("decoder", DECODERS),
-                              ("overlap", OVERLAPS), ("actuation", ACTUATIONS)):
+                              ("overlap", OVERLAPS), ("actuation", ACTUATIONS), ("cyclic", CYCLIC)):
             _check_choice(f"model.{name}", getattr(self, name), allowed, what=name)
+        if self.cyclic == "declared" and self.coordinates != "angles":
+            raise ConfigError("model.cyclic", "model.cyclic='declared' leaves out the system's own coordinates: it "
+                                              f"needs coordinates='angles', got {self.coordinates!r}")
         if self.coordinates == "angles" and self.latent_dim != 2 * JOINTS[self.system]:
             raise ConfigError("model.latent_dim",
                 f"an angle model of the {self.system} has latent_dim 2 * {JOINTS[self.system]} joints = "

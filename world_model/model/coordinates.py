@@ -15,8 +15,8 @@ import torch
 
 from world_model.model.arrays import Array, array_module, eye
 
-__all__ = ["Periodic", "feature_dim", "configuration_features", "features_and_derivatives", "wrap_angle",
-           "wrap_joints"]
+__all__ = ["Periodic", "feature_dim", "configuration_features", "features_and_derivatives", "held_fixed",
+           "wrap_angle", "wrap_joints"]
 
 Periodic = bool | tuple[bool, ...]  # per joint: True revolute (an angle), False prismatic (a position)
 
@@ -41,10 +41,21 @@ def feature_dim(n: int, periodic: Periodic) -> int:
     return len(kinds[0]) + 2 * len(kinds[1])
 
 
-def configuration_features(q: Array, periodic: Periodic) -> Array:
+def held_fixed(q: Array, cyclic: tuple[int, ...]) -> Array:
+    """``q (..., n)`` with the joints ``cyclic`` held at 0: what networks that must not depend on
+    them read (see :func:`features_and_derivatives`); ``q`` itself when ``cyclic`` is empty."""
+    if not cyclic:
+        return q
+    keep = 1 - eye(array_module(q), q.shape[-1], q)[list(cyclic)].sum(0)
+    return q * keep
+
+
+def configuration_features(q: Array, periodic: Periodic, cyclic: tuple[int, ...] = ()) -> Array:
     """What the networks read of a configuration ``q (..., n)``: the prismatic coordinates as they
     are, then ``cos`` and ``sin`` of the revolute ones (``(cos q, sin q)`` when every joint is
-    revolute, ``q`` when none is); ``(..., feature_dim)``."""
+    revolute, ``q`` when none is); ``(..., feature_dim)``. The joints ``cyclic`` are read as if at 0
+    (:func:`held_fixed`): what is computed of the features does not depend on them."""
+    q = held_fixed(q, cyclic)
     xp = array_module(q)
     kinds = _joint_kinds(periodic, q.shape[-1])
     if kinds is True:
@@ -56,12 +67,19 @@ def configuration_features(q: Array, periodic: Periodic) -> Array:
     return xp.concatenate([q[..., list(prismatic)], xp.cos(ang), xp.sin(ang)], axis=-1)
 
 
-def features_and_derivatives(xp, q: Array, periodic: Periodic) -> tuple[Array, Array]:
+def features_and_derivatives(xp, q: Array, periodic: Periodic,
+                             cyclic: tuple[int, ...] = ()) -> tuple[Array, Array]:
     """The networks' input ``x (B, in)`` of ``q (B, n)`` and its derivatives ``dx/dq_k (n B, in)``
     (rows as :func:`~world_model.model.jacobian_mlp.forward_mode`'s): ``(cos q, sin q)`` with
     ``(-sin q_k e_k, cos q_k e_k)`` if every joint is ``periodic``, ``q`` with ``e_k`` if none is,
     else the prismatic coordinates then ``cos`` and ``sin`` of the revolute ones (see
-    :func:`configuration_features`)."""
+    :func:`configuration_features`). The joints ``cyclic`` are read as if at 0, and their rows of
+    the derivatives are 0: a network of ``x`` is constant along them."""
+    if cyclic:
+        b, n = q.shape
+        x, dx = features_and_derivatives(xp, held_fixed(q, cyclic), periodic)
+        keep = 1 - eye(xp, n, q)[list(cyclic)].sum(0)  # (n,)
+        return x, (dx.reshape(n, b, -1) * keep[:, None, None]).reshape(n * b, -1)
     b, n = q.shape
     kinds = _joint_kinds(periodic, n)
     if kinds is False:

@@ -130,6 +130,27 @@ def _force_mask(c: ModelConfig) -> np.ndarray | None:
     return np.any(b != 0, axis=0)
 
 
+def cyclic_joints(system: str) -> tuple[int, ...]:
+    """The joints of ``system`` on which none of its declared ``D``, ``V`` and ``B`` depends (its cyclic
+    coordinates, such as the cartpole's place on a level rail): the terms at seeded random
+    configurations do not change when that joint alone moves."""
+    decl = systems.get(system)
+    p, rng = decl.params(), np.random.default_rng(0)
+    q = rng.uniform(-np.pi, np.pi, size=(64, decl.q_dim))
+
+    def terms(q: np.ndarray) -> list[np.ndarray]:
+        return [np.asarray(f(q, p), dtype=np.float64) for f in (decl.mass_matrix, decl.potential, decl.input_matrix)]
+
+    at = terms(q)
+    cyclic = []
+    for k in range(decl.q_dim):
+        moved = q.copy()
+        moved[:, k] += rng.uniform(0.5, 2.0, size=len(q))
+        if all(np.allclose(a, b, rtol=1e-12, atol=1e-12) for a, b in zip(at, terms(moved), strict=True)):
+            cyclic.append(k)
+    return tuple(cyclic)
+
+
 class LagNetViP(nn.Module):
     """The world model: a codec (:mod:`world_model.model.codec`) beside the Lagrangian dynamics and the
     reward and termination heads.
@@ -173,8 +194,10 @@ class LagNetViP(nn.Module):
         if all(periodic) if periodic else False:
             periodic = True  # every joint revolute: the networks' one-flag form
         if c.transition == "lagrangian":
+            cyclic = cyclic_joints(c.system) if c.cyclic == "declared" else ()
             self.dynamics: nn.Module = LagrangianDynamics(n, c.action_dim, hidden=c.hidden, periodic=periodic,
-                                                          inertia_floor=c.inertia_floor, force_mask=_force_mask(c))
+                                                          inertia_floor=c.inertia_floor, force_mask=_force_mask(c),
+                                                          cyclic=cyclic)
         else:
             self.dynamics = LatentMLP(c.latent_dim, c.action_dim, hidden=c.hidden, periodic=periodic)
         self.tasks = system_tasks(c.system)

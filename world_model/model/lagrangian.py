@@ -111,6 +111,7 @@ class LagrangianDynamics(nn.Module):
         inertia_floor: ``lambda`` of the learned ``D = J^T J + lambda I`` (None: ``q_dim``).
         force_mask: ``(n, m)`` factors on the learned ``B``'s entries, 0 holding one at zero (None: all 1;
             see :class:`ControlAffineForces`).
+        cyclic: the joints the learned ``D``, ``V`` and ``B`` do not read (cyclic coordinates).
     """
 
     def __init__(
@@ -125,22 +126,24 @@ class LagrangianDynamics(nn.Module):
         periodic: Periodic = False,
         inertia_floor: float | None = None,
         force_mask: np.ndarray | None = None,
+        cyclic: tuple[int, ...] = (),
     ) -> None:
         super().__init__()
         self.q_dim, self.action_dim = q_dim, action_dim
         self.inertia: InertiaFn = (
-            LearnedInertia(q_dim, hidden=hidden, periodic=periodic, eps=inertia_floor) if inertia is None
+            LearnedInertia(q_dim, hidden=hidden, periodic=periodic, eps=inertia_floor, cyclic=cyclic) if inertia is None
             else _autograd_inertia(inertia)
         )
         self.potential: PotentialFn = (
-            LearnedPotential(q_dim, hidden=hidden, periodic=periodic)
+            LearnedPotential(q_dim, hidden=hidden, periodic=periodic, cyclic=cyclic)
             if potential is None
             else _autograd_potential(potential)
         )
         if forces is not None:
             self.forces: ForcesFn | None = forces
         elif action_dim > 0:
-            self.forces = ControlAffineForces(q_dim, action_dim, hidden=hidden, periodic=periodic, mask=force_mask)
+            self.forces = ControlAffineForces(q_dim, action_dim, hidden=hidden, periodic=periodic, mask=force_mask,
+                                              cyclic=cyclic)
         else:
             self.forces = None
         self._found: tuple[tuple, Any] = ((None,) * 4, None)  # (modules, _learned's answer)

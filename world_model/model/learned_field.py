@@ -47,20 +47,22 @@ class LearnedNets(NamedTuple):
     potential: tuple = ()
     forces: tuple = ()
     force_mask: Any = None  # (n m,) in the namespace's arrays: factors on B's entries (None: all 1)
+    cyclic: tuple[int, ...] = ()  # the joints the networks do not read
 
 
 def fusable_networks(inertia, potential, forces, given_forces) -> list[JacobianMLP] | None:
-    """``[J, V(, B)]`` networks if the modules are the learned classes, periodic alike, of one shape;
-    else None (``given_forces``: a forces function that is not a module)."""
+    """``[J, V(, B)]`` networks if the modules are the learned classes, periodic and cyclic alike, of
+    one shape; else None (``given_forces``: a forces function that is not a module)."""
     if type(inertia) is not LearnedInertia or type(potential) is not LearnedPotential or given_forces is not None:
         return None
-    nets, periodic = [inertia.net, potential.net], {inertia.periodic, potential.periodic}
+    nets = [inertia.net, potential.net]
+    reads = {(inertia.periodic, inertia.cyclic), (potential.periodic, potential.cyclic)}
     if forces is not None:
         if type(forces) is not ControlAffineForces:
             return None
         nets.append(forces.net)
-        periodic.add(forces.periodic)
-    if len(periodic) > 1 or len({tuple(lin.in_features for lin in net.linears) for net in nets}) > 1:
+        reads.add((forces.periodic, forces.cyclic))
+    if len(reads) > 1 or len({tuple(lin.in_features for lin in net.linears) for net in nets}) > 1:
         return None
     return nets
 
@@ -73,7 +75,7 @@ def learned_nets(xp, inertia: LearnedInertia, forces: ControlAffineForces | None
     mask = forces.mask if m else None
     if mask is not None and xp is np:
         mask = mask.cpu().numpy()
-    shape = LearnedNets(inertia.q_dim, m, inertia.eps, inertia.periodic, force_mask=mask)
+    shape = LearnedNets(inertia.q_dim, m, inertia.eps, inertia.periodic, force_mask=mask, cyclic=inertia.cyclic)
     if xp is torch:
         return shape._replace(inertia=networks[0].layer_weights(), potential=networks[1].layer_weights(),
                               forces=networks[2].layer_weights() if len(networks) > 2 else ())
@@ -84,7 +86,7 @@ def learned_field(nets: LearnedNets, xp, z: Array, u: Array | None) -> Array:
     """``dz/dt`` of the learned networks: ``z (B, 2n)``, ``u (B, m)`` -> ``(B, 2n)``."""
     n, m, b = nets.n, nets.m, z.shape[0]
     q, qd = z[:, :n], z[:, n:]
-    x, dx = features_and_derivatives(xp, q, nets.periodic)
+    x, dx = features_and_derivatives(xp, q, nets.periodic, nets.cyclic)
     if nets.stacked is not None:
         y, dy = forward_mode(xp, nets.stacked, x, dx)  # (3, B, out), (3, n B, out): J, V, B
         j, dj, dv = y[0, :, : n * n], dy[0, :, : n * n], dy[1, :, 0]
@@ -121,7 +123,7 @@ def _one_joint_field(xp, nets: LearnedNets, z: Array, u: Array | None, j, dj, dv
 def learned_mass_and_potential(nets: LearnedNets, xp, q: Array) -> tuple[Array, Array]:
     """``D (B, n, n)`` and ``V (B,)`` of the learned networks at ``q (B, n)`` (values only)."""
     n, b = nets.n, q.shape[0]
-    x = features_and_derivatives(xp, q, nets.periodic)[0]
+    x = features_and_derivatives(xp, q, nets.periodic, nets.cyclic)[0]
     if nets.stacked is not None:
         y = forward_values(xp, nets.stacked, x)
         j, v = y[0, :, : n * n], y[1, :, 0]
