@@ -421,3 +421,55 @@ def test_the_reward_check_and_refit_read_the_head_of_the_episodes_own_task() -> 
     fit.refit_reward_head(model, fitted, seed=0, steps=20)
     torch.testing.assert_close(model.reward(z, u, task="balance").detach(), balance, atol=0.05, rtol=0.0)
     assert model.reward_std[0] == std[0] and model.reward_std[1] != std[1]
+
+
+def _balance_episodes(n: int, seed: int) -> list:
+    """Random-force real cartpole balance episodes (each ends when the pole passes 12 degrees, ~20 steps)."""
+    env = EpisodeRecorder(gym.make("LagCartPolePixel-v0"))
+    env.action_space.seed(seed)
+    out = []
+    for i in range(n):
+        env.reset(seed=seed + i)
+        done = False
+        while not done:
+            _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+            done = terminated or truncated
+        out.append(env.episode({"policy": "random"}))
+    env.close()
+    return out
+
+
+def test_the_multi_step_check_is_switched_on_by_a_declared_goal_state_only() -> None:
+    from lagnet_envs import systems
+
+    assert checks.task_thresholds(systems.get("pendulum").task()) == checks.DEFAULT_THRESHOLDS
+    assert checks.task_thresholds(systems.get("acrobot").task()) == checks.DEFAULT_THRESHOLDS
+    for task in ("balance", "swingup"):
+        th = checks.task_thresholds(systems.get("cartpole").task(task))
+        assert th.multi_step_time == checks.GOAL_MULTI_STEP_TIME > 0
+    assert checks.DEFAULT_THRESHOLDS.multi_step_time == 0
+
+
+def test_dynamics_without_acceleration_near_a_held_goal_fail_the_multi_step_check() -> None:
+    """Balance episodes move under a pixel per step, so ``one_step`` sees nothing; a model whose dynamics
+    drift at constant velocity (no gravity, no input) predicts the falling pole no better than its chart
+    drifting does, and the shipped model's dynamics clearly better."""
+    model = wm.load_pretrained("cartpole")
+    episodes = _balance_episodes(3, 0)
+    th = checks.task_thresholds(mbrl.default_config("cartpole", task="balance").task_class)
+    good = checks.check_model(model, episodes, episodes, thresholds=th)
+    assert "multi_step" in good.checked and "multi_step" not in good.failed, good.reason()
+    f = good.figures
+    assert np.isnan(f["one_step"]) and f["moving_steps"] == 0  # no held-out step moves visibly
+    assert f["multi_step"] < 0.8 and f["multi_step_copy"] < 0.7  # 0.70 and 0.58 when measured
+    assert f["multi_step_pairs"] > 0 and f["multi_step_steps"] == 10
+    assert "check_multi_step" in good.row()
+    n, dt = model.config.q_dim, model.config.dt
+    model.step = lambda z, u: torch.cat([z[:, :n] + dt * z[:, n:], z[:, n:]], dim=-1)  # no acceleration
+    bad = checks.check_model(model, episodes, episodes, thresholds=th)
+    assert "multi_step" in bad.failed, bad.figures
+    assert bad.figures["multi_step"] == pytest.approx(1.0, abs=1e-4)
+    assert bad.figures["multi_step_copy"] < 1  # its chart's velocities beat copying: that alone does not catch it
+    assert "drift at constant velocity" in bad.reason()
+    off = checks.check_model(model, episodes, episodes)  # the default thresholds: the check is off
+    assert "multi_step" not in off.checked and "check_multi_step" not in off.row()

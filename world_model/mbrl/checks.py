@@ -19,6 +19,17 @@ collected, reading only frames, actions and the model:
   on held-out frames (the tail of each episode, which the fits never train on), over the error
   of copying the last frame, on the steps that move visibly (a pendulum held still is copied
   exactly, and no drawing beats that). It must be below 1.
+- ``multi_step`` (the learned dynamics over a longer horizon, where the task declares it:
+  :func:`task_thresholds`): the newest frame predicted 1 to ``k`` steps ahead (``k`` steps span
+  ``Thresholds.multi_step_time`` seconds) from every held-out observation, with the episode's real
+  actions, against the model's own chart drifting at the encoded velocity (no acceleration), on the
+  pairs that move visibly from the start (``Thresholds.multi_moving``). A task whose goal is held
+  (a cartpole's balanced pole moves under a pixel per step) gives ``one_step`` no visible step, so a
+  model whose dynamics learned no gravity and no input passes every other check; over a few tenths of
+  a second its prediction is no better than the drift (the figure, about 1 for such a model), while
+  the falling pole's accelerations make good dynamics beat it. It must be below
+  ``Thresholds.max_multi_step``, and the prediction must also beat copying the start frame
+  (``multi_step_copy``).
 - ``reward`` (the reward head): the mean squared error of the reward head's prediction of the real
   rewards on the held-out tails (encoded as the agent and the dream encode them), over the variance of
   the real rewards it was fitted on. The agent observes the real rewards, so this needs no true state.
@@ -46,6 +57,7 @@ instead (:func:`world_model.mbrl.collection.explorer`).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
@@ -59,14 +71,17 @@ from world_model.model.lagnetvip import LagNetViP
 from world_model.model.lagrangian import LagrangianDynamics
 
 __all__ = ["CheckResult", "Thresholds", "DEFAULT_THRESHOLDS", "check_model", "check_chart", "split_held_out",
-           "split_episodes", "CHECKS", "CHART_CHECKS", "HELD_OUT_CHECKS", "goal_gap", "goal_outside_data", "GoalGap",
+           "split_episodes", "task_thresholds", "GOAL_MULTI_STEP_TIME", "CHECKS", "CHART_CHECKS", "HELD_OUT_CHECKS",
+           "OPTIONAL_CHECKS", "goal_gap", "goal_outside_data", "GoalGap",
            "controller_goal", "episodes_task", "observed_task", "encoded_rewards"]
 
 #: The checks, in the order they are reported; the chart's come first (they need only the encoder and decoder).
 #: A fit that diverged fails ``"diverged"`` instead (see :func:`world_model.mbrl.fit.fit_checked`).
-CHECKS = ("coverage", "velocity", "one_step", "reward", "v_scale")
+CHECKS = ("coverage", "velocity", "one_step", "multi_step", "reward", "v_scale")
 #: The checks of every model (with held-out data); the others apply to Lagrangian angle models only.
-HELD_OUT_CHECKS = ("one_step", "reward")
+HELD_OUT_CHECKS = ("one_step", "multi_step", "reward")
+#: The checks that run only where the thresholds switch them on (:func:`task_thresholds`).
+OPTIONAL_CHECKS = ("multi_step",)
 CHART_CHECKS = ("coverage", "velocity")
 #: The share of each episode's observations held out for ``one_step`` (its tail), and the fewest held out.
 HELD_OUT_FRACTION = 0.1
@@ -100,6 +115,12 @@ class Thresholds:
         energy_time: see ``energy_lag``.
         max_goal_gap: :func:`goal_outside_data` holds when the goal is farther than this (rad, on every
             revolute joint's circle) from every encoded frame.
+        multi_step_time: the horizon of ``multi_step`` (s; 0: the check is off, as by default:
+            :func:`task_thresholds` switches it on for a task that declares a goal state).
+        max_multi_step: ``multi_step`` fails at or above this ratio to the chart's drift at constant
+            velocity (or at or above 1 times copying the start frame).
+        multi_moving: ``multi_step`` counts the (start, lag) pairs whose frame changes by more than this
+            (per-pixel mean squared change) from the start's.
     """
 
     max_gap: float = math.pi / 6
@@ -115,9 +136,25 @@ class Thresholds:
     v_scale_sigmas: float = 3.0
     energy_time: float = 0.25
     max_goal_gap: float = math.pi / 6
+    multi_step_time: float = 0.0
+    max_multi_step: float = 0.9
+    multi_moving: float = 1e-4
 
 
 DEFAULT_THRESHOLDS = Thresholds()
+#: ``multi_step``'s horizon (s) for a task that declares a goal state (:func:`task_thresholds`).
+GOAL_MULTI_STEP_TIME = 0.2
+
+
+def task_thresholds(task: Any, base: Thresholds = DEFAULT_THRESHOLDS) -> Thresholds:
+    """The thresholds of the loop's checks in ``task`` (a :class:`lagnet_envs.tasks.Task`): ``base``, with
+    ``multi_step`` switched on (``GOAL_MULTI_STEP_TIME``) where the task declares a ``goal_state``. Such a
+    goal is a state the controllers hold (a balanced pole), near which the frames change by under a pixel
+    per step and ``one_step`` sees no motion; a task without one (the pendulum's, the acrobot's) is
+    checked as before."""
+    if getattr(task, "goal_state", None) is None or base.multi_step_time > 0:
+        return base
+    return dataclasses.replace(base, multi_step_time=GOAL_MULTI_STEP_TIME)
 
 
 @dataclass(frozen=True)
@@ -159,6 +196,9 @@ class CheckResult:
             "velocity": f"{100 * f.get('spikes', 0):.1f} % of the encoded velocities jump (max "
                         f"{f.get('max_speed', 0):.0f} rad/s)",
             "one_step": f"one-step prediction is {f.get('one_step', float('nan')):.2f} x copying the last frame",
+            "multi_step": f"prediction up to {f.get('multi_step_steps', 0):.0f} steps ahead is "
+                          f"{f.get('multi_step', float('nan')):.2f} x the chart's drift at constant velocity and "
+                          f"{f.get('multi_step_copy', float('nan')):.2f} x copying the start frame",
             "reward": f"the reward head's held-out error is {f.get('reward', float('nan')):.2f} x the rewards' "
                       "variance",
             "v_scale": f"V is on {f.get('v_scale', float('nan')):.2f} x D's scale",
@@ -168,9 +208,10 @@ class CheckResult:
     def row(self) -> dict[str, Any]:
         """The columns of ``mbrl.csv`` (``check``: ``"pass"`` or the failed checks joined by ``+``)."""
         f = self.figures
+        optional = tuple(k for k in OPTIONAL_CHECKS if k in self.checked)  # their columns only where they ran
         return {"check": "pass" if self.passed else "+".join(self.failed),
-                **{f"check_{k}": float(f.get(k, float("nan"))) for k in ("coverage", "spikes", "one_step", "reward",
-                                                                          "v_scale", "goal_gap")}}
+                **{f"check_{k}": float(f.get(k, float("nan"))) for k in ("coverage", "spikes", "one_step", *optional,
+                                                                          "reward", "v_scale", "goal_gap")}}
 
 
 def split_held_out(episode: datasets.Dataset) -> tuple[datasets.Dataset, datasets.Dataset | None]:
@@ -324,6 +365,53 @@ def _one_step(model: LagNetViP, held_out: list[datasets.Dataset], th: Thresholds
     ratio = model_err / copy_err
     figures["one_step"] = ratio if math.isfinite(ratio) else float("inf")
     return math.isfinite(ratio) and ratio < th.max_one_step
+
+
+@torch.no_grad()
+def _multi_step(model: LagNetViP, held_out: list[datasets.Dataset], th: Thresholds, figures: dict[str, float]) -> bool:
+    """The newest frame predicted 1 to ``k`` steps ahead from every held-out observation (the episode's real
+    actions) against the model's own chart drifting at the encoded velocity (no acceleration) and against
+    copying the start's newest frame, on the pairs that move visibly (see the module docstring)."""
+    k_max = max(1, math.ceil(th.multi_step_time / model.config.dt - 1e-9))
+    figures["multi_step_steps"] = k_max
+    err = {"model": 0.0, "copy": 0.0, "drift": 0.0}
+    moving = 0
+    device = _device(model)
+    n, dt = model.config.q_dim, model.config.dt
+    for ep in held_out:
+        for i in range(len(ep)):
+            obs = torch.from_numpy(np.ascontiguousarray(ep.obs[i])).to(device)  # (T, 3, H, W)
+            acts = torch.from_numpy(np.ascontiguousarray(ep.actions[i])).float().reshape(len(obs) - 1, -1).to(device)
+            if len(obs) < 2:
+                continue
+            z, history = model.encode_window(obs[:-1])  # every start at once: (S, L), (S, 2, n)
+            for s in range(len(obs) - 1):
+                k = min(k_max, len(obs) - 1 - s)
+                zs = model.rollout(z[s : s + 1], acts[None, s : s + k])
+                pred = model.codec.decode_rollout(zs, history[s : s + 1])[0, 1:, -1]  # (k, H, W)
+                lags = torch.arange(1, k + 1, dtype=z.dtype, device=device)[:, None]
+                free = z[s : s + 1]
+                if model.angles:  # the chart's configuration at constant velocity
+                    drifting = torch.cat([free[:, :n] + lags * dt * free[:, n:], free[:, n:].expand(k, n)], dim=1)
+                    drift = model.codec.decode_rollout(torch.cat([free, drifting])[None], history[s : s + 1])[0, 1:, -1]
+                else:
+                    drift = pred
+                target = obs[s + 1 : s + 1 + k, -1].float() / 255.0
+                start = obs[s, -1].float() / 255.0
+                e_copy = (start - target).square().flatten(1).mean(1)
+                keep = e_copy > th.multi_moving
+                moving += int(keep.sum())
+                err["copy"] += float(e_copy[keep].sum())
+                err["model"] += float((pred - target).square().flatten(1).mean(1)[keep].sum())
+                err["drift"] += float((drift - target).square().flatten(1).mean(1)[keep].sum())
+    figures["multi_step_pairs"] = moving
+    if not moving:  # nothing moves visibly over the horizon either
+        figures.update(multi_step=float("nan"), multi_step_copy=float("nan"))
+        return True
+    ratio, copy = err["model"] / max(err["drift"], 1e-30), err["model"] / err["copy"]
+    figures["multi_step"] = ratio if math.isfinite(ratio) else float("inf")
+    figures["multi_step_copy"] = copy if math.isfinite(copy) else float("inf")
+    return math.isfinite(ratio) and ratio < th.max_multi_step and copy < 1.0
 
 
 def encoded_rewards(model: LagNetViP, episodes: list[datasets.Dataset]) -> tuple[torch.Tensor, torch.Tensor,
@@ -545,11 +633,14 @@ def check_model(model: LagNetViP, episodes: list[datasets.Dataset], held_out: li
             failed.append("velocity")
     if held_out and not _one_step(model, held_out, thresholds, figures):
         failed.append("one_step")
+    if held_out and thresholds.multi_step_time > 0 and not _multi_step(model, held_out, thresholds, figures):
+        failed.append("multi_step")
     if held_out and not _reward(model, episodes, held_out, thresholds, figures):
         failed.append("reward")
     if applies == CHECKS and not _energy_scale(model, enc, episodes, thresholds, figures):
         failed.append("v_scale")
     if applies == CHECKS:
         figures["goal_gap"] = _goal_gap(model, enc, controller_goal(model, episodes))
-    checked = tuple(c for c in applies if c not in HELD_OUT_CHECKS or held_out)
+    checked = tuple(c for c in applies if (c not in HELD_OUT_CHECKS or held_out)
+                    and (c not in OPTIONAL_CHECKS or thresholds.multi_step_time > 0))
     return CheckResult(figures, tuple(failed), checked)

@@ -261,7 +261,8 @@ def fit_checked(trainer: Trainer, episodes: list[datasets.Dataset], config: MBRL
                 thresholds: checks.Thresholds | None = None, explored: bool = False) -> FitOutcome:
     """Fit the model of ``trainer`` to ``episodes`` (all the run's real episodes) and check it; train on or
     restart a bounded number of times while it fails (see the module docstring). ``note(message)`` hears
-    each decision; ``thresholds`` default to :data:`~world_model.mbrl.checks.DEFAULT_THRESHOLDS`.
+    each decision.
+    ``thresholds`` default to :func:`~world_model.mbrl.checks.task_thresholds` of the run's task.
     ``explored``: the newest episodes explored where the data had no frames (a planner's
     :func:`~world_model.mbrl.collection.explorer`). The model's chart there was an extrapolation, and
     fine-tuning it rarely mends it, so a fresh model of the run's seed is fitted to all the data instead
@@ -272,7 +273,7 @@ def fit_checked(trainer: Trainer, episodes: list[datasets.Dataset], config: MBRL
     """
     from world_model.mbrl.collection import to_sequences
 
-    thresholds = checks.DEFAULT_THRESHOLDS if thresholds is None else thresholds
+    thresholds = checks.task_thresholds(config.task_class) if thresholds is None else thresholds
     heads, tails = checks.split_episodes(episodes)
     # real episodes show their own task's rewards alone: a model of several tasks leaves the others' unknown
     data = TensorData(to_sequences(heads, config.sequence_length, config.stride), tasks=trainer.model.tasks,
