@@ -14,8 +14,10 @@ import torch
 import world_model as wm
 from world_model import mbrl
 from world_model.mbrl import checks, fit
-from world_model.mbrl.collection import EpisodeRecorder
+from world_model.mbrl.collection import EpisodeRecorder, to_sequences
 from world_model.model.lagrangian import wrap_angle
+from world_model.training.data import TensorData
+from world_model.training.schedule import phase_plan
 from world_model.training.trainer import TrainingDiverged
 
 
@@ -473,3 +475,40 @@ def test_dynamics_without_acceleration_near_a_held_goal_fail_the_multi_step_chec
     assert "drift at constant velocity" in bad.reason()
     off = checks.check_model(model, episodes, episodes)  # the default thresholds: the check is off
     assert "multi_step" not in off.checked and "check_multi_step" not in off.row()
+
+
+def test_a_chart_that_does_not_draw_the_frames_motion_fails_explained() -> None:
+    model = wm.load_pretrained("cartpole")
+    episodes = _balance_episodes(3, 1)
+    th = checks.task_thresholds(mbrl.default_config("cartpole", task="balance").task_class)
+    assert th.max_unexplained == checks.GOAL_MAX_UNEXPLAINED > 0
+    good = checks.check_chart(model, episodes, thresholds=th)
+    assert good.passed and "explained" in good.checked and good.figures["unexplained"] < 0.05, good.figures
+    _scramble(model, lambda q: q.mean(dim=1, keepdim=True).expand_as(q))  # every frame drawn at the mean
+    still = checks.check_chart(model, episodes, thresholds=th)
+    assert still.failed == ("explained",) and still.chart_ok, still.figures
+    assert still.figures["unexplained"] > 0.3 and "of the frames' motion" in still.reason()
+    full = checks.check_model(model, episodes, episodes, thresholds=th)
+    assert "explained" in full.failed and "check_unexplained" in full.row()
+    assert "explained" not in checks.check_chart(model, episodes).checked  # off by default
+
+
+def test_an_auto_encoder_that_has_not_drawn_the_motion_trains_on_and_the_dynamics_still_train() -> None:
+    """A chart failing ``explained`` alone extends the auto-encoder phase while it improves; then the dynamics
+    train on it (it does not jump, unlike a chart failing ``coverage`` or ``velocity``)."""
+    config = mbrl.default_config("cartpole", "tiny", actor="planner", task="balance")
+    model = fit.fresh_model(config)
+    trainer = fit.new_trainer(model)
+    data = TensorData(to_sequences(_balance_episodes(2, 2), config.sequence_length, config.stride),
+                      tasks=model.tasks, observed="balance")
+    figures = iter([0.9, 0.6, 0.55])  # improves once by 20 %, then no more
+
+    def chart():
+        return checks.CheckResult({"coverage": 1.0, "spikes": 0.0, "unexplained": next(figures)}, ("explained",),
+                                  ("coverage", "velocity", "explained"))
+
+    notes: list[str] = []
+    losses = fit.train_model(trainer, data, config, 0, fresh=True, chart=chart, note=notes.append)
+    planned = dict(phase_plan(model.run_config.train, config.initial_model_steps))["ae"]
+    assert losses["ae_steps"] == 3 * planned
+    assert np.isfinite(losses["total"]) and "training the auto-encoder on" in notes[0]

@@ -24,7 +24,8 @@ from world_model.training.data import TensorData, observed_targets, task_targets
 from world_model.training.trainer import fit_reward_scale
 
 #: Lenient checks: the tiny models fail the real ones (a restart each time), which only costs time here.
-LENIENT = checks.Thresholds(max_gap=2 * np.pi, spike=1e9, max_one_step=np.inf, v_scale=np.inf)
+LENIENT = checks.Thresholds(max_gap=2 * np.pi, spike=1e9, max_one_step=np.inf, v_scale=np.inf,
+                            max_unexplained=np.inf, max_multi_step=np.inf, max_multi_step_copy=np.inf)
 
 
 def _rows(out: Path) -> list[dict[str, str]]:
@@ -71,6 +72,31 @@ def test_tiny_loop_runs_and_resumes_exactly(system, task, actor, extra, tmp_path
     assert (tmp_path / "resumed" / "mbrl.csv").read_text() == (tmp_path / "full" / "mbrl.csv").read_text()
     ta, tb = _tensors(full.model_path), _tensors(tmp_path / "resumed" / "model.safetensors")
     assert ta.keys() == tb.keys() and all(np.array_equal(ta[k], tb[k]) for k in ta)
+
+
+def test_a_planner_whose_model_fails_the_multi_step_check_does_not_act(tmp_path: Path, monkeypatch) -> None:
+    """A balance run whose first model predicts near the goal no better than no dynamics: its second
+    iteration collects random actions, says so, and the run resumes exactly."""
+    monkeypatch.setattr(checks, "DEFAULT_THRESHOLDS", LENIENT)
+    real_check = checks.check_model
+
+    def check_model(model, episodes, held_out, *, thresholds):
+        result = real_check(model, episodes, held_out, thresholds=thresholds)
+        assert "explained" in result.checked  # the task declares its goal (40 steps hold out no episode)
+        return checks.CheckResult(result.figures, ("multi_step",), result.checked)
+
+    monkeypatch.setattr(checks, "check_model", check_model)
+    config = mbrl.default_config("cartpole", "tiny", actor="planner", task="balance", eval_episodes=0)
+    said: list[str] = []
+    monkeypatch.setattr("world_model.mbrl.loop._say", said.append)
+    mbrl.run(config, tmp_path / "full", progress=True)
+    rows = _rows(tmp_path / "full")
+    assert [r["collect_policy"] for r in rows] == ["random", "unchecked"]
+    assert [r["check"] for r in rows] == ["multi_step", "multi_step"]
+    assert any("failed its multi_step check; this iteration's episodes take random actions" in m for m in said)
+    mbrl.run(config, tmp_path / "resumed", progress=False, stop_after=1)
+    mbrl.run(config, tmp_path / "resumed", resume=True, progress=False)
+    assert (tmp_path / "resumed" / "mbrl.csv").read_text() == (tmp_path / "full" / "mbrl.csv").read_text()
 
 
 def test_an_unknown_task_names_the_field() -> None:

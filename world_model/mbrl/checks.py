@@ -15,6 +15,15 @@ collected, reading only frames, actions and the model:
   acceleration times ``dt`` per step, so an encoded velocity that leaves its neighbours' mean by
   far more than the data's typical step does is a chart's jump. The figure is the fraction of
   such spikes.
+- ``explained`` (the chart draws the frames' motion, where the task declares it: :func:`task_thresholds`):
+  the frames' deviations from their mean image against the drawings' deviations from theirs (each frame
+  drawn from its encoded configuration): the mean squared difference over the frames' own mean squared
+  deviation. Frames that differ by about a pixel (a pole balanced within 12 degrees at 32 x 32) are
+  drawn well by the learned background alone, so the reconstruction error alone looks small; a chart
+  that has not yet learnt the motion draws it shrunk and noisy (coordinates that follow the true ones
+  with slopes 0.3-0.5, docs/experiments.md). The auto-encoder phase trains on while it fails
+  (:func:`world_model.mbrl.fit.train_model`); unlike ``coverage`` and ``velocity`` it does not stop the
+  dynamics from training.
 - ``one_step`` (prediction): the mean squared error of the newest frame predicted one step ahead
   on held-out frames (the tail of each episode, which the fits never train on), over the error
   of copying the last frame, on the steps that move visibly (a pendulum held still is copied
@@ -29,7 +38,8 @@ collected, reading only frames, actions and the model:
   a second its prediction is no better than the drift (the figure, about 1 for such a model), while
   the falling pole's accelerations make good dynamics beat it. It must be below
   ``Thresholds.max_multi_step``, and the prediction must also beat copying the start frame
-  (``multi_step_copy``).
+  (``multi_step_copy``). A planner run does not act with a model that fails it
+  (:data:`world_model.mbrl.collection.PLANNER_CHECKS`).
 - ``reward`` (the reward head): the mean squared error of the reward head's prediction of the real
   rewards on the held-out tails (encoded as the agent and the dream encode them), over the variance of
   the real rewards it was fitted on. The agent observes the real rewards, so this needs no true state.
@@ -77,11 +87,11 @@ __all__ = ["CheckResult", "Thresholds", "DEFAULT_THRESHOLDS", "check_model", "ch
 
 #: The checks, in the order they are reported; the chart's come first (they need only the encoder and decoder).
 #: A fit that diverged fails ``"diverged"`` instead (see :func:`world_model.mbrl.fit.fit_checked`).
-CHECKS = ("coverage", "velocity", "one_step", "multi_step", "reward", "v_scale")
+CHECKS = ("coverage", "velocity", "explained", "one_step", "multi_step", "reward", "v_scale")
 #: The checks of every model (with held-out data); the others apply to Lagrangian angle models only.
 HELD_OUT_CHECKS = ("one_step", "multi_step", "reward")
 #: The checks that run only where the thresholds switch them on (:func:`task_thresholds`).
-OPTIONAL_CHECKS = ("multi_step",)
+OPTIONAL_CHECKS = ("explained", "multi_step")
 CHART_CHECKS = ("coverage", "velocity")
 #: The share of each episode's observations held out for ``one_step`` (its tail), and the fewest held out.
 HELD_OUT_FRACTION = 0.1
@@ -115,10 +125,13 @@ class Thresholds:
         energy_time: see ``energy_lag``.
         max_goal_gap: :func:`goal_outside_data` holds when the goal is farther than this (rad, on every
             revolute joint's circle) from every encoded frame.
+        max_unexplained: ``explained`` fails at or above this share of the frames' motion that the chart
+            does not draw (0: the check is off, as by default).
         multi_step_time: the horizon of ``multi_step`` (s; 0: the check is off, as by default:
             :func:`task_thresholds` switches it on for a task that declares a goal state).
         max_multi_step: ``multi_step`` fails at or above this ratio to the chart's drift at constant
-            velocity (or at or above 1 times copying the start frame).
+            velocity, or at or above ``max_multi_step_copy`` times copying the start frame.
+        max_multi_step_copy: see ``max_multi_step``.
         multi_moving: ``multi_step`` counts the (start, lag) pairs whose frame changes by more than this
             (per-pixel mean squared change) from the start's.
     """
@@ -136,25 +149,32 @@ class Thresholds:
     v_scale_sigmas: float = 3.0
     energy_time: float = 0.25
     max_goal_gap: float = math.pi / 6
+    max_unexplained: float = 0.0
     multi_step_time: float = 0.0
     max_multi_step: float = 0.9
+    max_multi_step_copy: float = 1.0
     multi_moving: float = 1e-4
 
 
 DEFAULT_THRESHOLDS = Thresholds()
-#: ``multi_step``'s horizon (s) for a task that declares a goal state (:func:`task_thresholds`).
+#: ``multi_step``'s horizon (s) and ``explained``'s bound for a task that declares a goal state
+#: (:func:`task_thresholds`).
 GOAL_MULTI_STEP_TIME = 0.2
+GOAL_MAX_UNEXPLAINED = 0.1
 
 
-def task_thresholds(task: Any, base: Thresholds = DEFAULT_THRESHOLDS) -> Thresholds:
+def task_thresholds(task: Any, base: Thresholds | None = None) -> Thresholds:
     """The thresholds of the loop's checks in ``task`` (a :class:`lagnet_envs.tasks.Task`): ``base``, with
-    ``multi_step`` switched on (``GOAL_MULTI_STEP_TIME``) where the task declares a ``goal_state``. Such a
-    goal is a state the controllers hold (a balanced pole), near which the frames change by under a pixel
-    per step and ``one_step`` sees no motion; a task without one (the pendulum's, the acrobot's) is
-    checked as before."""
-    if getattr(task, "goal_state", None) is None or base.multi_step_time > 0:
+    ``explained`` (``GOAL_MAX_UNEXPLAINED``) and ``multi_step`` (``GOAL_MULTI_STEP_TIME``) switched on where
+    the task declares a ``goal_state`` and ``base`` leaves them off. Such a goal is a state the controllers
+    hold (a balanced pole), near which the frames change by under a pixel per step: the chart must
+    resolve that, and ``one_step`` sees no motion. A task without one (the pendulum's, the acrobot's) is
+    checked as before. ``base`` None: :data:`DEFAULT_THRESHOLDS`."""
+    base = DEFAULT_THRESHOLDS if base is None else base
+    if getattr(task, "goal_state", None) is None:
         return base
-    return dataclasses.replace(base, multi_step_time=GOAL_MULTI_STEP_TIME)
+    return dataclasses.replace(base, max_unexplained=base.max_unexplained or GOAL_MAX_UNEXPLAINED,
+                               multi_step_time=base.multi_step_time or GOAL_MULTI_STEP_TIME)
 
 
 @dataclass(frozen=True)
@@ -195,6 +215,8 @@ class CheckResult:
                         "data has frames",
             "velocity": f"{100 * f.get('spikes', 0):.1f} % of the encoded velocities jump (max "
                         f"{f.get('max_speed', 0):.0f} rad/s)",
+            "explained": f"the chart does not draw {100 * f.get('unexplained', float('nan')):.0f} % of the frames' "
+                         "motion about their mean image",
             "one_step": f"one-step prediction is {f.get('one_step', float('nan')):.2f} x copying the last frame",
             "multi_step": f"prediction up to {f.get('multi_step_steps', 0):.0f} steps ahead is "
                           f"{f.get('multi_step', float('nan')):.2f} x the chart's drift at constant velocity and "
@@ -208,10 +230,11 @@ class CheckResult:
     def row(self) -> dict[str, Any]:
         """The columns of ``mbrl.csv`` (``check``: ``"pass"`` or the failed checks joined by ``+``)."""
         f = self.figures
-        optional = tuple(k for k in OPTIONAL_CHECKS if k in self.checked)  # their columns only where they ran
+        ran = set(self.checked)  # the optional checks' columns only where they ran
+        names = ("coverage", "spikes", *(("unexplained",) if "explained" in ran else ()), "one_step",
+                 *(("multi_step",) if "multi_step" in ran else ()), "reward", "v_scale", "goal_gap")
         return {"check": "pass" if self.passed else "+".join(self.failed),
-                **{f"check_{k}": float(f.get(k, float("nan"))) for k in ("coverage", "spikes", "one_step", *optional,
-                                                                          "reward", "v_scale", "goal_gap")}}
+                **{f"check_{k}": float(f.get(k, float("nan"))) for k in names}}
 
 
 def split_held_out(episode: datasets.Dataset) -> tuple[datasets.Dataset, datasets.Dataset | None]:
@@ -319,6 +342,21 @@ def _coverage(model: LagNetViP, enc: _Encoded, th: Thresholds, figures: dict[str
     return ok
 
 
+def _explained(model: LagNetViP, enc: _Encoded, th: Thresholds, figures: dict[str, float]) -> bool:
+    """How much of the frames' motion the chart does not draw (see the module docstring): the mean squared
+    difference of each frame's and its drawing's deviations from their means over the data, over the mean
+    squared deviation of the frames (0: every change of the frames drawn; 1: a chart that draws them all
+    alike). A static error of the drawing (a template slightly off) cancels in the difference."""
+    frames = torch.cat(enc.frames)
+    drawn = torch.cat([model.codec.decode_configurations(q[None].to(x.device))[0]
+                       for q, x in zip(enc.q, enc.frames, strict=True)])
+    moved = frames - frames.mean(0)
+    variance = float(moved.square().mean())
+    ratio = float((moved - (drawn - drawn.mean(0))).square().mean()) / max(variance, 1e-12)
+    figures["unexplained"] = ratio if math.isfinite(ratio) else float("inf")
+    return math.isfinite(ratio) and ratio < th.max_unexplained
+
+
 def _velocity(model: LagNetViP, enc: _Encoded, th: Thresholds, figures: dict[str, float]) -> bool:
     n = model.config.q_dim
     residuals = [qd[1:-1] - 0.5 * (qd[:-2] + qd[2:]) for qd in (z[:, n:] for z in enc.z) if len(qd) >= 3]
@@ -411,7 +449,7 @@ def _multi_step(model: LagNetViP, held_out: list[datasets.Dataset], th: Threshol
     ratio, copy = err["model"] / max(err["drift"], 1e-30), err["model"] / err["copy"]
     figures["multi_step"] = ratio if math.isfinite(ratio) else float("inf")
     figures["multi_step_copy"] = copy if math.isfinite(copy) else float("inf")
-    return math.isfinite(ratio) and ratio < th.max_multi_step and copy < 1.0
+    return math.isfinite(ratio) and ratio < th.max_multi_step and copy < th.max_multi_step_copy
 
 
 def encoded_rewards(model: LagNetViP, episodes: list[datasets.Dataset]) -> tuple[torch.Tensor, torch.Tensor,
@@ -593,15 +631,20 @@ def _applies(model: LagNetViP) -> tuple[str, ...]:
 @torch.no_grad()
 def check_chart(model: LagNetViP, episodes: list[datasets.Dataset], *,
                 thresholds: Thresholds = DEFAULT_THRESHOLDS) -> CheckResult:
-    """The chart's checks alone (``coverage``, ``velocity``): what an auto-encoder phase must reach
-    before the dynamics train on its encodings. A model without an angle chart passes (nothing applies)."""
+    """The chart's checks alone (``coverage``, ``velocity``, and ``explained`` where the thresholds switch it
+    on): what an auto-encoder phase trains towards; the dynamics never train on a chart that fails
+    ``coverage`` or ``velocity`` (:attr:`CheckResult.chart_ok`). A model without an angle chart passes
+    (nothing applies)."""
     if not _applies(model) == CHECKS:
         return CheckResult({}, (), ())
     enc = _Encoded(model, episodes)
     figures: dict[str, float] = {}
+    explained = thresholds.max_unexplained > 0
     failed = [name for name, ok in (("coverage", _coverage(model, enc, thresholds, figures)),
-                                    ("velocity", _velocity(model, enc, thresholds, figures))) if not ok]
-    return CheckResult(figures, tuple(failed), CHART_CHECKS)
+                                    ("velocity", _velocity(model, enc, thresholds, figures)),
+                                    ("explained", _explained(model, enc, thresholds, figures) if explained else True))
+              if not ok]
+    return CheckResult(figures, tuple(failed), CHART_CHECKS + (("explained",) if explained else ()))
 
 
 @torch.no_grad()
@@ -631,6 +674,8 @@ def check_model(model: LagNetViP, episodes: list[datasets.Dataset], held_out: li
             failed.append("coverage")
         if not _velocity(model, enc, thresholds, figures):
             failed.append("velocity")
+        if thresholds.max_unexplained > 0 and not _explained(model, enc, thresholds, figures):
+            failed.append("explained")
     if held_out and not _one_step(model, held_out, thresholds, figures):
         failed.append("one_step")
     if held_out and thresholds.multi_step_time > 0 and not _multi_step(model, held_out, thresholds, figures):
@@ -641,6 +686,6 @@ def check_model(model: LagNetViP, episodes: list[datasets.Dataset], held_out: li
         failed.append("v_scale")
     if applies == CHECKS:
         figures["goal_gap"] = _goal_gap(model, enc, controller_goal(model, episodes))
-    checked = tuple(c for c in applies if (c not in HELD_OUT_CHECKS or held_out)
-                    and (c not in OPTIONAL_CHECKS or thresholds.multi_step_time > 0))
+    on = {"explained": thresholds.max_unexplained > 0, "multi_step": thresholds.multi_step_time > 0}
+    checked = tuple(c for c in applies if (c not in HELD_OUT_CHECKS or held_out) and on.get(c, True))
     return CheckResult(figures, tuple(failed), checked)

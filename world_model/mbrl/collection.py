@@ -17,7 +17,7 @@ from world_model.mbrl.config import EVAL_SEED, MBRLConfig, MBRLConfigError, stag
 from world_model.model.lagnetvip import LagNetViP
 
 __all__ = ["EpisodeRecorder", "Collected", "collect", "evaluate_agent", "to_sequences", "planner", "explorer",
-           "Explorer", "check_planner", "EXPLORE_SPEEDUP"]
+           "Explorer", "check_planner", "EXPLORE_SPEEDUP", "PLANNER_CHECKS"]
 
 #: An exploring episode pumps only below this multiple of the fastest encoded speed of the data so far.
 EXPLORE_SPEEDUP = 2.0
@@ -180,15 +180,25 @@ def check_planner(config: MBRLConfig) -> None:
         env.close()
 
 
+#: The checks whose failure means the planner's model cannot be trusted near its goal: a planner run
+#: collects random actions instead (``collect_policy`` ``"unchecked"``).
+PLANNER_CHECKS = ("multi_step",)
+
+
 def _actor(model: LagNetViP, agent, config: MBRLConfig, seed: int, *, trained: bool, deterministic: bool,
-           explore: float | None = None, bound: float | None = None):
+           explore: float | None = None, bound: float | None = None, unchecked: bool = False):
     """The real env and ``policy(obs)`` of the actor, with its ``start(seed)`` to call at each episode
     and its name: the planner on pixels (once the model is ``trained``; the :func:`explorer` up to
     the speed ``explore`` if that is given), the agent (stochastic unless ``deterministic``) on encoded
     latents, braking beyond the dream's ``bound`` (:class:`BoundedAgent`), or uniform random actions
     before there is either, or while the model admits no planner (its linearisation at the goal is not
     stabilisable, so no LQR gain exists: ``"unplannable"``, random actions, which bring the data that
-    the next fit needs)."""
+    the next fit needs), or while the model failed one of :data:`PLANNER_CHECKS` (``unchecked``: its
+    dynamics near the goal predict no better than no dynamics at all; ``"unchecked"``, random actions)."""
+    if config.actor == "planner" and trained and unchecked:
+        env, recorder = _real_env(model, config)
+        env.action_space.seed(seed)
+        return env, recorder, (lambda obs: env.action_space.sample()), (lambda s: None), "unchecked"
     if config.actor == "planner" and trained:
         env = EpisodeRecorder(gym.make(config.env_id))
         try:
@@ -271,20 +281,23 @@ class BoundedAgent:
 
 
 def collect(model: LagNetViP, agent, config: MBRLConfig, iteration: int, *,
-            explore: float | None = None, bound: float | None = None) -> Collected:
+            explore: float | None = None, bound: float | None = None, failed: tuple[str, ...] = ()) -> Collected:
     """Real episodes with the actor (the agent's stochastic actions, or the planner; uniform random
     before there is either): ``initial_episodes`` in iteration 0, ``episodes`` later, or
     ``real_steps`` steps in every iteration if that is set. ``explore`` (a speed, rad/s): a planner run's
     episodes are the :func:`explorer`'s, pumping below that speed (ignored for an agent, or before there
-    is a model). ``bound``: the divergence bound of the dream the agent trained in (it brakes beyond it)."""
+    is a model). ``bound``: the divergence bound of the dream the agent trained in (it brakes beyond it).
+    ``failed``: the checks the model failed; a planner whose model failed one of :data:`PLANNER_CHECKS`
+    does not act (random actions, ``"unchecked"``)."""
     from stable_baselines3.common.utils import set_random_seed
 
     seed = stage_seed(config.seed, iteration, "collect")
     set_random_seed(seed)  # SB3 samples its stochastic actions from torch's global generator
     trained = iteration > 0 or bool(config.checkpoint)
     explore = explore if config.actor == "planner" and trained else None
+    unchecked = bool(set(failed) & set(PLANNER_CHECKS)) and explore is None  # exploring mends what no fit can
     env, recorder, policy, start, source = _actor(model, agent, config, seed, trained=trained, deterministic=False,
-                                                  explore=explore, bound=bound)
+                                                  explore=explore, bound=bound, unchecked=unchecked)
     episodes = config.initial_episodes if iteration == 0 else config.episodes
     rng = np.random.default_rng(seed)
     out: list[datasets.Dataset] = []

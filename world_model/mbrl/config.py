@@ -280,7 +280,8 @@ def default_config(system: str | None = None, size: str = "default", **overrides
     last episode cut short. ``size="default"`` (the pendulum target) or ``"tiny"`` (tests: the tiny
     model preset, one episode or :data:`TINY_STEPS` steps per iteration, tiny budgets). A planner run
     (``actor="planner"``) acts well after one fit: 4 iterations, the first of those episodes, the later
-    ones of half as many (2, 1, 1 and 1 pendulum episodes: 1,000 real steps)."""
+    ones of half as many (2, 1, 1 and 1 pendulum episodes: 1,000 real steps). A task that declares a
+    ``goal_state`` fits its fresh charts at the model preset's learning rate (``ae_lr`` 0)."""
     if size not in SIZES:
         raise MBRLConfigError("size", f"unknown {size!r}; expected one of {SIZES}")
     system = system if system is not None else MBRLConfig.system
@@ -294,6 +295,10 @@ def default_config(system: str | None = None, size: str = "default", **overrides
             base.update(iterations=4, episodes=max(1, episodes // 2))
         if task.terminates:  # episodes of unknown length (a random cartpole balance lasts ~20 steps)
             base.update(real_steps=ITERATION_STEPS)
+        if getattr(task, "goal_state", None) is not None:
+            # A goal held still (a balanced pole) gives frames that differ by about a pixel: at 1e-3 a
+            # fresh chart learns that motion about half as fast as at the preset's rate (docs/experiments.md)
+            base.update(ae_lr=0.0)
         try:
             base["sequence_length"] = preset(_shipped_preset(system)).data.horizon
         except ValueError:  # no shipped recipe: MBRLConfig says so (model_preset)

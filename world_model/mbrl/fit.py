@@ -18,7 +18,9 @@ until its chart passes the chart's checks (up to ``1 + AE_EXTENSIONS`` times its
 the dynamics never train on a chart that jumps. A model that fails the check trains on
 (``TRAIN_ON`` rounds of joint steps) while its chart is good, and restarts from a new
 initialisation of the run's seed (``MAX_RESTARTS`` times) when its chart is bad, its fit diverged,
-or training on did not help. A model whose reward head fails its check (``reward``: the held-out real
+or training on did not help (not when only the checks a task switches on fail, which want data that
+moves: :func:`_restart_mends`). A chart that fails only ``explained`` trains on in its auto-encoder
+phase, and the dynamics then train on it. A model whose reward head fails its check (``reward``: the held-out real
 rewards, of behaviour the head was not fitted on, are mispredicted) neither trains on nor restarts for
 it: the model the loop goes on with has its reward head refitted (:func:`refit_reward_head`, up to
 ``REWARD_REFITS`` times; ``mbrl.csv``'s ``model_reward_refits``): the
@@ -212,7 +214,7 @@ def train_model(trainer: Trainer, data: TensorData, config: MBRLConfig, iteratio
         result, before = chart(), result
         if not result.passed and not _improved(result, before):
             break
-    if not result.passed:  # the dynamics never train on a chart that jumps
+    if not result.chart_ok:  # the dynamics never train on a chart that jumps
         note(f"after {steps} auto-encoder steps {result.reason()}, and training on no longer helps")
         return {**dict.fromkeys(LOSS_NAMES, float("nan")), "skipped": skipped, "ae_steps": steps}
     losses = trainer.fit_plan(data, rest, batch_size=batch, seed=seed + 1)
@@ -222,7 +224,8 @@ def train_model(trainer: Trainer, data: TensorData, config: MBRLConfig, iteratio
 def _improved(after: checks.CheckResult, before: checks.CheckResult) -> bool:
     """Whether more auto-encoder steps moved the chart toward passing (a wider covered circle, fewer jumps)."""
     a, b = after.figures, before.figures
-    return a["coverage"] > b["coverage"] + 0.02 or a["spikes"] < 0.8 * b["spikes"]
+    drawn = "unexplained" in a and a["unexplained"] < 0.8 * b["unexplained"]
+    return a["coverage"] > b["coverage"] + 0.02 or a["spikes"] < 0.8 * b["spikes"] or drawn
 
 
 @dataclass
@@ -250,6 +253,15 @@ def _usable(result: checks.CheckResult) -> bool:
     """Whether nothing but the reward head failed: its refits are its remedy (neither training on nor a new
     initialisation fits a head better than refitting it), and a head still off is reported and used."""
     return not set(result.failed) - {"reward"}
+
+
+def _restart_mends(result: checks.CheckResult) -> bool:
+    """Whether a new initialisation may mend what failed: a chart, a fit that diverged, the potential's scale.
+    The checks a task switches on (:data:`~world_model.mbrl.checks.OPTIONAL_CHECKS`: a chart that has not yet
+    drawn the frames' motion, dynamics that predict no better than none near a held goal) fail for want of
+    data that moves, which the same data from another initialisation does not bring: such a model is trained
+    on, then used (a planner does not act with it: :data:`~world_model.mbrl.collection.PLANNER_CHECKS`)."""
+    return bool(set(result.failed) - {"reward", *checks.OPTIONAL_CHECKS})
 
 
 def _diverged(error: TrainingDiverged) -> checks.CheckResult:
@@ -303,7 +315,7 @@ def fit_checked(trainer: Trainer, episodes: list[datasets.Dataset], config: MBRL
             losses = train_model(trainer, data, config, iteration, fresh=fresh, chart=chart, note=note,
                                  attempt=attempt)
             ae_steps = int(losses.pop("ae_steps"))
-            if charts and not charts[-1].passed:  # stopped before the dynamics: restart
+            if charts and not charts[-1].chart_ok:  # stopped before the dynamics: restart
                 result = charts[-1]
             else:
                 result = checks.check_model(model, heads, tails, thresholds=thresholds)
@@ -318,7 +330,7 @@ def fit_checked(trainer: Trainer, episodes: list[datasets.Dataset], config: MBRL
                 result = checks.check_model(model, heads, tails, thresholds=thresholds)
         except TrainingDiverged as e:
             result = _diverged(e)
-        if _usable(result) or not (can_restart and attempt < MAX_RESTARTS):
+        if _usable(result) or not (can_restart and attempt < MAX_RESTARTS) or not _restart_mends(result):
             break
         note(f"the model failed its check ({result.reason()}); restarting from a new initialisation "
              f"({attempt + 1} of {MAX_RESTARTS})")

@@ -91,7 +91,7 @@ from lagnet_envs import datasets
 from world_model.device import resolve_device
 from world_model.mbrl import checks
 from world_model.mbrl.agents import dream_bound, load_run_agent, save_run_agent, train_agent
-from world_model.mbrl.collection import EXPLORE_SPEEDUP, check_planner, collect, evaluate_agent
+from world_model.mbrl.collection import EXPLORE_SPEEDUP, PLANNER_CHECKS, check_planner, collect, evaluate_agent
 from world_model.mbrl.config import MBRLConfig
 from world_model.mbrl.fit import fit_checked, fresh_model, new_trainer, run_model_config
 from world_model.mbrl.outputs import check_committed_files, commit, derived_outputs, run_label
@@ -254,7 +254,11 @@ def _iteration(out: Path, config: MBRLConfig, st: _State, note, say=lambda messa
                 f"this iteration's episodes explore (full input, adding energy, until they reach the goal; below "
                 f"{explore:.1f} rad/s)")
     trained_in = st.history[-1].get("dream_bound") if st.history and st.agent is not None else None
-    got = collect(st.model, st.agent, config, k, explore=explore, bound=trained_in)
+    failed = tuple(st.history[-1]["check"].split("+")) if st.history else ()
+    if config.actor == "planner" and set(failed) & set(PLANNER_CHECKS) and explore is None:
+        say(f"mbrl iteration {k + 1}: the model failed its {'+'.join(failed)} check; this iteration's episodes "
+            "take random actions instead of the planner's")
+    got = collect(st.model, st.agent, config, k, explore=explore, bound=trained_in, failed=failed)
     data_files = list(st.files["data"])
     for e, ep in enumerate(got.episodes):
         name = episode_name(k, e)
