@@ -74,9 +74,10 @@ def test_tiny_loop_runs_and_resumes_exactly(system, task, actor, extra, tmp_path
     assert ta.keys() == tb.keys() and all(np.array_equal(ta[k], tb[k]) for k in ta)
 
 
-def test_a_planner_whose_model_fails_the_multi_step_check_does_not_act(tmp_path: Path, monkeypatch) -> None:
-    """A balance run whose first model predicts near the goal no better than no dynamics: its second
-    iteration collects random actions, says so, and the run resumes exactly."""
+def test_a_planner_whose_model_fails_the_multi_step_check_acts_in_every_second_episode(tmp_path: Path,
+                                                                                       monkeypatch) -> None:
+    """A balance run whose first model predicts near the goal no better than no dynamics: in its second
+    iteration every second episode takes random actions, it says so, and the run resumes exactly."""
     monkeypatch.setattr(checks, "DEFAULT_THRESHOLDS", LENIENT)
     real_check = checks.check_model
 
@@ -91,9 +92,13 @@ def test_a_planner_whose_model_fails_the_multi_step_check_does_not_act(tmp_path:
     monkeypatch.setattr("world_model.mbrl.loop._say", said.append)
     mbrl.run(config, tmp_path / "full", progress=True)
     rows = _rows(tmp_path / "full")
-    assert [r["collect_policy"] for r in rows] == ["random", "unchecked"]
+    assert [r["collect_policy"] for r in rows] == ["random", "planner+random"]
+    from lagnet_envs import datasets
+
+    second = [datasets.load(p) for p in sorted((tmp_path / "full" / "data").glob("real-001-*.npz"))]
+    assert len(second) >= 2 and {ep.meta["policy"] for ep in second} == {"planner+random"}
     assert [r["check"] for r in rows] == ["multi_step", "multi_step"]
-    assert any("failed its multi_step check; this iteration's episodes take random actions" in m for m in said)
+    assert any("failed its multi_step check; every second episode of this iteration takes random" in m for m in said)
     mbrl.run(config, tmp_path / "resumed", progress=False, stop_after=1)
     mbrl.run(config, tmp_path / "resumed", resume=True, progress=False)
     assert (tmp_path / "resumed" / "mbrl.csv").read_text() == (tmp_path / "full" / "mbrl.csv").read_text()

@@ -38,7 +38,7 @@ collected, reading only frames, actions and the model:
   a second its prediction is no better than the drift (the figure, about 1 for such a model), while
   the falling pole's accelerations make good dynamics beat it. It must be below
   ``Thresholds.max_multi_step``, and the prediction must also beat copying the start frame
-  (``multi_step_copy``). A planner run does not act with a model that fails it
+  (``multi_step_copy``). A planner run acts with a model that fails it in every second episode only
   (:data:`world_model.mbrl.collection.PLANNER_CHECKS`).
 - ``reward`` (the reward head): the mean squared error of the reward head's prediction of the real
   rewards on the held-out tails (encoded as the agent and the dream encode them), over the variance of

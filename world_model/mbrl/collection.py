@@ -180,8 +180,8 @@ def check_planner(config: MBRLConfig) -> None:
         env.close()
 
 
-#: The checks whose failure means the planner's model cannot be trusted near its goal: a planner run
-#: collects random actions instead (``collect_policy`` ``"unchecked"``).
+#: The checks whose failure means the planner's model cannot be trusted near its goal: every second
+#: episode of a planner run takes random actions instead (``collect_policy`` ``"planner+random"``).
 PLANNER_CHECKS = ("multi_step",)
 
 
@@ -193,12 +193,11 @@ def _actor(model: LagNetViP, agent, config: MBRLConfig, seed: int, *, trained: b
     latents, braking beyond the dream's ``bound`` (:class:`BoundedAgent`), or uniform random actions
     before there is either, or while the model admits no planner (its linearisation at the goal is not
     stabilisable, so no LQR gain exists: ``"unplannable"``, random actions, which bring the data that
-    the next fit needs), or while the model failed one of :data:`PLANNER_CHECKS` (``unchecked``: its
-    dynamics near the goal predict no better than no dynamics at all; ``"unchecked"``, random actions)."""
-    if config.actor == "planner" and trained and unchecked:
-        env, recorder = _real_env(model, config)
-        env.action_space.seed(seed)
-        return env, recorder, (lambda obs: env.action_space.sample()), (lambda s: None), "unchecked"
+    the next fit needs). While the model failed one of :data:`PLANNER_CHECKS` (``unchecked``: its dynamics
+    near the goal predict no better than no dynamics at all), every second episode of the planner takes
+    random actions instead (``"planner+random"``): the planner's episodes of such a model still last
+    longer than random ones and move more (a cartpole balance: 77-100 steps against ~16), but its
+    forces follow the state, and the random episodes show the motion under forces that do not."""
     if config.actor == "planner" and trained:
         env = EpisodeRecorder(gym.make(config.env_id))
         try:
@@ -207,7 +206,19 @@ def _actor(model: LagNetViP, agent, config: MBRLConfig, seed: int, *, trained: b
         except NotStabilisable:
             env.close()
         else:
-            return env, env, (lambda obs: ctrl.predict(obs)[0]), ctrl.reset, "planner"
+            if not unchecked:
+                return env, env, (lambda obs: ctrl.predict(obs)[0]), ctrl.reset, "planner"
+            env.action_space.seed(seed)
+            episode = [0]
+
+            def start(s: int) -> None:
+                episode[0] += 1
+                ctrl.reset(s)
+
+            def act(obs):  # the planner's episodes, and every second one random actions
+                return ctrl.predict(obs)[0] if episode[0] % 2 else env.action_space.sample()
+
+            return env, env, act, start, "planner+random"
     env, recorder = _real_env(model, config)
     if config.actor == "planner" and trained:
         env.action_space.seed(seed)
@@ -288,7 +299,7 @@ def collect(model: LagNetViP, agent, config: MBRLConfig, iteration: int, *,
     episodes are the :func:`explorer`'s, pumping below that speed (ignored for an agent, or before there
     is a model). ``bound``: the divergence bound of the dream the agent trained in (it brakes beyond it).
     ``failed``: the checks the model failed; a planner whose model failed one of :data:`PLANNER_CHECKS`
-    does not act (random actions, ``"unchecked"``)."""
+    acts in every second episode only (random actions in the others, ``"planner+random"``)."""
     from stable_baselines3.common.utils import set_random_seed
 
     seed = stage_seed(config.seed, iteration, "collect")

@@ -260,7 +260,8 @@ def _restart_mends(result: checks.CheckResult) -> bool:
     The checks a task switches on (:data:`~world_model.mbrl.checks.OPTIONAL_CHECKS`: a chart that has not yet
     drawn the frames' motion, dynamics that predict no better than none near a held goal) fail for want of
     data that moves, which the same data from another initialisation does not bring: such a model is trained
-    on, then used (a planner does not act with it: :data:`~world_model.mbrl.collection.PLANNER_CHECKS`)."""
+    on, then used (a planner acts with it in every second episode:
+    :data:`~world_model.mbrl.collection.PLANNER_CHECKS`)."""
     return bool(set(result.failed) - {"reward", *checks.OPTIONAL_CHECKS})
 
 

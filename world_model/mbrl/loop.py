@@ -256,8 +256,8 @@ def _iteration(out: Path, config: MBRLConfig, st: _State, note, say=lambda messa
     trained_in = st.history[-1].get("dream_bound") if st.history and st.agent is not None else None
     failed = tuple(st.history[-1]["check"].split("+")) if st.history else ()
     if config.actor == "planner" and set(failed) & set(PLANNER_CHECKS) and explore is None:
-        say(f"mbrl iteration {k + 1}: the model failed its {'+'.join(failed)} check; this iteration's episodes "
-            "take random actions instead of the planner's")
+        say(f"mbrl iteration {k + 1}: the model failed its {'+'.join(failed)} check; every second episode of "
+            "this iteration takes random actions instead of the planner's")
     got = collect(st.model, st.agent, config, k, explore=explore, bound=trained_in, failed=failed)
     data_files = list(st.files["data"])
     for e, ep in enumerate(got.episodes):
