@@ -89,11 +89,13 @@ PRESETS: dict[str, Config] = {
     # one (the pole); bodies combined by their maximum, as the renderer draws them; data under
     # the swing-up's continuous random forces with a weak pull to the rail's centre (which keeps
     # the cart in view), one reward and termination head per task (balance, swing-up); the force
-    # drives the cart only (`actuation="declared"`, so the pole moves through the coupling in D).
+    # drives the cart only (`actuation="declared"`, so the pole moves through the coupling in D);
+    # D, V and B do not read the cart's place on its level rail (`cyclic="declared"`).
     "cartpole": Config(
         "cartpole",
         system_model("cartpole", coordinates="angles", integrator="rk4", hidden=64, velocity="fitted",
-                     overlap="max-coverage", inertia_floor=0.01, actuation="declared", refine=3),
+                     overlap="max-coverage", inertia_floor=0.01, actuation="declared", cyclic="declared",
+                     refine=3),
         DataConfig(8_000, 10, "centred", task="swingup"),
         TrainConfig(epochs=20, batch_size=256, lr=3e-3, warmup_epochs=5, dynamics_warmup_epochs=15,
                     dynamics_lr=1e-3, grad_clip=1.0, rollout_starts=1, gamma=1.0, lr_decay=0.05, threads=1,
