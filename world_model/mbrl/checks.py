@@ -465,16 +465,16 @@ def encoded_rewards(model: LagNetViP, episodes: list[datasets.Dataset]) -> tuple
             obs = torch.from_numpy(np.ascontiguousarray(ep.obs[i][:-1])).to(device)  # (T - 1, 3, H, W)
             zs.append(model.encode_window(obs)[0])
             us.append(torch.from_numpy(np.ascontiguousarray(ep.actions[i])).float().reshape(len(obs), -1).to(device))
-            rewards = torch.from_numpy(np.ascontiguousarray(ep.rewards[i])).float().reshape(len(obs), -1)
-            rs.append(rewards[:, 0].to(device))  # the default task's
+        rs.append(_episode_rewards(ep).to(device))
     latent = model.config.latent_dim
     if not zs:
         return torch.zeros(0, latent), torch.zeros(0, model.config.action_dim), torch.zeros(0)
     return torch.cat(zs), torch.cat(us), torch.cat(rs)
 
 
-def _default_task_rewards(ep: datasets.Dataset) -> torch.Tensor:
-    """The real rewards of ``ep``'s steps (its default task's, the first column of per-task rewards): ``(S,)``."""
+def _episode_rewards(ep: datasets.Dataset) -> torch.Tensor:
+    """The real rewards of ``ep``'s steps, trajectory after trajectory (the first column of per-task
+    rewards: a loop's episode holds its own task's alone): ``(S,)``."""
     r = torch.from_numpy(np.ascontiguousarray(ep.rewards)).float()
     return r.reshape(r.shape[0] * r.shape[1], -1)[:, 0]
 
@@ -485,7 +485,7 @@ def _reward(model: LagNetViP, episodes: list[datasets.Dataset], held_out: list[d
     real rewards of ``episodes`` (what the head was fitted on)."""
     z, u, r = encoded_rewards(model, held_out)
     task = observed_task(model, held_out)
-    fitted = [_default_task_rewards(ep) for ep in episodes]
+    fitted = [_episode_rewards(ep) for ep in episodes]
     fitted = torch.cat(fitted) if fitted else torch.zeros(0)
     if not len(r) or len(fitted) < 2:
         figures["reward"] = float("nan")

@@ -41,13 +41,17 @@ def feature_dim(n: int, periodic: Periodic) -> int:
     return len(kinds[0]) + 2 * len(kinds[1])
 
 
+def _kept(xp, n: int, cyclic: tuple[int, ...], like: Array) -> Array:
+    """``(n,)``: 0 for the joints ``cyclic``, 1 for the others, in ``like``'s namespace and dtype."""
+    return 1 - eye(xp, n, like)[list(cyclic)].sum(0)
+
+
 def held_fixed(q: Array, cyclic: tuple[int, ...]) -> Array:
     """``q (..., n)`` with the joints ``cyclic`` held at 0: what networks that must not depend on
     them read (see :func:`features_and_derivatives`); ``q`` itself when ``cyclic`` is empty."""
     if not cyclic:
         return q
-    keep = 1 - eye(array_module(q), q.shape[-1], q)[list(cyclic)].sum(0)
-    return q * keep
+    return q * _kept(array_module(q), q.shape[-1], cyclic, q)
 
 
 def configuration_features(q: Array, periodic: Periodic, cyclic: tuple[int, ...] = ()) -> Array:
@@ -77,8 +81,8 @@ def features_and_derivatives(xp, q: Array, periodic: Periodic,
     the derivatives are 0: a network of ``x`` is constant along them."""
     if cyclic:
         b, n = q.shape
-        x, dx = features_and_derivatives(xp, held_fixed(q, cyclic), periodic)
-        keep = 1 - eye(xp, n, q)[list(cyclic)].sum(0)  # (n,)
+        keep = _kept(xp, n, cyclic, q)
+        x, dx = features_and_derivatives(xp, q * keep, periodic)
         return x, (dx.reshape(n, b, -1) * keep[:, None, None]).reshape(n * b, -1)
     b, n = q.shape
     kinds = _joint_kinds(periodic, n)
