@@ -24,6 +24,7 @@ from lagnet_envs import physics
 from lagnet_envs.physics import PRISMATIC, REVOLUTE
 from lagnet_envs.tasks import Task
 from world_model.control.base import EncoderFn, TaskScore
+from world_model.model.codec import latent_from_joint_observation
 from world_model.model.config import ModelConfig
 from world_model.model.coordinates import wrap_angle
 from world_model.model.lagnetvip import LagNetViP
@@ -131,18 +132,10 @@ def true_score(task: Task) -> TaskScore:
 def state_encoder(task: Task) -> EncoderFn:
     """The state observation of ``task``'s environment (``Task.observe``: per joint ``q`` if prismatic,
     ``(cos q, sin q)`` if revolute, then the velocities) -> the true latent ``(q, q_dot)``."""
-    joints = task.params.joints
+    revolute = tuple(joint != PRISMATIC for joint in task.params.joints)
 
     def encode(obs: np.ndarray, torques: Tensor) -> Tensor:
         o = torch.as_tensor(np.asarray(obs), dtype=torch.float32)
-        q, i = [], 0
-        for joint in joints:
-            if joint == PRISMATIC:
-                q.append(o[:, i])
-                i += 1
-            else:
-                q.append(torch.atan2(o[:, i + 1], o[:, i]))
-                i += 2
-        return torch.cat([torch.stack(q, dim=-1), o[:, i:]], dim=-1).to(torques.device)
+        return latent_from_joint_observation(o, revolute).to(torques.device)
 
     return encode

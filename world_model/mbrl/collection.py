@@ -14,6 +14,7 @@ from lagnet_envs import datasets
 from world_model.control.energy import EnergyController, NotStabilisable
 from world_model.dream.wrappers import EncodeObservation
 from world_model.mbrl.config import EVAL_SEED, MBRLConfig, MBRLConfigError, stage_seed
+from world_model.model.codec import latent_from_joint_observation
 from world_model.model.lagnetvip import LagNetViP
 
 __all__ = ["EpisodeRecorder", "Collected", "collect", "evaluate_agent", "to_sequences", "planner", "explorer",
@@ -234,18 +235,8 @@ def latent_from_observation(model: LagNetViP, obs: np.ndarray) -> np.ndarray:
     """The latent ``z = (q, q_dot)`` of a joint model's latent observation ``obs`` (per joint ``q``, or
     ``(cos q, sin q)`` for a revolute one, then ``q_dot``: :meth:`LagNetViP.latent_observation`'s
     layout); a euclidean model's observation is its latent."""
-    if not model.angles:
-        return np.asarray(obs, np.float64)
     obs = np.asarray(obs, np.float64)
-    q, at = [], 0
-    for revolute in model.codec.revolute:
-        if revolute:
-            q.append(np.arctan2(obs[..., at + 1], obs[..., at]))
-            at += 2
-        else:
-            q.append(obs[..., at])
-            at += 1
-    return np.concatenate([np.stack(q, axis=-1), obs[..., at:]], axis=-1)
+    return latent_from_joint_observation(obs, model.codec.revolute) if model.angles else obs
 
 
 class BoundedAgent:

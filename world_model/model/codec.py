@@ -33,7 +33,8 @@ from world_model.model.config import ModelConfig
 from world_model.model.coordinates import configuration_features, feature_dim, wrap_joints
 from world_model.model.joints import joint_layout
 
-__all__ = ["StackedFrameCodec", "JointCodec", "make_codec", "tanh_mlp", "joint_observation", "LossTerms"]
+__all__ = ["StackedFrameCodec", "JointCodec", "make_codec", "tanh_mlp", "joint_observation",
+           "latent_from_joint_observation", "LossTerms"]
 
 #: Frames encoded at a time without gradient: the first layer's activations of 256 frames (4 MB)
 #: stay in cache (26 us per frame here, against 47 us in chunks of 1,024 and 115 us in 4,096);
@@ -72,6 +73,22 @@ def joint_observation(z, revolute: tuple[bool, ...]):
         qk = q[..., k : k + 1]
         parts += [xp.cos(qk), xp.sin(qk)] if r else [qk]
     return xp.concatenate([*parts, qd], axis=-1)
+
+
+def latent_from_joint_observation(obs, revolute: tuple[bool, ...]):
+    """The inverse of :func:`joint_observation`: per joint ``q_k`` or ``(cos q_k, sin q_k)``, then
+    ``q_dot`` ``(..., w + n)`` -> ``z = (q, q_dot) (..., 2n)`` (an angle by ``atan2``). Tensors or
+    numpy arrays alike."""
+    xp = array_module(obs)
+    q, at = [], 0
+    for r in revolute:
+        if r:
+            q.append(xp.arctan2(obs[..., at + 1], obs[..., at]))
+            at += 2
+        else:
+            q.append(obs[..., at])
+            at += 1
+    return xp.concatenate([xp.stack(q, axis=-1), obs[..., at:]], axis=-1)
 
 
 class StackedFrameCodec(nn.Module):
