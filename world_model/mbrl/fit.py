@@ -125,10 +125,11 @@ def refit_reward_head(model: LagNetViP, episodes: list[datasets.Dataset], *, see
                       kept=lambda: "the reward head holds its last finite step's weights; nothing was saved")
     trainer.begin(steps)
     with torch.enable_grad():
-        for i in range(steps):
+        for step in range(steps):  # (``i`` is the task's column)
             idx = torch.randint(len(x), (min(REWARD_BATCH, len(x)),), generator=generator).to(x.device)
             loss = (head(x[idx]) - target[idx]).square().mean()
-            trainer.update((loss,), where=f"step {i + 1} of {steps} of the reward head's refit", names=("reward",))
+            trainer.update((loss,), where=f"step {step + 1} of {steps} of the reward head's refit",
+                           names=("reward",))
     trainer.check_weights("the reward head's refit")
     for p in params:
         p.grad = None
