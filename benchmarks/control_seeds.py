@@ -243,24 +243,33 @@ DQN_CARTPOLE = {"learning_rate": 2.3e-3, "batch_size": 64, "buffer_size": 100_00
 
 
 def dream_agent_method(algo: str, steps: int, *, system: str | None = None, task: str | None = None,
-                       **kwargs: Any) -> Callable[..., dict[str, Any]]:
+                       num_envs: int = 1, **kwargs: Any) -> Callable[..., dict[str, Any]]:
     """An SB3 ``algo`` trained for ``steps`` only in the dream of the shipped model of ``system`` (default:
     the benchmark's) on its latent, then evaluated on the real pixel env of ``task`` through the model's
-    encoder (:class:`~world_model.dream.wrappers.EncodeObservation`); ``kwargs`` over ``algo``'s defaults."""
+    encoder (:class:`~world_model.dream.wrappers.EncodeObservation`); ``kwargs`` over ``algo``'s defaults.
+    ``num_envs > 1``: that many dreams batched in one :class:`~world_model.dream.sb3.DreamVecEnv` (for an
+    on-policy ``algo``, whose ``n_steps`` is then per dream, as rl-baselines3-zoo's ``n_envs``)."""
 
     def run(benchmark: str, seed: int, episodes: int) -> dict[str, Any]:
+        from world_model.dream.sb3 import DreamVecEnv
         from world_model.dream.wrappers import EncodeObservation
 
         model = wm.load_pretrained(system or benchmark)
         extra = {} if task is None else {"task": task}
-        dream = gym.make("LagDream-v0", checkpoint=model, obs_type="latent", **extra)
+        if num_envs > 1:
+            dream = DreamVecEnv(num_envs, model, obs_type="latent", **extra)
+        else:
+            dream = gym.make("LagDream-v0", checkpoint=model, obs_type="latent", **extra)
         agent = _agent(algo, dream, seed, **kwargs)
+        cpu = time.process_time()
         agent.learn(total_timesteps=steps)
+        cpu = time.process_time() - cpu
         real = EncodeObservation(gym.make(real_env_id(model.config.system, task)), model)
         policy = lambda obs: agent.predict(obs, deterministic=True)[0]  # noqa: E731
         returns = episode_returns(real, policy, episode_seeds(seed, episodes))
         return {"returns": returns, "curve": [[0, float(np.mean(returns))]], "algo": algo, "dream_steps": steps,
-                "model_steps": model_steps(model), "task": task or ""}
+                "dream_envs": num_envs, "train_cpu_seconds": cpu, "model_steps": model_steps(model),
+                "task": task or ""}
 
     return run
 
@@ -349,6 +358,9 @@ METHODS: dict[str, dict[str, Callable[..., dict[str, Any]]]] = {
         "cem": controller_method("cem", system="cartpole", task="balance"),
         "ppo-pixel": pixel_ppo_method("cartpole", task="balance", steps=100_000),
         "dqn-dream": dream_agent_method("DQN", 50_000, system="cartpole", task="balance", **DQN_CARTPOLE),
+        # rl-baselines3-zoo's CartPole-v1 PPO: 8 envs x 32 steps per update, its 100,000-step budget.
+        "ppo-dream": dream_agent_method("PPO", 100_000, system="cartpole", task="balance", num_envs=8,
+                                        **{**PPO_CARTPOLE, "n_steps": 32}),
     },
     "cartpole-swingup": {
         "energy-analytic": analytic_method("energy", system="cartpole", task="swingup"),
@@ -399,7 +411,7 @@ def run_cell(system: str, method: str, seed: int, *, episodes: int, checkpoint: 
 
 
 #: What a result file may differ in between two runs of the same cell (timings, nothing else).
-TIMING_KEYS = ("wall_seconds", "ms_per_action", "mbrl_minutes")
+TIMING_KEYS = ("wall_seconds", "ms_per_action", "mbrl_minutes", "train_cpu_seconds")
 
 
 def result_text(result: dict[str, Any]) -> str:

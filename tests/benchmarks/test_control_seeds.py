@@ -382,3 +382,20 @@ def test_ppo_from_pixels_runs_on_the_cartpole(tmp_path: Path) -> None:
     assert r["algo"] == "PPO" and r["env"] == "LagCartPolePixel-v0" and r["task"] == "balance"
     assert len(r["returns"]) == 2 and all(1 <= x <= 500 for x in r["returns"])
     assert [p[0] for p in r["curve"]] == [51, 102, 153, 204, 255]
+
+
+def test_ppo_in_batched_dreams_runs_on_the_cartpole(monkeypatch) -> None:
+    """``dream_agent_method`` with ``num_envs``: the agent learns in one batched ``DreamVecEnv`` of that many
+    dreams (one PPO rollout of 4 x 16 steps here) and plays the balance's pixel env through the encoder."""
+    from world_model.dream.sb3 import DreamVecEnv
+
+    made = []
+    agent = cs._agent
+    monkeypatch.setattr(cs, "_agent", lambda algo, env, seed, **kw: made.append(env) or agent(algo, env, seed, **kw))
+    method = cs.dream_agent_method("PPO", 64, system="cartpole", task="balance", num_envs=4,
+                                   **{**cs.PPO_CARTPOLE, "n_steps": 16, "batch_size": 32, "n_epochs": 1})
+    r = method("cartpole-balance", 0, 2)
+    assert isinstance(made[0], DreamVecEnv) and made[0].num_envs == 4
+    assert made[0].get_attr("core")[0].obs_type == "latent" and made[0].get_attr("task")[0].name == "balance"
+    assert r["algo"] == "PPO" and r["dream_envs"] == 4 and r["dream_steps"] == 64 and r["task"] == "balance"
+    assert len(r["returns"]) == 2 and all(1 <= x <= 500 for x in r["returns"]) and r["train_cpu_seconds"] > 0
