@@ -52,7 +52,10 @@ The cartpole's tasks are benchmarks of their own, ``cartpole-balance`` (``lqr``,
 ``cartpole-swingup`` (``energy``, ``mppi-prior``): on the shipped model through its encoder on the pixel
 env, and as ``METHOD-analytic`` on the true physics (``world_model.control.analytic``) and the true
 reward on the state env, the reference (``mppi-analytic`` is MPPI with 512 samples x 60 steps); and
-``ppo-pixel`` (PPO with ``SmallCNN`` on each task's pixel env, 100,000 real steps).
+``ppo-pixel`` (PPO with ``SmallCNN`` on each task's pixel env, 100,000 real steps); for the balance also
+``dqn-dream`` (DQN, rl-baselines3-zoo's CartPole-v1 settings, 50,000 steps) and ``ppo-dream`` (PPO, its
+settings: 8 batched dreams x 32 steps per update, 100,000 steps), both only in the shipped model's dream
+on its latent, evaluated on the pixel env through its encoder.
 """
 
 from __future__ import annotations
