@@ -4,6 +4,7 @@ retries when it fails (world_model.mbrl.fit.fit_checked)."""
 from __future__ import annotations
 
 import csv
+import dataclasses
 from pathlib import Path
 
 import gymnasium as gym
@@ -475,6 +476,27 @@ def test_dynamics_without_acceleration_near_a_held_goal_fail_the_multi_step_chec
     assert "drift at constant velocity" in bad.reason()
     off = checks.check_model(model, episodes, episodes)  # the default thresholds: the check is off
     assert "multi_step" not in off.checked and "check_multi_step" not in off.row()
+
+
+def test_a_euclidean_model_is_held_to_copying_in_the_multi_step_check() -> None:
+    """A stacked-frame latent has no configuration that could drift at constant velocity, so its
+    ``multi_step`` compares the prediction with copying the start frame only (a comparison of the
+    prediction with itself would always read 1 and fail)."""
+    from world_model.model.lagnetvip import build
+    from world_model.model.presets import system_model
+
+    torch.manual_seed(0)
+    model = build(system_model("cartpole", hidden=16, head_hidden=8)).eval()  # euclidean, untrained
+    assert not model.angles
+    episodes = _balance_episodes(2, 1)
+    th = checks.task_thresholds(mbrl.default_config("cartpole", task="balance").task_class)
+    lenient = dataclasses.replace(th, max_multi_step_copy=np.inf)
+    result = checks.check_model(model, episodes, episodes, thresholds=lenient)
+    assert "multi_step" in result.checked and "multi_step" not in result.failed, result.figures
+    assert np.isnan(result.figures["multi_step"]) and np.isfinite(result.figures["multi_step_copy"])
+    copy = result.figures["multi_step_copy"]
+    strict = dataclasses.replace(th, max_multi_step_copy=copy * 0.5)
+    assert "multi_step" in checks.check_model(model, episodes, episodes, thresholds=strict).failed
 
 
 def test_a_chart_that_does_not_draw_the_frames_motion_fails_explained() -> None:

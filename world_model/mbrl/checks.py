@@ -38,7 +38,8 @@ collected, reading only frames, actions and the model:
   a second its prediction is no better than the drift (the figure, about 1 for such a model), while
   the falling pole's accelerations make good dynamics beat it. It must be below
   ``Thresholds.max_multi_step``, and the prediction must also beat copying the start frame
-  (``multi_step_copy``). A planner run acts with a model that fails it in every second episode only
+  (``multi_step_copy``); a stacked-frame (euclidean) latent has no configuration to drift, so for it
+  only ``multi_step_copy`` applies. A planner run acts with a model that fails it in every second episode only
   (:data:`world_model.mbrl.collection.PLANNER_CHECKS`).
 - ``reward`` (the reward head): the mean squared error of the reward head's prediction of the real
   rewards on the held-out tails (encoded as the agent and the dream encode them), over the variance of
@@ -432,8 +433,8 @@ def _multi_step(model: LagNetViP, held_out: list[datasets.Dataset], th: Threshol
                 if model.angles:  # the chart's configuration at constant velocity
                     drifting = torch.cat([free[:, :n] + lags * dt * free[:, n:], free[:, n:].expand(k, n)], dim=1)
                     drift = model.codec.decode_rollout(torch.cat([free, drifting])[None], history[s : s + 1])[0, 1:, -1]
-                else:
-                    drift = pred
+                else:  # a euclidean latent has no configuration to drift: only copying is the reference
+                    drift = None
                 target = obs[s + 1 : s + 1 + k, -1].float() / 255.0
                 start = obs[s, -1].float() / 255.0
                 e_copy = (start - target).square().flatten(1).mean(1)
@@ -441,15 +442,21 @@ def _multi_step(model: LagNetViP, held_out: list[datasets.Dataset], th: Threshol
                 moving += int(keep.sum())
                 err["copy"] += float(e_copy[keep].sum())
                 err["model"] += float((pred - target).square().flatten(1).mean(1)[keep].sum())
-                err["drift"] += float((drift - target).square().flatten(1).mean(1)[keep].sum())
+                if drift is not None:
+                    err["drift"] += float((drift - target).square().flatten(1).mean(1)[keep].sum())
     figures["multi_step_pairs"] = moving
     if not moving:  # nothing moves visibly over the horizon either
         figures.update(multi_step=float("nan"), multi_step_copy=float("nan"))
         return True
-    ratio, copy = err["model"] / max(err["drift"], 1e-30), err["model"] / err["copy"]
-    figures["multi_step"] = ratio if math.isfinite(ratio) else float("inf")
+    copy = err["model"] / err["copy"]
     figures["multi_step_copy"] = copy if math.isfinite(copy) else float("inf")
-    return math.isfinite(ratio) and ratio < th.max_multi_step and copy < th.max_multi_step_copy
+    copy_ok = math.isfinite(copy) and copy < th.max_multi_step_copy
+    if not model.angles:
+        figures["multi_step"] = float("nan")
+        return copy_ok
+    ratio = err["model"] / max(err["drift"], 1e-30)
+    figures["multi_step"] = ratio if math.isfinite(ratio) else float("inf")
+    return math.isfinite(ratio) and ratio < th.max_multi_step and copy_ok
 
 
 def encoded_rewards(model: LagNetViP, episodes: list[datasets.Dataset]) -> tuple[torch.Tensor, torch.Tensor,
