@@ -314,6 +314,32 @@ def test_a_scrambled_first_model_is_caught_and_restarted(monkeypatch, shipped, s
     assert out.row()["model_restarts"] == 1 and out.row()["check"] == "pass"
 
 
+def test_after_exploring_a_model_is_fine_tuned_first_and_restarted_only_if_it_fails(monkeypatch, shipped,
+                                                                                   split) -> None:
+    """The explorer's episodes lie where the model's chart was an extrapolation. The model that passed
+    before is fine-tuned on them first (an acrobot's: kept); only if it then fails its check is a new
+    initialisation fitted to all the data (a pendulum's, whose chart over the new arc stays wrong)."""
+    heads, _ = split
+    config = mbrl.default_config("pendulum", "tiny", actor="planner")
+    good = wm.load_pretrained("pendulum")
+    made = []
+
+    def fresh_model(config, *, iteration=0, attempt=0):
+        made.append((iteration, attempt))
+        return good
+
+    monkeypatch.setattr(fit, "fresh_model", fresh_model)
+    monkeypatch.setattr(fit, "train_model", lambda *args, **kwargs: {"total": 0.0, "skipped": 0, "ae_steps": 0})
+    notes: list[str] = []
+    kept = fit.fit_checked(fit.new_trainer(shipped), heads, config, 1, fresh=False, explored=True, note=notes.append)
+    assert made == [] and kept.model is shipped and kept.restarts == 0 and kept.check.passed
+    assert "fine-tuning the model on them" in notes[0]
+    monkeypatch.setattr(fit.Trainer, "fit_steps", lambda self, *args, **kwargs: {"total": 0.0, "skipped": 0})
+    _scramble(shipped, lambda q: 0.67 * q)  # its chart no longer follows the angle: training on cannot mend it
+    out = fit.fit_checked(fit.new_trainer(shipped), heads, config, 1, fresh=False, explored=True, note=notes.append)
+    assert made == [(1, 1)] and out.model is good and out.restarts == 1 and out.check.passed
+
+
 def test_a_restart_draws_a_new_initialisation_from_the_runs_seed() -> None:
     config = mbrl.default_config("pendulum", "tiny", actor="planner")
     first = [p.detach().clone() for p in fit.fresh_model(config).parameters()]

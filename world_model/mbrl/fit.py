@@ -28,7 +28,9 @@ head is a tanh network, so beyond the rewards it was fitted on it saturates, and
 to spin a pendulum faster than the first data did would be told by the dream that spinning pays as
 little as the slowest swing. A model that still fails is used, and the outcome says why; a fit
 that diverged in every attempt raises. After a planner's episodes explored where the data had no
-frames, the fit starts from a new initialisation (its old chart there was an extrapolation).
+frames, the model is fine-tuned and trained on like any other, and one that still fails its check
+restarts from a new initialisation (its old chart there was an extrapolation, which training on does
+not always mend).
 """
 
 from __future__ import annotations
@@ -278,9 +280,10 @@ def fit_checked(trainer: Trainer, episodes: list[datasets.Dataset], config: MBRL
     each decision.
     ``thresholds`` default to :func:`~world_model.mbrl.checks.task_thresholds` of the run's task.
     ``explored``: the newest episodes explored where the data had no frames (a planner's
-    :func:`~world_model.mbrl.collection.explorer`). The model's chart there was an extrapolation, and
-    fine-tuning it rarely mends it, so a fresh model of the run's seed is fitted to all the data instead
-    (counted in ``model_restarts``; a run from a checkpoint fine-tunes as before).
+    :func:`~world_model.mbrl.collection.explorer`). The model's chart there was an extrapolation: it is
+    fine-tuned and trained on first (a model that then passes is kept); if it still fails, a fresh model
+    of the run's seed is fitted to all the data (counted in ``model_restarts``; a run from a checkpoint
+    only fine-tunes).
 
     Raises:
         TrainingDiverged: every attempt's fit diverged (no usable model; the last committed iteration is kept).
@@ -297,11 +300,10 @@ def fit_checked(trainer: Trainer, episodes: list[datasets.Dataset], config: MBRL
     can_restart = not config.checkpoint
     train_on = ae_steps = 0
     losses: dict[str, float] = {}
-    first = 1 if explored and can_restart and not fresh else 0
-    if first:
-        note("the newest episodes explored where the data had no frames; fitting a new initialisation to all "
-             "the data")
-    for attempt in range(first, MAX_RESTARTS + 1):
+    if explored and can_restart and not fresh:
+        note("the newest episodes explored where the data had no frames; fine-tuning the model on them, "
+             "and fitting a new initialisation to all the data if it then fails its check")
+    for attempt in range(MAX_RESTARTS + 1):
         if attempt:  # on the device the loop placed the first model on
             device = next(trainer.model.parameters()).device
             model = fresh_model(config, iteration=iteration, attempt=attempt).to(device)
@@ -346,7 +348,7 @@ def fit_checked(trainer: Trainer, episodes: list[datasets.Dataset], config: MBRL
         reward_refits += 1
         result = checks.check_model(model, heads, tails, thresholds=thresholds)
     if result.failed == ("diverged",):
-        raise TrainingDiverged(f"the model's fit diverged in each of its {attempt + 1 - first} attempts; the last: "
+        raise TrainingDiverged(f"the model's fit diverged in each of its {attempt + 1} attempts; the last: "
                                f"{result.detail}")
     if not result.passed:
         note(f"the model still fails its check after {attempt} restarts and {train_on} rounds of training on "
