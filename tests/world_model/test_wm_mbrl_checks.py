@@ -13,6 +13,7 @@ import pytest
 import torch
 
 import world_model as wm
+from lagnet_envs import datasets
 from world_model import mbrl
 from world_model.mbrl import checks, fit
 from world_model.mbrl.collection import EpisodeRecorder, to_sequences
@@ -144,6 +145,27 @@ def test_a_refit_moves_the_reward_normalisation_to_the_data_keeping_the_heads_pr
         torch.testing.assert_close(shipped.reward(z, u), before, rtol=1e-4, atol=1e-4)
 
 
+def test_the_reward_check_of_constant_fitted_rewards_reads_the_spread_of_all_rewards(shipped, split) -> None:
+    """An acrobot pays -1 a step until its goal: episodes that never reached it have no reward variance,
+    and the held-out goal step's 0 would read as 1e10 x none. The spread of every real reward is the scale."""
+    heads, tails = split
+
+    def paid(ep, value: float, goal: bool = False):
+        rewards = np.full_like(ep.rewards, value)
+        if goal:
+            rewards[0, -1] = 0.0
+        return datasets.Dataset(ep.frames, ep.actions, rewards, ep.terminated, ep.states, meta=ep.meta)
+
+    figures: dict[str, float] = {}
+    ok = checks._reward(shipped, [paid(h, -1.0) for h in heads], [paid(t, -1.0, goal=True) for t in tails],
+                        checks.DEFAULT_THRESHOLDS, figures)
+    z, u, r = checks.encoded_rewards(shipped, [paid(t, -1.0, goal=True) for t in tails])
+    fitted = torch.cat([checks._episode_rewards(paid(h, -1.0)) for h in heads])
+    error = float((shipped.reward(z, u) - r).square().mean())
+    assert figures["reward"] == pytest.approx(error / float(torch.cat([fitted, r]).double().var()), rel=1e-4)
+    assert figures["reward"] < 1e6 and ok == (figures["reward"] < checks.DEFAULT_THRESHOLDS.max_reward_error)
+
+
 def test_a_model_whose_reward_head_fails_is_refitted_not_restarted(monkeypatch, shipped, split) -> None:
     heads, _ = split
     config = mbrl.default_config("pendulum", "tiny")
@@ -159,8 +181,6 @@ def test_a_model_whose_reward_head_fails_is_refitted_not_restarted(monkeypatch, 
 
 def test_a_chart_that_the_data_does_not_cover_is_not_failed(shipped) -> None:
     """Frames of small swings about the bottom leave most of the circle empty: so may the chart."""
-    from lagnet_envs import datasets
-
     data = datasets.generate("pendulum", 200, 40, policy="zero", init="wide", seed=0)
     off_bottom = np.abs(np.angle(np.exp(1j * (data.states[..., 0] - np.pi)))).max(1)
     keep = np.flatnonzero(off_bottom < 0.9)[:4]  # swings within 0.9 rad of the bottom (by the true state)
@@ -174,8 +194,6 @@ def test_a_chart_that_the_data_does_not_cover_is_not_failed(shipped) -> None:
 
 def _bottom_swings(limit: float = 0.9) -> list:
     """Episodes of small swings within ``limit`` rad of the bottom (chosen by the true state, for the test only)."""
-    from lagnet_envs import datasets
-
     data = datasets.generate("pendulum", 200, 40, policy="zero", init="wide", seed=0)
     off_bottom = np.abs(np.angle(np.exp(1j * (data.states[..., 0] - np.pi)))).max(1)
     keep = np.flatnonzero(off_bottom < limit)[:4]

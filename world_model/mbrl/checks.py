@@ -489,7 +489,9 @@ def _episode_rewards(ep: datasets.Dataset) -> torch.Tensor:
 def _reward(model: LagNetViP, episodes: list[datasets.Dataset], held_out: list[datasets.Dataset], th: Thresholds,
             figures: dict[str, float]) -> bool:
     """The reward head's mean squared error on the held-out tails' real rewards, over the variance of the
-    real rewards of ``episodes`` (what the head was fitted on)."""
+    real rewards of ``episodes`` (what the head was fitted on); where those are all the same (an acrobot's
+    -1 a step before any episode reached its goal), over the variance of every real reward, the tails'
+    included."""
     z, u, r = encoded_rewards(model, held_out)
     task = observed_task(model, held_out)
     fitted = [_episode_rewards(ep) for ep in episodes]
@@ -498,7 +500,9 @@ def _reward(model: LagNetViP, episodes: list[datasets.Dataset], held_out: list[d
         figures["reward"] = float("nan")
         return True
     error = float((model.reward(z, u, task=task) - r).square().mean())
-    variance = max(float(fitted.double().var()), 1e-12)
+    variance = float(fitted.double().var())
+    if variance < 1e-12:
+        variance = max(float(torch.cat([fitted, r.to(fitted)]).double().var()), 1e-12)
     ratio = error / variance
     figures["reward"] = ratio if math.isfinite(ratio) else float("inf")
     return math.isfinite(ratio) and ratio < th.max_reward_error
