@@ -300,8 +300,8 @@ def test_a_planner_loop_explores_when_its_goal_is_outside_the_data(monkeypatch, 
     assert [r["collect_policy"] for r in rows] == ["random", "planner", "planner"]
     assert [r["collect_explore"] for r in rows] == ["0", "1", "1"]
     assert asked == [1, 2] and made == [2 * 1.5, 2 * 1.5]
-    # after exploring, a new initialisation is fitted to all the data
-    assert [r["model_restarts"] for r in rows] == ["0", "1", "1"] and {r["model_train_on"] for r in rows} == {"0"}
+    # after exploring the model is fine-tuned first: passing its (lenient) check, it is kept
+    assert [r["model_restarts"] for r in rows] == ["0", "0", "0"] and {r["model_train_on"] for r in rows} == {"0"}
     from lagnet_envs import datasets
 
     assert datasets.load(tmp_path / "straight" / "data" / "real-001-00.npz").meta["explore"] is True
