@@ -432,7 +432,8 @@ class JointCodec(nn.Module):
         the encodings are fixed targets (the dynamics catch up). ``track > 0`` adds that weight
         times :meth:`tracking_pull` of the sequence's frames to ``L_ae``; ``lat_huber > 0`` makes
         ``L_lat``'s squares linear beyond that error; ``lat_max_speed > 0`` leaves out of ``L_lat``
-        the rollouts whose start velocity has a coordinate faster than that.
+        the rollouts whose start velocity has a coordinate faster than that; ``batch.trusted`` (when
+        set) leaves out the rollouts from a window with an untrusted frame and the steps onto one.
         """
         obs, actions = batch.obs, batch.actions
         b, t = obs.shape[:2]
@@ -482,12 +483,27 @@ class JointCodec(nn.Module):
                 sq = e.square() if lat_huber <= 0 else torch.where(e.abs() < lat_huber, e.square(),
                                                                    lat_huber * (2 * e.abs() - lat_huber))
                 err = sq.mean(-1)  # (B, s, K)
-                if plausible is None:
+                if plausible is None and batch.trusted is None:
                     lat = (err * valid).sum() / (b * valid.sum())
                 else:
-                    kept = valid * plausible.to(x.dtype)  # (B, s, K)
+                    kept = valid.expand(b, s, k)
+                    if plausible is not None:
+                        kept = kept * plausible.to(x.dtype)  # (B, s, K)
+                    if batch.trusted is not None:
+                        kept = kept * self._trusted_steps(batch.trusted, s, k).to(x.dtype)
                     lat = (err * kept).sum() / kept.sum().clamp_min(1.0)
         return ae, dyn, lat, self.latent_observation(z)
+
+    @staticmethod
+    def _trusted_steps(trusted: Tensor, s: int, k: int) -> Tensor:
+        """``(B, s, K)`` bool from ``trusted (B, T + 2)`` frames: step ``i`` of the rollout from
+        observation ``j`` counts if the three frames of its start window (``j .. j + 2``) and its target
+        frame (``j + i + 3``) are trusted; steps past the sequence's end are False (``valid`` drops them)."""
+        b, f = trusted.shape
+        start = torch.stack([trusted[:, j : j + 3].all(-1) for j in range(s)], 1)  # (B, s)
+        padded = torch.cat([trusted, trusted.new_zeros(b, s + k)], 1)
+        target = torch.stack([padded[:, j + 3 : j + 3 + k] for j in range(s)], 1)  # (B, s, K)
+        return start[..., None] & target
 
 
 def make_codec(config: ModelConfig) -> StackedFrameCodec | JointCodec:

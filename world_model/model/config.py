@@ -265,6 +265,14 @@ class TrainConfig:
         lat_max_speed: joint models: ``L_lat`` leaves out the rollouts whose start velocity has a
             coordinate beyond this (rad/s, m/s; 0: none): a window with a frame the chart folded
             starts at hundreds of rad/s, and its rollout's accelerations overflow.
+        lat_max_recon: joint models: ``L_lat`` trusts only the frames that the decoder draws from
+            their cached (frozen, refined) configuration with a squared error at most this many
+            times the median frame's (0: every frame): the frames the chart misplaces (a pole lying
+            along its cart moved the encoded cart by 5-30 cm) are mostly ones the decoder cannot
+            draw well either, and as rollout starts or targets they bias
+            the learned mass matrix, not only add noise. A rollout from a window with an
+            untrusted frame is left out, and so is a step onto one. Applies where encodings are
+            cached: an angle model's dynamics phase and its test losses.
     """
 
     epochs: int = 100
@@ -285,6 +293,7 @@ class TrainConfig:
     track_epochs: int | None = None  # warm-up epochs that track, from the second (None: all after the first)
     lat_huber: float = 0.0  # joint models: L_lat's squares become linear beyond this error (0: plain squares)
     lat_max_speed: float = 0.0  # joint models: L_lat skips rollouts starting faster than this (0: none)
+    lat_max_recon: float = 0.0  # joint models: L_lat skips frames drawn worse than this times the median (0: none)
     seed: int = 0
     threads: int = 0  # torch threads per process; 0 leaves torch's default
 
@@ -298,7 +307,8 @@ class TrainConfig:
                           ("seed", 0), ("threads", 0)):
             _check_int(f"train.{name}", getattr(self, name), low)
         _check_real("train.lr", self.lr, low=0.0)
-        for name in ("weight_decay", "gamma", "reward_weight", "grad_clip", "track", "lat_huber", "lat_max_speed"):
+        for name in ("weight_decay", "gamma", "reward_weight", "grad_clip", "track", "lat_huber", "lat_max_speed",
+                     "lat_max_recon"):
             _check_real(f"train.{name}", getattr(self, name), low=0.0, low_open=False)
         try:
             _check_int("train.rollout_starts", self.rollout_starts, 1)

@@ -40,6 +40,9 @@ class Batch(NamedTuple):
     #: Angle models: the frames' encodings ``(angles (B, T + 2, n), features (B, T + 2, e))``, when
     #: a frozen encoder has computed them already (the dynamics phase); ``None``: encode ``obs``.
     encoded: tuple[Tensor, Tensor] | None = None
+    #: Angle models: ``(B, T + 2)`` bool, the frames whose encodings ``L_lat`` may start from or fit
+    #: (``TrainConfig.lat_max_recon``); ``None``: all of them.
+    trusted: Tensor | None = None
 
 
 class Losses(NamedTuple):

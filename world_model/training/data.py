@@ -52,7 +52,8 @@ def batch_to(batch: Batch, device: torch.device) -> Batch:
     if batch.obs.device == device:
         return batch
     encoded = None if batch.encoded is None else tuple(t.to(device) for t in batch.encoded)
-    return Batch(*(t.to(device) for t in batch[:4]), encoded)
+    trusted = None if batch.trusted is None else batch.trusted.to(device)
+    return Batch(*(t.to(device) for t in batch[:4]), encoded, trusted)
 
 
 class TensorData:
@@ -79,14 +80,34 @@ class TensorData:
         self.terminated = torch.from_numpy(np.ascontiguousarray(terminated))
         self.states = torch.from_numpy(np.ascontiguousarray(data.states))
         self.encoded: tuple[Tensor, Tensor] | None = None  # see cache_encodings
+        self._trusted: Tensor | None = None
 
     @torch.no_grad()
-    def cache_encodings(self, model: LagNetViP, *, chunk: int = 256) -> None:
-        """Encode every frame once with an angle model's (frozen) encoder; batches then carry them."""
+    def cache_encodings(self, model: LagNetViP, *, chunk: int = 256, trust: float = 0.0) -> None:
+        """Encode every frame once with an angle model's (frozen) encoder; batches then carry them.
+
+        ``trust > 0``: batches also carry which frames are trusted (``Batch.trusted``): those the
+        decoder draws from their cached configuration with a squared error at most ``trust`` times
+        the median frame's of this data (``TrainConfig.lat_max_recon``)."""
         device = next(model.parameters()).device
-        parts = [model.encode_frames(self.frames[i : i + chunk].to(device).float() / 255.0)
-                 for i in range(0, len(self), chunk)]
+        parts, errors = [], []
+        for i in range(0, len(self), chunk):
+            frames = self.frames[i : i + chunk].to(device).float() / 255.0
+            q, extra = model.encode_frames(frames)
+            parts.append((q, extra))
+            if trust > 0:
+                errors.append((model.codec.decode_configurations(q) - frames).square().flatten(2).mean(-1).cpu())
         self.encoded = (torch.cat([q for q, _ in parts]), torch.cat([e for _, e in parts]))
+        self._trusted = None
+        if trust > 0:
+            err = torch.cat(errors)  # (N, T + 2)
+            self._trusted = err <= trust * err.median()
+
+    @property
+    def trusted(self) -> Tensor | None:
+        """``(N, T + 2)`` bool: the frames :meth:`cache_encodings` trusted (None: no trust was asked, or
+        no encodings are cached)."""
+        return None if self.encoded is None else self._trusted
 
     def __len__(self) -> int:
         return self.frames.shape[0]
@@ -107,7 +128,8 @@ class TensorData:
     def batch(self, idx: Tensor) -> Batch:
         obs = self.frames[idx].unfold(1, 3, 1).permute(0, 1, 4, 2, 3)  # (B, T, 3, H, W)
         encoded = None if self.encoded is None else (self.encoded[0][idx], self.encoded[1][idx])
-        return Batch(obs.contiguous(), self.actions[idx], self.rewards[idx], self.terminated[idx], encoded)
+        trusted = None if self.trusted is None else self.trusted[idx]
+        return Batch(obs.contiguous(), self.actions[idx], self.rewards[idx], self.terminated[idx], encoded, trusted)
 
 
 def make_data(config: Config) -> tuple[datasets.Dataset, datasets.Dataset]:

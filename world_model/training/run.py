@@ -302,7 +302,7 @@ def _record(run: _Run, row: dict[str, Any], writer, *, progress: bool) -> None:
     the training frames are (refined on the decoder if the model refines)."""
     if row["phase"] == "dynamics" and run.model.angles:
         if run.test_data.encoded is None:
-            run.test_data.cache_encodings(run.model)
+            run.test_data.cache_encodings(run.model, trust=run.config.train.lat_max_recon)
     else:
         run.test_data.encoded = None
     row.update({f"test_{k}": v for k, v in evaluate_losses(run.model, run.test_data, run.config).items()})

@@ -122,7 +122,7 @@ class Trainer:
         self.set_learning_rate(lr)
         # An angle model's dynamics phase reads the frozen encoder's angles, computed once.
         if name == "dynamics" and self.model.angles and data.encoded is None:
-            data.cache_encodings(self.model)
+            data.cache_encodings(self.model, trust=self.config.train.lat_max_recon)
         elif name != "dynamics":
             data.encoded = None
         self.begin(steps)
