@@ -88,3 +88,28 @@ def test_lat_max_recon_is_checked() -> None:
     with pytest.raises(ConfigError, match="lat_max_recon"):
         TrainConfig(lat_max_recon=-1.0)
     assert TrainConfig().lat_max_recon == 0.0
+
+
+def test_a_run_with_lat_max_recon_trains_its_dynamics_on_the_trusted_frames(tmp_path, monkeypatch) -> None:
+    """``lagnet train`` of a tiny joint model with the option: its dynamics phase caches the mask
+    (with the train split's encodings), every batch carries it, and the run's losses are finite."""
+    import math
+
+    from world_model.training import data as data_module
+    from world_model.training.run import train
+
+    seen = []
+    real_batch = data_module.TensorData.batch
+
+    def batch(self, idx):
+        out = real_batch(self, idx)
+        if self.encoded is not None:
+            seen.append(out.trusted is not None)
+        return out
+
+    monkeypatch.setattr(data_module.TensorData, "batch", batch)
+    config = preset("tiny-cartpole").replace(train={"lat_max_recon": 2.0})
+    result = train(config, tmp_path / "run", progress=False)
+    assert seen and all(seen)
+    last = result.history[-1]
+    assert last["phase"] == "dynamics" and math.isfinite(last["train_lat"]) and math.isfinite(last["test_lat"])
