@@ -4,6 +4,7 @@ retries when it fails (world_model.mbrl.fit.fit_checked)."""
 from __future__ import annotations
 
 import csv
+import dataclasses
 from pathlib import Path
 
 import gymnasium as gym
@@ -12,6 +13,7 @@ import pytest
 import torch
 
 import world_model as wm
+from lagnet_envs import datasets
 from world_model import mbrl
 from world_model.mbrl import checks, fit
 from world_model.mbrl.collection import EpisodeRecorder, to_sequences
@@ -143,6 +145,27 @@ def test_a_refit_moves_the_reward_normalisation_to_the_data_keeping_the_heads_pr
         torch.testing.assert_close(shipped.reward(z, u), before, rtol=1e-4, atol=1e-4)
 
 
+def test_the_reward_check_of_constant_fitted_rewards_reads_the_spread_of_all_rewards(shipped, split) -> None:
+    """An acrobot pays -1 a step until its goal: episodes that never reached it have no reward variance,
+    and the held-out goal step's 0 would read as 1e10 x none. The spread of every real reward is the scale."""
+    heads, tails = split
+
+    def paid(ep, value: float, goal: bool = False):
+        rewards = np.full_like(ep.rewards, value)
+        if goal:
+            rewards[0, -1] = 0.0
+        return datasets.Dataset(ep.frames, ep.actions, rewards, ep.terminated, ep.states, meta=ep.meta)
+
+    figures: dict[str, float] = {}
+    ok = checks._reward(shipped, [paid(h, -1.0) for h in heads], [paid(t, -1.0, goal=True) for t in tails],
+                        checks.DEFAULT_THRESHOLDS, figures)
+    z, u, r = checks.encoded_rewards(shipped, [paid(t, -1.0, goal=True) for t in tails])
+    fitted = torch.cat([checks._episode_rewards(paid(h, -1.0)) for h in heads])
+    error = float((shipped.reward(z, u) - r).square().mean())
+    assert figures["reward"] == pytest.approx(error / float(torch.cat([fitted, r]).double().var()), rel=1e-4)
+    assert figures["reward"] < 1e6 and ok == (figures["reward"] < checks.DEFAULT_THRESHOLDS.max_reward_error)
+
+
 def test_a_model_whose_reward_head_fails_is_refitted_not_restarted(monkeypatch, shipped, split) -> None:
     heads, _ = split
     config = mbrl.default_config("pendulum", "tiny")
@@ -158,8 +181,6 @@ def test_a_model_whose_reward_head_fails_is_refitted_not_restarted(monkeypatch, 
 
 def test_a_chart_that_the_data_does_not_cover_is_not_failed(shipped) -> None:
     """Frames of small swings about the bottom leave most of the circle empty: so may the chart."""
-    from lagnet_envs import datasets
-
     data = datasets.generate("pendulum", 200, 40, policy="zero", init="wide", seed=0)
     off_bottom = np.abs(np.angle(np.exp(1j * (data.states[..., 0] - np.pi)))).max(1)
     keep = np.flatnonzero(off_bottom < 0.9)[:4]  # swings within 0.9 rad of the bottom (by the true state)
@@ -173,8 +194,6 @@ def test_a_chart_that_the_data_does_not_cover_is_not_failed(shipped) -> None:
 
 def _bottom_swings(limit: float = 0.9) -> list:
     """Episodes of small swings within ``limit`` rad of the bottom (chosen by the true state, for the test only)."""
-    from lagnet_envs import datasets
-
     data = datasets.generate("pendulum", 200, 40, policy="zero", init="wide", seed=0)
     off_bottom = np.abs(np.angle(np.exp(1j * (data.states[..., 0] - np.pi)))).max(1)
     keep = np.flatnonzero(off_bottom < limit)[:4]
@@ -311,6 +330,32 @@ def test_a_scrambled_first_model_is_caught_and_restarted(monkeypatch, shipped, s
     assert f"restarting from a new initialisation (1 of {fit.MAX_RESTARTS})" in notes[0]
     assert "the chart leaves" in notes[0]
     assert out.row()["model_restarts"] == 1 and out.row()["check"] == "pass"
+
+
+def test_after_exploring_a_model_is_fine_tuned_first_and_restarted_only_if_it_fails(monkeypatch, shipped,
+                                                                                   split) -> None:
+    """The explorer's episodes lie where the model's chart was an extrapolation. The model that passed
+    before is fine-tuned on them first (an acrobot's: kept); only if it then fails its check is a new
+    initialisation fitted to all the data (a pendulum's, whose chart over the new arc stays wrong)."""
+    heads, _ = split
+    config = mbrl.default_config("pendulum", "tiny", actor="planner")
+    good = wm.load_pretrained("pendulum")
+    made = []
+
+    def fresh_model(config, *, iteration=0, attempt=0):
+        made.append((iteration, attempt))
+        return good
+
+    monkeypatch.setattr(fit, "fresh_model", fresh_model)
+    monkeypatch.setattr(fit, "train_model", lambda *args, **kwargs: {"total": 0.0, "skipped": 0, "ae_steps": 0})
+    notes: list[str] = []
+    kept = fit.fit_checked(fit.new_trainer(shipped), heads, config, 1, fresh=False, explored=True, note=notes.append)
+    assert made == [] and kept.model is shipped and kept.restarts == 0 and kept.check.passed
+    assert "fine-tuning the model on them" in notes[0]
+    monkeypatch.setattr(fit.Trainer, "fit_steps", lambda self, *args, **kwargs: {"total": 0.0, "skipped": 0})
+    _scramble(shipped, lambda q: 0.67 * q)  # its chart no longer follows the angle: training on cannot mend it
+    out = fit.fit_checked(fit.new_trainer(shipped), heads, config, 1, fresh=False, explored=True, note=notes.append)
+    assert made == [(1, 1)] and out.model is good and out.restarts == 1 and out.check.passed
 
 
 def test_a_restart_draws_a_new_initialisation_from_the_runs_seed() -> None:
@@ -475,6 +520,27 @@ def test_dynamics_without_acceleration_near_a_held_goal_fail_the_multi_step_chec
     assert "drift at constant velocity" in bad.reason()
     off = checks.check_model(model, episodes, episodes)  # the default thresholds: the check is off
     assert "multi_step" not in off.checked and "check_multi_step" not in off.row()
+
+
+def test_a_euclidean_model_is_held_to_copying_in_the_multi_step_check() -> None:
+    """A stacked-frame latent has no configuration that could drift at constant velocity, so its
+    ``multi_step`` compares the prediction with copying the start frame only (a comparison of the
+    prediction with itself would always read 1 and fail)."""
+    from world_model.model.lagnetvip import build
+    from world_model.model.presets import system_model
+
+    torch.manual_seed(0)
+    model = build(system_model("cartpole", hidden=16, head_hidden=8)).eval()  # euclidean, untrained
+    assert not model.angles
+    episodes = _balance_episodes(2, 1)
+    th = checks.task_thresholds(mbrl.default_config("cartpole", task="balance").task_class)
+    lenient = dataclasses.replace(th, max_multi_step_copy=np.inf)
+    result = checks.check_model(model, episodes, episodes, thresholds=lenient)
+    assert "multi_step" in result.checked and "multi_step" not in result.failed, result.figures
+    assert np.isnan(result.figures["multi_step"]) and np.isfinite(result.figures["multi_step_copy"])
+    copy = result.figures["multi_step_copy"]
+    strict = dataclasses.replace(th, max_multi_step_copy=copy * 0.5)
+    assert "multi_step" in checks.check_model(model, episodes, episodes, thresholds=strict).failed
 
 
 def test_a_chart_that_does_not_draw_the_frames_motion_fails_explained() -> None:
