@@ -90,18 +90,18 @@ PRESETS: dict[str, Config] = {
     # the swing-up's continuous random forces with a weak pull to the rail's centre (which keeps
     # the cart in view), one reward and termination head per task (balance, swing-up); the force
     # drives the cart only (`actuation="declared"`, so the pole moves through the coupling in D);
-    # D, V and B do not read the cart's place on its level rail (`cyclic="declared"`); the dynamics
-    # phase fits only the frames the decoder draws within 1.5x the median error (`lat_max_recon`: the
-    # chart misplaces the cart under a pole lying along the rail, which made the pole learn too heavy).
+    # D, V and B do not read the cart's place on its level rail (`cyclic="declared"`). The shipped
+    # model's recipe; `lat_max_recon=1.5` with 25 dynamics epochs fits V and B better but overflows on
+    # folded starts (docs/experiments.md), so it waits for a guard before it is shipped.
     "cartpole": Config(
         "cartpole",
         system_model("cartpole", coordinates="angles", integrator="rk4", hidden=64, velocity="fitted",
                      overlap="max-coverage", inertia_floor=0.01, actuation="declared", cyclic="declared",
                      refine=3),
         DataConfig(8_000, 10, "centred", task="swingup"),
-        TrainConfig(epochs=30, batch_size=256, lr=3e-3, warmup_epochs=5, dynamics_warmup_epochs=25,
+        TrainConfig(epochs=20, batch_size=256, lr=3e-3, warmup_epochs=5, dynamics_warmup_epochs=15,
                     dynamics_lr=1e-3, grad_clip=1.0, rollout_starts=1, gamma=1.0, lr_decay=0.05, threads=1,
-                    track=1e-2, track_epochs=2, lat_huber=0.05, lat_max_speed=25.0, lat_max_recon=1.5),
+                    track=1e-2, track_epochs=2, lat_huber=0.05, lat_max_speed=25.0),
     ),
     # Tiny runs for tests and smoke checks.
     "tiny-pendulum": Config(
