@@ -144,6 +144,10 @@ class Task:
         goal_state: the state at rest the task drives toward, where the learned potential's maximum
             does not say it (a cart's place on its rail); controllers are shown it as an observation.
             None: the potential's maximum is the goal (the upright pendulum or acrobot).
+        random_correlation: the correlation time (s) of the random actions that explore the task before
+            anything has been learnt (the model-based loop's first episodes): a clipped Ornstein-Uhlenbeck
+            input that keeps its sign for about that long, for a task whose input must pump energy in over
+            many steps (an underactuated swing-up, where i.i.d. inputs average out). 0: i.i.d. uniform.
     """
 
     params: Params
@@ -157,6 +161,7 @@ class Task:
     num_discrete: ClassVar[int] = 3
     normalized: ClassVar[bool] = False
     goal_state: ClassVar[tuple[float, ...] | None] = None
+    random_correlation: ClassVar[float] = 0.0
 
     @property
     def system(self) -> str:

@@ -154,6 +154,10 @@ class PendulumTask(Task):
     env_ids = ("LagPendulumPixel-v0", "LagPendulum-v0")
     episode_steps = 200
     discrete_ok = False
+    # About a quarter of the small swing's period (1.6 s): the torque keeps its sign while the swing keeps
+    # its direction, so random episodes pump the pendulum round the circle, which i.i.d. torques of at most
+    # 0.4 of gravity's rarely do (docs/experiments.md)
+    random_correlation = 0.33
 
     @property
     def reward_range(self) -> tuple[float, float]:

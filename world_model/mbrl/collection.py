@@ -17,8 +17,8 @@ from world_model.mbrl.config import EVAL_SEED, MBRLConfig, MBRLConfigError, stag
 from world_model.model.codec import latent_from_joint_observation
 from world_model.model.lagnetvip import LagNetViP
 
-__all__ = ["EpisodeRecorder", "Collected", "collect", "evaluate_agent", "to_sequences", "planner", "explorer",
-           "Explorer", "check_planner", "EXPLORE_SPEEDUP", "PLANNER_CHECKS"]
+__all__ = ["EpisodeRecorder", "Collected", "RandomActions", "collect", "evaluate_agent", "to_sequences", "planner",
+           "explorer", "Explorer", "check_planner", "EXPLORE_SPEEDUP", "PLANNER_CHECKS"]
 
 #: An exploring episode pumps only below this multiple of the fastest encoded speed of the data so far.
 EXPLORE_SPEEDUP = 2.0
@@ -68,6 +68,65 @@ class EpisodeRecorder(gym.Wrapper):
             np.stack(self.states).astype(np.float64)[None],
             meta={"system": self.env.unwrapped.task.system, "task": self.env.unwrapped.task.name, **meta},
         )
+
+
+class RandomActions:
+    """The random actions that explore before anything is learnt, in ``space``: i.i.d. uniform
+    (``correlation`` 0: ``space.sample()``, the space seeded once with ``seed``), or temporally
+    correlated: per action dimension a stationary Ornstein-Uhlenbeck process of unit variance and time
+    constant ``correlation`` (s), sampled every ``dt`` s (exactly: ``x' = a x + sqrt(1 - a^2) e`` with
+    ``a = exp(-dt / correlation)``, ``x_0 ~ N(0, 1)``), clipped to [-1, 1] and mapped linearly onto a
+    Box's ``[low, high]`` or evenly onto a Discrete space's ordered actions. Each episode's process is
+    drawn from the episode's seed (``start(s)``, before its first action). A correlated input keeps its
+    sign for about ``correlation`` s, long enough to pump energy into a swing where i.i.d. inputs average
+    out (docs/experiments.md).
+
+    Raises:
+        ValueError: a correlated Box with an infinite bound, or a space that is neither a Box nor Discrete.
+    """
+
+    def __init__(self, space: gym.Space, *, dt: float, correlation: float = 0.0, seed: int = 0) -> None:
+        self.space, self.correlation = space, float(correlation)
+        space.seed(seed)
+        if self.correlation <= 0:
+            return
+        if isinstance(space, gym.spaces.Box):
+            if not (np.all(np.isfinite(space.low)) and np.all(np.isfinite(space.high))):
+                raise ValueError(f"correlated random actions need a bounded Box, got {space}")
+            self._shape = space.shape
+        elif isinstance(space, gym.spaces.Discrete):
+            self._shape = ()
+        else:
+            raise ValueError(f"correlated random actions need a Box or Discrete action space, got {space}")
+        self._a = math.exp(-float(dt) / self.correlation)
+        self._rng: np.random.Generator | None = None
+        self._x: np.ndarray | None = None
+
+    def start(self, seed: int) -> None:
+        """A new episode: its process is drawn from ``seed`` (a no-op for i.i.d. actions)."""
+        if self.correlation > 0:
+            self._rng, self._x = np.random.default_rng([int(seed), 0x5EED]), None
+
+    def __call__(self, obs: Any = None) -> np.ndarray | int:
+        if self.correlation <= 0:
+            return self.space.sample()
+        if self._rng is None:
+            raise RuntimeError("RandomActions.start(seed) must begin each episode of correlated actions")
+        e = self._rng.standard_normal(self._shape)
+        a = self._a
+        self._x = e if self._x is None else a * self._x + math.sqrt(1.0 - a * a) * e
+        u = np.clip(self._x, -1.0, 1.0)
+        if isinstance(self.space, gym.spaces.Discrete):
+            n = int(self.space.n)
+            return int(self.space.start) + min(n - 1, int((u + 1.0) / 2.0 * n))
+        low, high = self.space.low, self.space.high
+        return (low + (u + 1.0) / 2.0 * (high - low)).astype(self.space.dtype)
+
+
+def _random_actions(env: gym.Env, config: MBRLConfig, seed: int) -> RandomActions:
+    """The run's :class:`RandomActions` in ``env``'s action space."""
+    return RandomActions(env.action_space, dt=float(config.task_class.params.dt),
+                         correlation=config.random_correlation, seed=seed)
 
 
 def _real_env(model: LagNetViP, config: MBRLConfig) -> tuple[gym.Env, EpisodeRecorder]:
@@ -191,10 +250,11 @@ def _actor(model: LagNetViP, agent, config: MBRLConfig, seed: int, *, trained: b
     """The real env and ``policy(obs)`` of the actor, with its ``start(seed)`` to call at each episode
     and its name: the planner on pixels (once the model is ``trained``; the :func:`explorer` up to
     the speed ``explore`` if that is given), the agent (stochastic unless ``deterministic``) on encoded
-    latents, braking beyond the dream's ``bound`` (:class:`BoundedAgent`), or uniform random actions
-    before there is either, or while the model admits no planner (its linearisation at the goal is not
-    stabilisable, so no LQR gain exists: ``"unplannable"``, random actions, which bring the data that
-    the next fit needs). While the model failed one of :data:`PLANNER_CHECKS` (``unchecked``: its dynamics
+    latents, braking beyond the dream's ``bound`` (:class:`BoundedAgent`), or random actions
+    (:class:`RandomActions`, correlated over the config's ``random_correlation``) before there is either,
+    or while the model admits no planner (its linearisation at the goal is not stabilisable, so no LQR
+    gain exists: ``"unplannable"``, random actions, which bring the data that the next fit needs).
+    While the model failed one of :data:`PLANNER_CHECKS` (``unchecked``: its dynamics
     near the goal predict no better than no dynamics at all), every second episode of the planner takes
     random actions instead (``"planner+random"``): the planner's episodes of such a model still last
     longer than random ones and move more (a cartpole balance: 77-100 steps against ~16), but its
@@ -209,24 +269,26 @@ def _actor(model: LagNetViP, agent, config: MBRLConfig, seed: int, *, trained: b
         else:
             if not unchecked:
                 return env, env, (lambda obs: ctrl.predict(obs)[0]), ctrl.reset, "planner"
-            env.action_space.seed(seed)
+            random = _random_actions(env, config, seed)
             episode = [0]
 
             def start(s: int) -> None:
                 episode[0] += 1
                 ctrl.reset(s)
+                random.start(s)
 
             def act(obs):  # the planner's episodes, and every second one random actions
-                return ctrl.predict(obs)[0] if episode[0] % 2 else env.action_space.sample()
+                return ctrl.predict(obs)[0] if episode[0] % 2 else random(obs)
 
             return env, env, act, start, "planner+random"
     env, recorder = _real_env(model, config)
     if config.actor == "planner" and trained:
-        env.action_space.seed(seed)
-        return env, recorder, (lambda obs: env.action_space.sample()), (lambda s: None), "unplannable"
-    env.action_space.seed(seed)
+        random = _random_actions(env, config, seed)
+        return env, recorder, random, random.start, "unplannable"
     if agent is None:
-        return env, recorder, (lambda obs: env.action_space.sample()), (lambda s: None), "random"
+        random = _random_actions(env, config, seed)
+        return env, recorder, random, random.start, "random"
+    env.action_space.seed(seed)
     act = BoundedAgent(agent, model, env.action_space, bound, deterministic=deterministic)
     return env, recorder, act, (lambda s: None), config.algo
 
@@ -284,8 +346,8 @@ class BoundedAgent:
 
 def collect(model: LagNetViP, agent, config: MBRLConfig, iteration: int, *,
             explore: float | None = None, bound: float | None = None, failed: tuple[str, ...] = ()) -> Collected:
-    """Real episodes with the actor (the agent's stochastic actions, or the planner; uniform random
-    before there is either): ``initial_episodes`` in iteration 0, ``episodes`` later, or
+    """Real episodes with the actor (the agent's stochastic actions, or the planner; random actions,
+    :class:`RandomActions`, before there is either): ``initial_episodes`` in iteration 0, ``episodes`` later, or
     ``real_steps`` steps in every iteration if that is set. ``explore`` (a speed, rad/s): a planner run's
     episodes are the :func:`explorer`'s, pumping below that speed (ignored for an agent, or before there
     is a model). ``bound``: the divergence bound of the dream the agent trained in (it brakes beyond it).

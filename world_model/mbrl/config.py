@@ -32,6 +32,8 @@ SIZES = ("default", "tiny")
 STAGES = ("collect", "model", "agent", "dream", "init")
 #: Held-out evaluation episodes are seeded ``EVAL_SEED + seed + i``, apart from the collection seeds.
 EVAL_SEED = 10_000
+#: The longest ``random_correlation`` (s): longer, the random actions of an episode hardly change.
+MAX_CORRELATION = 1e3
 #: One line per :class:`MBRLConfig` field, for ``lagnet mbrl --help``.
 OPTION_HELP = {
     "task": "the system's task the loop acts in (default: its first)",
@@ -47,6 +49,8 @@ OPTION_HELP = {
     "initial_episodes": "random-policy real episodes of the first iteration",
     "episodes": "real episodes per later iteration, acted by the agent",
     "real_steps": "if > 0: real steps per iteration instead of whole episodes (the last one cut short)",
+    "random_correlation": "correlation time (s) of the random actions before there is an agent or a model: "
+                          "a clipped Ornstein-Uhlenbeck input (0: i.i.d. uniform; default: the task's)",
     "sequence_length": "observations per world-model training sequence",
     "stride": "steps from one training sequence's start to the next within an episode",
     "initial_model_steps": "Adam steps that train a fresh model in the first iteration, over the preset's phases",
@@ -120,6 +124,12 @@ class MBRLConfig:
         episodes: real episodes per later iteration, acted by the agent.
         real_steps: if > 0, collect this many real steps in every iteration instead (the last
             episode cut short; the mean return is over the episodes that ended, NaN if none did).
+        random_correlation: the correlation time (s) of the random actions (iteration 0's episodes, and
+            the planner's random ones): 0, i.i.d. uniform actions; > 0, each action dimension a stationary
+            Ornstein-Uhlenbeck process of unit variance and that time constant, clipped to [-1, 1] and
+            mapped onto the action space (:class:`~world_model.mbrl.collection.RandomActions`).
+            :func:`default_config` gives the task's declared ``random_correlation`` (the pendulum's
+            0.33 s: its first random episodes then cover the circle, docs/experiments.md).
         sequence_length: observations per training sequence (``T``, >= 2).
         stride: start of one sequence to the next within an episode (1: every window).
         initial_model_steps: Adam steps that train a fresh model in iteration 0, over the phases.
@@ -154,6 +164,7 @@ class MBRLConfig:
     initial_episodes: int = 2
     episodes: int = 2
     real_steps: int = 0
+    random_correlation: float = 0.0
     sequence_length: int = 10
     stride: int = 1
     initial_model_steps: int = 600
@@ -199,6 +210,11 @@ class MBRLConfig:
         ):
             raise MBRLConfigError("latent_noise", f"must be a finite number >= 0 (rad/s per step), got "
                                                   f"{self.latent_noise!r}")
+        if isinstance(self.random_correlation, bool) or not isinstance(self.random_correlation, (int, float)) or not (
+            np.isfinite(self.random_correlation) and 0 <= self.random_correlation <= MAX_CORRELATION
+        ):
+            raise MBRLConfigError("random_correlation", f"must be a time in [0, {MAX_CORRELATION:g}] s (0: i.i.d. "
+                                                        f"uniform actions), got {self.random_correlation!r}")
         _check_rate("ae_lr", self.ae_lr, "the preset's")
         _check_rate("agent_lr", self.agent_lr, "SB3's default")
         if isinstance(self.dream_margin, bool) or not isinstance(self.dream_margin, (int, float)) or not (
@@ -299,7 +315,8 @@ def default_config(system: str | None = None, size: str = "default", **overrides
     last episode cut short. ``size="default"`` (the pendulum target) or ``"tiny"`` (tests: the tiny
     model preset, one episode or :data:`TINY_STEPS` steps per iteration, tiny budgets). A planner run
     (``actor="planner"``) acts well after one fit: 4 iterations, the first of those episodes, the later
-    ones of half as many (2, 1, 1 and 1 pendulum episodes: 1,000 real steps). A task that declares a
+    ones of half as many (2, 1, 1 and 1 pendulum episodes: 1,000 real steps). The random actions are
+    correlated over the task's declared ``random_correlation``. A task that declares a
     ``goal_state`` fits its fresh charts at the model preset's learning rate (``ae_lr`` 0)."""
     if size not in SIZES:
         raise MBRLConfigError("size", f"unknown {size!r}; expected one of {SIZES}")
@@ -309,7 +326,8 @@ def default_config(system: str | None = None, size: str = "default", **overrides
         name = overrides.get("task") or None
         task = task_for(system, task=name if name in systems.get(system).task_names else None)
         episodes = max(1, ITERATION_STEPS // task.episode_steps)
-        base.update(algo="SAC" if task.continuous else "DQN", initial_episodes=episodes, episodes=episodes)
+        base.update(algo="SAC" if task.continuous else "DQN", initial_episodes=episodes, episodes=episodes,
+                    random_correlation=float(task.random_correlation))
         if overrides.get("actor") == "planner":
             base.update(iterations=4, episodes=max(1, episodes // 2))
         if task.terminates:  # episodes of unknown length (a random cartpole balance lasts ~20 steps)

@@ -7,8 +7,9 @@ an agent, and there is no dream stage (as PETS). Iteration ``k``:
 1. **collect**: ``episodes`` real episodes (``initial_episodes`` in iteration 0; or
    ``real_steps`` steps, the last episode cut short) in the real pixel env, through
    :class:`~world_model.dream.wrappers.EncodeObservation` with the current model; the actions
-   come from the current agent (stochastic), or are uniform random while there is no agent
-   yet. Each episode is stored whole, as a one-trajectory
+   come from the current agent (stochastic), or are random while there is no agent yet
+   (i.i.d. uniform, or correlated over ``random_correlation`` s, the task's declared time: a
+   pendulum's random torques then pump it round the circle). Each episode is stored whole, as a one-trajectory
    :class:`lagnet_envs.datasets.Dataset` (``data/real-KKK-EE.npz``). A planner run whose model's goal
    lies outside the data so far (:func:`~world_model.mbrl.checks.goal_outside_data`: its potential
    there is an extrapolation, which no fit mends) explores instead: it pumps energy at the full input
