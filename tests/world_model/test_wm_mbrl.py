@@ -134,6 +134,8 @@ def test_another_seed_gives_another_run(full_run: Path, tmp_path: Path) -> None:
         (["--buffer-size", "100000000000"], ["--buffer-size", "in [1, 10000000]"]),
         (["--agent-lr", "2"], ["--agent-lr", "learning rate in [0, 1]"]),
         (["--agent-lr", "nan"], ["--agent-lr", "learning rate in [0, 1]"]),
+        (["--random-correlation", "-0.1"], ["--random-correlation", "time in [0, 1000] s"]),
+        (["--random-correlation", "inf"], ["--random-correlation", "time in [0, 1000] s"]),
         (["--preset", "huge"], ["--preset", "invalid choice"]),
         (["--checkpoint", "/nonexistent/model.safetensors"], ["--checkpoint", "neither a shipped model"]),
         (["--resume", "--overwrite"], ["--overwrite", "not allowed with"]),
@@ -472,3 +474,89 @@ def test_beyond_the_dreams_bound_the_agent_brakes_on_the_learned_input() -> None
 
     assert top_speed(unbounded) > 20.0  # the full input spins the real pendulum up without end
     assert top_speed(collection.BoundedAgent(pump, model, space, 10.0, deterministic=True)) < 13.0
+
+
+# --------------------------------------------------------------------------- the random actions that explore
+
+
+def _circle_coverage(angles: np.ndarray) -> float:
+    """1 - the widest arc of the circle holding none of ``angles``, over the circle."""
+    a = np.sort(np.mod(angles, 2 * np.pi))
+    return 1.0 - float(np.diff(np.concatenate([a, a[:1] + 2 * np.pi])).max()) / (2 * np.pi)
+
+
+def test_correlated_random_actions_pump_the_pendulum_round_the_circle() -> None:
+    """The first two random episodes of the loop's seeds 0-9 (their starts as the loop draws them; the true
+    state read by the test only): i.i.d. torques, at most 0.4 of gravity's, leave most pendulums swinging
+    below the horizontal; the task's declared correlation time pumps nearly every one round the circle."""
+    import gymnasium as gym
+
+    from world_model.mbrl.collection import RandomActions
+
+    correlation = mbrl.default_config("pendulum").random_correlation
+    assert correlation == 0.33 and mbrl.MBRLConfig().random_correlation == 0  # the declaration's, opt-in below it
+    env = gym.make("LagPendulum-v0")
+    dt = env.unwrapped.task.params.dt
+    coverage = {}
+    for tau in (0.0, correlation):
+        coverage[tau] = []
+        for seed in range(10):
+            stream = mbrl.stage_seed(seed, 0, "collect")
+            rng = np.random.default_rng(stream)
+            actions, angles = RandomActions(env.action_space, dt=dt, correlation=tau, seed=stream), []
+            for _ in range(2):
+                s = int(rng.integers(2**31))
+                actions.start(s)
+                _, info = env.reset(seed=s)
+                angles.append(info["state"][0])
+                for _ in range(200):
+                    _, _, _, _, info = env.step(actions(None))
+                    angles.append(info["state"][0])
+            coverage[tau].append(_circle_coverage(np.asarray(angles)))
+    env.close()
+    iid, pumped = np.asarray(coverage[0.0]), np.asarray(coverage[correlation])
+    assert (pumped >= 0.9).sum() >= 9 and (iid >= 0.9).sum() <= 5, (iid.round(2), pumped.round(2))
+
+
+def test_random_actions_are_seeded_bounded_and_correlated_as_declared() -> None:
+    import gymnasium as gym
+
+    from world_model.mbrl.collection import RandomActions
+
+    box = gym.spaces.Box(-2.0, 2.0, (1,), np.float32)
+    iid = RandomActions(box, dt=0.05, seed=3)
+    reference = gym.spaces.Box(-2.0, 2.0, (1,), np.float32)
+    reference.seed(3)
+    assert all(np.array_equal(iid(None), reference.sample()) for _ in range(5))  # as before: space.sample()
+
+    def episode(actions: RandomActions, seed: int, n: int = 4000) -> np.ndarray:
+        actions.start(seed)
+        return np.stack([np.asarray(actions(None), np.float64) for _ in range(n)])
+
+    ou = RandomActions(box, dt=0.05, correlation=0.5, seed=0)
+    a, b = episode(ou, 7), episode(ou, 7)
+    assert np.array_equal(a, b) and not np.array_equal(a, episode(ou, 8))  # the episode's seed draws it
+    assert a.dtype == np.float64 and -2 <= a.min() and a.max() <= 2 and box.contains(ou(None))
+    x = a[:, 0] - a[:, 0].mean()
+    lag = lambda k: float((x[:-k] * x[k:]).mean() / (x * x).mean())  # noqa: E731
+    # the clipped process keeps about exp(-k dt / tau) of its correlation at lag k (10 steps: 0.37)
+    assert 0.25 < lag(10) < 0.5 and lag(2) > 0.75 and abs(lag(200)) < 0.15
+    y = episode(RandomActions(box, dt=0.05, seed=0), 0)[:, 0]
+    y = y - y.mean()
+    assert abs(float((y[:-2] * y[2:]).mean() / (y * y).mean())) < 0.1  # i.i.d.
+    discrete = RandomActions(gym.spaces.Discrete(3), dt=0.05, correlation=0.5, seed=0)
+    d = episode(discrete, 1)
+    assert set(np.unique(d)) == {0, 1, 2} and float(np.mean(d[1:] == d[:-1])) > 0.6  # held (i.i.d.: 1/3)
+    with pytest.raises(ValueError, match="bounded Box"):
+        RandomActions(gym.spaces.Box(-np.inf, np.inf, (1,)), dt=0.05, correlation=0.5)
+    with pytest.raises(RuntimeError, match="start"):
+        RandomActions(box, dt=0.05, correlation=0.5)(None)
+
+
+def test_the_first_episodes_random_torques_are_the_configs_correlated_ones(full_run: Path) -> None:
+    """The loop's iteration 0 acts with the declared correlated torques (i.i.d. ones have no memory)."""
+    episode = datasets.load(full_run / mbrl.read_state(full_run)["files"]["data"][0])
+    assert episode.meta["policy"] == "random"
+    u = episode.actions[0, :, 0].astype(np.float64)
+    u = u - u.mean()
+    assert float((u[:-1] * u[1:]).mean() / (u * u).mean()) > 0.7  # exp(-0.05 / 0.33) = 0.86 before clipping
