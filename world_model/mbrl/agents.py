@@ -17,7 +17,8 @@ from world_model.mbrl.rundir import checkpoint_names, reading, state_error
 from world_model.model.checkpoint import CheckpointError
 from world_model.model.lagnetvip import LagNetViP
 
-__all__ = ["POLICY", "train_agent", "load_run_agent", "save_run_agent", "dream_bound", "LeavingTheData", "GAMMA"]
+__all__ = ["POLICY", "train_agent", "load_run_agent", "save_run_agent", "dream_bound", "LeavingTheData", "InputGain",
+           "GAMMA"]
 
 
 @torch.no_grad()
@@ -67,10 +68,48 @@ class LeavingTheData(gym.Wrapper):
         return obs, reward, terminated, truncated, info
 
 
+class InputGain(gym.ActionWrapper):
+    """The dream's input scaled by a gain drawn uniformly in ``[low, 1]`` at each reset, for a Box action
+    space (the scaled action stays in the box). A model fitted on a few hundred frames learns the input
+    matrix ``B`` to within about ten percent (docs/experiments.md: 13 % too strong on one seed), and where
+    the task needs the full input (a swing-up at the actuator's limit) a policy that just succeeds in the
+    dream falls short in the real env and must swing again; an agent trained against inputs up to ``low``
+    times weaker pushes at the full input there. The gain of each episode comes from a generator seeded by
+    the first seeded reset (the loop seeds the dream every iteration), so a run resumes exactly.
+
+    Raises:
+        ValueError: ``low`` is not in (0, 1], or the action space is not a Box.
+    """
+
+    def __init__(self, env: gym.Env, low: float) -> None:
+        super().__init__(env)
+        if not isinstance(env.action_space, gym.spaces.Box):
+            raise ValueError(f"an input gain scales a Box action, not {env.action_space}")
+        if not (0 < low <= 1):
+            raise ValueError(f"the lowest input gain must be in (0, 1], got {low!r}")
+        self.low, self.gain = float(low), 1.0
+        self._rng: np.random.Generator | None = None
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        if seed is not None or self._rng is None:
+            start = int(seed) if seed is not None else int(self.env.unwrapped.np_random.integers(2**31))
+            self._rng = np.random.default_rng([start, 0x6A1])
+        self.gain = float(self._rng.uniform(self.low, 1.0))
+        return self.env.reset(seed=seed, options=options)
+
+    def action(self, action):
+        a = np.asarray(action)
+        return (a * self.gain).astype(a.dtype, copy=False)
+
+
 def _dream_env(model: LagNetViP, config: MBRLConfig, bound: float | None = None) -> gym.Env:
     env = gym.make("LagDream-v0", checkpoint=model, obs_type="latent", latent_noise=config.latent_noise,
                    clip_reward=config.clip_reward, divergence_threshold=bound, task=config.task)
-    return LeavingTheData(env) if bound is not None and config.dream_margin else env
+    if bound is not None and config.dream_margin:
+        env = LeavingTheData(env)
+    if config.dream_gain < 1 and isinstance(env.action_space, gym.spaces.Box):
+        env = InputGain(env, config.dream_gain)
+    return env
 
 
 def _dream_vec_env(model: LagNetViP, config: MBRLConfig, bound: float | None = None):

@@ -62,6 +62,9 @@ OPTION_HELP = {
     "clip_reward": "clip dream rewards to the real task's range",
     "dream_margin": "the agent's dream ends where a latent leaves this many times the largest one of the real "
                     "data so far (0: the dream's own bound)",
+    "dream_gain": "the agent's dream scales a continuous input by a gain drawn uniformly in [dream_gain, 1] per "
+                  "episode, so that the agent is robust to a learned input matrix that overestimates the real one "
+                  "(1: the input as learned)",
     "learning_starts": "off-policy agents: random steps before learning (first iteration)",
     "buffer_size": "off-policy agents: replay buffer size",
     "eval_episodes": "held-out real episodes after each iteration (not counted as used; 0: none)",
@@ -146,6 +149,12 @@ class MBRLConfig:
             frames (never beyond the dream's own bound), and that end is terminal and pays the real
             reward's floor at the bound for ever (:class:`~world_model.mbrl.agents.LeavingTheData`).
             The reward head is fitted only on the data. 0: the dream's own bound and its diverged steps.
+        dream_gain: a Box action in the agent's dream is scaled by a gain drawn uniformly in
+            ``[dream_gain, 1]`` at each dream episode (:class:`~world_model.mbrl.agents.InputGain`; 1: the
+            input as learned; a Discrete one is never scaled). :func:`default_config` gives a continuous task
+            :data:`DREAM_GAIN`: the input matrix fitted on the loop's few hundred frames is off by about ten
+            percent, and a pendulum agent whose model overestimated it pushed at 60-85 % of the torque where
+            the real swing-up needs all of it, then swung a second time (docs/experiments.md).
         learning_starts, buffer_size: off-policy agents' (SAC, TD3, DDPG, DQN) replay settings.
         eval_episodes: held-out real episodes after each iteration (0: none).
         seed: the only source of randomness of the run.
@@ -175,6 +184,7 @@ class MBRLConfig:
     latent_noise: float = 0.0
     clip_reward: bool = True
     dream_margin: float = 1.5
+    dream_gain: float = 1.0
     learning_starts: int = 1000
     buffer_size: int = 100_000
     eval_episodes: int = 3
@@ -205,6 +215,18 @@ class MBRLConfig:
             ):
                 bounds = f">= {low}" if high is None else f"in [{low}, {high}]"
                 raise MBRLConfigError(name, f"must be an integer {bounds}, got {value!r}")
+        self._check_numbers()
+        self._check_model_source()
+        task = self.task_class
+        if self.algo in _CONTINUOUS_ONLY and not task.continuous:
+            raise MBRLConfigError("algo", f"{self.algo} needs continuous actions; the {self.system}'s are "
+                                          f"Discrete({task.num_discrete}): use DQN, PPO or A2C")
+        if self.algo in _DISCRETE_ONLY and task.continuous:
+            raise MBRLConfigError("algo", f"{self.algo} needs discrete actions; the {self.system}'s are a Box: "
+                                          "use SAC, TD3, DDPG, PPO or A2C")
+
+    def _check_numbers(self) -> None:
+        """The float options: each in its range."""
         if isinstance(self.latent_noise, bool) or not isinstance(self.latent_noise, (int, float)) or not (
             np.isfinite(self.latent_noise) and self.latent_noise >= 0
         ):
@@ -222,16 +244,13 @@ class MBRLConfig:
         ):
             raise MBRLConfigError("dream_margin", f"must be 0 (the dream's own bound) or a number >= 1, got "
                                                   f"{self.dream_margin!r}")
+        if isinstance(self.dream_gain, bool) or not isinstance(self.dream_gain, (int, float)) or not (
+            np.isfinite(self.dream_gain) and 0 < self.dream_gain <= 1
+        ):
+            raise MBRLConfigError("dream_gain", f"must be a gain in (0, 1] (1: the input as learned), got "
+                                                f"{self.dream_gain!r}")
         if not isinstance(self.clip_reward, bool):
             raise MBRLConfigError("clip_reward", f"must be True or False, got {self.clip_reward!r}")
-        self._check_model_source()
-        task = self.task_class
-        if self.algo in _CONTINUOUS_ONLY and not task.continuous:
-            raise MBRLConfigError("algo", f"{self.algo} needs continuous actions; the {self.system}'s are "
-                                          f"Discrete({task.num_discrete}): use DQN, PPO or A2C")
-        if self.algo in _DISCRETE_ONLY and task.continuous:
-            raise MBRLConfigError("algo", f"{self.algo} needs discrete actions; the {self.system}'s are a Box: "
-                                          "use SAC, TD3, DDPG, PPO or A2C")
 
     @property
     def task_class(self):
@@ -295,6 +314,8 @@ ITERATION_STEPS = 400
 SAC_LR = 1e-3
 #: The hidden width of :func:`default_config`'s SAC agents.
 SAC_WIDTH = 64
+#: The lowest input gain of :func:`default_config`'s dreams of a continuous task (:attr:`MBRLConfig.dream_gain`).
+DREAM_GAIN = 0.8
 #: The tiny size's real steps per iteration of a task whose episodes can end early.
 TINY_STEPS = 40
 
@@ -316,7 +337,8 @@ def default_config(system: str | None = None, size: str = "default", **overrides
     model preset, one episode or :data:`TINY_STEPS` steps per iteration, tiny budgets). A planner run
     (``actor="planner"``) acts well after one fit: 4 iterations, the first of those episodes, the later
     ones of half as many (2, 1, 1 and 1 pendulum episodes: 1,000 real steps). The random actions are
-    correlated over the task's declared ``random_correlation``. A task that declares a
+    correlated over the task's declared ``random_correlation``; a continuous task's dream scales the input
+    by a gain down to :data:`DREAM_GAIN`. A task that declares a
     ``goal_state`` fits its fresh charts at the model preset's learning rate (``ae_lr`` 0)."""
     if size not in SIZES:
         raise MBRLConfigError("size", f"unknown {size!r}; expected one of {SIZES}")
@@ -328,6 +350,8 @@ def default_config(system: str | None = None, size: str = "default", **overrides
         episodes = max(1, ITERATION_STEPS // task.episode_steps)
         base.update(algo="SAC" if task.continuous else "DQN", initial_episodes=episodes, episodes=episodes,
                     random_correlation=float(task.random_correlation))
+        if task.continuous:
+            base.update(dream_gain=DREAM_GAIN)
         if overrides.get("actor") == "planner":
             base.update(iterations=4, episodes=max(1, episodes // 2))
         if task.terminates:  # episodes of unknown length (a random cartpole balance lasts ~20 steps)
