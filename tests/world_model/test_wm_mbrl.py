@@ -136,6 +136,7 @@ def test_another_seed_gives_another_run(full_run: Path, tmp_path: Path) -> None:
         (["--agent-lr", "nan"], ["--agent-lr", "learning rate in [0, 1]"]),
         (["--random-correlation", "-0.1"], ["--random-correlation", "time in [0, 1000] s"]),
         (["--random-correlation", "inf"], ["--random-correlation", "time in [0, 1000] s"]),
+        (["--dream-gain", "0"], ["--dream-gain", "gain in (0, 1]"]),
         (["--preset", "huge"], ["--preset", "invalid choice"]),
         (["--checkpoint", "/nonexistent/model.safetensors"], ["--checkpoint", "neither a shipped model"]),
         (["--resume", "--overwrite"], ["--overwrite", "not allowed with"]),
@@ -560,3 +561,47 @@ def test_the_first_episodes_random_torques_are_the_configs_correlated_ones(full_
     u = episode.actions[0, :, 0].astype(np.float64)
     u = u - u.mean()
     assert float((u[:-1] * u[1:]).mean() / (u * u).mean()) > 0.7  # exp(-0.05 / 0.33) = 0.86 before clipping
+
+
+# --------------------------------------------------------------------------- the dream's input gain
+
+
+def test_the_dreams_input_gain_scales_each_episodes_actions_reproducibly() -> None:
+    """Each episode's actions reach the env scaled by one gain in [low, 1]; a seeded reset draws the same gains."""
+    import gymnasium as gym
+
+    from world_model.mbrl.agents import InputGain
+
+    env, plain = InputGain(gym.make("LagPendulum-v0"), 0.5), gym.make("LagPendulum-v0")
+    gains = []
+    for episode in range(6):
+        seed = 7 if episode == 0 else None
+        _, info = env.reset(seed=seed)
+        plain.reset(options={"state": info["state"]})
+        assert 0.5 <= env.gain <= 1
+        gains.append(env.gain)
+        _, _, _, _, got = env.step(np.array([2.0], np.float32))
+        _, _, _, _, want = plain.step(np.array([2.0 * env.gain], np.float32))
+        assert np.allclose(got["state"], want["state"]), episode
+    assert len(set(gains)) == 6 and min(gains) < 0.75  # drawn per episode, over the range
+    env.reset(seed=7)
+    assert env.gain == gains[0]
+    with pytest.raises(ValueError, match=r"\(0, 1\]"):
+        InputGain(gym.make("LagPendulum-v0"), 0.0)
+    with pytest.raises(ValueError, match="Box"):
+        InputGain(gym.make("LagAcrobot-v0"), 0.8)
+
+
+def test_the_agents_dream_of_a_continuous_task_has_the_input_gain() -> None:
+    from world_model.mbrl import agents
+
+    model = wm.LagNetViP(wm.preset("tiny-pendulum").model)
+    config = mbrl.default_config("pendulum", "tiny")
+    assert config.dream_gain == 0.8 and mbrl.MBRLConfig().dream_gain == 1  # opt-in below the defaults
+    assert isinstance(agents._dream_env(model, config, 10.0), agents.InputGain)
+    plain = mbrl.default_config("pendulum", "tiny", dream_gain=1)
+    assert not isinstance(agents._dream_env(model, plain, 10.0), agents.InputGain)
+    assert mbrl.default_config("acrobot", "tiny").dream_gain == 1  # Discrete actions are never scaled
+    for gain in (0, 1.5, float("nan"), True):
+        with pytest.raises(mbrl.MBRLConfigError, match="dream_gain"):
+            mbrl.default_config("pendulum", "tiny", dream_gain=gain)
