@@ -32,6 +32,8 @@ SIZES = ("default", "tiny")
 STAGES = ("collect", "model", "agent", "dream", "init")
 #: Held-out evaluation episodes are seeded ``EVAL_SEED + seed + i``, apart from the collection seeds.
 EVAL_SEED = 10_000
+#: The longest ``random_correlation`` (s): longer, the random actions of an episode hardly change.
+MAX_CORRELATION = 1e3
 #: One line per :class:`MBRLConfig` field, for ``lagnet mbrl --help``.
 OPTION_HELP = {
     "task": "the system's task the loop acts in (default: its first)",
@@ -47,6 +49,8 @@ OPTION_HELP = {
     "initial_episodes": "random-policy real episodes of the first iteration",
     "episodes": "real episodes per later iteration, acted by the agent",
     "real_steps": "if > 0: real steps per iteration instead of whole episodes (the last one cut short)",
+    "random_correlation": "correlation time (s) of the random actions before there is an agent or a model: "
+                          "a clipped Ornstein-Uhlenbeck input (0: i.i.d. uniform; default: the task's)",
     "sequence_length": "observations per world-model training sequence",
     "stride": "steps from one training sequence's start to the next within an episode",
     "initial_model_steps": "Adam steps that train a fresh model in the first iteration, over the preset's phases",
@@ -58,6 +62,9 @@ OPTION_HELP = {
     "clip_reward": "clip dream rewards to the real task's range",
     "dream_margin": "the agent's dream ends where a latent leaves this many times the largest one of the real "
                     "data so far (0: the dream's own bound)",
+    "dream_gain": "the agent's dream scales a continuous input by a gain drawn uniformly in [dream_gain, 1] per "
+                  "episode, so that the agent is robust to a learned input matrix that overestimates the real one "
+                  "(1: the input as learned)",
     "learning_starts": "off-policy agents: random steps before learning (first iteration)",
     "buffer_size": "off-policy agents: replay buffer size",
     "eval_episodes": "held-out real episodes after each iteration (not counted as used; 0: none)",
@@ -120,6 +127,12 @@ class MBRLConfig:
         episodes: real episodes per later iteration, acted by the agent.
         real_steps: if > 0, collect this many real steps in every iteration instead (the last
             episode cut short; the mean return is over the episodes that ended, NaN if none did).
+        random_correlation: the correlation time (s) of the random actions (iteration 0's episodes, and
+            the planner's random ones): 0, i.i.d. uniform actions; > 0, each action dimension a stationary
+            Ornstein-Uhlenbeck process of unit variance and that time constant, clipped to [-1, 1] and
+            mapped onto the action space (:class:`~world_model.mbrl.collection.RandomActions`).
+            :func:`default_config` gives the task's declared ``random_correlation`` (the pendulum's
+            0.33 s: its first random episodes then cover the circle, docs/experiments.md).
         sequence_length: observations per training sequence (``T``, >= 2).
         stride: start of one sequence to the next within an episode (1: every window).
         initial_model_steps: Adam steps that train a fresh model in iteration 0, over the phases.
@@ -136,6 +149,12 @@ class MBRLConfig:
             frames (never beyond the dream's own bound), and that end is terminal and pays the real
             reward's floor at the bound for ever (:class:`~world_model.mbrl.agents.LeavingTheData`).
             The reward head is fitted only on the data. 0: the dream's own bound and its diverged steps.
+        dream_gain: a Box action in the agent's dream is scaled by a gain drawn uniformly in
+            ``[dream_gain, 1]`` at each dream episode (:class:`~world_model.mbrl.agents.InputGain`; 1: the
+            input as learned; a Discrete one is never scaled). :func:`default_config` gives a continuous task
+            :data:`DREAM_GAIN`: the input matrix fitted on the loop's few hundred frames is off by about ten
+            percent, and a pendulum agent whose model overestimated it pushed at 60-85 % of the torque where
+            the real swing-up needs all of it, then swung a second time (docs/experiments.md).
         learning_starts, buffer_size: off-policy agents' (SAC, TD3, DDPG, DQN) replay settings.
         eval_episodes: held-out real episodes after each iteration (0: none).
         seed: the only source of randomness of the run.
@@ -154,6 +173,7 @@ class MBRLConfig:
     initial_episodes: int = 2
     episodes: int = 2
     real_steps: int = 0
+    random_correlation: float = 0.0
     sequence_length: int = 10
     stride: int = 1
     initial_model_steps: int = 600
@@ -164,6 +184,7 @@ class MBRLConfig:
     latent_noise: float = 0.0
     clip_reward: bool = True
     dream_margin: float = 1.5
+    dream_gain: float = 1.0
     learning_starts: int = 1000
     buffer_size: int = 100_000
     eval_episodes: int = 3
@@ -194,20 +215,7 @@ class MBRLConfig:
             ):
                 bounds = f">= {low}" if high is None else f"in [{low}, {high}]"
                 raise MBRLConfigError(name, f"must be an integer {bounds}, got {value!r}")
-        if isinstance(self.latent_noise, bool) or not isinstance(self.latent_noise, (int, float)) or not (
-            np.isfinite(self.latent_noise) and self.latent_noise >= 0
-        ):
-            raise MBRLConfigError("latent_noise", f"must be a finite number >= 0 (rad/s per step), got "
-                                                  f"{self.latent_noise!r}")
-        _check_rate("ae_lr", self.ae_lr, "the preset's")
-        _check_rate("agent_lr", self.agent_lr, "SB3's default")
-        if isinstance(self.dream_margin, bool) or not isinstance(self.dream_margin, (int, float)) or not (
-            np.isfinite(self.dream_margin) and (self.dream_margin == 0 or self.dream_margin >= 1)
-        ):
-            raise MBRLConfigError("dream_margin", f"must be 0 (the dream's own bound) or a number >= 1, got "
-                                                  f"{self.dream_margin!r}")
-        if not isinstance(self.clip_reward, bool):
-            raise MBRLConfigError("clip_reward", f"must be True or False, got {self.clip_reward!r}")
+        self._check_numbers()
         self._check_model_source()
         task = self.task_class
         if self.algo in _CONTINUOUS_ONLY and not task.continuous:
@@ -216,6 +224,33 @@ class MBRLConfig:
         if self.algo in _DISCRETE_ONLY and task.continuous:
             raise MBRLConfigError("algo", f"{self.algo} needs discrete actions; the {self.system}'s are a Box: "
                                           "use SAC, TD3, DDPG, PPO or A2C")
+
+    def _check_numbers(self) -> None:
+        """The float options: each in its range."""
+        if isinstance(self.latent_noise, bool) or not isinstance(self.latent_noise, (int, float)) or not (
+            np.isfinite(self.latent_noise) and self.latent_noise >= 0
+        ):
+            raise MBRLConfigError("latent_noise", f"must be a finite number >= 0 (rad/s per step), got "
+                                                  f"{self.latent_noise!r}")
+        if isinstance(self.random_correlation, bool) or not isinstance(self.random_correlation, (int, float)) or not (
+            np.isfinite(self.random_correlation) and 0 <= self.random_correlation <= MAX_CORRELATION
+        ):
+            raise MBRLConfigError("random_correlation", f"must be a time in [0, {MAX_CORRELATION:g}] s (0: i.i.d. "
+                                                        f"uniform actions), got {self.random_correlation!r}")
+        _check_rate("ae_lr", self.ae_lr, "the preset's")
+        _check_rate("agent_lr", self.agent_lr, "SB3's default")
+        if isinstance(self.dream_margin, bool) or not isinstance(self.dream_margin, (int, float)) or not (
+            np.isfinite(self.dream_margin) and (self.dream_margin == 0 or self.dream_margin >= 1)
+        ):
+            raise MBRLConfigError("dream_margin", f"must be 0 (the dream's own bound) or a number >= 1, got "
+                                                  f"{self.dream_margin!r}")
+        if isinstance(self.dream_gain, bool) or not isinstance(self.dream_gain, (int, float)) or not (
+            np.isfinite(self.dream_gain) and 0 < self.dream_gain <= 1
+        ):
+            raise MBRLConfigError("dream_gain", f"must be a gain in (0, 1] (1: the input as learned), got "
+                                                f"{self.dream_gain!r}")
+        if not isinstance(self.clip_reward, bool):
+            raise MBRLConfigError("clip_reward", f"must be True or False, got {self.clip_reward!r}")
 
     @property
     def task_class(self):
@@ -279,6 +314,8 @@ ITERATION_STEPS = 400
 SAC_LR = 1e-3
 #: The hidden width of :func:`default_config`'s SAC agents.
 SAC_WIDTH = 64
+#: The lowest input gain of :func:`default_config`'s dreams of a continuous task (:attr:`MBRLConfig.dream_gain`).
+DREAM_GAIN = 0.8
 #: The tiny size's real steps per iteration of a task whose episodes can end early.
 TINY_STEPS = 40
 
@@ -299,7 +336,9 @@ def default_config(system: str | None = None, size: str = "default", **overrides
     last episode cut short. ``size="default"`` (the pendulum target) or ``"tiny"`` (tests: the tiny
     model preset, one episode or :data:`TINY_STEPS` steps per iteration, tiny budgets). A planner run
     (``actor="planner"``) acts well after one fit: 4 iterations, the first of those episodes, the later
-    ones of half as many (2, 1, 1 and 1 pendulum episodes: 1,000 real steps). A task that declares a
+    ones of half as many (2, 1, 1 and 1 pendulum episodes: 1,000 real steps). The random actions are
+    correlated over the task's declared ``random_correlation``; a continuous task's dream scales the input
+    by a gain down to :data:`DREAM_GAIN`. A task that declares a
     ``goal_state`` fits its fresh charts at the model preset's learning rate (``ae_lr`` 0)."""
     if size not in SIZES:
         raise MBRLConfigError("size", f"unknown {size!r}; expected one of {SIZES}")
@@ -309,7 +348,10 @@ def default_config(system: str | None = None, size: str = "default", **overrides
         name = overrides.get("task") or None
         task = task_for(system, task=name if name in systems.get(system).task_names else None)
         episodes = max(1, ITERATION_STEPS // task.episode_steps)
-        base.update(algo="SAC" if task.continuous else "DQN", initial_episodes=episodes, episodes=episodes)
+        base.update(algo="SAC" if task.continuous else "DQN", initial_episodes=episodes, episodes=episodes,
+                    random_correlation=float(task.random_correlation))
+        if task.continuous:
+            base.update(dream_gain=DREAM_GAIN)
         if overrides.get("actor") == "planner":
             base.update(iterations=4, episodes=max(1, episodes // 2))
         if task.terminates:  # episodes of unknown length (a random cartpole balance lasts ~20 steps)
