@@ -310,13 +310,10 @@ def test_a_planner_loop_explores_when_its_goal_is_outside_the_data(monkeypatch, 
     assert resumed.history == straight.history
 
 
-def test_a_scrambled_first_model_is_caught_and_restarted(monkeypatch, shipped, split) -> None:
-    """fit_checked on a model whose chart is scrambled: the check fails, a new initialisation is fitted."""
-    heads, _ = split
-    config = mbrl.default_config("pendulum", "tiny", actor="planner")
-    good = wm.load_pretrained("pendulum")
-    _scramble(shipped, lambda q: 0.67 * q)
-    made = []
+def _restarts_to(monkeypatch, good: wm.LagNetViP) -> list[tuple[int, int]]:
+    """Make every new initialisation ``good`` and every fit a no-op; the (iteration, attempt) of each
+    new initialisation is appended to the list returned."""
+    made: list[tuple[int, int]] = []
 
     def fresh_model(config, *, iteration=0, attempt=0):
         made.append((iteration, attempt))
@@ -324,6 +321,16 @@ def test_a_scrambled_first_model_is_caught_and_restarted(monkeypatch, shipped, s
 
     monkeypatch.setattr(fit, "fresh_model", fresh_model)
     monkeypatch.setattr(fit, "train_model", lambda *args, **kwargs: {"total": 0.0, "skipped": 0, "ae_steps": 0})
+    return made
+
+
+def test_a_scrambled_first_model_is_caught_and_restarted(monkeypatch, shipped, split) -> None:
+    """fit_checked on a model whose chart is scrambled: the check fails, a new initialisation is fitted."""
+    heads, _ = split
+    config = mbrl.default_config("pendulum", "tiny", actor="planner")
+    good = wm.load_pretrained("pendulum")
+    _scramble(shipped, lambda q: 0.67 * q)
+    made = _restarts_to(monkeypatch, good)
     notes: list[str] = []
     out = fit.fit_checked(fit.new_trainer(shipped), heads, config, 0, fresh=True, note=notes.append)
     assert made == [(0, 1)] and out.model is good and out.restarts == 1 and out.check.passed
@@ -340,14 +347,7 @@ def test_after_exploring_a_model_is_fine_tuned_first_and_restarted_only_if_it_fa
     heads, _ = split
     config = mbrl.default_config("pendulum", "tiny", actor="planner")
     good = wm.load_pretrained("pendulum")
-    made = []
-
-    def fresh_model(config, *, iteration=0, attempt=0):
-        made.append((iteration, attempt))
-        return good
-
-    monkeypatch.setattr(fit, "fresh_model", fresh_model)
-    monkeypatch.setattr(fit, "train_model", lambda *args, **kwargs: {"total": 0.0, "skipped": 0, "ae_steps": 0})
+    made = _restarts_to(monkeypatch, good)
     notes: list[str] = []
     kept = fit.fit_checked(fit.new_trainer(shipped), heads, config, 1, fresh=False, explored=True, note=notes.append)
     assert made == [] and kept.model is shipped and kept.restarts == 0 and kept.check.passed
